@@ -1,0 +1,131 @@
+"""One episode from names: build the stages from the registries, run, write the results folder.
+
+Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
+config.yaml (the resolved configuration), errors.png, trajectory.npz, and episode.rrd when
+rerun is asked for and installed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from shapeservo.config import from_dict, parse_overrides, to_dict
+from shapeservo.errors import ConfigError
+from shapeservo.loop import LoopConfig, run_episode
+from shapeservo.metrics import MetricsConfig, episode_metrics
+from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
+from shapeservo.tasks import Task
+from shapeservo.types import EpisodeLog
+
+# --set keys starting with one of these go to that stage's config; every other key to the task's
+SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics")
+
+
+@dataclass(frozen=True)
+class Method:
+    model: str = "broyden"
+    feature: str = "rope-curve"
+    controller: str = "gain-servo"
+
+    @property
+    def name(self) -> str:
+        return f"{self.model}+{self.feature}+{self.controller}"
+
+
+@dataclass(frozen=True)
+class ResolvedRun:
+    """Every config of one run, after defaults, the seed and the overrides."""
+
+    task: str
+    method: Method
+    seed: int
+    configs: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            **dataclasses.asdict(self.method),
+            "seed": self.seed,
+            "config": {k: to_dict(v) for k, v in self.configs.items()},
+        }
+
+
+def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
+    """Defaults of every stage, seeds set from ``seed``, then the ``key=value`` overrides."""
+    classes = {
+        "task": TASKS.factory(task).config_class,
+        "feature": FEATURES.factory(method.feature).config_class,
+        "model": MODELS.factory(method.model).config_class,
+        "controller": CONTROLLERS.factory(method.controller).config_class,
+    }
+    configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
+    configs["perception"] = DepthPerceptionConfig(seed=seed)
+    configs["loop"] = LoopConfig(seed=seed)
+    configs["metrics"] = MetricsConfig()
+    tree = parse_overrides(overrides)
+    for key, value in tree.items():
+        section = key if key in SECTIONS else "task"
+        data = value if section == key else {key: value}
+        if section == key and not isinstance(value, dict):
+            raise ConfigError(f"override {key}={value!r}: name a field, as in {key}.<field>=...")
+        configs[section] = from_dict(type(configs[section]), data, base=configs[section], path=section)
+    return ResolvedRun(task, method, seed, configs)
+
+
+def run_dir(out: Path, run: ResolvedRun) -> Path:
+    return Path(out) / run.task / run.method.name / f"seed{run.seed}"
+
+
+def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False) -> dict[str, Any]:
+    """Build, run and (when ``out`` is given) write one episode; returns its metrics."""
+    c = run.configs
+    task = TASKS.factory(run.task)(c["task"], seed=run.seed)
+    try:
+        log = run_episode(
+            task,
+            DepthPerception(c["perception"]),
+            FEATURES.factory(run.method.feature)(c["feature"]),
+            MODELS.factory(run.method.model)(c["model"]),
+            CONTROLLERS.factory(run.method.controller)(c["controller"]),
+            dataclasses.replace(c["loop"], progress=progress),
+        )
+    finally:
+        task.close()
+    metrics = episode_metrics(log, 1.0 / c["loop"].rate_hz, c["metrics"])
+    metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
+                   controller=run.method.controller, seed=run.seed)
+    if out is not None:
+        write_results(run_dir(out, run), run, log, metrics, task, rerun)
+    return metrics
+
+
+def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any], task: Task,
+                  rerun: bool) -> None:
+    from shapeservo.viz.figures import plot_errors
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
+    plot_errors(log, folder / "errors.png", title=f"{run.task} {run.method.name} seed {run.seed}",
+                tolerance=task.success.tolerance)
+    goal_vertices = task.goal.vertices
+    np.savez_compressed(
+        folder / "trajectory.npz",
+        t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,
+        gt_axis_error=log.gt_axis_error,
+        goal_vertices=np.zeros((0, 3)) if goal_vertices is None else goal_vertices,
+        **{f"latency_{k}": v for k, v in log.latency_ms.items()},
+    )
+    if rerun:
+        from shapeservo.viz.rerun_log import log_episode
+
+        log_episode(log, folder / "episode.rrd", name=f"{run.task}/{run.method.name}/seed{run.seed}")
+

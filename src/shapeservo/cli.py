@@ -1,0 +1,109 @@
+"""The ``shapeservo`` command: list tasks and methods, run an episode, sweep seeds, time the stages."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from shapeservo.errors import ShapeServoError
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
+
+_set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                    help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
+_feature = click.option("--feature", default="rope-curve", show_default=True)
+_controller = click.option("--controller", default="gain-servo", show_default=True)
+
+
+@click.group()
+def cli() -> None:
+    """Data-driven shape servoing of deformable objects, simulated in MuJoCo."""
+
+
+@cli.command()
+def tasks() -> None:
+    """One line per task."""
+    for name in TASKS:
+        click.echo(f"{name:20s} {TASKS.summary(name)}")
+
+
+@cli.command()
+def methods() -> None:
+    """One line per feature, model and controller."""
+    for kind, reg in (("feature", FEATURES), ("model", MODELS), ("controller", CONTROLLERS)):
+        for name in reg:
+            click.echo(f"{kind:10s} {name:18s} {reg.summary(name)}")
+
+
+@cli.command()
+@click.argument("task")
+@click.option("--model", default="broyden", show_default=True)
+@_feature
+@_controller
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--out", default="runs", show_default=True, type=click.Path(path_type=Path))
+@click.option("--rerun", is_flag=True, help="also write episode.rrd (needs rerun-sdk)")
+@_set
+def run(task: str, model: str, feature: str, controller: str, seed: int, out: Path, rerun: bool,
+        overrides: tuple[str, ...]) -> None:
+    """Run one episode and write its results folder."""
+    from shapeservo.bench.runner import Method, resolve, run_dir, run_one
+
+    resolved = resolve(task, Method(model, feature, controller), seed, overrides)
+    metrics = run_one(resolved, out, progress=True, rerun=rerun)
+    click.echo(json.dumps({k: metrics[k] for k in ("success", "failure_reason", "settling_time_s",
+                                                    "steady_state_error_m", "gt_shape_error_m")}))
+    click.echo(f"results in {run_dir(out, resolved)}")
+
+
+@cli.command()
+@click.option("--task", required=True)
+@click.option("--models", default="broyden", show_default=True, help="comma-separated model names")
+@_feature
+@_controller
+@click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
+@click.option("--workers", default=2, show_default=True, type=int)
+@click.option("--out", default="bench", show_default=True, type=click.Path(path_type=Path))
+@_set
+def bench(task: str, models: str, feature: str, controller: str, seeds: str, workers: int, out: Path,
+          overrides: tuple[str, ...]) -> None:
+    """Episodes over models x seeds on a local process pool: results.csv and summary.md."""
+    from shapeservo.bench.runner import Method, resolve
+    from shapeservo.bench.sweep import parse_seeds, run_sweep
+
+    methods = [Method(m.strip(), feature, controller) for m in models.split(",") if m.strip()]
+    for m in methods:  # fail fast on a bad name or override, before any process starts
+        resolve(task, m, 0, overrides)
+    run_sweep(task, methods, parse_seeds(seeds), out, overrides, workers)
+    click.echo((out / "summary.md").read_text())
+
+
+@cli.command()
+@click.option("--task", default="rope-reshape-v0", show_default=True)
+@click.option("--model", default="broyden", show_default=True)
+@_feature
+@_controller
+@click.option("--seed", default=0, show_default=True, type=int)
+@_set
+def perf(task: str, model: str, feature: str, controller: str, seed: int, overrides: tuple[str, ...]) -> None:
+    """Per-stage latency (ms, p50/p95) of a short episode, as JSON."""
+    from shapeservo.bench.runner import Method, resolve, run_one
+
+    resolved = resolve(task, Method(model, feature, controller), seed, ("loop.min_time_s=3.0", *overrides))
+    metrics = run_one(resolved, None)
+    click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
+                           "latency_ms": metrics["latency_ms"]}, indent=2))
+
+
+def main() -> None:
+    try:
+        cli(standalone_mode=True)
+    except ShapeServoError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""Nested frozen-dataclass configs: dict round trips and ``key.sub=value`` overrides.
+
+Each configurable class keeps its frozen config dataclass beside it (DESIGN.md, Conventions);
+this module only walks them, so ``--set object.stiffness_scale=0.5`` works on any of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from typing import Any, TypeVar
+
+import yaml
+
+from shapeservo.errors import ConfigError
+
+C = TypeVar("C")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict of a config dataclass (tuples become lists), for YAML and JSON."""
+    if not dataclasses.is_dataclass(cfg):
+        raise ConfigError(f"to_dict needs a dataclass instance, got {type(cfg).__name__}")
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def _coerce(path: str, value: Any, hint: Any, current: Any) -> Any:
+    """Check ``value`` against the field's annotation, converting where it is lossless."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{path}: expected a mapping for {hint.__name__}, got {value!r}")
+        return from_dict(hint, value, base=current, path=path)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        args = typing.get_args(hint)
+        item = args[0] if args else Any
+        return tuple(_coerce(f"{path}[{i}]", v, item, None) for i, v in enumerate(value))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if hint in (bool, str) and not isinstance(value, hint):
+        raise ConfigError(f"{path}: expected {hint.__name__}, got {value!r}")
+    return value
+
+
+def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path: str = "") -> C:
+    """Build ``cls`` from ``data``, starting from ``base`` (or the defaults); unknown keys raise."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        where = path or cls.__name__
+        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+    start = base if base is not None else cls()
+    changes = {
+        k: _coerce(f"{path}.{k}" if path else k, v, hints[k], getattr(start, k)) for k, v in data.items()
+    }
+    return dataclasses.replace(start, **changes)
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``["a.b=1", "c=[1, 2]"]`` -> ``{"a": {"b": 1}, "c": [1, 2]}`` (values parsed as YAML)."""
+    tree: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {item!r}: expected key=value")
+        node = tree
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {part!r} is set both as a value and a section")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return tree
+
+
+def apply_overrides(cfg: C, items: Iterable[str]) -> C:
+    """Return ``cfg`` with every ``key.sub=value`` override applied (types checked)."""
+    return from_dict(type(cfg), parse_overrides(items), base=cfg)

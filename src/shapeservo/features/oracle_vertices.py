@@ -1,0 +1,38 @@
+"""ORACLE feature: k rope points from the simulator's vertices, to separate control from perception."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from shapeservo.errors import BadInput
+from shapeservo.features.curves import resample_by_arc_length
+from shapeservo.types import Percept
+
+
+@dataclass(frozen=True)
+class OracleVerticesConfig:
+    k: int = 8
+
+
+class OracleVerticesFeature:
+    """s: (3k,) the k points equally spaced in arc length along the ground-truth vertex chain.
+
+    Reads Percept.gt_vertices, so it exists only in simulation; named oracle on purpose.
+    """
+
+    config_class = OracleVerticesConfig
+
+    def __init__(self, cfg: OracleVerticesConfig | None = None) -> None:
+        self.cfg = cfg or OracleVerticesConfig()
+        self.dim = 3 * self.cfg.k
+
+    def fit(self, percepts: Sequence[Percept]) -> None:
+        """Nothing to learn."""
+
+    def __call__(self, percept: Percept) -> np.ndarray:
+        if percept.gt_vertices is None:
+            raise BadInput("oracle-vertices needs ground-truth vertices (simulation only)")
+        return resample_by_arc_length(np.asarray(percept.gt_vertices), self.cfg.k).ravel()

@@ -1,0 +1,137 @@
+"""rope-curve: k points equally spaced in arc length along the rope's centre line, from its cloud.
+
+Order: a k-nearest-neighbour graph over the voxelised cloud, bridged where occlusion splits it;
+its two extremes by a double geodesic sweep; each point's arc parameter from the shortest paths
+to both extremes; bin averages along that parameter give the centre polyline, resampled to k
+points. The averaged points lie on the visible surface, so each moves ``surface_offset`` m along
+its viewing ray towards the rope's axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+from shapeservo.errors import BadInput
+from shapeservo.features.curves import orient, resample_by_arc_length
+from shapeservo.cloud_ops import voxel_downsample
+from shapeservo.types import Percept
+
+
+@dataclass(frozen=True)
+class RopeCurveConfig:
+    """k output points; graph on a ``voxel`` m grid with ``neighbours`` edges per point; bins of
+    ``bin_length`` m along the arc; ends told apart by their projection on ``orientation_axis``."""
+
+    k: int = 8
+    voxel: float = 0.004
+    neighbours: int = 12
+    bin_length: float = 0.01
+    surface_offset: float = 0.0047
+    orientation_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    ambiguity: float = 0.02
+    min_points: int = 20
+    tip_quantile: float = 0.9
+
+
+def knn_graph(points: np.ndarray, neighbours: int) -> csr_matrix:
+    """Symmetric (N, N) sparse graph of each point's ``neighbours`` nearest, weighted by distance,
+    with the components joined by their shortest bridges (a spanning tree over the components)."""
+    n = len(points)
+    kk = min(neighbours + 1, n)
+    dist, idx = cKDTree(points).query(points, k=kk)
+    rows = np.repeat(np.arange(n), kk - 1)
+    graph = coo_matrix((dist[:, 1:].ravel(), (rows, idx[:, 1:].ravel())), shape=(n, n)).tocsr()
+    graph = graph.maximum(graph.T)
+    count, labels = connected_components(graph, directed=False)
+    if count == 1:
+        return graph
+    members = [np.flatnonzero(labels == c) for c in range(count)]
+    trees = [cKDTree(points[m]) for m in members]
+    bridge_len = np.zeros((count, count))
+    bridge_ends: dict[tuple[int, int], tuple[int, int]] = {}
+    for a in range(count):
+        for b in range(a + 1, count):
+            d, j = trees[a].query(points[members[b]])
+            i = int(np.argmin(d))
+            bridge_len[a, b] = max(d[i], 1e-9)
+            bridge_ends[(a, b)] = (int(members[a][j[i]]), int(members[b][i]))
+    tree = minimum_spanning_tree(csr_matrix(bridge_len)).tocoo()
+    extra_r, extra_c, extra_w = [], [], []
+    for a, b in zip(tree.row, tree.col):
+        i, j = bridge_ends[(min(a, b), max(a, b))]
+        extra_r += [i, j]
+        extra_c += [j, i]
+        extra_w += [bridge_len[min(a, b), max(a, b)]] * 2
+    bridges = coo_matrix((extra_w, (extra_r, extra_c)), shape=(n, n)).tocsr()
+    return graph.maximum(bridges)
+
+
+def arc_parameter(graph: csr_matrix) -> np.ndarray:
+    """(N,) arc position of every node between the graph's two geodesic extremes A and B:
+    t = (d_A + (L - d_B)) / 2 with L = d_A(B), from a double sweep of shortest paths."""
+    d0 = dijkstra(graph, directed=False, indices=0)
+    a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
+    d_a = dijkstra(graph, directed=False, indices=a)
+    b = int(np.argmax(np.where(np.isfinite(d_a), d_a, -1)))
+    d_b = dijkstra(graph, directed=False, indices=b)
+    length = d_a[b]
+    return 0.5 * (d_a + (length - d_b))
+
+
+class RopeCurveFeature:
+    """s: (3k,) stacked rope points, first the end with the smaller projection on the axis."""
+
+    config_class = RopeCurveConfig
+
+    def __init__(self, cfg: RopeCurveConfig | None = None) -> None:
+        self.cfg = cfg or RopeCurveConfig()
+        self.dim = 3 * self.cfg.k
+        self._axis = np.asarray(self.cfg.orientation_axis, dtype=float)
+        self._axis /= np.linalg.norm(self._axis)
+        self._previous: np.ndarray | None = None
+
+    def fit(self, percepts: Sequence[Percept]) -> None:
+        """Nothing to learn."""
+
+    def centre_points(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) rope surface cloud -> (k, 3) unoriented points along its centre line."""
+        c = self.cfg
+        pts = voxel_downsample(points, c.voxel)
+        if len(pts) < c.min_points:
+            raise BadInput(f"rope-curve: {len(pts)} points after the {c.voxel} m grid, need {c.min_points}")
+        t = arc_parameter(knn_graph(pts, c.neighbours))
+        bins = np.floor(np.clip(t, 0.0, None) / c.bin_length).astype(int)
+        counts = np.bincount(bins)
+        sums = np.stack([np.bincount(bins, weights=pts[:, i]) for i in range(3)], axis=1)
+        centres = sums[counts > 0] / counts[counts > 0, None]
+        if len(centres) < 2:
+            raise BadInput("rope-curve: the cloud spans less than two arc bins")
+        ends = [self._tip(pts, t, centres, end) for end in (0, -1)]
+        return resample_by_arc_length(np.concatenate([ends[:1], centres, ends[1:]]), c.k)
+
+    def _tip(self, pts: np.ndarray, t: np.ndarray, centres: np.ndarray, end: int) -> np.ndarray:
+        """(3,) the rope's tip beyond end centre ``centres[end]``: the ``tip_quantile`` of the end
+        region's points projected on the end tangent (an extreme point would follow the noise)."""
+        c = self.cfg
+        inner = centres[1 if end == 0 else -2]
+        tangent = centres[end] - inner
+        tangent /= max(np.linalg.norm(tangent), 1e-12)
+        near = t <= c.bin_length * 2 if end == 0 else t >= t.max() - c.bin_length * 2
+        reach = np.quantile((pts[near] - centres[end]) @ tangent, c.tip_quantile)
+        return centres[end] + max(reach, 0.0) * tangent
+
+    def __call__(self, percept: Percept) -> np.ndarray:
+        if percept.cloud is None or percept.frame is None:
+            raise BadInput("rope-curve needs a percept with a cloud and its frame")
+        pts = self.centre_points(np.asarray(percept.cloud.points))
+        rays = pts - percept.frame.camera_position
+        pts = pts + self.cfg.surface_offset * rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        pts = orient(pts, self._axis, self._previous, self.cfg.ambiguity)
+        self._previous = pts
+        return pts.ravel()

@@ -1,0 +1,218 @@
+"""The servo loop: camera -> perception -> feature -> controller -> Safety -> robot, timed per stage.
+
+Only Protocols are used here, so the same loop drives a simulated task or a real robot. Before
+servoing, ``explore`` gathers settled random motions around the start to fit the model (001 IV-B
+records 100 such samples), then the robot returns to the start.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from shapeservo.control import Controller
+from shapeservo.errors import BadInput, NotFitted, ShapeServoError, SimulationDiverged, SingularJacobian
+from shapeservo.features import Feature
+from shapeservo.models import DeformationModel
+from shapeservo.perception import Perception
+from shapeservo.robots.motion import hold, move_to
+from shapeservo.robots.safety import Safety
+from shapeservo.tasks import Task, mean_vertex_error
+from shapeservo.types import EpisodeLog, Percept
+
+STAGES = ("render", "perception", "feature", "model", "control", "physics")
+PIPELINE = ("perception", "feature", "model", "control")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """rate_hz: control rate. explore_*: the initial-model exploration (samples of settled random
+    offsets of up to ``explore_amplitude`` m per axis). The servo stops once the task's success has
+    held and at least ``min_time_s`` s have passed (``stop_on_success``), or at the task's limit."""
+
+    rate_hz: float = 10.0
+    explore_samples: int = 40
+    explore_amplitude: float = 0.01
+    explore_settle_s: float = 0.5
+    explore_speed: float = 0.05
+    return_settle_s: float = 1.0
+    max_bad_frames: int = 20
+    stop_on_success: bool = True
+    min_time_s: float = 10.0
+    seed: int = 0
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise BadInput(f"loop.rate_hz must be positive, got {self.rate_hz}")
+        if self.explore_samples < 2:
+            raise BadInput("loop.explore_samples must be at least 2")
+
+
+def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float]) -> np.ndarray:
+    """Capture, perceive and read the feature, timing each stage into ``timer`` (ms). -> s (m,)."""
+    t0 = time.perf_counter()
+    frame = task.camera.capture()
+    t1 = time.perf_counter()
+    cloud = perception(frame)
+    t2 = time.perf_counter()
+    s = feature(Percept(frame=frame, cloud=cloud, gt_vertices=task.ground_truth()))
+    t3 = time.perf_counter()
+    timer["render"], timer["perception"], timer["feature"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
+    s = np.asarray(s, dtype=float)
+    if not np.all(np.isfinite(s)):
+        raise BadInput("feature: non-finite values")
+    return s
+
+
+def explore(task: Task, robot: Safety, read: Callable[[], np.ndarray], cfg: LoopConfig,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Settled random offsets around the current q; returns consecutive differences ds (M, m), du (M, n)."""
+    q0 = robot.state().q
+    qs, ss = [q0], [read()]
+    for _ in range(cfg.explore_samples):
+        offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
+        move_to(robot, q0 + offset, cfg.explore_speed, dt=1.0 / cfg.rate_hz)
+        hold(robot, cfg.explore_settle_s, dt=1.0 / cfg.rate_hz)
+        try:
+            s = read()
+        except BadInput:
+            continue
+        qs.append(robot.state().q)
+        ss.append(s)
+    move_to(robot, q0, cfg.explore_speed, dt=1.0 / cfg.rate_hz)
+    hold(robot, cfg.return_settle_s, dt=1.0 / cfg.rate_hz)
+    return np.diff(np.array(ss), axis=0), np.diff(np.array(qs), axis=0)
+
+
+def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
+                controller: Controller, cfg: LoopConfig | None = None) -> EpisodeLog:
+    """One servo episode on a built task; failures are recorded with their reason, never raised."""
+    cfg = cfg or LoopConfig()
+    rng = np.random.default_rng(cfg.seed)
+    dt = 1.0 / cfg.rate_hz
+    robot = Safety(task.robot)
+    timer: dict[str, float] = {}
+    events: list[tuple[float, str]] = []
+    rows: dict[str, list] = defaultdict(list)
+    lat: dict[str, list[float]] = {k: [] for k in STAGES}
+    failure: str | None = None
+    wall0 = time.perf_counter()
+    goal_vertices = task.goal.vertices
+    info: dict[str, float | int | None] = {}
+
+    def read() -> np.ndarray:
+        return observe(task, perception, feature, timer)
+
+    try:
+        s_goal = np.asarray(
+            feature(Percept(task.goal.frame, perception(task.goal.frame), goal_vertices)), dtype=float
+        )
+        t_explore = robot.state().stamp
+        ds, du = explore(task, robot, read, cfg, rng)
+        model.fit(ds, du)
+        info["explore_samples"] = len(ds)
+        info["explore_time_s"] = robot.state().stamp - t_explore
+    except ShapeServoError as exc:
+        failure = "diverged" if isinstance(exc, SimulationDiverged) else f"setup: {exc}"
+        return _empty_log(feature.dim, robot, failure, events, time.perf_counter() - wall0)
+
+    t0 = robot.state().stamp
+    controller.reset(read(), s_goal, 0.0)
+    s_prev = q_prev = None
+    bad_run = 0
+    held_since: float | None = None
+    success_time: float | None = None
+    n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz))
+    bar = tqdm(total=n_ticks, desc="servo", unit="tick", disable=not cfg.progress, leave=False)
+    for _ in range(n_ticks):
+        state = robot.state()
+        t, q = state.stamp - t0, state.q
+        timer.clear()
+        u = np.zeros(robot.command_space.dim)
+        try:
+            s = read()
+            bad_run = 0
+        except BadInput as exc:
+            s = np.full(len(s_goal), np.nan)
+            bad_run += 1
+            events.append((t, f"bad frame: {exc}"))
+            if bad_run > cfg.max_bad_frames:
+                failure = "bad_frames"
+                break
+        if bad_run == 0:
+            tm = tc = time.perf_counter()
+            try:
+                if s_prev is not None:
+                    model.observe(s, q, s - s_prev, q - q_prev)
+                tc = time.perf_counter()
+                u = controller(s, q, t, model)
+            except (SingularJacobian, NotFitted, BadInput) as exc:
+                events.append((t, f"zero command: {exc}"))
+            te = time.perf_counter()
+            timer["model"], timer["control"] = (tc - tm) * 1e3, (te - tc) * 1e3
+            s_prev, q_prev = s, q
+        else:
+            s_prev = None
+        tp = time.perf_counter()
+        try:
+            sent = robot.apply(u, dt)
+        except SimulationDiverged as exc:
+            events.append((t, str(exc)))
+            failure = "diverged"
+            break
+        timer["physics"] = (time.perf_counter() - tp) * 1e3
+        vertices = task.ground_truth()
+        gt = np.nan if vertices is None or goal_vertices is None else mean_vertex_error(vertices, goal_vertices)
+        rows["t"].append(t)
+        rows["s"].append(s)
+        rows["q"].append(q)
+        rows["u"].append(sent)
+        rows["gt"].append(gt)
+        rows["gt_axis"].append(
+            np.full(3, np.nan) if np.isnan(gt) else np.mean(np.abs(vertices - goal_vertices), axis=0)
+        )
+        for k in STAGES:
+            lat[k].append(timer.get(k, np.nan))
+        bar.update(1)
+        if gt < task.success.tolerance:
+            held_since = t if held_since is None else held_since
+            if success_time is None and t - held_since >= task.success.hold_s:
+                success_time = t
+        else:
+            held_since = None
+        if cfg.stop_on_success and success_time is not None and t >= cfg.min_time_s:
+            break
+    bar.close()
+    if failure is None and success_time is None:
+        failure = "timeout"
+    events.extend((e.time - t0, f"safety: {e.kind}") for e in robot.events)
+    info["success_time_s"] = success_time
+    info["wall_time_s"] = time.perf_counter() - wall0
+    return EpisodeLog(
+        t=np.array(rows["t"]),
+        s=np.array(rows["s"]).reshape(-1, len(s_goal)),
+        s_goal=s_goal,
+        q=np.array(rows["q"]).reshape(-1, robot.command_space.dim),
+        u=np.array(rows["u"]).reshape(-1, robot.command_space.dim),
+        gt_error=np.array(rows["gt"]),
+        gt_axis_error=np.array(rows["gt_axis"]).reshape(-1, 3),
+        latency_ms={k: np.array(v) for k, v in lat.items()},
+        events=tuple(events),
+        failure_reason=failure,
+        info=info,
+    )
+
+
+def _empty_log(dim: int, robot: Safety, failure: str, events: list, wall: float) -> EpisodeLog:
+    n = robot.command_space.dim
+    return EpisodeLog(
+        t=np.zeros(0), s=np.zeros((0, dim)), s_goal=np.zeros(dim), q=np.zeros((0, n)), u=np.zeros((0, n)),
+        gt_error=np.zeros(0), gt_axis_error=np.zeros((0, 3)), latency_ms={k: np.zeros(0) for k in STAGES},
+        events=tuple(events), failure_reason=failure, info={"wall_time_s": wall, "success_time_s": None},
+    )

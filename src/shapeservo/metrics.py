@@ -1,0 +1,92 @@
+"""Episode metrics: settling time, steady-state error, ground-truth shape error, latencies.
+
+Settling time is when the total feature error ||s - s*|| enters its band, max(band_frac e(0),
+band_min), and stays there (001 Table I's t_s); steady-state values are means over the last
+``window_s`` seconds (001's e-bar). Values that do not exist are None, never NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from shapeservo.types import EpisodeLog
+
+PIPELINE_STAGES = ("perception", "feature", "model", "control")
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    band_frac: float = 0.05
+    band_min: float = 0.005
+    window_s: float = 2.0
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float | None:
+    """First time after which every finite ``error`` (T,) stays <= ``band``; None if it never does."""
+    finite = np.isfinite(error)
+    if not finite.any() or error[finite][-1] > band:
+        return None
+    outside = np.flatnonzero(finite & (error > band))
+    return float(t[0]) if len(outside) == 0 else float(t[min(outside[-1] + 1, len(t) - 1)])
+
+
+def tail_mean(t: np.ndarray, values: np.ndarray, window_s: float) -> float | None:
+    """Mean of the finite ``values`` over the last ``window_s`` seconds."""
+    if len(t) == 0:
+        return None
+    tail = values[t >= t[-1] - window_s + 1e-9]
+    tail = tail[np.isfinite(tail)]
+    return float(tail.mean()) if len(tail) else None
+
+
+def latency_table(latency_ms: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
+    """stage -> {p50, p95} in ms, plus "pipeline" = perception + feature + model + control per tick."""
+    table = {}
+    stages = dict(latency_ms)
+    if all(k in stages for k in PIPELINE_STAGES):
+        stages["pipeline"] = sum(stages[k] for k in PIPELINE_STAGES)
+    for name, v in stages.items():
+        v = np.asarray(v)[np.isfinite(v)]
+        table[name] = {
+            "p50": _num(np.percentile(v, 50)) if len(v) else None,
+            "p95": _num(np.percentile(v, 95)) if len(v) else None,
+        }
+    return table
+
+
+def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None) -> dict[str, Any]:
+    """The metrics.json of one episode (see the spine issue for the required keys)."""
+    cfg = cfg or MetricsConfig()
+    err = log.feature_error
+    finite = err[np.isfinite(err)]
+    e0 = float(finite[0]) if len(finite) else math.nan
+    band = max(cfg.band_frac * e0, cfg.band_min) if math.isfinite(e0) else cfg.band_min
+    success_time = log.info.get("success_time_s")
+    bad_frames = sum(1 for _, text in log.events if text.startswith("bad frame"))
+    return {
+        "success": log.failure_reason is None and success_time is not None,
+        "failure_reason": log.failure_reason,
+        "success_time_s": _num(success_time),
+        "settling_time_s": settling_time(log.t, err, band) if len(err) else None,
+        "settling_band_m": _num(band),
+        "steady_state_error_m": _num(tail_mean(log.t, err, cfg.window_s)),
+        "gt_shape_error_m": _num(tail_mean(log.t, log.gt_error, cfg.window_s)),
+        "initial_feature_error_m": _num(e0),
+        "initial_gt_error_m": _num(log.gt_error[0]) if len(log.gt_error) else None,
+        "final_gt_error_m": _num(log.gt_error[-1]) if len(log.gt_error) else None,
+        "sim_time_s": float(log.t[-1] + dt) if len(log.t) else 0.0,
+        "explore_time_s": _num(log.info.get("explore_time_s")),
+        "wall_time_s": _num(log.info.get("wall_time_s")),
+        "ticks": len(log.t),
+        "bad_frames": bad_frames,
+        "safety_events": sum(1 for _, text in log.events if text.startswith("safety")),
+        "latency_ms": latency_table(dict(log.latency_ms)),
+    }

@@ -1,0 +1,107 @@
+"""Name -> factory registries for tasks, features, models and controllers.
+
+A factory is either a callable or a lazy ``"module:attribute"`` string, so heavy imports (torch,
+mujoco) happen only when the name is built, as Gymnasium's entry points do.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from collections.abc import Callable, Iterator
+from typing import Any, Generic, TypeVar
+
+from shapeservo.errors import DuplicateName, UnknownName
+
+T = TypeVar("T")
+
+
+class Registry(Generic[T]):
+    """A named collection of factories of one kind of stage."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._entries: dict[str, Callable[..., T] | str] = {}
+        self._summaries: dict[str, str] = {}
+
+    def register(self, name: str, factory: Callable[..., T] | str, summary: str = "") -> None:
+        """Add ``name``; a second registration of the same name raises DuplicateName."""
+        if name in self._entries:
+            raise DuplicateName(f"{self.kind} {name!r} is already registered")
+        self._entries[name] = factory
+        self._summaries[name] = summary
+
+    def factory(self, name: str) -> Callable[..., T]:
+        """The callable behind ``name``; unknown names raise UnknownName with close matches."""
+        try:
+            entry = self._entries[name]
+        except KeyError:
+            close = difflib.get_close_matches(name, list(self._entries), n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+            known = ", ".join(sorted(self._entries))
+            raise UnknownName(f"unknown {self.kind} {name!r}{hint} (known: {known})") from None
+        if isinstance(entry, str):
+            module, _, attr = entry.partition(":")
+            entry = getattr(importlib.import_module(module), attr)
+            self._entries[name] = entry
+        return entry
+
+    def make(self, name: str, *args: Any, **kwargs: Any) -> T:
+        """Build ``name`` with the given arguments."""
+        return self.factory(name)(*args, **kwargs)
+
+    def summary(self, name: str) -> str:
+        self.factory(name)  # validates the name
+        return self._summaries[name]
+
+    def names(self) -> list[str]:
+        return sorted(self._entries)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._entries
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names())
+
+
+TASKS: Registry[Any] = Registry("task")
+FEATURES: Registry[Any] = Registry("feature")
+MODELS: Registry[Any] = Registry("model")
+CONTROLLERS: Registry[Any] = Registry("controller")
+
+
+def _register_builtins() -> None:
+    """The shipped implementations, by lazy entry point (their modules import on first use)."""
+    TASKS.register(
+        "rope-reshape-v0",
+        "shapeservo.tasks.rope_reshape:RopeReshapeTask",
+        "hanging rope between two Cartesian grippers, reach a recorded reachable shape",
+    )
+    FEATURES.register(
+        "rope-curve",
+        "shapeservo.features.rope_curve:RopeCurveFeature",
+        "k points equally spaced along the rope's centre line, from the cloud",
+    )
+    FEATURES.register(
+        "oracle-vertices",
+        "shapeservo.features.oracle_vertices:OracleVerticesFeature",
+        "ORACLE: the same k points from the simulator's vertices",
+    )
+    MODELS.register(
+        "broyden",
+        "shapeservo.models.broyden:BroydenJacobian",
+        "least-squares initial Jacobian, then rank-1 Broyden updates",
+    )
+    MODELS.register(
+        "linear",
+        "shapeservo.models.linear:SlidingWindowLinear",
+        "sliding-window least-squares linear model (000's baseline)",
+    )
+    CONTROLLERS.register(
+        "gain-servo",
+        "shapeservo.control.gain_servo:GainServo",
+        "u = -lambda J^+ (s - s*), damped pseudo-inverse, saturated (000 III)",
+    )
+
+
+_register_builtins()

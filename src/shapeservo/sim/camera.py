@@ -1,0 +1,115 @@
+"""A fixed RGB-D camera rendered headless (MUJOCO_GL=egl) with depth and segmentation passes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from shapeservo.errors import BadInput
+from shapeservo.sim.world import SimWorld
+from shapeservo.types import CameraIntrinsics, Frame
+
+# Segmentation labels written into Frame.segmentation: 0 background, 1 the manipulated object,
+# 2 the robot. Perception selects OBJECT_LABEL.
+BACKGROUND_LABEL, OBJECT_LABEL, ROBOT_LABEL = 0, 1, 2
+
+_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A camera at ``position`` looking at ``lookat`` (world, m); ``max_range`` m, farther reads 0."""
+
+    width: int = 640
+    height: int = 480
+    fovy: float = 45.0
+    position: tuple[float, float, float] = (0.0, -1.15, 0.72)
+    lookat: tuple[float, float, float] = (0.0, 0.0, 0.62)
+    max_range: float = 3.0
+    rgb: bool = False
+
+    def __post_init__(self) -> None:
+        if self.width < 8 or self.height < 8:
+            raise BadInput(f"camera: image must be at least 8x8, got {self.width}x{self.height}")
+        if not 1.0 < self.fovy < 170.0:
+            raise BadInput(f"camera.fovy must lie in (1, 170) degrees, got {self.fovy}")
+
+
+def look_at_axes(position: np.ndarray, lookat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo camera x and y axes (world) for a camera at ``position`` looking at ``lookat``, z up."""
+    forward = np.asarray(lookat, float) - np.asarray(position, float)
+    if np.linalg.norm(forward) < 1e-9:
+        raise BadInput("camera: position and lookat coincide")
+    forward /= np.linalg.norm(forward)
+    x = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-9:
+        raise BadInput("camera: looking straight up or down needs another up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(-forward, x)
+    return x, y
+
+
+def camera_xml(cfg: CameraConfig, name: str = "rgbd") -> str:
+    x, y = look_at_axes(np.array(cfg.position), np.array(cfg.lookat))
+    pos = " ".join(f"{v:.6g}" for v in cfg.position)
+    axes = " ".join(f"{v:.6g}" for v in (*x, *y))
+    return f'<camera name="{name}" pos="{pos}" xyaxes="{axes}" fovy="{cfg.fovy:g}"/>'
+
+
+class SimCamera:
+    """Camera protocol: ``capture()`` renders depth (and segmentation, optionally RGB) into a Frame."""
+
+    def __init__(self, world: SimWorld, cfg: CameraConfig, name: str = "rgbd") -> None:
+        self.world = world
+        self.cfg = cfg
+        m = world.model
+        self._cam = m.camera(name).id
+        self.intrinsics = CameraIntrinsics.from_fovy(cfg.width, cfg.height, float(m.cam_fovy[self._cam]))
+        self._renderer = mujoco.Renderer(m, cfg.height, cfg.width)
+        robot_bodies = {m.body(f"gripper_{g}").id for g in ("left", "right")}
+        self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies])
+
+    def pose(self) -> np.ndarray:
+        """T_world_cam (4, 4) with OpenCV camera axes."""
+        d = self.world.data
+        T = np.eye(4)
+        T[:3, :3] = d.cam_xmat[self._cam].reshape(3, 3) @ _MJ_TO_CV
+        T[:3, 3] = d.cam_xpos[self._cam]
+        return T
+
+    def _labels(self, seg: np.ndarray) -> np.ndarray:
+        ids, types = seg[..., 0], seg[..., 1]
+        labels = np.zeros(ids.shape, dtype=np.int32)
+        labels[types == int(mujoco.mjtObj.mjOBJ_FLEX)] = OBJECT_LABEL
+        if len(self._robot_geoms):
+            labels[(types == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(ids, self._robot_geoms)] = ROBOT_LABEL
+        return labels
+
+    def capture(self) -> Frame:
+        r, d = self._renderer, self.world.data
+        r.enable_depth_rendering()
+        r.update_scene(d, camera=self._cam)
+        depth = r.render().astype(np.float64)
+        r.disable_depth_rendering()
+        depth[~(depth < self.cfg.max_range)] = 0.0  # no return beyond the range (and at the far plane)
+        r.enable_segmentation_rendering()
+        r.update_scene(d, camera=self._cam)
+        labels = self._labels(r.render())
+        r.disable_segmentation_rendering()
+        rgb = None
+        if self.cfg.rgb:
+            r.update_scene(d, camera=self._cam)
+            rgb = r.render().copy()
+        return Frame(
+            depth=depth,
+            intrinsics=self.intrinsics,
+            T_world_cam=self.pose(),
+            stamp=self.world.time,
+            rgb=rgb,
+            segmentation=labels,
+        )
+
+    def close(self) -> None:
+        self._renderer.close()

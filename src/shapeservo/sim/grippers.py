@@ -1,0 +1,108 @@
+"""Two Cartesian grippers (three slide joints with position actuators each) as a Robot.
+
+The command is the stacked Cartesian velocity of both grippers, (6,) in m/s, as the dual arm of
+paper 000: a commanded velocity moves the actuator targets, which the grippers track (kp 2000).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shapeservo.errors import BadInput
+from shapeservo.sim.world import SimWorld
+from shapeservo.types import CommandSpace, RobotState, as_array
+
+GRIPPER_NAMES = ("left", "right")
+AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class GrippersConfig:
+    """grasp_vertices: rope vertex held by each gripper. max_speed: hard per-axis limit (m/s).
+
+    workspace_lower / workspace_upper: the box every gripper stays in (world frame, m).
+    """
+
+    grasp_vertices: tuple[int, int] = (2, 38)
+    start_separation: float = 0.40
+    kp: float = 2000.0
+    mass: float = 0.2
+    radius: float = 0.012
+    max_speed: float = 0.10
+    workspace_lower: tuple[float, float, float] = (-0.5, -0.35, 0.45)
+    workspace_upper: tuple[float, float, float] = (0.5, 0.35, 1.1)
+
+
+def gripper_xml(cfg: GrippersConfig, grasp_x: list[float], height: float) -> tuple[str, str, str]:
+    """(bodies, equalities, actuators) MJCF fragments; each gripper starts on its grasp vertex."""
+    bodies, equalities, actuators = [], [], []
+    colours = ("0.2 0.3 0.85 1", "0.2 0.75 0.3 1")
+    for name, x, vertex, rgba in zip(GRIPPER_NAMES, grasp_x, cfg.grasp_vertices, colours):
+        joints = "".join(
+            f'<joint name="{name}_{a}" type="slide" axis="{v}"/>'
+            for a, v in zip(AXES, ("1 0 0", "0 1 0", "0 0 1"))
+        )
+        bodies.append(
+            f'<body name="gripper_{name}" pos="{x:.6g} 0 {height:g}">{joints}'
+            f'<geom type="sphere" size="{cfg.radius:g}" rgba="{rgba}" mass="{cfg.mass:g}"'
+            ' contype="0" conaffinity="0"/></body>'
+        )
+        equalities.append(
+            f'<connect name="grasp_{name}" body1="gripper_{name}" body2="rope_{vertex}"'
+            ' anchor="0 0 0" solref="0.001 1" active="false"/>'
+        )
+        actuators.extend(
+            f'<position name="{name}_{a}" joint="{name}_{a}" kp="{cfg.kp:g}" dampratio="1"/>' for a in AXES
+        )
+    return "\n".join(bodies), "\n".join(equalities), "\n".join(actuators)
+
+
+class SimGrippers:
+    """Robot protocol over the two simulated grippers; ``apply`` is what advances the physics."""
+
+    def __init__(self, world: SimWorld, cfg: GrippersConfig) -> None:
+        self.world = world
+        self.cfg = cfg
+        m = world.model
+        self._qpos_adr = np.array(
+            [m.jnt_qposadr[m.joint(f"{g}_{a}").id] for g in GRIPPER_NAMES for a in AXES], dtype=int
+        )
+        self._actuators = np.array(
+            [m.actuator(f"{g}_{a}").id for g in GRIPPER_NAMES for a in AXES], dtype=int
+        )
+        self._origin = np.concatenate([m.body_pos[m.body(f"gripper_{g}").id] for g in GRIPPER_NAMES])
+        lower = np.tile(cfg.workspace_lower, 2)
+        upper = np.tile(cfg.workspace_upper, 2)
+        self.command_space = CommandSpace(
+            kind="cartesian_velocity",
+            labels=tuple(f"{g}_{a}" for g in GRIPPER_NAMES for a in AXES),
+            velocity_limit=np.full(6, cfg.max_speed),
+            position_lower=lower,
+            position_upper=upper,
+        )
+
+    def positions(self) -> np.ndarray:
+        """(6,) measured positions of both grippers, left then right, world frame."""
+        return self._origin + self.world.data.qpos[self._qpos_adr]
+
+    def targets(self) -> np.ndarray:
+        """(6,) current actuator targets in world coordinates."""
+        return self._origin + self.world.data.ctrl[self._actuators]
+
+    def state(self) -> RobotState:
+        return RobotState(q=self.positions(), stamp=self.world.time)
+
+    def apply(self, u: np.ndarray, dt: float) -> None:
+        """Move the targets at velocity ``u`` (6,) m/s for ``dt`` s of simulated time."""
+        u = as_array("SimGrippers.apply u", u, (6,), finite=True)
+        if np.any(np.abs(u) > self.cfg.max_speed * (1 + 1e-9)):
+            raise BadInput(f"SimGrippers: |u| exceeds max_speed {self.cfg.max_speed} m/s: {u}")
+        rate = np.zeros(self.world.model.nu)
+        rate[self._actuators] = u
+        self.world.step(self.world.steps_for(dt), ctrl_rate=rate)
+
+    def stop(self) -> None:
+        """Hold where the grippers are now."""
+        self.world.data.ctrl[self._actuators] = self.positions() - self._origin

@@ -1,0 +1,78 @@
+"""A compiled MuJoCo model and its data, stepped with divergence checks (dm_control's layering)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from shapeservo.errors import BadInput, SimulationDiverged
+
+_INSTABILITY_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+)
+
+
+class SimWorld:
+    """Owns ``model`` and ``data``; the only place physics is advanced.
+
+    ``pre_step`` callbacks run before every ``mj_step`` (a robot ramps its actuator targets there).
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def timestep(self) -> float:
+        return float(self.model.opt.timestep)
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def steps_for(self, seconds: float) -> int:
+        """Number of physics steps covering ``seconds`` (at least one)."""
+        if not np.isfinite(seconds) or seconds <= 0:
+            raise BadInput(f"duration must be a positive number of seconds, got {seconds}")
+        return max(1, int(round(seconds / self.timestep)))
+
+    def step(self, n: int = 1, ctrl_rate: np.ndarray | None = None) -> None:
+        """Advance ``n`` steps; ``ctrl_rate`` (nu,) is added to ``ctrl`` per second of simulated time.
+
+        Raises SimulationDiverged on a non-finite state or an instability warning, the warning
+        MuJoCo would otherwise answer with a silent reset.
+        """
+        m, d = self.model, self.data
+        before = [int(d.warning[w].number) for w in _INSTABILITY_WARNINGS]
+        dctrl = None if ctrl_rate is None else np.asarray(ctrl_rate, dtype=float) * self.timestep
+        for _ in range(n):
+            if dctrl is not None:
+                d.ctrl += dctrl
+            mujoco.mj_step(m, d)
+            if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+                raise SimulationDiverged(f"non-finite state at t={d.time:.3f} s")
+        after = [int(d.warning[w].number) for w in _INSTABILITY_WARNINGS]
+        for w, b, a in zip(_INSTABILITY_WARNINGS, before, after):
+            if a > b:
+                raise SimulationDiverged(f"MuJoCo warning {w.name} at t={d.time:.3f} s")
+
+    def get_state(self) -> np.ndarray:
+        """The full integration state (time, qpos, qvel, act, ctrl, eq_active, ...)."""
+        size = mujoco.mj_stateSize(self.model, self._state_spec)
+        state = np.empty(size)
+        mujoco.mj_getState(self.model, self.data, state, self._state_spec)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=float), self._state_spec)
+        mujoco.mj_forward(self.model, self.data)
+
+    def flex_vertices(self, flex_id: int = 0) -> np.ndarray:
+        """(V, 3) current vertex positions of flex ``flex_id`` in the world frame (a copy)."""
+        m = self.model
+        start = m.flex_vertadr[flex_id]
+        return self.data.flexvert_xpos[start : start + m.flex_vertnum[flex_id]].copy()

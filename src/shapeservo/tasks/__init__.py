@@ -1,0 +1,51 @@
+"""Tasks: a simulated world (object + robot + camera), a reachable goal, success from ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from shapeservo.robots import Camera, Robot
+from shapeservo.types import Frame
+
+
+@dataclass(frozen=True)
+class SuccessConfig:
+    """Success: ground-truth mean vertex distance below ``tolerance`` m for ``hold_s`` s,
+    within ``max_time_s`` s of simulated servo time."""
+
+    tolerance: float = 0.01
+    hold_s: float = 2.0
+    max_time_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class Goal:
+    """What the servo must reach: the goal frame and, in simulation, the goal vertices (V, 3)."""
+
+    frame: Frame
+    vertices: np.ndarray | None
+    q: np.ndarray | None = None
+
+
+class Task(Protocol):
+    """A built episode world. ``reset`` puts it back to its start state."""
+
+    config: Any
+    robot: Robot
+    camera: Camera
+    goal: Goal
+    success: SuccessConfig
+
+    def ground_truth(self) -> np.ndarray | None: ...
+
+    def reset(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def mean_vertex_error(vertices: np.ndarray, goal: np.ndarray) -> float:
+    """Mean Euclidean distance between corresponding vertices (V, 3) and (V, 3), in m."""
+    return float(np.mean(np.linalg.norm(vertices - goal, axis=1)))

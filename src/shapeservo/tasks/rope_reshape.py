@@ -1,0 +1,93 @@
+"""rope-reshape-v0: a rope hangs between two grippers; reach a recorded, reachable shape.
+
+Hanging, the rope's quasi-static shape is a function of the grippers' positions, so a goal
+recorded after a seeded random gripper displacement (5-10 cm per axis) is reachable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shapeservo.robots.motion import hold, move_to
+from shapeservo.sim.camera import SimCamera
+from shapeservo.sim.grippers import SimGrippers
+from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world
+from shapeservo.tasks import Goal, SuccessConfig
+from shapeservo.errors import BadInput
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    """Per-axis gripper displacement magnitudes in [displacement_min, displacement_max] m, random
+    signs; executed at ``speed`` m/s and left to settle ``settle_s`` s before the goal is recorded.
+    ``max_stretch`` bounds the gripper distance as a fraction of the rope between the grasps."""
+
+    displacement_min: float = 0.05
+    displacement_max: float = 0.10
+    speed: float = 0.05
+    settle_s: float = 3.0
+    max_stretch: float = 0.92
+    workspace_margin: float = 0.02
+
+
+@dataclass(frozen=True)
+class RopeReshapeConfig(RopeSceneConfig):
+    goal: GoalConfig = field(default_factory=GoalConfig)
+    success: SuccessConfig = field(default_factory=SuccessConfig)
+    start_settle_s: float = 3.0
+
+
+class RopeReshapeTask:
+    """Builds the world, moves the grippers in to the start, records a goal, then resets."""
+
+    config_class = RopeReshapeConfig
+
+    def __init__(self, config: RopeReshapeConfig | None = None, seed: int = 0) -> None:
+        self.config = config or RopeReshapeConfig()
+        self.seed = seed
+        self.success = self.config.success
+        c = self.config
+        self.world = build_rope_world(c)
+        self.robot = SimGrippers(self.world, c.grippers)
+        self.camera = SimCamera(self.world, c.camera)
+        q = self.robot.state().q
+        inward = (c.object.spacing * (c.grippers.grasp_vertices[1] - c.grippers.grasp_vertices[0])
+                  - c.grippers.start_separation) / 2
+        self.start_q = q + np.array([inward, 0, 0, -inward, 0, 0])
+        move_to(self.robot, self.start_q, c.goal.speed)
+        hold(self.robot, c.start_settle_s)
+        self._start_state = self.world.get_state()
+        self.goal = self._record_goal(np.random.default_rng(seed))
+        self.reset()
+
+    def _goal_target(self, rng: np.random.Generator) -> np.ndarray:
+        c = self.config
+        span = c.object.spacing * (c.grippers.grasp_vertices[1] - c.grippers.grasp_vertices[0])
+        space = self.robot.command_space
+        lo = space.position_lower + c.goal.workspace_margin
+        hi = space.position_upper - c.goal.workspace_margin
+        for _ in range(1000):
+            magnitude = rng.uniform(c.goal.displacement_min, c.goal.displacement_max, size=6)
+            target = self.start_q + magnitude * rng.choice([-1.0, 1.0], size=6)
+            apart = np.linalg.norm(target[3:] - target[:3])
+            if np.all((target >= lo) & (target <= hi)) and apart <= c.goal.max_stretch * span:
+                return target
+        raise BadInput("rope-reshape: no goal displacement fits the workspace and the rope length")
+
+    def _record_goal(self, rng: np.random.Generator) -> Goal:
+        target = self._goal_target(rng)
+        move_to(self.robot, target, self.config.goal.speed)
+        hold(self.robot, self.config.goal.settle_s)
+        return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)
+
+    def ground_truth(self) -> np.ndarray:
+        """(V, 3) rope vertices, world frame."""
+        return self.world.flex_vertices(0)
+
+    def reset(self) -> None:
+        self.world.set_state(self._start_state)
+
+    def close(self) -> None:
+        self.camera.close()

@@ -1,0 +1,228 @@
+"""Plain data passed between the stages of the loop (see DESIGN.md, "The loop").
+
+All arrays are NumPy float64 at stage boundaries unless stated otherwise; shapes are
+validated on construction and a mismatch raises :class:`~shapeservo.errors.BadInput`.
+Camera frames use the OpenCV convention (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from shapeservo.errors import BadInput
+
+
+def as_array(
+    name: str,
+    value: Any,
+    shape: Sequence[int | None],
+    dtype: Any = np.float64,
+    finite: bool = False,
+) -> np.ndarray:
+    """Return ``value`` as a read-only array of ``dtype`` whose shape matches ``shape``.
+
+    ``None`` in ``shape`` matches any length. Raises BadInput naming ``name`` otherwise.
+    """
+    try:
+        arr = np.array(value, dtype=dtype, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})") from exc
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise BadInput(f"{name}: expected shape {want}, got {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise BadInput(f"{name}: contains non-finite values")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of a ``width`` x ``height`` image: focal lengths and principal point in pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise BadInput(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise BadInput(f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+
+    @classmethod
+    def from_fovy(cls, width: int, height: int, fovy_deg: float) -> CameraIntrinsics:
+        """Square pixels, f = 0.5 H / tan(fovy / 2), centre ((W-1)/2, (H-1)/2) as MuJoCo renders."""
+        f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
+        return cls(width, height, float(f), float(f), (width - 1) / 2.0, (height - 1) / 2.0)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """K: (3, 3)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D capture.
+
+    depth: (H, W) metres along the optical axis; 0 or NaN where there is no return.
+    rgb: (H, W, 3) uint8 or None. segmentation: (H, W) int32 object labels or None (simulation).
+    T_world_cam: (4, 4) pose of the camera (OpenCV axes) in the world.
+    """
+
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    T_world_cam: np.ndarray
+    stamp: float = 0.0
+    rgb: np.ndarray | None = None
+    segmentation: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        h, w = self.intrinsics.height, self.intrinsics.width
+        object.__setattr__(self, "depth", as_array("Frame.depth", self.depth, (h, w)))
+        object.__setattr__(
+            self, "T_world_cam", as_array("Frame.T_world_cam", self.T_world_cam, (4, 4), finite=True)
+        )
+        if self.rgb is not None:
+            object.__setattr__(self, "rgb", as_array("Frame.rgb", self.rgb, (h, w, 3), np.uint8))
+        if self.segmentation is not None:
+            seg = as_array("Frame.segmentation", self.segmentation, (h, w), np.int32)
+            object.__setattr__(self, "segmentation", seg)
+
+    @property
+    def camera_position(self) -> np.ndarray:
+        """(3,) optical centre in the world frame."""
+        return self.T_world_cam[:3, 3]
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """points: (N, 3) in ``frame``; normals: (N, 3) or None; colors: (N, 3) in [0, 1] or None."""
+
+    points: np.ndarray
+    frame: str = "world"
+    stamp: float = 0.0
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pts = as_array("PointCloud.points", self.points, (None, 3), finite=True)
+        object.__setattr__(self, "points", pts)
+        for attr in ("normals", "colors"):
+            val = getattr(self, attr)
+            if val is not None:
+                object.__setattr__(self, attr, as_array(f"PointCloud.{attr}", val, (len(pts), 3)))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
+class Percept:
+    """What a Feature reads: the frame, its (tracked) cloud, and in simulation the ground truth.
+
+    gt_vertices: (V, 3) object vertices from the simulator; only ``oracle-*`` features and the
+    metrics may read it.
+    """
+
+    frame: Frame | None
+    cloud: PointCloud | None
+    gt_vertices: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.gt_vertices is not None:
+            gt = as_array("Percept.gt_vertices", self.gt_vertices, (None, 3), finite=True)
+            object.__setattr__(self, "gt_vertices", gt)
+
+
+@dataclass(frozen=True)
+class CommandSpace:
+    """What a Robot's command ``u`` means and its hard limits.
+
+    kind: e.g. "cartesian_velocity" (stacked gripper velocities), "joint_velocity", "tool_twist".
+    labels: one name per component. velocity_limit: (n,) per-axis |u| bound in SI units.
+    position_lower / position_upper: (n,) bounds of the integrated coordinate q (the workspace box
+    for Cartesian commands, joint limits for joint commands).
+    """
+
+    kind: str
+    labels: tuple[str, ...]
+    velocity_limit: np.ndarray
+    position_lower: np.ndarray
+    position_upper: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.labels)
+        if n == 0:
+            raise BadInput("CommandSpace: needs at least one component")
+        for attr in ("velocity_limit", "position_lower", "position_upper"):
+            object.__setattr__(self, attr, as_array(f"CommandSpace.{attr}", getattr(self, attr), (n,)))
+        if np.any(self.velocity_limit <= 0):
+            raise BadInput(f"CommandSpace.velocity_limit must be positive, got {self.velocity_limit}")
+        if np.any(self.position_lower >= self.position_upper):
+            raise BadInput("CommandSpace: position_lower must lie below position_upper on every axis")
+
+    @property
+    def dim(self) -> int:
+        return len(self.labels)
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """q: (n,) the integrated coordinate of the command space (gripper positions, joint angles)."""
+
+    q: np.ndarray
+    stamp: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", as_array("RobotState.q", self.q, (None,)))
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """Everything one episode recorded, one row per control tick.
+
+    t: (T,) seconds since the servo started. s: (T, m) features. s_goal: (m,). q: (T, n) robot
+    coordinates. u: (T, n) commands sent after Safety. gt_error: (T,) mean ground-truth vertex
+    distance to the goal in m (NaN without ground truth). gt_axis_error: (T, 3) mean absolute
+    vertex error per world axis or None. latency_ms: stage -> (T,) milliseconds.
+    events: (time, text) from Safety and the loop. failure_reason: None on a clean run.
+    """
+
+    t: np.ndarray
+    s: np.ndarray
+    s_goal: np.ndarray
+    q: np.ndarray
+    u: np.ndarray
+    gt_error: np.ndarray
+    latency_ms: Mapping[str, np.ndarray]
+    events: tuple[tuple[float, str], ...] = ()
+    failure_reason: str | None = None
+    gt_axis_error: np.ndarray | None = None
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = as_array("EpisodeLog.t", self.t, (None,))
+        n = len(t)
+        m = len(np.atleast_1d(self.s_goal))
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "s_goal", as_array("EpisodeLog.s_goal", self.s_goal, (m,)))
+        object.__setattr__(self, "s", as_array("EpisodeLog.s", self.s, (n, m)))
+        object.__setattr__(self, "q", as_array("EpisodeLog.q", self.q, (n, None)))
+        object.__setattr__(self, "u", as_array("EpisodeLog.u", self.u, (n, self.q.shape[1])))
+        object.__setattr__(self, "gt_error", as_array("EpisodeLog.gt_error", self.gt_error, (n,)))
+        lat = {k: as_array(f"EpisodeLog.latency_ms[{k}]", v, (n,)) for k, v in self.latency_ms.items()}
+        object.__setattr__(self, "latency_ms", lat)
+
+    @property
+    def feature_error(self) -> np.ndarray:
+        """(T,) Euclidean norm of s - s_goal."""
+        return np.linalg.norm(self.s - self.s_goal, axis=1)
