@@ -54,20 +54,24 @@ class LoopConfig:
             raise BadInput("loop.explore_samples must be at least 2")
 
 
-def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float]) -> np.ndarray:
-    """Capture, perceive and read the feature, timing each stage into ``timer`` (ms). -> s (m,)."""
+def observe(task: Task, perception: Perception, feature: Feature,
+            timer: dict[str, float]) -> tuple[np.ndarray, Percept]:
+    """Capture, perceive and read the feature, timing each stage into ``timer`` (ms).
+
+    Returns s (m,) and the percept it was read from; raises BadInput on a bad frame."""
     t0 = time.perf_counter()
     frame = task.camera.capture()
     t1 = time.perf_counter()
     cloud = perception(frame)
     t2 = time.perf_counter()
-    s = feature(Percept(frame=frame, cloud=cloud, gt_vertices=task.ground_truth()))
+    percept = Percept(frame=frame, cloud=cloud, gt_vertices=task.ground_truth())
+    s = feature(percept)
     t3 = time.perf_counter()
     timer["render"], timer["perception"], timer["feature"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
     s = np.asarray(s, dtype=float)
     if not np.all(np.isfinite(s)):
         raise BadInput("feature: non-finite values")
-    return s
+    return s, percept
 
 
 def explore(task: Task, robot: Safety, read: Callable[[], np.ndarray], cfg: LoopConfig,
@@ -107,7 +111,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     info: dict[str, float | int | None] = {}
 
     def read() -> np.ndarray:
-        return observe(task, perception, feature, timer)
+        return observe(task, perception, feature, timer)[0]
 
     try:
         s_goal = np.asarray(

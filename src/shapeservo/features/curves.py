@@ -30,3 +30,4 @@ def orient(points: np.ndarray, axis: np.ndarray, previous: np.ndarray | None, am
         keep = np.linalg.norm(points - previous) <= np.linalg.norm(points[::-1] - previous)
         return points if keep else points[::-1].copy()
     return points if first <= last else points[::-1].copy()
+

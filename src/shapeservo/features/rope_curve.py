@@ -36,7 +36,6 @@ class RopeCurveConfig:
     orientation_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     ambiguity: float = 0.02
     min_points: int = 20
-    tip_quantile: float = 0.9
 
 
 def knn_graph(points: np.ndarray, neighbours: int) -> csr_matrix:
@@ -106,25 +105,36 @@ class RopeCurveFeature:
         if len(pts) < c.min_points:
             raise BadInput(f"rope-curve: {len(pts)} points after the {c.voxel} m grid, need {c.min_points}")
         t = arc_parameter(knn_graph(pts, c.neighbours))
-        bins = np.floor(np.clip(t, 0.0, None) / c.bin_length).astype(int)
+        centres = self._bin_centres(pts, t)
+        ends = [self._tip(pts, t, centres, end) for end in (0, -1)]
+        return resample_by_arc_length(np.concatenate([ends[:1], centres, ends[1:]]), c.k)
+
+    def _bin_centres(self, pts: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(B, 3) mean of the points in each occupied ``bin_length`` interval of ``t`` (N,)."""
+        bins = np.floor(np.clip(t, 0.0, None) / self.cfg.bin_length).astype(int)
         counts = np.bincount(bins)
         sums = np.stack([np.bincount(bins, weights=pts[:, i]) for i in range(3)], axis=1)
         centres = sums[counts > 0] / counts[counts > 0, None]
         if len(centres) < 2:
             raise BadInput("rope-curve: the cloud spans less than two arc bins")
-        ends = [self._tip(pts, t, centres, end) for end in (0, -1)]
-        return resample_by_arc_length(np.concatenate([ends[:1], centres, ends[1:]]), c.k)
+        return centres
 
     def _tip(self, pts: np.ndarray, t: np.ndarray, centres: np.ndarray, end: int) -> np.ndarray:
-        """(3,) the rope's tip beyond end centre ``centres[end]``: the ``tip_quantile`` of the end
-        region's points projected on the end tangent (an extreme point would follow the noise)."""
+        """(3,) the rope's tip beyond the end region (the points within two bins of an extreme).
+
+        Along the end tangent the region's points spread uniformly over its length w, so the tip
+        lies at mean + w/2 = mean + sqrt(3) std of their projections: a second-moment estimate
+        that the noise of any single extreme point does not move.
+        """
         c = self.cfg
-        inner = centres[1 if end == 0 else -2]
-        tangent = centres[end] - inner
+        width = 2.0 * c.bin_length
+        near = t <= t.min() + width if end == 0 else t >= t.max() - width
+        region = pts[near]
+        mean = region.mean(axis=0)
+        inner = centres[min(2, len(centres) - 1)] if end == 0 else centres[max(-3, -len(centres))]
+        tangent = mean - inner
         tangent /= max(np.linalg.norm(tangent), 1e-12)
-        near = t <= c.bin_length * 2 if end == 0 else t >= t.max() - c.bin_length * 2
-        reach = np.quantile((pts[near] - centres[end]) @ tangent, c.tip_quantile)
-        return centres[end] + max(reach, 0.0) * tangent
+        return mean + np.sqrt(3.0) * np.std((region - mean) @ tangent) * tangent
 
     def __call__(self, percept: Percept) -> np.ndarray:
         if percept.cloud is None or percept.frame is None:

@@ -59,17 +59,21 @@ def camera_xml(cfg: CameraConfig, name: str = "rgbd") -> str:
 
 
 class SimCamera:
-    """Camera protocol: ``capture()`` renders depth (and segmentation, optionally RGB) into a Frame."""
+    """Camera protocol: ``capture()`` renders depth (and segmentation, optionally RGB) into a Frame.
 
-    def __init__(self, world: SimWorld, cfg: CameraConfig, name: str = "rgbd") -> None:
+    Flex pixels are labelled OBJECT_LABEL, geoms of ``robot_bodies`` ROBOT_LABEL, the rest 0.
+    """
+
+    def __init__(self, world: SimWorld, cfg: CameraConfig, name: str = "rgbd",
+                 robot_bodies: tuple[str, ...] = ()) -> None:
         self.world = world
         self.cfg = cfg
         m = world.model
         self._cam = m.camera(name).id
         self.intrinsics = CameraIntrinsics.from_fovy(cfg.width, cfg.height, float(m.cam_fovy[self._cam]))
         self._renderer = mujoco.Renderer(m, cfg.height, cfg.width)
-        robot_bodies = {m.body(f"gripper_{g}").id for g in ("left", "right")}
-        self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_bodies])
+        robot_ids = {m.body(b).id for b in robot_bodies}
+        self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
 
     def pose(self) -> np.ndarray:
         """T_world_cam (4, 4) with OpenCV camera axes."""
@@ -98,18 +102,19 @@ class SimCamera:
         r.update_scene(d, camera=self._cam)
         labels = self._labels(r.render())
         r.disable_segmentation_rendering()
-        rgb = None
-        if self.cfg.rgb:
-            r.update_scene(d, camera=self._cam)
-            rgb = r.render().copy()
         return Frame(
             depth=depth,
             intrinsics=self.intrinsics,
             T_world_cam=self.pose(),
             stamp=self.world.time,
-            rgb=rgb,
+            rgb=self.render_rgb() if self.cfg.rgb else None,
             segmentation=labels,
         )
+
+    def render_rgb(self) -> np.ndarray:
+        """(H, W, 3) uint8 colour image."""
+        self._renderer.update_scene(self.world.data, camera=self._cam)
+        return self._renderer.render().copy()
 
     def close(self) -> None:
         self._renderer.close()

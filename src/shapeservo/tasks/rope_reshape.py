@@ -12,7 +12,7 @@ import numpy as np
 
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.sim.camera import SimCamera
-from shapeservo.sim.grippers import SimGrippers
+from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers
 from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world
 from shapeservo.tasks import Goal, SuccessConfig
 from shapeservo.errors import BadInput
@@ -51,7 +51,7 @@ class RopeReshapeTask:
         c = self.config
         self.world = build_rope_world(c)
         self.robot = SimGrippers(self.world, c.grippers)
-        self.camera = SimCamera(self.world, c.camera)
+        self.camera = SimCamera(self.world, c.camera, robot_bodies=tuple(f"gripper_{g}" for g in GRIPPER_NAMES))
         q = self.robot.state().q
         inward = (c.object.spacing * (c.grippers.grasp_vertices[1] - c.grippers.grasp_vertices[0])
                   - c.grippers.start_separation) / 2

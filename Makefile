@@ -1,0 +1,38 @@
+# make demo / make test / make bench: each sets up .venv on first use (idempotent, quiet after).
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test bench lint clean
+
+$(STAMP): pyproject.toml scripts/system-deps.sh
+	@bash scripts/system-deps.sh
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@$(BIN)/python -m pip install -q --upgrade pip
+	@# torch pinned first: its CPU wheel lies on disk; anything else pulls a multi-GB CUDA build
+	@$(BIN)/python -m pip install -q "torch==2.13.0"
+	@$(BIN)/python -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/shapeservo run rope-reshape-v0 --model broyden --feature rope-curve --controller gain-servo \
+		--seed 0 --out runs/demo
+	@echo "metrics and figures: runs/demo/rope-reshape-v0/broyden+rope-curve+gain-servo/seed0/"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/perception_speed.py --out results/bench
+	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden,linear --feature rope-curve \
+		--seeds 0-9 --workers 2 --out results/bench/rope-curve
+	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature oracle-vertices \
+		--seeds 0-9 --workers 2 --out results/bench/oracle-vertices
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+
+clean:
+	rm -rf $(VENV) runs results

@@ -1,0 +1,96 @@
+"""Shared fixtures: an analytic plant behind the real loop, and small simulated task settings."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from shapeservo.tasks import Goal, SuccessConfig
+from shapeservo.types import CameraIntrinsics, CommandSpace, Frame, RobotState
+
+# small, fast rope-reshape settings for closed-loop tests (results stay within the stated bounds)
+SMALL_SIM = (
+    "camera.width=320", "camera.height=240", "start_settle_s=2.0", "goal.settle_s=2.0",
+    "loop.explore_samples=20", "loop.min_time_s=6.0",
+)
+
+
+class LinearPlant:
+    """Robot over q (n,) whose 'object vertices' are V = base + (J_true q).reshape(V, 3)."""
+
+    def __init__(self, J_true: np.ndarray, q0: np.ndarray, limit: float = 0.05) -> None:
+        self.J_true = J_true
+        self.q = q0.astype(float).copy()
+        self.time = 0.0
+        n = len(q0)
+        self.command_space = CommandSpace("cartesian_velocity", tuple(f"q{i}" for i in range(n)),
+                                          np.full(n, limit), np.full(n, -10.0), np.full(n, 10.0))
+        self.sent: list[np.ndarray] = []
+
+    def state(self) -> RobotState:
+        return RobotState(self.q.copy(), self.time)
+
+    def apply(self, u: np.ndarray, dt: float) -> None:
+        self.sent.append(np.array(u))
+        self.q = self.q + u * dt
+        self.time += dt
+
+    def stop(self) -> None:
+        pass
+
+    def vertices(self, q: np.ndarray) -> np.ndarray:
+        return (self.J_true @ q).reshape(-1, 3) + np.arange(len(self.J_true) // 3)[:, None] * [0.05, 0, 0]
+
+
+def plane_frame(depth_value: float = 1.0, size: tuple[int, int] = (64, 48), stamp: float = 0.0) -> Frame:
+    """A frame looking at a fronto-parallel plane at ``depth_value`` m, all pixels the object."""
+    w, h = size
+    depth = np.full((h, w), depth_value)
+    return Frame(depth=depth, intrinsics=CameraIntrinsics.from_fovy(w, h, 45.0), T_world_cam=np.eye(4),
+                 stamp=stamp, segmentation=np.ones((h, w), dtype=np.int32))
+
+
+class PlaneCamera:
+    """Frames of a plane; ``bad`` decides per call index whether the depth is all NaN."""
+
+    def __init__(self, bad=lambda i: False) -> None:
+        self.calls = 0
+        self.bad = bad
+
+    def capture(self) -> Frame:
+        i = self.calls
+        self.calls += 1
+        f = plane_frame()
+        if self.bad(i):
+            return Frame(depth=np.full_like(f.depth, np.nan), intrinsics=f.intrinsics,
+                         T_world_cam=f.T_world_cam, segmentation=f.segmentation)
+        return f
+
+
+class PlantTask:
+    """A Task over LinearPlant: goal = the vertices at q_goal; ground truth from the plant."""
+
+    def __init__(self, plant: LinearPlant, q_goal: np.ndarray, camera: PlaneCamera) -> None:
+        self.config = None
+        self.robot = plant
+        self.camera = camera
+        self.success = SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=20.0)
+        self.goal = Goal(frame=plane_frame(), vertices=plant.vertices(q_goal), q=q_goal)
+
+    def ground_truth(self) -> np.ndarray:
+        return self.robot.vertices(self.robot.q)
+
+    def reset(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)

@@ -1,0 +1,64 @@
+"""The gain servo on an analytic linear plant s = J q: exponential convergence, saturation."""
+
+import numpy as np
+import pytest
+
+from shapeservo.control import saturate
+from shapeservo.control.gain_servo import GainServo, GainServoConfig
+from shapeservo.errors import BadInput, NotFitted
+from shapeservo.models.broyden import BroydenConfig, BroydenJacobian
+
+
+def plant_model(J):
+    model = BroydenJacobian(BroydenConfig(damping=1e-9))
+    du = np.random.default_rng(0).uniform(-0.01, 0.01, size=(40, J.shape[1]))
+    model.fit(du @ J.T, du)
+    return model
+
+
+@pytest.mark.parametrize("gain", [0.5, 1.0, 3.0])
+def test_converges_exponentially_on_linear_plant(rng, gain):
+    J = rng.normal(size=(24, 6))
+    q_goal = rng.uniform(-0.1, 0.1, size=6)
+    s_goal = J @ q_goal
+    q = np.zeros(6)
+    ctrl = GainServo(GainServoConfig(gain=gain, max_speed=10.0))
+    ctrl.reset(J @ q, s_goal, 0.0)
+    model = plant_model(J)
+    dt = 0.01
+    errors = []
+    for k in range(400):
+        u = ctrl(J @ q, q, k * dt, model)
+        q = q + u * dt
+        errors.append(np.linalg.norm(J @ q - s_goal))
+    assert np.all(np.diff(errors) <= 1e-12)
+    # de/dt = -gain e: after 4 s the error is exp(-4 gain) of its start, up to the Euler step
+    e0 = np.linalg.norm(s_goal)
+    assert errors[-1] <= e0 * (1 - gain * dt) ** 400 * 1.01 + 1e-12
+
+
+def test_saturation_bounds_every_command(rng):
+    J = rng.normal(size=(24, 6))
+    ctrl = GainServo(GainServoConfig(gain=5.0, max_speed=0.05))
+    ctrl.reset(np.zeros(24), J @ np.full(6, 1.0), 0.0)
+    u = ctrl(np.zeros(24), np.zeros(6), 0.0, plant_model(J))
+    assert np.max(np.abs(u)) == pytest.approx(0.05)
+
+
+def test_saturate_keeps_direction():
+    u = np.array([0.2, -0.1, 0.0])
+    np.testing.assert_allclose(saturate(u, 0.1), [0.1, -0.05, 0.0])
+    np.testing.assert_array_equal(saturate(np.array([0.01, 0.0]), 0.1), [0.01, 0.0])
+
+
+def test_controller_bad_input():
+    ctrl = GainServo()
+    with pytest.raises(NotFitted):
+        ctrl(np.zeros(3), np.zeros(6), 0.0, None)
+    ctrl.reset(np.zeros(3), np.zeros(3), 0.0)
+    with pytest.raises(BadInput):
+        ctrl(np.zeros(4), np.zeros(6), 0.0, None)
+    with pytest.raises(BadInput):
+        ctrl(np.array([np.nan, 0, 0]), np.zeros(6), 0.0, None)
+    with pytest.raises(BadInput):
+        GainServoConfig(gain=-1.0)

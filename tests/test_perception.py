@@ -1,0 +1,113 @@
+"""Perception: back-projection with a known transform, masks, Open3D filters, resampling, bad frames."""
+
+import numpy as np
+import pytest
+
+from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
+from shapeservo.errors import BadInput
+from shapeservo.perception.backproject import backproject
+from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
+from shapeservo.perception.masks import hsv_depth_mask, rgb_to_hsv
+from shapeservo.perception.resample import resample
+from shapeservo.types import CameraIntrinsics, Frame
+from tests.conftest import plane_frame
+
+
+def rotation_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def test_backprojection_inverts_projection_under_a_known_transform(rng):
+    K = CameraIntrinsics.from_fovy(80, 60, 50.0)
+    T = np.eye(4)
+    T[:3, :3] = rotation_z(0.3) @ np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.1, -0.2, 1.5]
+    depth = rng.uniform(0.5, 2.0, size=(60, 80))
+    pts = backproject(depth, K, T, np.ones((60, 80), bool))
+    # project back: camera coordinates, then pixels
+    p_cam = (pts - T[:3, 3]) @ T[:3, :3]
+    u = K.fx * p_cam[:, 0] / p_cam[:, 2] + K.cx
+    v = K.fy * p_cam[:, 1] / p_cam[:, 2] + K.cy
+    vv, uu = np.mgrid[0:60, 0:80]
+    np.testing.assert_allclose(u, uu.ravel(), atol=1e-9)
+    np.testing.assert_allclose(v, vv.ravel(), atol=1e-9)
+    np.testing.assert_allclose(p_cam[:, 2], depth.ravel(), atol=1e-12)
+
+
+def test_backprojection_skips_invalid_depth():
+    f = plane_frame(1.0)
+    depth = np.array(f.depth)
+    depth[0, :] = np.nan
+    depth[1, :] = 0.0
+    pts = backproject(depth, f.intrinsics, f.T_world_cam, np.ones(depth.shape, bool))
+    assert len(pts) == depth.size - 2 * depth.shape[1]
+    np.testing.assert_allclose(pts[:, 2], 1.0)
+
+
+def test_hsv_known_colours():
+    rgb = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255], [128, 128, 128]]], dtype=np.uint8)
+    hsv = rgb_to_hsv(rgb)
+    np.testing.assert_allclose(hsv[0, :, 0], [0, 120, 240, 0])
+    np.testing.assert_allclose(hsv[0, :, 1], [1, 1, 1, 0])
+    frame = Frame(depth=np.array([[0.3, 0.3, 0.3, 0.3]]), intrinsics=CameraIntrinsics(4, 1, 1, 1, 1.5, 0),
+                  T_world_cam=np.eye(4), rgb=rgb)
+    mask = hsv_depth_mask(frame, (340.0, 20.0), 0.5, 0.2, (0.2, 0.6))  # hue range wrapping through 0
+    np.testing.assert_array_equal(mask[0], [True, False, False, False])
+    assert not hsv_depth_mask(frame, (340.0, 20.0), 0.5, 0.2, (0.4, 0.6)).any()
+
+
+def test_outlier_removal_drops_far_points(rng):
+    cloud = rng.normal(0, 0.01, size=(500, 3))
+    with_outliers = np.concatenate([cloud, [[1.0, 1.0, 1.0], [-1.0, 0.5, 0.2]]])
+    kept = remove_statistical_outliers(with_outliers, 20, 3.0)
+    assert len(kept) >= 480 and np.abs(kept).max() < 0.1
+
+
+def test_voxel_grid_keeps_one_point_per_cell():
+    pts = np.array([[0.001, 0.001, 0.001], [0.002, 0.002, 0.002], [0.011, 0.0, 0.0]])
+    assert len(voxel_downsample(pts, 0.005)) == 2
+
+
+def test_resample_gives_exactly_n(rng):
+    few = rng.normal(size=(100, 3))
+    out = resample(few, 2048, rng, jitter=5e-4)
+    assert out.shape == (2048, 3)
+    np.testing.assert_array_equal(out[:100], few)
+    nearest = np.min(np.linalg.norm(out[100:, None] - few[None], axis=2), axis=1)
+    assert 1e-4 < np.median(nearest) < 2e-3  # duplicates moved by about 0.5 mm jitter
+    many = rng.normal(size=(5000, 3))
+    assert resample(many, 2048, rng).shape == (2048, 3)
+
+
+def test_pipeline_on_a_plane_returns_n_points_at_its_depth():
+    cloud = DepthPerception(DepthPerceptionConfig(num_points=512, voxel=0.01))(plane_frame(1.2, (160, 120)))
+    assert cloud.points.shape == (512, 3)
+    assert np.abs(cloud.points[:, 2] - 1.2).max() < 2e-3
+
+
+def _frame_with(depth=None, seg=None, size=(64, 48)):
+    f = plane_frame(1.0, size)
+    return Frame(depth=f.depth if depth is None else depth, intrinsics=f.intrinsics, T_world_cam=f.T_world_cam,
+                 segmentation=f.segmentation if seg is None else seg)
+
+
+@pytest.mark.parametrize("frame_kw", [
+    {"depth": np.full((48, 64), np.nan)},
+    {"depth": np.zeros((48, 64))},
+    {"seg": np.zeros((48, 64), np.int32)},
+    {"seg": np.pad(np.ones((5, 5), np.int32), ((0, 43), (0, 59)))},  # 25 object pixels < 50
+])
+def test_bad_frames_raise_bad_input(frame_kw):
+    with pytest.raises(BadInput):
+        DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.002))(_frame_with(**frame_kw))
+
+
+def test_wrong_shapes_raise_bad_input():
+    f = plane_frame()
+    with pytest.raises(BadInput):
+        Frame(depth=np.ones((10, 10)), intrinsics=f.intrinsics, T_world_cam=np.eye(4))
+    with pytest.raises(BadInput):
+        Frame(depth=f.depth, intrinsics=f.intrinsics, T_world_cam=np.eye(3))
+    with pytest.raises(BadInput):
+        DepthPerception()(Frame(depth=f.depth, intrinsics=f.intrinsics, T_world_cam=np.eye(4)))  # no segmentation
