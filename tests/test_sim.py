@@ -1,0 +1,72 @@
+"""MuJoCo: a rendered plane at a known height, divergence detection, closed-loop rope tasks."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from shapeservo.bench.runner import Method, resolve, run_one
+from shapeservo.errors import SimulationDiverged
+from shapeservo.perception.backproject import backproject
+from shapeservo.sim.camera import CameraConfig, SimCamera, camera_xml
+from shapeservo.sim.world import SimWorld
+from tests.conftest import SMALL_SIM
+
+pytestmark = pytest.mark.sim
+
+
+def plane_world(height: float, camera: CameraConfig) -> SimWorld:
+    xml = f"""<mujoco><visual><global offwidth="{camera.width}" offheight="{camera.height}"/></visual>
+      <worldbody><geom type="box" size="3 3 0.05" pos="0 0 {height - 0.05}"/>{camera_xml(camera)}
+      <body><freejoint/><geom type="sphere" size="0.01" pos="0 0 5"/></body></worldbody></mujoco>"""
+    return SimWorld(mujoco.MjModel.from_xml_string(xml))
+
+
+def test_rendered_plane_backprojects_to_its_height():
+    cfg = CameraConfig(width=320, height=240, position=(0.3, -0.8, 1.2), lookat=(0.0, 0.2, 0.25))
+    camera = SimCamera(plane_world(0.25, cfg), cfg)
+    frame = camera.capture()
+    camera.close()
+    pts = backproject(frame.depth, frame.intrinsics, frame.T_world_cam, np.ones(frame.depth.shape, bool))
+    assert len(pts) > 0.9 * frame.depth.size
+    assert np.max(np.abs(pts[:, 2] - 0.25)) < 1e-3
+
+
+def test_non_finite_state_raises_simulation_diverged():
+    cfg = CameraConfig()
+    world = plane_world(0.0, cfg)
+    world.data.qvel[:] = np.inf
+    with pytest.raises(SimulationDiverged):
+        world.step(5)
+
+
+def _run(feature, seed, tmp_path, extra=()):
+    run = resolve("rope-reshape-v0", Method("broyden", feature, "gain-servo"), seed, (*SMALL_SIM, *extra))
+    return run_one(run, tmp_path)
+
+
+def test_oracle_servo_reaches_the_goal_within_1mm(tmp_path):
+    m = _run("oracle-vertices", 101, tmp_path, ("loop.min_time_s=10.0",))
+    assert m["success"] and m["gt_shape_error_m"] < 1e-3
+
+
+def test_pixel_servo_reaches_the_goal_within_3mm_and_writes_results(tmp_path):
+    m = _run("rope-curve", 102, tmp_path)
+    assert m["success"] and m["gt_shape_error_m"] < 3e-3
+    folder = tmp_path / "rope-reshape-v0" / "broyden+rope-curve+gain-servo" / "seed102"
+    for name in ("metrics.json", "config.yaml", "errors.png", "trajectory.npz"):
+        assert (folder / name).stat().st_size > 0
+    assert json.loads((folder / "metrics.json").read_text())["success"] is True
+
+
+def test_half_stiffness_rope_with_pixels(tmp_path):
+    m = _run("rope-curve", 103, tmp_path, ("object.stiffness_scale=0.5",))
+    assert m["success"] and m["gt_shape_error_m"] < 3e-3
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    a = _run("rope-curve", 104, tmp_path / "a", ("loop.min_time_s=2.0", "loop.explore_samples=8"))
+    b = _run("rope-curve", 104, tmp_path / "b", ("loop.min_time_s=2.0", "loop.explore_samples=8"))
+    drop = {"wall_time_s", "latency_ms"}
+    assert {k: v for k, v in a.items() if k not in drop} == {k: v for k, v in b.items() if k not in drop}
