@@ -22,6 +22,7 @@ demo: $(STAMP)
 	@echo "metrics and figures: runs/demo/rope-reshape-v0/broyden+rope-curve+gain-servo/seed0/"
 
 test: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -n 2 -q
 
 bench: $(STAMP)

@@ -72,3 +72,13 @@ def test_episode_metrics_have_the_required_keys():
         assert key in m
     assert m["success"] and m["latency_ms"]["pipeline"]["p95"] == pytest.approx(4.0)
     assert m["sim_time_s"] == pytest.approx(3.0)
+
+
+def test_rerun_recording_is_written(tmp_path):
+    pytest.importorskip("rerun")
+    from shapeservo.viz.rerun_log import log_episode
+
+    n = 5
+    log = EpisodeLog(t=np.arange(n) * 0.1, s=np.ones((n, 6)), s_goal=np.zeros(6), q=np.zeros((n, 2)),
+                     u=np.zeros((n, 2)), gt_error=np.ones(n), latency_ms={})
+    assert log_episode(log, tmp_path / "e.rrd").stat().st_size > 1000

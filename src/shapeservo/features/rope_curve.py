@@ -17,9 +17,9 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
+from shapeservo.cloud_ops import voxel_downsample
 from shapeservo.errors import BadInput
 from shapeservo.features.curves import orient, resample_by_arc_length
-from shapeservo.cloud_ops import voxel_downsample
 from shapeservo.types import Percept
 
 

@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
 from shapeservo.errors import BadInput
 from shapeservo.perception.backproject import backproject
-from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
-from shapeservo.perception.resample import resample
 from shapeservo.perception.masks import hsv_depth_mask, segmentation_mask
+from shapeservo.perception.resample import resample
 from shapeservo.types import Frame, PointCloud
 
 

@@ -111,7 +111,7 @@ def build_rope_world(cfg: RopeSceneConfig) -> SimWorld:
                 vertex_dofs.append(model.jnt_dofadr[j])
     model.dof_damping[np.array(vertex_dofs, dtype=int)] = cfg.object.drag
     world = SimWorld(model)
-    for k, (name, vertex) in enumerate(zip(GRIPPER_NAMES, cfg.grippers.grasp_vertices)):
+    for name, vertex in zip(GRIPPER_NAMES, cfg.grippers.grasp_vertices):
         attach_connect(world, f"grasp_{name}", f"gripper_{name}", "rope", vertex)
     return world
 

@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers
 from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world
 from shapeservo.tasks import Goal, SuccessConfig
-from shapeservo.errors import BadInput
 
 
 @dataclass(frozen=True)
