@@ -57,3 +57,25 @@ def test_same_seed_same_run():
     b, _ = episode(seed=3)
     np.testing.assert_array_equal(a.u, b.u)
     np.testing.assert_array_equal(a.gt_error, b.gt_error)
+
+
+def test_a_diverging_simulation_is_a_recorded_failure():
+    from shapeservo.errors import SimulationDiverged
+
+    rng = np.random.default_rng(7)
+    plant = LinearPlant(rng.normal(size=(24, 6)) * 0.5, np.zeros(6))
+    original = plant.apply
+
+    def apply(u, dt):
+        if plant.time > 12.0:  # after the exploration, during the servo
+            raise SimulationDiverged("test: blew up")
+        original(u, dt)
+
+    plant.apply = apply
+    task = PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera())
+    cfg = LoopConfig(explore_samples=12, explore_settle_s=0.1, return_settle_s=0.1, min_time_s=30.0)
+    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), VertexFeature(),
+                      BroydenJacobian(), GainServo(), cfg)
+    assert log.failure_reason == "diverged"
+    assert any("blew up" in text for _, text in log.events)
+    assert len(log.t) > 10 and np.all(np.isfinite(log.u))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from tqdm import tqdm
@@ -94,47 +94,95 @@ def explore(task: Task, robot: Safety, read: Callable[[], np.ndarray], cfg: Loop
     return np.diff(np.array(ss), axis=0), np.diff(np.array(qs), axis=0)
 
 
+@dataclass
+class SuccessTracker:
+    """Success = ground-truth error below ``tolerance`` for ``hold_s`` without a break."""
+
+    tolerance: float
+    hold_s: float
+    held_since: float | None = None
+    success_time: float | None = None
+
+    def update(self, t: float, gt_error: float) -> None:
+        if not gt_error < self.tolerance:
+            self.held_since = None
+            return
+        self.held_since = t if self.held_since is None else self.held_since
+        if self.success_time is None and t - self.held_since >= self.hold_s:
+            self.success_time = t
+
+
+@dataclass
+class Recorder:
+    """Rows of one episode, turned into an EpisodeLog at the end."""
+
+    m: int
+    n: int
+    rows: dict[str, list] = field(default_factory=lambda: defaultdict(list))
+    latency: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
+
+    def add(self, t: float, s: np.ndarray, q: np.ndarray, u: np.ndarray, vertices: np.ndarray | None,
+            goal: np.ndarray | None, timer: dict[str, float]) -> float:
+        """Record one tick; returns its ground-truth error (NaN without ground truth)."""
+        known = vertices is not None and goal is not None
+        gt = mean_vertex_error(vertices, goal) if known else np.nan
+        for key, value in (("t", t), ("s", s), ("q", q), ("u", u), ("gt", gt)):
+            self.rows[key].append(value)
+        self.rows["gt_axis"].append(np.mean(np.abs(vertices - goal), axis=0) if known else np.full(3, np.nan))
+        for k in STAGES:
+            self.latency[k].append(timer.get(k, np.nan))
+        return gt
+
+    def log(self, s_goal: np.ndarray, events: list[tuple[float, str]], failure: str | None,
+            info: dict) -> EpisodeLog:
+        r = self.rows
+        return EpisodeLog(
+            t=np.array(r["t"]), s=np.array(r["s"]).reshape(-1, self.m), s_goal=s_goal,
+            q=np.array(r["q"]).reshape(-1, self.n), u=np.array(r["u"]).reshape(-1, self.n),
+            gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(-1, 3),
+            latency_ms={k: np.array(v) for k, v in self.latency.items()},
+            events=tuple(events), failure_reason=failure, info=info,
+        )
+
+
 def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
                 controller: Controller, cfg: LoopConfig | None = None) -> EpisodeLog:
     """One servo episode on a built task; failures are recorded with their reason, never raised."""
     cfg = cfg or LoopConfig()
-    rng = np.random.default_rng(cfg.seed)
     dt = 1.0 / cfg.rate_hz
     robot = Safety(task.robot)
     timer: dict[str, float] = {}
     events: list[tuple[float, str]] = []
-    rows: dict[str, list] = defaultdict(list)
-    lat: dict[str, list[float]] = {k: [] for k in STAGES}
-    failure: str | None = None
+    info: dict[str, float | int | None] = {"success_time_s": None}
+    recorder = Recorder(feature.dim, robot.command_space.dim)
     wall0 = time.perf_counter()
     goal_vertices = task.goal.vertices
-    info: dict[str, float | int | None] = {}
 
     def read() -> np.ndarray:
         return observe(task, perception, feature, timer)[0]
 
+    s_goal = np.zeros(feature.dim)
     try:
-        s_goal = np.asarray(
-            feature(Percept(task.goal.frame, perception(task.goal.frame), goal_vertices)), dtype=float
-        )
+        s_goal = np.asarray(feature(Percept(task.goal.frame, perception(task.goal.frame), goal_vertices)), float)
         t_explore = robot.state().stamp
-        ds, du = explore(task, robot, read, cfg, rng)
+        ds, du = explore(task, robot, read, cfg, np.random.default_rng(cfg.seed))
         model.fit(ds, du)
         info["explore_samples"] = len(ds)
         info["explore_time_s"] = robot.state().stamp - t_explore
+        t0 = robot.state().stamp
+        controller.reset(read(), s_goal, 0.0)
     except ShapeServoError as exc:
         failure = "diverged" if isinstance(exc, SimulationDiverged) else f"setup: {exc}"
-        return _empty_log(feature.dim, robot, failure, events, time.perf_counter() - wall0)
+        events.append((0.0, f"setup: {exc}"))
+        info["wall_time_s"] = time.perf_counter() - wall0
+        return recorder.log(s_goal, events, failure, info)
 
-    t0 = robot.state().stamp
-    controller.reset(read(), s_goal, 0.0)
+    success = SuccessTracker(task.success.tolerance, task.success.hold_s)
+    failure: str | None = None
     s_prev = q_prev = None
     bad_run = 0
-    held_since: float | None = None
-    success_time: float | None = None
     n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz))
-    bar = tqdm(total=n_ticks, desc="servo", unit="tick", disable=not cfg.progress, leave=False)
-    for _ in range(n_ticks):
+    for _ in tqdm(range(n_ticks), desc="servo", unit="tick", disable=not cfg.progress, leave=False):
         state = robot.state()
         t, q = state.stamp - t0, state.q
         timer.clear()
@@ -143,26 +191,15 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
             s = read()
             bad_run = 0
         except BadInput as exc:
-            s = np.full(len(s_goal), np.nan)
+            s, s_prev = np.full(len(s_goal), np.nan), None
             bad_run += 1
             events.append((t, f"bad frame: {exc}"))
             if bad_run > cfg.max_bad_frames:
                 failure = "bad_frames"
                 break
         if bad_run == 0:
-            tm = tc = time.perf_counter()
-            try:
-                if s_prev is not None:
-                    model.observe(s, q, s - s_prev, q - q_prev)
-                tc = time.perf_counter()
-                u = controller(s, q, t, model)
-            except (SingularJacobian, NotFitted, BadInput) as exc:
-                events.append((t, f"zero command: {exc}"))
-            te = time.perf_counter()
-            timer["model"], timer["control"] = (tc - tm) * 1e3, (te - tc) * 1e3
+            u = _command(model, controller, s, q, s_prev, q_prev, t, timer, events)
             s_prev, q_prev = s, q
-        else:
-            s_prev = None
         tp = time.perf_counter()
         try:
             sent = robot.apply(u, dt)
@@ -171,52 +208,30 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
             failure = "diverged"
             break
         timer["physics"] = (time.perf_counter() - tp) * 1e3
-        vertices = task.ground_truth()
-        gt = np.nan if vertices is None or goal_vertices is None else mean_vertex_error(vertices, goal_vertices)
-        rows["t"].append(t)
-        rows["s"].append(s)
-        rows["q"].append(q)
-        rows["u"].append(sent)
-        rows["gt"].append(gt)
-        rows["gt_axis"].append(
-            np.full(3, np.nan) if np.isnan(gt) else np.mean(np.abs(vertices - goal_vertices), axis=0)
-        )
-        for k in STAGES:
-            lat[k].append(timer.get(k, np.nan))
-        bar.update(1)
-        if gt < task.success.tolerance:
-            held_since = t if held_since is None else held_since
-            if success_time is None and t - held_since >= task.success.hold_s:
-                success_time = t
-        else:
-            held_since = None
-        if cfg.stop_on_success and success_time is not None and t >= cfg.min_time_s:
+        success.update(t, recorder.add(t, s, q, sent, task.ground_truth(), goal_vertices, timer))
+        if cfg.stop_on_success and success.success_time is not None and t >= cfg.min_time_s:
             break
-    bar.close()
-    if failure is None and success_time is None:
+    if failure is None and success.success_time is None:
         failure = "timeout"
     events.extend((e.time - t0, f"safety: {e.kind}") for e in robot.events)
-    info["success_time_s"] = success_time
+    info["success_time_s"] = success.success_time
     info["wall_time_s"] = time.perf_counter() - wall0
-    return EpisodeLog(
-        t=np.array(rows["t"]),
-        s=np.array(rows["s"]).reshape(-1, len(s_goal)),
-        s_goal=s_goal,
-        q=np.array(rows["q"]).reshape(-1, robot.command_space.dim),
-        u=np.array(rows["u"]).reshape(-1, robot.command_space.dim),
-        gt_error=np.array(rows["gt"]),
-        gt_axis_error=np.array(rows["gt_axis"]).reshape(-1, 3),
-        latency_ms={k: np.array(v) for k, v in lat.items()},
-        events=tuple(events),
-        failure_reason=failure,
-        info=info,
-    )
+    return recorder.log(s_goal, events, failure, info)
 
 
-def _empty_log(dim: int, robot: Safety, failure: str, events: list, wall: float) -> EpisodeLog:
-    n = robot.command_space.dim
-    return EpisodeLog(
-        t=np.zeros(0), s=np.zeros((0, dim)), s_goal=np.zeros(dim), q=np.zeros((0, n)), u=np.zeros((0, n)),
-        gt_error=np.zeros(0), gt_axis_error=np.zeros((0, 3)), latency_ms={k: np.zeros(0) for k in STAGES},
-        events=tuple(events), failure_reason=failure, info={"wall_time_s": wall, "success_time_s": None},
-    )
+def _command(model: DeformationModel, controller: Controller, s: np.ndarray, q: np.ndarray,
+             s_prev: np.ndarray | None, q_prev: np.ndarray | None, t: float, timer: dict[str, float],
+             events: list[tuple[float, str]]) -> np.ndarray:
+    """Update the model with the last motion, then ask the controller; a zero command (and an
+    event) when the model cannot be inverted or rejects its input."""
+    tm = tc = time.perf_counter()
+    u = np.zeros(len(q))
+    try:
+        if s_prev is not None and q_prev is not None:
+            model.observe(s, q, s - s_prev, q - q_prev)
+        tc = time.perf_counter()
+        u = controller(s, q, t, model)
+    except (SingularJacobian, NotFitted, BadInput) as exc:
+        events.append((t, f"zero command: {exc}"))
+    timer["model"], timer["control"] = (tc - tm) * 1e3, (time.perf_counter() - tc) * 1e3
+    return u
