@@ -70,3 +70,17 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     b = _run("rope-curve", 104, tmp_path / "b", ("loop.min_time_s=2.0", "loop.explore_samples=8"))
     drop = {"wall_time_s", "latency_ms"}
     assert {k: v for k, v in a.items() if k not in drop} == {k: v for k, v in b.items() if k not in drop}
+
+
+def test_colour_and_depth_mask_matches_the_segmentation_render():
+    from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
+    from shapeservo.tasks.rope_reshape import RopeReshapeTask
+
+    run = resolve("rope-reshape-v0", Method(), 0, (*SMALL_SIM, "camera.rgb=true"))
+    task = RopeReshapeTask(run.configs["task"], seed=0)
+    frame = task.camera.capture()
+    task.close()
+    truth = DepthPerception(DepthPerceptionConfig(mask="segmentation")).mask(frame)
+    colour = DepthPerception(DepthPerceptionConfig(mask="hsv", depth_range=(0.2, 2.0))).mask(frame)
+    iou = (truth & colour).sum() / (truth | colour).sum()
+    assert truth.sum() > 200 and iou > 0.8

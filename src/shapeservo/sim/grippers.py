@@ -20,12 +20,13 @@ AXES = ("x", "y", "z")
 
 @dataclass(frozen=True)
 class GrippersConfig:
-    """grasp_vertices: rope vertex held by each gripper. max_speed: hard per-axis limit (m/s).
+    """grasp_inset: how far from each rope end (m) the grippers hold it. max_speed: hard
+    per-axis limit (m/s).
 
     workspace_lower / workspace_upper: the box every gripper stays in (world frame, m).
     """
 
-    grasp_vertices: tuple[int, int] = (2, 38)
+    grasp_inset: float = 0.04
     start_separation: float = 0.40
     kp: float = 2000.0
     mass: float = 0.2
@@ -35,11 +36,12 @@ class GrippersConfig:
     workspace_upper: tuple[float, float, float] = (0.5, 0.35, 1.1)
 
 
-def gripper_xml(cfg: GrippersConfig, grasp_x: list[float], height: float) -> tuple[str, str, str]:
+def gripper_xml(cfg: GrippersConfig, vertices: tuple[int, int], grasp_x: list[float],
+                height: float) -> tuple[str, str, str]:
     """(bodies, equalities, actuators) MJCF fragments; each gripper starts on its grasp vertex."""
     bodies, equalities, actuators = [], [], []
     colours = ("0.2 0.3 0.85 1", "0.2 0.75 0.3 1")
-    for name, x, vertex, rgba in zip(GRIPPER_NAMES, grasp_x, cfg.grasp_vertices, colours):
+    for name, x, vertex, rgba in zip(GRIPPER_NAMES, grasp_x, vertices, colours):
         joints = "".join(
             f'<joint name="{name}_{a}" type="slide" axis="{v}"/>'
             for a, v in zip(AXES, ("1 0 0", "0 1 0", "0 0 1"))

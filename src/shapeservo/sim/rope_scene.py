@@ -70,12 +70,27 @@ def rope_xml(rope: RopeConfig, height: float) -> str:
     </flexcomp>"""
 
 
+def grasp_vertices(cfg: RopeSceneConfig) -> tuple[int, int]:
+    """The rope vertices the two grippers hold, ``grippers.grasp_inset`` m from each end."""
+    n = cfg.object.vertices
+    inset = int(round(cfg.grippers.grasp_inset / cfg.object.spacing))
+    if not 0 <= inset < (n - 1) / 2:
+        raise BadInput(f"grippers.grasp_inset {cfg.grippers.grasp_inset} m leaves no rope between the grippers")
+    return inset, n - 1 - inset
+
+
+def grasp_span(cfg: RopeSceneConfig) -> float:
+    """Rope length (m) between the two grasped vertices."""
+    first, last = grasp_vertices(cfg)
+    return (last - first) * cfg.object.spacing
+
+
 def scene_xml(cfg: RopeSceneConfig) -> str:
     """The MJCF text of the whole scene."""
     rope = cfg.object
-    half = rope.length / 2
-    grasp_x = [-half + i * rope.spacing for i in cfg.grippers.grasp_vertices]
-    grippers, equalities, actuators = gripper_xml(cfg.grippers, grasp_x, cfg.height)
+    vertices = grasp_vertices(cfg)
+    grasp_x = [-rope.length / 2 + i * rope.spacing for i in vertices]
+    grippers, equalities, actuators = gripper_xml(cfg.grippers, vertices, grasp_x, cfg.height)
     return f"""
 <mujoco model="rope_reshape">
   <option timestep="{cfg.timestep:g}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="Newton"/>
@@ -96,9 +111,6 @@ def scene_xml(cfg: RopeSceneConfig) -> str:
 def build_rope_world(cfg: RopeSceneConfig) -> SimWorld:
     """Compile the scene; damp the twist hinges and the vertex dofs (MJCF rejects both)."""
     n = cfg.object.vertices
-    for i in cfg.grippers.grasp_vertices:
-        if not 0 <= i < n:
-            raise BadInput(f"grippers.grasp_vertices: {i} is not a vertex of a {n}-vertex rope")
     spec = mujoco.MjSpec.from_string(scene_xml(cfg))
     for joint in spec.joints:
         if joint.name.startswith("rope_twist"):
@@ -111,7 +123,7 @@ def build_rope_world(cfg: RopeSceneConfig) -> SimWorld:
                 vertex_dofs.append(model.jnt_dofadr[j])
     model.dof_damping[np.array(vertex_dofs, dtype=int)] = cfg.object.drag
     world = SimWorld(model)
-    for name, vertex in zip(GRIPPER_NAMES, cfg.grippers.grasp_vertices):
+    for name, vertex in zip(GRIPPER_NAMES, grasp_vertices(cfg)):
         attach_connect(world, f"grasp_{name}", f"gripper_{name}", "rope", vertex)
     return world
 

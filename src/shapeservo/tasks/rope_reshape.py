@@ -14,7 +14,7 @@ from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers
-from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world
+from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world, grasp_span
 from shapeservo.tasks import Goal, SuccessConfig
 
 
@@ -53,8 +53,9 @@ class RopeReshapeTask:
         self.robot = SimGrippers(self.world, c.grippers)
         self.camera = SimCamera(self.world, c.camera, robot_bodies=tuple(f"gripper_{g}" for g in GRIPPER_NAMES))
         q = self.robot.state().q
-        inward = (c.object.spacing * (c.grippers.grasp_vertices[1] - c.grippers.grasp_vertices[0])
-                  - c.grippers.start_separation) / 2
+        inward = (grasp_span(c) - c.grippers.start_separation) / 2
+        if inward < 0:
+            raise BadInput(f"grippers.start_separation {c.grippers.start_separation} m exceeds the grasped rope")
         self.start_q = q + np.array([inward, 0, 0, -inward, 0, 0])
         move_to(self.robot, self.start_q, c.goal.speed)
         hold(self.robot, c.start_settle_s)
@@ -64,7 +65,7 @@ class RopeReshapeTask:
 
     def _goal_target(self, rng: np.random.Generator) -> np.ndarray:
         c = self.config
-        span = c.object.spacing * (c.grippers.grasp_vertices[1] - c.grippers.grasp_vertices[0])
+        span = grasp_span(c)
         space = self.robot.command_space
         lo = space.position_lower + c.goal.workspace_margin
         hi = space.position_upper - c.goal.workspace_margin
