@@ -82,3 +82,27 @@ def test_rerun_recording_is_written(tmp_path):
     log = EpisodeLog(t=np.arange(n) * 0.1, s=np.ones((n, 6)), s_goal=np.zeros(6), q=np.zeros((n, 2)),
                      u=np.zeros((n, 2)), gt_error=np.ones(n), latency_ms={})
     assert log_episode(log, tmp_path / "e.rrd").stat().st_size > 1000
+
+
+def test_presets_become_overrides(tmp_path):
+    from shapeservo.config import preset_overrides
+
+    preset = tmp_path / "p.yaml"
+    preset.write_text("object:\n  stiffness_scale: 0.5\ncamera:\n  position: [0.0, -1.0, 0.7]\nloop:\n  rate_hz: 5\n")
+    items = preset_overrides(preset)
+    run = resolve("rope-reshape-v0", Method(), 0, items)
+    assert run.configs["task"].object.stiffness_scale == 0.5
+    assert run.configs["task"].camera.position == (0.0, -1.0, 0.7)
+    assert run.configs["loop"].rate_hz == 5.0
+    preset.write_text("object: [unclosed\n")
+    with pytest.raises(ConfigError):
+        preset_overrides(preset)
+
+
+def test_shipped_presets_resolve():
+    from pathlib import Path
+
+    from shapeservo.config import preset_overrides
+
+    for preset in sorted(Path(__file__).parent.parent.joinpath("configs").glob("*.yaml")):
+        resolve("rope-reshape-v0", Method(), 0, preset_overrides(preset))

@@ -13,6 +13,8 @@ from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                     help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
+_preset = click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), default=None,
+                       help="a YAML preset of config fields (see configs/); --set overrides it")
 _feature = click.option("--feature", default="rope-curve", show_default=True)
 _controller = click.option("--controller", default="gain-servo", show_default=True)
 
@@ -45,12 +47,14 @@ def methods() -> None:
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--out", default="runs", show_default=True, type=click.Path(path_type=Path))
 @click.option("--rerun", is_flag=True, help="also write episode.rrd (needs rerun-sdk)")
+@_preset
 @_set
 def run(task: str, model: str, feature: str, controller: str, seed: int, out: Path, rerun: bool,
-        overrides: tuple[str, ...]) -> None:
+        preset: str | None, overrides: tuple[str, ...]) -> None:
     """Run one episode and write its results folder."""
     from shapeservo.bench.runner import Method, resolve, run_dir, run_one
 
+    overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller), seed, overrides)
     metrics = run_one(resolved, out, progress=True, rerun=rerun)
     click.echo(json.dumps({k: metrics[k] for k in ("success", "failure_reason", "settling_time_s",
@@ -66,13 +70,15 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 @click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
 @click.option("--workers", default=2, show_default=True, type=int)
 @click.option("--out", default="bench", show_default=True, type=click.Path(path_type=Path))
+@_preset
 @_set
 def bench(task: str, models: str, feature: str, controller: str, seeds: str, workers: int, out: Path,
-          overrides: tuple[str, ...]) -> None:
+          preset: str | None, overrides: tuple[str, ...]) -> None:
     """Episodes over models x seeds on a local process pool: results.csv and summary.md."""
     from shapeservo.bench.runner import Method, resolve
     from shapeservo.bench.sweep import parse_seeds, run_sweep
 
+    overrides = _with_preset(preset, overrides)
     methods = [Method(m.strip(), feature, controller) for m in models.split(",") if m.strip()]
     for m in methods:  # fail fast on a bad name or override, before any process starts
         resolve(task, m, 0, overrides)
@@ -95,6 +101,12 @@ def perf(task: str, model: str, feature: str, controller: str, seed: int, overri
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
                            "latency_ms": metrics["latency_ms"]}, indent=2))
+
+
+def _with_preset(preset: str | None, overrides: tuple[str, ...]) -> tuple[str, ...]:
+    from shapeservo.config import preset_overrides
+
+    return (*(preset_overrides(preset) if preset else ()), *overrides)
 
 
 def main() -> None:

@@ -10,6 +10,7 @@ import dataclasses
 import types
 import typing
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
@@ -96,6 +97,29 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
                 raise ConfigError(f"override {item!r}: {part!r} is set both as a value and a section")
         node[parts[-1]] = yaml.safe_load(raw)
     return tree
+
+
+def preset_overrides(path: str | Path) -> list[str]:
+    """A YAML preset (a nested mapping of config fields) as ``key.sub=value`` overrides."""
+    try:
+        tree = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"preset {path}: cannot read it as YAML ({exc})") from exc
+    if not isinstance(tree, Mapping):
+        raise ConfigError(f"preset {path}: expected a mapping of config fields at the top level")
+
+    def flat(node: Mapping[str, Any], prefix: str) -> list[str]:
+        items: list[str] = []
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, Mapping):
+                items += flat(value, name + ".")
+            else:
+                text = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+                items.append(f"{name}={text}")
+        return items
+
+    return flat(tree, "")
 
 
 def apply_overrides(cfg: C, items: Iterable[str]) -> C:
