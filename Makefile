@@ -31,6 +31,11 @@ bench: $(STAMP)
 		--seeds 0-9 --workers 2 --out results/bench/rope-curve
 	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature oracle-vertices \
 		--seeds 0-9 --workers 2 --out results/bench/oracle-vertices
+	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature rope-curve \
+		--seeds 0-9 --workers 2 --out results/bench/half-stiffness --set object.stiffness_scale=0.5
+	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature rope-curve \
+		--seeds 200-209 --workers 2 --out results/bench/unseen-seeds
+	$(BIN)/shapeservo perf > results/bench/perf.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
