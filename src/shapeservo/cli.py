@@ -97,7 +97,7 @@ def perf(task: str, model: str, feature: str, controller: str, seed: int, overri
     """Per-stage latency (ms, p50/p95) of a short episode, as JSON."""
     from shapeservo.bench.runner import Method, resolve, run_one
 
-    resolved = resolve(task, Method(model, feature, controller), seed, ("loop.min_time_s=3.0", *overrides))
+    resolved = resolve(task, Method(model, feature, controller), seed, ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
                            "latency_ms": metrics["latency_ms"]}, indent=2))
