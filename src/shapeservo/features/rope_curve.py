@@ -3,8 +3,8 @@
 Order: a k-nearest-neighbour graph over the voxelised cloud, bridged where occlusion splits it;
 its two extremes by a double geodesic sweep; each point's arc parameter from the shortest paths
 to both extremes; bin averages along that parameter give the centre polyline, closed at each
-tip from the end region's second moment, resampled to k points. The averaged points lie on the visible surface, so each moves ``surface_offset`` m along
-its viewing ray towards the rope's axis.
+tip from the end region's second moment, resampled to k points. The averaged points lie on the
+visible surface, so each moves ``surface_offset`` m along its viewing ray towards the rope's axis.
 """
 
 from __future__ import annotations
