@@ -84,3 +84,17 @@ def test_colour_and_depth_mask_matches_the_segmentation_render():
     colour = DepthPerception(DepthPerceptionConfig(mask="hsv", depth_range=(0.2, 2.0))).mask(frame)
     iou = (truth & colour).sum() / (truth | colour).sum()
     assert truth.sum() > 200 and iou > 0.8
+
+
+def test_no_gl_context_is_a_typed_error():
+    import os
+    import subprocess
+    import sys
+
+    code = ("from shapeservo.errors import RenderingUnavailable\n"
+            "from shapeservo.tasks.rope_reshape import RopeReshapeTask\n"
+            "try:\n    RopeReshapeTask()\n"
+            "except RenderingUnavailable as e:\n    print('typed:', 'MUJOCO_GL=egl' in str(e))\n")
+    env = {**os.environ, "MUJOCO_GL": "glfw", "DISPLAY": ""}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout
+    assert "typed: True" in out

@@ -26,6 +26,10 @@ class DuplicateName(ShapeServoError, ValueError):
     """A registry refused a second registration under an existing name."""
 
 
+class RenderingUnavailable(ShapeServoError, RuntimeError):
+    """No OpenGL context could be made for the simulated camera (headless: MUJOCO_GL=egl)."""
+
+
 class ConfigError(ShapeServoError, ValueError):
     """A configuration override names an unknown field or gives a value of the wrong type."""
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, RenderingUnavailable
 from shapeservo.sim.world import SimWorld
 from shapeservo.types import CameraIntrinsics, Frame
 
@@ -71,7 +72,13 @@ class SimCamera:
         m = world.model
         self._cam = m.camera(name).id
         self.intrinsics = CameraIntrinsics.from_fovy(cfg.width, cfg.height, float(m.cam_fovy[self._cam]))
-        self._renderer = mujoco.Renderer(m, cfg.height, cfg.width)
+        try:
+            self._renderer = mujoco.Renderer(m, cfg.height, cfg.width)
+        except Exception as exc:  # mujoco raises FatalError or a GL library error here
+            raise RenderingUnavailable(
+                f"cannot render {cfg.width}x{cfg.height} with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}. "
+                "Headless machines need MUJOCO_GL=egl (set before mujoco is imported) and libEGL (libegl1)."
+            ) from exc
         robot_ids = {m.body(b).id for b in robot_bodies}
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
 
