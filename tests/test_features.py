@@ -80,3 +80,19 @@ def test_oracle_needs_ground_truth_and_reads_vertices():
     np.testing.assert_allclose(s.reshape(8, 3)[[0, -1]], vertices[[0, -1]])
     with pytest.raises(BadInput):
         OracleVerticesFeature()(Percept(None, None, None))
+
+
+def test_smoothing_keeps_ends_and_straight_lines_and_shortens_zigzags():
+    from shapeservo.features.curves import smooth_polyline
+
+    line = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], axis=1)
+    np.testing.assert_allclose(smooth_polyline(line, 3), line, atol=1e-15)
+    zigzag = line.copy()
+    zigzag[1:-1:2, 1] = 0.02
+    smoothed = smooth_polyline(zigzag, 1)
+    np.testing.assert_array_equal(smoothed[[0, -1]], zigzag[[0, -1]])
+
+    def length(p):
+        return np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+
+    assert length(line) <= length(smoothed) < length(zigzag)

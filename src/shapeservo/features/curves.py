@@ -31,3 +31,12 @@ def orient(points: np.ndarray, axis: np.ndarray, previous: np.ndarray | None, am
         return points if keep else points[::-1].copy()
     return points if first <= last else points[::-1].copy()
 
+
+
+def smooth_polyline(polyline: np.ndarray, passes: int) -> np.ndarray:
+    """``passes`` of a (1, 2, 1) / 4 filter over the interior vertices of ``polyline`` (P, 3); the
+    ends stay. Lateral zig-zag between noisy vertices would otherwise lengthen the arc."""
+    out = np.array(polyline, dtype=float)
+    for _ in range(passes):
+        out[1:-1] = 0.25 * out[:-2] + 0.5 * out[1:-1] + 0.25 * out[2:]
+    return out

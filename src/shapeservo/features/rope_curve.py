@@ -2,9 +2,10 @@
 
 Order: a k-nearest-neighbour graph over the voxelised cloud, bridged where occlusion splits it;
 its two extremes by a double geodesic sweep; each point's arc parameter from the shortest paths
-to both extremes; bin averages along that parameter give the centre polyline, closed at each
-tip from the end region's second moment, resampled to k points. The averaged points lie on the
-visible surface, so each moves ``surface_offset`` m along its viewing ray towards the rope's axis.
+to both extremes; bin averages along that parameter, smoothed, give the centre polyline, closed
+at each tip from the end region's second moment, resampled to k points. The averaged points lie
+on the visible surface, so each moves ``surface_offset`` m along its viewing ray towards the
+rope's axis.
 """
 
 from __future__ import annotations
@@ -19,14 +20,15 @@ from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import voxel_downsample
 from shapeservo.errors import BadInput
-from shapeservo.features.curves import orient, resample_by_arc_length
+from shapeservo.features.curves import orient, resample_by_arc_length, smooth_polyline
 from shapeservo.types import Percept
 
 
 @dataclass(frozen=True)
 class RopeCurveConfig:
     """k output points; graph on a ``voxel`` m grid with ``neighbours`` edges per point; bins of
-    ``bin_length`` m along the arc; ends told apart by their projection on ``orientation_axis``."""
+    ``bin_length`` m along the arc, their means smoothed ``smoothing_passes`` times; ends told
+    apart by their projection on ``orientation_axis``."""
 
     k: int = 8
     voxel: float = 0.004
@@ -36,6 +38,7 @@ class RopeCurveConfig:
     orientation_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     ambiguity: float = 0.02
     min_points: int = 20
+    smoothing_passes: int = 1
 
 
 def knn_graph(points: np.ndarray, neighbours: int) -> csr_matrix:
@@ -105,7 +108,7 @@ class RopeCurveFeature:
         if len(pts) < c.min_points:
             raise BadInput(f"rope-curve: {len(pts)} points after the {c.voxel} m grid, need {c.min_points}")
         t = arc_parameter(knn_graph(pts, c.neighbours))
-        centres = self._bin_centres(pts, t)
+        centres = smooth_polyline(self._bin_centres(pts, t), c.smoothing_passes)
         ends = [self._tip(pts, t, centres, end) for end in (0, -1)]
         return resample_by_arc_length(np.concatenate([ends[:1], centres, ends[1:]]), c.k)
 
