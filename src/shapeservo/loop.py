@@ -26,7 +26,6 @@ from shapeservo.tasks import Task, mean_vertex_error
 from shapeservo.types import EpisodeLog, Percept
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
-PIPELINE = ("perception", "feature", "model", "control")
 
 
 @dataclass(frozen=True)

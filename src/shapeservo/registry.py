@@ -46,10 +46,6 @@ class Registry(Generic[T]):
             self._entries[name] = entry
         return entry
 
-    def make(self, name: str, *args: Any, **kwargs: Any) -> T:
-        """Build ``name`` with the given arguments."""
-        return self.factory(name)(*args, **kwargs)
-
     def summary(self, name: str) -> str:
         self.factory(name)  # validates the name
         return self._summaries[name]

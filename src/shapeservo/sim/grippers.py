@@ -89,10 +89,6 @@ class SimGrippers:
         """(6,) measured positions of both grippers, left then right, world frame."""
         return self._origin + self.world.data.qpos[self._qpos_adr]
 
-    def targets(self) -> np.ndarray:
-        """(6,) current actuator targets in world coordinates."""
-        return self._origin + self.world.data.ctrl[self._actuators]
-
     def state(self) -> RobotState:
         return RobotState(q=self.positions(), stamp=self.world.time)
 
