@@ -98,3 +98,10 @@ def test_no_gl_context_is_a_typed_error():
     env = {**os.environ, "MUJOCO_GL": "glfw", "DISPLAY": ""}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout
     assert "typed: True" in out
+
+
+def test_a_task_that_cannot_be_built_is_a_recorded_failure(tmp_path):
+    m = _run("oracle-vertices", 105, tmp_path, ("goal.displacement_min=0.6", "goal.displacement_max=0.7"))
+    assert m["success"] is False and m["failure_reason"].startswith("task: rope-reshape: no goal")
+    folder = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo" / "seed105"
+    assert json.loads((folder / "metrics.json").read_text())["failure_reason"] == m["failure_reason"]

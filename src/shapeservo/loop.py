@@ -135,10 +135,11 @@ class Recorder:
     def log(self, s_goal: np.ndarray, events: list[tuple[float, str]], failure: str | None,
             info: dict) -> EpisodeLog:
         r = self.rows
+        ticks = len(r["t"])
         return EpisodeLog(
-            t=np.array(r["t"]), s=np.array(r["s"]).reshape(-1, self.m), s_goal=s_goal,
-            q=np.array(r["q"]).reshape(-1, self.n), u=np.array(r["u"]).reshape(-1, self.n),
-            gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(-1, 3),
+            t=np.array(r["t"]), s=np.array(r["s"]).reshape(ticks, self.m), s_goal=s_goal,
+            q=np.array(r["q"]).reshape(ticks, self.n), u=np.array(r["u"]).reshape(ticks, self.n),
+            gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(ticks, 3),
             latency_ms={k: np.array(v) for k, v in self.latency.items()},
             events=tuple(events), failure_reason=failure, info=info,
         )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,12 +18,11 @@ import numpy as np
 import yaml
 
 from shapeservo.config import from_dict, parse_overrides, to_dict
-from shapeservo.errors import ConfigError
-from shapeservo.loop import LoopConfig, run_episode
+from shapeservo.errors import ConfigError, ShapeServoError, SimulationDiverged
+from shapeservo.loop import LoopConfig, Recorder, run_episode
 from shapeservo.metrics import MetricsConfig, episode_metrics
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
-from shapeservo.tasks import Task
 from shapeservo.types import EpisodeLog
 
 # --set keys starting with one of these go to that stage's config; every other key to the task's
@@ -85,38 +85,53 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
 
 
 def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False) -> dict[str, Any]:
-    """Build, run and (when ``out`` is given) write one episode; returns its metrics."""
+    """Build, run and (when ``out`` is given) write one episode; returns its metrics.
+
+    A task that cannot be built (its goal unreachable, its physics diverging) is a recorded
+    failure with its reason, as a failing episode is, so a sweep goes on past it."""
     c = run.configs
-    task = TASKS.factory(run.task)(c["task"], seed=run.seed)
+    feature = FEATURES.factory(run.method.feature)(c["feature"])
+    wall0 = time.perf_counter()
+    try:
+        task = TASKS.factory(run.task)(c["task"], seed=run.seed)
+    except ShapeServoError as exc:
+        reason = "diverged" if isinstance(exc, SimulationDiverged) else f"task: {exc}"
+        log = Recorder(feature.dim, 0).log(np.zeros(feature.dim), [(0.0, f"task: {exc}")], reason,
+                                           {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
+        return _finish(run, log, out, None, None, rerun)
     try:
         log = run_episode(
             task,
             DepthPerception(c["perception"]),
-            FEATURES.factory(run.method.feature)(c["feature"]),
+            feature,
             MODELS.factory(run.method.model)(c["model"]),
             CONTROLLERS.factory(run.method.controller)(c["controller"]),
             dataclasses.replace(c["loop"], progress=progress),
         )
     finally:
         task.close()
-    metrics = episode_metrics(log, 1.0 / c["loop"].rate_hz, c["metrics"])
+    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun)
+
+
+def _finish(run: ResolvedRun, log: EpisodeLog, out: Path | None, tolerance: float | None,
+            goal_vertices: np.ndarray | None, rerun: bool) -> dict[str, Any]:
+    metrics = episode_metrics(log, 1.0 / run.configs["loop"].rate_hz, run.configs["metrics"])
     metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
                    controller=run.method.controller, seed=run.seed)
     if out is not None:
-        write_results(run_dir(out, run), run, log, metrics, task, rerun)
+        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun)
     return metrics
 
 
-def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any], task: Task,
-                  rerun: bool) -> None:
+def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any],
+                  tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool) -> None:
     from shapeservo.viz.figures import plot_errors
 
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
     plot_errors(log, folder / "errors.png", title=f"{run.task} {run.method.name} seed {run.seed}",
-                tolerance=task.success.tolerance)
-    goal_vertices = task.goal.vertices
+                tolerance=tolerance)
     np.savez_compressed(
         folder / "trajectory.npz",
         t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,

@@ -25,7 +25,7 @@ import numpy as np
 
 from shapeservo.bench.runner import Method, resolve
 from shapeservo.errors import BadInput
-from shapeservo.loop import observe
+from shapeservo.loop import SuccessTracker, observe
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
@@ -42,7 +42,6 @@ class RopeReshapeEnv(gym.Env):
         self._feature_name = feature
         self._overrides = tuple(overrides)
         run = resolve("rope-reshape-v0", Method(feature=feature), 0, self._overrides)
-        self._configs = run.configs
         self._dt = 1.0 / run.configs["loop"].rate_hz
         n = run.configs["perception"].num_points
         m = FEATURES.factory(feature)(run.configs["feature"]).dim
@@ -94,7 +93,7 @@ class RopeReshapeEnv(gym.Env):
             self._task.reset()
         self._robot = Safety(self._task.robot)
         self._t = 0.0
-        self._held = 0.0
+        self._success = SuccessTracker(self._task.success.tolerance, self._task.success.hold_s)
         self._bad_frame = False
         self._s = self._goal_s.copy()
         self._cloud = np.zeros(self.observation_space["cloud"].shape)
@@ -111,10 +110,9 @@ class RopeReshapeEnv(gym.Env):
         self._t += self._dt
         obs = self._observe()
         info = self._info()
-        success = self._task.success
-        self._held = self._held + self._dt if info["gt_error"] < success.tolerance else 0.0
-        terminated = self._held >= success.hold_s
-        truncated = self._t >= success.max_time_s
+        self._success.update(self._t, info["gt_error"])
+        terminated = self._success.success_time is not None
+        truncated = self._t >= self._task.success.max_time_s
         reward = -float(np.linalg.norm(self._s - self._goal_s))
         return obs, reward, terminated, truncated, info
 
