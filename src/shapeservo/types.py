@@ -15,6 +15,9 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 
+# The segmentation label of the manipulated object in simulated frames (0 background, 2 the robot).
+OBJECT_LABEL = 1
+
 
 def as_array(
     name: str,
@@ -67,6 +70,24 @@ class CameraIntrinsics:
     def matrix(self) -> np.ndarray:
         """K: (3, 3)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """Facts about the manipulated object that a task knows and a stage may need.
+
+    kind: "rope", "cloth", ... label: its segmentation label in simulated frames. radius: the
+    cross-section radius (m) of a rod-like object, or None. Stages receive it in ``reset(info)``,
+    so no stage hard-codes a task's constant.
+    """
+
+    kind: str = "object"
+    label: int = OBJECT_LABEL
+    radius: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
+            raise BadInput(f"ObjectInfo.radius must be a positive number of metres or None, got {self.radius}")
 
 
 @dataclass(frozen=True)
@@ -150,7 +171,8 @@ class CommandSpace:
     kind: e.g. "cartesian_velocity" (stacked gripper velocities), "joint_velocity", "tool_twist".
     labels: one name per component. velocity_limit: (n,) per-axis |u| bound in SI units.
     position_lower / position_upper: (n,) bounds of the integrated coordinate q (the workspace box
-    for Cartesian commands, joint limits for joint commands).
+    for Cartesian commands, joint limits for joint commands). max_separation: for two stacked
+    Cartesian points (n = 6), the largest distance (m) allowed between q[:3] and q[3:], or None.
     """
 
     kind: str
@@ -158,13 +180,19 @@ class CommandSpace:
     velocity_limit: np.ndarray
     position_lower: np.ndarray
     position_upper: np.ndarray
+    max_separation: float | None = None
 
     def __post_init__(self) -> None:
         n = len(self.labels)
         if n == 0:
             raise BadInput("CommandSpace: needs at least one component")
         for attr in ("velocity_limit", "position_lower", "position_upper"):
-            object.__setattr__(self, attr, as_array(f"CommandSpace.{attr}", getattr(self, attr), (n,)))
+            object.__setattr__(self, attr, as_array(f"CommandSpace.{attr}", getattr(self, attr), (n,), finite=True))
+        if self.max_separation is not None:
+            if n != 6:
+                raise BadInput(f"CommandSpace.max_separation needs two stacked 3-d points (n = 6), got n = {n}")
+            if not (np.isfinite(self.max_separation) and self.max_separation > 0):
+                raise BadInput(f"CommandSpace.max_separation must be a positive number, got {self.max_separation}")
         if np.any(self.velocity_limit <= 0):
             raise BadInput(f"CommandSpace.velocity_limit must be positive, got {self.velocity_limit}")
         if np.any(self.position_lower >= self.position_upper):
@@ -177,13 +205,22 @@ class CommandSpace:
 
 @dataclass(frozen=True)
 class RobotState:
-    """q: (n,) the integrated coordinate of the command space (gripper positions, joint angles)."""
+    """q: (n,) the integrated coordinate of the command space (gripper positions, joint angles),
+    measured. q_target: (n,) where the actuators are driven to now (it leads q), or None when the
+    robot does not report it. grasped: one bool per gripper, whether it still holds the object,
+    or None when the robot cannot tell. stamp: the robot's clock (s)."""
 
     q: np.ndarray
     stamp: float = 0.0
+    q_target: np.ndarray | None = None
+    grasped: tuple[bool, ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "q", as_array("RobotState.q", self.q, (None,)))
+        if self.q_target is not None:
+            object.__setattr__(self, "q_target", as_array("RobotState.q_target", self.q_target, self.q.shape))
+        if self.grasped is not None:
+            object.__setattr__(self, "grasped", tuple(bool(g) for g in self.grasped))
 
 
 @dataclass(frozen=True)
@@ -195,6 +232,8 @@ class EpisodeLog:
     distance to the goal in m (NaN without ground truth). gt_axis_error: (T, 3) mean absolute
     vertex error per world axis or None. latency_ms: stage -> (T,) milliseconds.
     events: (time, text) from Safety and the loop. failure_reason: None on a clean run.
+    feature_point_dim / feature_unit: s is made of points of this many components, in this unit
+    (3 and "m" for stacked 3-d points; 1 and "" for a dimensionless vector such as PCA scores).
     """
 
     t: np.ndarray
@@ -208,6 +247,8 @@ class EpisodeLog:
     failure_reason: str | None = None
     gt_axis_error: np.ndarray | None = None
     info: Mapping[str, Any] = field(default_factory=dict)
+    feature_point_dim: int = 1
+    feature_unit: str = ""
 
     def __post_init__(self) -> None:
         t = as_array("EpisodeLog.t", self.t, (None,))
@@ -221,8 +262,13 @@ class EpisodeLog:
         object.__setattr__(self, "gt_error", as_array("EpisodeLog.gt_error", self.gt_error, (n,)))
         lat = {k: as_array(f"EpisodeLog.latency_ms[{k}]", v, (n,)) for k, v in self.latency_ms.items()}
         object.__setattr__(self, "latency_ms", lat)
+        if self.feature_point_dim < 1 or m % self.feature_point_dim:
+            raise BadInput(f"EpisodeLog: feature_point_dim {self.feature_point_dim} does not divide m = {m}")
 
     @property
     def feature_error(self) -> np.ndarray:
-        """(T,) Euclidean norm of s - s_goal."""
-        return np.linalg.norm(self.s - self.s_goal, axis=1)
+        """(T,) RMS over the feature's points of their error norm, sqrt(mean_k ||s_k - s*_k||^2):
+        a per-point error (per-component RMS when points have one component), in ``feature_unit``;
+        it does not grow with the number of points."""
+        e = (self.s - self.s_goal).reshape(len(self.t), -1, self.feature_point_dim)
+        return np.sqrt(np.mean(np.sum(e**2, axis=2), axis=1))

@@ -7,13 +7,23 @@ from typing import Protocol
 
 import numpy as np
 
-from shapeservo.types import Percept
+from shapeservo.types import ObjectInfo, Percept
 
 
 class Feature(Protocol):
-    """``fit`` learns from example percepts (a no-op for analytic features); ``__call__`` -> (m,)."""
+    """``fit`` learns from example percepts (a no-op for analytic features); ``__call__`` -> (m,).
+
+    dim: m. point_dim / unit: s stacks m / point_dim points of point_dim components in ``unit``
+    (3, "m" for 3-d points; 1, "" for a dimensionless vector), which the metrics read to report a
+    per-point error. ``reset(info)`` starts an episode: it forgets every frame-to-frame state and
+    takes the object's facts (radius, label) from the task.
+    """
 
     dim: int
+    point_dim: int
+    unit: str
+
+    def reset(self, info: ObjectInfo) -> None: ...
 
     def fit(self, percepts: Sequence[Percept]) -> None: ...
 
