@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test fuzz bench lint clean
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	@bash scripts/system-deps.sh
@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 	@$(BIN)/python -m pip install -q --upgrade pip
 	@# torch pinned first: its CPU wheel lies on disk; anything else pulls a multi-GB CUDA build
 	@$(BIN)/python -m pip install -q "torch==2.13.0"
-	@$(BIN)/python -m pip install -q -e ".[dev]"
+	@$(BIN)/python -m pip install -q -e ".[dev,learn]"
 	@touch $(STAMP)
 
 demo: $(STAMP)
@@ -24,6 +24,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest -n 2 -q
+
+# every registered stage fed 10,000 hypothesis examples of bad input per test; prints cases per stage
+fuzz: $(STAMP)
+	SHAPESERVO_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_fuzz.py -s
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/perception_speed.py --out results/bench

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shapeservo.tasks import Goal, SuccessConfig
-from shapeservo.types import CameraIntrinsics, CommandSpace, Frame, RobotState
+from shapeservo.types import CameraIntrinsics, CommandSpace, Frame, ObjectInfo, RobotState
 
 # small, fast rope-reshape settings for closed-loop tests (results stay within the stated bounds)
 SMALL_SIM = (
@@ -30,6 +30,7 @@ class LinearPlant:
         self.command_space = CommandSpace("cartesian_velocity", tuple(f"q{i}" for i in range(n)),
                                           np.full(n, limit), np.full(n, -10.0), np.full(n, 10.0))
         self.sent: list[np.ndarray] = []
+        self.stops = 0
 
     def state(self) -> RobotState:
         return RobotState(self.q.copy(), self.time)
@@ -40,7 +41,7 @@ class LinearPlant:
         self.time += dt
 
     def stop(self) -> None:
-        pass
+        self.stops += 1
 
     def vertices(self, q: np.ndarray) -> np.ndarray:
         return (self.J_true @ q).reshape(-1, 3) + np.arange(len(self.J_true) // 3)[:, None] * [0.05, 0, 0]
@@ -55,37 +56,46 @@ def plane_frame(depth_value: float = 1.0, size: tuple[int, int] = (64, 48), stam
 
 
 class PlaneCamera:
-    """Frames of a plane; ``bad`` decides per call index whether the depth is all NaN."""
+    """Frames of a plane stamped with ``clock.time``; ``bad`` decides per call index whether the
+    depth is all NaN."""
 
-    def __init__(self, bad=lambda i: False) -> None:
+    def __init__(self, bad=lambda i: False, clock=None) -> None:
         self.calls = 0
         self.bad = bad
+        self.clock = clock
 
     def capture(self) -> Frame:
         i = self.calls
         self.calls += 1
-        f = plane_frame()
+        f = plane_frame(stamp=self.clock.time if self.clock is not None else 0.0)
         if self.bad(i):
             return Frame(depth=np.full_like(f.depth, np.nan), intrinsics=f.intrinsics,
-                         T_world_cam=f.T_world_cam, segmentation=f.segmentation)
+                         T_world_cam=f.T_world_cam, stamp=f.stamp, segmentation=f.segmentation)
         return f
 
 
 class PlantTask:
     """A Task over LinearPlant: goal = the vertices at q_goal; ground truth from the plant."""
 
-    def __init__(self, plant: LinearPlant, q_goal: np.ndarray, camera: PlaneCamera) -> None:
+    def __init__(self, plant: LinearPlant, q_goal: np.ndarray, camera: PlaneCamera,
+                 success: SuccessConfig | None = None) -> None:
         self.config = None
         self.robot = plant
         self.camera = camera
-        self.success = SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=20.0)
+        if camera.clock is None:
+            camera.clock = plant
+        self.success = success or SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=20.0)
         self.goal = Goal(frame=plane_frame(), vertices=plant.vertices(q_goal), q=q_goal)
+        self.object_info = ObjectInfo(kind="plane")
+        self.q_start = plant.q.copy()
+        self.resets = 0
 
     def ground_truth(self) -> np.ndarray:
         return self.robot.vertices(self.robot.q)
 
     def reset(self) -> None:
-        pass
+        self.robot.q, self.robot.time = self.q_start.copy(), 0.0
+        self.resets += 1
 
     def close(self) -> None:
         pass

@@ -37,7 +37,67 @@ def test_import_stays_light():
 
 
 def test_parse_seeds():
+    from shapeservo.errors import ConfigError
+
     assert parse_seeds("0-3,7") == [0, 1, 2, 3, 7]
+    for bad in ("0..9", "9-0", "", "a", "1,,2", "-3"):
+        with pytest.raises(ConfigError):
+            parse_seeds(bad)
+
+
+def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
+    for args in (["bench", "--task", "rope-reshape-v0", "--seeds", "0..9"],
+                 ["bench", "--task", "rope-reshape-v0", "--seeds", "9-0"],
+                 ["run", "rope-reshape-v0", "--set", "feature.neighbours=0"],
+                 ["run", "rope-reshape-v0", "--set", "feature.bin_length=0"],
+                 ["run", "rope-reshape-v0", "--set", "perception.outlier_neighbours=0"],
+                 ["run", "rope-reshape-v0", "--set", "perception.outlier_std=0"],
+                 ["run", "rope-reshape-v0", "--set", "camera.position=[0,1]"],
+                 ["run", "rope-reshape-v0", "--set", "loop.rate_hz=0"]):
+        proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", *args], capture_output=True, text=True)
+        assert proc.returncode == 2 and proc.stderr.startswith("error:"), (args, proc.stderr[-500:])
+        assert "Traceback" not in proc.stderr
+
+
+def test_a_sweep_records_an_episode_that_raises_and_goes_on(tmp_path, monkeypatch):
+    from shapeservo.bench import sweep
+    from shapeservo.bench.runner import Method
+
+    def flaky(job):
+        if job[2] == 1:
+            raise IndexError("a bug in one episode")
+        return {"task": job[0], "model": job[1].model, "feature": job[1].feature, "controller": job[1].controller,
+                "seed": job[2], "success": True, "failure_reason": None, "latency_ms": {}}
+
+    class InlinePool:  # the pool runs jobs in this process, so the monkeypatched episode is used
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, job):
+            from concurrent.futures import Future
+
+            f = Future()
+            try:
+                f.set_result(fn(job))
+            except Exception as exc:
+                f.set_exception(exc)
+            return f
+
+    monkeypatch.setattr(sweep, "ProcessPoolExecutor", InlinePool)
+    monkeypatch.setattr(sweep, "_episode", lambda job: sweep.failed_metrics(job, IndexError("x")) if job[2] == 2
+                        else flaky(job))
+    rows = sweep.run_sweep("rope-reshape-v0", [Method()], [0, 1, 2], tmp_path, workers=1)
+    assert [r["seed"] for r in rows] == [0, 1, 2]
+    assert rows[1]["failure_reason"] == "episode: IndexError: a bug in one episode"
+    assert rows[2]["failure_reason"] == "episode: IndexError: x"
+    assert len(list(csv.DictReader(open(tmp_path / "results.csv")))) == 3
+    assert "seed 1: episode: IndexError" in (tmp_path / "summary.md").read_text()
 
 
 @pytest.mark.sim
@@ -51,4 +111,7 @@ def test_bench_writes_csv_and_summary(tmp_path):
     assert len(rows) == 1 and rows[0]["model"] == "broyden" and rows[0]["seed"] == "5"
     assert "| broyden | oracle-vertices | gain-servo |" in (tmp_path / "summary.md").read_text()
     metrics = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo" / "seed5" / "metrics.json"
-    assert set(json.loads(metrics.read_text())["latency_ms"]) >= {"perception", "feature", "model", "control"}
+    m = json.loads(metrics.read_text())
+    assert set(m["latency_ms"]) >= {"perception", "feature", "model", "control"}
+    assert m["limits"]["within_limits"] and m["limits"]["commands"] > 0
+    assert "events" in json.loads((metrics.parent / "events.json").read_text())

@@ -62,3 +62,42 @@ def test_controller_bad_input():
         ctrl(np.array([np.nan, 0, 0]), np.zeros(6), 0.0, None)
     with pytest.raises(BadInput):
         GainServoConfig(gain=-1.0)
+
+
+@pytest.mark.parametrize("bad", [{"gain": float("inf")}, {"gain": 0.0}, {"max_speed": float("nan")},
+                                 {"max_speed": "fast"}])
+def test_config_checks_its_fields(bad):
+    with pytest.raises(BadInput, match=next(iter(bad))):
+        GainServoConfig(**bad)
+
+
+def test_bad_q_goal_and_model_outputs_raise_bad_input(rng):
+    J = rng.normal(size=(24, 6))
+    ctrl = GainServo()
+    with pytest.raises(BadInput, match="no components"):
+        ctrl.reset(np.zeros(0), np.zeros(0), 0.0)
+    with pytest.raises(BadInput, match="s0"):
+        ctrl.reset(np.zeros(23), np.zeros(24), 0.0)
+    with pytest.raises(NotFitted):  # a rejected reset sets no goal
+        ctrl(np.zeros(24), np.zeros(6), 0.0, plant_model(J))
+    ctrl.reset(np.zeros(24), np.ones(24), 0.0)
+    with pytest.raises(BadInput, match="q"):  # was passed on to the model unchecked
+        ctrl(np.zeros(24), np.full(6, np.nan), 0.0, plant_model(J))
+
+    class Broken:
+        def __init__(self, u):
+            self.u = u
+
+        def command(self, s, q, ds_wanted):
+            return self.u
+
+    for u in (np.full(6, np.nan), np.zeros(5), "abc"):
+        with pytest.raises(BadInput, match="model"):
+            ctrl(np.zeros(24), np.zeros(6), 0.0, Broken(u))
+
+
+def test_an_error_too_large_to_represent_raises():
+    ctrl = GainServo()
+    ctrl.reset(np.zeros(3), np.full(3, -1e308), 0.0)
+    with pytest.raises(BadInput, match="ds_wanted"):  # s - s* overflows to inf
+        ctrl(np.full(3, 1e308), np.zeros(6), 0.0, plant_model(np.ones((3, 6))))

@@ -67,8 +67,8 @@ def test_episode_metrics_have_the_required_keys():
                      latency_ms={k: np.ones(n) for k in ("perception", "feature", "model", "control")},
                      info={"success_time_s": 1.0, "wall_time_s": 2.0})
     m = episode_metrics(log, 0.1)
-    for key in ("success", "failure_reason", "settling_time_s", "steady_state_error_m", "gt_shape_error_m",
-                "sim_time_s", "wall_time_s", "latency_ms"):
+    for key in ("success", "failure_reason", "settling_time_s", "steady_state_feature_component_rms",
+                "gt_shape_error_m", "sim_time_s", "wall_time_s", "latency_ms", "event_counts"):
         assert key in m
     assert m["success"] and m["latency_ms"]["pipeline"]["p95"] == pytest.approx(4.0)
     assert m["sim_time_s"] == pytest.approx(3.0)
@@ -106,3 +106,66 @@ def test_shipped_presets_resolve():
 
     for preset in sorted(Path(__file__).parent.parent.joinpath("configs").glob("*.yaml")):
         resolve("rope-reshape-v0", Method(), 0, preset_overrides(preset))
+
+
+def _point_log(k: int, offset: float) -> EpisodeLog:
+    """A log whose k 3-d points all sit ``offset`` m from their goal along x, at every tick."""
+    n = 4
+    s = np.tile(np.concatenate([[offset, 0.0, 0.0]] * k), (n, 1))
+    return EpisodeLog(t=np.arange(n) * 0.1, s=s, s_goal=np.zeros(3 * k), q=np.zeros((n, 2)), u=np.zeros((n, 2)),
+                      gt_error=np.zeros(n), latency_ms={}, feature_point_dim=3, feature_unit="m")
+
+
+def test_feature_error_is_per_point_whatever_the_number_of_points():
+    for k in (8, 16):
+        log = _point_log(k, 0.003)
+        np.testing.assert_allclose(log.feature_error, 0.003)
+        m = episode_metrics(log, 0.1)
+        assert m["feature_error"] == "feature_point_rms_m"
+        assert m["steady_state_feature_point_rms_m"] == pytest.approx(0.003)
+        assert m["initial_feature_point_rms_m"] == pytest.approx(0.003)
+    # one point 4 mm off, the other at its goal: RMS per point = sqrt((16 + 0) / 2) mm
+    log = EpisodeLog(t=np.zeros(1), s=np.array([[0.004, 0, 0, 0, 0, 0]]), s_goal=np.zeros(6), q=np.zeros((1, 1)),
+                     u=np.zeros((1, 1)), gt_error=np.zeros(1), latency_ms={}, feature_point_dim=3, feature_unit="m")
+    assert log.feature_error[0] == pytest.approx(np.sqrt(8e-6))
+    with pytest.raises(BadInput):
+        EpisodeLog(t=np.zeros(1), s=np.zeros((1, 4)), s_goal=np.zeros(4), q=np.zeros((1, 1)), u=np.zeros((1, 1)),
+                   gt_error=np.zeros(1), latency_ms={}, feature_point_dim=3)
+
+
+def test_success_metric_needs_success_at_the_end():
+    log = _point_log(8, 0.001)
+    failed = EpisodeLog(**{**log.__dict__, "failure_reason": "timeout", "info": {"success_time_s": None}})
+    assert episode_metrics(failed, 0.1)["success"] is False
+    ok = EpisodeLog(**{**log.__dict__, "info": {"success_time_s": 0.1}})
+    assert episode_metrics(ok, 0.1)["success"] is True and episode_metrics(ok, 0.1)["success_time_s"] == 0.1
+
+
+def test_event_counts_group_by_kind():
+    from shapeservo.metrics import event_counts
+
+    events = [(0.0, "bad frame: x"), (0.1, "bad frame (explore): y"), (0.2, "safety: velocity_saturated: z"),
+              (0.3, "zero command: singular")]
+    assert event_counts(events) == {"bad frame": 2, "safety": 1, "zero command": 1}
+
+
+def test_yaml_floats_and_tuple_lengths():
+    cfg = apply_overrides(RopeReshapeConfig(), ["object.young=1e7", "object.drag=2E-2"])
+    assert cfg.object.young == 1e7 and cfg.object.drag == 0.02
+    with pytest.raises(ConfigError, match="expected 3 values"):
+        apply_overrides(RopeReshapeConfig(), ["camera.position=[0, 1]"])
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        apply_overrides(RopeReshapeConfig(), ["camera.position=[0, 1"])
+
+
+def test_importing_figures_leaves_the_pyplot_backend_alone(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import matplotlib; matplotlib.use('svg'); import shapeservo.viz.figures as f; "
+            "import matplotlib.pyplot as plt; print(matplotlib.get_backend())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == "svg", out.stderr
+    from shapeservo.viz.figures import plot_errors
+
+    assert plot_errors(_point_log(8, 0.002), tmp_path / "e.png", tolerance=0.01).stat().st_size > 1000

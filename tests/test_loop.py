@@ -1,18 +1,31 @@
-"""The real loop on an analytic plant: convergence, bad frames -> zero commands, limits, seeds."""
+"""The real loop on an analytic plant: convergence, success that means the end, aligned rows, bad
+and stale frames, setup faults, resets, the last line of defence, seeds."""
 
 import numpy as np
+import pytest
 
 from shapeservo.control.gain_servo import GainServo
-from shapeservo.loop import LoopConfig, run_episode
+from shapeservo.errors import SimulationDiverged
+from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, run_episode
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
-from tests.conftest import LinearPlant, PlaneCamera, PlantTask
+from shapeservo.tasks import SuccessConfig
+from shapeservo.types import ObjectInfo
+from tests.conftest import LinearPlant, PlaneCamera, PlantTask, plane_frame
+
+EXPLORE = 12  # exploration samples; with settle and return holds of 0.1 s each the servo starts at 3.9 s
 
 
 class VertexFeature:
     """s = the plant's ground-truth vertices, stacked (an oracle for loop tests)."""
 
-    dim = 24
+    dim, point_dim, unit = 24, 3, "m"
+
+    def __init__(self):
+        self.resets = []
+
+    def reset(self, info):
+        self.resets.append(info)
 
     def fit(self, percepts):
         pass
@@ -21,20 +34,84 @@ class VertexFeature:
         return np.asarray(percept.gt_vertices).ravel()
 
 
-def episode(bad=lambda i: False, seed=0):
+def make_task(bad=lambda i: False, success=None):
     rng = np.random.default_rng(7)
     plant = LinearPlant(rng.normal(size=(24, 6)) * 0.5, np.zeros(6))
-    task = PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera(bad))
+    return PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera(bad), success), plant
+
+
+def run(task, seed=0, feature=None, controller=None, **loop):
     perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01))
-    cfg = LoopConfig(explore_samples=12, explore_settle_s=0.1, return_settle_s=0.1, min_time_s=10.0, seed=seed)
-    return run_episode(task, perception, VertexFeature(), BroydenJacobian(), GainServo(), cfg), plant
+    cfg = LoopConfig(**{"explore_samples": EXPLORE, "explore_settle_s": 0.1, "return_settle_s": 0.1,
+                        "min_time_s": 10.0, "seed": seed, **loop})
+    return run_episode(task, perception, feature or VertexFeature(), BroydenJacobian(), controller or GainServo(),
+                       cfg)
+
+
+def episode(bad=lambda i: False, seed=0, **loop):
+    task, plant = make_task(bad)
+    return run(task, seed, **loop), plant
 
 
 def test_loop_converges_on_an_analytic_plant():
-    log, _ = episode()
+    log, plant = episode()
     assert log.failure_reason is None
     assert log.gt_error[-1] < 1e-4
     assert np.all(np.abs(log.u) <= 0.05 + 1e-12)
+    assert plant.stops >= 1  # the robot is stopped at the end of every episode
+
+
+def test_success_is_not_latched_and_uses_the_last_stretch():
+    tracker = SuccessTracker(tolerance=1.0, hold_s=2.0)
+    for t, e in [(0.0, 0.5), (1.0, 0.5), (2.0, 0.5), (3.0, 5.0), (4.0, 0.5)]:
+        tracker.update(t, e)
+        if t == 2.0:
+            assert tracker.success_time == 0.0
+    assert tracker.success_time is None  # it left tolerance after holding: no success any more
+    tracker.update(6.0, 0.5)
+    assert tracker.success_time == 4.0  # the start of the last stretch
+
+
+def test_success_hold_survives_float_rounding():
+    tracker = SuccessTracker(tolerance=1.0, hold_s=2.0)
+    tracker.update(0.3, 0.1)
+    tracker.update(2.3, 0.1)  # 2.3 - 0.3 = 1.9999999999999998
+    assert tracker.success_time == 0.3
+
+
+class DriftAway:
+    """A controller that servos well, then drives away from the goal once it has converged."""
+
+    def __init__(self, after_s):
+        self.inner, self.after_s = GainServo(), after_s
+
+    def reset(self, s0, s_goal, t0):
+        self.inner.reset(s0, s_goal, t0)
+
+    def __call__(self, s, q, t, model):
+        return np.full(len(q), 0.05) if t > self.after_s else self.inner(s, q, t, model)
+
+
+def test_an_error_that_leaves_tolerance_after_holding_is_a_failure():
+    task, _ = make_task(success=SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=15.0))
+    log = run(task, controller=DriftAway(after_s=8.0), min_time_s=14.0)
+    assert np.any(log.gt_error[log.t < 8.0] < 1e-3)  # it did hold inside tolerance
+    assert log.gt_error[-1] > 1e-3
+    assert log.failure_reason == "timeout" and log.info["success_time_s"] is None
+
+
+def test_rows_are_aligned_in_time():
+    log, plant = episode()
+    # the first row is the state at servo start, before any command: its error is the start error
+    start = np.mean(np.linalg.norm(plant.vertices(np.zeros(6)) - make_task()[0].goal.vertices, axis=1))
+    assert log.gt_error[0] == pytest.approx(start, rel=1e-9)
+    assert log.t[0] == 0.0
+    # each row's q plus its command over one tick is the next row's q (command sent from that state)
+    np.testing.assert_allclose(log.q[1:], log.q[:-1] + log.u[:-1] * 0.1, atol=1e-12)
+    # success_time is the first tick whose ground truth is inside tolerance, to the end
+    inside = log.gt_error < 1e-3
+    first = np.flatnonzero(~inside)[-1] + 1
+    assert log.info["success_time_s"] == pytest.approx(log.t[first])
 
 
 def test_bad_frames_give_zero_commands_and_no_nan():
@@ -46,10 +123,28 @@ def test_bad_frames_give_zero_commands_and_no_nan():
     assert log.failure_reason is None and log.gt_error[-1] < 1e-3
 
 
-def test_a_camera_that_never_works_ends_as_bad_frames():
-    log, plant = episode(bad=lambda i: i > 13)  # exploration done, then only bad frames
-    assert log.failure_reason is not None
+def test_a_camera_that_never_works_ends_as_bad_frames_after_exactly_max_bad_frames():
+    log, plant = episode(bad=lambda i: i > EXPLORE + 1, max_bad_frames=5)  # after the servo's first read
+    assert log.failure_reason == "bad_frames"
+    assert sum(text.startswith("bad frame") for _, text in log.events) == 5
     assert all(np.all(np.isfinite(u)) for u in plant.sent)
+
+
+def test_bad_frames_during_setup_are_ridden_through():
+    log, _ = episode(bad=lambda i: i in (0, 3, 4, 9))  # the first exploration reads included
+    assert log.failure_reason is None, log.failure_reason
+    assert sum("(explore)" in text for _, text in log.events) == 4
+    assert log.info["explore_samples"] == EXPLORE
+
+
+def test_a_second_episode_on_the_same_task_starts_from_the_start():
+    task, _ = make_task()
+    feature = VertexFeature()
+    first = run(task, feature=feature)
+    second = run(task, feature=feature)
+    assert task.resets == 2 and len(feature.resets) == 2
+    assert second.gt_error[0] == pytest.approx(first.gt_error[0])
+    np.testing.assert_array_equal(first.u, second.u)
 
 
 def test_same_seed_same_run():
@@ -60,10 +155,7 @@ def test_same_seed_same_run():
 
 
 def test_a_diverging_simulation_is_a_recorded_failure():
-    from shapeservo.errors import SimulationDiverged
-
-    rng = np.random.default_rng(7)
-    plant = LinearPlant(rng.normal(size=(24, 6)) * 0.5, np.zeros(6))
+    task, plant = make_task()
     original = plant.apply
 
     def apply(u, dt):
@@ -72,10 +164,83 @@ def test_a_diverging_simulation_is_a_recorded_failure():
         original(u, dt)
 
     plant.apply = apply
-    task = PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera())
-    cfg = LoopConfig(explore_samples=12, explore_settle_s=0.1, return_settle_s=0.1, min_time_s=30.0)
-    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), VertexFeature(),
-                      BroydenJacobian(), GainServo(), cfg)
+    log = run(task, min_time_s=30.0)
     assert log.failure_reason == "diverged"
     assert any("blew up" in text for _, text in log.events)
     assert len(log.t) > 10 and np.all(np.isfinite(log.u))
+    assert plant.stops >= 1
+
+
+class Buggy:
+    """A feature that works, then raises an untyped exception (a bug) on its ``n``-th call."""
+
+    dim, point_dim, unit = 24, 3, "m"
+
+    def __init__(self, n):
+        self.n, self.calls = n, 0
+
+    def reset(self, info):
+        pass
+
+    def fit(self, percepts):
+        pass
+
+    def __call__(self, percept):
+        self.calls += 1
+        if self.calls == self.n:
+            raise IndexError("index 12 is out of bounds for axis 1 with size 12")
+        return np.asarray(percept.gt_vertices).ravel()
+
+
+@pytest.mark.parametrize("n, phase", [(1, "goal"), (5, "explore"), (40, "servo")])
+def test_an_untyped_exception_in_a_stage_stops_the_robot_and_names_the_stage(n, phase):
+    task, plant = make_task()
+    log = run(task, feature=Buggy(n))
+    assert log.failure_reason == f"{phase}/feature: IndexError: index 12 is out of bounds for axis 1 with size 12"
+    assert plant.stops >= 1
+    assert any(text.startswith("traceback:") and "IndexError" in text for _, text in log.events)
+
+
+def test_frame_gate_rejects_frozen_and_delayed_frames():
+    from shapeservo.errors import StaleFrame
+
+    gate = FrameGate(max_age_s=0.15)
+    gate.check(plane_frame(stamp=1.0), now=1.0)
+    with pytest.raises(StaleFrame, match="not newer"):
+        gate.check(plane_frame(stamp=1.0), now=1.1)
+    with pytest.raises(StaleFrame, match="old"):
+        gate.check(plane_frame(stamp=1.05), now=1.3)
+    gate.check(plane_frame(stamp=1.2), now=1.3)
+
+
+def test_a_frozen_camera_gives_stale_frame_events_and_zero_commands():
+    task, plant = make_task()
+    frozen = plane_frame(stamp=0.0)
+    camera_capture = task.camera.capture
+    calls = {"n": 0}
+
+    def capture():
+        calls["n"] += 1
+        return frozen if 30 <= calls["n"] < 34 else camera_capture()
+
+    task.camera.capture = capture
+    log = run(task)
+    stale = [text for _, text in log.events if "not newer" in text or "old" in text]
+    assert len(stale) == 4 and log.failure_reason is None
+
+
+def test_loop_config_rejects_nonsense():
+    from shapeservo.errors import BadInput
+
+    for bad in ({"rate_hz": 0}, {"max_bad_frames": 0}, {"max_frame_age_s": -1}, {"watchdog_s": 0.0},
+                {"explore_samples": 1}, {"min_time_s": float("nan")}):
+        with pytest.raises(BadInput):
+            LoopConfig(**bad)
+
+
+def test_stages_get_the_task_object_info():
+    task, _ = make_task()
+    task.object_info = ObjectInfo(kind="rope", radius=0.01)
+    feature = VertexFeature()
+    run(task, feature=feature)
+    assert feature.resets == [ObjectInfo(kind="rope", radius=0.01)]

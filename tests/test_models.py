@@ -82,3 +82,66 @@ def test_bad_inputs_raise_typed_errors(J_true):
         damped_solve(np.zeros((24, 6)), np.ones(24), damping=0.0)
     with pytest.raises(SingularJacobian):
         damped_solve(np.full((24, 6), np.inf), np.ones(24), damping=1e-2)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: BroydenConfig(step=0.0), lambda: BroydenConfig(step=1.5), lambda: BroydenConfig(min_motion=-1.0),
+    lambda: BroydenConfig(damping=float("nan")), lambda: SlidingWindowConfig(window=1),
+    lambda: SlidingWindowConfig(window=2.0), lambda: SlidingWindowConfig(ridge=-1e-6),
+    lambda: SlidingWindowConfig(min_motion=float("inf")),
+])
+def test_configs_check_their_fields_when_built(make):
+    with pytest.raises(BadInput):
+        make()
+
+
+@pytest.mark.parametrize("make", [BroydenJacobian, SlidingWindowLinear])
+def test_an_overflowing_motion_is_rejected_and_the_jacobian_stays(make, J_true, rng):
+    """Regression: du = 1e200 made Broyden's update (and the window's re-fit) overflow, and J
+    became NaN for the rest of the episode."""
+    model = make()
+    du = rng.uniform(-0.01, 0.01, size=(40, 6))
+    model.fit(du @ J_true.T, du)
+    before = model.J.copy()
+    with pytest.raises(BadInput):
+        model.observe(None, None, rng.normal(size=24), np.full(6, 1e200))
+    np.testing.assert_array_equal(model.J, before)
+    d = np.full(6, 0.01)
+    model.observe(None, None, J_true @ d, d)  # the next good sample updates as usual
+    assert np.all(np.isfinite(model.J)) and not np.array_equal(model.J, before)
+
+
+@pytest.mark.parametrize("make", [BroydenJacobian, SlidingWindowLinear])
+def test_fit_on_overflowing_samples_raises(make, J_true, rng):
+    """Regression: exploration motions of 1e200 overflowed the normal equations; J was all NaN."""
+    du = rng.uniform(-1.0, 1.0, size=(40, 6)) * 1e200
+    with pytest.raises(BadInput, match="overflow"):
+        make().fit(rng.normal(size=(40, 24)), du)
+    with pytest.raises(BadInput, match="m, n >= 1"):
+        make().fit(np.ones((10, 24)), np.ones((10, 0)))
+
+
+def test_sliding_window_rejects_a_sample_of_another_size(J_true, rng):
+    """Regression: a du of another length went into the window; the re-fit's np.array of rows
+    of two lengths raised a bare ValueError."""
+    model = SlidingWindowLinear()
+    with pytest.raises(NotFitted):
+        model.observe(None, None, np.ones(24), np.full(6, 0.01))
+    du = rng.uniform(-0.01, 0.01, size=(40, 6))
+    model.fit(du @ J_true.T, du)
+    with pytest.raises(BadInput, match="du"):
+        model.observe(None, None, np.ones(24), np.full(4, 0.01))
+    with pytest.raises(BadInput, match="ds"):
+        model.observe(None, None, np.ones((2, 24)), np.full(6, 0.01))
+
+
+def test_commands_that_overflow_raise(J_true, rng):
+    """Regression: ds_wanted = 1e308 gave a NaN command. A Jacobian of 1e200 overflows J^T J,
+    which now raises before LAPACK sees the infinities (it printed "illegal value")."""
+    model = BroydenJacobian()
+    du = rng.uniform(-0.01, 0.01, size=(40, 6))
+    model.fit(du @ J_true.T, du)
+    with pytest.raises(BadInput, match="ds_wanted"):
+        model.command(None, None, np.full(24, 1e308))
+    with pytest.raises(SingularJacobian, match="overflows"):
+        damped_solve(J_true * 1e200, np.ones(24), damping=1e-2)

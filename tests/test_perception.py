@@ -9,7 +9,7 @@ from shapeservo.perception.backproject import backproject
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.perception.masks import hsv_depth_mask, rgb_to_hsv
 from shapeservo.perception.resample import resample
-from shapeservo.types import CameraIntrinsics, Frame
+from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo
 from tests.conftest import plane_frame
 
 
@@ -111,3 +111,80 @@ def test_wrong_shapes_raise_bad_input():
         Frame(depth=f.depth, intrinsics=f.intrinsics, T_world_cam=np.eye(3))
     with pytest.raises(BadInput):
         DepthPerception()(Frame(depth=f.depth, intrinsics=f.intrinsics, T_world_cam=np.eye(4)))  # no segmentation
+
+
+@pytest.mark.parametrize("field", [
+    {"outlier_neighbours": 0},  # was a bare Open3D RuntimeError at the first frame
+    {"outlier_std": 0.0},  # likewise
+    {"outlier_std": float("nan")},
+    {"voxel": 0.0},
+    {"voxel": float("inf")},
+    {"min_points": 0},
+    {"num_points": 10},  # below min_points
+    {"jitter": -1e-3},
+    {"depth_range": (1.0, 0.5)},
+    {"depth_range": (0.2, float("inf"))},
+    {"depth_range": (0.2,)},
+    {"hue_range": (0.0, 400.0)},
+    {"min_saturation": 1.5},
+    {"min_value": -0.1},
+    {"mask": "lab"},
+    {"seed": -1},
+    {"outlier_neighbours": 2.5},
+])
+def test_config_checks_its_fields_when_built(field):
+    with pytest.raises(BadInput, match=next(iter(field))):  # the message names the field
+        DepthPerceptionConfig(**field)
+
+
+@pytest.mark.parametrize("mask", ["segmentation", "hsv"])
+def test_depth_outside_the_range_is_no_return(mask):
+    """Regression: half a frame at 1e30 m made Open3D's voxel grid raise "voxel_size is too small"
+    (the far points survived the outlier filter); depth beyond depth_range is now no return."""
+    f = plane_frame(1.0)
+    depth = np.array(f.depth)
+    depth[:, :32] = 1e30
+    depth[:4] = np.inf
+    depth[-4:] = 2.5 * np.arange(64) - 80.0  # negative, zero and beyond-range values
+    frame = Frame(depth=depth, intrinsics=f.intrinsics, T_world_cam=f.T_world_cam, segmentation=f.segmentation,
+                  rgb=np.full((48, 64, 3), [200, 60, 20], np.uint8))
+    cloud = DepthPerception(DepthPerceptionConfig(mask=mask, num_points=64))(frame)
+    assert cloud.points.shape == (64, 3)
+    assert np.abs(cloud.points[:, 2] - 1.0).max() < 2e-3
+
+
+@pytest.mark.parametrize("bad", [np.inf, np.nan, 1e30, -2e6])
+def test_cloud_ops_reject_non_finite_or_absurd_coordinates(bad, rng):
+    pts = rng.normal(0, 0.1, size=(100, 3))
+    pts[7, 1] = bad
+    with pytest.raises(BadInput, match="within"):
+        voxel_downsample(pts, 0.01)
+    with pytest.raises(BadInput, match="within"):
+        remove_statistical_outliers(pts, 20, 3.0)
+
+
+def test_cloud_ops_reject_bad_parameters_before_open3d(rng):
+    pts = rng.normal(0, 0.1, size=(100, 3))
+    with pytest.raises(BadInput, match="too small"):  # 2e6 m / 1e-6 m overflows Open3D's int32 grid
+        voxel_downsample(np.array([[-1e6, 0, 0], [1e6, 0, 0]]), 1e-6)
+    with pytest.raises(BadInput, match="neighbours"):
+        remove_statistical_outliers(pts, 0, 3.0)
+    with pytest.raises(BadInput, match="std_ratio"):
+        remove_statistical_outliers(pts, 20, 0.0)
+    with pytest.raises(BadInput, match="shape"):
+        voxel_downsample(np.zeros((5, 2)), 0.01)
+
+
+def test_reset_restarts_the_draws_and_takes_the_label():
+    frame = plane_frame(1.0)
+    seg = np.array(frame.segmentation)
+    seg[:, :32] = 7
+    frame = Frame(depth=frame.depth, intrinsics=frame.intrinsics, T_world_cam=frame.T_world_cam, segmentation=seg)
+    perception = DepthPerception(DepthPerceptionConfig(num_points=4096, voxel=0.001))  # more than the pixels
+    first = perception(frame).points
+    assert np.all(first[:, 0] > 0)  # label 1 (types.OBJECT_LABEL) until reset: the right half
+    assert not np.array_equal(perception(frame).points, first)  # the draws go on
+    perception.reset(ObjectInfo(label=1))
+    np.testing.assert_array_equal(perception(frame).points, first)  # same seed, same draws
+    perception.reset(ObjectInfo(label=7))
+    assert np.all(perception(frame).points[:, 0] < 0)

@@ -1,59 +1,262 @@
-"""Safety never exceeds its velocity and workspace limits, whatever it is asked (hypothesis)."""
+"""Safety never exceeds its velocity, workspace and separation limits, whatever it is asked (hypothesis);
+bad input and bad states give zero and an event; the watchdog stops a robot nobody commands."""
+
+import threading
+import time
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from shapeservo.errors import BadInput
 from shapeservo.robots.safety import Safety, safe_command
-from shapeservo.types import CommandSpace
+from shapeservo.types import CommandSpace, RobotState
 
-SPACE = CommandSpace("cartesian_velocity", tuple("abcdef"), np.full(6, 0.1),
-                     np.array([-0.5, -0.3, 0.4] * 2), np.array([0.5, 0.3, 1.0] * 2))
+LOWER, UPPER = np.array([-0.5, -0.3, 0.4] * 2), np.array([0.5, 0.3, 1.0] * 2)
+LIMIT = np.array([0.1, 0.2, 0.05, 0.1, 0.15, 0.08])
+SPACE = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER)
+SPACE_SEP = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER, max_separation=0.5)
 anything = st.floats(allow_nan=True, allow_infinity=True, width=64)
+spaces = st.sampled_from([SPACE, SPACE_SEP])
+dts = st.floats(1e-3, 1.0)
+# a point anywhere in the box or up to 20% of its size outside; a target leading it by up to 3 cm
+fractions = arrays(np.float64, 6, elements=st.floats(-0.2, 1.2))
+leads = st.one_of(st.none(), arrays(np.float64, 6, elements=st.floats(-0.03, 0.03)))
+
+
+def check_invariants(sent, p, dt, space):
+    """Everything Safety promises about ``sent`` (6,) from targets ``p`` (6,) over ``dt``."""
+    assert np.all(np.isfinite(sent))
+    assert np.all(np.abs(sent) <= space.velocity_limit)
+    nxt = p + sent * dt
+    lo, hi = space.position_lower, space.position_upper
+    inside = (p >= lo) & (p <= hi)
+    assert np.all((nxt >= lo - 1e-12)[inside]) and np.all((nxt <= hi + 1e-12)[inside])
+    below, above = p < lo, p > hi
+    assert np.all(nxt[below] >= p[below]) and np.all(nxt[below] <= hi[below])
+    assert np.all(nxt[above] <= p[above]) and np.all(nxt[above] >= lo[above])
+    if space.max_separation is not None:
+        before = np.linalg.norm(p[:3] - p[3:])
+        assert np.linalg.norm(nxt[:3] - nxt[3:]) <= max(space.max_separation, before) + 1e-9
 
 
 @settings(max_examples=300, deadline=None)
-@given(u=arrays(np.float64, 6, elements=anything),
-       frac=arrays(np.float64, 6, elements=st.floats(0.0, 1.0)),
-       dt=st.floats(1e-3, 1.0))
-def test_limits_hold_inside_the_box(u, frac, dt):
-    q = SPACE.position_lower + frac * (SPACE.position_upper - SPACE.position_lower)
-    sent, _ = safe_command(u, q, dt, SPACE)
-    assert np.all(np.isfinite(sent))
-    assert np.all(np.abs(sent) <= SPACE.velocity_limit)
-    nxt = q + sent * dt
-    assert np.all(nxt >= SPACE.position_lower - 1e-12) and np.all(nxt <= SPACE.position_upper + 1e-12)
+@given(u=arrays(np.float64, 6, elements=anything), frac=fractions, lead=leads, space=spaces, dt=dts)
+def test_limits_hold_for_any_command_and_state(u, frac, lead, space, dt):
+    q = LOWER + frac * (UPPER - LOWER)
+    q_target = None if lead is None else q + lead
+    sent, _ = safe_command(u, q, dt, space, q_target=q_target)
+    check_invariants(sent, q if q_target is None else q_target, dt, space)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=300, deadline=None)
+@given(u=arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)), frac=fractions, lead=leads, dt=dts)
+def test_separation_never_grows_beyond_the_limit(u, frac, lead, dt):
+    # commands inside the velocity limits moving the points apart or together: the limit is what acts
+    q = LOWER + frac * (UPPER - LOWER)
+    q_target = None if lead is None else q + lead
+    sent, kinds = safe_command(u, q, dt, SPACE_SEP, q_target=q_target)
+    p = q if q_target is None else q_target
+    check_invariants(sent, p, dt, SPACE_SEP)
+    if "separation_limited" not in kinds:
+        free, _ = safe_command(u, q, dt, SPACE, q_target=q_target)
+        assert np.array_equal(sent, free)
+
+
+@settings(max_examples=300, deadline=None)
 @given(u=arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)),
-       q=arrays(np.float64, 6, elements=st.floats(-2.0, 2.0)), dt=st.floats(1e-3, 1.0))
-def test_outside_the_box_only_motions_back_in(u, q, dt):
-    sent, _ = safe_command(u, q, dt, SPACE)
-    assert np.all(np.abs(sent) <= SPACE.velocity_limit)
-    below, above = q < SPACE.position_lower, q > SPACE.position_upper
-    assert np.all(sent[below] >= 0) and np.all(sent[above] <= 0)
+       q=arrays(np.float64, 6, elements=st.one_of(st.floats(-2.0, 2.0), st.just(np.nan), st.just(np.inf))),
+       lead=leads, space=spaces, dt=dts)
+def test_non_finite_states_give_zero_and_finite_ones_keep_the_limits(u, q, lead, space, dt):
+    q_target = None if lead is None else q + lead
+    sent, kinds = safe_command(u, q, dt, space, q_target=q_target)
+    p = q if q_target is None else q_target
+    if np.all(np.isfinite(q)) and np.all(np.isfinite(p)):
+        check_invariants(sent, p, dt, space)
+    else:
+        assert np.array_equal(sent, np.zeros(6)) and kinds == ["non_finite_state"]
+
+
+garbage = st.one_of(
+    st.text(max_size=8), st.none(), st.dictionaries(st.text(max_size=2), st.integers(), max_size=2),
+    st.lists(st.lists(st.floats(-1, 1), max_size=3), max_size=6),  # ragged or mis-shaped
+    st.lists(st.integers(-(10**400), 10**400), min_size=6, max_size=6),  # ints beyond int64 and float
+    st.lists(st.one_of(st.booleans(), st.complex_numbers()), min_size=6, max_size=6),
+    arrays(np.float64, st.integers(0, 8)).filter(lambda a: a.shape != (6,)),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(u=garbage, dt=dts)
+def test_any_bad_command_is_zero_and_an_event_never_an_exception(u, dt):
+    q = 0.5 * (LOWER + UPPER)
+    sent, kinds = safe_command(u, q, dt, SPACE_SEP)
+    if kinds == ["non_finite_or_bad_shape"]:
+        assert np.array_equal(sent, np.zeros(6))
+    else:  # six int64 are a good command
+        assert isinstance(u, list) and all(isinstance(x, int) and abs(x) < 2**63 for x in u)
+        check_invariants(sent, q, dt, SPACE_SEP)
+
+
+class FakeRobot:
+    """Records commands and stops; ``apply`` advances a fake clock and may sleep (real seconds)."""
+
+    def __init__(self, q=(0.0, 0.0, 0.7, 0.2, 0.0, 0.7), q_target=None, apply_s=0.0):
+        self.command_space = SPACE_SEP
+        self.q = np.array(q, dtype=float)
+        self.q_target = q_target
+        self.stamp = 1.5
+        self.apply_s = apply_s
+        self.sent: list[np.ndarray] = []
+        self.stops = 0
+        self.in_apply = False
+        self.overlaps = 0
+        self.now = 0.0
+
+    def clock(self):
+        return self.now
+
+    def state(self):
+        return RobotState(self.q, self.stamp, q_target=self.q_target)
+
+    def apply(self, u, dt):
+        self.in_apply = True
+        time.sleep(self.apply_s)
+        self.sent.append(np.array(u))
+        self.in_apply = False
+
+    def stop(self):
+        self.overlaps += self.in_apply
+        self.stops += 1
 
 
 def test_non_finite_and_wrong_shape_become_zero_and_an_event():
-    class Recorder:
-        command_space = SPACE
-        sent = []
-
-        def state(self):
-            from shapeservo.types import RobotState
-            return RobotState(np.array([0.0, 0.0, 0.7] * 2), 1.5)
-
-        def apply(self, u, dt):
-            self.sent.append(u)
-
-        def stop(self):
-            pass
-
-    safety = Safety(Recorder())
-    safety.apply(np.array([np.nan, 0, 0, 0, 0, 0]), 0.1)
-    safety.apply(np.zeros(5), 0.1)
-    assert all(np.array_equal(u, np.zeros(6)) for u in Recorder.sent)
-    assert [e.kind for e in safety.events] == ["non_finite_or_bad_shape"] * 2
+    robot = FakeRobot()
+    safety = Safety(robot)
+    for u in ([np.nan, 0, 0, 0, 0, 0], np.zeros(5), "abc", [[1, 2], [3]], np.ones((6, 1)), None):
+        assert np.array_equal(safety.apply(u, 0.1), np.zeros(6))
+    assert all(np.array_equal(u, np.zeros(6)) for u in robot.sent) and len(robot.sent) == 6
+    assert [e.kind for e in safety.events] == ["non_finite_or_bad_shape"] * 6
     assert safety.events[0].time == 1.5
+    assert robot.stops == 0
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.1, np.nan, np.inf, None, "0.1"])
+def test_bad_dt_is_a_typed_error(dt):
+    with pytest.raises(BadInput, match="dt"):
+        Safety(FakeRobot()).apply(np.zeros(6), dt)
+
+
+@pytest.mark.parametrize("q, q_target", [
+    ([np.nan, 0.0, 0.7, 0.2, 0.0, 0.7], None),
+    ([0.0, 0.0, 0.7, 0.2, 0.0, 0.7], [0.0, np.inf, 0.7, 0.2, 0.0, 0.7]),
+])
+def test_non_finite_state_sends_zero_and_stops(q, q_target):
+    sent, kinds = safe_command(np.full(6, 0.01), np.array(q), 0.1, SPACE, q_target=q_target)
+    assert np.array_equal(sent, np.zeros(6)) and kinds == ["non_finite_state"]
+    robot = FakeRobot(q, q_target)
+    safety = Safety(robot)
+    assert np.array_equal(safety.apply(np.full(6, 0.01), 0.1), np.zeros(6))
+    assert robot.stops == 1 and [e.kind for e in safety.events] == ["non_finite_state"]
+
+
+def test_two_dimensional_nan_state_is_zero_not_nan():
+    space = CommandSpace("joint_velocity", ("a", "b"), np.full(2, 0.1), np.full(2, -1.0), np.full(2, 1.0))
+    sent, kinds = safe_command(np.array([0.0, -0.1]), np.array([np.nan, 0.0]), 0.1, space)
+    assert np.array_equal(sent, np.zeros(2)) and kinds == ["non_finite_state"]
+
+
+def test_the_box_holds_the_actuator_target_that_leads_the_measured_position():
+    # the measured z is 2 mm below the 1.0 m limit but the target already sits on it
+    q = np.array([0.0, 0.0, 0.998, 0.2, 0.0, 0.7])
+    target = np.array([0.0, 0.0, 1.0, 0.2, 0.0, 0.7])
+    up = np.array([0.0, 0.0, 0.05, 0.0, 0.0, 0.0])
+    sent, kinds = safe_command(up, q, 0.1, SPACE, q_target=target)
+    assert sent[2] == 0.0 and kinds == ["workspace_limited"]
+    assert safe_command(up, q, 0.01, SPACE)[0][2] == 0.05  # without a target, q decides: 2 mm to go
+    # the target outside the box already: only back in
+    above = target + [0, 0, 0.01, 0, 0, 0]
+    assert safe_command(up, q, 0.1, SPACE, q_target=above)[0][2] == 0.0
+    assert safe_command(-up, q, 0.1, SPACE, q_target=above)[0][2] == -0.05
+
+
+def test_separation_limit_removes_only_the_separating_motion():
+    q = np.array([-0.2, 0.0, 0.7, 0.2, 0.0, 0.7])  # 0.4 m apart, limit 0.5 m
+    apart_and_up = np.array([-0.1, 0.0, 0.05, 0.1, 0.0, 0.05])
+    sent, kinds = safe_command(apart_and_up, q, 1.0, SPACE_SEP)
+    nxt = q + sent
+    assert kinds == ["separation_limited"]
+    assert np.linalg.norm(nxt[:3] - nxt[3:]) == pytest.approx(0.5, abs=1e-12)
+    assert sent[2] == sent[5] == 0.05  # the common motion stays
+    assert sent[0] == pytest.approx(-0.05) and sent[3] == pytest.approx(0.05)
+    # beyond the limit already (targets 0.6 m apart): apart is refused, together passes
+    target = np.array([-0.3, 0.0, 0.7, 0.3, 0.0, 0.7])
+    sent, _ = safe_command(apart_and_up, q, 0.1, SPACE_SEP, q_target=target)
+    assert np.allclose(sent[[0, 3]], 0.0, atol=1e-15) and sent[2] == 0.05
+    together = -apart_and_up * [1, 0, 0, 1, 0, 0]
+    assert np.array_equal(safe_command(together, q, 0.1, SPACE_SEP, q_target=target)[0], together)
+
+
+def wait_for(condition, timeout_s=5.0):
+    end = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.005)
+    return condition()
+
+
+def test_watchdog_stops_once_when_commands_stop():
+    robot = FakeRobot()
+    with Safety(robot, watchdog_s=0.05) as safety:
+        safety.apply(np.zeros(6), 0.1)
+        assert wait_for(lambda: robot.stops == 1)
+        time.sleep(0.15)
+        assert robot.stops == 1
+        assert [e.kind for e in safety.events] == ["watchdog"] and safety.events[0].time == 1.5
+        safety.apply(np.zeros(6), 0.1)  # a new command arms it again
+        assert wait_for(lambda: robot.stops == 2)
+    assert [e.kind for e in safety.events] == ["watchdog"] * 2
+
+
+def test_watchdog_quiet_while_commands_keep_coming():
+    robot = FakeRobot()
+    with Safety(robot, watchdog_s=0.05, clock=robot.clock) as safety:
+        for _ in range(60):
+            safety.apply(np.zeros(6), 0.005)
+            robot.now += 0.005
+            time.sleep(0.005)
+        assert robot.stops == 0 and safety.events == []
+        robot.now += 0.1  # nothing for two timeouts of its clock
+        assert wait_for(lambda: robot.stops == 1)
+    assert [e.kind for e in safety.events] == ["watchdog"]
+
+
+def test_watchdog_never_stops_the_robot_during_an_apply():
+    robot = FakeRobot(apply_s=0.03)  # each apply outlasts the 0.01 s timeout
+    with Safety(robot, watchdog_s=0.01) as safety:
+        for _ in range(5):
+            safety.apply(np.zeros(6), 0.03)
+        assert wait_for(lambda: robot.stops >= 1)
+    assert robot.overlaps == 0 and len(robot.sent) == 5
+
+
+def test_stop_and_close_are_idempotent_and_disarm_the_watchdog():
+    robot = FakeRobot()
+    safety = Safety(robot, watchdog_s=0.02)
+    safety.stop()
+    safety.close()  # never armed
+    safety.apply(np.zeros(6), 0.1)
+    safety.stop()
+    safety.stop()
+    safety.close()
+    safety.close()
+    time.sleep(0.1)
+    assert robot.stops == 6 and safety.events == []
+    assert not any(t.name == "shapeservo-safety-watchdog" for t in threading.enumerate())
+
+
+@pytest.mark.parametrize("watchdog_s", [0.0, -1.0, np.nan, np.inf])
+def test_watchdog_timeout_must_be_positive(watchdog_s):
+    with pytest.raises(BadInput, match="watchdog_s"):
+        Safety(FakeRobot(), watchdog_s=watchdog_s)

@@ -57,8 +57,9 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller), seed, overrides)
     metrics = run_one(resolved, out, progress=True, rerun=rerun)
-    click.echo(json.dumps({k: metrics[k] for k in ("success", "failure_reason", "settling_time_s",
-                                                    "steady_state_error_m", "gt_shape_error_m")}))
+    keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
+            f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
+    click.echo(json.dumps({k: metrics.get(k) for k in keys}))
     click.echo(f"results in {run_dir(out, resolved)}")
 
 

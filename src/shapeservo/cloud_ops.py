@@ -1,4 +1,8 @@
-"""Point-cloud operations shared by every stage, on (N, 3) arrays, through Open3D."""
+"""Point-cloud operations shared by every stage, on (N, 3) arrays, through Open3D.
+
+Inputs are checked before Open3D sees them, so a bad cloud raises BadInput instead of a bare
+Open3D RuntimeError: coordinates must be finite and within MAX_COORDINATE m of the origin.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,27 @@ import numpy as np
 import open3d as o3d
 
 from shapeservo.errors import BadInput
+from shapeservo.registry import check_number
+
+# No camera or workspace reaches a kilometre, let alone this; beyond it the cloud is garbage.
+MAX_COORDINATE = 1e6
+# Open3D indexes voxels with int32 and refuses a grid wider than 2^31 cells; keep a margin.
+MAX_VOXELS_PER_AXIS = 2**30
+
+
+def _checked_points(points: np.ndarray, op: str) -> np.ndarray:
+    """``points`` as a float64 (N, 3) array; BadInput naming ``op`` unless every coordinate is
+    finite with |x| <= MAX_COORDINATE m."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"{op}: points cannot be read as a float array ({exc})") from exc
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise BadInput(f"{op}: points must have shape (N, 3), got {pts.shape}")
+    if pts.size and not np.all(np.abs(pts) <= MAX_COORDINATE):
+        bad = pts[~np.all(np.abs(pts) <= MAX_COORDINATE, axis=1)][0]
+        raise BadInput(f"{op}: coordinates must be finite and within {MAX_COORDINATE:g} m, got a point {bad}")
+    return pts
 
 
 def _o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -17,6 +42,9 @@ def remove_statistical_outliers(points: np.ndarray, neighbours: int = 20, std_ra
 
     points: (N, 3) -> (M, 3), M <= N (001 V-C: 20-30 neighbours, 3.0 std).
     """
+    check_number("outlier filter: neighbours", neighbours, integer=True, at_least=1)
+    check_number("outlier filter: std_ratio", std_ratio, above=0)
+    points = _checked_points(points, "outlier filter")
     if len(points) <= neighbours:
         return points
     _, kept = _o3d_cloud(points).remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
@@ -25,8 +53,12 @@ def remove_statistical_outliers(points: np.ndarray, neighbours: int = 20, std_ra
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """(N, 3) -> (M, 3): the centroid of the points in every occupied ``voxel`` m cell."""
-    if not voxel > 0:
-        raise BadInput(f"voxel size must be positive, got {voxel}")
+    check_number("voxel size", voxel, above=0)
+    points = _checked_points(points, "voxel grid")
     if len(points) == 0:
         return points
+    extent = float(np.max(np.ptp(points, axis=0)))
+    if extent / voxel > MAX_VOXELS_PER_AXIS:
+        raise BadInput(f"voxel grid: a {voxel:g} m voxel is too small for a cloud {extent:g} m wide "
+                       f"(more than {MAX_VOXELS_PER_AXIS} cells along an axis)")
     return np.asarray(_o3d_cloud(points).voxel_down_sample(voxel).points)

@@ -7,6 +7,7 @@ this module only walks them, so ``--set object.stiffness_scale=0.5`` works on an
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -18,6 +19,23 @@ import yaml
 from shapeservo.errors import ConfigError
 
 C = TypeVar("C")
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML with 1.2's floats: ``1e7`` and ``1E-3`` are numbers (YAML 1.1 needs ``1.0e+7``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d[\d_]*\.?\d*|\.\d+)[eE][-+]?\d+$|^[-+]?(?:\d[\d_]*)?\.\d*(?:[eE][-+]?\d+)?$"
+               r"|^[-+]?\.(?:inf|Inf|INF)$|^\.(?:nan|NaN|NAN)$"),
+    list("-+0123456789."),
+)
+
+
+def load_yaml(text: str) -> Any:
+    """``text`` parsed as YAML with 1.2-style floats (see _Loader)."""
+    return yaml.load(text, Loader=_Loader)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -52,6 +70,10 @@ def _coerce(path: str, value: Any, hint: Any, current: Any) -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
         args = typing.get_args(hint)
+        if args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)} ({value!r})")
+            return tuple(_coerce(f"{path}[{i}]", v, a, None) for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
         return tuple(_coerce(f"{path}[{i}]", v, item, None) for i, v in enumerate(value))
     if hint is float:
@@ -95,14 +117,17 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r}: {part!r} is set both as a value and a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = load_yaml(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({exc})") from exc
     return tree
 
 
 def preset_overrides(path: str | Path) -> list[str]:
     """A YAML preset (a nested mapping of config fields) as ``key.sub=value`` overrides."""
     try:
-        tree = yaml.safe_load(Path(path).read_text())
+        tree = load_yaml(Path(path).read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"preset {path}: cannot read it as YAML ({exc})") from exc
     if not isinstance(tree, Mapping):

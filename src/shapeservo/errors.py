@@ -44,3 +44,28 @@ class NotFitted(ShapeServoError, RuntimeError):
 
 class CorruptFile(ShapeServoError, OSError):
     """A dataset, checkpoint or recording on disk cannot be read back."""
+
+
+class StaleFrame(BadInput):
+    """A camera frame is not newer than the last one, or older than the loop accepts."""
+
+
+class FrameDropped(BadInput):
+    """The camera delivered no frame for this capture."""
+
+
+class GraspLost(ShapeServoError, RuntimeError):
+    """A gripper no longer holds the object (reported by the robot's state)."""
+
+
+class StageFailed(ShapeServoError, RuntimeError):
+    """A stage of the loop raised an error the loop cannot ride through; keeps the stage's name,
+    the original exception and its traceback text."""
+
+    def __init__(self, stage: str, error: BaseException) -> None:
+        import traceback
+
+        self.stage = stage
+        self.error = error
+        self.traceback = "".join(traceback.format_exception(error))
+        super().__init__(f"{stage}: {type(error).__name__}: {error}")

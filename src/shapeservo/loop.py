@@ -3,6 +3,12 @@
 Only Protocols are used here, so the same loop drives a simulated task or a real robot. Before
 servoing, ``explore`` gathers settled random motions around the start to fit the model (001 IV-B
 records 100 such samples), then the robot returns to the start.
+
+Every row of the EpisodeLog describes one instant: t, s, q and the ground-truth error are read
+before the command u of that row is sent. The loop is the last line of defence: a bad frame, a
+stale frame or an uninvertible model gives a zero command and an event; any other exception out
+of a stage (typed or not) stops the robot and ends the episode as a failure that names the phase,
+the stage and the message, with the traceback kept in the events.
 """
 
 from __future__ import annotations
@@ -11,28 +17,47 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from tqdm import tqdm
 
 from shapeservo.control import Controller
-from shapeservo.errors import BadInput, NotFitted, ShapeServoError, SimulationDiverged, SingularJacobian
+from shapeservo.errors import (
+    BadInput,
+    GraspLost,
+    NotFitted,
+    ShapeServoError,
+    SimulationDiverged,
+    SingularJacobian,
+    StageFailed,
+    StaleFrame,
+)
 from shapeservo.features import Feature
 from shapeservo.models import DeformationModel
 from shapeservo.perception import Perception
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import Task, mean_vertex_error
-from shapeservo.types import EpisodeLog, Percept
+from shapeservo.types import EpisodeLog, Frame, ObjectInfo, Percept, RobotState
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     """rate_hz: control rate. explore_*: the initial-model exploration (samples of settled random
-    offsets of up to ``explore_amplitude`` m per axis). The servo stops once the task's success has
-    held and at least ``min_time_s`` s have passed (``stop_on_success``), or at the task's limit."""
+    offsets of up to ``explore_amplitude`` m per axis). The servo stops once the task's success
+    holds and at least ``min_time_s`` s have passed (``stop_on_success``), or at the task's limit.
+
+    max_bad_frames: that many consecutive bad frames end the episode. max_frame_age_s: a frame
+    older than this (robot clock minus frame stamp) is stale. max_feature_jump: a change of the
+    feature between consecutive good frames larger than this (RMS per point, in the feature's
+    unit) is treated as a lost or slipped grasp for that tick: zero command, no model update;
+    None disables it. watchdog_s: Safety stops the robot when no command came for that long
+    (wall clock); None disables it.
+    """
 
     rate_hz: float = 10.0
     explore_samples: int = 40
@@ -41,74 +66,125 @@ class LoopConfig:
     explore_speed: float = 0.05
     return_settle_s: float = 1.0
     max_bad_frames: int = 20
+    max_frame_age_s: float = 0.15
+    max_feature_jump: float | None = 0.03
     stop_on_success: bool = True
     min_time_s: float = 10.0
+    watchdog_s: float | None = 5.0
     seed: int = 0
     progress: bool = False
 
     def __post_init__(self) -> None:
-        if not self.rate_hz > 0:
-            raise BadInput(f"loop.rate_hz must be positive, got {self.rate_hz}")
+        positive = ("rate_hz", "explore_amplitude", "explore_speed", "max_frame_age_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise BadInput(f"loop.{name} must be a positive number, got {value}")
+        for name in ("explore_settle_s", "return_settle_s", "min_time_s"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise BadInput(f"loop.{name} must be a number >= 0, got {value}")
+        for name in ("max_feature_jump", "watchdog_s"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise BadInput(f"loop.{name} must be positive or null, got {value}")
         if self.explore_samples < 2:
-            raise BadInput("loop.explore_samples must be at least 2")
+            raise BadInput(f"loop.explore_samples must be at least 2, got {self.explore_samples}")
+        if self.max_bad_frames < 1:
+            raise BadInput(f"loop.max_bad_frames must be at least 1, got {self.max_bad_frames}")
 
 
-def observe(task: Task, perception: Perception, feature: Feature,
-            timer: dict[str, float]) -> tuple[np.ndarray, Percept]:
+class FaultHooks(Protocol):
+    """What the loop tells a fault injector (``shapeservo.faults``): when the servo phase starts."""
+
+    def arm(self, t0: float) -> None: ...
+
+
+def call_stage(stage: str, fn: Callable[..., R], *args: Any, tolerate: tuple[type[BaseException], ...] = ()) -> R:
+    """``fn(*args)``; any exception but the ``tolerate``d ones comes out as StageFailed(stage, exc)."""
+    try:
+        return fn(*args)
+    except tolerate:
+        raise
+    except Exception as exc:
+        raise StageFailed(stage, exc) from exc
+
+
+@dataclass
+class FrameGate:
+    """Rejects frames that are not fresh: not newer than the last accepted one (a frozen camera)
+    or older than ``max_age_s`` on the robot's clock (a delayed one)."""
+
+    max_age_s: float
+    last_stamp: float | None = None
+
+    def check(self, frame: Frame, now: float) -> None:
+        if self.last_stamp is not None and not frame.stamp > self.last_stamp:
+            raise StaleFrame(f"frame stamp {frame.stamp:.3f} s is not newer than the last one {self.last_stamp:.3f} s")
+        if now - frame.stamp > self.max_age_s:
+            raise StaleFrame(f"frame is {now - frame.stamp:.3f} s old, more than {self.max_age_s} s")
+        self.last_stamp = frame.stamp
+
+
+def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
+            gate: FrameGate | None = None, now: float | None = None) -> tuple[np.ndarray, Percept]:
     """Capture, perceive and read the feature, timing each stage into ``timer`` (ms).
 
-    Returns s (m,) and the percept it was read from; raises BadInput on a bad frame."""
+    Returns s (m,) and the percept it was read from. A bad or stale frame raises BadInput; any
+    other failure of a stage raises StageFailed naming it."""
     t0 = time.perf_counter()
-    frame = task.camera.capture()
+    frame = call_stage("camera", task.camera.capture, tolerate=(BadInput,))
     t1 = time.perf_counter()
-    cloud = perception(frame)
+    if gate is not None and now is not None:
+        gate.check(frame, now)
+    cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
     t2 = time.perf_counter()
     percept = Percept(frame=frame, cloud=cloud, gt_vertices=task.ground_truth())
-    s = feature(percept)
+    s = call_stage("feature", feature, percept, tolerate=(BadInput,))
     t3 = time.perf_counter()
     timer["render"], timer["perception"], timer["feature"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
     s = np.asarray(s, dtype=float)
-    if not np.all(np.isfinite(s)):
-        raise BadInput("feature: non-finite values")
+    if s.shape != (feature.dim,) or not np.all(np.isfinite(s)):
+        raise BadInput(f"feature: expected {feature.dim} finite values, got shape {s.shape}")
     return s, percept
 
 
-def explore(task: Task, robot: Safety, read: Callable[[], np.ndarray], cfg: LoopConfig,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Settled random offsets around the current q; returns consecutive differences ds (M, m), du (M, n)."""
-    q0 = robot.state().q
-    qs, ss = [q0], [read()]
-    for _ in range(cfg.explore_samples):
-        offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
-        move_to(robot, q0 + offset, cfg.explore_speed, dt=1.0 / cfg.rate_hz)
-        hold(robot, cfg.explore_settle_s, dt=1.0 / cfg.rate_hz)
-        try:
-            s = read()
-        except BadInput:
-            continue
-        qs.append(robot.state().q)
-        ss.append(s)
-    move_to(robot, q0, cfg.explore_speed, dt=1.0 / cfg.rate_hz)
-    hold(robot, cfg.return_settle_s, dt=1.0 / cfg.rate_hz)
-    return np.diff(np.array(ss), axis=0), np.diff(np.array(qs), axis=0)
+def check_grasp(state: RobotState) -> None:
+    """Raise GraspLost when the robot reports a gripper that no longer holds the object."""
+    if state.grasped is not None and not all(state.grasped):
+        lost = [i for i, g in enumerate(state.grasped) if not g]
+        raise GraspLost(f"gripper(s) {lost} report no grasp at t={state.stamp:.3f} s")
+
+
+def point_rms(delta: np.ndarray, point_dim: int) -> float:
+    """RMS over points of the norm of ``delta`` (m,) split into points of ``point_dim`` components."""
+    return float(np.sqrt(np.mean(np.sum(delta.reshape(-1, point_dim) ** 2, axis=1))))
 
 
 @dataclass
 class SuccessTracker:
-    """Success = ground-truth error below ``tolerance`` for ``hold_s`` without a break."""
+    """Success = ground-truth error below ``tolerance`` without a break for at least ``hold_s`` up
+    to the latest update. ``success_time`` is the start of that last stretch (None otherwise): an
+    error that leaves the tolerance clears it, so success always describes the episode's end."""
 
     tolerance: float
     hold_s: float
     held_since: float | None = None
-    success_time: float | None = None
+    last_time: float | None = None
 
     def update(self, t: float, gt_error: float) -> None:
-        if not gt_error < self.tolerance:
+        self.last_time = t
+        if not gt_error < self.tolerance:  # NaN (no ground truth) is never inside
             self.held_since = None
-            return
-        self.held_since = t if self.held_since is None else self.held_since
-        if self.success_time is None and t - self.held_since >= self.hold_s:
-            self.success_time = t
+        elif self.held_since is None:
+            self.held_since = t
+
+    @property
+    def success_time(self) -> float | None:
+        if self.held_since is None or self.last_time is None:
+            return None
+        # ticks are sums of dt: compare with a tolerance, or 2.3 - 0.3 >= 2.0 fails
+        return self.held_since if self.last_time - self.held_since >= self.hold_s - 1e-9 else None
 
 
 @dataclass
@@ -117,20 +193,18 @@ class Recorder:
 
     m: int
     n: int
+    point_dim: int = 1
+    unit: str = ""
     rows: dict[str, list] = field(default_factory=lambda: defaultdict(list))
     latency: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
 
-    def add(self, t: float, s: np.ndarray, q: np.ndarray, u: np.ndarray, vertices: np.ndarray | None,
-            goal: np.ndarray | None, timer: dict[str, float]) -> float:
-        """Record one tick; returns its ground-truth error (NaN without ground truth)."""
-        known = vertices is not None and goal is not None
-        gt = mean_vertex_error(vertices, goal) if known else np.nan
-        for key, value in (("t", t), ("s", s), ("q", q), ("u", u), ("gt", gt)):
+    def add(self, t: float, s: np.ndarray, q: np.ndarray, u: np.ndarray, gt: float,
+            gt_axis: np.ndarray, timer: dict[str, float]) -> None:
+        """Record one tick: the state at ``t`` and the command ``u`` sent from it."""
+        for key, value in (("t", t), ("s", s), ("q", q), ("u", u), ("gt", gt), ("gt_axis", gt_axis)):
             self.rows[key].append(value)
-        self.rows["gt_axis"].append(np.mean(np.abs(vertices - goal), axis=0) if known else np.full(3, np.nan))
         for k in STAGES:
             self.latency[k].append(timer.get(k, np.nan))
-        return gt
 
     def log(self, s_goal: np.ndarray, events: list[tuple[float, str]], failure: str | None,
             info: dict) -> EpisodeLog:
@@ -142,96 +216,215 @@ class Recorder:
             gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(ticks, 3),
             latency_ms={k: np.array(v) for k, v in self.latency.items()},
             events=tuple(events), failure_reason=failure, info=info,
+            feature_point_dim=self.point_dim, feature_unit=self.unit,
         )
 
 
+def ground_truth_error(task: Task) -> tuple[float, np.ndarray]:
+    """Mean vertex error (m) and mean absolute error per world axis (3,) now; NaN without ground truth."""
+    vertices, goal = task.ground_truth(), task.goal.vertices
+    if vertices is None or goal is None:
+        return np.nan, np.full(3, np.nan)
+    return mean_vertex_error(vertices, goal), np.mean(np.abs(vertices - goal), axis=0)
+
+
+@dataclass
+class Episode:
+    """The state of one running episode: its stages, clock, events and rows."""
+
+    task: Task
+    perception: Perception
+    feature: Feature
+    model: DeformationModel
+    controller: Controller
+    cfg: LoopConfig
+    robot: Safety
+    gate: FrameGate
+    recorder: Recorder
+    events: list[tuple[float, str]] = field(default_factory=list)
+    timer: dict[str, float] = field(default_factory=dict)
+    t0: float = 0.0
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.cfg.rate_hz
+
+    def now(self) -> float:
+        """Seconds since the servo started on the robot's clock (NaN when the robot cannot tell)."""
+        try:
+            return self.robot.state().stamp - self.t0
+        except Exception:  # an event's time must not hide the failure being recorded
+            return float("nan")
+
+    def read(self) -> np.ndarray:
+        """One feature reading from a fresh frame (BadInput on a bad or stale one)."""
+        return observe(self.task, self.perception, self.feature, self.timer, self.gate, self.robot.state().stamp)[0]
+
+    def read_settled(self, phase: str) -> np.ndarray:
+        """A reading during setup: a bad frame is an event, then the robot holds one tick and the
+        camera is asked again, up to ``max_bad_frames`` times (the servo phase's tolerance)."""
+        for attempt in range(self.cfg.max_bad_frames):
+            try:
+                return self.read()
+            except BadInput as exc:
+                self.events.append((self.now(), f"bad frame ({phase}): {exc}"))
+                if attempt + 1 < self.cfg.max_bad_frames:
+                    call_stage("robot", hold, self.robot, self.dt, self.dt)
+        raise BadFrames(f"{self.cfg.max_bad_frames} consecutive bad frames during {phase}")
+
+    def explore(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Settled random offsets around the current q; consecutive differences ds (M, m), du (M, n)."""
+        cfg, robot = self.cfg, self.robot
+        q0 = robot.state().q
+        qs, ss = [q0], [self.read_settled("explore")]
+        for _ in range(cfg.explore_samples):
+            offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
+            call_stage("robot", move_to, robot, q0 + offset, cfg.explore_speed, self.dt)
+            call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt)
+            check_grasp(robot.state())
+            qs.append(robot.state().q)
+            ss.append(self.read_settled("explore"))
+        call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
+        call_stage("robot", hold, robot, cfg.return_settle_s, self.dt)
+        return np.diff(np.array(ss), axis=0), np.diff(np.array(qs), axis=0)
+
+    def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,
+                t: float) -> np.ndarray:
+        """Update the model with the last motion, then ask the controller; a zero command (and an
+        event) when the model cannot be inverted or rejects its input."""
+        tm = tc = time.perf_counter()
+        u = np.zeros(len(q))
+        tolerated = (SingularJacobian, NotFitted, BadInput)
+        try:
+            if s_prev is not None and q_prev is not None:
+                call_stage("model", self.model.observe, s, q, s - s_prev, q - q_prev, tolerate=tolerated)
+            tc = time.perf_counter()
+            u = np.asarray(call_stage("control", self.controller, s, q, t, self.model, tolerate=tolerated), float)
+        except tolerated as exc:
+            self.events.append((t, f"zero command: {exc}"))
+            u = np.zeros(len(q))
+        self.timer["model"], self.timer["control"] = (tc - tm) * 1e3, (time.perf_counter() - tc) * 1e3
+        return u
+
+
+class BadFrames(ShapeServoError):
+    """Too many consecutive bad frames."""
+
+
+def _failure_reason(phase: str, exc: ShapeServoError) -> str:
+    """The failure_reason of an episode ended by ``exc``: "diverged", "bad_frames", "grasp_lost",
+    or "<phase>/<stage>: <error>: <message>"."""
+    error = exc.error if isinstance(exc, StageFailed) else exc
+    if isinstance(error, SimulationDiverged):
+        return "diverged"
+    if isinstance(error, BadFrames):
+        return "bad_frames"
+    if isinstance(error, GraspLost):
+        return "grasp_lost"
+    return f"{phase}/{exc}" if isinstance(exc, StageFailed) else f"{phase}: {type(exc).__name__}: {exc}"
+
+
 def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
-                controller: Controller, cfg: LoopConfig | None = None) -> EpisodeLog:
-    """One servo episode on a built task; failures are recorded with their reason, never raised."""
+                controller: Controller, cfg: LoopConfig | None = None,
+                faults: FaultHooks | None = None) -> EpisodeLog:
+    """One servo episode on a built task; failures are recorded with their reason, never raised.
+
+    The task is reset to its start, the stages are reset with the task's object facts, the model is
+    fitted on the exploration, then the servo runs until success has held (after ``min_time_s``)
+    or the task's time limit. The robot is stopped on every exit path."""
     cfg = cfg or LoopConfig()
-    dt = 1.0 / cfg.rate_hz
-    robot = Safety(task.robot)
-    timer: dict[str, float] = {}
-    events: list[tuple[float, str]] = []
-    info: dict[str, float | int | None] = {"success_time_s": None}
-    recorder = Recorder(feature.dim, robot.command_space.dim)
+    robot = Safety(task.robot, watchdog_s=cfg.watchdog_s)
+    ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
+                 Recorder(feature.dim, robot.command_space.dim, feature.point_dim, feature.unit))
+    info: dict[str, Any] = {"success_time_s": None}
     wall0 = time.perf_counter()
-    goal_vertices = task.goal.vertices
-
-    def read() -> np.ndarray:
-        return observe(task, perception, feature, timer)[0]
-
     s_goal = np.zeros(feature.dim)
+    phase, failure = "setup", None
+    success = SuccessTracker(task.success.tolerance, task.success.hold_s)
     try:
-        s_goal = np.asarray(feature(Percept(task.goal.frame, perception(task.goal.frame), goal_vertices)), float)
+        task.reset()
+        object_info: ObjectInfo = getattr(task, "object_info", ObjectInfo())
+        call_stage("perception", perception.reset, object_info)
+        call_stage("feature", feature.reset, object_info)
+        phase = "goal"
+        goal = task.goal
+        goal_cloud = call_stage("perception", perception, goal.frame)
+        s_goal = np.asarray(call_stage("feature", feature, Percept(goal.frame, goal_cloud, goal.vertices)), float)
+        if s_goal.shape != (feature.dim,) or not np.all(np.isfinite(s_goal)):
+            raise BadInput(f"goal feature: expected {feature.dim} finite values, got {s_goal}")
+        phase = "explore"
         t_explore = robot.state().stamp
-        ds, du = explore(task, robot, read, cfg, np.random.default_rng(cfg.seed))
-        model.fit(ds, du)
+        ds, du = ep.explore(np.random.default_rng(cfg.seed))
+        call_stage("model", model.fit, ds, du)
         info["explore_samples"] = len(ds)
         info["explore_time_s"] = robot.state().stamp - t_explore
-        t0 = robot.state().stamp
-        controller.reset(read(), s_goal, 0.0)
+        ep.t0 = robot.state().stamp
+        s0 = ep.read_settled("servo start")
+        call_stage("control", controller.reset, s0, s_goal, 0.0)
+        phase = "servo"
+        if faults is not None:
+            faults.arm(ep.t0)
+        _servo(ep, s_goal, success, s0)
     except ShapeServoError as exc:
-        failure = "diverged" if isinstance(exc, SimulationDiverged) else f"setup: {exc}"
-        events.append((0.0, f"setup: {exc}"))
-        info["wall_time_s"] = time.perf_counter() - wall0
-        return recorder.log(s_goal, events, failure, info)
+        failure = _failure_reason(phase, exc)
+        ep.events.append((ep.now(), f"{phase}: {exc}"))
+        if isinstance(exc, StageFailed):
+            ep.events.append((ep.now(), f"traceback:\n{exc.traceback}"))
+    finally:
+        try:
+            robot.stop()
+        finally:
+            robot.close()
+    if failure is None and success.success_time is None:
+        failure = "timeout"
+    ep.events.extend((e.time - ep.t0, f"safety: {e.kind}: {e.detail}") for e in robot.events)
+    ep.events.sort(key=lambda e: e[0])
+    info["success_time_s"] = success.success_time if failure is None else None
+    info["wall_time_s"] = time.perf_counter() - wall0
+    return ep.recorder.log(s_goal, ep.events, failure, info)
 
-    success = SuccessTracker(task.success.tolerance, task.success.hold_s)
-    failure: str | None = None
+
+def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndarray) -> None:
+    """The servo ticks until success has held past ``min_time_s`` or the task's time limit (robot
+    clock). The first tick uses ``s0``, read at the same instant for the controller's reset."""
+    cfg, robot, task = ep.cfg, ep.robot, ep.task
+    point_dim = ep.recorder.point_dim
     s_prev = q_prev = None
+    pending: np.ndarray | None = s0
     bad_run = 0
-    n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz))
+    n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz - 1e-9))
     for _ in tqdm(range(n_ticks), desc="servo", unit="tick", disable=not cfg.progress, leave=False):
         state = robot.state()
-        t, q = state.stamp - t0, state.q
-        timer.clear()
+        t, q = round(state.stamp - ep.t0, 9), state.q  # sums of physics steps: drop their rounding noise
+        if t >= task.success.max_time_s - 1e-9:
+            break
+        check_grasp(state)
+        if pending is None:
+            ep.timer.clear()
+        gt, gt_axis = ground_truth_error(task)
         u = np.zeros(robot.command_space.dim)
         try:
-            s = read()
+            s = ep.read() if pending is None else pending
+            pending = None
             bad_run = 0
         except BadInput as exc:
             s, s_prev = np.full(len(s_goal), np.nan), None
             bad_run += 1
-            events.append((t, f"bad frame: {exc}"))
-            if bad_run > cfg.max_bad_frames:
-                failure = "bad_frames"
-                break
+            ep.events.append((t, f"bad frame: {exc}"))
+            if bad_run >= cfg.max_bad_frames:
+                raise BadFrames(f"{bad_run} consecutive bad frames") from exc
         if bad_run == 0:
-            u = _command(model, controller, s, q, s_prev, q_prev, t, timer, events)
+            if cfg.max_feature_jump is not None and s_prev is not None and \
+                    point_rms(s - s_prev, point_dim) > cfg.max_feature_jump:
+                ep.events.append((t, f"feature jump: {point_rms(s - s_prev, point_dim):.4g} per point in one "
+                                     f"tick (limit {cfg.max_feature_jump}); holding, model not updated"))
+            else:
+                u = ep.command(s, q, s_prev, q_prev, t)
             s_prev, q_prev = s, q
         tp = time.perf_counter()
-        try:
-            sent = robot.apply(u, dt)
-        except SimulationDiverged as exc:
-            events.append((t, str(exc)))
-            failure = "diverged"
-            break
-        timer["physics"] = (time.perf_counter() - tp) * 1e3
-        success.update(t, recorder.add(t, s, q, sent, task.ground_truth(), goal_vertices, timer))
+        sent = call_stage("robot", robot.apply, u, ep.dt)
+        ep.timer["physics"] = (time.perf_counter() - tp) * 1e3
+        ep.recorder.add(t, s, q, sent, gt, gt_axis, ep.timer)
+        success.update(t, gt)
         if cfg.stop_on_success and success.success_time is not None and t >= cfg.min_time_s:
             break
-    if failure is None and success.success_time is None:
-        failure = "timeout"
-    events.extend((e.time - t0, f"safety: {e.kind}") for e in robot.events)
-    info["success_time_s"] = success.success_time
-    info["wall_time_s"] = time.perf_counter() - wall0
-    return recorder.log(s_goal, events, failure, info)
-
-
-def _command(model: DeformationModel, controller: Controller, s: np.ndarray, q: np.ndarray,
-             s_prev: np.ndarray | None, q_prev: np.ndarray | None, t: float, timer: dict[str, float],
-             events: list[tuple[float, str]]) -> np.ndarray:
-    """Update the model with the last motion, then ask the controller; a zero command (and an
-    event) when the model cannot be inverted or rejects its input."""
-    tm = tc = time.perf_counter()
-    u = np.zeros(len(q))
-    try:
-        if s_prev is not None and q_prev is not None:
-            model.observe(s, q, s - s_prev, q - q_prev)
-        tc = time.perf_counter()
-        u = controller(s, q, t, model)
-    except (SingularJacobian, NotFitted, BadInput) as exc:
-        events.append((t, f"zero command: {exc}"))
-    timer["model"], timer["control"] = (tc - tm) * 1e3, (time.perf_counter() - tc) * 1e3
-    return u

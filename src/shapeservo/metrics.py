@@ -1,6 +1,9 @@
 """Episode metrics: settling time, steady-state error, ground-truth shape error, latencies.
 
-Settling time is when the total feature error ||s - s*|| enters its band, max(band_frac e(0),
+The feature error is per point: the RMS over the feature's points of their error norm
+(``EpisodeLog.feature_error``), so its values and bands mean the same for 8 or 16 points; its
+metric names say so (``feature_point_rms_m`` for 3-d points in metres, ``feature_component_rms``
+for a dimensionless vector). Settling time is when that error enters its band, max(band_frac e(0),
 band_min), and stays there (001 Table I's t_s); steady-state values are means over the last
 ``window_s`` seconds (001's e-bar). Values that do not exist are None, never NaN.
 """
@@ -13,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from shapeservo.errors import BadInput
 from shapeservo.types import EpisodeLog
 
 PIPELINE_STAGES = ("perception", "feature", "model", "control")
@@ -20,9 +24,24 @@ PIPELINE_STAGES = ("perception", "feature", "model", "control")
 
 @dataclass(frozen=True)
 class MetricsConfig:
+    """band_frac, band_min: the settling band max(band_frac e(0), band_min), band_min in the
+    feature's unit per point; window_s: the steady-state window (s)."""
+
     band_frac: float = 0.05
-    band_min: float = 0.005
+    band_min: float = 0.002
     window_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("band_frac", "band_min", "window_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise BadInput(f"metrics.{name} must be a positive number, got {value}")
+
+
+def feature_error_name(log: EpisodeLog) -> str:
+    """The name of the episode's feature error: what is averaged, and its unit."""
+    kind = "point_rms" if log.feature_point_dim > 1 else "component_rms"
+    return f"feature_{kind}" + (f"_{log.feature_unit}" if log.feature_unit else "")
 
 
 def _num(x: float | None) -> float | None:
@@ -63,30 +82,45 @@ def latency_table(latency_ms: dict[str, np.ndarray]) -> dict[str, dict[str, floa
 
 
 def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None) -> dict[str, Any]:
-    """The metrics.json of one episode (see the spine issue for the required keys)."""
+    """The metrics.json of one episode. Every row of ``log`` is one instant (state before its
+    command), so ``initial_*`` is the start of the servo and ``success_time_s`` the first tick of
+    the in-tolerance stretch that lasted to the end."""
     cfg = cfg or MetricsConfig()
     err = log.feature_error
+    name = feature_error_name(log)
     finite = err[np.isfinite(err)]
     e0 = float(finite[0]) if len(finite) else math.nan
     band = max(cfg.band_frac * e0, cfg.band_min) if math.isfinite(e0) else cfg.band_min
     success_time = log.info.get("success_time_s")
-    bad_frames = sum(1 for _, text in log.events if text.startswith("bad frame"))
     return {
         "success": log.failure_reason is None and success_time is not None,
         "failure_reason": log.failure_reason,
         "success_time_s": _num(success_time),
         "settling_time_s": settling_time(log.t, err, band) if len(err) else None,
-        "settling_band_m": _num(band),
-        "steady_state_error_m": _num(tail_mean(log.t, err, cfg.window_s)),
+        "feature_error": name,
+        f"settling_band_{name}": _num(band),
+        f"initial_{name}": _num(e0),
+        f"steady_state_{name}": _num(tail_mean(log.t, err, cfg.window_s)),
         "gt_shape_error_m": _num(tail_mean(log.t, log.gt_error, cfg.window_s)),
-        "initial_feature_error_m": _num(e0),
         "initial_gt_error_m": _num(log.gt_error[0]) if len(log.gt_error) else None,
         "final_gt_error_m": _num(log.gt_error[-1]) if len(log.gt_error) else None,
         "sim_time_s": float(log.t[-1] + dt) if len(log.t) else 0.0,
         "explore_time_s": _num(log.info.get("explore_time_s")),
         "wall_time_s": _num(log.info.get("wall_time_s")),
         "ticks": len(log.t),
-        "bad_frames": bad_frames,
-        "safety_events": sum(1 for _, text in log.events if text.startswith("safety")),
+        "zero_command_ticks": int(np.sum(np.all(log.u == 0, axis=1))) if len(log.t) else 0,
+        "event_counts": event_counts(log.events),
+        "bad_frames": event_counts(log.events).get("bad frame", 0),
+        "safety_events": event_counts(log.events).get("safety", 0),
         "latency_ms": latency_table(dict(log.latency_ms)),
     }
+
+
+def event_counts(events: tuple[tuple[float, str], ...] | list[tuple[float, str]]) -> dict[str, int]:
+    """How many events of each kind: the text before the first colon or bracket ("bad frame",
+    "safety", "zero command", "feature jump", ...)."""
+    counts: dict[str, int] = {}
+    for _, text in events:
+        kind = text.split(":", 1)[0].split(" (", 1)[0].strip()
+        counts[kind] = counts.get(kind, 0) + 1
+    return counts

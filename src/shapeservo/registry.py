@@ -1,17 +1,20 @@
-"""Name -> factory registries for tasks, features, models and controllers.
+"""Name -> factory registries for tasks, perceptions, trackers, features, models and controllers.
 
 A factory is either a callable or a lazy ``"module:attribute"`` string, so heavy imports (torch,
-mujoco) happen only when the name is built, as Gymnasium's entry points do.
+mujoco) happen only when the name is built, as Gymnasium's entry points do. Every registered stage
+has a frozen ``config_class`` whose ``__post_init__`` checks its fields with :func:`check_number`.
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib
+import math
+import numbers
 from collections.abc import Callable, Iterator
 from typing import Any, Generic, TypeVar
 
-from shapeservo.errors import DuplicateName, UnknownName
+from shapeservo.errors import BadInput, DuplicateName, UnknownName
 
 T = TypeVar("T")
 
@@ -61,9 +64,32 @@ class Registry(Generic[T]):
 
 
 TASKS: Registry[Any] = Registry("task")
+PERCEPTIONS: Registry[Any] = Registry("perception")
+TRACKERS: Registry[Any] = Registry("tracker")
 FEATURES: Registry[Any] = Registry("feature")
 MODELS: Registry[Any] = Registry("model")
 CONTROLLERS: Registry[Any] = Registry("controller")
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    integer: bool = False,
+    at_least: float | None = None,
+    above: float | None = None,
+    at_most: float | None = None,
+) -> None:
+    """Raise BadInput naming ``name`` unless ``value`` is a finite real number (an integer when
+    ``integer``; never a bool) with ``at_least <= value``, ``above < value`` and ``value <= at_most``."""
+    bounds = [f"{op} {b:g}" for op, b in ((">=", at_least), (">", above), ("<=", at_most)) if b is not None]
+    want = " and ".join(bounds)
+    want = ("an integer" if integer else "a finite number") + (f" {want}" if want else "")
+    ok = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+    ok = ok and (isinstance(value, numbers.Integral) or math.isfinite(value))
+    ok = ok and (at_least is None or value >= at_least) and (above is None or value > above)
+    if not (ok and (at_most is None or value <= at_most)):
+        raise BadInput(f"{name} must be {want}, got {value!r}")
 
 
 def _register_builtins() -> None:
@@ -72,6 +98,11 @@ def _register_builtins() -> None:
         "rope-reshape-v0",
         "shapeservo.tasks.rope_reshape:RopeReshapeTask",
         "hanging rope between two Cartesian grippers, reach a recorded reachable shape",
+    )
+    PERCEPTIONS.register(
+        "depth",
+        "shapeservo.perception.depth_pipeline:DepthPerception",
+        "mask (segmentation or HSV + depth range), back-project, outlier filter, voxel grid, resample to N",
     )
     FEATURES.register(
         "rope-curve",

@@ -270,5 +270,6 @@ class EpisodeLog:
         """(T,) RMS over the feature's points of their error norm, sqrt(mean_k ||s_k - s*_k||^2):
         a per-point error (per-component RMS when points have one component), in ``feature_unit``;
         it does not grow with the number of points."""
-        e = (self.s - self.s_goal).reshape(len(self.t), -1, self.feature_point_dim)
+        k = len(self.s_goal) // self.feature_point_dim
+        e = (self.s - self.s_goal).reshape(len(self.t), k, self.feature_point_dim)
         return np.sqrt(np.mean(np.sum(e**2, axis=2), axis=1))

@@ -1,8 +1,9 @@
 """One episode from names: build the stages from the registries, run, write the results folder.
 
 Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
-config.yaml (the resolved configuration), errors.png, trajectory.npz, and episode.rrd when
-rerun is asked for and installed.
+config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
+safety, zero commands, injected faults, tracebacks), errors.png, trajectory.npz, and episode.rrd
+when rerun is asked for and installed.
 """
 
 from __future__ import annotations
@@ -18,15 +19,17 @@ import numpy as np
 import yaml
 
 from shapeservo.config import from_dict, parse_overrides, to_dict
-from shapeservo.errors import ConfigError, ShapeServoError, SimulationDiverged
-from shapeservo.loop import LoopConfig, Recorder, run_episode
+from shapeservo.errors import ConfigError, SimulationDiverged, StageFailed
+from shapeservo.faults import FaultConfig, FaultyTask, with_faults
+from shapeservo.loop import LoopConfig, Recorder, call_stage, run_episode
 from shapeservo.metrics import MetricsConfig, episode_metrics
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
+from shapeservo.robots.audit import LimitAudit
 from shapeservo.types import EpisodeLog
 
 # --set keys starting with one of these go to that stage's config; every other key to the task's
-SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics")
+SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics", "faults")
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,7 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["perception"] = DepthPerceptionConfig(seed=seed)
     configs["loop"] = LoopConfig(seed=seed)
     configs["metrics"] = MetricsConfig()
+    configs["faults"] = FaultConfig(seed=seed)
     tree = parse_overrides(overrides)
     for key, value in tree.items():
         section = key if key in SECTIONS else "task"
@@ -87,19 +91,22 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
 def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False) -> dict[str, Any]:
     """Build, run and (when ``out`` is given) write one episode; returns its metrics.
 
-    A task that cannot be built (its goal unreachable, its physics diverging) is a recorded
-    failure with its reason, as a failing episode is, so a sweep goes on past it."""
+    A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
+    recorded failure with its reason, as a failing episode is, so a sweep goes on past it."""
     c = run.configs
     feature = FEATURES.factory(run.method.feature)(c["feature"])
     wall0 = time.perf_counter()
     try:
-        task = TASKS.factory(run.task)(c["task"], seed=run.seed)
-    except ShapeServoError as exc:
-        reason = "diverged" if isinstance(exc, SimulationDiverged) else f"task: {exc}"
-        log = Recorder(feature.dim, 0).log(np.zeros(feature.dim), [(0.0, f"task: {exc}")], reason,
+        built = call_stage("task", TASKS.factory(run.task), c["task"], run.seed)
+    except StageFailed as exc:
+        reason = "diverged" if isinstance(exc.error, SimulationDiverged) else f"build/{exc}"
+        events = [(0.0, f"build: {exc}"), (0.0, f"traceback:\n{exc.traceback}")]
+        log = Recorder(feature.dim, 0, feature.point_dim, feature.unit).log(np.zeros(feature.dim), events, reason,
                                            {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
         return _finish(run, log, out, None, None, rerun)
+    audit = built.robot = LimitAudit(built.robot)  # below Safety: measures what reaches the robot
     try:
+        task = with_faults(built, c["faults"])
         log = run_episode(
             task,
             DepthPerception(c["perception"]),
@@ -107,28 +114,36 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             MODELS.factory(run.method.model)(c["model"]),
             CONTROLLERS.factory(run.method.controller)(c["controller"]),
             dataclasses.replace(c["loop"], progress=progress),
+            faults=task if isinstance(task, FaultyTask) else None,
         )
     finally:
-        task.close()
-    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun)
+        built.close()
+    injected = task.injected if isinstance(task, FaultyTask) else []
+    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, audit.report())
 
 
 def _finish(run: ResolvedRun, log: EpisodeLog, out: Path | None, tolerance: float | None,
-            goal_vertices: np.ndarray | None, rerun: bool) -> dict[str, Any]:
+            goal_vertices: np.ndarray | None, rerun: bool,
+            injected: list[tuple[float, str]] | None = None, limits: dict[str, Any] | None = None) -> dict[str, Any]:
     metrics = episode_metrics(log, 1.0 / run.configs["loop"].rate_hz, run.configs["metrics"])
+    metrics["limits"] = limits
     metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
-                   controller=run.method.controller, seed=run.seed)
+                   controller=run.method.controller, seed=run.seed, faults_injected=len(injected or []))
     if out is not None:
-        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun)
+        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [])
     return metrics
 
 
 def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any],
-                  tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool) -> None:
+                  tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool,
+                  injected: list[tuple[float, str]]) -> None:
     from shapeservo.viz.figures import plot_errors
 
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    events = {"events": [{"t": _finite(t), "text": text} for t, text in log.events],
+              "faults_injected": [{"t": _finite(t), "text": text} for t, text in injected]}
+    (folder / "events.json").write_text(json.dumps(events, indent=1) + "\n")
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
     plot_errors(log, folder / "errors.png", title=f"{run.task} {run.method.name} seed {run.seed}",
                 tolerance=tolerance)
@@ -144,3 +159,6 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
 
         log_episode(log, folder / "episode.rrd", name=f"{run.task}/{run.method.name}/seed{run.seed}")
 
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import math
 import multiprocessing
+import re
+import traceback
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -14,43 +16,81 @@ import numpy as np
 from tqdm import tqdm
 
 from shapeservo.bench.runner import Method, resolve, run_one
+from shapeservo.errors import ConfigError
 
 COLUMNS = (
-    "task", "model", "feature", "controller", "seed", "success", "failure_reason", "settling_time_s",
-    "steady_state_error_m", "gt_shape_error_m", "sim_time_s", "wall_time_s", "pipeline_p95_ms",
+    "task", "model", "feature", "controller", "seed", "success", "failure_reason", "success_time_s",
+    "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
+    "safety_events", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
+    "max_separation_m", "pipeline_p95_ms",
 )
+LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
 
 
 def parse_seeds(text: str) -> list[int]:
-    """"0-9" -> [0..9]; "1,3,5" -> [1, 3, 5]; "0-2,7" -> [0, 1, 2, 7]."""
+    """"0-9" -> [0..9]; "1,3,5" -> [1, 3, 5]; "0-2,7" -> [0, 1, 2, 7]. Anything else, an empty or
+    descending range included, raises ConfigError."""
     seeds: list[int] = []
     for part in text.split(","):
-        lo, sep, hi = part.strip().partition("-")
-        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if match is None:
+            raise ConfigError(f"seeds {text!r}: expected numbers and ranges such as 0-9 or 1,3,5, got {part!r}")
+        lo, hi = int(match[1]), int(match[2] if match[2] is not None else match[1])
+        if hi < lo:
+            raise ConfigError(f"seeds {text!r}: range {part.strip()!r} runs backwards; did you mean {hi}-{lo}?")
+        seeds.extend(range(lo, hi + 1))
     return seeds
 
 
-def _episode(args: tuple[str, Method, int, tuple[str, ...], str]) -> dict[str, Any]:
-    task, method, seed, overrides, out = args
-    return run_one(resolve(task, method, seed, overrides), Path(out))
+Job = tuple[str, Method, int, tuple[str, ...], str]
+
+
+def _episode(job: Job) -> dict[str, Any]:
+    """One episode in a worker; an exception that escapes it (a bug) becomes a failed row."""
+    task, method, seed, overrides, out = job
+    try:
+        return run_one(resolve(task, method, seed, overrides), Path(out))
+    except Exception as exc:
+        return failed_metrics(job, exc)
+
+
+def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
+    """The metrics of an episode that ended in an exception outside the loop's reach."""
+    task, method, seed, _, _ = job
+    return {"task": task, "model": method.model, "feature": method.feature, "controller": method.controller,
+            "seed": seed, "success": False, "failure_reason": f"episode: {type(exc).__name__}: {exc}",
+            "traceback": "".join(traceback.format_exception(exc)), "latency_ms": {}}
 
 
 def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
-    row = {k: metrics.get(k) for k in COLUMNS if k != "pipeline_p95_ms"}
+    """A results.csv row: the COLUMNS, then the feature error under its own name."""
+    row = {k: metrics.get(k) for k in COLUMNS if k != "pipeline_p95_ms" and k not in LIMIT_COLUMNS}
+    row.update({k: (metrics.get("limits") or {}).get(k) for k in LIMIT_COLUMNS})
     row["pipeline_p95_ms"] = metrics["latency_ms"].get("pipeline", {}).get("p95")
+    if metrics.get("feature_error"):
+        key = f"steady_state_{metrics['feature_error']}"
+        row[key] = metrics.get(key)
     return row
 
 
 def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
               overrides: Sequence[str] = (), workers: int = 2) -> list[dict[str, Any]]:
-    """Every (method, seed) episode; rows sorted by method then seed, files written to ``out``."""
-    jobs = [(task, m, s, tuple(overrides), str(out)) for m in methods for s in seeds]
+    """Every (method, seed) episode; rows sorted by method then seed, files written to ``out``.
+
+    An episode that raises, or a worker that dies, is a failed row with its reason; the sweep goes on."""
+    if not seeds:
+        raise ConfigError("bench: no seeds to run")
+    jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for m in methods for s in seeds]
     rows: list[dict[str, Any]] = []
     ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
-        futures = [pool.submit(_episode, j) for j in jobs]
+        futures = {pool.submit(_episode, j): j for j in jobs}
         for f in tqdm(as_completed(futures), total=len(futures), desc=f"bench {task}", unit="episode"):
-            rows.append(row_of(f.result()))
+            try:
+                metrics = f.result()
+            except Exception as exc:  # the worker process itself died (BrokenProcessPool, ...)
+                metrics = failed_metrics(futures[f], exc)
+            rows.append(row_of(metrics))
     rows.sort(key=lambda r: (r["model"], r["feature"], r["controller"], r["seed"]))
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / "results.csv")
@@ -59,17 +99,27 @@ def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: P
 
 
 def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    extra = sorted({k for r in rows for k in r} - set(COLUMNS))
     with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer = csv.DictWriter(fh, fieldnames=[*COLUMNS, *extra])
         writer.writeheader()
         writer.writerows(rows)
 
 
-def _mean_std(values: Sequence[Any], scale: float = 1.0, digits: int = 2) -> str:
-    v = np.array([x for x in values if x is not None and math.isfinite(x)], dtype=float) * scale
+def _mean_std(values: Sequence[Any], scale: float = 1.0, digits: int = 2, worst: bool = False) -> str:
+    v = np.array([x for x in values if x is not None and math.isfinite(float(x))], dtype=float) * scale
     if len(v) == 0:
         return "n/a"
-    return f"{v.mean():.{digits}f} ± {v.std():.{digits}f} (n={len(v)})"
+    text = f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
+    return text + (f" (max {v.max():.{digits}f}, n={len(v)})" if worst else f" (n={len(v)})")
+
+
+def feature_error_header(key: str) -> tuple[str, float]:
+    """Column header and scale for the feature-error metric ``key`` (steady_state_feature_...)."""
+    if key.endswith("point_rms_m"):
+        return "steady-state feature error, RMS per point [mm]", 1e3
+    unit = key.rsplit("component_rms", 1)[-1].lstrip("_")
+    return "steady-state feature error, RMS per component" + (f" [{unit}]" if unit else ""), 1.0
 
 
 def summary_markdown(rows: Sequence[dict[str, Any]], task: str, overrides: Sequence[str] = ()) -> str:
@@ -77,20 +127,24 @@ def summary_markdown(rows: Sequence[dict[str, Any]], task: str, overrides: Seque
     lines = [f"# {task}", ""]
     if overrides:
         lines += ["overrides: " + " ".join(f"`{o}`" for o in overrides), ""]
+    feature_keys = sorted({k for r in rows for k in r if k.startswith("steady_state_feature_")})
+    headers = [feature_error_header(k) for k in feature_keys]
     lines += [
-        "| model | feature | controller | success | settling time [s] | steady-state feature error [mm] "
-        "| ground-truth error [mm] | pipeline p95 [ms] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| model | feature | controller | success | success time [s] | settling time [s] | "
+        + "".join(f"{h} | " for h, _ in headers) + "ground-truth error [mm] | pipeline p95 [ms] |",
+        "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|---|",
     ]
     keys = sorted({(r["model"], r["feature"], r["controller"]) for r in rows})
     for key in keys:
         group = [r for r in rows if (r["model"], r["feature"], r["controller"]) == key]
         ok = sum(bool(r["success"]) for r in group)
+        feature_cells = "".join(f"{_mean_std([r.get(k) for r in group], scale)} | "
+                                for k, (_, scale) in zip(feature_keys, headers))
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {ok}/{len(group)} "
-            f"| {_mean_std([r['settling_time_s'] for r in group])} "
-            f"| {_mean_std([r['steady_state_error_m'] for r in group], 1e3)} "
-            f"| {_mean_std([r['gt_shape_error_m'] for r in group], 1e3)} "
+            f"| {_mean_std([r['success_time_s'] for r in group])} "
+            f"| {_mean_std([r['settling_time_s'] for r in group])} | {feature_cells}"
+            f"{_mean_std([r['gt_shape_error_m'] for r in group], 1e3, worst=True)} "
             f"| {_mean_std([r['pipeline_p95_ms'] for r in group], 1.0, 1)} |"
         )
     failures = [r for r in rows if not r["success"]]

@@ -9,6 +9,7 @@ import numpy as np
 from shapeservo.control import saturate
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.models import DeformationModel
+from shapeservo.registry import check_number
 from shapeservo.types import as_array
 
 
@@ -20,8 +21,8 @@ class GainServoConfig:
     max_speed: float = 0.05
 
     def __post_init__(self) -> None:
-        if not (self.gain > 0 and self.max_speed > 0):
-            raise BadInput("gain-servo: gain and max_speed must be positive")
+        check_number("gain-servo.gain", self.gain, above=0)
+        check_number("gain-servo.max_speed", self.max_speed, above=0)
 
 
 class GainServo:
@@ -34,12 +35,20 @@ class GainServo:
         self._goal: np.ndarray | None = None
 
     def reset(self, s0: np.ndarray, s_goal: np.ndarray, t0: float) -> None:
-        self._goal = as_array("s_goal", s_goal, (None,), finite=True)
-        as_array("s0", s0, self._goal.shape, finite=True)
+        """s0, s_goal: (m,) finite, m >= 1."""
+        goal = as_array("s_goal", s_goal, (None,), finite=True)
+        if len(goal) == 0:
+            raise BadInput("gain-servo: s_goal has no components")
+        as_array("s0", s0, goal.shape, finite=True)
+        self._goal = goal
 
     def __call__(self, s: np.ndarray, q: np.ndarray, t: float, model: DeformationModel) -> np.ndarray:
+        """u (n,) for s (m,) and q (n,), saturated to max_speed."""
         if self._goal is None:
             raise NotFitted("gain-servo: call reset(s0, s_goal, t0) first")
         s = as_array("s", s, self._goal.shape, finite=True)
-        u = model.command(s, q, -self.cfg.gain * (s - self._goal))
-        return saturate(np.asarray(u, dtype=float), self.cfg.max_speed)
+        q = as_array("q", q, (None,), finite=True)
+        with np.errstate(over="ignore", invalid="ignore"):
+            ds_wanted = -self.cfg.gain * (s - self._goal)
+        u = as_array("u (the model's command)", model.command(s, q, ds_wanted), q.shape, finite=True)
+        return saturate(np.array(u), self.cfg.max_speed)

@@ -11,7 +11,8 @@ def register_envs() -> None:
 
     for env_id, entry_point in ENV_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=600)
+            # no TimeLimit wrapper: each env truncates at its task's max_time_s and loop.rate_hz
+            gymnasium.register(id=env_id, entry_point=entry_point)
 
 
 register_envs()

@@ -5,15 +5,19 @@ Dict: ``cloud`` (N, 3) world points of the rope from rendered depth, ``feature``
 ``goal_feature`` (m,) (rope-curve by default), ``robot_state`` (6,) gripper positions. float32.
 
 ## Action
-(6,) stacked Cartesian velocities of the left and right gripper in m/s, within +-max_speed;
-Safety still saturates, keeps the workspace box and zeroes non-finite actions.
+(6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
+(``grippers.max_speed``, 0.1 m/s); Safety still saturates, keeps the workspace box and the
+gripper distance, and zeroes non-finite actions.
 
 ## Reward
--||feature - goal_feature|| (m).
+-(feature error, RMS per point, m) against the goal feature. On a bad frame (no usable cloud)
+the observation keeps the last good feature, the reward repeats the last one and
+``info["bad_frame"]`` is True; a reset retries the camera (holding still) until it reads a frame.
 
 ## Episode end
-terminated when the ground-truth shape error stays below the task's tolerance for hold_s;
-truncated at max_time_s (600 steps at 10 Hz by default).
+terminated when the ground-truth shape error has stayed below the task's tolerance for hold_s;
+truncated at ``success.max_time_s`` of simulated time, i.e. ``max_episode_steps`` =
+ceil(max_time_s * loop.rate_hz) steps (600 at 10 Hz and 60 s by default).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 
 from shapeservo.bench.runner import Method, resolve
 from shapeservo.errors import BadInput
-from shapeservo.loop import SuccessTracker, observe
+from shapeservo.loop import SuccessTracker, observe, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
@@ -42,10 +46,13 @@ class RopeReshapeEnv(gym.Env):
         self._feature_name = feature
         self._overrides = tuple(overrides)
         run = resolve("rope-reshape-v0", Method(feature=feature), 0, self._overrides)
-        self._dt = 1.0 / run.configs["loop"].rate_hz
+        loop, task = run.configs["loop"], run.configs["task"]
+        self._dt = 1.0 / loop.rate_hz
+        self._max_bad_frames = loop.max_bad_frames
+        self.max_episode_steps = int(np.ceil(task.success.max_time_s * loop.rate_hz - 1e-9))
         n = run.configs["perception"].num_points
         m = FEATURES.factory(feature)(run.configs["feature"]).dim
-        max_speed = run.configs["controller"].max_speed
+        max_speed = task.grippers.max_speed
         self.observation_space = gym.spaces.Dict({
             "cloud": gym.spaces.Box(-np.inf, np.inf, (n, 3), np.float32),
             "feature": gym.spaces.Box(-np.inf, np.inf, (m,), np.float32),
@@ -68,16 +75,22 @@ class RopeReshapeEnv(gym.Env):
             self._task.reset()
         self._perception = DepthPerception(run.configs["perception"])
         self._feature = FEATURES.factory(self._feature_name)(run.configs["feature"])
+        self._point_dim = self._feature.point_dim
+        self._perception.reset(self._task.object_info)
+        self._feature.reset(self._task.object_info)
         goal = self._task.goal
         self._goal_s = self._feature(Percept(goal.frame, self._perception(goal.frame), goal.vertices))
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        timer: dict[str, float] = {}
+    def _capture(self) -> bool:
+        """Read a frame into the current feature and cloud; False (and both kept) on a bad frame."""
         try:
-            self._s, percept = observe(self._task, self._perception, self._feature, timer)
-            self._cloud = np.asarray(percept.cloud.points)
+            self._s, percept = observe(self._task, self._perception, self._feature, {})
         except BadInput:
-            self._bad_frame = True
+            return False
+        self._cloud = np.asarray(percept.cloud.points)
+        return True
+
+    def _obs(self) -> dict[str, np.ndarray]:
         return {
             "cloud": self._cloud.astype(np.float32),
             "feature": self._s.astype(np.float32),
@@ -91,30 +104,40 @@ class RopeReshapeEnv(gym.Env):
             self._build(seed if seed is not None else (self._task_seed or 0))
         else:
             self._task.reset()
+        self._perception.reset(self._task.object_info)
+        self._feature.reset(self._task.object_info)
         self._robot = Safety(self._task.robot)
-        self._t = 0.0
+        self._t, self._steps = 0.0, 0
         self._success = SuccessTracker(self._task.success.tolerance, self._task.success.hold_s)
+        for _ in range(self._max_bad_frames):
+            if self._capture():
+                break
+            self._robot.apply(np.zeros(6), self._dt)  # hold still and ask the camera again
+        else:
+            raise BadInput(f"RopeReshapeEnv.reset: {self._max_bad_frames} bad frames in a row, no observation")
         self._bad_frame = False
-        self._s = self._goal_s.copy()
-        self._cloud = np.zeros(self.observation_space["cloud"].shape)
-        obs = self._observe()
-        return obs, self._info()
+        self._reward = self._reward_now()
+        return self._obs(), self._info()
+
+    def _reward_now(self) -> float:
+        return -point_rms(self._s - self._goal_s, self._point_dim)
 
     def _info(self) -> dict[str, Any]:
         gt = mean_vertex_error(self._task.ground_truth(), self._task.goal.vertices)
         return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t}
 
     def step(self, action: np.ndarray):
-        self._bad_frame = False
         self._robot.apply(np.asarray(action, dtype=float), self._dt)
         self._t += self._dt
-        obs = self._observe()
+        self._steps += 1
+        self._bad_frame = not self._capture()
+        if not self._bad_frame:
+            self._reward = self._reward_now()
         info = self._info()
         self._success.update(self._t, info["gt_error"])
         terminated = self._success.success_time is not None
-        truncated = self._t >= self._task.success.max_time_s
-        reward = -float(np.linalg.norm(self._s - self._goal_s))
-        return obs, reward, terminated, truncated, info
+        truncated = self._steps >= self.max_episode_steps
+        return self._obs(), self._reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

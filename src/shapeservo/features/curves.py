@@ -15,8 +15,8 @@ def resample_by_arc_length(polyline: np.ndarray, k: int) -> np.ndarray:
         raise BadInput(f"arc-length resampling needs k >= 2, got {k}")
     seg = np.linalg.norm(np.diff(polyline, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
-    if arc[-1] <= 0:
-        raise BadInput("arc-length resampling: the polyline has zero length")
+    if not 0 < arc[-1] < np.inf:
+        raise BadInput(f"arc-length resampling: the polyline's length must be positive and finite, got {arc[-1]}")
     targets = np.linspace(0.0, arc[-1], k)
     return np.stack([np.interp(targets, arc, polyline[:, i]) for i in range(3)], axis=1)
 
@@ -30,7 +30,6 @@ def orient(points: np.ndarray, axis: np.ndarray, previous: np.ndarray | None, am
         keep = np.linalg.norm(points - previous) <= np.linalg.norm(points[::-1] - previous)
         return points if keep else points[::-1].copy()
     return points if first <= last else points[::-1].copy()
-
 
 
 def smooth_polyline(polyline: np.ndarray, passes: int) -> np.ndarray:

@@ -9,12 +9,18 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.features.curves import resample_by_arc_length
-from shapeservo.types import Percept
+from shapeservo.registry import check_number
+from shapeservo.types import ObjectInfo, Percept
 
 
 @dataclass(frozen=True)
 class OracleVerticesConfig:
+    """k output points."""
+
     k: int = 8
+
+    def __post_init__(self) -> None:
+        check_number("oracle-vertices.k", self.k, integer=True, at_least=2)
 
 
 class OracleVerticesFeature:
@@ -24,10 +30,15 @@ class OracleVerticesFeature:
     """
 
     config_class = OracleVerticesConfig
+    point_dim = 3
+    unit = "m"
 
     def __init__(self, cfg: OracleVerticesConfig | None = None) -> None:
         self.cfg = cfg or OracleVerticesConfig()
         self.dim = 3 * self.cfg.k
+
+    def reset(self, info: ObjectInfo) -> None:
+        """Nothing to forget: every frame is read afresh from the simulator."""
 
     def fit(self, percepts: Sequence[Percept]) -> None:
         """Nothing to learn."""

@@ -9,14 +9,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from shapeservo.models.jacobian import JacobianModel, least_squares_jacobian
+from shapeservo.registry import check_number
 
 
 @dataclass(frozen=True)
 class SlidingWindowConfig:
+    """The last ``window`` samples; motions shorter than ``min_motion`` m are skipped; ``ridge``
+    regularises the fit, ``damping`` the inversion."""
+
     window: int = 60
     min_motion: float = 1e-3
     ridge: float = 1e-6
     damping: float = 1e-2
+
+    def __post_init__(self) -> None:
+        check_number("linear.window", self.window, integer=True, at_least=2)
+        check_number("linear.min_motion", self.min_motion, at_least=0)
+        check_number("linear.ridge", self.ridge, at_least=0)
+        check_number("linear.damping", self.damping, at_least=0)
 
 
 class SlidingWindowLinear(JacobianModel):
@@ -31,20 +41,19 @@ class SlidingWindowLinear(JacobianModel):
         self._du: deque[np.ndarray] = deque(maxlen=self.cfg.window)
 
     def fit(self, ds: np.ndarray, du: np.ndarray) -> None:
+        """J from the last ``window`` of the exploration samples ds (M, m), du (M, n)."""
         ds, du = self._samples(ds, du)
-        self._ds.clear()
-        self._du.clear()
-        self._ds.extend(ds)
-        self._du.extend(du)
-        self._refit()
+        w = self.cfg.window
+        self.J = least_squares_jacobian(ds[-w:], du[-w:], self.cfg.ridge)
+        self._ds = deque(ds[-w:], maxlen=w)
+        self._du = deque(du[-w:], maxlen=w)
 
     def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None:
-        ds, du = self._samples(np.atleast_2d(ds), np.atleast_2d(du))
-        if float(du[0] @ du[0]) < self.cfg.min_motion**2:
+        """Add the sample ds (m,), du (n,) and re-fit; on BadInput the window and J stay."""
+        ds, du = self._motion(ds, du)
+        if float(du @ du) < self.cfg.min_motion**2:
             return
-        self._ds.append(ds[0])
-        self._du.append(du[0])
-        self._refit()
-
-    def _refit(self) -> None:
-        self.J = least_squares_jacobian(np.array(self._ds), np.array(self._du), self.cfg.ridge)
+        w = self.cfg.window
+        self.J = least_squares_jacobian(np.array([*self._ds, ds][-w:]), np.array([*self._du, du][-w:]), self.cfg.ridge)
+        self._ds.append(ds)
+        self._du.append(du)

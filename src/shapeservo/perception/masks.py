@@ -31,6 +31,15 @@ def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
     return np.stack([h * 60.0, s, v], axis=-1)
 
 
+def depth_range_mask(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
+    """(H, W) bool: finite depth within ``depth_range`` = (lo, hi) m, 0 <= lo < hi; anything else
+    (0, NaN, inf, negative, beyond the camera's range) is no return."""
+    lo, hi = depth_range
+    if not (0 <= lo < hi < np.inf):
+        raise BadInput(f"depth mask: depth_range must satisfy 0 <= lo < hi < inf, got {depth_range}")
+    return np.isfinite(depth) & (depth >= lo) & (depth <= hi)
+
+
 def hsv_depth_mask(
     frame: Frame,
     hue_range: tuple[float, float],
@@ -42,13 +51,9 @@ def hsv_depth_mask(
     value above their floors, and depth within ``depth_range`` m (001 V-C uses 0.2-0.6 m)."""
     if frame.rgb is None:
         raise BadInput("colour mask: the frame carries no RGB image")
-    lo, hi = depth_range
-    if not 0 <= lo < hi:
-        raise BadInput(f"colour mask: depth_range must satisfy 0 <= lo < hi, got {depth_range}")
+    in_depth = depth_range_mask(frame.depth, depth_range)
     hsv = rgb_to_hsv(frame.rgb)
     h = hsv[..., 0]
     h_lo, h_hi = hue_range
     in_hue = (h >= h_lo) & (h <= h_hi) if h_lo <= h_hi else (h >= h_lo) | (h <= h_hi)
-    depth = frame.depth
-    in_depth = np.isfinite(depth) & (depth >= lo) & (depth <= hi)
     return in_hue & (hsv[..., 1] >= min_saturation) & (hsv[..., 2] >= min_value) & in_depth

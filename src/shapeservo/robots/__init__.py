@@ -10,7 +10,11 @@ from shapeservo.types import CommandSpace, Frame, RobotState
 
 
 class Robot(Protocol):
-    """``apply(u, dt)`` executes command u (command_space.dim,) for dt seconds and returns after."""
+    """``apply(u, dt)`` executes command u (command_space.dim,) for dt seconds and returns after.
+
+    ``state()`` reports q (and q_target / grasped where the robot knows them); ``stop()`` makes
+    the robot hold where it is and may be called any number of times, stopped or not.
+    """
 
     command_space: CommandSpace
 

@@ -1,72 +1,249 @@
-"""Safety: wraps any Robot; per-axis velocity saturation, a workspace box, zero on bad input.
+"""Safety: wraps any Robot; velocity saturation, a workspace box, a gripper separation limit,
+a watchdog, and a zero command (and a stop) on bad input.
 
-The command actually sent satisfies |u_i| <= velocity_limit_i and keeps q + u dt inside
-[position_lower, position_upper]; a non-finite or mis-shaped command becomes zero and an event.
+The command actually sent satisfies |u_i| <= velocity_limit_i, keeps p + u dt inside
+[position_lower, position_upper] (p: the actuator target q_target when the robot reports it, else
+the measured q) and keeps the distance between the two stacked points of p + u dt within
+``max_separation``; a point already outside the box, or a pair already further apart, may only
+move back. Any command that is not n finite numbers becomes zero and an event; so does a
+non-finite robot state, after which the robot is also stopped.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
 
 import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.robots import Robot
-from shapeservo.types import CommandSpace, RobotState
+from shapeservo.types import CommandSpace, RobotState, as_array
+
+BAD_COMMAND = "non_finite_or_bad_shape"
+BAD_STATE = "non_finite_state"
+# rounding allowed on the separation limit, relative to it (1e-12 m on a 1 m limit)
+SEPARATION_RTOL = 1e-12
+# Dykstra iterations: about 1 in 1000 separation-limited commands needs more and falls back to scaling
+DYKSTRA_ITERATIONS = 50
 
 
 @dataclass(frozen=True)
 class SafetyEvent:
+    """Something Safety changed or did; time is the robot's clock (s), kind a fixed identifier."""
+
     time: float
     kind: str
     detail: str
 
 
-def safe_command(u: np.ndarray, q: np.ndarray, dt: float, space: CommandSpace) -> tuple[np.ndarray, list[str]]:
-    """The command Safety sends for ``u`` at ``q`` over ``dt`` s, and what it changed (kinds).
+def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
+                 q_target: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
+    """The command Safety sends for ``u`` at ``q`` over ``dt`` s, and what it changed (event kinds).
 
-    u: (n,) any values (NaN included); q: (n,) current coordinates. Returns u_safe (n,) finite.
+    u: anything; only an (n,) array of finite numbers is obeyed, all else gives zero and
+    "non_finite_or_bad_shape". q, q_target: (n,) measured coordinates and actuator targets (the
+    limits apply to q_target when given); a non-finite one gives zero and "non_finite_state".
+    Returns u_safe (n,), finite, and the kinds among "velocity_saturated", "workspace_limited",
+    "separation_limited". Raises BadInput for a non-positive or non-finite ``dt`` or a q /
+    q_target that is not (n,).
     """
+    real = isinstance(dt, int | float | np.integer | np.floating) and not isinstance(dt, bool)
+    if not (real and np.isfinite(dt) and dt > 0):
+        raise BadInput(f"safe_command: dt must be a positive number of seconds, got {dt!r}")
+    n = space.dim
+    q = as_array("safe_command q", q, (n,))
+    p = q if q_target is None else as_array("safe_command q_target", q_target, (n,))
     notes: list[str] = []
-    u = np.asarray(u, dtype=float)
-    if u.shape != (space.dim,) or not np.all(np.isfinite(u)):
-        return np.zeros(space.dim), ["non_finite_or_bad_shape"]
+    try:
+        raw = np.asarray(u)
+    except (TypeError, ValueError):  # a ragged list, say
+        raw = np.full(n, np.nan)
+    # only real numbers: text, objects (ints beyond int64 included), bools and complex are not commands
+    u = raw.astype(float) if raw.dtype.kind in "iuf" else np.full(n, np.nan)
+    if u.shape != (n,) or not np.all(np.isfinite(u)):
+        notes.append(BAD_COMMAND)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))):
+        notes.append(BAD_STATE)
+    if notes:
+        return np.zeros(n), notes
     limit = space.velocity_limit
     clipped = np.clip(u, -limit, limit)
     if np.any(clipped != u):
         notes.append("velocity_saturated")
-    # stay inside the box: q + u dt in [lower, upper]; outside already, only motions back in pass
-    lo = np.minimum((space.position_lower - q) / dt, 0.0)
-    hi = np.maximum((space.position_upper - q) / dt, 0.0)
+    # p + u dt in [lower, upper]; outside already, only motions back in pass. Both intervals hold
+    # zero, so their intersection bounds u by the velocity limit as well.
+    lo = np.maximum(np.minimum((space.position_lower - p) / dt, 0.0), -limit)
+    hi = np.minimum(np.maximum((space.position_upper - p) / dt, 0.0), limit)
     boxed = np.clip(clipped, lo, hi)
     if np.any(boxed != clipped):
         notes.append("workspace_limited")
+    if space.max_separation is not None:
+        limited = limit_separation(boxed, p, dt, space.max_separation, lo, hi)
+        if not np.array_equal(limited, boxed):
+            notes.append("separation_limited")
+        boxed = limited
     return boxed, notes
 
 
-@dataclass
-class Safety:
-    """A Robot that forwards to ``robot`` only commands within its command space's limits."""
+def limit_separation(u: np.ndarray, p: np.ndarray, dt: float, max_separation: float,
+                     lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """u (6,) changed so that |(p_a + u_a dt) - (p_b + u_b dt)| <= max(max_separation, |p_a - p_b|).
 
-    robot: Robot
-    events: list[SafetyEvent] = field(default_factory=list)
+    p: (6,) the two stacked points a, b. lo, hi: (6,) per-axis bounds on u (velocity and box),
+    each interval holding 0; u lies within them. Returns the command nearest u that meets both
+    limits (Dykstra's alternating projections): taking the separating part out of the relative
+    motion and splitting it equally between the points is the nearest command meeting the
+    separation limit alone, clipping the nearest meeting the bounds. Should the iterations stop
+    short, the last one is scaled down along the segment to 0 until it meets the limit.
+    """
+    gap = p[:3] - p[3:]
+    bound = max(max_separation, float(np.linalg.norm(gap)))
+    if not np.isfinite(bound):  # coordinates near the float range: no step can make the gap larger
+        return u
+    # work in units of the bound, so squares stay finite whatever the coordinates
+    gap_n, scale = gap / bound, dt / bound
+
+    def after(x: np.ndarray) -> np.ndarray:
+        return gap_n + (x[:3] - x[3:]) * scale
+
+    if np.linalg.norm(after(u)) <= 1.0:
+        return u
+
+    def onto_limit(x: np.ndarray) -> np.ndarray:
+        r = after(x)
+        length = float(np.linalg.norm(r))
+        if length <= 1.0:
+            return x
+        half = (r / length - r) / scale / 2.0
+        return x + np.concatenate([half, -half])
+
+    x, from_limit, from_bounds = u, np.zeros(6), np.zeros(6)
+    for _ in range(DYKSTRA_ITERATIONS):
+        y = onto_limit(x + from_limit)
+        from_limit = x + from_limit - y
+        x = np.clip(y + from_bounds, lo, hi)
+        from_bounds = y + from_bounds - x
+        if np.linalg.norm(after(x)) <= 1.0 + SEPARATION_RTOL:
+            return x
+    # |gap + s v| is convex in s and at most 1 at s = 0 (so v != 0 here): the largest s in [0, 1]
+    v = after(x) - gap_n
+    a, b, c = float(v @ v), float(gap_n @ v), min(float(gap_n @ gap_n) - 1.0, 0.0)
+    root = np.sqrt(b * b - a * c)
+    s = -c / (b + root) if b > 0 else (root - b) / a
+    return x * min(max(s, 0.0), 1.0)
+
+
+def _describe(value: Any) -> str:
+    """A short text of any value for an event's detail."""
+    text = np.array2string(value, precision=6, threshold=12) if isinstance(value, np.ndarray) else repr(value)
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+class Safety:
+    """A Robot that forwards to ``robot`` only commands within its command space's limits.
+
+    watchdog_s: when set, a daemon thread stops the robot (once, event "watchdog") if no
+    ``apply`` follows the previous one within watchdog_s seconds of ``clock``. The watchdog arms
+    on ``apply`` and disarms on ``stop``, ``close`` or when it fires; the next ``apply`` arms it
+    again. Every call into the robot holds one lock, so the watchdog never stops the robot in the
+    middle of an ``apply``. ``with Safety(robot) as safe: ...`` closes (stops) on exit.
+    events: what Safety changed or did, in order.
+    """
+
+    def __init__(self, robot: Robot, watchdog_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if watchdog_s is not None and not (np.isfinite(watchdog_s) and watchdog_s > 0):
+            raise BadInput(f"Safety.watchdog_s must be a positive number of seconds or None, got {watchdog_s}")
+        self.robot = robot
+        self.watchdog_s = watchdog_s
+        self.clock = clock
+        self.events: list[SafetyEvent] = []
+        self._cond = threading.Condition()
+        self._last_apply: float | None = None  # clock time of the last apply; None while disarmed
+        self._last_stamp = 0.0  # robot time of the last apply
+        self._watchdog: threading.Thread | None = None
 
     @property
     def command_space(self) -> CommandSpace:
         return self.robot.command_space
 
     def state(self) -> RobotState:
-        return self.robot.state()
+        with self._cond:
+            return self.robot.state()
 
-    def apply(self, u: np.ndarray, dt: float) -> np.ndarray:
-        """Send the safe version of ``u`` for ``dt`` s; returns what was sent (n,)."""
-        if not (np.isfinite(dt) and dt > 0):
-            raise BadInput(f"Safety.apply: dt must be a positive number of seconds, got {dt}")
-        state = self.robot.state()
-        sent, notes = safe_command(u, state.q, dt, self.command_space)
-        self.events.extend(SafetyEvent(state.stamp, n, f"requested {np.asarray(u).tolist()}") for n in notes)
-        self.robot.apply(sent, dt)
+    def apply(self, u: Any, dt: float) -> np.ndarray:
+        """Send the safe version of ``u`` for ``dt`` s; returns what was sent (n,).
+
+        A non-finite robot state sends zero and then stops the robot. Raises BadInput for a
+        non-positive or non-finite ``dt``.
+        """
+        with self._cond:
+            state = self.robot.state()
+            sent, notes = safe_command(u, state.q, dt, self.command_space, q_target=state.q_target)
+            for kind in notes:
+                detail = (f"q {_describe(state.q)}, q_target {_describe(state.q_target)}" if kind == BAD_STATE
+                          else f"requested {_describe(u)}, sent {_describe(sent)}")
+                self.events.append(SafetyEvent(state.stamp, kind, detail))
+            self.robot.apply(sent, dt)
+            if BAD_STATE in notes:
+                self._stop_locked()
+            else:
+                self._arm(state.stamp)
         return sent
 
     def stop(self) -> None:
+        """Stop the robot (it holds where it is) and disarm the watchdog; safe to call any number of times."""
+        with self._cond:
+            self._stop_locked()
+
+    def close(self) -> None:
+        """Stop, and wait for the watchdog thread to end; safe to call any number of times."""
+        with self._cond:
+            self._stop_locked()
+            thread = self._watchdog
+        if thread is not None:
+            thread.join()
+
+    def __enter__(self) -> Safety:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def _stop_locked(self) -> None:
+        self._last_apply = None
+        self._cond.notify_all()
         self.robot.stop()
+
+    def _arm(self, stamp: float) -> None:
+        if self.watchdog_s is None:
+            return
+        self._last_apply = self.clock()
+        self._last_stamp = stamp
+        if self._watchdog is None:
+            self._watchdog = threading.Thread(target=self._watch, args=(self.watchdog_s,),
+                                              name="shapeservo-safety-watchdog", daemon=True)
+            self._watchdog.start()
+
+    def _watch(self, timeout: float) -> None:
+        """The watchdog thread: runs while armed; the lock is free only while it waits."""
+        with self._cond:
+            try:
+                while self._last_apply is not None:
+                    remaining = self._last_apply + timeout - self.clock()
+                    if remaining <= 0:
+                        self.events.append(SafetyEvent(
+                            self._last_stamp, "watchdog",
+                            f"no command within {timeout} s after the one at robot time {self._last_stamp}; stopped"))
+                        self._stop_locked()
+                        break
+                    # capped, so a clock other than wall time is still read at least every timeout
+                    self._cond.wait(min(remaining, timeout))
+            finally:
+                self._watchdog = None

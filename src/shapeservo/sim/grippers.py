@@ -21,9 +21,10 @@ AXES = ("x", "y", "z")
 @dataclass(frozen=True)
 class GrippersConfig:
     """grasp_inset: how far from each rope end (m) the grippers hold it. max_speed: hard
-    per-axis limit (m/s).
+    per-axis limit (m/s). kp (N/m), mass (kg), radius (m): each gripper's actuators and sphere.
 
     workspace_lower / workspace_upper: the box every gripper stays in (world frame, m).
+    max_separation: the largest distance (m) Safety lets the grippers apart, or None for no limit.
     """
 
     grasp_inset: float = 0.04
@@ -34,6 +35,34 @@ class GrippersConfig:
     max_speed: float = 0.10
     workspace_lower: tuple[float, float, float] = (-0.5, -0.35, 0.45)
     workspace_upper: tuple[float, float, float] = (0.5, 0.35, 1.1)
+    max_separation: float | None = None
+
+    def __post_init__(self) -> None:
+        positive = ["start_separation", "kp", "mass", "radius", "max_speed"]
+        if self.max_separation is not None:
+            positive.append("max_separation")
+        for name in positive:
+            if not _finite(name, getattr(self, name)) > 0:
+                raise BadInput(f"grippers.{name} must be positive, got {getattr(self, name)}")
+        if not _finite("grasp_inset", self.grasp_inset) >= 0:
+            raise BadInput(f"grippers.grasp_inset must be >= 0 m, got {self.grasp_inset}")
+        for name in ("workspace_lower", "workspace_upper"):
+            box = getattr(self, name)
+            if len(box) != 3:
+                raise BadInput(f"grippers.{name} must be three numbers (x, y, z in m), got {box!r}")
+            for axis, value in zip(AXES, box):
+                _finite(f"{name}[{axis}]", value)
+        for axis, lo, hi in zip(AXES, self.workspace_lower, self.workspace_upper):
+            if not lo < hi:
+                raise BadInput(f"grippers.workspace_lower must lie below workspace_upper on {axis}: {lo} >= {hi}")
+
+
+def _finite(name: str, value: object) -> float:
+    """``value`` as a float; raises BadInput naming ``grippers.name`` unless it is a finite real number."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not np.isfinite(value):
+        raise BadInput(f"grippers.{name} must be a finite number, got {value!r}")
+    return float(value)
 
 
 def gripper_xml(cfg: GrippersConfig, vertices: tuple[int, int], grasp_x: list[float],
@@ -83,14 +112,20 @@ class SimGrippers:
             velocity_limit=np.full(6, cfg.max_speed),
             position_lower=lower,
             position_upper=upper,
+            max_separation=cfg.max_separation,
         )
+        self._grasps = np.array([m.equality(f"grasp_{g}").id for g in GRIPPER_NAMES], dtype=int)
 
     def positions(self) -> np.ndarray:
         """(6,) measured positions of both grippers, left then right, world frame."""
         return self._origin + self.world.data.qpos[self._qpos_adr]
 
     def state(self) -> RobotState:
-        return RobotState(q=self.positions(), stamp=self.world.time)
+        """q: (6,) measured positions; q_target: (6,) the actuator targets; grasped: (left, right)."""
+        d = self.world.data
+        return RobotState(q=self.positions(), stamp=self.world.time,
+                          q_target=self._origin + d.ctrl[self._actuators],
+                          grasped=tuple(bool(d.eq_active[k]) for k in self._grasps))
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         """Move the targets at velocity ``u`` (6,) m/s for ``dt`` s of simulated time."""
@@ -102,5 +137,5 @@ class SimGrippers:
         self.world.step(self.world.steps_for(dt), ctrl_rate=rate)
 
     def stop(self) -> None:
-        """Hold where the grippers are now."""
+        """Hold where the grippers are now (targets := measured positions); idempotent."""
         self.world.data.ctrl[self._actuators] = self.positions() - self._origin

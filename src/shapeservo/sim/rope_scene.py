@@ -128,8 +128,9 @@ def build_rope_world(cfg: RopeSceneConfig) -> SimWorld:
     return world
 
 
-def attach_connect(world: SimWorld, equality: str, body: str, flex: str, vertex: int) -> None:
-    """Retarget connect ``equality`` from ``body`` to vertex ``vertex`` of ``flex`` and activate it."""
+def attach_connect(world: SimWorld, equality: str, body: str, flex: str, vertex: int, pull: bool = False) -> None:
+    """Retarget connect ``equality`` from ``body`` to vertex ``vertex`` of ``flex`` and activate it:
+    held where it is now, or with ``pull`` drawn onto the body's origin (a grasp that slid there)."""
     m, d = world.model, world.data
     k = m.equality(equality).id
     g = m.body(body).id
@@ -138,6 +139,16 @@ def attach_connect(world: SimWorld, equality: str, body: str, flex: str, vertex:
         raise BadInput(f"no flex named {flex!r} in the model")
     vb = m.flex_vertbodyid[m.flex_vertadr[f] + vertex]
     m.eq_obj2id[k] = vb
-    m.eq_data[k, 0:3] = d.xmat[g].reshape(3, 3).T @ (d.xpos[vb] - d.xpos[g])
+    m.eq_data[k, 0:3] = 0.0 if pull else d.xmat[g].reshape(3, 3).T @ (d.xpos[vb] - d.xpos[g])
     m.eq_data[k, 3:6] = 0.0
     d.eq_active[k] = 1
+
+
+def release_connect(world: SimWorld, equality: str) -> None:
+    """Deactivate connect ``equality``: the gripper lets go of its vertex."""
+    world.data.eq_active[world.model.equality(equality).id] = 0
+
+
+def kick(world: SimWorld, speed: float = 1e11) -> None:
+    """Set every dof's velocity to ``speed``: the next step diverges (a physics blow-up)."""
+    world.data.qvel[:] = speed

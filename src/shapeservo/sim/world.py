@@ -35,10 +35,15 @@ class SimWorld:
         return float(self.data.time)
 
     def steps_for(self, seconds: float) -> int:
-        """Number of physics steps covering ``seconds`` (at least one)."""
+        """Number of physics steps in ``seconds``, which must be a whole multiple of the timestep
+        (a control tick of 1 ms on a 2 ms step would silently last 2 ms and double every time)."""
         if not np.isfinite(seconds) or seconds <= 0:
             raise BadInput(f"duration must be a positive number of seconds, got {seconds}")
-        return max(1, int(round(seconds / self.timestep)))
+        n = int(round(seconds / self.timestep))
+        if n < 1 or abs(n * self.timestep - seconds) > 1e-6 * max(seconds, self.timestep):
+            raise BadInput(f"duration {seconds:g} s is not a whole number of {self.timestep:g} s physics steps; "
+                           f"choose loop.rate_hz so that 1/rate_hz is a multiple of the timestep")
+        return n
 
     def step(self, n: int = 1, ctrl_rate: np.ndarray | None = None) -> None:
         """Advance ``n`` steps; ``ctrl_rate`` (nu,) is added to ``ctrl`` per second of simulated time.

@@ -7,8 +7,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from shapeservo.errors import BadInput
 from shapeservo.robots import Camera, Robot
-from shapeservo.types import Frame
+from shapeservo.types import Frame, ObjectInfo
 
 
 @dataclass(frozen=True)
@@ -19,6 +20,13 @@ class SuccessConfig:
     tolerance: float = 0.01
     hold_s: float = 2.0
     max_time_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        for name in ("tolerance", "max_time_s"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise BadInput(f"success.{name} must be a positive number, got {getattr(self, name)}")
+        if not (np.isfinite(self.hold_s) and 0 <= self.hold_s < self.max_time_s):
+            raise BadInput(f"success.hold_s must lie in [0, max_time_s), got {self.hold_s}")
 
 
 @dataclass(frozen=True)
@@ -31,13 +39,15 @@ class Goal:
 
 
 class Task(Protocol):
-    """A built episode world. ``reset`` puts it back to its start state."""
+    """A built episode world. ``reset`` puts it back to its start state; ``object_info`` holds the
+    object's facts the stages receive in their ``reset(info)``."""
 
     config: Any
     robot: Robot
     camera: Camera
     goal: Goal
     success: SuccessConfig
+    object_info: ObjectInfo
 
     def ground_truth(self) -> np.ndarray | None: ...
 

@@ -6,7 +6,7 @@ recorded after a seeded random gripper displacement (5-10 cm per axis) is reacha
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -14,8 +14,17 @@ from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers
-from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world, grasp_span
+from shapeservo.sim.rope_scene import (
+    RopeSceneConfig,
+    attach_connect,
+    build_rope_world,
+    grasp_span,
+    grasp_vertices,
+    kick,
+    release_connect,
+)
 from shapeservo.tasks import Goal, SuccessConfig
+from shapeservo.types import OBJECT_LABEL, ObjectInfo
 
 
 @dataclass(frozen=True)
@@ -40,7 +49,10 @@ class RopeReshapeConfig(RopeSceneConfig):
 
 
 class RopeReshapeTask:
-    """Builds the world, moves the grippers in to the start, records a goal, then resets."""
+    """Builds the world, moves the grippers in to the start, records a goal, then resets.
+
+    The grippers may never be farther apart than the rope between them (``grippers.max_separation``
+    defaults to that length), so no command stretches the rope."""
 
     config_class = RopeReshapeConfig
 
@@ -49,8 +61,12 @@ class RopeReshapeTask:
         self.seed = seed
         self.success = self.config.success
         c = self.config
+        self.object_info = ObjectInfo(kind="rope", label=OBJECT_LABEL, radius=c.object.radius)
         self.world = build_rope_world(c)
-        self.robot = SimGrippers(self.world, c.grippers)
+        grippers = c.grippers if c.grippers.max_separation is not None else \
+            replace(c.grippers, max_separation=grasp_span(c))
+        self.robot = SimGrippers(self.world, grippers)
+        self._grasp_model = (self.world.model.eq_obj2id.copy(), self.world.model.eq_data.copy())
         self.camera = SimCamera(self.world, c.camera, robot_bodies=tuple(f"gripper_{g}" for g in GRIPPER_NAMES))
         q = self.robot.state().q
         inward = (grasp_span(c) - c.grippers.start_separation) / 2
@@ -88,7 +104,26 @@ class RopeReshapeTask:
         return self.world.flex_vertices(0)
 
     def reset(self) -> None:
+        """The start state: grippers at the start, both grasps on their vertices."""
+        m = self.world.model
+        m.eq_obj2id[:], m.eq_data[:] = self._grasp_model  # a slip fault retargets the grasps
         self.world.set_state(self._start_state)
+
+    def release_grasp(self, gripper: int) -> None:
+        """Fault: gripper ``gripper`` (0 left, 1 right) lets go of the rope."""
+        release_connect(self.world, f"grasp_{GRIPPER_NAMES[gripper]}")
+
+    def slip_grasp(self, gripper: int, distance: float) -> None:
+        """Fault: the rope slides ``distance`` m through gripper ``gripper``, towards the rope's middle."""
+        first, last = grasp_vertices(self.config)
+        steps = max(1, int(round(distance / self.config.object.spacing)))
+        vertex = first + steps if gripper == 0 else last - steps
+        name = GRIPPER_NAMES[gripper]
+        attach_connect(self.world, f"grasp_{name}", f"gripper_{name}", "rope", vertex, pull=True)
+
+    def blow_up(self) -> None:
+        """Fault: a physics blow-up (every velocity set huge; the next step diverges)."""
+        kick(self.world)
 
     def close(self) -> None:
         self.camera.close()

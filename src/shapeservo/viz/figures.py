@@ -1,47 +1,59 @@
-"""Matplotlib figures of an episode, drawn headless (Agg)."""
+"""Matplotlib figures of an episode, drawn on an Agg canvas of their own (the caller's pyplot
+backend is left alone)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from shapeservo.types import EpisodeLog  # noqa: E402
+from shapeservo.metrics import feature_error_name
+from shapeservo.types import EpisodeLog
 
 AXES = ("x", "y", "z")
 
 
 def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float | None = None) -> Path:
-    """errors.png: total feature and ground-truth error, then both per world axis, against time."""
-    fig, (ax0, ax1, ax2) = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    """errors.png against servo time: the feature error (RMS per point) and the ground-truth error
+    (mean vertex distance), then per world axis where the feature is made of 3-d points.
+
+    Both errors share an axis in mm only when the feature's points are in metres; otherwise the
+    feature error gets its own axis in its own unit."""
+    points3 = log.feature_point_dim == 3 and log.feature_unit == "m"
+    fig = Figure(figsize=(7, 8 if points3 else 5.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3 if points3 else 2, 1, sharex=True)
     t = log.t
-    ax0.semilogy(t, log.feature_error * 1e3, label="feature ||s - s*||")
-    ax0.semilogy(t, log.gt_error * 1e3, label="ground truth (mean vertex)")
+    ax0 = axes[0]
+    name = feature_error_name(log)
+    if log.feature_unit == "m":
+        ax0.semilogy(t, log.feature_error * 1e3, label=f"feature: {name} [mm]")
+    else:
+        twin = ax0.twinx()
+        twin.semilogy(t, log.feature_error, color="C0", label=f"feature: {name}")
+        twin.set_ylabel(f"feature error {log.feature_unit}".strip())
+        twin.legend(loc="lower left", fontsize=8)
+    ax0.semilogy(t, log.gt_error * 1e3, color="C1", label="ground truth: mean vertex distance [mm]")
     if tolerance is not None:
-        ax0.axhline(tolerance * 1e3, color="k", ls="--", lw=0.8, label="success tolerance")
+        ax0.axhline(tolerance * 1e3, color="k", ls="--", lw=0.8, label="success tolerance (ground truth)")
     ax0.set_ylabel("error [mm]")
     ax0.legend(loc="upper right", fontsize=8)
-    if log.s.shape[1] % 3 == 0 and len(t):
-        per_axis = np.abs(log.s - log.s_goal).reshape(len(t), -1, 3).mean(axis=1)
-        for i, a in enumerate(AXES):
-            ax1.plot(t, per_axis[:, i] * 1e3, label=a)
-        ax1.set_ylabel("feature |e| per axis [mm]")
-        ax1.legend(loc="upper right", fontsize=8)
-    if log.gt_axis_error is not None and len(t):
-        for i, a in enumerate(AXES):
-            ax2.plot(t, log.gt_axis_error[:, i] * 1e3, label=a)
-        ax2.set_ylabel("ground truth |e| per axis [mm]")
-        ax2.legend(loc="upper right", fontsize=8)
-    ax2.set_xlabel("servo time [s]")
-    for ax in (ax1, ax2):
+    panels = [("ground truth |e| per axis [mm]", log.gt_axis_error)]
+    if points3 and len(t):
+        feature_axis = np.abs(log.s - log.s_goal).reshape(len(t), -1, 3).mean(axis=1)
+        panels.insert(0, ("feature |e| per axis, mean over points [mm]", feature_axis))
+    for ax, (label, values) in zip(axes[1:], panels):
+        if values is not None and len(t):
+            for i, a in enumerate(AXES):
+                ax.plot(t, values[:, i] * 1e3, label=a)
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_ylabel(label)
         ax.set_yscale("symlog", linthresh=1.0)
+    axes[-1].set_xlabel("servo time [s]")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from shapeservo.errors import ShapeServoError
+from shapeservo.metrics import feature_error_name
 from shapeservo.types import EpisodeLog
 
 
@@ -18,14 +19,15 @@ def log_episode(log: EpisodeLog, path: Path, name: str = "shapeservo") -> Path:
         raise ShapeServoError("--rerun needs rerun-sdk: pip install 'shapeservo[rerun]'") from exc
     rec = rr.RecordingStream(application_id="shapeservo", recording_id=name)
     rec.save(str(path))
-    if log.s_goal.size % 3 == 0:
+    points3 = log.feature_point_dim == 3
+    if points3:
         rec.log("world/goal", rr.Points3D(log.s_goal.reshape(-1, 3), colors=[0, 200, 0], radii=0.004),
                 static=True)
     for i, t in enumerate(log.t):
         rec.set_time("servo", duration=float(t))
-        if log.s.shape[1] % 3 == 0 and np.all(np.isfinite(log.s[i])):
+        if points3 and np.all(np.isfinite(log.s[i])):
             rec.log("world/feature", rr.Points3D(log.s[i].reshape(-1, 3), colors=[220, 80, 20], radii=0.004))
-        rec.log("error/feature_m", rr.Scalars(float(log.feature_error[i])))
+        rec.log(f"error/{feature_error_name(log)}", rr.Scalars(float(log.feature_error[i])))
         rec.log("error/ground_truth_m", rr.Scalars(float(log.gt_error[i])))
         rec.log("command/u", rr.Scalars(log.u[i]))
     rec.flush()
