@@ -31,6 +31,7 @@ FAULTS: dict[str, tuple[str, ...]] = {
     "grasp slips 4 cm at 1 s": ("faults.slip_at_s=1.0",),
     "grasp released at 1 s": ("faults.release_at_s=1.0",),
     "physics blow-up at 1 s": ("faults.blowup_at_s=1.0",),
+    "no fault, servo asks 10x the robot's speed limit": ("controller.max_speed=1.0",),
 }
 
 

@@ -147,7 +147,7 @@ def object_masks(draw: st.DrawFn, h: int, w: int, hostile: bool) -> np.ndarray:
     elif kind == "full":
         mask[:] = True
     elif kind == "rect":
-        r0, c0 = rng.integers(0, h // 2), rng.integers(0, w // 2)
+        r0, c0 = rng.integers(0, h // 2 + 1), rng.integers(0, w // 2 + 1)
         mask[r0:r0 + rng.integers(h // 4 + 1, h + 1), c0:c0 + rng.integers(w // 4 + 1, w + 1)] = True
     elif kind == "band":
         mask[max(0, h // 2 - 3):h // 2 + 3] = True

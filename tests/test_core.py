@@ -169,3 +169,15 @@ def test_importing_figures_leaves_the_pyplot_backend_alone(tmp_path):
     from shapeservo.viz.figures import plot_errors
 
     assert plot_errors(_point_log(8, 0.002), tmp_path / "e.png", tolerance=0.01).stat().st_size > 1000
+
+
+def test_as_array_refuses_complex_ragged_and_overflowing_values():
+    from shapeservo.types import as_array
+
+    for bad in ([1 + 2j], [[1, 2], [3]], [10**400], "abc"):
+        with pytest.raises(BadInput):
+            as_array("x", bad, (None,))
+    with pytest.raises(BadInput, match="fx"):
+        from shapeservo.types import CameraIntrinsics
+
+        CameraIntrinsics.from_fovy(64, 48, 0.0)  # fx = inf

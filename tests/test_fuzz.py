@@ -178,8 +178,8 @@ def percepts(draw: st.DrawFn) -> dict[str, Any]:
     place, far away, on the cloud or anywhere; the cloud's points; the ground-truth vertices."""
     points = draw(cloud_points())
     T = draw(poses())
-    if draw(st.booleans()) and isinstance(points, np.ndarray) and points.ndim == 2 and len(points):
-        T[:3, 3] = points[0] if points.shape[1:] == (3,) else T[:3, 3]
+    if draw(st.booleans()) and isinstance(points, np.ndarray) and points.ndim == 2 and points.shape[1:] == (3,):
+        T[:3, 3] = points[0] if len(points) else T[:3, 3]
     vertices = points if draw(st.booleans()) else draw(cloud_points())
     return {"T_world_cam": T, "points": points, "vertices": vertices, "calls": draw(st.integers(1, 3))}
 
@@ -259,7 +259,7 @@ def model_sessions(draw: st.DrawFn) -> dict[str, Any]:
             k = draw(st.integers(0, 3 * n))
             args = (draw(float_arrays((k, m))), draw(float_arrays((k, n))))
         calls.append((op, args))
-    return {"fit": (ds, du), "calls": calls, "J": J}
+    return {"fit": (ds, du), "calls": calls}
 
 
 def fitted_sizes(args: tuple[Any, Any]) -> tuple[int, int]:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shapeservo.bench.runner import Method, resolve, run_one
-from shapeservo.errors import SimulationDiverged
+from shapeservo.errors import BadInput, SimulationDiverged
 from shapeservo.perception.backproject import backproject
 from shapeservo.sim.camera import CameraConfig, SimCamera, camera_xml
 from shapeservo.sim.world import SimWorld
@@ -105,3 +105,29 @@ def test_a_task_that_cannot_be_built_is_a_recorded_failure(tmp_path):
     assert m["success"] is False and m["failure_reason"].startswith("build/task: BadInput: rope-reshape: no goal")
     folder = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo" / "seed105"
     assert json.loads((folder / "metrics.json").read_text())["failure_reason"] == m["failure_reason"]
+
+
+def test_a_tick_that_is_not_whole_physics_steps_is_a_clear_failure(tmp_path):
+    m = _run("oracle-vertices", 106, tmp_path, ("loop.rate_hz=1000",))
+    assert not m["success"] and "whole number of 0.002 s physics steps" in m["failure_reason"]
+    assert m["failure_reason"].startswith("explore/robot: BadInput")
+
+
+def test_the_rope_task_hands_its_radius_and_label_to_the_stages():
+    from shapeservo.features.rope_curve import RopeCurveFeature
+    from shapeservo.tasks.rope_reshape import RopeReshapeTask
+    from shapeservo.types import OBJECT_LABEL
+
+    run = resolve("rope-reshape-v0", Method(), 0, (*SMALL_SIM, "object.radius=0.009", "camera.width=64",
+                                                   "camera.height=48"))
+    task = RopeReshapeTask(run.configs["task"], seed=0)
+    try:
+        assert task.object_info.radius == 0.009 and task.object_info.label == OBJECT_LABEL
+        assert task.robot.command_space.max_separation == pytest.approx(0.72)
+    finally:
+        task.close()
+    with pytest.raises(BadInput, match="spacing"):
+        resolve("rope-reshape-v0", Method(), 0, ("object.radius=0.012",))
+    feature = RopeCurveFeature()
+    feature.reset(task.object_info)
+    assert feature.surface_offset == pytest.approx(np.pi / 4 * 0.009)

@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 
 from shapeservo.errors import BadInput
-from shapeservo.registry import check_number
+from shapeservo.types import check_number
 
 # No camera or workspace reaches a kilometre, let alone this; beyond it the cloud is garbage.
 MAX_COORDINATE = 1e6

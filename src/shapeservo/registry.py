@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import difflib
 import importlib
-import math
-import numbers
 from collections.abc import Callable, Iterator
 from typing import Any, Generic, TypeVar
 
-from shapeservo.errors import BadInput, DuplicateName, UnknownName
+from shapeservo.errors import DuplicateName, UnknownName
 
 T = TypeVar("T")
 
@@ -69,27 +67,6 @@ TRACKERS: Registry[Any] = Registry("tracker")
 FEATURES: Registry[Any] = Registry("feature")
 MODELS: Registry[Any] = Registry("model")
 CONTROLLERS: Registry[Any] = Registry("controller")
-
-
-def check_number(
-    name: str,
-    value: Any,
-    *,
-    integer: bool = False,
-    at_least: float | None = None,
-    above: float | None = None,
-    at_most: float | None = None,
-) -> None:
-    """Raise BadInput naming ``name`` unless ``value`` is a finite real number (an integer when
-    ``integer``; never a bool) with ``at_least <= value``, ``above < value`` and ``value <= at_most``."""
-    bounds = [f"{op} {b:g}" for op, b in ((">=", at_least), (">", above), ("<=", at_most)) if b is not None]
-    want = " and ".join(bounds)
-    want = ("an integer" if integer else "a finite number") + (f" {want}" if want else "")
-    ok = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
-    ok = ok and (isinstance(value, numbers.Integral) or math.isfinite(value))
-    ok = ok and (at_least is None or value >= at_least) and (above is None or value > above)
-    if not (ok and (at_most is None or value <= at_most)):
-        raise BadInput(f"{name} must be {want}, got {value!r}")
 
 
 def _register_builtins() -> None:

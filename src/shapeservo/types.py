@@ -7,6 +7,8 @@ Camera frames use the OpenCV convention (x right, y down, z forward).
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,8 +33,10 @@ def as_array(
     ``None`` in ``shape`` matches any length. Raises BadInput naming ``name`` otherwise.
     """
     try:
+        if np.iscomplexobj(value) and np.dtype(dtype).kind != "c":
+            raise TypeError("complex values")  # numpy would drop the imaginary part with a warning
         arr = np.array(value, dtype=dtype, copy=True)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise BadInput(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})") from exc
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
@@ -41,6 +45,27 @@ def as_array(
         raise BadInput(f"{name}: contains non-finite values")
     arr.setflags(write=False)
     return arr
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    integer: bool = False,
+    at_least: float | None = None,
+    above: float | None = None,
+    at_most: float | None = None,
+) -> None:
+    """Raise BadInput naming ``name`` unless ``value`` is a finite real number (an integer when
+    ``integer``; never a bool) with ``at_least <= value``, ``above < value`` and ``value <= at_most``."""
+    bounds = [f"{op} {b:g}" for op, b in ((">=", at_least), (">", above), ("<=", at_most)) if b is not None]
+    want = " and ".join(bounds)
+    want = ("an integer" if integer else "a finite number") + (f" {want}" if want else "")
+    ok = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
+    ok = ok and (isinstance(value, numbers.Integral) or math.isfinite(value))
+    ok = ok and (at_least is None or value >= at_least) and (above is None or value > above)
+    if not (ok and (at_most is None or value <= at_most)):
+        raise BadInput(f"{name} must be {want}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -57,8 +82,10 @@ class CameraIntrinsics:
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
             raise BadInput(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
-        if not (self.fx > 0 and self.fy > 0):
-            raise BadInput(f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        for name in ("fx", "fy"):
+            check_number(f"intrinsics.{name}", getattr(self, name), above=0)
+        for name in ("cx", "cy"):
+            check_number(f"intrinsics.{name}", getattr(self, name))
 
     @classmethod
     def from_fovy(cls, width: int, height: int, fovy_deg: float) -> CameraIntrinsics:

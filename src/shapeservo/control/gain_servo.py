@@ -9,8 +9,7 @@ import numpy as np
 from shapeservo.control import saturate
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.models import DeformationModel
-from shapeservo.registry import check_number
-from shapeservo.types import as_array
+from shapeservo.types import as_array, check_number
 
 
 @dataclass(frozen=True)

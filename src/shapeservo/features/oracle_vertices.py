@@ -9,8 +9,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.features.curves import resample_by_arc_length
-from shapeservo.registry import check_number
-from shapeservo.types import ObjectInfo, Percept
+from shapeservo.types import ObjectInfo, Percept, check_number
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,7 @@ from scipy.spatial import cKDTree
 from shapeservo.cloud_ops import voxel_downsample
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.features.curves import orient, resample_by_arc_length, smooth_polyline
-from shapeservo.registry import check_number
-from shapeservo.types import ObjectInfo, Percept
+from shapeservo.types import ObjectInfo, Percept, check_number
 
 # A rope seen past occluders falls into a few pieces; bridging is quadratic in their number, and
 # a cloud in hundreds of separate pieces is not a rope.

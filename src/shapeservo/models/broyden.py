@@ -11,7 +11,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.models.jacobian import JacobianModel, least_squares_jacobian
-from shapeservo.registry import check_number
+from shapeservo.types import check_number
 
 
 @dataclass(frozen=True)

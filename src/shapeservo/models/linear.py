@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shapeservo.models.jacobian import JacobianModel, least_squares_jacobian
-from shapeservo.registry import check_number
+from shapeservo.types import check_number
 
 
 @dataclass(frozen=True)

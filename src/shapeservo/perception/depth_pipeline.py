@@ -11,8 +11,7 @@ from shapeservo.errors import BadInput
 from shapeservo.perception.backproject import backproject
 from shapeservo.perception.masks import depth_range_mask, hsv_depth_mask, segmentation_mask
 from shapeservo.perception.resample import resample
-from shapeservo.registry import check_number
-from shapeservo.types import Frame, ObjectInfo, PointCloud
+from shapeservo.types import Frame, ObjectInfo, PointCloud, check_number
 
 
 @dataclass(frozen=True)

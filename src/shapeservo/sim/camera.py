@@ -10,11 +10,11 @@ import numpy as np
 
 from shapeservo.errors import BadInput, RenderingUnavailable
 from shapeservo.sim.world import SimWorld
-from shapeservo.types import CameraIntrinsics, Frame
+from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame
 
-# Segmentation labels written into Frame.segmentation: 0 background, 1 the manipulated object,
-# 2 the robot. Perception selects OBJECT_LABEL.
-BACKGROUND_LABEL, OBJECT_LABEL, ROBOT_LABEL = 0, 1, 2
+# Segmentation labels written into Frame.segmentation: 0 background, OBJECT_LABEL (types.py, the one
+# definition; a task hands it to perception in its ObjectInfo) the manipulated object, 2 the robot.
+BACKGROUND_LABEL, ROBOT_LABEL = 0, 2
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
 

@@ -42,6 +42,9 @@ class RopeConfig:
             raise BadInput("rope length, radius and mass must be positive")
         if not self.stiffness_scale > 0:
             raise BadInput(f"rope.stiffness_scale must be positive, got {self.stiffness_scale}")
+        if not 2 * self.radius < self.spacing:  # MuJoCo: "Spacing must be larger than geometry size"
+            raise BadInput(f"object.radius {self.radius} m needs a vertex spacing above {2 * self.radius} m; "
+                           f"length / (vertices - 1) is {self.spacing:.4g} m")
 
     @property
     def spacing(self) -> float:
