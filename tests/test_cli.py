@@ -59,45 +59,59 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
         assert "Traceback" not in proc.stderr
 
 
-def test_a_sweep_records_an_episode_that_raises_and_goes_on(tmp_path, monkeypatch):
+def fake_episode(job):
+    """A worker's episode for the sweep tests: seed 1 raises, seed 2 kills its worker process."""
+    import os
+
+    if job[2] == 1:
+        raise IndexError("a bug in one episode")
+    if job[2] == 2:
+        os._exit(3)
+    return {"task": job[0], "model": job[1].model, "feature": job[1].feature, "controller": job[1].controller,
+            "seed": job[2], "success": True, "failure_reason": None, "latency_ms": {}}
+
+
+def test_a_dead_worker_is_blamed_alone_and_the_sweep_goes_on():
+    from shapeservo.bench.runner import Method
+    from shapeservo.bench.sweep import run_jobs
+
+    jobs = [("rope-reshape-v0", Method(), seed, (), "unused") for seed in range(5)]
+    results = run_jobs(jobs, workers=2, episode=fake_episode)
+    assert [r["seed"] for r in results] == [0, 1, 2, 3, 4]
+    assert [r["success"] for r in results] == [True, False, False, True, True]
+    assert results[1]["failure_reason"] == "episode: IndexError: a bug in one episode"
+    assert results[2]["failure_reason"].startswith("episode: BrokenProcessPool")
+
+
+def test_a_sweep_writes_every_row_and_the_tracebacks(tmp_path, monkeypatch):
     from shapeservo.bench import sweep
     from shapeservo.bench.runner import Method
 
-    def flaky(job):
-        if job[2] == 1:
-            raise IndexError("a bug in one episode")
-        return {"task": job[0], "model": job[1].model, "feature": job[1].feature, "controller": job[1].controller,
-                "seed": job[2], "success": True, "failure_reason": None, "latency_ms": {}}
-
-    class InlinePool:  # the pool runs jobs in this process, so the monkeypatched episode is used
-        def __init__(self, *a, **k):
-            pass
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def submit(self, fn, job):
-            from concurrent.futures import Future
-
-            f = Future()
+    def inline(jobs, workers, desc):
+        out = []
+        for job in jobs:
             try:
-                f.set_result(fn(job))
+                out.append(fake_episode(job) if job[2] != 2 else sweep.failed_metrics(job, RuntimeError("died")))
             except Exception as exc:
-                f.set_exception(exc)
-            return f
+                out.append(sweep.failed_metrics(job, exc))
+        return out
 
-    monkeypatch.setattr(sweep, "ProcessPoolExecutor", InlinePool)
-    monkeypatch.setattr(sweep, "_episode", lambda job: sweep.failed_metrics(job, IndexError("x")) if job[2] == 2
-                        else flaky(job))
+    monkeypatch.setattr(sweep, "run_jobs", inline)
     rows = sweep.run_sweep("rope-reshape-v0", [Method()], [0, 1, 2], tmp_path, workers=1)
     assert [r["seed"] for r in rows] == [0, 1, 2]
-    assert rows[1]["failure_reason"] == "episode: IndexError: a bug in one episode"
-    assert rows[2]["failure_reason"] == "episode: IndexError: x"
     assert len(list(csv.DictReader(open(tmp_path / "results.csv")))) == 3
     assert "seed 1: episode: IndexError" in (tmp_path / "summary.md").read_text()
+    assert "IndexError: a bug in one episode" in (tmp_path / "failures.txt").read_text()
+
+
+def test_feature_error_headers_follow_the_metric_names():
+    from shapeservo.bench.sweep import feature_error_header
+
+    assert feature_error_header("steady_state_feature_point_rms_m") == (
+        "steady-state feature error, RMS per point [mm]", 1e3)
+    assert feature_error_header("steady_state_feature_point_rms_px")[0].endswith("RMS per point [px]")
+    assert feature_error_header("steady_state_feature_component_rms") == (
+        "steady-state feature error, RMS per component", 1.0)
 
 
 @pytest.mark.sim

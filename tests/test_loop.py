@@ -225,8 +225,122 @@ def test_a_frozen_camera_gives_stale_frame_events_and_zero_commands():
 
     task.camera.capture = capture
     log = run(task)
-    stale = [text for _, text in log.events if "not newer" in text or "old" in text]
+    stale = [t for t, text in log.events if "not newer" in text or "old" in text]
     assert len(stale) == 4 and log.failure_reason is None
+    on_stale = np.isin(log.t, stale)
+    assert on_stale.sum() == 4 and np.all(log.u[on_stale] == 0) and np.all(np.isnan(log.s[on_stale]))
+
+
+def test_delayed_frames_are_stale_beyond_max_frame_age():
+    from shapeservo.faults import FaultConfig, with_faults
+
+    task, plant = make_task()
+    ok = run(with_faults(task, FaultConfig(delay_frames=1)), max_frame_age_s=0.15)  # 0.1 s old: accepted
+    assert ok.failure_reason is None and not np.isnan(ok.s).any()
+    task, plant = make_task()
+    late = run(with_faults(task, FaultConfig(delay_frames=2)), max_frame_age_s=0.15)  # 0.2 s old
+    assert late.failure_reason == "bad_frames" and len(late.t) == 0
+    stale = [text for _, text in late.events if text.startswith("bad frame")]
+    assert len(stale) == 20 and all("old" in text or "not newer" in text for text in stale)
+
+
+def test_frame_stamps_that_are_not_times_or_in_the_future_are_refused_and_not_kept():
+    from shapeservo.errors import StaleFrame
+
+    gate = FrameGate(max_age_s=0.15)
+    for stamp in (float("nan"), 5.0):
+        with pytest.raises(StaleFrame):
+            gate.check(plane_frame(stamp=stamp), now=1.0)
+    assert gate.last_stamp is None
+    gate.check(plane_frame(stamp=1.0), now=1.0)
+
+
+class Broken:
+    """Wraps the plant task and breaks one thing, the way a buggy stage or robot would."""
+
+    @staticmethod
+    def controller_returns_text(task, plant):
+        class Text(GainServo):
+            def __call__(self, s, q, t, model):
+                return "fast"
+
+        return {"controller": Text()}, "servo/control: ValueError"
+
+    @staticmethod
+    def feature_returns_text(task, plant):
+        class Text(VertexFeature):
+            def __call__(self, percept):
+                return ["x"] * 24
+
+        return {"feature": Text()}, "goal/feature: ValueError"
+
+    @staticmethod
+    def ground_truth_raises(task, plant):
+        def ground_truth():
+            raise RuntimeError("gt bug")
+
+        task.ground_truth = ground_truth
+        return {}, "explore/task: RuntimeError: gt bug"
+
+    @staticmethod
+    def reset_raises(task, plant):
+        def reset():
+            raise RuntimeError("reset bug")
+
+        task.reset = reset
+        return {}, "setup/task: RuntimeError: reset bug"
+
+    @staticmethod
+    def feature_without_reset(task, plant):
+        class NoReset:
+            dim, point_dim, unit = 24, 3, "m"
+
+            def fit(self, percepts):
+                pass
+
+            def __call__(self, percept):
+                return np.asarray(percept.gt_vertices).ravel()
+
+        return {"feature": NoReset()}, "setup/feature: AttributeError"
+
+
+@pytest.mark.parametrize("how", [n for n in vars(Broken) if not n.startswith("_")])
+def test_nothing_escapes_the_episode_and_the_robot_is_stopped(how):
+    task, plant = make_task()
+    kwargs, reason = getattr(Broken, how)(task, plant)
+    log = run(task, **kwargs)
+    assert log.failure_reason.startswith(reason), log.failure_reason
+    assert plant.stops >= 1
+
+
+def test_a_robot_that_cannot_stop_is_recorded_not_raised():
+    task, plant = make_task()
+
+    def stop():
+        raise ConnectionError("robot link down")
+
+    plant.stop = stop
+    log = run(task)
+    assert any("stop failed: ConnectionError" in text for _, text in log.events)
+    assert log.failure_reason == "stop/robot: ConnectionError: robot link down"
+
+
+def test_the_watchdog_is_armed_for_the_servo_only():
+    task, plant = make_task()
+
+    class SlowFit(BroydenJacobian):
+        def fit(self, ds, du):
+            import time
+
+            time.sleep(0.5)  # longer than the watchdog: must not stop the robot during setup
+            super().fit(ds, du)
+
+    perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01))
+    cfg = LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1, return_settle_s=0.1, min_time_s=10.0,
+                     watchdog_s=0.3)
+    log = run_episode(task, perception, VertexFeature(), SlowFit(), GainServo(), cfg)
+    assert not any("watchdog" in text for _, text in log.events)
+    assert log.failure_reason is None
 
 
 def test_loop_config_rejects_nonsense():

@@ -160,6 +160,7 @@ def test_non_finite_state_sends_zero_and_stops(q, q_target):
     safety = Safety(robot)
     assert np.array_equal(safety.apply(np.full(6, 0.01), 0.1), np.zeros(6))
     assert robot.stops == 1 and [e.kind for e in safety.events] == ["non_finite_state"]
+    assert robot.sent == []  # nothing is stepped from a non-finite state
 
 
 def test_two_dimensional_nan_state_is_zero_not_nan():

@@ -21,6 +21,9 @@ from shapeservo.robots import Camera, Robot
 from shapeservo.tasks import Task
 from shapeservo.types import Frame, RobotState
 
+FAULT_STREAM = 2  # the faults' random stream: SeedSequence(seed, spawn_key=(2,)), apart from the others
+MAX_DELAY_FRAMES = 1000
+
 
 @dataclass(frozen=True)
 class FaultConfig:
@@ -51,11 +54,13 @@ class FaultConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise BadInput(f"faults.{name} must lie in [0, 1], got {value}")
-        if self.delay_frames < 0 or self.huge_depth_every < 0 or self.gripper < 0:
-            raise BadInput("faults.delay_frames, huge_depth_every and gripper must be >= 0")
+        if not 0 <= self.delay_frames <= MAX_DELAY_FRAMES:
+            raise BadInput(f"faults.delay_frames must lie in [0, {MAX_DELAY_FRAMES}], got {self.delay_frames}")
+        if self.huge_depth_every < 0 or self.gripper < 0:
+            raise BadInput("faults.huge_depth_every and faults.gripper must be >= 0")
         if not (np.isfinite(self.depth_noise_std) and self.depth_noise_std >= 0):
             raise BadInput(f"faults.depth_noise_std must be a number >= 0, got {self.depth_noise_std}")
-        if not self.slip_distance > 0:
+        if not (np.isfinite(self.slip_distance) and self.slip_distance > 0):
             raise BadInput(f"faults.slip_distance must be positive, got {self.slip_distance}")
         for name in ("release_at_s", "slip_at_s", "blowup_at_s"):
             value = getattr(self, name)
@@ -89,7 +94,7 @@ class FaultyCamera:
 
     def reset(self) -> None:
         self.injected: list[tuple[float, str]] = []
-        self._rng = np.random.default_rng(self.cfg.seed)
+        self._rng = np.random.default_rng(np.random.SeedSequence(self.cfg.seed, spawn_key=(FAULT_STREAM,)))
         self._history: deque[Frame] = deque(maxlen=self.cfg.delay_frames + 1)
         self._last: Frame | None = None
         self._count = 0
@@ -97,10 +102,13 @@ class FaultyCamera:
     def capture(self) -> Frame:
         c, rng = self.cfg, self._rng
         self._count += 1
-        # one draw of each kind per capture, whatever happens, so a seed fixes the whole sequence
-        drop, freeze = rng.random() < c.drop_prob, rng.random() < c.freeze_prob
         self._history.append(self.camera.capture())
         frame = self._history[0]
+        # every draw of an enabled fault happens on every capture, so switching one fault on does
+        # not change the others' sequences
+        drop, freeze = rng.random() < c.drop_prob, rng.random() < c.freeze_prob
+        noise = rng.normal(0.0, c.depth_noise_std, frame.depth.shape) if c.depth_noise_std > 0 else None
+        holes = rng.random(frame.depth.shape) < c.hole_fraction if c.hole_fraction > 0 else None
         if freeze and self._last is not None:
             self.injected.append((frame.stamp, "camera froze"))
             return self._last
@@ -108,10 +116,10 @@ class FaultyCamera:
             self.injected.append((frame.stamp, "frame dropped"))
             raise FrameDropped(f"camera: capture {self._count} delivered no frame")
         depth = np.array(frame.depth)
-        if c.depth_noise_std > 0:
-            depth = np.where(depth > 0, depth + rng.normal(0.0, c.depth_noise_std, depth.shape), depth)
-        if c.hole_fraction > 0:
-            depth[rng.random(depth.shape) < c.hole_fraction] = 0.0
+        if noise is not None:
+            depth = np.where(depth > 0, depth + noise, depth)
+        if holes is not None:
+            depth[holes] = 0.0
         if c.huge_depth_every and self._count % c.huge_depth_every == 0:
             depth[:] = c.huge_depth
             self.injected.append((frame.stamp, f"depth {c.huge_depth:g} m on every pixel"))
@@ -126,7 +134,7 @@ class FaultyRobot:
     """Robot protocol over ``robot`` that fires the timed faults of ``cfg`` on ``target`` once the
     servo time (robot clock minus the armed t0) reaches them."""
 
-    def __init__(self, robot: Robot, target: Any, cfg: FaultConfig) -> None:
+    def __init__(self, robot: Robot, target: FaultTarget, cfg: FaultConfig) -> None:
         self.robot = robot
         self.command_space = robot.command_space
         self.target = target
@@ -187,6 +195,9 @@ class FaultyTask:
         missing = [m for m in ("release_grasp", "slip_grasp", "blow_up") if not hasattr(self.task, m)]
         if timed and missing:
             raise ConfigError(f"faults {timed}: task {type(self.task).__name__} cannot inject them (no {missing})")
+        grasped = self.task.robot.state().grasped
+        if timed and grasped is not None and self.cfg.gripper >= len(grasped):
+            raise ConfigError(f"faults.gripper {self.cfg.gripper}: the robot has {len(grasped)} grippers")
         self.camera = FaultyCamera(self.task.camera, self.cfg)
         self.robot = FaultyRobot(self.task.robot, self.task, self.cfg)
 

@@ -42,6 +42,7 @@ from shapeservo.tasks import Task, mean_vertex_error
 from shapeservo.types import EpisodeLog, Frame, ObjectInfo, Percept, RobotState
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
+EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
 R = TypeVar("R")
 
 
@@ -52,11 +53,12 @@ class LoopConfig:
     holds and at least ``min_time_s`` s have passed (``stop_on_success``), or at the task's limit.
 
     max_bad_frames: that many consecutive bad frames end the episode. max_frame_age_s: a frame
-    older than this (robot clock minus frame stamp) is stale. max_feature_jump: a change of the
-    feature between consecutive good frames larger than this (RMS per point, in the feature's
-    unit) is treated as a lost or slipped grasp for that tick: zero command, no model update;
-    None disables it. watchdog_s: Safety stops the robot when no command came for that long
-    (wall clock); None disables it.
+    older than this (robot clock minus frame stamp), or stamped ahead of the robot's clock by more,
+    is stale. max_feature_jump_m: a feature in metres that moves more than this between
+    consecutive good frames (RMS per point) is treated as a slipped grasp for that tick: zero
+    command, no model update; None disables it (features in other units are not checked).
+    watchdog_s: during the servo, Safety stops the robot when no command came for that long (wall
+    clock); None disables it.
     """
 
     rate_hz: float = 10.0
@@ -67,7 +69,7 @@ class LoopConfig:
     return_settle_s: float = 1.0
     max_bad_frames: int = 20
     max_frame_age_s: float = 0.15
-    max_feature_jump: float | None = 0.03
+    max_feature_jump_m: float | None = 0.03
     stop_on_success: bool = True
     min_time_s: float = 10.0
     watchdog_s: float | None = 5.0
@@ -84,7 +86,7 @@ class LoopConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise BadInput(f"loop.{name} must be a number >= 0, got {value}")
-        for name in ("max_feature_jump", "watchdog_s"):
+        for name in ("max_feature_jump_m", "watchdog_s"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
                 raise BadInput(f"loop.{name} must be positive or null, got {value}")
@@ -119,6 +121,10 @@ class FrameGate:
     last_stamp: float | None = None
 
     def check(self, frame: Frame, now: float) -> None:
+        if not np.isfinite(frame.stamp):
+            raise StaleFrame(f"frame stamp {frame.stamp} is not a time")
+        if frame.stamp - now > self.max_age_s:
+            raise StaleFrame(f"frame stamp {frame.stamp:.3f} s lies ahead of the robot's clock {now:.3f} s")
         if self.last_stamp is not None and not frame.stamp > self.last_stamp:
             raise StaleFrame(f"frame stamp {frame.stamp:.3f} s is not newer than the last one {self.last_stamp:.3f} s")
         if now - frame.stamp > self.max_age_s:
@@ -139,18 +145,38 @@ def observe(task: Task, perception: Perception, feature: Feature, timer: dict[st
         gate.check(frame, now)
     cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
     t2 = time.perf_counter()
-    percept = Percept(frame=frame, cloud=cloud, gt_vertices=task.ground_truth())
-    s = call_stage("feature", feature, percept, tolerate=(BadInput,))
+    percept = Percept(frame=frame, cloud=cloud, gt_vertices=call_stage("task", task.ground_truth))
+    s = read_feature(feature, percept, tolerate=(BadInput,))
     t3 = time.perf_counter()
     timer["render"], timer["perception"], timer["feature"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
-    s = np.asarray(s, dtype=float)
-    if s.shape != (feature.dim,) or not np.all(np.isfinite(s)):
-        raise BadInput(f"feature: expected {feature.dim} finite values, got shape {s.shape}")
     return s, percept
 
 
-def check_grasp(state: RobotState) -> None:
-    """Raise GraspLost when the robot reports a gripper that no longer holds the object."""
+def as_output(stage: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A stage's output as a float array of ``shape``; StageFailed(stage) when it is not one (a
+    stage returning text or the wrong size is a bug, not a bad frame)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise StageFailed(stage, exc) from exc
+    if arr.shape != shape:
+        raise StageFailed(stage, BadInput(f"returned shape {arr.shape}, expected {shape}"))
+    return arr
+
+
+def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseException], ...] = ()) -> np.ndarray:
+    """s (m,) of ``percept``; a non-finite s is a BadInput (a bad frame), a malformed one StageFailed."""
+    s = as_output("feature", call_stage("feature", feature, percept, tolerate=tolerate), (feature.dim,))
+    if not np.all(np.isfinite(s)):
+        raise BadInput(f"feature: non-finite values in {s}")
+    return s
+
+
+def check_state(state: RobotState) -> None:
+    """Raise GraspLost when the robot reports a gripper that no longer holds the object, and
+    StageFailed("robot") when its state is not finite (Safety then refuses to move it)."""
+    if not (np.all(np.isfinite(state.q)) and (state.q_target is None or np.all(np.isfinite(state.q_target)))):
+        raise StageFailed("robot", BadInput(f"non-finite robot state q={state.q}, q_target={state.q_target}"))
     if state.grasped is not None and not all(state.grasped):
         lost = [i for i, g in enumerate(state.grasped) if not g]
         raise GraspLost(f"gripper(s) {lost} report no grasp at t={state.stamp:.3f} s")
@@ -222,7 +248,7 @@ class Recorder:
 
 def ground_truth_error(task: Task) -> tuple[float, np.ndarray]:
     """Mean vertex error (m) and mean absolute error per world axis (3,) now; NaN without ground truth."""
-    vertices, goal = task.ground_truth(), task.goal.vertices
+    vertices, goal = call_stage("task", task.ground_truth), task.goal.vertices
     if vertices is None or goal is None:
         return np.nan, np.full(3, np.nan)
     return mean_vertex_error(vertices, goal), np.mean(np.abs(vertices - goal), axis=0)
@@ -281,7 +307,7 @@ class Episode:
             offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
             call_stage("robot", move_to, robot, q0 + offset, cfg.explore_speed, self.dt)
             call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt)
-            check_grasp(robot.state())
+            check_state(robot.state())
             qs.append(robot.state().q)
             ss.append(self.read_settled("explore"))
         call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
@@ -299,7 +325,8 @@ class Episode:
             if s_prev is not None and q_prev is not None:
                 call_stage("model", self.model.observe, s, q, s - s_prev, q - q_prev, tolerate=tolerated)
             tc = time.perf_counter()
-            u = np.asarray(call_stage("control", self.controller, s, q, t, self.model, tolerate=tolerated), float)
+            u = as_output("control", call_stage("control", self.controller, s, q, t, self.model, tolerate=tolerated),
+                          q.shape)
         except tolerated as exc:
             self.events.append((t, f"zero command: {exc}"))
             u = np.zeros(len(q))
@@ -333,7 +360,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     fitted on the exploration, then the servo runs until success has held (after ``min_time_s``)
     or the task's time limit. The robot is stopped on every exit path."""
     cfg = cfg or LoopConfig()
-    robot = Safety(task.robot, watchdog_s=cfg.watchdog_s)
+    robot = Safety(task.robot)  # its watchdog is armed when the servo starts
     ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
                  Recorder(feature.dim, robot.command_space.dim, feature.point_dim, feature.unit))
     info: dict[str, Any] = {"success_time_s": None}
@@ -342,39 +369,40 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     phase, failure = "setup", None
     success = SuccessTracker(task.success.tolerance, task.success.hold_s)
     try:
-        task.reset()
+        call_stage("task", task.reset)
         object_info: ObjectInfo = getattr(task, "object_info", ObjectInfo())
-        call_stage("perception", perception.reset, object_info)
-        call_stage("feature", feature.reset, object_info)
+        call_stage("perception", lambda: perception.reset(object_info))
+        call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
         goal_cloud = call_stage("perception", perception, goal.frame)
-        s_goal = np.asarray(call_stage("feature", feature, Percept(goal.frame, goal_cloud, goal.vertices)), float)
-        if s_goal.shape != (feature.dim,) or not np.all(np.isfinite(s_goal)):
-            raise BadInput(f"goal feature: expected {feature.dim} finite values, got {s_goal}")
+        s_goal = read_feature(feature, Percept(goal.frame, goal_cloud, goal.vertices))
         phase = "explore"
         t_explore = robot.state().stamp
-        ds, du = ep.explore(np.random.default_rng(cfg.seed))
+        ds, du = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(EXPLORE_STREAM,))))
         call_stage("model", model.fit, ds, du)
         info["explore_samples"] = len(ds)
         info["explore_time_s"] = robot.state().stamp - t_explore
-        ep.t0 = robot.state().stamp
-        s0 = ep.read_settled("servo start")
-        call_stage("control", controller.reset, s0, s_goal, 0.0)
         phase = "servo"
+        s0 = ep.read_settled("servo start")
+        ep.t0 = robot.state().stamp
+        call_stage("control", controller.reset, s0, s_goal, 0.0)
+        robot.watchdog_s = cfg.watchdog_s
         if faults is not None:
             faults.arm(ep.t0)
         _servo(ep, s_goal, success, s0)
-    except ShapeServoError as exc:
-        failure = _failure_reason(phase, exc)
-        ep.events.append((ep.now(), f"{phase}: {exc}"))
-        if isinstance(exc, StageFailed):
-            ep.events.append((ep.now(), f"traceback:\n{exc.traceback}"))
+    except Exception as exc:  # the last line of defence: whatever a stage did, the episode is recorded
+        error = exc if isinstance(exc, ShapeServoError) else StageFailed("loop", exc)
+        failure = _failure_reason(phase, error)
+        ep.events.append((ep.now(), f"{phase}: {error}"))
+        if isinstance(error, StageFailed):
+            ep.events.append((ep.now(), f"traceback:\n{error.traceback}"))
     finally:
         try:
-            robot.stop()
-        finally:
-            robot.close()
+            robot.close()  # stops the robot
+        except Exception as exc:  # a robot that cannot be stopped: say so, keep the log
+            failure = failure or f"stop/robot: {type(exc).__name__}: {exc}"
+            ep.events.append((ep.now(), f"stop failed: {type(exc).__name__}: {exc}"))
     if failure is None and success.success_time is None:
         failure = "timeout"
     ep.events.extend((e.time - ep.t0, f"safety: {e.kind}: {e.detail}") for e in robot.events)
@@ -389,6 +417,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
     clock). The first tick uses ``s0``, read at the same instant for the controller's reset."""
     cfg, robot, task = ep.cfg, ep.robot, ep.task
     point_dim = ep.recorder.point_dim
+    jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" else None
     s_prev = q_prev = None
     pending: np.ndarray | None = s0
     bad_run = 0
@@ -398,7 +427,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         t, q = round(state.stamp - ep.t0, 9), state.q  # sums of physics steps: drop their rounding noise
         if t >= task.success.max_time_s - 1e-9:
             break
-        check_grasp(state)
+        check_state(state)
         if pending is None:
             ep.timer.clear()
         gt, gt_axis = ground_truth_error(task)
@@ -414,10 +443,9 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
             if bad_run >= cfg.max_bad_frames:
                 raise BadFrames(f"{bad_run} consecutive bad frames") from exc
         if bad_run == 0:
-            if cfg.max_feature_jump is not None and s_prev is not None and \
-                    point_rms(s - s_prev, point_dim) > cfg.max_feature_jump:
-                ep.events.append((t, f"feature jump: {point_rms(s - s_prev, point_dim):.4g} per point in one "
-                                     f"tick (limit {cfg.max_feature_jump}); holding, model not updated"))
+            if jump_limit is not None and s_prev is not None and point_rms(s - s_prev, point_dim) > jump_limit:
+                ep.events.append((t, f"feature jump: {point_rms(s - s_prev, point_dim):.4g} m per point in one "
+                                     f"tick (limit {jump_limit} m); holding, model not updated"))
             else:
                 u = ep.command(s, q, s_prev, q_prev, t)
             s_prev, q_prev = s, q

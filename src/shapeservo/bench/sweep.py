@@ -7,8 +7,9 @@ import math
 import multiprocessing
 import re
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -73,26 +74,52 @@ def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[str, Any]] = _episode,
+             desc: str = "bench") -> list[dict[str, Any]]:
+    """``episode(job)`` for every job on a spawn process pool, results in job order.
+
+    An episode that raises is a failed result (``_episode`` already turns its exceptions into
+    one). A worker that dies breaks the pool for every job in flight; those jobs run again one at
+    a time, each in a pool of its own, so only the job that kills its worker is blamed."""
+    ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
+    results: dict[int, dict[str, Any]] = {}
+    again: list[int] = []
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+        futures = {pool.submit(episode, job): i for i, job in enumerate(jobs)}
+        for f in tqdm(as_completed(futures), total=len(futures), desc=desc, unit="episode"):
+            i = futures[f]
+            try:
+                results[i] = f.result()
+            except BrokenProcessPool:
+                again.append(i)
+            except Exception as exc:
+                results[i] = failed_metrics(jobs[i], exc)
+    for i in sorted(again):
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            try:
+                results[i] = pool.submit(episode, jobs[i]).result()
+            except Exception as exc:  # BrokenProcessPool again: this job kills its worker
+                results[i] = failed_metrics(jobs[i], exc)
+    return [results[i] for i in range(len(jobs))]
+
+
 def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
               overrides: Sequence[str] = (), workers: int = 2) -> list[dict[str, Any]]:
-    """Every (method, seed) episode; rows sorted by method then seed, files written to ``out``.
+    """Every (method, seed) episode; rows sorted by method then seed, files written to ``out``
+    (results.csv, summary.md, and failures.txt with the traceback of every episode that raised).
 
     An episode that raises, or a worker that dies, is a failed row with its reason; the sweep goes on."""
     if not seeds:
         raise ConfigError("bench: no seeds to run")
     jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for m in methods for s in seeds]
-    rows: list[dict[str, Any]] = []
-    ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
-        futures = {pool.submit(_episode, j): j for j in jobs}
-        for f in tqdm(as_completed(futures), total=len(futures), desc=f"bench {task}", unit="episode"):
-            try:
-                metrics = f.result()
-            except Exception as exc:  # the worker process itself died (BrokenProcessPool, ...)
-                metrics = failed_metrics(futures[f], exc)
-            rows.append(row_of(metrics))
-    rows.sort(key=lambda r: (r["model"], r["feature"], r["controller"], r["seed"]))
+    results = run_jobs(jobs, workers, desc=f"bench {task}")
     out.mkdir(parents=True, exist_ok=True)
+    crashed = [m for m in results if "traceback" in m]
+    if crashed:
+        (out / "failures.txt").write_text("".join(
+            f"== {m['model']}+{m['feature']}+{m['controller']} seed {m['seed']}: {m['failure_reason']}\n"
+            f"{m['traceback']}\n" for m in crashed))
+    rows = sorted((row_of(m) for m in results), key=lambda r: (r["model"], r["feature"], r["controller"], r["seed"]))
     write_csv(rows, out / "results.csv")
     (out / "summary.md").write_text(summary_markdown(rows, task, overrides))
     return rows
@@ -115,11 +142,16 @@ def _mean_std(values: Sequence[Any], scale: float = 1.0, digits: int = 2, worst:
 
 
 def feature_error_header(key: str) -> tuple[str, float]:
-    """Column header and scale for the feature-error metric ``key`` (steady_state_feature_...)."""
-    if key.endswith("point_rms_m"):
-        return "steady-state feature error, RMS per point [mm]", 1e3
-    unit = key.rsplit("component_rms", 1)[-1].lstrip("_")
-    return "steady-state feature error, RMS per component" + (f" [{unit}]" if unit else ""), 1.0
+    """Column header and scale for a feature-error metric ``key``, steady_state_feature_<kind>[_<unit>]
+    as metrics.feature_error_name builds it; metres are shown in mm."""
+    name = key.removeprefix("steady_state_feature_")
+    kind = next((k for k in ("point_rms", "component_rms") if name.startswith(k)), None)
+    if kind is None:
+        return key, 1.0
+    unit = name.removeprefix(kind).lstrip("_")
+    what = "RMS per point" if kind == "point_rms" else "RMS per component"
+    scale, shown = (1e3, "mm") if unit == "m" else (1.0, unit)
+    return f"steady-state feature error, {what}" + (f" [{shown}]" if shown else ""), scale
 
 
 def summary_markdown(rows: Sequence[dict[str, Any]], task: str, overrides: Sequence[str] = ()) -> str:

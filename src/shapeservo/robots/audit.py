@@ -1,5 +1,6 @@
 """An independent check of the hard limits: wraps the real robot, below Safety, and measures every
-command that reaches it (exploration, resets and servo alike)."""
+command that reaches it once the task is built (exploration, returns, holds and servo alike; the
+task's own start and goal motions at build time go through Safety but before the audit)."""
 
 from __future__ import annotations
 

@@ -150,8 +150,11 @@ class Safety:
     watchdog_s: when set, a daemon thread stops the robot (once, event "watchdog") if no
     ``apply`` follows the previous one within watchdog_s seconds of ``clock``. The watchdog arms
     on ``apply`` and disarms on ``stop``, ``close`` or when it fires; the next ``apply`` arms it
-    again. Every call into the robot holds one lock, so the watchdog never stops the robot in the
-    middle of an ``apply``. ``with Safety(robot) as safe: ...`` closes (stops) on exit.
+    again; ``watchdog_s`` may be set later (the loop arms it for the servo phase only, so slow
+    setup work cannot stop the robot). Every call into the robot through Safety holds one lock, so
+    the watchdog never stops the robot in the middle of an ``apply`` or ``state``; reads that
+    bypass Safety (camera, ground truth) are not serialised with it. ``with Safety(robot) as safe:
+    ...`` closes (stops) on exit.
     events: what Safety changed or did, in order.
     """
 
@@ -179,7 +182,7 @@ class Safety:
     def apply(self, u: Any, dt: float) -> np.ndarray:
         """Send the safe version of ``u`` for ``dt`` s; returns what was sent (n,).
 
-        A non-finite robot state sends zero and then stops the robot. Raises BadInput for a
+        A non-finite robot state sends nothing and stops the robot. Raises BadInput for a
         non-positive or non-finite ``dt``.
         """
         with self._cond:
@@ -189,10 +192,10 @@ class Safety:
                 detail = (f"q {_describe(state.q)}, q_target {_describe(state.q_target)}" if kind == BAD_STATE
                           else f"requested {_describe(u)}, sent {_describe(sent)}")
                 self.events.append(SafetyEvent(state.stamp, kind, detail))
-            self.robot.apply(sent, dt)
-            if BAD_STATE in notes:
+            if BAD_STATE in notes:  # no step from a state that is not finite (it would diverge first)
                 self._stop_locked()
             else:
+                self.robot.apply(sent, dt)
                 self._arm(state.stamp)
         return sent
 

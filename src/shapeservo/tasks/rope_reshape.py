@@ -12,6 +12,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
+from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers
 from shapeservo.sim.rope_scene import (
@@ -68,15 +69,25 @@ class RopeReshapeTask:
         self.robot = SimGrippers(self.world, grippers)
         self._grasp_model = (self.world.model.eq_obj2id.copy(), self.world.model.eq_data.copy())
         self.camera = SimCamera(self.world, c.camera, robot_bodies=tuple(f"gripper_{g}" for g in GRIPPER_NAMES))
-        q = self.robot.state().q
+        try:
+            self._setup(np.random.default_rng(seed))
+        except BaseException:  # a task that cannot be built leaves no GL context behind
+            self.camera.close()
+            raise
+
+    def _setup(self, rng: np.random.Generator) -> None:
+        """Grippers in to the start, settle, record the goal, back to the start; every motion
+        through Safety, so the task's own moves keep the limits too."""
+        c = self.config
+        safe = Safety(self.robot)
         inward = (grasp_span(c) - c.grippers.start_separation) / 2
         if inward < 0:
             raise BadInput(f"grippers.start_separation {c.grippers.start_separation} m exceeds the grasped rope")
-        self.start_q = q + np.array([inward, 0, 0, -inward, 0, 0])
-        move_to(self.robot, self.start_q, c.goal.speed)
-        hold(self.robot, c.start_settle_s)
+        self.start_q = self.robot.state().q + np.array([inward, 0, 0, -inward, 0, 0])
+        move_to(safe, self.start_q, c.goal.speed)
+        hold(safe, c.start_settle_s)
         self._start_state = self.world.get_state()
-        self.goal = self._record_goal(np.random.default_rng(seed))
+        self.goal = self._record_goal(safe, rng)
         self.reset()
 
     def _goal_target(self, rng: np.random.Generator) -> np.ndarray:
@@ -93,10 +104,10 @@ class RopeReshapeTask:
                 return target
         raise BadInput("rope-reshape: no goal displacement fits the workspace and the rope length")
 
-    def _record_goal(self, rng: np.random.Generator) -> Goal:
+    def _record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
         target = self._goal_target(rng)
-        move_to(self.robot, target, self.config.goal.speed)
-        hold(self.robot, self.config.goal.settle_s)
+        move_to(robot, target, self.config.goal.speed)
+        hold(robot, self.config.goal.settle_s)
         return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)
 
     def ground_truth(self) -> np.ndarray:
