@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature rope-curve \
 		--seeds 200-209 --workers 2 --out results/bench/unseen-seeds
 	$(BIN)/shapeservo perf > results/bench/perf.json
+	$(BIN)/python benchmarks/faults.py --seeds 300-304 --out results/bench/faults
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -29,7 +29,7 @@ def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float |
     ax0 = axes[0]
     name = feature_error_name(log)
     if log.feature_unit == "m":
-        ax0.semilogy(t, log.feature_error * 1e3, label=f"feature: {name} [mm]")
+        ax0.semilogy(t, log.feature_error * 1e3, label=f"feature: RMS per point ({name}) [mm]")
     else:
         twin = ax0.twinx()
         twin.semilogy(t, log.feature_error, color="C0", label=f"feature: {name}")
@@ -40,10 +40,10 @@ def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float |
         ax0.axhline(tolerance * 1e3, color="k", ls="--", lw=0.8, label="success tolerance (ground truth)")
     ax0.set_ylabel("error [mm]")
     ax0.legend(loc="upper right", fontsize=8)
-    panels = [("ground truth |e| per axis [mm]", log.gt_axis_error)]
+    panels = [("ground truth,\nper axis [mm]", log.gt_axis_error)]
     if points3 and len(t):
         feature_axis = np.abs(log.s - log.s_goal).reshape(len(t), -1, 3).mean(axis=1)
-        panels.insert(0, ("feature |e| per axis, mean over points [mm]", feature_axis))
+        panels.insert(0, ("feature |e|, mean over\npoints, per axis [mm]", feature_axis))
     for ax, (label, values) in zip(axes[1:], panels):
         if values is not None and len(t):
             for i, a in enumerate(AXES):
