@@ -31,7 +31,7 @@ FAULTS: dict[str, tuple[str, ...]] = {
     "grasp slips 4 cm at 1 s": ("faults.slip_at_s=1.0",),
     "grasp released at 1 s": ("faults.release_at_s=1.0",),
     "physics blow-up at 1 s": ("faults.blowup_at_s=1.0",),
-    "no fault, servo asks 10x the robot's speed limit": ("controller.max_speed=1.0",),
+    "no fault, servo asks for up to 10x the speed limit (gain 5)": ("controller.gain=5", "controller.max_speed=1.0"),
 }
 
 
@@ -58,6 +58,8 @@ def main() -> None:
             "outcomes": dict(Counter(outcome(r) for r in rows)),
             "bad_frames": sum(int(r["bad_frames"] or 0) for r in rows),
             "zero_command_ticks": sum(int(r["zero_command_ticks"] or 0) for r in rows),
+            "feature_jumps": sum(int(r["feature_jumps"] or 0) for r in rows),
+            "safety_events": sum(int(r["safety_events"] or 0) for r in rows),
             "faults_injected": sum(int(r["faults_injected"] or 0) for r in rows),
             "episodes_within_limits": sum(r["within_limits"] == "True" for r in rows),
             "max_velocity_ratio": max(float(r["max_velocity_ratio"] or 0) for r in rows),
@@ -66,12 +68,14 @@ def main() -> None:
                             for r in rows],
         })
     (args.out / "faults.json").write_text(json.dumps(table, indent=2) + "\n")
-    lines = ["| fault | outcome | bad frames | zero-command ticks | faults fired | within limits "
-             "| max \\|u\\|/limit | max gripper distance [m] | gt error [mm] per seed |", "|---" * 9 + "|"]
+    lines = ["| fault | outcome | bad frames | feature jumps | zero-command ticks | safety events | faults fired "
+             "| within limits | max \\|u\\|/limit | max gripper distance [m] | gt error [mm] per seed |",
+             "|---" * 11 + "|"]
     for r in table:
         outcomes = ", ".join(f"{n} {k}" for k, n in sorted(r["outcomes"].items()))
-        lines.append(f"| {r['fault']} | {outcomes} | {r['bad_frames']} | {r['zero_command_ticks']} "
-                     f"| {r['faults_injected']} | {r['episodes_within_limits']}/{r['episodes']} "
+        lines.append(f"| {r['fault']} | {outcomes} | {r['bad_frames']} | {r['feature_jumps']} "
+                     f"| {r['zero_command_ticks']} | {r['safety_events']} | {r['faults_injected']} "
+                     f"| {r['episodes_within_limits']}/{r['episodes']} "
                      f"| {r['max_velocity_ratio']:.3f} | {r['max_separation_m']:.3f} | {r['gt_error_mm']} |")
     (args.out / "faults.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

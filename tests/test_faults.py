@@ -45,6 +45,15 @@ def test_dropped_frames_are_seeded():
     assert 0 < sum(f is None for f in a) < 20
 
 
+def test_one_fault_switched_on_leaves_the_others_draws_alone():
+    def dropped(cfg):
+        return [f is None for f in captures(cfg, 40)[0]]
+
+    base = dropped(FaultConfig(drop_prob=0.3, seed=1))
+    assert dropped(FaultConfig(drop_prob=0.3, depth_noise_std=0.001, hole_fraction=0.1, seed=1)) == base
+    assert dropped(FaultConfig(drop_prob=0.3, seed=2)) != base
+
+
 def test_frozen_camera_repeats_the_previous_frame_with_its_stamp():
     frames, cam = captures(FaultConfig(freeze_prob=0.5, seed=2))
     stamps = [f.stamp for f in frames]
@@ -117,3 +126,18 @@ def test_rope_grasp_release_and_blow_up_stop_safely(tmp_path, fault, reason):
     assert m["failure_reason"] == reason and not m["success"]
     assert m["faults_injected"] == 1 and m["limits"]["within_limits"]
     assert traj["t"][-1] < 1.0  # it stopped right after the fault, not at the time limit
+
+
+@pytest.mark.sim
+def test_rope_grasp_slip_is_detected_held_and_recovered(tmp_path):
+    import json
+
+    m, traj = _rope(tmp_path, 105, "faults.slip_at_s=1.0")
+    folder = tmp_path / "rope-reshape-v0" / "broyden+rope-curve+gain-servo" / "seed105"
+    events = json.loads((folder / "events.json").read_text())["events"]
+    jumps = [e for e in events if e["text"].startswith("feature jump")]
+    assert len(jumps) >= 1 and 1.0 <= jumps[0]["t"] <= 1.2
+    held = np.isclose(traj["t"], jumps[0]["t"])
+    np.testing.assert_array_equal(traj["u"][held], 0.0)
+    assert m["success"] and m["limits"]["within_limits"]
+    assert m["limits"]["separation_limit_m"] == pytest.approx(0.68)  # the rope left between the grasps

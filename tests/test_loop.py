@@ -304,6 +304,26 @@ class Broken:
         return {"feature": NoReset()}, "setup/feature: AttributeError"
 
 
+    @staticmethod
+    def feature_without_unit(task, plant):
+        class NoUnit(VertexFeature):
+            unit = property(lambda self: (_ for _ in ()).throw(AttributeError("no unit")))
+
+        return {"feature": NoUnit()}, "setup/feature: AttributeError: no unit"
+
+    @staticmethod
+    def robot_state_raises(task, plant):
+        original = plant.state
+
+        def state():
+            if plant.time > 12.0:  # in the servo
+                raise ConnectionError("robot link down")
+            return original()
+
+        plant.state = state
+        return {}, "servo/robot: ConnectionError: robot link down"
+
+
 @pytest.mark.parametrize("how", [n for n in vars(Broken) if not n.startswith("_")])
 def test_nothing_escapes_the_episode_and_the_robot_is_stopped(how):
     task, plant = make_task()
@@ -358,3 +378,37 @@ def test_stages_get_the_task_object_info():
     feature = VertexFeature()
     run(task, feature=feature)
     assert feature.resets == [ObjectInfo(kind="rope", radius=0.01)]
+
+
+def test_events_share_the_servo_clock():
+    log, _ = episode(bad=lambda i: i in (3, 20))  # one bad frame in the exploration, one in the servo
+    bad = [(t, text) for t, text in log.events if text.startswith("bad frame")]
+    assert len(bad) == 2
+    (t_explore, text_explore), (t_servo, text_servo) = bad
+    assert "(explore)" in text_explore and t_explore < 0  # before the servo: negative servo time
+    assert 0 <= t_servo <= log.t[-1] and t_servo in log.t
+    assert [t for t, _ in log.events] == sorted(t for t, _ in log.events)
+
+
+def test_loop_rate_outside_sane_bounds_is_refused():
+    from shapeservo.errors import BadInput
+
+    for rate in (1e-9, 1e6):
+        with pytest.raises(BadInput, match="rate_hz"):
+            LoopConfig(rate_hz=rate)
+
+
+def test_unexplained_motion_is_what_the_jacobian_does_not_predict():
+    from shapeservo.loop import unexplained_motion
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(6, 2))
+    model = BroydenJacobian()
+    du_samples = rng.normal(size=(10, 2))
+    model.fit(du_samples @ J.T, du_samples)  # fitted on ds = J du exactly
+    s_prev, q_prev, du = np.zeros(6), np.zeros(2), np.array([0.01, -0.02])
+    assert unexplained_motion(model, J @ du, q_prev + du, s_prev, q_prev, 3) == pytest.approx(0.0, abs=1e-9)
+    jump = np.array([0.03, 0, 0, 0.03, 0, 0])  # both points 3 cm off, the robot still
+    assert unexplained_motion(model, jump, q_prev, s_prev, q_prev, 3) == pytest.approx(0.03)
+    assert unexplained_motion(model, jump, q_prev, None, None, 3) == 0.0
+    assert unexplained_motion(BroydenJacobian(), jump, q_prev, s_prev, q_prev, 3) == pytest.approx(0.03)  # unfitted

@@ -19,7 +19,7 @@ import numpy as np
 from shapeservo.errors import BadInput, ConfigError, FrameDropped
 from shapeservo.robots import Camera, Robot
 from shapeservo.tasks import Task
-from shapeservo.types import Frame, RobotState
+from shapeservo.types import CommandSpace, Frame, RobotState
 
 FAULT_STREAM = 2  # the faults' random stream: SeedSequence(seed, spawn_key=(2,)), apart from the others
 MAX_DELAY_FRAMES = 1000
@@ -28,7 +28,8 @@ MAX_DELAY_FRAMES = 1000
 @dataclass(frozen=True)
 class FaultConfig:
     """drop_prob: a capture delivers no frame (FrameDropped). freeze_prob: the camera returns its
-    previous frame again (same stamp). delay_frames: every frame arrives that many captures late.
+    previous frame again (same stamp). delay_frames: every frame arrives that many captures late
+    (the first captures, with no older frame yet, deliver the oldest there is).
     depth_noise_std: Gaussian depth noise (m) on every return. hole_fraction: that fraction of the
     pixels returns nothing (0 m). huge_depth_every: every k-th capture reads ``huge_depth`` m on
     every pixel (0 disables). release_at_s / slip_at_s / blowup_at_s: servo time (s) at which the
@@ -94,21 +95,22 @@ class FaultyCamera:
 
     def reset(self) -> None:
         self.injected: list[tuple[float, str]] = []
-        self._rng = np.random.default_rng(np.random.SeedSequence(self.cfg.seed, spawn_key=(FAULT_STREAM,)))
+        # one stream per kind of fault, so switching one on does not change the others' draws
+        streams = np.random.SeedSequence(self.cfg.seed, spawn_key=(FAULT_STREAM,)).spawn(4)
+        self._drop, self._freeze, self._noise, self._holes = (np.random.default_rng(s) for s in streams)
         self._history: deque[Frame] = deque(maxlen=self.cfg.delay_frames + 1)
         self._last: Frame | None = None
         self._count = 0
 
     def capture(self) -> Frame:
-        c, rng = self.cfg, self._rng
+        c = self.cfg
         self._count += 1
         self._history.append(self.camera.capture())
         frame = self._history[0]
-        # every draw of an enabled fault happens on every capture, so switching one fault on does
-        # not change the others' sequences
-        drop, freeze = rng.random() < c.drop_prob, rng.random() < c.freeze_prob
-        noise = rng.normal(0.0, c.depth_noise_std, frame.depth.shape) if c.depth_noise_std > 0 else None
-        holes = rng.random(frame.depth.shape) < c.hole_fraction if c.hole_fraction > 0 else None
+        # each enabled fault draws on every capture, whatever the others do
+        drop, freeze = self._drop.random() < c.drop_prob, self._freeze.random() < c.freeze_prob
+        noise = self._noise.normal(0.0, c.depth_noise_std, frame.depth.shape) if c.depth_noise_std > 0 else None
+        holes = self._holes.random(frame.depth.shape) < c.hole_fraction if c.hole_fraction > 0 else None
         if freeze and self._last is not None:
             self.injected.append((frame.stamp, "camera froze"))
             return self._last
@@ -136,7 +138,6 @@ class FaultyRobot:
 
     def __init__(self, robot: Robot, target: FaultTarget, cfg: FaultConfig) -> None:
         self.robot = robot
-        self.command_space = robot.command_space
         self.target = target
         self.cfg = cfg
         self.reset()
@@ -150,6 +151,10 @@ class FaultyRobot:
 
     def arm(self, t0: float) -> None:
         self._t0 = t0
+
+    @property
+    def command_space(self) -> CommandSpace:  # read through: a slip shortens the separation limit
+        return self.robot.command_space
 
     def state(self) -> RobotState:
         return self.robot.state()

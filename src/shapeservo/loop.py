@@ -42,6 +42,7 @@ from shapeservo.tasks import Task, mean_vertex_error
 from shapeservo.types import EpisodeLog, Frame, ObjectInfo, Percept, RobotState
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
+MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
 EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
 R = TypeVar("R")
 
@@ -69,7 +70,7 @@ class LoopConfig:
     return_settle_s: float = 1.0
     max_bad_frames: int = 20
     max_frame_age_s: float = 0.15
-    max_feature_jump_m: float | None = 0.03
+    max_feature_jump_m: float | None = 0.02
     stop_on_success: bool = True
     min_time_s: float = 10.0
     watchdog_s: float | None = 5.0
@@ -90,6 +91,8 @@ class LoopConfig:
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
                 raise BadInput(f"loop.{name} must be positive or null, got {value}")
+        if not MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ:
+            raise BadInput(f"loop.rate_hz must lie in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz, got {self.rate_hz}")
         if self.explore_samples < 2:
             raise BadInput(f"loop.explore_samples must be at least 2, got {self.explore_samples}")
         if self.max_bad_frames < 1:
@@ -182,6 +185,26 @@ def check_state(state: RobotState) -> None:
         raise GraspLost(f"gripper(s) {lost} report no grasp at t={state.stamp:.3f} s")
 
 
+def unexplained_motion(model: DeformationModel, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None,
+                       q_prev: np.ndarray | None, point_dim: int) -> float:
+    """RMS per point of the feature change since the last good frame that the robot's own motion
+    does not explain: ds - J du for a Jacobian model (ds when it has no Jacobian yet), 0 without
+    a previous frame. A slipped grasp moves the object with the robot still; a fast but normal
+    motion moves it as J predicts."""
+    if s_prev is None or q_prev is None:
+        return 0.0
+    ds, du = s - s_prev, q - q_prev
+    predicted: np.ndarray | float = 0.0
+    if hasattr(model, "jacobian"):
+        try:
+            predicted = call_stage("model", lambda: np.asarray(model.jacobian(s_prev, q_prev), float) @ du,
+                                   tolerate=(ShapeServoError,))
+        except ShapeServoError:  # not fitted, singular: nothing to predict with
+            predicted = 0.0
+    residual = ds - predicted
+    return point_rms(residual, point_dim) if np.all(np.isfinite(residual)) else point_rms(ds, point_dim)
+
+
 def point_rms(delta: np.ndarray, point_dim: int) -> float:
     """RMS over points of the norm of ``delta`` (m,) split into points of ``point_dim`` components."""
     return float(np.sqrt(np.mean(np.sum(delta.reshape(-1, point_dim) ** 2, axis=1))))
@@ -267,24 +290,32 @@ class Episode:
     robot: Safety
     gate: FrameGate
     recorder: Recorder
-    events: list[tuple[float, str]] = field(default_factory=list)
+    events: list[tuple[float, str]] = field(default_factory=list)  # (robot clock, text)
     timer: dict[str, float] = field(default_factory=dict)
-    t0: float = 0.0
+    t0: float = 0.0  # robot clock at the episode's start, then at the servo's start
 
     @property
     def dt(self) -> float:
         return 1.0 / self.cfg.rate_hz
 
-    def now(self) -> float:
-        """Seconds since the servo started on the robot's clock (NaN when the robot cannot tell)."""
+    def state(self) -> RobotState:
+        return call_stage("robot", self.robot.state)
+
+    def clock(self) -> float:
+        """The robot's clock (s) for an event's time; NaN when the robot cannot tell."""
         try:
-            return self.robot.state().stamp - self.t0
+            return self.robot.state().stamp
         except Exception:  # an event's time must not hide the failure being recorded
             return float("nan")
 
+    def servo_events(self) -> list[tuple[float, str]]:
+        """Every event (the loop's and Safety's) on the servo clock, t - t0: negative before the servo."""
+        events = self.events + [(e.time, f"safety: {e.kind}: {e.detail}") for e in self.robot.events]
+        return sorted(((round(t - self.t0, 9), text) for t, text in events), key=lambda e: e[0])
+
     def read(self) -> np.ndarray:
         """One feature reading from a fresh frame (BadInput on a bad or stale one)."""
-        return observe(self.task, self.perception, self.feature, self.timer, self.gate, self.robot.state().stamp)[0]
+        return observe(self.task, self.perception, self.feature, self.timer, self.gate, self.state().stamp)[0]
 
     def read_settled(self, phase: str) -> np.ndarray:
         """A reading during setup: a bad frame is an event, then the robot holds one tick and the
@@ -293,7 +324,7 @@ class Episode:
             try:
                 return self.read()
             except BadInput as exc:
-                self.events.append((self.now(), f"bad frame ({phase}): {exc}"))
+                self.events.append((self.clock(), f"bad frame ({phase}): {exc}"))
                 if attempt + 1 < self.cfg.max_bad_frames:
                     call_stage("robot", hold, self.robot, self.dt, self.dt)
         raise BadFrames(f"{self.cfg.max_bad_frames} consecutive bad frames during {phase}")
@@ -301,14 +332,15 @@ class Episode:
     def explore(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Settled random offsets around the current q; consecutive differences ds (M, m), du (M, n)."""
         cfg, robot = self.cfg, self.robot
-        q0 = robot.state().q
+        q0 = self.state().q
         qs, ss = [q0], [self.read_settled("explore")]
         for _ in range(cfg.explore_samples):
             offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
             call_stage("robot", move_to, robot, q0 + offset, cfg.explore_speed, self.dt)
             call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt)
-            check_state(robot.state())
-            qs.append(robot.state().q)
+            state = self.state()
+            check_state(state)
+            qs.append(state.q)
             ss.append(self.read_settled("explore"))
         call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
         call_stage("robot", hold, robot, cfg.return_settle_s, self.dt)
@@ -316,8 +348,8 @@ class Episode:
 
     def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,
                 t: float) -> np.ndarray:
-        """Update the model with the last motion, then ask the controller; a zero command (and an
-        event) when the model cannot be inverted or rejects its input."""
+        """Update the model with the last motion, then ask the controller at servo time ``t``; a
+        zero command (and an event) when the model cannot be inverted or rejects its input."""
         tm = tc = time.perf_counter()
         u = np.zeros(len(q))
         tolerated = (SingularJacobian, NotFitted, BadInput)
@@ -328,7 +360,7 @@ class Episode:
             u = as_output("control", call_stage("control", self.controller, s, q, t, self.model, tolerate=tolerated),
                           q.shape)
         except tolerated as exc:
-            self.events.append((t, f"zero command: {exc}"))
+            self.events.append((self.t0 + t, f"zero command: {exc}"))
             u = np.zeros(len(q))
         self.timer["model"], self.timer["control"] = (tc - tm) * 1e3, (time.perf_counter() - tc) * 1e3
         return u
@@ -360,16 +392,28 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     fitted on the exploration, then the servo runs until success has held (after ``min_time_s``)
     or the task's time limit. The robot is stopped on every exit path."""
     cfg = cfg or LoopConfig()
-    robot = Safety(task.robot)  # its watchdog is armed when the servo starts
-    ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
-                 Recorder(feature.dim, robot.command_space.dim, feature.point_dim, feature.unit))
     info: dict[str, Any] = {"success_time_s": None}
     wall0 = time.perf_counter()
-    s_goal = np.zeros(feature.dim)
+    try:
+        robot = Safety(task.robot)  # its watchdog is armed when the servo starts
+        dims = call_stage("feature", lambda: (int(feature.dim), int(feature.point_dim), str(feature.unit)))
+        ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
+                     Recorder(dims[0], robot.command_space.dim, *dims[1:]))
+        success = SuccessTracker(task.success.tolerance, task.success.hold_s)
+    except Exception as exc:  # not even an episode to run: a log that says why
+        error = exc if isinstance(exc, StageFailed) else StageFailed("setup", exc)
+        events = [(0.0, f"setup: {error}"), (0.0, f"traceback:\n{error.traceback}")]
+        try:
+            task.robot.stop()
+        except Exception as stop_exc:
+            events.append((0.0, f"stop failed: {type(stop_exc).__name__}: {stop_exc}"))
+        info["wall_time_s"] = time.perf_counter() - wall0
+        return Recorder(0, 0).log(np.zeros(0), events, _failure_reason("setup", error), info)
+    s_goal = np.zeros(ep.recorder.m)
     phase, failure = "setup", None
-    success = SuccessTracker(task.success.tolerance, task.success.hold_s)
     try:
         call_stage("task", task.reset)
+        ep.t0 = ep.state().stamp
         object_info: ObjectInfo = getattr(task, "object_info", ObjectInfo())
         call_stage("perception", lambda: perception.reset(object_info))
         call_stage("feature", lambda: feature.reset(object_info))
@@ -378,14 +422,14 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         goal_cloud = call_stage("perception", perception, goal.frame)
         s_goal = read_feature(feature, Percept(goal.frame, goal_cloud, goal.vertices))
         phase = "explore"
-        t_explore = robot.state().stamp
+        t_explore = ep.state().stamp
         ds, du = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(EXPLORE_STREAM,))))
         call_stage("model", model.fit, ds, du)
         info["explore_samples"] = len(ds)
-        info["explore_time_s"] = robot.state().stamp - t_explore
+        info["explore_time_s"] = ep.state().stamp - t_explore
         phase = "servo"
         s0 = ep.read_settled("servo start")
-        ep.t0 = robot.state().stamp
+        ep.t0 = ep.state().stamp
         call_stage("control", controller.reset, s0, s_goal, 0.0)
         robot.watchdog_s = cfg.watchdog_s
         if faults is not None:
@@ -394,22 +438,20 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     except Exception as exc:  # the last line of defence: whatever a stage did, the episode is recorded
         error = exc if isinstance(exc, ShapeServoError) else StageFailed("loop", exc)
         failure = _failure_reason(phase, error)
-        ep.events.append((ep.now(), f"{phase}: {error}"))
+        ep.events.append((ep.clock(), f"{phase}: {error}"))
         if isinstance(error, StageFailed):
-            ep.events.append((ep.now(), f"traceback:\n{error.traceback}"))
+            ep.events.append((ep.clock(), f"traceback:\n{error.traceback}"))
     finally:
         try:
             robot.close()  # stops the robot
         except Exception as exc:  # a robot that cannot be stopped: say so, keep the log
             failure = failure or f"stop/robot: {type(exc).__name__}: {exc}"
-            ep.events.append((ep.now(), f"stop failed: {type(exc).__name__}: {exc}"))
+            ep.events.append((ep.clock(), f"stop failed: {type(exc).__name__}: {exc}"))
     if failure is None and success.success_time is None:
         failure = "timeout"
-    ep.events.extend((e.time - ep.t0, f"safety: {e.kind}: {e.detail}") for e in robot.events)
-    ep.events.sort(key=lambda e: e[0])
     info["success_time_s"] = success.success_time if failure is None else None
     info["wall_time_s"] = time.perf_counter() - wall0
-    return ep.recorder.log(s_goal, ep.events, failure, info)
+    return ep.recorder.log(s_goal, ep.servo_events(), failure, info)
 
 
 def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndarray) -> None:
@@ -423,7 +465,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
     bad_run = 0
     n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz - 1e-9))
     for _ in tqdm(range(n_ticks), desc="servo", unit="tick", disable=not cfg.progress, leave=False):
-        state = robot.state()
+        state = ep.state()
         t, q = round(state.stamp - ep.t0, 9), state.q  # sums of physics steps: drop their rounding noise
         if t >= task.success.max_time_s - 1e-9:
             break
@@ -439,13 +481,15 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         except BadInput as exc:
             s, s_prev = np.full(len(s_goal), np.nan), None
             bad_run += 1
-            ep.events.append((t, f"bad frame: {exc}"))
+            ep.events.append((state.stamp, f"bad frame: {exc}"))
             if bad_run >= cfg.max_bad_frames:
                 raise BadFrames(f"{bad_run} consecutive bad frames") from exc
         if bad_run == 0:
-            if jump_limit is not None and s_prev is not None and point_rms(s - s_prev, point_dim) > jump_limit:
-                ep.events.append((t, f"feature jump: {point_rms(s - s_prev, point_dim):.4g} m per point in one "
-                                     f"tick (limit {jump_limit} m); holding, model not updated"))
+            jump = unexplained_motion(ep.model, s, q, s_prev, q_prev, point_dim) if jump_limit is not None else 0.0
+            if jump_limit is not None and jump > jump_limit:
+                ep.events.append((state.stamp, f"feature jump: {jump:.4g} m per point in one tick that the robot's "
+                                               f"motion does not explain (limit {jump_limit} m); holding, model "
+                                               "not updated"))
             else:
                 u = ep.command(s, q, s_prev, q_prev, t)
             s_prev, q_prev = s, q

@@ -22,7 +22,7 @@ from shapeservo.errors import ConfigError
 COLUMNS = (
     "task", "model", "feature", "controller", "seed", "success", "failure_reason", "success_time_s",
     "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
-    "safety_events", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
+    "safety_events", "feature_jumps", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
     "max_separation_m", "pipeline_p95_ms",
 )
 LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
@@ -65,8 +65,9 @@ def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
 
 def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
     """A results.csv row: the COLUMNS, then the feature error under its own name."""
-    row = {k: metrics.get(k) for k in COLUMNS if k != "pipeline_p95_ms" and k not in LIMIT_COLUMNS}
+    row = {k: metrics.get(k) for k in COLUMNS if k not in ("pipeline_p95_ms", "feature_jumps", *LIMIT_COLUMNS)}
     row.update({k: (metrics.get("limits") or {}).get(k) for k in LIMIT_COLUMNS})
+    row["feature_jumps"] = (metrics.get("event_counts") or {}).get("feature jump", 0)
     row["pipeline_p95_ms"] = metrics["latency_ms"].get("pipeline", {}).get("p95")
     if metrics.get("feature_error"):
         key = f"steady_state_{metrics['feature_error']}"

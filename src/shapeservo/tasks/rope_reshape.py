@@ -66,8 +66,9 @@ class RopeReshapeTask:
         self.world = build_rope_world(c)
         grippers = c.grippers if c.grippers.max_separation is not None else \
             replace(c.grippers, max_separation=grasp_span(c))
-        self.robot = SimGrippers(self.world, grippers)
+        self.robot = self._grippers = SimGrippers(self.world, grippers)
         self._grasp_model = (self.world.model.eq_obj2id.copy(), self.world.model.eq_data.copy())
+        self._space = self.robot.command_space
         self.camera = SimCamera(self.world, c.camera, robot_bodies=tuple(f"gripper_{g}" for g in GRIPPER_NAMES))
         try:
             self._setup(np.random.default_rng(seed))
@@ -118,6 +119,7 @@ class RopeReshapeTask:
         """The start state: grippers at the start, both grasps on their vertices."""
         m = self.world.model
         m.eq_obj2id[:], m.eq_data[:] = self._grasp_model  # a slip fault retargets the grasps
+        self._grippers.command_space = self._space
         self.world.set_state(self._start_state)
 
     def release_grasp(self, gripper: int) -> None:
@@ -125,12 +127,18 @@ class RopeReshapeTask:
         release_connect(self.world, f"grasp_{GRIPPER_NAMES[gripper]}")
 
     def slip_grasp(self, gripper: int, distance: float) -> None:
-        """Fault: the rope slides ``distance`` m through gripper ``gripper``, towards the rope's middle."""
+        """Fault: the rope slides ``distance`` m through gripper ``gripper``, towards the rope's
+        middle; the separation limit shrinks with the rope left between the grasps."""
         first, last = grasp_vertices(self.config)
         steps = max(1, int(round(distance / self.config.object.spacing)))
+        if steps >= last - first:
+            raise BadInput(f"faults.slip_distance {distance} m leaves no rope between the grippers")
         vertex = first + steps if gripper == 0 else last - steps
         name = GRIPPER_NAMES[gripper]
         attach_connect(self.world, f"grasp_{name}", f"gripper_{name}", "rope", vertex, pull=True)
+        space = self._grippers.command_space
+        span = (last - first - steps) * self.config.object.spacing
+        self._grippers.command_space = replace(space, max_separation=min(space.max_separation or span, span))
 
     def blow_up(self) -> None:
         """Fault: a physics blow-up (every velocity set huge; the next step diverges)."""
