@@ -7,12 +7,13 @@ from shapeservo.control import saturate
 from shapeservo.control.gain_servo import GainServo, GainServoConfig
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.models.broyden import BroydenConfig, BroydenJacobian
+from shapeservo.types import ExplorationBatch
 
 
 def plant_model(J):
     model = BroydenJacobian(BroydenConfig(damping=1e-9))
     du = np.random.default_rng(0).uniform(-0.01, 0.01, size=(40, J.shape[1]))
-    model.fit(du @ J.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J.T, du))
     return model
 
 

@@ -181,3 +181,17 @@ def test_as_array_refuses_complex_ragged_and_overflowing_values():
         from shapeservo.types import CameraIntrinsics
 
         CameraIntrinsics.from_fovy(64, 48, 0.0)  # fx = inf
+
+
+def test_exploration_batch_differences_and_checks():
+    from shapeservo.types import ExplorationBatch
+
+    s, q = np.array([[0.0, 1.0], [1.0, 3.0], [4.0, 3.0]]), np.array([[0.0], [0.5], [0.5]])
+    batch = ExplorationBatch(s=s, q=q)
+    np.testing.assert_array_equal(batch.ds, [[1.0, 2.0], [3.0, 0.0]])
+    np.testing.assert_array_equal(batch.du, [[0.5], [0.0]])
+    again = ExplorationBatch.from_differences(batch.ds, batch.du)
+    np.testing.assert_allclose(again.ds, batch.ds)
+    for bad in ({"s": s[:1], "q": q[:1]}, {"s": s, "q": q[:2]}, {"s": s * np.nan, "q": q}):
+        with pytest.raises(BadInput):
+            ExplorationBatch(**bad)

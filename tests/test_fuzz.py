@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from shapeservo.errors import ShapeServoError
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TRACKERS
-from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo, Percept, PointCloud
+from shapeservo.types import CameraIntrinsics, ExplorationBatch, Frame, ObjectInfo, Percept, PointCloud
 from tests.fuzz_strategies import cloud_points, float_arrays, frame_inputs, poses, rope_surface, seeds
 
 EXAMPLES = os.environ.get("SHAPESERVO_FUZZ_EXAMPLES")
@@ -262,6 +262,15 @@ def model_sessions(draw: st.DrawFn) -> dict[str, Any]:
     return {"fit": (ds, du), "calls": calls}
 
 
+def exploration(ds: Any, du: Any) -> Any:
+    """The ExplorationBatch whose differences are ``ds``, ``du``; the raw pair when they cannot make
+    one, which ``fit`` must then refuse with a typed error."""
+    try:
+        return ExplorationBatch.from_differences(ds, du)
+    except ShapeServoError:
+        return (ds, du)
+
+
 def fitted_sizes(args: tuple[Any, Any]) -> tuple[int, int]:
     """(m, n) of the samples a fit accepted."""
     return np.shape(args[0])[1], np.shape(args[1])[1]
@@ -274,11 +283,13 @@ def test_model_returns_finite_commands_or_a_typed_error(name: str, session: dict
     stage = f"model {name}"
     COUNTS[stage]["examples"] += 1
     model = build(MODELS, name)
-    sizes = fitted_sizes(session["fit"]) if attempt(stage, "fit", model.fit, *session["fit"])[0] else None
+    fitted = attempt(stage, "fit", model.fit, exploration(*session["fit"]))[0]
+    sizes = fitted_sizes(session["fit"]) if fitted else None
     for op, args in [*session["calls"], ("jacobian", (None, None))]:
         if op == "jacobian" and not hasattr(model, "jacobian"):
             continue
-        ok, out = attempt(stage, op, getattr(model, op), *args)
+        call_args = (exploration(*args),) if op == "fit" else args
+        ok, out = attempt(stage, op, getattr(model, op), *call_args)
         if ok and op == "fit":
             sizes = fitted_sizes(args)
         elif ok:
@@ -318,7 +329,7 @@ def test_controller_returns_finite_commands_or_a_typed_error(name: str, model_na
     COUNTS[stage]["examples"] += 1
     model = build(MODELS, model_name)
     if session["fit"] is not None:
-        model.fit(*session["fit"])
+        model.fit(exploration(*session["fit"]))
     controller = build(CONTROLLERS, name)
     attempt(stage, "reset", controller.reset, *session["reset"])
     for s, q, t in session["calls"]:

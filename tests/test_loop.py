@@ -10,7 +10,7 @@ from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, run_episode
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.tasks import SuccessConfig
-from shapeservo.types import ObjectInfo
+from shapeservo.types import ExplorationBatch, ObjectInfo
 from tests.conftest import LinearPlant, PlaneCamera, PlantTask, plane_frame
 
 EXPLORE = 12  # exploration samples; with settle and return holds of 0.1 s each the servo starts at 3.9 s
@@ -349,11 +349,11 @@ def test_the_watchdog_is_armed_for_the_servo_only():
     task, plant = make_task()
 
     class SlowFit(BroydenJacobian):
-        def fit(self, ds, du):
+        def fit(self, batch):
             import time
 
             time.sleep(0.5)  # longer than the watchdog: must not stop the robot during setup
-            super().fit(ds, du)
+            super().fit(batch)
 
     perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01))
     cfg = LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1, return_settle_s=0.1, min_time_s=10.0,
@@ -405,10 +405,36 @@ def test_unexplained_motion_is_what_the_jacobian_does_not_predict():
     J = rng.normal(size=(6, 2))
     model = BroydenJacobian()
     du_samples = rng.normal(size=(10, 2))
-    model.fit(du_samples @ J.T, du_samples)  # fitted on ds = J du exactly
+    model.fit(ExplorationBatch.from_differences(du_samples @ J.T, du_samples))  # fitted on ds = J du exactly
     s_prev, q_prev, du = np.zeros(6), np.zeros(2), np.array([0.01, -0.02])
     assert unexplained_motion(model, J @ du, q_prev + du, s_prev, q_prev, 3) == pytest.approx(0.0, abs=1e-9)
     jump = np.array([0.03, 0, 0, 0.03, 0, 0])  # both points 3 cm off, the robot still
     assert unexplained_motion(model, jump, q_prev, s_prev, q_prev, 3) == pytest.approx(0.03)
     assert unexplained_motion(model, jump, q_prev, None, None, 3) == 0.0
     assert unexplained_motion(BroydenJacobian(), jump, q_prev, s_prev, q_prev, 3) == pytest.approx(0.03)  # unfitted
+
+
+def test_a_learned_feature_is_fitted_on_the_exploration_before_any_reading():
+    from shapeservo.errors import NotFitted
+
+    class Learned(VertexFeature):
+        """Stacked vertices minus their mean over the fit percepts (needs its fit, like PCA)."""
+
+        def __init__(self):
+            super().__init__()
+            self.mean, self.fitted_on = None, 0
+
+        def fit(self, percepts):
+            self.fitted_on = len(percepts)
+            self.mean = np.mean([np.asarray(p.gt_vertices).ravel() for p in percepts], axis=0)
+
+        def __call__(self, percept):
+            if self.mean is None:
+                raise NotFitted("fit me first")
+            return np.asarray(percept.gt_vertices).ravel() - self.mean
+
+    task, _ = make_task()
+    feature = Learned()
+    log = run(task, feature=feature)
+    assert feature.fitted_on == EXPLORE + 1 and log.info["explore_samples"] == EXPLORE
+    assert log.failure_reason is None and log.gt_error[-1] < 1e-3

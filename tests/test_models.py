@@ -7,6 +7,7 @@ from shapeservo.errors import BadInput, NotFitted, SingularJacobian
 from shapeservo.models.broyden import BroydenConfig, BroydenJacobian
 from shapeservo.models.jacobian import damped_solve, least_squares_jacobian
 from shapeservo.models.linear import SlidingWindowConfig, SlidingWindowLinear
+from shapeservo.types import ExplorationBatch
 
 
 def rel_error(A: np.ndarray, B: np.ndarray) -> float:
@@ -25,17 +26,19 @@ def test_least_squares_recovers_exact_jacobian(J_true, rng):
 
 @pytest.mark.parametrize("make", [lambda: BroydenJacobian(), lambda: SlidingWindowLinear()])
 def test_fit_on_exploration_recovers_jacobian(make, J_true, rng):
-    du = rng.uniform(-0.01, 0.01, size=(100, 6))
-    ds = du @ J_true.T + rng.normal(0, 1e-6, size=(100, 24))
+    """Settled states q (101, 6) around a start and their features s = J q + noise: the fit on
+    the batch's differences recovers J."""
+    q = rng.uniform(-0.01, 0.01, size=(101, 6))
+    s = q @ J_true.T + rng.normal(0, 1e-6, size=(101, 24))
     model = make()
-    model.fit(ds, du)
+    model.fit(ExplorationBatch(s=s, q=q))
     assert rel_error(model.jacobian(None, None), J_true) < 0.01
 
 
 def test_broyden_updates_converge_from_a_wrong_start(J_true, rng):
     model = BroydenJacobian(BroydenConfig(step=1.0))
     du0 = rng.uniform(-0.01, 0.01, size=(6, 6))
-    model.fit(du0 @ (J_true + rng.normal(0, 0.5, J_true.shape)).T, du0)
+    model.fit(ExplorationBatch.from_differences(du0 @ (J_true + rng.normal(0, 0.5, J_true.shape)).T, du0))
     assert rel_error(model.J, J_true) > 0.1
     for _ in range(300):
         du = rng.uniform(-0.01, 0.01, size=6)
@@ -46,7 +49,7 @@ def test_broyden_updates_converge_from_a_wrong_start(J_true, rng):
 def test_broyden_skips_tiny_motions(J_true, rng):
     model = BroydenJacobian(BroydenConfig(min_motion=1e-3))
     du = rng.uniform(-0.01, 0.01, size=(20, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     before = model.J.copy()
     model.observe(None, None, rng.normal(size=24), np.full(6, 1e-5))
     np.testing.assert_array_equal(model.J, before)
@@ -55,7 +58,7 @@ def test_broyden_skips_tiny_motions(J_true, rng):
 def test_sliding_window_tracks_a_changed_jacobian(J_true, rng):
     model = SlidingWindowLinear(SlidingWindowConfig(window=30))
     du = rng.uniform(-0.01, 0.01, size=(30, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     J_new = 2.0 * J_true
     for _ in range(30):
         d = rng.uniform(-0.01, 0.01, size=6)
@@ -66,7 +69,7 @@ def test_sliding_window_tracks_a_changed_jacobian(J_true, rng):
 def test_command_inverts_the_jacobian(J_true, rng):
     model = BroydenJacobian(BroydenConfig(damping=1e-9))
     du = rng.uniform(-0.01, 0.01, size=(40, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     want = rng.uniform(-0.01, 0.01, size=6)
     np.testing.assert_allclose(model.command(None, None, J_true @ want), want, rtol=1e-5, atol=1e-9)
 
@@ -77,7 +80,7 @@ def test_bad_inputs_raise_typed_errors(J_true):
     with pytest.raises(BadInput):
         least_squares_jacobian(np.zeros((3, 24)), np.zeros((3, 6)))  # fewer samples than columns
     with pytest.raises(BadInput):
-        BroydenJacobian().fit(np.full((10, 24), np.nan), np.zeros((10, 6)))
+        BroydenJacobian().fit(ExplorationBatch.from_differences(np.full((10, 24), np.nan), np.zeros((10, 6))))
     with pytest.raises(SingularJacobian):
         damped_solve(np.zeros((24, 6)), np.ones(24), damping=0.0)
     with pytest.raises(SingularJacobian):
@@ -101,7 +104,7 @@ def test_an_overflowing_motion_is_rejected_and_the_jacobian_stays(make, J_true, 
     became NaN for the rest of the episode."""
     model = make()
     du = rng.uniform(-0.01, 0.01, size=(40, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     before = model.J.copy()
     with pytest.raises(BadInput):
         model.observe(None, None, rng.normal(size=24), np.full(6, 1e200))
@@ -116,9 +119,11 @@ def test_fit_on_overflowing_samples_raises(make, J_true, rng):
     """Regression: exploration motions of 1e200 overflowed the normal equations; J was all NaN."""
     du = rng.uniform(-1.0, 1.0, size=(40, 6)) * 1e200
     with pytest.raises(BadInput, match="overflow"):
-        make().fit(rng.normal(size=(40, 24)), du)
-    with pytest.raises(BadInput, match="m, n >= 1"):
-        make().fit(np.ones((10, 24)), np.ones((10, 0)))
+        make().fit(ExplorationBatch.from_differences(rng.normal(size=(40, 24)), du))
+    with pytest.raises(BadInput, match=">= 1 component"):
+        make().fit(ExplorationBatch.from_differences(np.ones((10, 24)), np.ones((10, 0))))
+    with pytest.raises(BadInput, match="ExplorationBatch"):
+        make().fit((np.ones((10, 24)), np.ones((10, 6))))  # the old (ds, du) call
 
 
 def test_sliding_window_rejects_a_sample_of_another_size(J_true, rng):
@@ -128,7 +133,7 @@ def test_sliding_window_rejects_a_sample_of_another_size(J_true, rng):
     with pytest.raises(NotFitted):
         model.observe(None, None, np.ones(24), np.full(6, 0.01))
     du = rng.uniform(-0.01, 0.01, size=(40, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     with pytest.raises(BadInput, match="du"):
         model.observe(None, None, np.ones(24), np.full(4, 0.01))
     with pytest.raises(BadInput, match="ds"):
@@ -140,7 +145,7 @@ def test_commands_that_overflow_raise(J_true, rng):
     which now raises before LAPACK sees the infinities (it printed "illegal value")."""
     model = BroydenJacobian()
     du = rng.uniform(-0.01, 0.01, size=(40, 6))
-    model.fit(du @ J_true.T, du)
+    model.fit(ExplorationBatch.from_differences(du @ J_true.T, du))
     with pytest.raises(BadInput, match="ds_wanted"):
         model.command(None, None, np.full(24, 1e308))
     with pytest.raises(SingularJacobian, match="overflows"):

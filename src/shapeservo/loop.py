@@ -39,7 +39,7 @@ from shapeservo.perception import Perception
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import Task, mean_vertex_error
-from shapeservo.types import EpisodeLog, Frame, ObjectInfo, Percept, RobotState
+from shapeservo.types import EpisodeLog, ExplorationBatch, Frame, ObjectInfo, Percept, RobotState
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
 MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
@@ -135,23 +135,27 @@ class FrameGate:
         self.last_stamp = frame.stamp
 
 
-def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
-            gate: FrameGate | None = None, now: float | None = None) -> tuple[np.ndarray, Percept]:
-    """Capture, perceive and read the feature, timing each stage into ``timer`` (ms).
-
-    Returns s (m,) and the percept it was read from. A bad or stale frame raises BadInput; any
-    other failure of a stage raises StageFailed naming it."""
+def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: FrameGate | None = None,
+             now: float | None = None) -> Percept:
+    """Capture and perceive, timing both into ``timer`` (ms). A bad or stale frame raises
+    BadInput; any other failure of a stage raises StageFailed naming it."""
     t0 = time.perf_counter()
     frame = call_stage("camera", task.camera.capture, tolerate=(BadInput,))
     t1 = time.perf_counter()
     if gate is not None and now is not None:
         gate.check(frame, now)
     cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
-    t2 = time.perf_counter()
-    percept = Percept(frame=frame, cloud=cloud, gt_vertices=call_stage("task", task.ground_truth))
+    timer["render"], timer["perception"] = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+    return Percept(frame=frame, cloud=cloud, gt_vertices=call_stage("task", task.ground_truth))
+
+
+def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
+            gate: FrameGate | None = None, now: float | None = None) -> tuple[np.ndarray, Percept]:
+    """``perceive``, then read the feature (timed too): s (m,) and the percept it was read from."""
+    percept = perceive(task, perception, timer, gate, now)
+    t0 = time.perf_counter()
     s = read_feature(feature, percept, tolerate=(BadInput,))
-    t3 = time.perf_counter()
-    timer["render"], timer["perception"], timer["feature"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
+    timer["feature"] = (time.perf_counter() - t0) * 1e3
     return s, percept
 
 
@@ -317,23 +321,31 @@ class Episode:
         """One feature reading from a fresh frame (BadInput on a bad or stale one)."""
         return observe(self.task, self.perception, self.feature, self.timer, self.gate, self.state().stamp)[0]
 
-    def read_settled(self, phase: str) -> np.ndarray:
-        """A reading during setup: a bad frame is an event, then the robot holds one tick and the
+    def settled(self, phase: str, read: Callable[[], R]) -> R:
+        """``read()`` during setup: a bad frame is an event, then the robot holds one tick and the
         camera is asked again, up to ``max_bad_frames`` times (the servo phase's tolerance)."""
         for attempt in range(self.cfg.max_bad_frames):
             try:
-                return self.read()
+                return read()
             except BadInput as exc:
                 self.events.append((self.clock(), f"bad frame ({phase}): {exc}"))
                 if attempt + 1 < self.cfg.max_bad_frames:
                     call_stage("robot", hold, self.robot, self.dt, self.dt)
         raise BadFrames(f"{self.cfg.max_bad_frames} consecutive bad frames during {phase}")
 
-    def explore(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Settled random offsets around the current q; consecutive differences ds (M, m), du (M, n)."""
+    def read_settled(self, phase: str) -> np.ndarray:
+        return self.settled(phase, self.read)
+
+    def explore(self, rng: np.random.Generator) -> tuple[list[Percept], list[np.ndarray]]:
+        """Settled random offsets around the current q: the percept and q (n,) at the start and
+        after each offset, then back to the start. Features are read after the feature's fit."""
         cfg, robot = self.cfg, self.robot
         q0 = self.state().q
-        qs, ss = [q0], [self.read_settled("explore")]
+
+        def perceived() -> Percept:
+            return perceive(self.task, self.perception, self.timer, self.gate, self.state().stamp)
+
+        qs, percepts = [q0], [self.settled("explore", perceived)]
         for _ in range(cfg.explore_samples):
             offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
             call_stage("robot", move_to, robot, q0 + offset, cfg.explore_speed, self.dt)
@@ -341,10 +353,24 @@ class Episode:
             state = self.state()
             check_state(state)
             qs.append(state.q)
-            ss.append(self.read_settled("explore"))
+            percepts.append(self.settled("explore", perceived))
         call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
         call_stage("robot", hold, robot, cfg.return_settle_s, self.dt)
-        return np.diff(np.array(ss), axis=0), np.diff(np.array(qs), axis=0)
+        return percepts, qs
+
+    def exploration_batch(self, percepts: list[Percept], qs: list[np.ndarray]) -> ExplorationBatch:
+        """The settled (s, q) of the exploration, read with the fitted feature; a sample whose
+        feature cannot be read is left out with an event (its neighbours still pair up)."""
+        kept_s, kept_q = [], []
+        for percept, q in zip(percepts, qs):
+            try:
+                kept_s.append(read_feature(self.feature, percept, tolerate=(BadInput,)))
+                kept_q.append(q)
+            except BadInput as exc:
+                self.events.append((percept.frame.stamp, f"bad frame (explore): {exc}"))
+        if len(kept_s) < 2:
+            raise BadFrames(f"{len(kept_s)} readable exploration samples, need at least 2")
+        return ExplorationBatch(s=np.array(kept_s), q=np.array(kept_q))
 
     def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,
                 t: float) -> np.ndarray:
@@ -419,13 +445,18 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
-        goal_cloud = call_stage("perception", perception, goal.frame)
-        s_goal = read_feature(feature, Percept(goal.frame, goal_cloud, goal.vertices))
+        goal_percept = Percept(goal.frame, call_stage("perception", perception, goal.frame), goal.vertices)
         phase = "explore"
         t_explore = ep.state().stamp
-        ds, du = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(EXPLORE_STREAM,))))
-        call_stage("model", model.fit, ds, du)
-        info["explore_samples"] = len(ds)
+        percepts, qs = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed,
+                                                                              spawn_key=(EXPLORE_STREAM,))))
+        call_stage("feature", feature.fit, percepts)  # a learned feature (PCA of 000 IV-B) fits here
+        phase = "goal"
+        s_goal = read_feature(feature, goal_percept)
+        phase = "explore"
+        batch = ep.exploration_batch(percepts, qs)
+        call_stage("model", model.fit, batch)
+        info["explore_samples"] = len(batch.ds)
         info["explore_time_s"] = ep.state().stamp - t_explore
         phase = "servo"
         s0 = ep.read_settled("servo start")

@@ -251,6 +251,41 @@ class RobotState:
 
 
 @dataclass(frozen=True)
+class ExplorationBatch:
+    """The settled states an exploration visited, in order (the start first): s (M+1, m) features
+    and q (M+1, n) robot coordinates. ds, du: (M, m), (M, n) consecutive differences, the
+    (feature velocity, robot velocity) pairs that difference-based models fit (001 IV-B, 000 VII-B)."""
+
+    s: np.ndarray
+    q: np.ndarray
+
+    def __post_init__(self) -> None:
+        s = as_array("ExplorationBatch.s", self.s, (None, None), finite=True)
+        object.__setattr__(self, "s", s)
+        object.__setattr__(self, "q", as_array("ExplorationBatch.q", self.q, (len(s), None), finite=True))
+        if len(s) < 2 or s.shape[1] < 1 or self.q.shape[1] < 1:
+            raise BadInput(f"ExplorationBatch: needs at least 2 states of >= 1 component, got s {s.shape}, "
+                           f"q {self.q.shape}")
+
+    @property
+    def ds(self) -> np.ndarray:
+        return np.diff(self.s, axis=0)
+
+    @property
+    def du(self) -> np.ndarray:
+        return np.diff(self.q, axis=0)
+
+    @classmethod
+    def from_differences(cls, ds: np.ndarray, du: np.ndarray) -> ExplorationBatch:
+        """The batch whose consecutive differences are ds (M, m) and du (M, n), starting at zero."""
+        ds = as_array("ds", ds, (None, None), finite=True)
+        du = as_array("du", du, (len(ds), None), finite=True)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing sum is refused as non-finite
+            return cls(s=np.vstack([np.zeros((1, ds.shape[1])), np.cumsum(ds, axis=0)]),
+                       q=np.vstack([np.zeros((1, du.shape[1])), np.cumsum(du, axis=0)]))
+
+
+@dataclass(frozen=True)
 class EpisodeLog:
     """Everything one episode recorded, one row per control tick.
 

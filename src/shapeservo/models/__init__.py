@@ -6,15 +6,18 @@ from typing import Protocol
 
 import numpy as np
 
+from shapeservo.types import ExplorationBatch
+
 
 class DeformationModel(Protocol):
     """Learns ds = f(s, q, du) online and inverts it.
 
-    fit: a batch of exploration samples ds (M, m), du (M, n). observe: one sample per control tick.
+    fit: the exploration's settled states (``batch.s`` (M+1, m), ``batch.q`` (M+1, n); their
+    differences ``batch.ds``, ``batch.du``). observe: one sample per control tick.
     command: the motion du (n,) expected to produce ``ds_wanted`` (m,) from state (s, q).
     """
 
-    def fit(self, ds: np.ndarray, du: np.ndarray) -> None: ...
+    def fit(self, batch: ExplorationBatch) -> None: ...
 
     def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None: ...
 

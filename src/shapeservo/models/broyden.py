@@ -11,7 +11,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.models.jacobian import JacobianModel, least_squares_jacobian
-from shapeservo.types import check_number
+from shapeservo.types import ExplorationBatch, check_number
 
 
 @dataclass(frozen=True)
@@ -38,9 +38,9 @@ class BroydenJacobian(JacobianModel):
         self.cfg = cfg or BroydenConfig()
         super().__init__(self.cfg.damping)
 
-    def fit(self, ds: np.ndarray, du: np.ndarray) -> None:
-        """J from exploration samples ds (M, m), du (M, n), M >= n."""
-        ds, du = self._samples(ds, du)
+    def fit(self, batch: ExplorationBatch) -> None:
+        """J from the exploration's differences ds (M, m), du (M, n), M >= n."""
+        ds, du = self._samples(batch)
         self.J = least_squares_jacobian(ds, du)
 
     def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None:

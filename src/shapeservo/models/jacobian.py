@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from shapeservo.errors import BadInput, NotFitted, SingularJacobian
-from shapeservo.types import as_array
+from shapeservo.types import ExplorationBatch, as_array
 
 
 def least_squares_jacobian(ds: np.ndarray, du: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
@@ -75,12 +75,14 @@ class JacobianModel:
         return damped_solve(J, ds_wanted, self.damping)
 
     @staticmethod
-    def _samples(ds: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ds (M, m) and du (M, n) as finite float arrays with m, n >= 1."""
-        ds = as_array("ds", ds, (None, None), finite=True)
-        du = as_array("du", du, (len(ds), None), finite=True)
-        if ds.shape[1] == 0 or du.shape[1] == 0:
-            raise BadInput(f"samples need m, n >= 1: got ds {ds.shape} (M, m) and du {du.shape} (M, n)")
+    def _samples(batch: ExplorationBatch) -> tuple[np.ndarray, np.ndarray]:
+        """The batch's differences ds (M, m) and du (M, n), finite (a difference of huge states can
+        overflow) with m, n >= 1."""
+        if not isinstance(batch, ExplorationBatch):
+            raise BadInput(f"fit needs an ExplorationBatch, got {type(batch).__name__}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            ds = as_array("ds", batch.ds, (None, None), finite=True)
+            du = as_array("du", batch.du, (len(ds), None), finite=True)
         return ds, du
 
     def _motion(self, ds: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

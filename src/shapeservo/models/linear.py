@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shapeservo.models.jacobian import JacobianModel, least_squares_jacobian
-from shapeservo.types import check_number
+from shapeservo.types import ExplorationBatch, check_number
 
 
 @dataclass(frozen=True)
@@ -40,9 +40,9 @@ class SlidingWindowLinear(JacobianModel):
         self._ds: deque[np.ndarray] = deque(maxlen=self.cfg.window)
         self._du: deque[np.ndarray] = deque(maxlen=self.cfg.window)
 
-    def fit(self, ds: np.ndarray, du: np.ndarray) -> None:
-        """J from the last ``window`` of the exploration samples ds (M, m), du (M, n)."""
-        ds, du = self._samples(ds, du)
+    def fit(self, batch: ExplorationBatch) -> None:
+        """J from the last ``window`` of the exploration's differences ds (M, m), du (M, n)."""
+        ds, du = self._samples(batch)
         w = self.cfg.window
         self.J = least_squares_jacobian(ds[-w:], du[-w:], self.cfg.ridge)
         self._ds = deque(ds[-w:], maxlen=w)
