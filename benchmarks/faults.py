@@ -17,8 +17,8 @@ import json
 from collections import Counter
 from pathlib import Path
 
-from shapeservo.bench.runner import Method
 from shapeservo.bench.sweep import parse_seeds, run_sweep
+from shapeservo.builder import Method
 
 FAULTS: dict[str, tuple[str, ...]] = {
     "none": (),

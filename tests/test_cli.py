@@ -16,6 +16,7 @@ from tests.conftest import SMALL_SIM
 def test_listings():
     runner = CliRunner()
     assert "rope-reshape-v0" in runner.invoke(cli, ["tasks"]).output
+    assert "[default: broyden+rope-curve+gain-servo]" in runner.invoke(cli, ["tasks"]).output
     out = runner.invoke(cli, ["methods"]).output
     for name in ("rope-curve", "oracle-vertices", "broyden", "linear", "gain-servo"):
         assert name in out
@@ -67,13 +68,14 @@ def fake_episode(job):
         raise IndexError("a bug in one episode")
     if job[2] == 2:
         os._exit(3)
-    return {"task": job[0], "model": job[1].model, "feature": job[1].feature, "controller": job[1].controller,
+    method = job[1].for_task(job[0])
+    return {"task": job[0], "model": method.model, "feature": method.feature, "controller": method.controller,
             "seed": job[2], "success": True, "failure_reason": None, "latency_ms": {}}
 
 
 def test_a_dead_worker_is_blamed_alone_and_the_sweep_goes_on():
-    from shapeservo.bench.runner import Method
     from shapeservo.bench.sweep import run_jobs
+    from shapeservo.builder import Method
 
     jobs = [("rope-reshape-v0", Method(), seed, (), "unused") for seed in range(5)]
     results = run_jobs(jobs, workers=2, episode=fake_episode)
@@ -85,7 +87,7 @@ def test_a_dead_worker_is_blamed_alone_and_the_sweep_goes_on():
 
 def test_a_sweep_writes_every_row_and_the_tracebacks(tmp_path, monkeypatch):
     from shapeservo.bench import sweep
-    from shapeservo.bench.runner import Method
+    from shapeservo.builder import Method
 
     def inline(jobs, workers, desc):
         out = []

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from shapeservo.bench.runner import Method, resolve
+from shapeservo.builder import Method, resolve
 from shapeservo.config import apply_overrides, to_dict
 from shapeservo.errors import BadInput, ConfigError, DuplicateName, UnknownName
 from shapeservo.metrics import episode_metrics, settling_time, tail_mean
@@ -195,3 +195,23 @@ def test_exploration_batch_differences_and_checks():
     for bad in ({"s": s[:1], "q": q[:1]}, {"s": s, "q": q[:2]}, {"s": s * np.nan, "q": q}):
         with pytest.raises(BadInput):
             ExplorationBatch(**bad)
+
+
+def test_a_run_names_the_tasks_paper_method_unless_told_otherwise():
+    from shapeservo.builder import build
+
+    run = resolve("rope-reshape-v0", Method(), 0)
+    assert (run.method.model, run.method.feature, run.method.controller) == ("broyden", "rope-curve", "gain-servo")
+    assert resolve("rope-reshape-v0", Method(model="linear"), 0).method.model == "linear"
+    assert type(build(run, "model")).__name__ == "BroydenJacobian"
+    assert type(build(run, "perception")).__name__ == "DepthPerception"
+    with pytest.raises(ConfigError, match="unknown part"):
+        build(run, "camera")
+
+
+def test_envs_do_not_import_the_sweep():
+    import subprocess
+    import sys
+
+    code = "import shapeservo.envs.rope_reshape, sys; print('shapeservo.bench.sweep' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"

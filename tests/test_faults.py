@@ -99,7 +99,8 @@ def test_every_seventh_frame_unreadable_on_the_plant_gives_zero_commands_on_thos
 
 
 def _rope(tmp_path, seed, *faults):
-    from shapeservo.bench.runner import Method, resolve, run_one
+    from shapeservo.bench.runner import run_one
+    from shapeservo.builder import Method, resolve
     from tests.conftest import SMALL_SIM
 
     run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo"), seed, (*SMALL_SIM, *faults))

@@ -6,7 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from shapeservo.bench.runner import Method, resolve, run_one
+from shapeservo.bench.runner import run_one
+from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput, SimulationDiverged
 from shapeservo.perception.backproject import backproject
 from shapeservo.sim.camera import CameraConfig, SimCamera, camera_xml

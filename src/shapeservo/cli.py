@@ -15,8 +15,9 @@ _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                     help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
 _preset = click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), default=None,
                        help="a YAML preset of config fields (see configs/); --set overrides it")
-_feature = click.option("--feature", default="rope-curve", show_default=True)
-_controller = click.option("--controller", default="gain-servo", show_default=True)
+_DEFAULT = "the task's paper method"
+_feature = click.option("--feature", default=None, help=f"feature name [default: {_DEFAULT}]")
+_controller = click.option("--controller", default=None, help=f"controller name [default: {_DEFAULT}]")
 
 
 @click.group()
@@ -28,7 +29,9 @@ def cli() -> None:
 def tasks() -> None:
     """One line per task."""
     for name in TASKS:
-        click.echo(f"{name:20s} {TASKS.summary(name)}")
+        default = TASKS.factory(name).default_method
+        method = "+".join(default[k] for k in ("model", "feature", "controller"))
+        click.echo(f"{name:20s} {TASKS.summary(name)} [default: {method}]")
 
 
 @cli.command()
@@ -41,7 +44,7 @@ def methods() -> None:
 
 @cli.command()
 @click.argument("task")
-@click.option("--model", default="broyden", show_default=True)
+@click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
 @click.option("--seed", default=0, show_default=True, type=int)
@@ -52,7 +55,8 @@ def methods() -> None:
 def run(task: str, model: str, feature: str, controller: str, seed: int, out: Path, rerun: bool,
         preset: str | None, overrides: tuple[str, ...]) -> None:
     """Run one episode and write its results folder."""
-    from shapeservo.bench.runner import Method, resolve, run_dir, run_one
+    from shapeservo.bench.runner import run_dir, run_one
+    from shapeservo.builder import Method, resolve
 
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller), seed, overrides)
@@ -65,7 +69,7 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 
 @cli.command()
 @click.option("--task", required=True)
-@click.option("--models", default="broyden", show_default=True, help="comma-separated model names")
+@click.option("--models", default=None, help=f"comma-separated model names [default: {_DEFAULT}]")
 @_feature
 @_controller
 @click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
@@ -76,11 +80,12 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 def bench(task: str, models: str, feature: str, controller: str, seeds: str, workers: int, out: Path,
           preset: str | None, overrides: tuple[str, ...]) -> None:
     """Episodes over models x seeds on a local process pool: results.csv and summary.md."""
-    from shapeservo.bench.runner import Method, resolve
     from shapeservo.bench.sweep import parse_seeds, run_sweep
+    from shapeservo.builder import Method, resolve
 
     overrides = _with_preset(preset, overrides)
-    methods = [Method(m.strip(), feature, controller) for m in models.split(",") if m.strip()]
+    names = [m.strip() for m in models.split(",") if m.strip()] if models else [None]
+    methods = [Method(m, feature, controller).for_task(task) for m in names]
     for m in methods:  # fail fast on a bad name or override, before any process starts
         resolve(task, m, 0, overrides)
     run_sweep(task, methods, parse_seeds(seeds), out, overrides, workers)
@@ -89,14 +94,15 @@ def bench(task: str, models: str, feature: str, controller: str, seeds: str, wor
 
 @cli.command()
 @click.option("--task", default="rope-reshape-v0", show_default=True)
-@click.option("--model", default="broyden", show_default=True)
+@click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
 @click.option("--seed", default=0, show_default=True, type=int)
 @_set
 def perf(task: str, model: str, feature: str, controller: str, seed: int, overrides: tuple[str, ...]) -> None:
     """Per-stage latency (ms, p50/p95) of a short episode, as JSON."""
-    from shapeservo.bench.runner import Method, resolve, run_one
+    from shapeservo.bench.runner import run_one
+    from shapeservo.builder import Method, resolve
 
     resolved = resolve(task, Method(model, feature, controller), seed, ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)

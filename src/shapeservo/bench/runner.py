@@ -1,4 +1,4 @@
-"""One episode from names: build the stages from the registries, run, write the results folder.
+"""One episode from names: build the stages (``shapeservo.builder``), run, write the results folder.
 
 Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
 config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
@@ -11,77 +11,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-from shapeservo.config import from_dict, parse_overrides, to_dict
-from shapeservo.errors import ConfigError, SimulationDiverged, StageFailed
-from shapeservo.faults import FaultConfig, FaultyTask, with_faults
-from shapeservo.loop import LoopConfig, Recorder, call_stage, run_episode
-from shapeservo.metrics import MetricsConfig, episode_metrics
-from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
-from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
+from shapeservo.builder import ResolvedRun, build
+from shapeservo.errors import SimulationDiverged, StageFailed
+from shapeservo.faults import FaultyTask, with_faults
+from shapeservo.loop import Recorder, call_stage, run_episode
+from shapeservo.metrics import episode_metrics
 from shapeservo.robots.audit import LimitAudit
 from shapeservo.types import EpisodeLog
-
-# --set keys starting with one of these go to that stage's config; every other key to the task's
-SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics", "faults")
-
-
-@dataclass(frozen=True)
-class Method:
-    model: str = "broyden"
-    feature: str = "rope-curve"
-    controller: str = "gain-servo"
-
-    @property
-    def name(self) -> str:
-        return f"{self.model}+{self.feature}+{self.controller}"
-
-
-@dataclass(frozen=True)
-class ResolvedRun:
-    """Every config of one run, after defaults, the seed and the overrides."""
-
-    task: str
-    method: Method
-    seed: int
-    configs: dict[str, Any]
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "task": self.task,
-            **dataclasses.asdict(self.method),
-            "seed": self.seed,
-            "config": {k: to_dict(v) for k, v in self.configs.items()},
-        }
-
-
-def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
-    """Defaults of every stage, seeds set from ``seed``, then the ``key=value`` overrides."""
-    classes = {
-        "task": TASKS.factory(task).config_class,
-        "feature": FEATURES.factory(method.feature).config_class,
-        "model": MODELS.factory(method.model).config_class,
-        "controller": CONTROLLERS.factory(method.controller).config_class,
-    }
-    configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
-    configs["perception"] = DepthPerceptionConfig(seed=seed)
-    configs["loop"] = LoopConfig(seed=seed)
-    configs["metrics"] = MetricsConfig()
-    configs["faults"] = FaultConfig(seed=seed)
-    tree = parse_overrides(overrides)
-    for key, value in tree.items():
-        section = key if key in SECTIONS else "task"
-        data = value if section == key else {key: value}
-        if section == key and not isinstance(value, dict):
-            raise ConfigError(f"override {key}={value!r}: name a field, as in {key}.<field>=...")
-        configs[section] = from_dict(type(configs[section]), data, base=configs[section], path=section)
-    return ResolvedRun(task, method, seed, configs)
 
 
 def run_dir(out: Path, run: ResolvedRun) -> Path:
@@ -94,10 +36,10 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
     recorded failure with its reason, as a failing episode is, so a sweep goes on past it."""
     c = run.configs
-    feature = FEATURES.factory(run.method.feature)(c["feature"])
+    feature = build(run, "feature")
     wall0 = time.perf_counter()
     try:
-        built = call_stage("task", TASKS.factory(run.task), c["task"], run.seed)
+        built = call_stage("task", build, run, "task")
     except StageFailed as exc:
         reason = "diverged" if isinstance(exc.error, SimulationDiverged) else f"build/{exc}"
         events = [(0.0, f"build: {exc}"), (0.0, f"traceback:\n{exc.traceback}")]
@@ -109,10 +51,10 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
         task = with_faults(built, c["faults"])
         log = run_episode(
             task,
-            DepthPerception(c["perception"]),
+            build(run, "perception"),
             feature,
-            MODELS.factory(run.method.model)(c["model"]),
-            CONTROLLERS.factory(run.method.controller)(c["controller"]),
+            build(run, "model"),
+            build(run, "controller"),
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
         )

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from shapeservo.bench.runner import Method, resolve, run_one
+from shapeservo.bench.runner import run_one
+from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError
 
 COLUMNS = (
@@ -58,6 +59,7 @@ def _episode(job: Job) -> dict[str, Any]:
 def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
     """The metrics of an episode that ended in an exception outside the loop's reach."""
     task, method, seed, _, _ = job
+    method = method.for_task(task)
     return {"task": task, "model": method.model, "feature": method.feature, "controller": method.controller,
             "seed": seed, "success": False, "failure_reason": f"episode: {type(exc).__name__}: {exc}",
             "traceback": "".join(traceback.format_exception(exc)), "latency_ms": {}}

@@ -27,7 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shapeservo.bench.runner import Method, resolve
+from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput
 from shapeservo.loop import SuccessTracker, observe, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception

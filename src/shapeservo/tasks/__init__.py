@@ -40,7 +40,9 @@ class Goal:
 
 class Task(Protocol):
     """A built episode world. ``reset`` puts it back to its start state; ``object_info`` holds the
-    object's facts the stages receive in their ``reset(info)``."""
+    object's facts the stages receive in their ``reset(info)``. A task class also names
+    ``default_method`` ({"model", "feature", "controller"} -> name): its paper's method, which
+    ``shapeservo run TASK`` runs when no stage is named."""
 
     config: Any
     robot: Robot

@@ -56,6 +56,7 @@ class RopeReshapeTask:
     defaults to that length), so no command stretches the rope."""
 
     config_class = RopeReshapeConfig
+    default_method = {"model": "broyden", "feature": "rope-curve", "controller": "gain-servo"}  # the spine's
 
     def __init__(self, config: RopeReshapeConfig | None = None, seed: int = 0) -> None:
         self.config = config or RopeReshapeConfig()

@@ -1,0 +1,100 @@
+"""Runs and stages from names: the one builder that the runner, the Gymnasium envs and the CLI
+share (DESIGN.md: it sits below all of them, so no adapter imports the sweep).
+
+``resolve`` turns a task name, a Method (stage names; the task's paper method by default), a seed
+and ``key=value`` overrides into a ResolvedRun holding every config; ``build(run, part)`` makes
+the task or a stage from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from shapeservo.config import from_dict, parse_overrides, to_dict
+from shapeservo.errors import ConfigError
+from shapeservo.faults import FaultConfig
+from shapeservo.loop import LoopConfig
+from shapeservo.metrics import MetricsConfig
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TASKS, Registry
+
+# --set keys starting with one of these go to that stage's config; every other key to the task's
+SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics", "faults")
+
+
+@dataclass(frozen=True)
+class Method:
+    """Stage names; None takes the task's paper method (its ``default_method``)."""
+
+    model: str | None = None
+    feature: str | None = None
+    controller: str | None = None
+    perception: str = "depth"
+
+    @property
+    def name(self) -> str:
+        return f"{self.model}+{self.feature}+{self.controller}"
+
+    def for_task(self, task: str) -> Method:
+        """This method with every unnamed stage taken from the task's default method."""
+        default = TASKS.factory(task).default_method
+        return dataclasses.replace(self, **{k: getattr(self, k) or default[k] for k in ("model", "feature",
+                                                                                        "controller")})
+
+
+@dataclass(frozen=True)
+class ResolvedRun:
+    """Every config of one run, after defaults, the seed and the overrides."""
+
+    task: str
+    method: Method
+    seed: int
+    configs: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            **dataclasses.asdict(self.method),
+            "seed": self.seed,
+            "config": {k: to_dict(v) for k, v in self.configs.items()},
+        }
+
+
+def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
+    """Defaults of every stage, seeds set from ``seed``, then the ``key=value`` overrides."""
+    method = method.for_task(task)
+    classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
+    configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
+    configs["perception"] = dataclasses.replace(configs["perception"], seed=seed)
+    configs["loop"] = LoopConfig(seed=seed)
+    configs["metrics"] = MetricsConfig()
+    configs["faults"] = FaultConfig(seed=seed)
+    tree = parse_overrides(overrides)
+    for key, value in tree.items():
+        section = key if key in SECTIONS else "task"
+        data = value if section == key else {key: value}
+        if section == key and not isinstance(value, dict):
+            raise ConfigError(f"override {key}={value!r}: name a field, as in {key}.<field>=...")
+        configs[section] = from_dict(type(configs[section]), data, base=configs[section], path=section)
+    return ResolvedRun(task, method, seed, configs)
+
+
+
+
+def _parts(task: str, method: Method) -> dict[str, tuple[Registry[Any], str]]:
+    """part -> (its registry, its name) for the task and the method's stages."""
+    return {"task": (TASKS, task), "perception": (PERCEPTIONS, method.perception),
+            "feature": (FEATURES, method.feature), "model": (MODELS, method.model),
+            "controller": (CONTROLLERS, method.controller)}
+
+
+def build(run: ResolvedRun, part: str) -> Any:
+    """The ``part`` ("task", "perception", "feature", "model", "controller") of ``run``, built from
+    its registry with its resolved config (the task also with the run's seed)."""
+    parts = _parts(run.task, run.method)
+    if part not in parts:
+        raise ConfigError(f"build: unknown part {part!r}; known: {sorted(parts)}")
+    registry, name = parts[part]
+    factory = registry.factory(name)
+    return factory(run.configs[part], seed=run.seed) if part == "task" else factory(run.configs[part])
