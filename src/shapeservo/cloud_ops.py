@@ -62,3 +62,22 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
         raise BadInput(f"voxel grid: a {voxel:g} m voxel is too small for a cloud {extent:g} m wide "
                        f"(more than {MAX_VOXELS_PER_AXIS} cells along an axis)")
     return np.asarray(_o3d_cloud(points).voxel_down_sample(voxel).points)
+
+
+def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np.ndarray) -> np.ndarray:
+    """(N, 3) unit normals of ``points`` (N, 3): Open3D's PCA of each point's neighbourhood (at most
+    ``max_nn`` neighbours within ``radius`` m), each flipped to face the position ``towards`` (3,)
+    (the camera's optical centre), as a depth sensor sees the surface. A point with fewer than
+    three neighbours gets Open3D's default (0, 0, 1), flipped likewise."""
+    check_number("normals: radius", radius, above=0)
+    check_number("normals: max_nn", max_nn, integer=True, at_least=3)
+    points = _checked_points(points, "normals")
+    camera = _checked_points(np.atleast_2d(towards), "normals: towards")
+    if camera.shape != (1, 3):
+        raise BadInput(f"normals: towards must be one position (3,), got shape {np.shape(towards)}")
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    cloud = _o3d_cloud(points)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_nn)))
+    cloud.orient_normals_towards_camera_location(camera[0])
+    return np.asarray(cloud.normals)

@@ -91,6 +91,11 @@ def _register_builtins() -> None:
         "shapeservo.features.oracle_vertices:OracleVerticesFeature",
         "ORACLE: the same k points from the simulator's vertices",
     )
+    FEATURES.register(
+        "fpfh-pca",
+        "shapeservo.features.fpfh_pca:FpfhPcaFeature",
+        "extended FPFH of the cloud (normals facing the camera) projected on K principal components (000 IV)",
+    )
     MODELS.register(
         "broyden",
         "shapeservo.models.broyden:BroydenJacobian",

@@ -1,0 +1,188 @@
+"""fpfh-pca (000 IV): the extended FPFH on hand-computed pairs, its invariances and sums, the PCA
+step on a low-rank set, bad input, and the feature end to end on synthetic bent sheets."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from scipy.spatial.transform import Rotation
+
+from shapeservo.cloud_ops import estimate_normals
+from shapeservo.errors import BadInput, NotFitted, ShapeServoError
+from shapeservo.features.fpfh_pca import FpfhPcaConfig, FpfhPcaFeature, extended_fpfh, fit_pca
+from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo, Percept, PointCloud
+from tests.fuzz_strategies import cloud_points, poses
+
+C30 = np.sqrt(0.75)  # cos 30 deg; sin 30 deg = 0.5 exactly
+
+
+def percept_of(points: np.ndarray, camera_position: Any = (0.0, 0.0, 0.0)) -> Percept:
+    T = np.eye(4)
+    T[:3, 3] = camera_position
+    frame = Frame(depth=np.zeros((4, 4)), intrinsics=CameraIntrinsics.from_fovy(4, 4, 45.0), T_world_cam=T)
+    return Percept(frame=frame, cloud=PointCloud(points))
+
+
+def bent_sheet(bend: float, rng: np.random.Generator, n: tuple[int, int] = (30, 20)) -> np.ndarray:
+    """A 0.3 x 0.2 m sheet at z = 0.8 m bent along x into z = 0.8 + bend x^2, jittered 1 mm."""
+    x, y = np.meshgrid(np.linspace(-0.15, 0.15, n[0]), np.linspace(-0.1, 0.1, n[1]))
+    pts = np.stack([x.ravel(), y.ravel(), 0.8 + bend * x.ravel() ** 2], axis=1)
+    return pts + rng.uniform(-1e-3, 1e-3, pts.shape)
+
+
+def random_cloud(rng: np.random.Generator, n: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """Points in a 20 cm box and unit normals leaning towards +z (their mean cannot cancel)."""
+    normals = rng.normal(size=(n, 3)) + [0.0, 0.0, 1.5]
+    return rng.uniform(-0.1, 0.1, (n, 3)), normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_two_points_land_in_the_bins_computed_by_hand():
+    """a = (1,0,0), b = (-1,0,0) and a third point m at the origin, so that the centroid is m (which
+    is skipped: it coincides with the centroid) and the normals' mean points along z.
+
+    a, n_a = (sin 30, 0, cos 30): |n_c . d| = 0 < |n_a . d| = 0.5, so source and target swap:
+    u = n_a, t = n_c = z, d = (-1,0,0); v = d x u / |.| = (0,1,0), w = u x v = (-cos 30, 0, 0.5);
+    theta = atan2(w . z, u . z) = atan2(0.5, cos 30) = pi/6, alpha = v . z = 0, phi = -0.5.
+    b, n_b = (0, sin 30, cos 30): both cosines are 0, no swap: u = z, t = n_b, d = (-1,0,0);
+    v = (0,1,0), w = (-1,0,0); theta = atan2(0, cos 30) = 0, alpha = v . n_b = 0.5, phi = 0.
+    Bins of 45: theta floor(45 (theta + pi) / 2pi): 26 (a), 22 (b); alpha and phi
+    floor(45 (x + 1) / 2): alpha 22 (a), 33 (b); phi 11 (a), 22 (b). Each adds 100 / (N - 1) = 50."""
+    points = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    normals = np.array([[0.5, 0.0, C30], [0.0, 0.5, C30], [-0.5, -0.5, np.sqrt(0.5)]])
+    h = extended_fpfh(points, normals, bins=45).reshape(3, 45)
+    expected = np.zeros((3, 45))
+    for part, (bin_a, bin_b) in enumerate([(26, 22), (22, 33), (11, 22)]):
+        expected[part, bin_a] += 50.0
+        expected[part, bin_b] += 50.0
+    np.testing.assert_array_equal(h, expected)
+
+
+def test_points_on_the_centroids_normal_line_are_skipped_and_the_sums_count_the_rest():
+    """(0,0,+-1) lie on the line through the centroid along n_c = z, their d x u is zero (PCL returns
+    false); (+-1,0,0) have theta = alpha = phi = 0. Two valid points of N - 1 = 3: each part sums
+    to 200/3, all of it in each part's middle bin."""
+    points = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, 1.0], [0, 0, -1.0]])
+    h = extended_fpfh(points, np.tile([0.0, 0.0, 1.0], (4, 1)), bins=5).reshape(3, 5)
+    np.testing.assert_allclose(h.sum(axis=1), 200.0 / 3.0, rtol=1e-12)
+    np.testing.assert_allclose(h[:, 2], 200.0 / 3.0, rtol=1e-12)
+
+
+def test_each_part_sums_to_100_valid_points_over_n_minus_1(rng):
+    points, normals = random_cloud(rng, 301)
+    h = extended_fpfh(points, normals).reshape(3, 45)
+    np.testing.assert_allclose(h.sum(axis=1), 100.0 * 301 / 300, rtol=1e-12)
+
+
+def test_histogram_is_unchanged_by_a_rigid_motion_and_a_permutation(rng):
+    points, normals = random_cloud(rng)
+    h = extended_fpfh(points, normals)
+    R = Rotation.random(random_state=7).as_matrix()
+    moved = extended_fpfh(points @ R.T + [0.3, -1.2, 0.7], normals @ R.T)
+    order = rng.permutation(len(points))
+    shuffled = extended_fpfh(points[order], normals[order])
+    np.testing.assert_allclose(moved, h, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(shuffled, h, atol=1e-9, rtol=0)
+
+
+def _cancelling_normals() -> np.ndarray:
+    n = np.tile([[0.0, 0.6, 0.8]], (30, 1))
+    n[1::2] *= -1.0
+    return n
+
+
+GOOD_POINTS = np.random.default_rng(3).uniform(-0.1, 0.1, (30, 3))
+UP = np.tile([0.0, 0.0, 1.0], (30, 1))
+
+
+@pytest.mark.parametrize(("points", "normals", "message"), [
+    (GOOD_POINTS[:2], UP[:2], "at least 3 points"),
+    (GOOD_POINTS, np.where(np.arange(30)[:, None] == 4, np.nan, UP), "non-finite"),
+    (np.where(np.arange(30)[:, None] == 4, np.inf, GOOD_POINTS), UP, "finite"),
+    (GOOD_POINTS * 1e8, UP, "within"),
+    (GOOD_POINTS, np.where(np.arange(30)[:, None] == 2, 0.0, UP), "normal 2 has length 0"),
+    (GOOD_POINTS, 2.0 * UP, "unit vectors"),
+    (GOOD_POINTS, _cancelling_normals(), "cancel"),
+    (GOOD_POINTS, UP[:29], "differ in shape"),
+    (GOOD_POINTS[:, :2], UP[:, :2], r"shape \(N, 3\)"),
+    ("abc", UP, "float array"),
+])
+def test_bad_clouds_raise_bad_input_naming_the_problem(points, normals, message):
+    with pytest.raises(BadInput, match=message):
+        extended_fpfh(points, normals)
+
+
+def test_pca_round_trips_a_low_rank_set_and_refuses_more_components_than_it_has(rng):
+    mean = rng.uniform(0, 5, 135)
+    H = mean + rng.normal(size=(40, 5)) @ rng.normal(size=(5, 135))  # rank 5 around mean
+    mu, basis = fit_pca(H, 5)
+    np.testing.assert_allclose(basis @ basis.T, np.eye(5), atol=1e-12)
+    x = (H - mu) @ basis.T  # x = Phi^T (h - mu) per row
+    np.testing.assert_allclose(mu + x @ basis, H, atol=1e-9)
+    with pytest.raises(BadInput, match="only 5 directions"):
+        fit_pca(H, 6)
+    with pytest.raises(BadInput, match="components \\+ 1 = 41"):
+        fit_pca(H, 40)
+    with pytest.raises(BadInput, match="at most 135"):
+        fit_pca(H, 136)
+
+
+def test_the_feature_needs_a_fit_keeps_it_across_reset_and_returns_finite_scores(rng):
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=3))
+    assert (feature.dim, feature.point_dim, feature.unit) == (3, 1, "")
+    sheets = [percept_of(bent_sheet(b, rng)) for b in np.linspace(-2.0, 2.0, 8)]
+    with pytest.raises(NotFitted):
+        feature(sheets[0])
+    with pytest.raises(BadInput, match="components \\+ 1 = 4"):
+        feature.fit(sheets[:3])
+    feature.fit(sheets)
+    feature.reset(ObjectInfo(kind="sheet"))
+    s = feature(sheets[1])
+    assert s.shape == (3,) and np.all(np.isfinite(s))
+    np.testing.assert_allclose(s, feature.project(feature.histogram(sheets[1])), rtol=1e-12)
+    with pytest.raises(BadInput, match="need 20"):
+        feature(percept_of(bent_sheet(1.0, rng)[:10]))
+    with pytest.raises(BadInput, match="frame"):
+        feature(Percept(None, PointCloud(bent_sheet(1.0, rng))))
+
+
+def test_normals_are_oriented_towards_the_camera(rng):
+    plane = bent_sheet(0.0, rng) * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.5]
+    below = estimate_normals(plane, 0.02, 30, np.zeros(3))
+    above = estimate_normals(plane, 0.02, 30, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(below, np.tile([0.0, 0.0, -1.0], (len(plane), 1)), atol=1e-9)
+    np.testing.assert_allclose(above, -below, atol=1e-9)
+    with pytest.raises(BadInput, match="towards"):
+        estimate_normals(plane, 0.02, 30, np.zeros(2))
+
+
+@pytest.mark.parametrize("field", [
+    {"bins": 0}, {"components": 0}, {"components": 136}, {"normal_radius": 0.0}, {"normal_max_nn": 2},
+    {"min_points": 2}, {"seed": -1}, {"bins": 4.5},
+])
+def test_config_checks_its_fields_when_built(field):
+    with pytest.raises(BadInput, match=next(iter(field))):
+        FpfhPcaConfig(**field)
+
+
+@functools.cache
+def fitted_feature() -> FpfhPcaFeature:
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=2))
+    feature.fit([percept_of(bent_sheet(b, np.random.default_rng(0))) for b in (-1.0, 0.0, 1.0, 2.0)])
+    return feature
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(points=cloud_points(), T=poses())
+def test_a_fitted_feature_returns_finite_scores_or_a_typed_error(points: Any, T: np.ndarray):
+    """The registry fuzz fits on one percept, which fpfh-pca refuses; this reaches __call__."""
+    try:
+        percept = Percept(Frame(np.zeros((4, 4)), CameraIntrinsics.from_fovy(4, 4, 45.0), T), PointCloud(points))
+        s = fitted_feature()(percept)
+    except ShapeServoError:
+        return
+    assert s.shape == (2,) and s.dtype.kind == "f" and np.all(np.isfinite(s))
