@@ -106,6 +106,16 @@ def _register_builtins() -> None:
         "shapeservo.models.linear:SlidingWindowLinear",
         "sliding-window least-squares linear model (000's baseline)",
     )
+    MODELS.register(
+        "dnn",
+        "shapeservo.models.dnn:DnnInverseModel",
+        "online-learned inverse network ds -> du, 30-16-8-8-6 linear, MSE, RMSProp (000 V); needs shapeservo[learn]",
+    )
+    MODELS.register(
+        "gp",
+        "shapeservo.models.gp:GaussianProcessInverse",
+        "online Gaussian-process inverse map ds -> du on a sliding window (000's baseline); needs shapeservo[learn]",
+    )
     CONTROLLERS.register(
         "gain-servo",
         "shapeservo.control.gain_servo:GainServo",
