@@ -107,8 +107,8 @@ UP = np.tile([0.0, 0.0, 1.0], (30, 1))
     (GOOD_POINTS, 2.0 * UP, "unit vectors"),
     (GOOD_POINTS, _cancelling_normals(), "cancel"),
     (GOOD_POINTS, UP[:29], "differ in shape"),
-    (GOOD_POINTS[:, :2], UP[:, :2], r"shape \(N, 3\)"),
-    ("abc", UP, "float array"),
+    (GOOD_POINTS[:, :2], UP[:, :2], r"expected shape \(\*, 3\)"),
+    ("abc", UP, "cannot convert to float64"),
 ])
 def test_bad_clouds_raise_bad_input_naming_the_problem(points, normals, message):
     with pytest.raises(BadInput, match=message):

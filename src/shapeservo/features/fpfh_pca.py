@@ -15,7 +15,7 @@ import numpy as np
 
 from shapeservo.cloud_ops import MAX_COORDINATE, estimate_normals
 from shapeservo.errors import BadInput, NotFitted
-from shapeservo.types import ObjectInfo, Percept, check_number
+from shapeservo.types import ObjectInfo, Percept, as_array, check_number
 
 # Normals must be unit vectors to this tolerance (float32 normals pass); they are renormalised.
 NORMAL_TOLERANCE = 1e-4
@@ -26,17 +26,6 @@ BIN_LOW = np.array([[-np.pi], [-1.0], [-1.0]])
 BIN_SPAN = np.array([[2 * np.pi], [2.0], [2.0]])
 # A principal component whose variance is below this fraction of the first one's is not in the data.
 MIN_RELATIVE_VARIANCE = 1e-10
-
-
-def _cloud_array(name: str, value: np.ndarray) -> np.ndarray:
-    """``value`` as a float64 (N, 3) array, or BadInput naming ``name``."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise BadInput(f"extended_fpfh: {name} cannot be read as a float array ({exc})") from exc
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise BadInput(f"extended_fpfh: {name} must have shape (N, 3), got {arr.shape}")
-    return arr
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -112,8 +101,8 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
     mean cancels (n_c undefined).
     """
     check_number("extended_fpfh: bins", bins, integer=True, at_least=1)
-    pts = _cloud_array("points", points)
-    nrm = _cloud_array("normals", normals)
+    pts = as_array("extended_fpfh: points", points, (None, 3))
+    nrm = as_array("extended_fpfh: normals", normals, (None, 3))
     if nrm.shape != pts.shape:
         raise BadInput(f"extended_fpfh: normals {nrm.shape} and points {pts.shape} differ in shape")
     if len(pts) < 3:
