@@ -317,9 +317,11 @@ class Episode:
         events = self.events + [(e.time, f"safety: {e.kind}: {e.detail}") for e in self.robot.events]
         return sorted(((round(t - self.t0, 9), text) for t, text in events), key=lambda e: e[0])
 
-    def read(self) -> np.ndarray:
-        """One feature reading from a fresh frame (BadInput on a bad or stale one)."""
-        return observe(self.task, self.perception, self.feature, self.timer, self.gate, self.state().stamp)[0]
+    def read(self, now: float | None = None) -> np.ndarray:
+        """One feature reading from a fresh frame (BadInput on a bad or stale one); ``now``: the
+        robot's clock when the caller has just read it."""
+        now = self.state().stamp if now is None else now
+        return observe(self.task, self.perception, self.feature, self.timer, self.gate, now)[0]
 
     def settled(self, phase: str, read: Callable[[], R]) -> R:
         """``read()`` during setup: a bad frame is an event, then the robot holds one tick and the
@@ -440,7 +442,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     try:
         call_stage("task", task.reset)
         ep.t0 = ep.state().stamp
-        object_info: ObjectInfo = getattr(task, "object_info", ObjectInfo())
+        object_info: ObjectInfo = task.object_info
         call_stage("perception", lambda: perception.reset(object_info))
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
@@ -506,7 +508,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         gt, gt_axis = ground_truth_error(task)
         u = np.zeros(robot.command_space.dim)
         try:
-            s = ep.read() if pending is None else pending
+            s = ep.read(state.stamp) if pending is None else pending
             pending = None
             bad_run = 0
         except BadInput as exc:

@@ -92,6 +92,7 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
     e0 = float(finite[0]) if len(finite) else math.nan
     band = max(cfg.band_frac * e0, cfg.band_min) if math.isfinite(e0) else cfg.band_min
     success_time = log.info.get("success_time_s")
+    counts = event_counts(log.events)
     return {
         "success": log.failure_reason is None and success_time is not None,
         "failure_reason": log.failure_reason,
@@ -109,9 +110,9 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         "wall_time_s": _num(log.info.get("wall_time_s")),
         "ticks": len(log.t),
         "zero_command_ticks": int(np.sum(np.all(log.u == 0, axis=1))) if len(log.t) else 0,
-        "event_counts": event_counts(log.events),
-        "bad_frames": event_counts(log.events).get("bad frame", 0),
-        "safety_events": event_counts(log.events).get("safety", 0),
+        "event_counts": counts,
+        "bad_frames": counts.get("bad frame", 0),
+        "safety_events": counts.get("safety", 0),
         "latency_ms": latency_table(dict(log.latency_ms)),
     }
 
