@@ -103,7 +103,7 @@ def test_no_gl_context_is_a_typed_error():
 
 def test_a_task_that_cannot_be_built_is_a_recorded_failure(tmp_path):
     m = _run("oracle-vertices", 105, tmp_path, ("goal.displacement_min=0.6", "goal.displacement_max=0.7"))
-    assert m["success"] is False and m["failure_reason"].startswith("build/task: BadInput: rope-reshape: no goal")
+    assert m["success"] is False and m["failure_reason"].startswith("build/task: BadInput: rope-reshape-v0: no goal")
     folder = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo" / "seed105"
     assert json.loads((folder / "metrics.json").read_text())["failure_reason"] == m["failure_reason"]
 

@@ -116,6 +116,11 @@ def _register_builtins() -> None:
         "shapeservo.models.gp:GaussianProcessInverse",
         "online Gaussian-process inverse map ds -> du on a sliding window (000's baseline); needs shapeservo[learn]",
     )
+    MODELS.register(
+        "lm",
+        "shapeservo.models.lm:LinearInverseModel",
+        "linear inverse model du = A ds, ridge least squares on a sliding window (000 Table I's LM)",
+    )
     CONTROLLERS.register(
         "gain-servo",
         "shapeservo.control.gain_servo:GainServo",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from shapeservo.errors import BadInput
@@ -65,24 +66,37 @@ def _finite(name: str, value: object) -> float:
     return float(value)
 
 
-def gripper_xml(cfg: GrippersConfig, vertices: tuple[int, int], grasp_x: list[float],
-                height: float) -> tuple[str, str, str]:
-    """(bodies, equalities, actuators) MJCF fragments; each gripper starts on its grasp vertex."""
+def grasp_names(name: str, pad: int) -> list[str]:
+    """Names of the connect equalities of gripper ``name`` holding a pad of ``pad`` vertices."""
+    return [f"grasp_{name}" if k == 0 else f"grasp_{name}_{k}" for k in range(pad)]
+
+
+def pad_equalities(model: mujoco.MjModel, name: str) -> list[int]:
+    """Ids of the connect equalities of gripper ``name``'s pad (named by ``grasp_names``)."""
+    return [k for k in range(model.neq) if model.equality(k).name.split("_")[:2] == ["grasp", name]]
+
+
+def gripper_xml(cfg: GrippersConfig, starts: list[tuple[float, float, float]],
+                pads: list[list[str]]) -> tuple[str, str, str]:
+    """(bodies, equalities, actuators) MJCF fragments: each gripper starts at ``starts[g]`` with one
+    inactive connect per body of ``pads[g]`` (the vertex bodies it will hold, a pad-like grasp)."""
     bodies, equalities, actuators = [], [], []
     colours = ("0.2 0.3 0.85 1", "0.2 0.75 0.3 1")
-    for name, x, vertex, rgba in zip(GRIPPER_NAMES, grasp_x, vertices, colours):
+    for name, start, pad, rgba in zip(GRIPPER_NAMES, starts, pads, colours):
         joints = "".join(
             f'<joint name="{name}_{a}" type="slide" axis="{v}"/>'
             for a, v in zip(AXES, ("1 0 0", "0 1 0", "0 0 1"))
         )
+        pos = " ".join(f"{v:.6g}" for v in start)
         bodies.append(
-            f'<body name="gripper_{name}" pos="{x:.6g} 0 {height:g}">{joints}'
+            f'<body name="gripper_{name}" pos="{pos}">{joints}'
             f'<geom type="sphere" size="{cfg.radius:g}" rgba="{rgba}" mass="{cfg.mass:g}"'
             ' contype="0" conaffinity="0"/></body>'
         )
-        equalities.append(
-            f'<connect name="grasp_{name}" body1="gripper_{name}" body2="rope_{vertex}"'
+        equalities.extend(
+            f'<connect name="{eq}" body1="gripper_{name}" body2="{body}"'
             ' anchor="0 0 0" solref="0.001 1" active="false"/>'
+            for eq, body in zip(grasp_names(name, len(pad)), pad)
         )
         actuators.extend(
             f'<position name="{name}_{a}" joint="{name}_{a}" kp="{cfg.kp:g}" dampratio="1"/>' for a in AXES
@@ -114,18 +128,19 @@ class SimGrippers:
             position_upper=upper,
             max_separation=cfg.max_separation,
         )
-        self._grasps = np.array([m.equality(f"grasp_{g}").id for g in GRIPPER_NAMES], dtype=int)
+        self._grasps = [pad_equalities(m, g) for g in GRIPPER_NAMES]
 
     def positions(self) -> np.ndarray:
         """(6,) measured positions of both grippers, left then right, world frame."""
         return self._origin + self.world.data.qpos[self._qpos_adr]
 
     def state(self) -> RobotState:
-        """q: (6,) measured positions; q_target: (6,) the actuator targets; grasped: (left, right)."""
+        """q: (6,) measured positions; q_target: (6,) the actuator targets; grasped: (left, right),
+        each True while every connect of that gripper's pad holds."""
         d = self.world.data
         return RobotState(q=self.positions(), stamp=self.world.time,
                           q_target=self._origin + d.ctrl[self._actuators],
-                          grasped=tuple(bool(d.eq_active[k]) for k in self._grasps))
+                          grasped=tuple(bool(all(d.eq_active[k] for k in pad)) for pad in self._grasps))
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         """Move the targets at velocity ``u`` (6,) m/s for ``dt`` s of simulated time."""
