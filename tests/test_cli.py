@@ -107,7 +107,7 @@ def test_a_sweep_writes_every_row_and_the_tracebacks(tmp_path, monkeypatch):
 
 
 def test_feature_error_headers_follow_the_metric_names():
-    from shapeservo.bench.sweep import feature_error_header
+    from shapeservo.bench.report import feature_error_header
 
     assert feature_error_header("steady_state_feature_point_rms_m") == (
         "steady-state feature error, RMS per point [mm]", 1e3)

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from shapeservo.errors import ShapeServoError
+from shapeservo.offline.commands import dataset, eval_models
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -23,6 +24,10 @@ _controller = click.option("--controller", default=None, help=f"controller name 
 @click.group()
 def cli() -> None:
     """Data-driven shape servoing of deformable objects, simulated in MuJoCo."""
+
+
+cli.add_command(dataset)  # shapeservo dataset collect TASK ... (000 VII-B's offline data)
+cli.add_command(eval_models)  # shapeservo eval-models FILE.h5 ... (000 Table I, Fig. 9)
 
 
 @cli.command()
@@ -68,27 +73,31 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 
 
 @cli.command()
-@click.option("--task", required=True)
+@click.option("--task", "tasks", required=True, help="comma-separated task names")
 @click.option("--models", default=None, help=f"comma-separated model names [default: {_DEFAULT}]")
-@_feature
-@_controller
+@click.option("--feature", "features", default=None, help=f"comma-separated feature names [default: {_DEFAULT}]")
+@click.option("--controller", "controllers", default=None,
+              help=f"comma-separated controller names [default: {_DEFAULT}]")
 @click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
-@click.option("--workers", default=2, show_default=True, type=int)
+@click.option("--workers", default=2, show_default=True, type=int,
+              help="episodes at once: pool processes, or the CPUs of the local Ray instance")
+@click.option("--backend", default="process", show_default=True,
+              help="process (a local process pool) or ray (Ray tasks; pip install 'shapeservo[ray]')")
+@click.option("--address", default=None,
+              help="the Ray cluster of --backend ray [default: a local instance of --workers CPUs]")
 @click.option("--out", default="bench", show_default=True, type=click.Path(path_type=Path))
 @_preset
 @_set
-def bench(task: str, models: str, feature: str, controller: str, seeds: str, workers: int, out: Path,
-          preset: str | None, overrides: tuple[str, ...]) -> None:
-    """Episodes over models x seeds on a local process pool: results.csv and summary.md."""
-    from shapeservo.bench.sweep import parse_seeds, run_sweep
-    from shapeservo.builder import Method, resolve
+def bench(tasks: str, models: str | None, features: str | None, controllers: str | None, seeds: str, workers: int,
+          backend: str, address: str | None, out: Path, preset: str | None, overrides: tuple[str, ...]) -> None:
+    """Episodes over tasks x models x features x controllers x seeds; an unnamed stage is each task's
+    paper method. OUT gets results.csv, summary.md, summary.json and a figure per task."""
+    from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
     overrides = _with_preset(preset, overrides)
-    names = [m.strip() for m in models.split(",") if m.strip()] if models else [None]
-    methods = [Method(m, feature, controller).for_task(task) for m in names]
-    for m in methods:  # fail fast on a bad name or override, before any process starts
-        resolve(task, m, 0, overrides)
-    run_sweep(task, methods, parse_seeds(seeds), out, overrides, workers)
+    seed_list = parse_seeds(seeds)
+    plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides)  # fails fast
+    run_bench(plan, seed_list, out, overrides, workers, backend, address)
     click.echo((out / "summary.md").read_text())
 
 

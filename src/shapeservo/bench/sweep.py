@@ -1,9 +1,13 @@
-"""Sweeps of task x models x seeds on a local process pool: results.csv and summary.md."""
+"""Sweeps of tasks x methods x seeds on a local process pool, or on Ray (``bench/ray_backend.py``).
+
+``plan_methods`` turns stage names into (task, method) pairs and resolves every one before any
+episode starts; ``run_bench`` runs each pair over the seeds and writes the report folder
+(``bench/report.py``).
+"""
 
 from __future__ import annotations
 
-import csv
-import math
+import itertools
 import multiprocessing
 import re
 import traceback
@@ -13,20 +17,17 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
+from shapeservo.bench.report import row_of, write_report
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, resolve
-from shapeservo.errors import ConfigError
+from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
 
-COLUMNS = (
-    "task", "model", "feature", "controller", "seed", "success", "failure_reason", "success_time_s",
-    "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
-    "safety_events", "feature_jumps", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
-    "max_separation_m", "pipeline_p95_ms",
-)
-LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
+BACKENDS = ("process", "ray")
+
+Job = tuple[str, Method, int, tuple[str, ...], str]
+Plan = list[tuple[str, Method]]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -44,11 +45,45 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-Job = tuple[str, Method, int, tuple[str, ...], str]
+def parse_names(text: str | None) -> list[str]:
+    """"a, b" -> ["a", "b"]; None -> [] (the task's default). An empty name ("a,,b", "a,") raises ConfigError."""
+    if text is None:
+        return []
+    names = [part.strip() for part in text.split(",")]
+    if not all(names):
+        raise ConfigError(f"names {text!r}: expected comma-separated names such as broyden,linear, got an empty one")
+    return names
 
 
-def _episode(job: Job) -> dict[str, Any]:
-    """One episode in a worker; an exception that escapes it (a bug) becomes a failed row."""
+def plan_methods(tasks: Sequence[str], models: Sequence[str] = (), features: Sequence[str] = (),
+                 controllers: Sequence[str] = (), overrides: Sequence[str] = ()) -> Plan:
+    """(task, method) for every task and every combination of the named stages, in the order given;
+    an empty stage list is each task's own default (its paper's method). Duplicates are dropped.
+
+    Every pair is resolved with ``overrides`` here, so a bad name or override raises ConfigError
+    before any episode starts."""
+    if not tasks:
+        raise ConfigError("bench: no task named")
+    plan: Plan = []
+    for task in tasks:
+        for model, feature, controller in itertools.product(models or [None], features or [None],
+                                                            controllers or [None]):
+            try:
+                method = Method(model, feature, controller).for_task(task)
+            except UnknownName as exc:  # the task itself
+                raise ConfigError(f"bench: {exc}") from exc
+            if (task, method) in plan:
+                continue
+            try:
+                resolve(task, method, 0, tuple(overrides))
+            except ShapeServoError as exc:
+                raise ConfigError(f"bench: {task} with {method.name}: {exc}") from exc
+            plan.append((task, method))
+    return plan
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """One episode in a worker; an exception that escapes it (a bug) becomes a failed result."""
     task, method, seed, overrides, out = job
     try:
         return run_one(resolve(task, method, seed, overrides), Path(out))
@@ -65,23 +100,11 @@ def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
             "traceback": "".join(traceback.format_exception(exc)), "latency_ms": {}}
 
 
-def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
-    """A results.csv row: the COLUMNS, then the feature error under its own name."""
-    row = {k: metrics.get(k) for k in COLUMNS if k not in ("pipeline_p95_ms", "feature_jumps", *LIMIT_COLUMNS)}
-    row.update({k: (metrics.get("limits") or {}).get(k) for k in LIMIT_COLUMNS})
-    row["feature_jumps"] = (metrics.get("event_counts") or {}).get("feature jump", 0)
-    row["pipeline_p95_ms"] = metrics["latency_ms"].get("pipeline", {}).get("p95")
-    if metrics.get("feature_error"):
-        key = f"steady_state_{metrics['feature_error']}"
-        row[key] = metrics.get(key)
-    return row
-
-
-def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[str, Any]] = _episode,
+def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[str, Any]] = run_job,
              desc: str = "bench") -> list[dict[str, Any]]:
     """``episode(job)`` for every job on a spawn process pool, results in job order.
 
-    An episode that raises is a failed result (``_episode`` already turns its exceptions into
+    An episode that raises is a failed result (``run_job`` already turns its exceptions into
     one). A worker that dies breaks the pool for every job in flight; those jobs run again one at
     a time, each in a pool of its own, so only the job that kills its worker is blamed."""
     ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
@@ -106,84 +129,48 @@ def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[st
     return [results[i] for i in range(len(jobs))]
 
 
-def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
-              overrides: Sequence[str] = (), workers: int = 2) -> list[dict[str, Any]]:
-    """Every (method, seed) episode; rows sorted by method then seed, files written to ``out``
-    (results.csv, summary.md, and failures.txt with the traceback of every episode that raised).
+def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Path, overrides: Sequence[str] = (),
+              workers: int = 2, backend: str = "process", address: str | None = None) -> list[dict[str, Any]]:
+    """Every (task, method, seed) episode of ``plan`` on ``backend`` ("process": a local pool of
+    ``workers``; "ray": Ray tasks on ``address``, or on a local instance of ``workers`` CPUs).
 
-    An episode that raises, or a worker that dies, is a failed row with its reason; the sweep goes on."""
+    Rows come in plan order, then seed order. ``out`` receives the episode folders
+    (``runner.run_dir``), results.csv, summary.md, summary.json, a figure per task and
+    failures.txt with the traceback of every episode that raised or whose worker died (on a Ray
+    cluster, ``out`` must be a filesystem the workers share for the episode folders and figures).
+    An episode that fails is a failed row with its reason; the sweep goes on."""
     if not seeds:
         raise ConfigError("bench: no seeds to run")
-    jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for m in methods for s in seeds]
-    results = run_jobs(jobs, workers, desc=f"bench {task}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"bench: unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ConfigError(f"bench: --address {address!r} names a Ray cluster; it needs --backend ray")
+    out = Path(out).absolute()  # Ray workers do not start in this directory
+    jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for task, m in plan for s in seeds]
+    desc = "bench " + ",".join(dict.fromkeys(task for task, _ in plan))
+    if backend == "ray":
+        from shapeservo.bench.ray_backend import run_jobs_ray
+
+        results = run_jobs_ray(jobs, workers, address=address, desc=desc)
+    else:
+        results = run_jobs(jobs, workers, desc=desc)
     out.mkdir(parents=True, exist_ok=True)
     crashed = [m for m in results if "traceback" in m]
+    failures = out / "failures.txt"
     if crashed:
-        (out / "failures.txt").write_text("".join(
-            f"== {m['model']}+{m['feature']}+{m['controller']} seed {m['seed']}: {m['failure_reason']}\n"
+        failures.write_text("".join(
+            f"== {m['task']} {m['model']}+{m['feature']}+{m['controller']} seed {m['seed']}: {m['failure_reason']}\n"
             f"{m['traceback']}\n" for m in crashed))
-    rows = sorted((row_of(m) for m in results), key=lambda r: (r["model"], r["feature"], r["controller"], r["seed"]))
-    write_csv(rows, out / "results.csv")
-    (out / "summary.md").write_text(summary_markdown(rows, task, overrides))
+    else:
+        failures.unlink(missing_ok=True)  # a stale one from an earlier sweep into the same folder
+    rows = [row_of(m) for m in results]
+    write_report(rows, out, overrides)
     return rows
 
 
-def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
-    extra = sorted({k for r in rows for k in r} - set(COLUMNS))
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=[*COLUMNS, *extra])
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def _mean_std(values: Sequence[Any], scale: float = 1.0, digits: int = 2, worst: bool = False) -> str:
-    v = np.array([x for x in values if x is not None and math.isfinite(float(x))], dtype=float) * scale
-    if len(v) == 0:
-        return "n/a"
-    text = f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
-    return text + (f" (max {v.max():.{digits}f}, n={len(v)})" if worst else f" (n={len(v)})")
-
-
-def feature_error_header(key: str) -> tuple[str, float]:
-    """Column header and scale for a feature-error metric ``key``, steady_state_feature_<kind>[_<unit>]
-    as metrics.feature_error_name builds it; metres are shown in mm."""
-    name = key.removeprefix("steady_state_feature_")
-    kind = next((k for k in ("point_rms", "component_rms") if name.startswith(k)), None)
-    if kind is None:
-        return key, 1.0
-    unit = name.removeprefix(kind).lstrip("_")
-    what = "RMS per point" if kind == "point_rms" else "RMS per component"
-    scale, shown = (1e3, "mm") if unit == "m" else (1.0, unit)
-    return f"steady-state feature error, {what}" + (f" [{shown}]" if shown else ""), scale
-
-
-def summary_markdown(rows: Sequence[dict[str, Any]], task: str, overrides: Sequence[str] = ()) -> str:
-    """One line per method: success rate, then mean ± std over the episodes where a value exists."""
-    lines = [f"# {task}", ""]
-    if overrides:
-        lines += ["overrides: " + " ".join(f"`{o}`" for o in overrides), ""]
-    feature_keys = sorted({k for r in rows for k in r if k.startswith("steady_state_feature_")})
-    headers = [feature_error_header(k) for k in feature_keys]
-    lines += [
-        "| model | feature | controller | success | success time [s] | settling time [s] | "
-        + "".join(f"{h} | " for h, _ in headers) + "ground-truth error [mm] | pipeline p95 [ms] |",
-        "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|---|",
-    ]
-    keys = sorted({(r["model"], r["feature"], r["controller"]) for r in rows})
-    for key in keys:
-        group = [r for r in rows if (r["model"], r["feature"], r["controller"]) == key]
-        ok = sum(bool(r["success"]) for r in group)
-        feature_cells = "".join(f"{_mean_std([r.get(k) for r in group], scale)} | "
-                                for k, (_, scale) in zip(feature_keys, headers))
-        lines.append(
-            f"| {key[0]} | {key[1]} | {key[2]} | {ok}/{len(group)} "
-            f"| {_mean_std([r['success_time_s'] for r in group])} "
-            f"| {_mean_std([r['settling_time_s'] for r in group])} | {feature_cells}"
-            f"{_mean_std([r['gt_shape_error_m'] for r in group], 1e3, worst=True)} "
-            f"| {_mean_std([r['pipeline_p95_ms'] for r in group], 1.0, 1)} |"
-        )
-    failures = [r for r in rows if not r["success"]]
-    if failures:
-        lines += ["", "Failures: " + ", ".join(f"{r['model']} seed {r['seed']}: {r['failure_reason']}"
-                                                 for r in failures)]
-    return "\n".join(lines) + "\n"
+def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
+              overrides: Sequence[str] = (), workers: int = 2) -> list[dict[str, Any]]:
+    """One task's ``methods`` (unnamed stages: the task's default) over ``seeds`` on the process
+    pool: ``run_bench`` of that plan."""
+    plan = list(dict.fromkeys((task, m.for_task(task)) for m in methods))
+    return run_bench(plan, seeds, out, overrides, workers)

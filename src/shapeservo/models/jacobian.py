@@ -8,14 +8,17 @@ from shapeservo.errors import BadInput, NotFitted, SingularJacobian
 from shapeservo.types import ExplorationBatch, as_array
 
 
-def least_squares_jacobian(ds: np.ndarray, du: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+def least_squares_jacobian(ds: np.ndarray, du: np.ndarray, ridge: float = 1e-9,
+                           min_samples: int | None = None) -> np.ndarray:
     """J (m, n) minimising sum_i ||ds_i - J du_i||^2 + ridge ||J||^2. ds: (M, m), du: (M, n).
 
+    min_samples: the fewest samples M accepted; None: n, one per column (the ridge then only
+    regularises); a caller whose ridge determines J (the linear inverse model) may ask for fewer.
     BadInput when the samples cannot determine a finite J (too few, too large, or dependent)."""
     if ds.ndim != 2 or du.ndim != 2 or len(ds) != len(du):
         raise BadInput(f"least squares: ds {ds.shape} and du {du.shape} must be (M, m) and (M, n)")
     n = du.shape[1]
-    if len(du) < n:
+    if len(du) < (n if min_samples is None else min_samples):
         raise BadInput(f"least squares: {len(du)} samples cannot determine a Jacobian with {n} columns")
     with np.errstate(over="ignore", invalid="ignore"):
         gram = du.T @ du + ridge * np.eye(n)

@@ -1,0 +1,181 @@
+"""The report folder of a sweep: results.csv (one row per episode), summary.md and summary.json
+(one table per task, the same numbers), and per task a figure of the ground-truth error.
+
+The summary is computed from the episode rows alone (each row is the episode's metrics.json as
+``row_of`` flattens it). Mean ± std is over the finite values, with the population std (ddof=0:
+1.0 and 3.0 give 2.0 ± 1.0). Success and settling times are over the successful episodes only;
+errors and latency over every episode that reported them; a failed episode counts in k/n and in
+the number of seeds. summary.json holds the values unrounded in the metrics' own units (m, s,
+ms); summary.md shows them rounded, lengths in mm.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shapeservo.bench.runner import run_dir
+from shapeservo.builder import Method, ResolvedRun
+
+COLUMNS = (
+    "task", "model", "feature", "controller", "seed", "success", "failure_reason", "success_time_s",
+    "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
+    "safety_events", "feature_jumps", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
+    "max_separation_m", "pipeline_p95_ms",
+)
+LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
+STAGES = ("model", "feature", "controller")
+FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
+            "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
+            "success k/n and in seeds, never in the times.")
+FIGURE_NOTE = ("Ground-truth error against servo time: the mean over seeds, the band their min to max; an "
+               "episode that stopped early (its success held) keeps its last value.")
+
+
+def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
+    """A results.csv row: the COLUMNS, then the feature error under its own name."""
+    row = {k: metrics.get(k) for k in COLUMNS if k not in ("pipeline_p95_ms", "feature_jumps", *LIMIT_COLUMNS)}
+    row.update({k: (metrics.get("limits") or {}).get(k) for k in LIMIT_COLUMNS})
+    row["feature_jumps"] = (metrics.get("event_counts") or {}).get("feature jump", 0)
+    row["pipeline_p95_ms"] = metrics["latency_ms"].get("pipeline", {}).get("p95")
+    if metrics.get("feature_error"):
+        key = f"steady_state_{metrics['feature_error']}"
+        row[key] = metrics.get(key)
+    return row
+
+
+def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
+    extra = sorted({k for r in rows for k in r} - set(COLUMNS))
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=[*COLUMNS, *extra])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def stats(values: Iterable[Any]) -> dict[str, float | int | None]:
+    """mean, std (population, ddof=0), max and n of the finite values; None for the three when n = 0."""
+    v = np.array([x for x in values if x is not None and math.isfinite(float(x))], dtype=float)
+    if len(v) == 0:
+        return {"mean": None, "std": None, "max": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std()), "max": float(v.max()), "n": len(v)}
+
+
+def method_name(row: dict[str, Any]) -> str:
+    return "+".join(str(row[k]) for k in STAGES)
+
+
+def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """summary.json: per task (in the rows' order) its feature-error metrics and one entry per
+    method (in the rows' order) with its episode and success counts and the ``stats`` of each metric."""
+    tasks: dict[str, Any] = {}
+    for task in dict.fromkeys(r["task"] for r in rows):
+        task_rows = [r for r in rows if r["task"] == task]
+        feature_keys = sorted({k for r in task_rows for k in r if k.startswith("steady_state_feature_")})
+        methods = []
+        for name in dict.fromkeys(map(method_name, task_rows)):
+            group = [r for r in task_rows if method_name(r) == name]
+            ok = [r for r in group if r["success"]]
+            methods.append({
+                **{k: group[0][k] for k in STAGES},
+                "seeds": [r["seed"] for r in group],
+                "episodes": len(group),
+                "successes": len(ok),
+                "success_time_s": stats(r["success_time_s"] for r in ok),
+                "settling_time_s": stats(r["settling_time_s"] for r in ok),
+                **{k: stats(r.get(k) for r in group) for k in feature_keys},
+                "gt_shape_error_m": stats(r["gt_shape_error_m"] for r in group),
+                "pipeline_p95_ms": stats(r["pipeline_p95_ms"] for r in group),
+                "failures": [{"seed": r["seed"], "reason": r["failure_reason"]} for r in group if not r["success"]],
+            })
+        tasks[task] = {"feature_errors": feature_keys, "methods": methods}
+    return {"std": "population (ddof=0)", "overrides": list(overrides), "tasks": tasks}
+
+
+def feature_error_header(key: str) -> tuple[str, float]:
+    """Column header and scale for a feature-error metric ``key``, steady_state_feature_<kind>[_<unit>]
+    as metrics.feature_error_name builds it; metres are shown in mm."""
+    name = key.removeprefix("steady_state_feature_")
+    kind = next((k for k in ("point_rms", "component_rms") if name.startswith(k)), None)
+    if kind is None:
+        return key, 1.0
+    unit = name.removeprefix(kind).lstrip("_")
+    what = "RMS per point" if kind == "point_rms" else "RMS per component"
+    scale, shown = (1e3, "mm") if unit == "m" else (1.0, unit)
+    return f"steady-state feature error, {what}" + (f" [{shown}]" if shown else ""), scale
+
+
+def cell(s: dict[str, Any], scale: float = 1.0, digits: int = 2, worst: bool = False) -> str:
+    """'mean ± std (n=k)' of a ``stats`` entry, times ``scale``; with its max when ``worst``."""
+    if not s["n"]:
+        return "n/a"
+    text = f"{s['mean'] * scale:.{digits}f} ± {s['std'] * scale:.{digits}f}"
+    return text + (f" (max {s['max'] * scale:.{digits}f}, n={s['n']})" if worst else f" (n={s['n']})")
+
+
+def figure_name(task: str) -> str:
+    return f"gt_error_{task}.png"
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """summary.md from ``summarize``'s result: one table per task, a line per method."""
+    lines = ["# shapeservo bench", ""]
+    if summary["overrides"]:
+        lines += ["overrides: " + " ".join(f"`{o}`" for o in summary["overrides"]), ""]
+    for task, entry in summary["tasks"].items():
+        headers = [feature_error_header(k) for k in entry["feature_errors"]]
+        lines += [
+            f"## {task}", "",
+            "| model | feature | controller | success | success time [s] | settling time [s] | "
+            + "".join(f"{h} | " for h, _ in headers)
+            + "steady-state ground-truth shape error [mm] | pipeline p95 [ms] | seeds |",
+            "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|---|---|",
+        ]
+        for m in entry["methods"]:
+            features = "".join(f"{cell(m[k], scale)} | " for k, (_, scale) in zip(entry["feature_errors"], headers))
+            lines.append(
+                f"| {m['model']} | {m['feature']} | {m['controller']} | {m['successes']}/{m['episodes']} "
+                f"| {cell(m['success_time_s'])} | {cell(m['settling_time_s'])} | {features}"
+                f"{cell(m['gt_shape_error_m'], 1e3, worst=True)} | {cell(m['pipeline_p95_ms'], digits=1)} "
+                f"| {len(m['seeds'])} |")
+        lines += ["", FOOTNOTE]
+        failures = [f"{method_name(m)} seed {f['seed']}: {f['reason']}"
+                    for m in entry["methods"] for f in m["failures"]]
+        if failures:
+            lines += ["", "Failures: " + ", ".join(failures)]
+        lines += ["", f"![ground-truth error of every method]({figure_name(task)})", "", FIGURE_NOTE, ""]
+    return "\n".join(lines)
+
+
+def error_curves(rows: Sequence[dict[str, Any]], out: Path, task: str) -> dict[str, list[tuple[np.ndarray, ...]]]:
+    """method -> (t, gt_error) of each of its episodes of ``task`` that left a non-empty trajectory.npz."""
+    curves: dict[str, list[tuple[np.ndarray, ...]]] = {}
+    for r in rows:
+        if r["task"] != task:
+            continue
+        run = ResolvedRun(task, Method(*(r[k] for k in STAGES)), r["seed"], {})
+        path = run_dir(out, run) / "trajectory.npz"
+        episodes = curves.setdefault(method_name(r), [])
+        if path.exists():
+            with np.load(path) as data:
+                if len(data["t"]):
+                    episodes.append((data["t"], data["gt_error"]))
+    return curves
+
+
+def write_report(rows: Sequence[dict[str, Any]], out: Path, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """results.csv, summary.json, summary.md and a figure per task into ``out``; returns the summary."""
+    from shapeservo.viz.bench_figures import plot_error_bands
+
+    write_csv(rows, out / "results.csv")
+    summary = summarize(rows, overrides)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_markdown(summary))
+    for task in summary["tasks"]:
+        plot_error_bands(error_curves(rows, out, task), out / figure_name(task), title=task)
+    return summary

@@ -1,0 +1,190 @@
+"""shapeservo bench over several tasks and methods: the plan, the summary's numbers, and the same
+episode on the process pool and on a local Ray instance."""
+
+import json
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from shapeservo import builder
+from shapeservo.bench import ray_backend, sweep
+from shapeservo.bench.report import row_of, stats, summary_markdown, write_report
+from shapeservo.builder import Method
+from shapeservo.cli import cli
+from shapeservo.errors import ConfigError
+from shapeservo.registry import TASKS, Registry
+from tests.conftest import SMALL_SIM
+
+ROPE = "rope-reshape-v0"
+PAPER = Method("broyden", "rope-curve", "gain-servo")
+
+
+@dataclass(frozen=True)
+class OtherConfig:
+    size: float = 1.0
+
+
+class OtherTask:
+    """A second task (never built) whose paper ran another method."""
+
+    config_class = OtherConfig
+    default_method = {"model": "linear", "feature": "oracle-vertices", "controller": "gain-servo"}
+
+
+@pytest.fixture
+def two_tasks(monkeypatch):
+    tasks = Registry("task")
+    tasks.register(ROPE, TASKS.factory(ROPE))
+    tasks.register("other-v0", OtherTask)
+    monkeypatch.setattr(builder, "TASKS", tasks)
+
+
+@pytest.fixture
+def no_episodes(monkeypatch):
+    """Fails the test if any episode would start, on either backend."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("an episode started")
+
+    monkeypatch.setattr(sweep, "run_jobs", refuse)
+    monkeypatch.setattr(ray_backend, "run_jobs_ray", refuse)
+
+
+def test_the_plan_is_the_cross_product_per_task_with_each_tasks_default(two_tasks):
+    plan = sweep.plan_methods([ROPE, "other-v0"], ["broyden", "linear"], ["rope-curve", "oracle-vertices"])
+    assert plan == [(task, Method(m, f, "gain-servo")) for task in (ROPE, "other-v0")
+                    for m in ("broyden", "linear") for f in ("rope-curve", "oracle-vertices")]
+    assert sweep.plan_methods([ROPE, "other-v0"]) == [(ROPE, PAPER), ("other-v0", Method("linear", "oracle-vertices",
+                                                                                          "gain-servo"))]
+    # the default named explicitly, twice, is one method
+    assert sweep.plan_methods([ROPE], ["broyden", "broyden"], ["rope-curve"]) == [(ROPE, PAPER)]
+    assert sweep.plan_methods([ROPE, "other-v0"], controllers=["gain-servo"])[1][1].model == "linear"
+
+
+def test_parse_names():
+    assert sweep.parse_names(" broyden, linear ") == ["broyden", "linear"]
+    assert sweep.parse_names(None) == []
+    for bad in ("", "a,,b", "a,"):
+        with pytest.raises(ConfigError):
+            sweep.parse_names(bad)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "rope-reshap-v0"], "did you mean 'rope-reshape-v0'"),
+    (["--task", f"{ROPE},nope-v0"], "unknown task 'nope-v0'"),
+    (["--task", ROPE, "--models", "broyden,brodyen"], "did you mean 'broyden'"),
+    (["--task", ROPE, "--feature", "rope-curv"], "did you mean 'rope-curve'"),
+    (["--task", ROPE, "--set", "loop.rate_hz=0"], "loop.rate_hz"),
+    (["--task", ROPE, "--models", "broyden,,linear"], "empty"),
+    (["--task", ROPE, "--backend", "dask"], "unknown backend 'dask'"),
+    (["--task", ROPE, "--address", "127.0.0.1:6379"], "needs --backend ray"),
+])
+def test_bad_names_fail_before_any_episode(args, message, no_episodes, tmp_path):
+    result = CliRunner().invoke(cli, ["bench", *args, "--seeds", "0", "--out", str(tmp_path)])
+    assert isinstance(result.exception, ConfigError), result.output
+    assert message in str(result.exception)
+
+
+def test_without_ray_the_error_names_the_extra(monkeypatch):
+    for key in ("RAY_USAGE_STATS_ENABLED", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"):
+        monkeypatch.delenv(key, raising=False)  # import_ray sets them; undone after the test
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(ConfigError, match=r"pip install 'shapeservo\[ray\]'"):
+        ray_backend.import_ray(local=True)
+
+
+def episode_metrics(task, model, seed, success, success_time, settling_time, gt_error, feature_error):
+    """metrics.json of an episode as runner.run_one writes it, reduced to what the report reads."""
+    return {"task": task, "model": model, "feature": "rope-curve", "controller": "gain-servo", "seed": seed,
+            "success": success, "failure_reason": None if success else "timeout", "success_time_s": success_time,
+            "settling_time_s": settling_time, "gt_shape_error_m": gt_error, "feature_error": "feature_point_rms_m",
+            "steady_state_feature_point_rms_m": feature_error, "latency_ms": {"pipeline": {"p95": 10.0}}}
+
+
+def test_the_summary_of_known_episodes(tmp_path):
+    rows = [row_of(m) for m in (
+        episode_metrics(ROPE, "broyden", 0, True, 1.0, 1.5, 0.001, 0.002),
+        episode_metrics(ROPE, "broyden", 1, False, None, 5.0, 0.030, 0.004),  # settled, never succeeded
+        episode_metrics(ROPE, "broyden", 2, True, 3.0, 2.5, 0.002, 0.006),
+        episode_metrics(ROPE, "linear", 0, False, None, None, None, None),  # nothing measured
+        episode_metrics("other-v0", "linear", 0, True, 4.0, 4.0, 0.004, 0.001),
+    )]
+    for seed, gt in ((0, [0.02, 0.001]), (2, [0.03, 0.02, 0.002])):
+        folder = tmp_path / ROPE / "broyden+rope-curve+gain-servo" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        np.savez(folder / "trajectory.npz", t=np.arange(len(gt)) * 0.1, gt_error=np.array(gt))
+    summary = write_report(rows, tmp_path)
+    assert list(summary["tasks"]) == [ROPE, "other-v0"]
+    broyden, linear = summary["tasks"][ROPE]["methods"]
+    assert (broyden["successes"], broyden["episodes"], broyden["seeds"]) == (2, 3, [0, 1, 2])
+    # times over the 2 successful seeds only, population std: 1.0 and 3.0 -> 2.0 ± 1.0 (sample std would be 1.41)
+    assert broyden["success_time_s"] == {"mean": 2.0, "std": 1.0, "max": 3.0, "n": 2}
+    assert broyden["settling_time_s"] == {"mean": 2.0, "std": 0.5, "max": 2.5, "n": 2}
+    assert broyden["gt_shape_error_m"]["n"] == 3 and broyden["gt_shape_error_m"]["mean"] == pytest.approx(0.011)
+    assert broyden["steady_state_feature_point_rms_m"]["mean"] == pytest.approx(0.004)
+    assert broyden["failures"] == [{"seed": 1, "reason": "timeout"}]
+    assert (linear["successes"], linear["episodes"]) == (0, 1) and linear["success_time_s"]["n"] == 0
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    md = (tmp_path / "summary.md").read_text()
+    assert md == summary_markdown(summary)
+    assert md.count("| model | feature | controller | success |") == 2
+    assert ("| broyden | rope-curve | gain-servo | 2/3 | 2.00 ± 1.00 (n=2) | 2.00 ± 0.50 (n=2) "
+            "| 4.00 ± 1.63 (n=3) | 11.00 ± 13.44 (max 30.00, n=3) | 10.0 ± 0.0 (n=3) | 3 |") in md
+    assert "| linear | rope-curve | gain-servo | 0/1 | n/a | n/a | n/a | n/a | 10.0 ± 0.0 (n=1) | 1 |" in md
+    assert "steady-state feature error, RMS per point [mm]" in md and "never in the times" in md
+    assert "broyden+rope-curve+gain-servo seed 1: timeout" in md
+    assert (tmp_path / f"gt_error_{ROPE}.png").stat().st_size > 0 and (tmp_path / "gt_error_other-v0.png").exists()
+    assert len(list((tmp_path / "results.csv").read_text().splitlines())) == 6
+
+
+def test_stats_ignore_missing_values():
+    assert stats([None, float("nan"), 2.0]) == {"mean": 2.0, "std": 0.0, "max": 2.0, "n": 1}
+    assert stats([]) == {"mean": None, "std": None, "max": None, "n": 0}
+
+
+def test_ray_blames_the_crashed_and_the_raising_episode_alone():
+    pytest.importorskip("ray")
+
+    def episode(job):  # defined here, it travels by value: the Ray workers need not import tests/
+        import os
+
+        if job[2] == 1:
+            raise IndexError("a bug in one episode")
+        if job[2] == 2:
+            os._exit(3)
+        return {"task": job[0], "seed": job[2], "success": True}
+
+    jobs = [(ROPE, PAPER, seed, (), "unused") for seed in range(4)]
+    results = ray_backend.run_jobs_ray(jobs, workers=2, episode=episode)
+    assert [r["seed"] for r in results] == [0, 1, 2, 3]
+    assert [r["success"] for r in results] == [True, False, False, True]
+    assert results[1]["failure_reason"] == "episode: IndexError: a bug in one episode"
+    assert "IndexError" in results[1]["traceback"]
+    assert results[2]["failure_reason"].startswith("episode: WorkerCrashedError")
+
+
+TIMING_KEYS = ("wall_time_s", "latency_ms")
+
+
+@pytest.mark.sim
+def test_the_paper_method_gives_the_same_metrics_on_the_process_pool_and_on_ray(tmp_path):
+    pytest.importorskip("ray")
+    short = (*SMALL_SIM, "loop.min_time_s=2.0", "loop.explore_samples=8", "success.max_time_s=4.0",
+             "success.hold_s=1.0")
+    sets = [a for s in short for a in ("--set", s)]
+    for backend in ("process", "ray"):
+        result = CliRunner().invoke(cli, ["bench", "--task", ROPE, "--seeds", "0", "--workers", "1", "--backend",
+                                          backend, "--out", str(tmp_path / backend), *sets])
+        assert result.exit_code == 0, result.output
+    metrics = [json.loads((tmp_path / b / ROPE / PAPER.name / "seed0" / "metrics.json").read_text())
+               for b in ("process", "ray")]
+    assert metrics[0]["ticks"] > 0 and metrics[0]["latency_ms"]
+    assert [{k: v for k, v in m.items() if k not in TIMING_KEYS} for m in metrics[1:]] == \
+        [{k: v for k, v in metrics[0].items() if k not in TIMING_KEYS}]
+    summaries = [json.loads((tmp_path / b / "summary.json").read_text()) for b in ("process", "ray")]
+    for s in summaries:
+        del s["tasks"][ROPE]["methods"][0]["pipeline_p95_ms"]
+    assert summaries[0] == summaries[1] and summaries[0]["tasks"][ROPE]["methods"][0]["episodes"] == 1
+    assert (tmp_path / "ray" / f"gt_error_{ROPE}.png").exists() and not (tmp_path / "ray" / "failures.txt").exists()
