@@ -213,5 +213,5 @@ def test_envs_do_not_import_the_sweep():
     import subprocess
     import sys
 
-    code = "import shapeservo.envs.rope_reshape, sys; print('shapeservo.bench.sweep' in sys.modules)"
+    code = "import shapeservo.envs.servo_env, sys; print('shapeservo.bench.sweep' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"

@@ -62,7 +62,8 @@ class ResolvedRun:
 
 
 def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
-    """Defaults of every stage, seeds set from ``seed``, then the ``key=value`` overrides."""
+    """Defaults of every stage, seeds set from ``seed``, then the task's ``default_overrides`` (the
+    settings its paper's method ran with), then the ``key=value`` overrides."""
     method = method.for_task(task)
     classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
@@ -70,7 +71,7 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["loop"] = LoopConfig(seed=seed)
     configs["metrics"] = MetricsConfig()
     configs["faults"] = FaultConfig(seed=seed)
-    tree = parse_overrides(overrides)
+    tree = parse_overrides((*getattr(TASKS.factory(task), "default_overrides", ()), *overrides))
     for key, value in tree.items():
         section = key if key in SECTIONS else "task"
         data = value if section == key else {key: value}

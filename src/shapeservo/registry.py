@@ -69,6 +69,20 @@ MODELS: Registry[Any] = Registry("model")
 CONTROLLERS: Registry[Any] = Registry("controller")
 
 
+_TASKS_000 = (  # paper 000's five dual-arm tasks (000 VII-B, Fig. 10)
+    ("towel-bend-v0", "shapeservo.tasks.towel_bend:TowelBendTask",
+     "a rolled towel (thick soft rod) held at both ends, bent to a recorded shape (000 task 1)"),
+    ("fabric-peg-v0", "shapeservo.tasks.fabric_peg:FabricPegTask",
+     "a cloth strip with a hole, brought over a fixed peg and lowered onto it (000 task 2)"),
+    ("sheet-bend-v0", "shapeservo.tasks.sheet_bend:SheetBendTask",
+     "a stiff plastic sheet held at two corners, bent to a recorded shape (000 task 3)"),
+    ("towel-fold-v0", "shapeservo.tasks.towel_fold:TowelFoldTask",
+     "a towel on the table held at two corners and folded over itself, self-collision on (000 task 4)"),
+    ("sponge-v0", "shapeservo.tasks.sponge:SpongeTask",
+     "a soft block grasped at two top edges, squeezed and twisted (000 task 5)"),
+)
+
+
 def _register_builtins() -> None:
     """The shipped implementations, by lazy entry point (their modules import on first use)."""
     TASKS.register(
@@ -76,6 +90,8 @@ def _register_builtins() -> None:
         "shapeservo.tasks.rope_reshape:RopeReshapeTask",
         "hanging rope between two Cartesian grippers, reach a recorded reachable shape",
     )
+    for name, module, summary in _TASKS_000:
+        TASKS.register(name, module, summary)
     PERCEPTIONS.register(
         "depth",
         "shapeservo.perception.depth_pipeline:DepthPerception",

@@ -2,7 +2,8 @@
 
 Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
 config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
-safety, zero commands, injected faults, tracebacks), errors.png, trajectory.npz, and episode.rrd
+safety, zero commands, injected faults, tracebacks), errors.png, shape.png (start, goal and reached
+ground-truth shapes, when the task has them), trajectory.npz, and episode.rrd
 when rerun is asked for and installed.
 """
 
@@ -58,28 +59,45 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
         )
+        shapes = _start_and_reached(built)
     finally:
         built.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
-    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, audit.report())
+    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, audit.report(),
+                   shapes)
+
+
+def _start_and_reached(task: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(start, reached) ground-truth vertices (V, 3) after an episode (the task is reset to read the
+    start), or None where the task has no ground truth or cannot give it now."""
+    try:
+        reached = task.ground_truth()
+        task.reset()
+        start = task.ground_truth()
+    except Exception:  # a diverged or broken world: the episode's failure is already recorded
+        return None
+    if reached is None or start is None or not (np.isfinite(reached).all() and np.isfinite(start).all()):
+        return None
+    return np.asarray(start), np.asarray(reached)
 
 
 def _finish(run: ResolvedRun, log: EpisodeLog, out: Path | None, tolerance: float | None,
             goal_vertices: np.ndarray | None, rerun: bool,
-            injected: list[tuple[float, str]] | None = None, limits: dict[str, Any] | None = None) -> dict[str, Any]:
+            injected: list[tuple[float, str]] | None = None, limits: dict[str, Any] | None = None,
+            shapes: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     metrics = episode_metrics(log, 1.0 / run.configs["loop"].rate_hz, run.configs["metrics"])
     metrics["limits"] = limits
     metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
                    controller=run.method.controller, seed=run.seed, faults_injected=len(injected or []))
     if out is not None:
-        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [])
+        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [], shapes)
     return metrics
 
 
 def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any],
                   tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool,
-                  injected: list[tuple[float, str]]) -> None:
-    from shapeservo.viz.figures import plot_errors
+                  injected: list[tuple[float, str]], shapes: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    from shapeservo.viz.figures import plot_errors, plot_shapes
 
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -87,8 +105,10 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
               "faults_injected": [{"t": _finite(t), "text": text} for t, text in injected]}
     (folder / "events.json").write_text(json.dumps(events, indent=1) + "\n")
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
-    plot_errors(log, folder / "errors.png", title=f"{run.task} {run.method.name} seed {run.seed}",
-                tolerance=tolerance)
+    title = f"{run.task} {run.method.name} seed {run.seed}"
+    plot_errors(log, folder / "errors.png", title=title, tolerance=tolerance)
+    if shapes is not None and goal_vertices is not None and shapes[0].shape == goal_vertices.shape:
+        plot_shapes(shapes[0], goal_vertices, shapes[1], folder / "shape.png", title, tolerance)
     np.savez_compressed(
         folder / "trajectory.npz",
         t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,

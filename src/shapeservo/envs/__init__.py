@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
-ENV_IDS = {"shapeservo/RopeReshape-v0": "shapeservo.envs.rope_reshape:RopeReshapeEnv"}
+# env id -> task id; every one is ShapeServoEnv(task=...)
+ENV_TASKS = {
+    "shapeservo/RopeReshape-v0": "rope-reshape-v0",
+    "shapeservo/TowelBend-v0": "towel-bend-v0",
+    "shapeservo/FabricPeg-v0": "fabric-peg-v0",
+    "shapeservo/SheetBend-v0": "sheet-bend-v0",
+    "shapeservo/TowelFold-v0": "towel-fold-v0",
+    "shapeservo/Sponge-v0": "sponge-v0",
+}
 
 
 def register_envs() -> None:
     """Register every shapeservo env id with Gymnasium (idempotent)."""
     import gymnasium
 
-    for env_id, entry_point in ENV_IDS.items():
+    for env_id, task in ENV_TASKS.items():
         if env_id not in gymnasium.registry:
             # no TimeLimit wrapper: each env truncates at its task's max_time_s and loop.rate_hz
-            gymnasium.register(id=env_id, entry_point=entry_point)
+            gymnasium.register(id=env_id, entry_point="shapeservo.envs.servo_env:ShapeServoEnv", kwargs={"task": task})
 
 
 register_envs()

@@ -16,10 +16,13 @@ class Feature(Protocol):
     dim: m. point_dim / unit: s stacks m / point_dim points of point_dim components in ``unit``
     (3, "m" for 3-d points; 1, "" for a dimensionless vector), which the metrics read to report a
     per-point error. ``reset(info)`` starts an episode: it forgets every frame-to-frame state and
-    takes the object's facts (radius, label) from the task.
+    takes the object's facts (radius, label) from the task. learned: whether ``fit`` learns from
+    data (then a user of the feature outside the loop, the env or ``dataset collect``, fits it on an
+    exploration before reading any feature).
     """
 
     dim: int
+    learned: bool
     point_dim: int
     unit: str
 

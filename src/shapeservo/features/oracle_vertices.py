@@ -28,6 +28,7 @@ class OracleVerticesFeature:
     Reads Percept.gt_vertices, so it exists only in simulation; named oracle on purpose.
     """
 
+    learned = False
     config_class = OracleVerticesConfig
     point_dim = 3
     unit = "m"

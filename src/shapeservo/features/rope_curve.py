@@ -120,6 +120,7 @@ class RopeCurveFeature:
     Call ``reset(ObjectInfo(radius=...))`` before the first frame unless the config sets
     ``surface_offset``."""
 
+    learned = False
     config_class = RopeCurveConfig
     point_dim = 3
     unit = "m"

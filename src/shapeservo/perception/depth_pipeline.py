@@ -10,7 +10,7 @@ from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
 from shapeservo.errors import BadInput
 from shapeservo.perception.backproject import backproject
 from shapeservo.perception.masks import depth_range_mask, hsv_depth_mask, segmentation_mask
-from shapeservo.perception.resample import resample
+from shapeservo.perception.resample import SAMPLINGS, resample
 from shapeservo.types import Frame, ObjectInfo, PointCloud, check_number
 
 
@@ -20,7 +20,8 @@ class DepthPerceptionConfig:
     ranges); either way only depth within ``depth_range`` m counts as a return. Hue in degrees
     [0, 360] (the range wraps through 0 when lo > hi), saturation and value in [0, 1]. Statistical
     outlier filter over ``outlier_neighbours`` at ``outlier_std``; ``voxel`` m grid; then exactly
-    ``num_points`` points, duplicates moved by ``jitter`` m; fewer than ``min_points`` is a bad frame."""
+    ``num_points`` points, chosen by ``sampling`` ("random": duplicates moved by ``jitter`` m;
+    "stride": deterministic, see ``resample``); fewer than ``min_points`` is a bad frame."""
 
     mask: str = "segmentation"
     hue_range: tuple[float, float] = (0.0, 40.0)
@@ -32,6 +33,7 @@ class DepthPerceptionConfig:
     voxel: float = 0.004
     num_points: int = 2048
     jitter: float = 5e-4
+    sampling: str = "random"
     min_points: int = 50
     seed: int = 0
 
@@ -54,6 +56,8 @@ class DepthPerceptionConfig:
         check_number("perception.min_points", self.min_points, integer=True, at_least=1)
         check_number("perception.num_points", self.num_points, integer=True, at_least=self.min_points)
         check_number("perception.jitter", self.jitter, at_least=0)
+        if self.sampling not in SAMPLINGS:
+            raise BadInput(f"perception.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
         check_number("perception.seed", self.seed, integer=True, at_least=0)
 
 
@@ -90,5 +94,5 @@ class DepthPerception:
         points = voxel_downsample(points, c.voxel)
         if len(points) < c.min_points:
             raise BadInput(f"perception: {len(points)} points after filtering, need {c.min_points}")
-        points = resample(points, c.num_points, self._rng, c.jitter)
+        points = resample(points, c.num_points, self._rng, c.jitter, c.sampling)
         return PointCloud(points=points, frame="world", stamp=frame.stamp)

@@ -83,7 +83,9 @@ class SheetConfig:
     """A rectangular shell of ``count`` = (nx, ny) vertices ``spacing`` m apart, lying in the xy plane
     (``vertical``: in the xz plane, hanging). Young's modulus ``young`` Pa times ``stiffness_scale``,
     ``thickness`` m; bending and stretching both elastic. ``hole_radius`` m > 0 removes the vertices
-    within that distance of the centre and their triangles (a hole). selfcollide: "none" or "auto"."""
+    within that distance of the centre and their triangles (a hole). ``bow`` m bends the rest shape
+    out of its plane (a parabola over x, 0 at the ends, ``bow`` at the middle; + is -y for a vertical
+    sheet, +z for a lying one): a shell's preferred side to buckle to. selfcollide: "none" or "auto"."""
 
     count: tuple[int, int] = (10, 10)
     spacing: float = 0.03
@@ -96,6 +98,8 @@ class SheetConfig:
     drag: float = 0.01
     radius: float = 0.003
     hole_radius: float = 0.0
+    bow: float = 0.0
+    friction: float = 1.0
     selfcollide: str = "none"
     vertical: bool = True
     rgba: Rgba = (0.25, 0.45, 0.8, 1.0)
@@ -106,8 +110,10 @@ class SheetConfig:
         for i, c in enumerate(self.count):
             check_number(f"object.count[{i}]", c, integer=True, at_least=2, at_most=200)
         _check_positive("object", self, ("spacing", "mass", "young", "thickness", "stiffness_scale", "radius"))
-        check_number("object.poisson", self.poisson, at_least=0, below=0.5)
+        check_number("object.poisson", self.poisson, at_least=0, at_most=0.49)
         check_number("object.hole_radius", self.hole_radius, at_least=0)
+        check_number("object.bow", self.bow)
+        check_number("object.friction", self.friction, at_least=0)
         if self.selfcollide not in ("none", "auto"):
             raise BadInput(f"object.selfcollide must be 'none' or 'auto', got {self.selfcollide!r}")
         if not 2 * self.radius < self.spacing:
@@ -121,14 +127,21 @@ class SheetConfig:
         i, j = np.meshgrid(np.arange(nx), np.arange(ny))
         u = (i.ravel() - (nx - 1) / 2) * self.spacing
         v = (j.ravel() - (ny - 1) / 2) * self.spacing
-        zeros = np.zeros_like(u)
-        return np.stack([u, zeros, v] if self.vertical else [u, v, zeros], axis=1)
+        half = (nx - 1) / 2 * self.spacing
+        w = self.bow * (1.0 - (u / half) ** 2)
+        return np.stack([u, -w, v] if self.vertical else [u, v, w], axis=1)
+
+    def _flat(self, grid: np.ndarray) -> np.ndarray:
+        """(V, 2) in-plane coordinates of grid positions (V, 3)."""
+        return grid[:, [0, 2]] if self.vertical else grid[:, :2]
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """(V, 3) rest positions (relative to the centre) and (T, 3) triangles of the sheet, the hole cut."""
         nx, ny = self.count
         grid = self.grid_positions()
-        keep = np.linalg.norm(grid, axis=1) > self.hole_radius if self.hole_radius else np.ones(len(grid), bool)
+        keep = np.ones(len(grid), bool)
+        if self.hole_radius > 0:
+            keep = np.linalg.norm(self._flat(grid), axis=1) > self.hole_radius
         index = np.full(len(grid), -1)
         index[keep] = np.arange(int(keep.sum()))
         a = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
@@ -149,7 +162,7 @@ def sheet_xml(name: str, sheet: SheetConfig, pos: tuple[float, float, float]) ->
       <edge equality="false"/>
       <elasticity young="{sheet.young * sheet.stiffness_scale:g}" poisson="{sheet.poisson:g}"
                   thickness="{sheet.thickness:g}" elastic2d="both" damping="{sheet.damping:g}"/>
-      <contact selfcollide="{sheet.selfcollide}" solref="0.005 1"/>
+      <contact selfcollide="{sheet.selfcollide}" solref="0.005 1" friction="{sheet.friction:g}"/>
     </flexcomp>"""
 
 
@@ -175,7 +188,7 @@ class BlockConfig:
         for i, c in enumerate(self.count):
             check_number(f"object.count[{i}]", c, integer=True, at_least=2, at_most=50)
         _check_positive("object", self, ("spacing", "mass", "young", "stiffness_scale", "radius"))
-        check_number("object.poisson", self.poisson, at_least=0, below=0.5)
+        check_number("object.poisson", self.poisson, at_least=0, at_most=0.49)
         if not 2 * self.radius < self.spacing:
             raise BadInput(f"object.radius {self.radius} m needs a spacing above {2 * self.radius} m")
 

@@ -42,7 +42,8 @@ class Task(Protocol):
     """A built episode world. ``reset`` puts it back to its start state; ``object_info`` holds the
     object's facts the stages receive in their ``reset(info)``. A task class also names
     ``default_method`` ({"model", "feature", "controller"} -> name): its paper's method, which
-    ``shapeservo run TASK`` runs when no stage is named."""
+    ``shapeservo run TASK`` runs when no stage is named, and ``default_overrides`` (``key=value``
+    strings applied before the user's): the settings that method runs with on this task."""
 
     config: Any
     robot: Robot

@@ -19,12 +19,16 @@ from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers, pad_equalities
-from shapeservo.sim.scene import SceneConfig, kick, release_gripper
+from shapeservo.sim.objects import nearest_vertices
+from shapeservo.sim.scene import Grasp, SceneConfig, build_world, kick, release_gripper, scene_xml
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal, SuccessConfig
 from shapeservo.types import ObjectInfo, check_number
 
 DEFAULT_000_METHOD = {"model": "dnn", "feature": "fpfh-pca", "controller": "gain-servo"}  # paper 000's
+# the settings 000's method runs with on every task: a deterministic resampling, so the histogram
+# feature carries the camera's noise and not the sampler's (SIM_NOTES: the sampler's noise swamps it)
+DEFAULT_000_OVERRIDES = ("perception.sampling=stride",)
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,7 @@ class DualGripperTask:
 
     config_class: type[DualGripperTaskConfig] = DualGripperTaskConfig
     default_method: dict[str, str] = DEFAULT_000_METHOD
+    default_overrides: tuple[str, ...] = DEFAULT_000_OVERRIDES
     name = "dual-gripper"  # the task id, for messages
     flex = "object"
 
@@ -89,18 +94,40 @@ class DualGripperTask:
             raise
 
     # --- what a task family supplies -------------------------------------------------------
-    def build_world(self) -> SimWorld:
-        raise NotImplementedError
-
     def make_object_info(self) -> ObjectInfo:
         raise NotImplementedError
+
+    def object_xml(self) -> str:
+        """The object's ``<flexcomp>`` named ``self.flex``, centred at ``config.center``."""
+        raise NotImplementedError
+
+    def rest_points(self) -> np.ndarray:
+        """(V, 3) the object's vertices as built, world frame, in the flex's vertex order."""
+        raise NotImplementedError
+
+    def pad_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per gripper (k, 3): where on the object ``points`` (V, 3) its pad holds."""
+        raise NotImplementedError
+
+    def props(self) -> str:
+        """Fixed MJCF worldbody elements beside the object (a peg); none by default."""
+        return ""
+
+    def build_world(self) -> SimWorld:
+        """The scene: the object, the grippers on the vertices nearest their pad points, the props."""
+        points = self.rest_points()
+        pads = tuple(tuple(nearest_vertices(points, p)) for p in self.pad_points(points))
+        grasp = Grasp(starts=np.array([points[list(p)].mean(axis=0) for p in pads]), pads=pads)
+        xml = scene_xml(self.name, self.config, self.object_xml(), self.flex, grasp, self.props())
+        return build_world(xml, self.flex, grasp, self.config.object.drag)
 
     def grippers_config(self) -> Any:
         """The grippers' limits (the rope adds its separation bound)."""
         return self.config.grippers
 
-    def start_target(self, q: np.ndarray) -> np.ndarray:
-        """(6,) where the grippers go from where they were built, ``q``, before the start settles."""
+    def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(6,) where the grippers go from where they were built, ``q``, before the start settles
+        (``rng``: the task's seeded stream, for a random start)."""
         return q
 
     def feasible(self, target: np.ndarray) -> bool:
@@ -110,7 +137,7 @@ class DualGripperTask:
     # --- shared --------------------------------------------------------------------------
     def _setup(self, rng: np.random.Generator) -> None:
         safe = Safety(self.robot)
-        self.start_q = self.start_target(self.robot.state().q)
+        self.start_q = self.start_target(self.robot.state().q, rng)
         move_to(safe, self.start_q, self.config.goal.speed)
         hold(safe, self.config.start_settle_s)
         self._start_state = self.world.get_state()

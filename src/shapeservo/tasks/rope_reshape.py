@@ -39,6 +39,7 @@ class RopeReshapeTask(DualGripperTask):
 
     config_class = RopeReshapeConfig
     default_method = {"model": "broyden", "feature": "rope-curve", "controller": "gain-servo"}  # the spine's
+    default_overrides: tuple[str, ...] = ()
     name = "rope-reshape-v0"
     flex = "rope"
 
@@ -51,7 +52,7 @@ class RopeReshapeTask(DualGripperTask):
     def grippers_config(self):  # noqa: ANN201 - GrippersConfig
         return with_separation(self.config.grippers, grasp_span(self.config))
 
-    def start_target(self, q: np.ndarray) -> np.ndarray:
+    def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The grippers move in along x until ``grippers.start_separation`` apart."""
         inward = (grasp_span(self.config) - self.config.grippers.start_separation) / 2
         if inward < 0:

@@ -57,3 +57,29 @@ def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float |
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
+
+
+def plot_shapes(start: np.ndarray, goal: np.ndarray, reached: np.ndarray, path: Path, title: str = "",
+                tolerance: float | None = None) -> Path:
+    """shape.png: the object's ground-truth vertices (V, 3) at the start, at the goal and where the
+    episode ended, seen from the front (x-z) and from above (x-y), so a reader sees what the
+    episode's success or failure was; the title gives the mean vertex distances to the goal."""
+    fig = Figure(figsize=(10, 4.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
+    shapes = (("start", start, "0.6", "o"), ("goal", goal, "C2", "s"), ("reached", reached, "C1", "x"))
+    for ax, (i, j) in zip(axes, ((0, 2), (0, 1))):
+        for label, v, colour, marker in shapes:
+            ax.scatter(v[:, i] * 1e2, v[:, j] * 1e2, s=12, c=colour, marker=marker, label=label, linewidths=0.8)
+        ax.set_xlabel(f"{AXES[i]} [cm]")
+        ax.set_ylabel(f"{AXES[j]} [cm]")
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].set_title("front (x-z)")
+    axes[1].set_title("above (x-y)")
+    axes[0].legend(loc="best", fontsize=8)
+    gap = [float(np.mean(np.linalg.norm(v - goal, axis=1))) * 1e3 for v in (start, reached)]
+    tol = f", tolerance {tolerance * 1e3:.1f} mm" if tolerance is not None else ""
+    fig.suptitle(f"{title}\nmean vertex distance to the goal: start {gap[0]:.1f} mm, reached {gap[1]:.1f} mm{tol}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path

@@ -1,8 +1,12 @@
-"""shapeservo/RopeReshape-v0: the rope-reshape-v0 task as a Gymnasium environment.
+"""Every dual-gripper task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
+shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's).
 
 ## Observation
-Dict: ``cloud`` (N, 3) world points of the rope from rendered depth, ``feature`` (m,) and
-``goal_feature`` (m,) (rope-curve by default), ``robot_state`` (6,) gripper positions. float32.
+Dict: ``cloud`` (N, 3) world points of the object from rendered depth, ``feature`` (m,) and
+``goal_feature`` (m,) (the task's paper feature by default, or ``feature=``), ``robot_state`` (6,)
+gripper positions. float32. A learned feature (fpfh-pca) is fitted once per task seed, on the
+loop's exploration (``loop.explore_*``) run when that seed is first reset, before the goal
+feature is read.
 
 ## Action
 (6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
@@ -29,7 +33,7 @@ import numpy as np
 
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput
-from shapeservo.loop import SuccessTracker, observe, point_rms
+from shapeservo.loop import EXPLORE_STREAM, Episode, FrameGate, Recorder, SuccessTracker, observe, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
@@ -37,15 +41,16 @@ from shapeservo.tasks import mean_vertex_error
 from shapeservo.types import Percept
 
 
-class RopeReshapeEnv(gym.Env):
+class ShapeServoEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, feature: str = "rope-curve", overrides: tuple[str, ...] = (),
+    def __init__(self, task: str = "rope-reshape-v0", feature: str | None = None, overrides: tuple[str, ...] = (),
                  render_mode: str | None = None) -> None:
         self.render_mode = render_mode
-        self._feature_name = feature
+        self._task_name = task
         self._overrides = tuple(overrides)
-        run = resolve("rope-reshape-v0", Method(feature=feature), 0, self._overrides)
+        run = resolve(task, Method(feature=feature), 0, self._overrides)
+        self._feature_name = feature = str(run.method.feature)
         loop, task = run.configs["loop"], run.configs["task"]
         self._dt = 1.0 / loop.rate_hz
         self._max_bad_frames = loop.max_bad_frames
@@ -65,11 +70,11 @@ class RopeReshapeEnv(gym.Env):
 
     def _build(self, seed: int) -> None:
         """A task (world and goal) for ``seed``, rebuilt only when the seed changes."""
-        run = resolve("rope-reshape-v0", Method(feature=self._feature_name), seed, self._overrides)
+        run = resolve(self._task_name, Method(feature=self._feature_name), seed, self._overrides)
         if self._task is None or seed != self._task_seed:
             if self._task is not None:
                 self._task.close()
-            self._task = TASKS.factory("rope-reshape-v0")(run.configs["task"], seed=seed)
+            self._task = TASKS.factory(self._task_name)(run.configs["task"], seed=seed)
             self._task_seed = seed
         else:
             self._task.reset()
@@ -78,8 +83,21 @@ class RopeReshapeEnv(gym.Env):
         self._point_dim = self._feature.point_dim
         self._perception.reset(self._task.object_info)
         self._feature.reset(self._task.object_info)
+        if self._feature.learned:
+            self._fit_feature(run.configs["loop"], seed)
         goal = self._task.goal
         self._goal_s = self._feature(Percept(goal.frame, self._perception(goal.frame), goal.vertices))
+
+    def _fit_feature(self, loop: Any, seed: int) -> None:
+        """The loop's exploration (settled random offsets around the start; it needs no model or
+        controller) and the feature's fit on its percepts; the task is reset after it."""
+        robot = Safety(self._task.robot)
+        episode = Episode(self._task, self._perception, self._feature, None, None, loop, robot,  # type: ignore[arg-type]
+                          FrameGate(loop.max_frame_age_s), Recorder(1, robot.command_space.dim))
+        percepts, _ = episode.explore(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,))))
+        self._feature.fit(percepts)
+        robot.close()
+        self._task.reset()
 
     def _capture(self) -> bool:
         """Read a frame into the current feature and cloud; False (and both kept) on a bad frame."""
@@ -114,7 +132,7 @@ class RopeReshapeEnv(gym.Env):
                 break
             self._robot.apply(np.zeros(6), self._dt)  # hold still and ask the camera again
         else:
-            raise BadInput(f"RopeReshapeEnv.reset: {self._max_bad_frames} bad frames in a row, no observation")
+            raise BadInput(f"{self._task_name} env reset: {self._max_bad_frames} bad frames in a row, no observation")
         self._bad_frame = False
         self._reward = self._reward_now()
         return self._obs(), self._info()
