@@ -32,6 +32,7 @@ fuzz: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/perception_speed.py --out results/bench
 	$(BIN)/python benchmarks/fpfh_speed.py --out results/bench/fpfh_speed.json
+	$(BIN)/python benchmarks/realtime.py --out results/bench/realtime.json
 	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden,linear --feature rope-curve \
 		--seeds 0-9 --workers 2 --out results/bench/rope-curve
 	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden --feature oracle-vertices \

@@ -4,6 +4,8 @@ step on a low-rank set, bad input, and the feature end to end on synthetic bent 
 from __future__ import annotations
 
 import functools
+import importlib.util
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,11 +15,23 @@ from scipy.spatial.transform import Rotation
 
 from shapeservo.cloud_ops import estimate_normals
 from shapeservo.errors import BadInput, NotFitted, ShapeServoError
-from shapeservo.features.fpfh_pca import FpfhPcaConfig, FpfhPcaFeature, extended_fpfh, fit_pca
+from shapeservo.features.fpfh_pca import FpfhPcaConfig, FpfhPcaFeature, _histograms, extended_fpfh, fit_pca
 from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo, Percept, PointCloud
 from tests.fuzz_strategies import cloud_points, poses
 
 C30 = np.sqrt(0.75)  # cos 30 deg; sin 30 deg = 0.5 exactly
+
+
+@functools.cache
+def loop_extended_fpfh() -> Any:
+    """The plain per-point loop of the same definition that benchmarks/fpfh_speed.py times ours
+    against (loaded from its file: an installed package also calls itself ``benchmarks``)."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fpfh_speed.py"
+    spec = importlib.util.spec_from_file_location("fpfh_speed", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.loop_extended_fpfh
 
 
 def percept_of(points: np.ndarray, camera_position: Any = (0.0, 0.0, 0.0)) -> Percept:
@@ -71,6 +85,17 @@ def test_points_on_the_centroids_normal_line_are_skipped_and_the_sums_count_the_
     np.testing.assert_allclose(h[:, 2], 200.0 / 3.0, rtol=1e-12)
 
 
+def test_values_at_or_just_past_the_ends_of_their_ranges_land_in_the_end_bins():
+    """theta in [-pi, pi], alpha and phi in [-1, 1], past an end only by rounding (1 + 2e-16): the
+    bottom end in bin 0, the top end in bin 44 (floor gives 45, clipped as PCL's VFH clips)."""
+    over = 1.0 + 2e-16
+    features = np.array([[-np.pi, -np.pi, np.pi, np.pi], [-over, -1.0, 1.0, over], [-1.0, -over, over, 1.0]])
+    h = _histograms(features, 45, 1.0).reshape(3, 45)
+    expected = np.zeros((3, 45))
+    expected[:, [0, 44]] = 2.0
+    np.testing.assert_array_equal(h, expected)
+
+
 def test_each_part_sums_to_100_valid_points_over_n_minus_1(rng):
     points, normals = random_cloud(rng, 301)
     h = extended_fpfh(points, normals).reshape(3, 45)
@@ -86,6 +111,39 @@ def test_histogram_is_unchanged_by_a_rigid_motion_and_a_permutation(rng):
     shuffled = extended_fpfh(points[order], normals[order])
     np.testing.assert_allclose(moved, h, atol=1e-9, rtol=0)
     np.testing.assert_allclose(shuffled, h, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_equals_the_per_point_reference_definition_bin_for_bin(seed):
+    """The vectorised closed form puts every point in the same bins as the plain per-point loop of
+    PCL's computePairFeatures: identical counts, on clouds of 3-600 points and 1-64 bins per part;
+    normals unit to rounding or up to 5e-5 off (renormalised), duplicated points, a symmetric cloud
+    whose centroid is exactly one of its points (skipped by both), and normals pointing away from
+    their mean (theta near +-pi)."""
+    rng = np.random.default_rng(seed)
+    n, bins = int(rng.integers(3, 600)), int(rng.choice([1, 2, 5, 8, 45, 64]))
+    points, normals = random_cloud(rng, n)
+    if seed % 4 == 1:
+        normals *= 1.0 + rng.uniform(-5e-5, 5e-5, (n, 1))
+    elif seed % 4 == 2:
+        points[: n // 3] = points[n // 3: 2 * (n // 3)]
+    elif seed % 4 == 3:  # dyadic +-p pairs and the origin: the centroid is exactly (0, 0, 0)
+        half = rng.integers(-64, 65, (n // 2, 3)) / 64.0
+        points = np.concatenate([half, -half, np.zeros((1, 3))])
+        normals = random_cloud(rng, len(points))[1]
+    h = extended_fpfh(points, normals, bins)
+    reference = loop_extended_fpfh()(points, normals, bins)
+    increment = 100.0 / (len(points) - 1)
+    np.testing.assert_array_equal(np.rint(h / increment), np.rint(reference / increment))
+    np.testing.assert_allclose(h, reference, atol=1e-9, rtol=0)
+
+
+def test_equals_the_reference_on_bent_sheets_with_open3d_normals(rng):
+    for bend in (-2.0, 0.5, 3.0):
+        points = bent_sheet(bend, rng, (64, 32))
+        normals = estimate_normals(points, 0.02, 30, np.array([0.0, -0.6, 1.4]))
+        np.testing.assert_allclose(extended_fpfh(points, normals), loop_extended_fpfh()(points, normals),
+                                   atol=1e-9, rtol=0)
 
 
 def _cancelling_normals() -> np.ndarray:
@@ -131,7 +189,7 @@ def test_pca_round_trips_a_low_rank_set_and_refuses_more_components_than_it_has(
 
 
 def test_the_feature_needs_a_fit_keeps_it_across_reset_and_returns_finite_scores(rng):
-    feature = FpfhPcaFeature(FpfhPcaConfig(components=3))
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=3, centroid=False))  # 000's feature
     assert (feature.dim, feature.point_dim, feature.unit) == (3, 1, "")
     sheets = [percept_of(bent_sheet(b, rng)) for b in np.linspace(-2.0, 2.0, 8)]
     with pytest.raises(NotFitted):
@@ -170,7 +228,7 @@ def test_config_checks_its_fields_when_built(field):
 
 @functools.cache
 def fitted_feature() -> FpfhPcaFeature:
-    feature = FpfhPcaFeature(FpfhPcaConfig(components=2))
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=2, centroid=False))  # these fit clouds stand still
     feature.fit([percept_of(bent_sheet(b, np.random.default_rng(0))) for b in (-1.0, 0.0, 1.0, 2.0)])
     return feature
 

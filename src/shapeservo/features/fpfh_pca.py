@@ -8,6 +8,7 @@ point. PCA fitted on the exploration's histograms maps it to K scores, x = Phi^T
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -19,69 +20,84 @@ from shapeservo.types import ObjectInfo, Percept, as_array, check_number
 
 # Normals must be unit vectors to this tolerance (float32 normals pass); they are renormalised.
 NORMAL_TOLERANCE = 1e-4
+# Normals whose squared lengths are all within this of 1 are unit to rounding (Open3D's: 1e-15) and
+# used as they are: dividing them by their lengths would move them by at most half of it.
+UNIT_ROUNDING = 1e-14
 # Below this length the mean of unit normals has cancelled: its direction is rounding noise.
 MIN_MEAN_NORMAL = 1e-6
-# Ranges of theta, alpha, phi binned (the original VFH): [-pi, pi], [-1, 1], [-1, 1].
-BIN_LOW = np.array([[-np.pi], [-1.0], [-1.0]])
-BIN_SPAN = np.array([[2 * np.pi], [2.0], [2.0]])
 # A principal component whose variance is below this fraction of the first one's is not in the data.
 MIN_RELATIVE_VARIANCE = 1e-10
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Column-wise a . b of (3, N) arrays -> (N,)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarray:
+    """PCL's ``computePairFeatures`` of (the centroid c, unit ``source_normal`` n_s (3,)) against
+    every (p_i, unit n_i): (theta, alpha, phi) as rows (3, M) of the M points whose pair is defined.
 
+    ``work`` (14, N) holds n_i in rows 0-2 and dp_i = p_i - c in rows 3-5 on entry; rows 6-13 are
+    overwritten with n_s x n_i (3 rows), g = n_s . n_i, a = n_s . dp, b = n_i . dp, |dp|^2 and
+    T = dp . (n_s x n_i), from one matrix product and one einsum.
 
-def pair_features(
-    source: np.ndarray, source_normal: np.ndarray, points: np.ndarray, normals: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """PCL's ``computePairFeatures`` of (source (3,), unit source_normal n_s (3,)) against every
-    (p_i, n_i) of ``points``, unit ``normals`` given as columns (3, N): (theta, alpha, phi, valid),
-    each (N,).
+    PCL: d = dp / |dp|; swap source and target when the target's normal makes the smaller angle
+    with the line (|n_i . d| > |n_s . d|, the order acos gives), so that u = the source's normal,
+    t = the target's, d -> -d; then (3) in 000 with v = d x u / |d x u|, w = u x v: alpha = v . t,
+    phi = u . d, theta = atan2(w . t, u . t); undefined (the point skipped) where p_i is at c or d
+    is parallel to u.
 
-    PCL: d = (p_i - source) / |p_i - source|; swap source and target when the target's normal
-    makes the smaller angle with the line (|n_i . d| > |n_s . d|, the order acos gives), so that
-    u = the source's normal, t = the target's, d -> -d; then (3) in 000 with v = d x u / |d x u|,
-    w = u x v: alpha = v . t, phi = u . d, theta = atan2(w . t, u . t); false (``valid`` False)
-    where p_i is at the source or d is parallel to u.
-
-    Computed in closed form, which for unit vectors is the same: with a = n_s . d, b = n_i . d,
-    g = n_s . n_i, T = d . (n_s x n_i) and (c, c') = (a, b) unswapped, (-b, -a) swapped, so that
-    s = |d x u| = sqrt(1 - c^2): alpha = T / s, phi = c, theta = atan2(c' - c g, g s) (atan2's
-    arguments scaled by s > 0). Everything but phi is homogeneous in |p_i - source|, so it runs
-    on the unnormalised difference; one pass of 1-d operations, no cross products. valid: s > 0,
-    which also excludes p_i at the source.
+    Computed in closed form, which for unit vectors is the same: with (c, c') = (a, b) unswapped,
+    (-b, -a) swapped (PCL's test |a| < |b|), s|dp| = |d x u| |dp| = sqrt(|dp|^2 - c^2):
+    alpha = T / (s|dp|), phi = c / |dp|, theta = atan2(c' - c g, g s|dp|) (atan2's arguments scaled
+    by |dp| > 0). Defined: s|dp| > 0, which also excludes p_i at c. Equal to PCL's steps to rounding
+    (the same bins but within rounding of a bin edge); at theta = +-pi exactly (w . t an exact zero
+    with u . t < 0, which only constructed symmetric clouds give) the sign of that zero picks the
+    end bin, and the two orders of operations may give it differently.
     """
-    n_s = source_normal
-    dp = points - source[:, None]
-    dist2 = _dot(dp, dp)
-    # n_s . n_i and the rows of n_s x n_i, in one product
-    frame = np.array([n_s, [0.0, -n_s[2], n_s[1]], [n_s[2], 0.0, -n_s[0]], [-n_s[1], n_s[0], 0.0]]) @ normals
-    g = frame[0]
-    a = n_s @ dp
-    b = _dot(normals, dp)
-    swap = np.abs(a) < np.abs(b)
-    c = np.where(swap, -b, a)
-    other = np.where(swap, -a, b)
-    s2 = dist2 - c * c  # |d x u|^2 |p_i - source|^2
-    valid = s2 > 0
-    s = np.sqrt(np.where(valid, s2, 1.0))
-    alpha = _dot(dp, frame[1:]) / s
-    theta = np.arctan2(other - c * g, g * s)
-    phi = c / np.sqrt(np.where(valid, dist2, 1.0))
-    return theta, alpha, phi, valid
+    count = work.shape[1]
+    x, y, z = source_normal
+    # rows: [n_s]_x (so that [n_s]_x n_i = n_s x n_i), then n_s . n_i and n_s . dp
+    frame = np.array([0.0, -z, y, 0.0, 0.0, 0.0, z, 0.0, -x, 0.0, 0.0, 0.0, -y, x, 0.0, 0.0, 0.0, 0.0,
+                      x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, x, y, z]).reshape(5, 6)
+    np.matmul(frame, work[0:6], out=work[6:11])
+    np.einsum("kvn,vn->kn", work[0:9].reshape(3, 3, count), work[3:6], out=work[11:14])  # dp . [n_i, dp, n_s x n_i]
+    g, ab, dist2, triple = work[9], work[10:12], work[12], work[13]
+    magnitude = np.abs(ab)
+    c, c_other = np.where(magnitude[0] < magnitude[1], np.negative(ab)[::-1], ab)
+    roots = np.empty((2, count))  # s|dp| and |dp|
+    np.multiply(c, c, out=roots[0])
+    np.subtract(dist2, roots[0], out=roots[0])
+    roots[1] = dist2
+    valid = None  # every pair defined, the common case
+    if not np.minimum.reduce(roots[0]) > 0:
+        valid = roots[0] > 0
+        roots[:, ~valid] = 1.0  # any positive value: these points are dropped below
+    np.sqrt(roots, out=roots)
+    features = np.empty((3, count))
+    np.multiply(c, g, out=features[1])
+    np.subtract(c_other, features[1], out=features[1])
+    np.multiply(g, roots[0], out=features[2])
+    np.arctan2(features[1], features[2], out=features[0])
+    np.divide(triple, roots[0], out=features[1])
+    np.divide(c, roots[1], out=features[2])
+    return features if valid is None else features[:, valid]
 
 
-def _histograms(features: np.ndarray, valid: np.ndarray, bins: int, increment: float) -> np.ndarray:
-    """(theta, alpha, phi) rows (3, N) -> [theta | alpha | phi] (3 bins,): floor(bins (x - low) /
-    (high - low)) clipped to [0, bins - 1] as PCL's VFH bins, ``increment`` per valid point."""
-    scale = bins / BIN_SPAN
-    index = np.floor(features * scale - BIN_LOW * scale)
-    np.clip(index, 0.0, bins - 1, out=index)
-    index += bins * np.arange(3.0)[:, None]
-    index = np.where(valid, index, 3 * bins).astype(np.intp)  # invalid points go to a spare bin, dropped
-    return np.bincount(index.ravel(), minlength=3 * bins + 1)[:-1] * increment
+def _histograms(features: np.ndarray, bins: int, increment: float) -> np.ndarray:
+    """(theta, alpha, phi) rows (3, M) -> [theta | alpha | phi] (3 bins,), ``increment`` per point in
+    bin floor(bins (x - low) / (high - low)) clipped to [0, bins - 1], as PCL's VFH bins.
+
+    low = -pi, -1, -1 is -(high - low) / 2, so the bin is floor(y) with y = x bins / (high - low)
+    + bins / 2. Every value is within rounding of its range, so -1 < y <= bins: truncation towards
+    zero is floor clipped at 0, and y = bins (x at its high end) lands in a spare bin per part that
+    is added to bin bins - 1. All three parts in one bincount. ``features`` is overwritten.
+    """
+    features[0] *= bins / (2.0 * np.pi)
+    features[1:] *= bins / 2.0
+    features += bins / 2.0
+    index = features.astype(np.intp)
+    index[1] += bins + 1  # each part gets a spare bin past its end for x = bins, folded back below
+    index[2] += 2 * (bins + 1)
+    counts = np.bincount(index.ravel(), minlength=3 * (bins + 1)).reshape(3, bins + 1)
+    counts[:, bins - 1] += counts[:, bins]
+    return (counts[:, :bins] * increment).ravel()
 
 
 def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np.ndarray:
@@ -89,12 +105,16 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
 
     Source: the centroid c = mean(p_i) with n_c = mean(n_i) / |mean(n_i)|; target: every point.
     Each pair's (theta, alpha, phi) are (3) in 000 as PCL's ``computePairFeatures`` computes them
-    (see :func:`pair_features`, including its swap of source and target). h = [theta | alpha | phi],
+    (see :func:`_pair_features`, including its swap of source and target). h = [theta | alpha | phi],
     ``bins`` bins each: theta over [-pi, pi], alpha and phi over [-1, 1] (the original VFH; PCL 1.13
     bins alpha and phi over [-pi, pi] instead), values at or past an end in the end bin. Every point
     adds 100 / (N - 1) to its bin of each histogram, as PCL's VFH does; a point whose pair features
     are undefined (at c, or on the line through c along the normal) adds nothing, so each part sums
-    to 100 (valid points) / (N - 1). Float64 throughout (PCL: float32); normals are renormalised.
+    to 100 (valid points) / (N - 1). Float64 throughout (PCL: float32; in float32 a point near a
+    bin edge moves to the next bin in about 3 % of 2048-point bent sheets); normals are renormalised
+    unless they are unit to rounding (UNIT_ROUNDING). Vectorised: a fixed sequence of about 50 array
+    operations over all points, no Python loop per point (0.1 ms at 2048 points,
+    benchmarks/fpfh_speed.py).
 
     Raises BadInput: fewer than 3 points, shapes that differ, coordinates non-finite or beyond
     MAX_COORDINATE m, normals non-finite or not of unit length (NORMAL_TOLERANCE), normals whose
@@ -105,27 +125,36 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
     nrm = as_array("extended_fpfh: normals", normals, (None, 3))
     if nrm.shape != pts.shape:
         raise BadInput(f"extended_fpfh: normals {nrm.shape} and points {pts.shape} differ in shape")
-    if len(pts) < 3:
-        raise BadInput(f"extended_fpfh: needs at least 3 points, got {len(pts)}")
-    pts, nrm = np.ascontiguousarray(pts.T), np.ascontiguousarray(nrm.T)  # columns (3, N)
-    if not (pts.min() >= -MAX_COORDINATE and pts.max() <= MAX_COORDINATE):  # NaN fails both
+    count = len(pts)
+    if count < 3:
+        raise BadInput(f"extended_fpfh: needs at least 3 points, got {count}")
+    work = np.empty((14, count))  # columns; rows 0-2 n_i, 3-5 p_i, then see _pair_features
+    unit, dp = work[0:3], work[3:6]
+    unit[...] = nrm.T
+    dp[...] = pts.T
+    if not (np.minimum.reduce(dp, axis=None) >= -MAX_COORDINATE
+            and np.maximum.reduce(dp, axis=None) <= MAX_COORDINATE):  # NaN fails both
         raise BadInput(f"extended_fpfh: point coordinates must be finite and within {MAX_COORDINATE:g} m")
-    length2 = _dot(nrm, nrm)
-    if not np.all(np.abs(length2 - 1.0) <= 2.0 * NORMAL_TOLERANCE):  # |n|^2 - 1 ~ 2 (|n| - 1); NaN fails
-        bad = np.flatnonzero(~(np.abs(length2 - 1.0) <= 2.0 * NORMAL_TOLERANCE))[0]
-        if not np.all(np.isfinite(nrm[:, bad])):
+    length2 = np.add.reduce(np.square(unit), axis=0)
+    shortest, longest = np.minimum.reduce(length2), np.maximum.reduce(length2)
+    # |n|^2 - 1 ~ 2 (|n| - 1); NaN fails both
+    if not (shortest >= 1.0 - 2.0 * NORMAL_TOLERANCE and longest <= 1.0 + 2.0 * NORMAL_TOLERANCE):
+        bad = int(np.flatnonzero(~(np.abs(length2 - 1.0) <= 2.0 * NORMAL_TOLERANCE))[0])
+        if not np.all(np.isfinite(nrm[bad])):
             raise BadInput(f"extended_fpfh: normals contain non-finite values (first at point {bad})")
         raise BadInput(f"extended_fpfh: normals must be unit vectors, normal {bad} has length "
                        f"{np.sqrt(length2[bad]):g}")
-    nrm = nrm / np.sqrt(length2)  # a new array: the caller's normals stay as they are
-    count = pts.shape[1]
-    mean_normal = nrm.sum(axis=1) / count
-    mean_length = float(np.linalg.norm(mean_normal))
+    if not (shortest >= 1.0 - UNIT_ROUNDING and longest <= 1.0 + UNIT_ROUNDING):
+        unit /= np.sqrt(length2)
+    means = (np.add.reduce(work[0:6], axis=1) / count).tolist()  # mean(n_i), c
+    mean_length = math.hypot(*means[0:3])
     if not mean_length >= MIN_MEAN_NORMAL:
         raise BadInput(f"extended_fpfh: the normals cancel in their mean (length {mean_length:g}), "
                        "the centroid has no normal")
-    theta, alpha, phi, valid = pair_features(pts.sum(axis=1) / count, mean_normal / mean_length, pts, nrm)
-    return _histograms(np.stack([theta, alpha, phi]), valid, bins, 100.0 / (count - 1))
+    for row, centre in zip(dp, means[3:6]):
+        row -= centre
+    features = _pair_features(work, [m / mean_length for m in means[0:3]])
+    return _histograms(features, bins, 100.0 / (count - 1))
 
 
 def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -161,17 +190,24 @@ def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.
     return pca.mean_.copy(), pca.components_.copy()
 
 
+MIN_CENTROID_SPREAD = 1e-4  # m: centroids of the fit's clouds that move less give no usable scale
+
+
 @dataclass(frozen=True)
 class FpfhPcaConfig:
     """``bins`` per angle (3 bins in all), ``components`` K of the PCA; normals from at most
     ``normal_max_nn`` neighbours within ``normal_radius`` m; clouds of fewer than ``min_points``
-    points refused; ``seed`` the PCA's random_state."""
+    points refused; ``seed`` the PCA's random_state. ``centroid``: append the cloud's centroid (3,),
+    scaled on the fit's percepts so that its spread equals the PCA scores' (a departure from 000:
+    the extended FPFH is invariant to moving the object rigidly, so without it the servo cannot see,
+    and drifts along, every gripper motion that moves the whole object; False gives 000's feature)."""
 
     bins: int = 45
     components: int = 30
     normal_radius: float = 0.02
     normal_max_nn: int = 30
     min_points: int = 20
+    centroid: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -194,14 +230,17 @@ class FpfhPcaFeature:
     """
 
     config_class = FpfhPcaConfig
+    learned = True
     point_dim = 1
     unit = ""
 
     def __init__(self, cfg: FpfhPcaConfig | None = None) -> None:
         self.cfg = cfg or FpfhPcaConfig()
-        self.dim = self.cfg.components
+        self.dim = self.cfg.components + (3 if self.cfg.centroid else 0)
         self._mean: np.ndarray | None = None
         self._basis: np.ndarray | None = None
+        self._centre = np.zeros(3)  # the fit's mean centroid (m) and the scale that matches its spread
+        self._centre_scale = 1.0
 
     def reset(self, info: ObjectInfo) -> None:
         """Start an episode: nothing to forget, the fitted PCA stays."""
@@ -225,7 +264,16 @@ class FpfhPcaFeature:
             raise BadInput(f"fpfh-pca: {len(percepts)} percepts cannot support {self.cfg.components} principal "
                            f"components; fit needs at least components + 1 = {need}")
         histograms = np.stack([self.histogram(p) for p in percepts])
-        self._mean, self._basis = fit_pca(histograms, self.cfg.components, self.cfg.seed)
+        mean, basis = fit_pca(histograms, self.cfg.components, self.cfg.seed)
+        if self.cfg.centroid:
+            centres = np.stack([p.cloud.points.mean(axis=0) for p in percepts])
+            spread = float(np.sqrt(np.mean((centres - centres.mean(axis=0)) ** 2)))
+            if not spread > MIN_CENTROID_SPREAD:
+                raise BadInput(f"fpfh-pca: the fit's cloud centroids never move (RMS {spread:.2g} m, need "
+                               f"{MIN_CENTROID_SPREAD} m); no scale for the centroid block (centroid=false?)")
+            scores = (histograms - mean) @ basis.T
+            self._centre, self._centre_scale = centres.mean(axis=0), float(np.sqrt(np.mean(scores**2))) / spread
+        self._mean, self._basis = mean, basis
 
     def _pca(self) -> tuple[np.ndarray, np.ndarray]:
         """(mu (3 bins,), Phi^T (K, 3 bins)), or NotFitted."""
@@ -239,5 +287,10 @@ class FpfhPcaFeature:
         return basis @ (histogram - mean)
 
     def __call__(self, percept: Percept) -> np.ndarray:
+        """(K,) PCA scores, then (centroid) the scaled centroid offset (3,)."""
         mean, basis = self._pca()  # before the normals: an unfitted feature fails fast
-        return basis @ (self.histogram(percept) - mean)
+        x = basis @ (self.histogram(percept) - mean)
+        if not self.cfg.centroid:
+            return x
+        centre = percept.cloud.points.mean(axis=0)
+        return np.concatenate([x, self._centre_scale * (centre - self._centre)])

@@ -1,0 +1,50 @@
+"""Real-time factor of every task's physics: simulated seconds per wall second while the grippers
+move (0.02 m/s on every axis, the servo's typical speed) for ``--seconds`` s from the start, one
+thread, no rendering. Tasks are timed one after the other (never two at once).
+
+Usage: python benchmarks/realtime.py --out results/bench/realtime.json [--seconds 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from shapeservo.builder import Method, build, resolve
+from shapeservo.registry import TASKS
+
+
+def realtime_factor(task_name: str, seconds: float) -> dict[str, float]:
+    task = build(resolve(task_name, Method(), 0, ()), "task")
+    try:
+        robot, dt = task.robot, 0.1
+        u = 0.02 * np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])  # the grippers apart and together
+        t = time.perf_counter()
+        for k in range(int(round(seconds / dt))):
+            robot.apply(u if (k // 10) % 2 == 0 else -u, dt)  # back and forth, 1 s each way
+        wall = time.perf_counter() - t
+        return {"sim_s": seconds, "wall_s": wall, "realtime_factor": seconds / wall,
+                "vertices": int(len(task.ground_truth())), "dofs": int(task.world.model.nv)}
+    finally:
+        task.close()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("results/bench/realtime.json"))
+    parser.add_argument("--seconds", type=float, default=5.0)
+    args = parser.parse_args()
+    results = {name: realtime_factor(name, args.seconds) for name in tqdm(TASKS.names(), desc="tasks")}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    for name, r in results.items():
+        print(f"{name:18s} {r['realtime_factor']:6.2f}x real time  ({r['vertices']} vertices, {r['dofs']} dofs)")
+
+
+if __name__ == "__main__":
+    main()
