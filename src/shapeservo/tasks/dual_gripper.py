@@ -19,7 +19,7 @@ from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers, pad_equalities
-from shapeservo.sim.objects import nearest_vertices
+from shapeservo.sim.objects import nearest_vertices, sheet_xml
 from shapeservo.sim.scene import Grasp, SceneConfig, build_world, kick, release_gripper, scene_xml
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal, SuccessConfig
@@ -197,6 +197,20 @@ class DualGripperTask:
 
     def close(self) -> None:
         self.camera.close()
+
+
+class SheetTask(DualGripperTask):
+    """A task whose object is a sheet (``config.object`` a SheetConfig centred at ``config.center``)."""
+
+    def object_xml(self) -> str:
+        return sheet_xml(self.flex, self.config.object, self.config.center)
+
+    def rest_points(self) -> np.ndarray:
+        return self.config.object.mesh()[0] + np.asarray(self.config.center)
+
+    def edge(self) -> float:
+        """The sheet's length along x (m), the widest the grippers may hold it along that edge."""
+        return (self.config.object.count[0] - 1) * self.config.object.spacing
 
 
 def with_separation(grippers: Any, span: float) -> Any:

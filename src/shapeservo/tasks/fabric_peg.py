@@ -22,9 +22,9 @@ from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import CameraConfig
 from shapeservo.sim.grippers import GrippersConfig
-from shapeservo.sim.objects import SheetConfig, sheet_xml
+from shapeservo.sim.objects import SheetConfig
 from shapeservo.tasks import Goal
-from shapeservo.tasks.dual_gripper import DualGripperTask, DualGripperTaskConfig, GoalConfig, with_separation
+from shapeservo.tasks.dual_gripper import DualGripperTaskConfig, GoalConfig, SheetTask, with_separation
 from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
@@ -71,18 +71,12 @@ class FabricPegConfig(DualGripperTaskConfig):
             check_number(name, getattr(self, name), above=0)
 
 
-class FabricPegTask(DualGripperTask):
+class FabricPegTask(SheetTask):
     config_class = FabricPegConfig
     name = "fabric-peg-v0"
 
     def make_object_info(self) -> ObjectInfo:
         return ObjectInfo(kind="cloth", label=OBJECT_LABEL)
-
-    def object_xml(self) -> str:
-        return sheet_xml(self.flex, self.config.object, self.config.center)
-
-    def rest_points(self) -> np.ndarray:
-        return self.config.object.mesh()[0] + np.asarray(self.config.center)
 
     def props(self) -> str:
         c = self.config
@@ -93,11 +87,8 @@ class FabricPegTask(DualGripperTask):
         """Every vertex of each short edge."""
         return tuple(points[np.isclose(points[:, 0], x)] for x in (points[:, 0].min(), points[:, 0].max()))
 
-    def _edge(self) -> float:
-        return (self.config.object.count[0] - 1) * self.config.object.spacing
-
     def grippers_config(self):  # noqa: ANN201 - GrippersConfig
-        return with_separation(self.config.grippers, self._edge())
+        return with_separation(self.config.grippers, self.edge())
 
     def hole_ring(self) -> np.ndarray:
         """Indices of the vertices around the hole (within 1.5 spacings of the strip's centre)."""
@@ -111,7 +102,7 @@ class FabricPegTask(DualGripperTask):
     def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """In to ``start_separation``, the strip's middle a seeded offset off the peg's axis."""
         g = self.config.goal
-        inward = (self._edge() - self.config.start_separation) / 2
+        inward = (self.edge() - self.config.start_separation) / 2
         offset = rng.uniform(g.offset_min, g.offset_max, size=2) * rng.choice([-1.0, 1.0], size=2)
         shift = np.array([offset[0], offset[1], 0.0])
         return q + np.concatenate([shift + [inward, 0, 0], shift + [-inward, 0, 0]])

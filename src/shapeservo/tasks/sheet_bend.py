@@ -17,8 +17,8 @@ import numpy as np
 
 from shapeservo.sim.camera import CameraConfig
 from shapeservo.sim.grippers import GrippersConfig
-from shapeservo.sim.objects import SheetConfig, sheet_xml
-from shapeservo.tasks.dual_gripper import DualGripperTask, DualGripperTaskConfig, GoalConfig, with_separation
+from shapeservo.sim.objects import SheetConfig
+from shapeservo.tasks.dual_gripper import DualGripperTaskConfig, GoalConfig, SheetTask, with_separation
 from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
@@ -45,18 +45,12 @@ class SheetBendConfig(DualGripperTaskConfig):
         check_number("start_inward", self.start_inward, at_least=0)
 
 
-class SheetBendTask(DualGripperTask):
+class SheetBendTask(SheetTask):
     config_class = SheetBendConfig
     name = "sheet-bend-v0"
 
     def make_object_info(self) -> ObjectInfo:
         return ObjectInfo(kind="sheet", label=OBJECT_LABEL)
-
-    def object_xml(self) -> str:
-        return sheet_xml(self.flex, self.config.object, self.config.center)
-
-    def rest_points(self) -> np.ndarray:
-        return self.config.object.mesh()[0] + np.asarray(self.config.center)
 
     def pad_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each top corner and the vertex one spacing below it."""
@@ -65,15 +59,12 @@ class SheetBendTask(DualGripperTask):
         corners = [np.array([x, points[:, 1].mean(), top]) for x in (points[:, 0].min(), points[:, 0].max())]
         return tuple(np.stack([c, c - below]) for c in corners)
 
-    def _edge(self) -> float:
-        return (self.config.object.count[0] - 1) * self.config.object.spacing
-
     def grippers_config(self):  # noqa: ANN201 - GrippersConfig
-        return with_separation(self.config.grippers, self._edge())
+        return with_separation(self.config.grippers, self.edge())
 
     def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         d = self.config.start_inward
         return q + np.array([d, 0, 0, -d, 0, 0])
 
     def feasible(self, target: np.ndarray) -> bool:
-        return bool(np.linalg.norm(target[3:] - target[:3]) <= self._edge() - self.config.start_inward)
+        return bool(np.linalg.norm(target[3:] - target[:3]) <= self.edge() - self.config.start_inward)

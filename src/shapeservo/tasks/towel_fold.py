@@ -20,9 +20,9 @@ import numpy as np
 
 from shapeservo.sim.camera import CameraConfig
 from shapeservo.sim.grippers import GrippersConfig
-from shapeservo.sim.objects import SheetConfig, sheet_xml
+from shapeservo.sim.objects import SheetConfig
 from shapeservo.tasks import SuccessConfig
-from shapeservo.tasks.dual_gripper import DualGripperTask, DualGripperTaskConfig, GoalConfig
+from shapeservo.tasks.dual_gripper import DualGripperTaskConfig, GoalConfig, SheetTask
 from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
@@ -73,18 +73,12 @@ class TowelFoldConfig(DualGripperTaskConfig):
         check_number("start_lift", self.start_lift, above=0)
 
 
-class TowelFoldTask(DualGripperTask):
+class TowelFoldTask(SheetTask):
     config_class = TowelFoldConfig
     name = "towel-fold-v0"
 
     def make_object_info(self) -> ObjectInfo:
         return ObjectInfo(kind="cloth", label=OBJECT_LABEL)
-
-    def object_xml(self) -> str:
-        return sheet_xml(self.flex, self.config.object, self.config.center)
-
-    def rest_points(self) -> np.ndarray:
-        return self.config.object.mesh()[0] + np.asarray(self.config.center)
 
     def pad_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The two corners nearest the camera (smallest y)."""
