@@ -59,12 +59,12 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
         )
+        limits = audit.report()  # before the reset below restores the task's limits
         shapes = _start_and_reached(built)
     finally:
         built.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
-    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, audit.report(),
-                   shapes)
+    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
 
 
 def _start_and_reached(task: Any) -> tuple[np.ndarray, np.ndarray] | None:
