@@ -188,3 +188,18 @@ def test_reset_restarts_the_draws_and_takes_the_label():
     np.testing.assert_array_equal(perception(frame).points, first)  # same seed, same draws
     perception.reset(ObjectInfo(label=7))
     assert np.all(perception(frame).points[:, 0] < 0)
+
+
+def test_stride_resampling_is_deterministic_evenly_ranked_and_exact_in_count():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (1000, 3))
+    a = resample(points, 100, np.random.default_rng(1), sampling="stride")
+    b = resample(points[rng.permutation(1000)], 100, np.random.default_rng(2), sampling="stride")
+    np.testing.assert_array_equal(a, b)  # the same cloud in any order, any rng: the same points
+    ordered = points[np.lexsort((points[:, 2], points[:, 1], points[:, 0]))]
+    np.testing.assert_array_equal(a[[0, -1]], ordered[[0, -1]])  # first and last ranks, evenly between
+    assert len({tuple(p) for p in a}) == 100
+    up = resample(points[:10], 25, np.random.default_rng(3), sampling="stride")  # duplicates, no jitter
+    assert up.shape == (25, 3) and {tuple(p) for p in up} == {tuple(p) for p in points[:10]}
+    with pytest.raises(BadInput, match="sampling"):
+        resample(points, 10, rng, sampling="fps")

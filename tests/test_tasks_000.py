@@ -89,6 +89,7 @@ def test_an_oracle_servo_reaches_each_tasks_goal(task_name, tmp_path):
     m = run_one(run, tmp_path)
     assert m["success"], m["failure_reason"]
     assert m["gt_shape_error_m"] < run.configs["task"].success.tolerance
+    assert (tmp_path / task_name / "broyden+oracle-vertices+gain-servo" / "seed11" / "shape.png").stat().st_size > 0
 
 
 @pytest.mark.sim
@@ -101,3 +102,32 @@ def test_each_task_env_passes_the_checker(env_id):
     obs, info = env.reset(seed=2)
     assert obs["cloud"].shape == (512, 3) and info["gt_error"] > 0
     env.close()
+
+
+def test_a_tasks_default_settings_come_before_the_users_overrides():
+    assert resolve("sheet-bend-v0", Method(), 0, ()).configs["loop"].explore_samples == 100
+    run = resolve("sheet-bend-v0", Method(), 0, ("loop.explore_samples=12", "perception.sampling=random"))
+    assert run.configs["loop"].explore_samples == 12 and run.configs["perception"].sampling == "random"
+    assert resolve("rope-reshape-v0", Method(), 0, ()).configs["perception"].sampling == "random"
+
+
+@pytest.mark.sim
+def test_a_pad_grasp_releases_whole_and_a_slip_moves_its_vertices_away_from_the_other_gripper():
+    task = build(resolve("sponge-v0", Method(), 0, SMALL), "task")
+    try:
+        from shapeservo.sim.grippers import pad_equalities
+
+        m = task.world.model
+        left = pad_equalities(m, "left")
+        assert len(left) == 4 and len(pad_equalities(m, "right")) == 4  # the 4 vertices of each top edge
+        before = m.eq_data[left, 0:3].copy()
+        task.slip_grasp(0, 0.01)
+        q = task.robot.state().q
+        away = (q[:3] - q[3:]) / np.linalg.norm(q[:3] - q[3:])
+        np.testing.assert_allclose(m.eq_data[left, 0:3] - before, np.tile(0.01 * away, (4, 1)), atol=1e-12)
+        task.reset()
+        np.testing.assert_allclose(m.eq_data[left, 0:3], before)  # a reset puts the grasp back
+        task.release_grasp(1)
+        assert task.robot.state().grasped == (True, False)
+    finally:
+        task.close()

@@ -27,8 +27,11 @@ from shapeservo.types import ObjectInfo, check_number
 
 DEFAULT_000_METHOD = {"model": "dnn", "feature": "fpfh-pca", "controller": "gain-servo"}  # paper 000's
 # the settings 000's method runs with on every task: a deterministic resampling, so the histogram
-# feature carries the camera's noise and not the sampler's (SIM_NOTES: the sampler's noise swamps it)
-DEFAULT_000_OVERRIDES = ("perception.sampling=stride",)
+# feature carries the camera's noise and not the sampler's (SIM_NOTES: the sampler's noise swamps it),
+# and 000 VII-B's 100 frames of random exploration (with 40, the inverse map from the 33-d feature
+# is fitted from barely more samples than it has inputs: sheet-bend seed 0 diverged, with 100 it
+# succeeded at 2.0 s)
+DEFAULT_000_OVERRIDES = ("perception.sampling=stride", "loop.explore_samples=100")
 
 
 @dataclass(frozen=True)
