@@ -71,8 +71,10 @@ class SpongeTask(DualGripperTask):
         return tuple(points[top & np.isclose(points[:, 0], x)] for x in (points[:, 0].min(), points[:, 0].max()))
 
     def grippers_config(self):  # noqa: ANN201 - GrippersConfig
-        """The grippers may stretch the sponge by at most a quarter of its length."""
-        return with_separation(self.config.grippers, 1.25 * float(self.config.object.size[0]))
+        """The grippers' targets may be at most 1.5 sponge lengths apart: a stretched sponge pulls
+        back, so the grippers trail their targets by force / kp, and a tighter bound on the targets
+        would stop a gripper short of a position the sponge can reach."""
+        return with_separation(self.config.grippers, 1.5 * float(self.config.object.size[0]))
 
     def goal_target(self, rng: np.random.Generator) -> np.ndarray:
         """Squeezed, twisted and shifted from the start."""
