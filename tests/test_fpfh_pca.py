@@ -189,7 +189,7 @@ def test_pca_round_trips_a_low_rank_set_and_refuses_more_components_than_it_has(
 
 
 def test_the_feature_needs_a_fit_keeps_it_across_reset_and_returns_finite_scores(rng):
-    feature = FpfhPcaFeature(FpfhPcaConfig(components=3, centroid=False))  # 000's feature
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=3, pose=False))  # 000's feature
     assert (feature.dim, feature.point_dim, feature.unit) == (3, 1, "")
     sheets = [percept_of(bent_sheet(b, rng)) for b in np.linspace(-2.0, 2.0, 8)]
     with pytest.raises(NotFitted):
@@ -228,7 +228,7 @@ def test_config_checks_its_fields_when_built(field):
 
 @functools.cache
 def fitted_feature() -> FpfhPcaFeature:
-    feature = FpfhPcaFeature(FpfhPcaConfig(components=2, centroid=False))  # these fit clouds stand still
+    feature = FpfhPcaFeature(FpfhPcaConfig(components=2, pose=False))  # these fit clouds stand still
     feature.fit([percept_of(bent_sheet(b, np.random.default_rng(0))) for b in (-1.0, 0.0, 1.0, 2.0)])
     return feature
 

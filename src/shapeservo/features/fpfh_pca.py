@@ -190,24 +190,36 @@ def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.
     return pca.mean_.copy(), pca.components_.copy()
 
 
-MIN_CENTROID_SPREAD = 1e-4  # m: centroids of the fit's clouds that move less give no usable scale
+# the fit's clouds must move their centroid (m) and second moments (m^2) at least this much (RMS)
+# for the pose block to have a scale
+MIN_POSE_SPREAD = (1e-4, 1e-7)
+
+
+def pose_moments(points: np.ndarray) -> np.ndarray:
+    """(9,) the cloud's pose: its centroid (3,) in m, then the upper triangle of its covariance
+    (xx, xy, xz, yy, yz, zz) in m^2, which turns with the object where the histogram cannot."""
+    centre = points.mean(axis=0)
+    d = points - centre
+    cov = d.T @ d / len(points)
+    return np.concatenate([centre, cov[np.triu_indices(3)]])
 
 
 @dataclass(frozen=True)
 class FpfhPcaConfig:
     """``bins`` per angle (3 bins in all), ``components`` K of the PCA; normals from at most
     ``normal_max_nn`` neighbours within ``normal_radius`` m; clouds of fewer than ``min_points``
-    points refused; ``seed`` the PCA's random_state. ``centroid``: append the cloud's centroid (3,),
-    scaled on the fit's percepts so that its spread equals the PCA scores' (a departure from 000:
-    the extended FPFH is invariant to moving the object rigidly, so without it the servo cannot see,
-    and drifts along, every gripper motion that moves the whole object; False gives 000's feature)."""
+    points refused; ``seed`` the PCA's random_state. ``pose``: append the cloud's pose moments (9,):
+    centroid and covariance, :func:`pose_moments`, each block scaled on the fit's percepts so that
+    its spread equals the PCA scores' (a departure from 000: the extended FPFH is invariant to
+    moving or turning the object rigidly, so without them the servo cannot see, and drifts along,
+    every gripper motion that moves the whole object; False gives 000's feature)."""
 
     bins: int = 45
     components: int = 30
     normal_radius: float = 0.02
     normal_max_nn: int = 30
     min_points: int = 20
-    centroid: bool = True
+    pose: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -236,11 +248,11 @@ class FpfhPcaFeature:
 
     def __init__(self, cfg: FpfhPcaConfig | None = None) -> None:
         self.cfg = cfg or FpfhPcaConfig()
-        self.dim = self.cfg.components + (3 if self.cfg.centroid else 0)
+        self.dim = self.cfg.components + (9 if self.cfg.pose else 0)
         self._mean: np.ndarray | None = None
         self._basis: np.ndarray | None = None
-        self._centre = np.zeros(3)  # the fit's mean centroid (m) and the scale that matches its spread
-        self._centre_scale = 1.0
+        self._pose = np.zeros(9)  # the fit's mean pose moments and the scales that match their spread
+        self._pose_scale = np.ones(9)
 
     def reset(self, info: ObjectInfo) -> None:
         """Start an episode: nothing to forget, the fitted PCA stays."""
@@ -265,14 +277,18 @@ class FpfhPcaFeature:
                            f"components; fit needs at least components + 1 = {need}")
         histograms = np.stack([self.histogram(p) for p in percepts])
         mean, basis = fit_pca(histograms, self.cfg.components, self.cfg.seed)
-        if self.cfg.centroid:
-            centres = np.stack([p.cloud.points.mean(axis=0) for p in percepts])
-            spread = float(np.sqrt(np.mean((centres - centres.mean(axis=0)) ** 2)))
-            if not spread > MIN_CENTROID_SPREAD:
-                raise BadInput(f"fpfh-pca: the fit's cloud centroids never move (RMS {spread:.2g} m, need "
-                               f"{MIN_CENTROID_SPREAD} m); no scale for the centroid block (centroid=false?)")
+        if self.cfg.pose:
+            poses = np.stack([pose_moments(p.cloud.points) for p in percepts])
             scores = (histograms - mean) @ basis.T
-            self._centre, self._centre_scale = centres.mean(axis=0), float(np.sqrt(np.mean(scores**2))) / spread
+            target = float(np.sqrt(np.mean(scores**2)))
+            scale = np.empty(9)
+            for block, floor in zip((slice(0, 3), slice(3, 9)), MIN_POSE_SPREAD):
+                spread = float(np.sqrt(np.mean((poses[:, block] - poses[:, block].mean(axis=0)) ** 2)))
+                if not spread > floor:
+                    raise BadInput(f"fpfh-pca: the fit's clouds never move or turn (pose spread {spread:.2g}, "
+                                   f"need {floor}); no scale for the pose block (pose=false?)")
+                scale[block] = target / spread
+            self._pose, self._pose_scale = poses.mean(axis=0), scale
         self._mean, self._basis = mean, basis
 
     def _pca(self) -> tuple[np.ndarray, np.ndarray]:
@@ -287,10 +303,9 @@ class FpfhPcaFeature:
         return basis @ (histogram - mean)
 
     def __call__(self, percept: Percept) -> np.ndarray:
-        """(K,) PCA scores, then (centroid) the scaled centroid offset (3,)."""
+        """(K,) PCA scores, then (pose) the scaled pose moments' offset (9,)."""
         mean, basis = self._pca()  # before the normals: an unfitted feature fails fast
         x = basis @ (self.histogram(percept) - mean)
-        if not self.cfg.centroid:
+        if not self.cfg.pose:
             return x
-        centre = percept.cloud.points.mean(axis=0)
-        return np.concatenate([x, self._centre_scale * (centre - self._centre)])
+        return np.concatenate([x, self._pose_scale * (pose_moments(percept.cloud.points) - self._pose)])
