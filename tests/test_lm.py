@@ -129,3 +129,34 @@ def test_bad_input_is_typed_and_leaves_the_model(rng):
         with pytest.raises(BadInput):
             call()
     np.testing.assert_array_equal(model.A, A)
+
+
+def test_the_online_dnn_predicts_a_noisy_nonlinear_plant_better_than_lm_after_200_samples():
+    """Issue 6: ds = 1.5 J du + 20 Q (du * du) + 2 mm noise; both fitted on 100 exploration pairs, then
+    200 online pairs: the DNN (linear activations, 000's default) keeps all of them in its replay
+    buffer, LM its 60-pair window, and the DNN's held-out inverse error ends below LM's."""
+    from shapeservo.models.dnn import DnnInverseModel
+
+    rng = np.random.default_rng(7)
+    J, Q = rng.normal(size=(30, 6)), rng.normal(size=(30, 6))
+
+    def plant(du):
+        return du @ (1.5 * J).T + 20.0 * (du * du) @ Q.T + rng.normal(0.0, 0.002, (len(du), 30))
+
+    explore = rng.uniform(-0.01, 0.01, (100, 6))
+    batch = ExplorationBatch.from_differences(plant(explore), explore)
+    dnn, lm = DnnInverseModel(), LinearInverseModel()
+    dnn.fit(batch)
+    lm.fit(batch)
+    for du in rng.uniform(-0.01, 0.01, (200, 6)):
+        ds = plant(du[None])[0]
+        dnn.observe(None, None, ds, du)
+        lm.observe(None, None, ds, du)
+    held = rng.uniform(-0.01, 0.01, (100, 6))
+    ds_held = plant(held)
+
+    def error(model):
+        out = np.array([model.command(None, None, d) for d in ds_held])
+        return float(np.linalg.norm(out - held) / np.linalg.norm(held))
+
+    assert error(dnn) < error(lm)
