@@ -131,3 +131,17 @@ def test_a_pad_grasp_releases_whole_and_a_slip_moves_its_vertices_away_from_the_
         assert task.robot.state().grasped == (True, False)
     finally:
         task.close()
+
+
+@pytest.mark.sim
+def test_an_env_fits_a_learned_feature_on_the_exploration_before_reading_the_goal():
+    overrides = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1", "loop.explore_samples=8",
+                 "loop.explore_settle_s=0.2", "feature.components=5")
+    env = gym.make("shapeservo/SheetBend-v0", overrides=overrides)  # the task's feature: fpfh-pca
+    obs, info = env.reset(seed=4)
+    assert obs["feature"].shape == (5 + 9,) and np.isfinite(obs["goal_feature"]).all()
+    assert np.linalg.norm(obs["feature"] - obs["goal_feature"]) > 0  # the start is not the goal
+    start = env.unwrapped._task.ground_truth()
+    env.reset()  # the same seed: no new exploration, the same start
+    np.testing.assert_allclose(env.unwrapped._task.ground_truth(), start, atol=1e-12)
+    env.close()
