@@ -135,8 +135,8 @@ def test_a_pad_grasp_releases_whole_and_a_slip_moves_its_vertices_away_from_the_
 
 @pytest.mark.sim
 def test_an_env_fits_a_learned_feature_on_the_exploration_before_reading_the_goal():
-    overrides = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1", "loop.explore_samples=8",
-                 "loop.explore_settle_s=0.2", "feature.components=5")
+    overrides = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1",
+                 "loop.explore_samples=8", "loop.explore_settle_s=0.2", "feature.components=5")
     env = gym.make("shapeservo/SheetBend-v0", overrides=overrides)  # the task's feature: fpfh-pca
     obs, info = env.reset(seed=4)
     assert obs["feature"].shape == (5 + 9,) and np.isfinite(obs["goal_feature"]).all()
