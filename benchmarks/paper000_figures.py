@@ -5,9 +5,10 @@ seeds with a min-max band), and their per-iteration time (model update + command
 Fig. 13: the 5-layer DNN's feature error against the number of data frames it has learned from
 after its exploration start (one frame per control tick).
 
-Usage: python benchmarks/paper000_figures.py --bench results/bench/000-fig12 --out results/bench/000-fig12
-(the bench folder holds OUT/<task>/<method>/seed<k>/trajectory.npz as `shapeservo bench` writes it;
-the 3-layer DNN is the run with ``--set model.layers=[16]`` in its own folder, given by --bench3).
+Usage: python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
+    --dnn3 results/bench/000-dnn3 --out results/bench/000-figures
+(each folder holds OUT/<task>/<method>/seed<k>/trajectory.npz as `shapeservo bench` writes it; the
+3-layer DNN is the run with ``--set model.layers=[16]``).
 """
 
 from __future__ import annotations
@@ -45,16 +46,17 @@ def band(ax, runs: list[dict[str, np.ndarray]], key_x: str, label: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--bench", type=Path, required=True, help="bench folder with dnn and gp runs")
-    parser.add_argument("--bench3", type=Path, default=None, help="bench folder of the 3-layer DNN runs")
+    parser.add_argument("--dnn", type=Path, required=True, help="bench folder of the 5-layer DNN runs")
+    parser.add_argument("--gp", type=Path, required=True, help="bench folder of the GP runs")
+    parser.add_argument("--dnn3", type=Path, default=None, help="bench folder of the 3-layer DNN runs")
     parser.add_argument("--task", default="sheet-bend-v0")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    series = {"5-layer DNN": episodes(args.bench, args.task, "dnn+fpfh-pca+gain-servo"),
-              "GP": episodes(args.bench, args.task, "gp+fpfh-pca+gain-servo")}
-    if args.bench3 is not None:
-        series["3-layer DNN"] = episodes(args.bench3, args.task, "dnn+fpfh-pca+gain-servo")
+    series = {"5-layer DNN": episodes(args.dnn, args.task, "dnn+fpfh-pca+gain-servo"),
+              "GP": episodes(args.gp, args.task, "gp+fpfh-pca+gain-servo")}
+    if args.dnn3 is not None:
+        series["3-layer DNN"] = episodes(args.dnn3, args.task, "dnn+fpfh-pca+gain-servo")
     fig = Figure(figsize=(7, 4))
     FigureCanvasAgg(fig)
     ax = fig.subplots()
