@@ -5,7 +5,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test fuzz bench lint clean
+.PHONY: demo test fuzz bench bench-000 lint clean
+comma := ,
+TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	@bash scripts/system-deps.sh
@@ -43,6 +45,20 @@ bench: $(STAMP)
 		--seeds 200-209 --workers 2 --out results/bench/unseen-seeds
 	$(BIN)/shapeservo perf > results/bench/perf.json
 	$(BIN)/python benchmarks/faults.py --seeds 300-304 --out results/bench/faults
+	$(BIN)/python benchmarks/fpfh_noise.py --out results/bench/fpfh_noise.json
+
+# paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
+bench-000: $(STAMP)
+	$(BIN)/shapeservo bench --task $(TASKS_000) --seeds 100-119 --workers 2 --out results/bench/000-dnn
+	$(BIN)/shapeservo bench --task towel-bend-v0,fabric-peg-v0,sheet-bend-v0,sponge-v0 --models lm,gp \
+		--seeds 100-104 --workers 2 --out results/bench/000-baselines
+	$(BIN)/shapeservo bench --task sheet-bend-v0 --models dnn --seeds 100-104 --workers 2 \
+		--out results/bench/000-dnn3 --set "model.layers=[16]"
+	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
+		--dnn3 results/bench/000-dnn3 --out results/bench/000-figures
+	for t in $(subst $(comma), ,$(TASKS_000)); do $(BIN)/shapeservo dataset collect $$t --frames 1000 --seed 0 \
+		--out results/bench/000-offline/$$t.h5; done
+	$(BIN)/shapeservo eval-models results/bench/000-offline/*.h5 --out results/bench/000-offline/eval
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
