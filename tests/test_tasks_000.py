@@ -145,3 +145,10 @@ def test_an_env_fits_a_learned_feature_on_the_exploration_before_reading_the_goa
     env.reset()  # the same seed: no new exploration, the same start
     np.testing.assert_allclose(env.unwrapped._task.ground_truth(), start, atol=1e-12)
     env.close()
+
+
+@pytest.mark.sim
+def test_a_task_goal_rule_that_leaves_the_workspace_is_a_typed_error():
+    run = resolve("towel-fold-v0", Method(), 0, (*SMALL, "goal.height_min=0.5", "goal.height_max=0.6"))
+    with pytest.raises(BadInput, match="towel-fold-v0: goal target .* leaves the workspace"):
+        build(run, "task")  # held 0.5 m up, above the 0.4 m box: refused before any motion

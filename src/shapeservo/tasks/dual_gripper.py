@@ -18,7 +18,7 @@ from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import SimCamera
-from shapeservo.sim.grippers import GRIPPER_NAMES, SimGrippers, pad_equalities
+from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, SimGrippers, pad_equalities
 from shapeservo.sim.objects import nearest_vertices, sheet_xml
 from shapeservo.sim.scene import Grasp, SceneConfig, build_world, kick, release_gripper, scene_xml
 from shapeservo.sim.world import SimWorld
@@ -124,7 +124,7 @@ class DualGripperTask:
         xml = scene_xml(self.name, self.config, self.object_xml(), self.flex, grasp, self.props())
         return build_world(xml, self.flex, grasp, self.config.object.drag)
 
-    def grippers_config(self) -> Any:
+    def grippers_config(self) -> GrippersConfig:
         """The grippers' limits (the rope adds its separation bound)."""
         return self.config.grippers
 
@@ -161,8 +161,17 @@ class DualGripperTask:
                 return target
         raise BadInput(f"{self.name}: no goal displacement fits the workspace and the object")
 
+    def reachable_target(self, target: np.ndarray) -> np.ndarray:
+        """``target`` (6,), or BadInput when it leaves the workspace box (less the goal's margin) or
+        fails ``feasible``: a task's own goal rule may not ask for what Safety would refuse."""
+        space, margin = self.robot.command_space, self.config.goal.workspace_margin
+        inside = np.all(target >= space.position_lower + margin) and np.all(target <= space.position_upper - margin)
+        if not (inside and self.feasible(target)):
+            raise BadInput(f"{self.name}: goal target {np.round(target, 4)} leaves the workspace or the object")
+        return target
+
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
-        move_to(robot, self.goal_target(rng), self.config.goal.speed)
+        move_to(robot, self.reachable_target(self.goal_target(rng)), self.config.goal.speed)
         hold(robot, self.config.goal.settle_s)
         return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)
 
@@ -216,6 +225,6 @@ class SheetTask(DualGripperTask):
         return (self.config.object.count[0] - 1) * self.config.object.spacing
 
 
-def with_separation(grippers: Any, span: float) -> Any:
+def with_separation(grippers: GrippersConfig, span: float) -> GrippersConfig:
     """``grippers`` with ``max_separation`` := ``span`` m unless the config names one."""
     return grippers if grippers.max_separation is not None else replace(grippers, max_separation=span)

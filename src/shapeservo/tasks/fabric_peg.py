@@ -87,7 +87,7 @@ class FabricPegTask(SheetTask):
         """Every vertex of each short edge."""
         return tuple(points[np.isclose(points[:, 0], x)] for x in (points[:, 0].min(), points[:, 0].max()))
 
-    def grippers_config(self):  # noqa: ANN201 - GrippersConfig
+    def grippers_config(self) -> GrippersConfig:
         return with_separation(self.config.grippers, self.edge())
 
     def hole_ring(self) -> np.ndarray:
@@ -112,9 +112,9 @@ class FabricPegTask(SheetTask):
         speed, settle = self.config.goal.speed, self.config.goal.settle_s
         hole = self.hole_centre()
         over = self.start_q - np.tile([hole[0], hole[1], 0.0], 2)
-        move_to(robot, over, speed)
+        move_to(robot, self.reachable_target(over), speed)
         hold(robot, settle)
         drop = self.config.peg_height - self.config.goal.depth - self.hole_centre()[2]
-        move_to(robot, over + np.array([0, 0, drop, 0, 0, drop]), speed)
+        move_to(robot, self.reachable_target(over + np.array([0, 0, drop, 0, 0, drop])), speed)
         hold(robot, settle)
         return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from shapeservo.errors import BadInput
-from shapeservo.sim.grippers import GRIPPER_NAMES
+from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig
 from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world, grasp_span, grasp_vertices
 from shapeservo.sim.scene import attach_connect
 from shapeservo.sim.world import SimWorld
@@ -49,7 +49,7 @@ class RopeReshapeTask(DualGripperTask):
     def make_object_info(self) -> ObjectInfo:
         return ObjectInfo(kind="rope", label=OBJECT_LABEL, radius=self.config.object.radius)
 
-    def grippers_config(self):  # noqa: ANN201 - GrippersConfig
+    def grippers_config(self) -> GrippersConfig:
         return with_separation(self.config.grippers, grasp_span(self.config))
 
     def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:

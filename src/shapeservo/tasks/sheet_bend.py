@@ -59,7 +59,7 @@ class SheetBendTask(SheetTask):
         corners = [np.array([x, points[:, 1].mean(), top]) for x in (points[:, 0].min(), points[:, 0].max())]
         return tuple(np.stack([c, c - below]) for c in corners)
 
-    def grippers_config(self):  # noqa: ANN201 - GrippersConfig
+    def grippers_config(self) -> GrippersConfig:
         return with_separation(self.config.grippers, self.edge())
 
     def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:

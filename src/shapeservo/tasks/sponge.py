@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shapeservo.sim.camera import CameraConfig
+from shapeservo.sim.grippers import GrippersConfig
 from shapeservo.sim.objects import BlockConfig, block_xml
 from shapeservo.tasks import SuccessConfig
 from shapeservo.tasks.dual_gripper import DualGripperTask, DualGripperTaskConfig, GoalConfig, with_separation
@@ -70,7 +71,7 @@ class SpongeTask(DualGripperTask):
         top = np.isclose(points[:, 2], points[:, 2].max())
         return tuple(points[top & np.isclose(points[:, 0], x)] for x in (points[:, 0].min(), points[:, 0].max()))
 
-    def grippers_config(self):  # noqa: ANN201 - GrippersConfig
+    def grippers_config(self) -> GrippersConfig:
         """The grippers' targets may be at most 1.5 sponge lengths apart: a stretched sponge pulls
         back, so the grippers trail their targets by force / kp, and a tighter bound on the targets
         would stop a gripper short of a position the sponge can reach."""
