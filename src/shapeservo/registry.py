@@ -137,6 +137,22 @@ def _register_builtins() -> None:
         "shapeservo.models.lm:LinearInverseModel",
         "linear inverse model du = A ds, ridge least squares on a sliding window (000 Table I's LM)",
     )
+    MODELS.register(
+        "fuzzy",
+        "shapeservo.models.fuzzy:FuzzyJacobian",
+        "adaptive fuzzy Jacobian over [s; q], 9 Gaussian rules on K-means centres, update law (30) (001 IV-B)",
+    )
+    MODELS.register(
+        "enn",
+        "shapeservo.models.enn:EnnJacobian",
+        "online neural-network Jacobian estimator [s; q] -> J, trained on |ds - J du|^2 (001's ENN baseline); "
+        "needs shapeservo[learn]",
+    )
+    CONTROLLERS.register(
+        "ppc",
+        "shapeservo.control.ppc:PrescribedPerformance",
+        "prescribed-performance control: per-axis funnels, error transformation, J^+ law (29) (001 IV-C)",
+    )
     CONTROLLERS.register(
         "gain-servo",
         "shapeservo.control.gain_servo:GainServo",
