@@ -30,6 +30,7 @@ class LinearPlant:
         self.command_space = CommandSpace("cartesian_velocity", tuple(f"q{i}" for i in range(n)),
                                           np.full(n, limit), np.full(n, -10.0), np.full(n, 10.0))
         self.sent: list[np.ndarray] = []
+        self.visited: list[np.ndarray] = []  # q after every apply
         self.stops = 0
 
     def state(self) -> RobotState:
@@ -38,6 +39,7 @@ class LinearPlant:
     def apply(self, u: np.ndarray, dt: float) -> None:
         self.sent.append(np.array(u))
         self.q = self.q + u * dt
+        self.visited.append(self.q.copy())
         self.time += dt
 
     def stop(self) -> None:

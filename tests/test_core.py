@@ -215,3 +215,18 @@ def test_envs_do_not_import_the_sweep():
 
     code = "import shapeservo.envs.servo_env, sys; print('shapeservo.bench.sweep' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_funnel_violations_count_ticks_at_or_past_a_bound():
+    """Four ticks of a 2-component error in a funnel (-1, 1): inside, on the upper bound, past the
+    lower one, unread (NaN), so 2 violations; no funnel recorded, no such metric."""
+    e = np.array([[0.5, -0.5], [1.0, 0.0], [0.0, -1.5], [np.nan, 5.0]])
+    goal = np.array([0.2, 0.1])
+    funnel = np.tile(np.array([[-1.0, -1.0], [1.0, 1.0]]), (4, 1, 1))
+    log = EpisodeLog(t=np.arange(4) * 0.1, s=e + goal, s_goal=goal, q=np.zeros((4, 1)), u=np.zeros((4, 1)),
+                     gt_error=np.zeros(4), latency_ms={}, funnel=funnel)
+    assert episode_metrics(log, 0.1)["funnel_violations"] == 2
+    plain = EpisodeLog(**{**log.__dict__, "funnel": None})
+    assert "funnel_violations" not in episode_metrics(plain, 0.1)
+    with pytest.raises(BadInput):
+        EpisodeLog(**{**log.__dict__, "funnel": funnel[:, :1]})

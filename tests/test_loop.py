@@ -5,12 +5,14 @@ import numpy as np
 import pytest
 
 from shapeservo.control.gain_servo import GainServo
-from shapeservo.errors import SimulationDiverged
+from shapeservo.control.ppc import PpcConfig, PrescribedPerformance
+from shapeservo.errors import BadInput, SimulationDiverged
 from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, run_episode
+from shapeservo.metrics import episode_metrics
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.tasks import SuccessConfig
-from shapeservo.types import ExplorationBatch, ObjectInfo
+from shapeservo.types import CommandSpace, ExplorationBatch, ObjectInfo
 from tests.conftest import LinearPlant, PlaneCamera, PlantTask, plane_frame
 
 EXPLORE = 12  # exploration samples; with settle and return holds of 0.1 s each the servo starts at 3.9 s
@@ -438,3 +440,43 @@ def test_a_learned_feature_is_fitted_on_the_exploration_before_any_reading():
     log = run(task, feature=feature)
     assert feature.fitted_on == EXPLORE + 1 and log.info["explore_samples"] == EXPLORE
     assert log.failure_reason is None and log.gt_error[-1] < 1e-3
+
+
+def test_exploration_stays_inside_the_command_space():
+    """Offsets wider than the room around the start are drawn again until they fit the box, so the
+    exploration cannot end the episode with a target that Safety would never let it reach."""
+    task, plant = make_task()
+    q0 = plant.q.copy()
+    space = plant.command_space
+    lower, upper = q0 - 0.004, q0 + 0.004
+    lower[0], upper[0] = q0[0] - 0.03, q0[0] + 1e-4  # the start all but on the box's upper face
+    plant.command_space = CommandSpace(space.kind, space.labels, space.velocity_limit, lower, upper)
+    log = run(task, explore_amplitude=0.02)
+    assert not (log.failure_reason or "").startswith("explore"), log.failure_reason
+    assert log.info["explore_samples"] == EXPLORE
+    visited = np.array(plant.visited)
+    assert np.all(visited >= lower - 1e-12) and np.all(visited <= upper + 1e-12)
+    assert np.ptp(visited[:, 0]) > 0.005  # the wide axis was explored widely
+
+
+def test_a_command_space_says_what_it_contains():
+    space = CommandSpace("cartesian_velocity", tuple("abcdef"), np.ones(6), -np.ones(6), np.ones(6),
+                         max_separation=0.5)
+    assert space.contains(np.zeros(6))
+    assert not space.contains(np.array([0.3, 0, 0, -0.3, 0, 0]))  # 0.6 m apart
+    assert not space.contains(np.array([1.5, 0, 0, 1.5, 0, 0]))  # outside the box
+    with pytest.raises(BadInput):
+        space.contains(np.zeros(5))
+
+
+def test_a_funnel_controller_is_recorded_and_held_on_the_analytic_plant():
+    """ppc with Broyden on the linear plant: its funnels are in the log every tick, the error never
+    leaves them (funnel_violations 0) and ends inside rho_inf (1 mm)."""
+    task, _ = make_task()
+    ppc = PrescribedPerformance(PpcConfig(tau=(0.4, 0.4, 0.4), rho_inf=(1e-3, 1e-3, 1e-3), max_speed=0.05))
+    log = run(task, controller=ppc, min_time_s=15.0)
+    assert log.funnel is not None and log.funnel.shape == (len(log.t), 2, 24)
+    lower, upper = log.funnel[0]
+    assert np.all(lower < log.s[0] - log.s_goal) and np.all(log.s[0] - log.s_goal < upper)
+    assert episode_metrics(log, 0.1)["funnel_violations"] == 0 == ppc.funnel_violations
+    assert np.max(np.abs(log.s[-1] - log.s_goal)) < 1e-3

@@ -36,14 +36,15 @@ from shapeservo.errors import (
 from shapeservo.features import Feature
 from shapeservo.models import DeformationModel
 from shapeservo.perception import Perception
-from shapeservo.robots.motion import hold, move_to
+from shapeservo.robots.motion import MOVE_TIMEOUT_S, MOVE_TOL, hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import Task, mean_vertex_error
-from shapeservo.types import EpisodeLog, ExplorationBatch, Frame, ObjectInfo, Percept, RobotState
+from shapeservo.types import CommandSpace, EpisodeLog, ExplorationBatch, Frame, ObjectInfo, Percept, RobotState
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")
 MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
 EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
+EXPLORE_DRAWS = 100  # offsets drawn for one exploration target before the last one is shrunk to fit
 R = TypeVar("R")
 
 
@@ -252,10 +253,13 @@ class Recorder:
     latency: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
 
     def add(self, t: float, s: np.ndarray, q: np.ndarray, u: np.ndarray, gt: float,
-            gt_axis: np.ndarray, timer: dict[str, float]) -> None:
-        """Record one tick: the state at ``t`` and the command ``u`` sent from it."""
+            gt_axis: np.ndarray, timer: dict[str, float], funnel: np.ndarray | None = None) -> None:
+        """Record one tick: the state at ``t`` and the command ``u`` sent from it; ``funnel``
+        (2, m) the controller's error bounds at ``t``, given on every tick or on none."""
         for key, value in (("t", t), ("s", s), ("q", q), ("u", u), ("gt", gt), ("gt_axis", gt_axis)):
             self.rows[key].append(value)
+        if funnel is not None:
+            self.rows["funnel"].append(funnel)
         for k in STAGES:
             self.latency[k].append(timer.get(k, np.nan))
 
@@ -263,13 +267,14 @@ class Recorder:
             info: dict) -> EpisodeLog:
         r = self.rows
         ticks = len(r["t"])
+        funnel = np.array(r["funnel"]).reshape(ticks, 2, self.m) if r.get("funnel") else None
         return EpisodeLog(
             t=np.array(r["t"]), s=np.array(r["s"]).reshape(ticks, self.m), s_goal=s_goal,
             q=np.array(r["q"]).reshape(ticks, self.n), u=np.array(r["u"]).reshape(ticks, self.n),
             gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(ticks, 3),
             latency_ms={k: np.array(v) for k, v in self.latency.items()},
             events=tuple(events), failure_reason=failure, info=info,
-            feature_point_dim=self.point_dim, feature_unit=self.unit,
+            feature_point_dim=self.point_dim, feature_unit=self.unit, funnel=funnel,
         )
 
 
@@ -279,6 +284,33 @@ def ground_truth_error(task: Task) -> tuple[float, np.ndarray]:
     if vertices is None or goal is None:
         return np.nan, np.full(3, np.nan)
     return mean_vertex_error(vertices, goal), np.mean(np.abs(vertices - goal), axis=0)
+
+
+def funnel_bounds(controller: Controller, t: float) -> np.ndarray | None:
+    """(2, m) the controller's error bounds (lower, upper) at servo time t, None without a funnel."""
+    funnel = getattr(controller, "funnel", None)
+    return None if funnel is None else np.array(call_stage("control", funnel, t), dtype=float)
+
+
+def explore_target(space: CommandSpace, q0: np.ndarray, amplitude: float, rng: np.random.Generator) -> np.ndarray:
+    """q0 (n,) plus a uniform offset of up to ``amplitude`` per axis that ``space`` admits: each
+    axis drawn within the box, redrawn while the separation limit refuses it, and, should every
+    draw be refused, the last offset halved until it fits (q0 itself the last resort). From a q0
+    outside the space the offset is taken as drawn (Safety then limits the motion)."""
+    if not space.contains(q0):
+        return q0 + rng.uniform(-amplitude, amplitude, size=q0.shape)
+    low = np.maximum(-amplitude, space.position_lower - q0)
+    high = np.minimum(amplitude, space.position_upper - q0)
+    offset = np.zeros_like(q0)
+    for _ in range(EXPLORE_DRAWS):
+        offset = rng.uniform(low, high)
+        if space.contains(q0 + offset):
+            return q0 + offset
+    for _ in range(EXPLORE_DRAWS):
+        offset = offset / 2
+        if space.contains(q0 + offset):
+            return q0 + offset
+    return q0
 
 
 @dataclass
@@ -349,8 +381,8 @@ class Episode:
 
         qs, percepts = [q0], [self.settled("explore", perceived)]
         for _ in range(cfg.explore_samples):
-            offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
-            call_stage("robot", move_to, robot, q0 + offset, cfg.explore_speed, self.dt)
+            target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
+            call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "target")
             call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt)
             state = self.state()
             check_state(state)
@@ -529,7 +561,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         tp = time.perf_counter()
         sent = call_stage("robot", robot.apply, u, ep.dt)
         ep.timer["physics"] = (time.perf_counter() - tp) * 1e3
-        ep.recorder.add(t, s, q, sent, gt, gt_axis, ep.timer)
+        ep.recorder.add(t, s, q, sent, gt, gt_axis, ep.timer, funnel_bounds(ep.controller, t))
         success.update(t, gt)
         if cfg.stop_on_success and success.success_time is not None and t >= cfg.min_time_s:
             break

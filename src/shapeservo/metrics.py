@@ -93,6 +93,7 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
     band = max(cfg.band_frac * e0, cfg.band_min) if math.isfinite(e0) else cfg.band_min
     success_time = log.info.get("success_time_s")
     counts = event_counts(log.events)
+    funnel = {} if log.funnel is None else {"funnel_violations": funnel_violations(log)}
     return {
         "success": log.failure_reason is None and success_time is not None,
         "failure_reason": log.failure_reason,
@@ -114,7 +115,19 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         "bad_frames": counts.get("bad frame", 0),
         "safety_events": counts.get("safety", 0),
         "latency_ms": latency_table(dict(log.latency_ms)),
+        **funnel,
     }
+
+
+def funnel_violations(log: EpisodeLog) -> int:
+    """Ticks whose error s - s_goal has a component at or past its funnel bound (001 (22): the
+    bounds are strict); ticks without a reading (NaN s) are not counted. 0 without a funnel."""
+    if log.funnel is None or len(log.t) == 0:
+        return 0
+    e = log.s - log.s_goal
+    read = np.all(np.isfinite(e), axis=1)
+    outside = np.any((e <= log.funnel[:, 0]) | (e >= log.funnel[:, 1]), axis=1)
+    return int(np.sum(outside & read))
 
 
 def event_counts(events: tuple[tuple[float, str], ...] | list[tuple[float, str]]) -> dict[str, int]:

@@ -229,6 +229,14 @@ class CommandSpace:
     def dim(self) -> int:
         return len(self.labels)
 
+    def contains(self, q: np.ndarray) -> bool:
+        """Whether coordinates q (n,) lie inside the position bounds and the separation limit."""
+        q = as_array("CommandSpace.contains q", q, (self.dim,), finite=True)
+        inside = bool(np.all(q >= self.position_lower) and np.all(q <= self.position_upper))
+        if self.max_separation is None:
+            return inside
+        return inside and float(np.linalg.norm(q[:3] - q[3:])) <= self.max_separation
+
 
 @dataclass(frozen=True)
 class RobotState:
@@ -296,6 +304,8 @@ class EpisodeLog:
     events: (time, text) from Safety and the loop. failure_reason: None on a clean run.
     feature_point_dim / feature_unit: s is made of points of this many components, in this unit
     (3 and "m" for stacked 3-d points; 1 and "" for a dimensionless vector such as PCA scores).
+    funnel: (T, 2, m) the controller's bounds on the error s - s_goal at each tick, lower then
+    upper (a funnel controller's, 001 (22)), or None for a controller without bounds.
     """
 
     t: np.ndarray
@@ -311,6 +321,7 @@ class EpisodeLog:
     info: Mapping[str, Any] = field(default_factory=dict)
     feature_point_dim: int = 1
     feature_unit: str = ""
+    funnel: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = as_array("EpisodeLog.t", self.t, (None,))
@@ -326,6 +337,8 @@ class EpisodeLog:
         object.__setattr__(self, "latency_ms", lat)
         if self.feature_point_dim < 1 or m % self.feature_point_dim:
             raise BadInput(f"EpisodeLog: feature_point_dim {self.feature_point_dim} does not divide m = {m}")
+        if self.funnel is not None:
+            object.__setattr__(self, "funnel", as_array("EpisodeLog.funnel", self.funnel, (n, 2, m)))
 
     @property
     def feature_error(self) -> np.ndarray:

@@ -114,6 +114,7 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
         t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,
         gt_axis_error=log.gt_axis_error,
         goal_vertices=np.zeros((0, 3)) if goal_vertices is None else goal_vertices,
+        **({} if log.funnel is None else {"funnel": log.funnel}),
         **{f"latency_{k}": v for k, v in log.latency_ms.items()},
     )
     if rerun:

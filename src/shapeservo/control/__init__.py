@@ -10,7 +10,10 @@ from shapeservo.models import DeformationModel
 
 
 class Controller(Protocol):
-    """``reset`` once per episode; ``__call__`` -> u (n,) in the robot's command space."""
+    """``reset`` once per episode; ``__call__`` -> u (n,) in the robot's command space.
+
+    A controller that bounds the error s - s_goal (ppc's funnels) also has ``funnel(t) ->
+    (lower (m,), upper (m,))``; the loop records it every tick (EpisodeLog.funnel)."""
 
     def reset(self, s0: np.ndarray, s_goal: np.ndarray, t0: float) -> None: ...
 

@@ -33,7 +33,7 @@ import shapeservo
 from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features import Feature
-from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, perceive, read_feature
+from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
 from shapeservo.perception import Perception
 from shapeservo.robots.motion import move_to
 from shapeservo.robots.safety import Safety
@@ -191,8 +191,8 @@ def record(task: Task, perception: Perception, feature: Feature, cfg: LoopConfig
         q0 = recorder.state().q
         recorder.read()
         while not recorder.full:
-            offset = rng.uniform(-cfg.explore_amplitude, cfg.explore_amplitude, size=q0.shape)
-            move_to(recorder, q0 + offset, cfg.explore_speed, dt)
+            target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
+            move_to(recorder, target, cfg.explore_speed, dt, until="target")
     n = robot.command_space.dim
     return (np.array(recorder.s), np.array(recorder.q), np.array(recorder.t),
             np.array(recorder.u).reshape(-1, n))

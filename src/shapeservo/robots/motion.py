@@ -8,14 +8,25 @@ from shapeservo.control import saturate
 from shapeservo.errors import BadInput
 from shapeservo.robots import Robot
 
+MOVE_TOL = 2e-4  # how close (in q's unit) move_to comes to its target
+MOVE_TIMEOUT_S = 30.0
 
-def move_to(robot: Robot, q_target: np.ndarray, speed: float, dt: float = 0.1, tol: float = 2e-4,
-            timeout: float = 30.0) -> None:
+
+def move_to(robot: Robot, q_target: np.ndarray, speed: float, dt: float = 0.1, tol: float = MOVE_TOL,
+            timeout: float = MOVE_TIMEOUT_S, until: str = "measured") -> None:
     """Drive q to ``q_target`` (n,) with commands of max |u_i| <= ``speed``; raises BadInput when
-    the target is not reached within ``timeout`` s (out of the workspace, say)."""
+    the target is not reached within ``timeout`` s (out of the workspace, say).
+
+    until: "measured", done when the measured q is within ``tol`` (the actuators' targets lead it
+    past ``q_target`` by their tracking lag, which a limit of the command space may cut short);
+    "target", done when the actuators' target is (the measured q where the robot reports none)."""
+    if until not in ("measured", "target"):
+        raise BadInput(f"move_to: until must be 'measured' or 'target', got {until!r}")
     q_target = np.asarray(q_target, dtype=float)
     for _ in range(int(np.ceil(timeout / dt))):
-        error = q_target - robot.state().q
+        state = robot.state()
+        at = state.q_target if until == "target" and state.q_target is not None else state.q
+        error = q_target - at
         if np.max(np.abs(error)) < tol:
             return
         robot.apply(saturate(error / dt, speed), dt)
