@@ -83,6 +83,12 @@ _TASKS_000 = (  # paper 000's five dual-arm tasks (000 VII-B, Fig. 10)
 )
 
 
+_TASKS_001 = (  # paper 001's arm tasks (001 V-D)
+    ("sponge-shape-v0", "shapeservo.tasks.sponge_shape:SpongeShapeTask",
+     "a sponge bar clamped at one end, the arm's pad on the other deforms it to a recorded shape (001 task 1)"),
+)
+
+
 def _register_builtins() -> None:
     """The shipped implementations, by lazy entry point (their modules import on first use)."""
     TASKS.register(
@@ -90,7 +96,7 @@ def _register_builtins() -> None:
         "shapeservo.tasks.rope_reshape:RopeReshapeTask",
         "hanging rope between two Cartesian grippers, reach a recorded reachable shape",
     )
-    for name, module, summary in _TASKS_000:
+    for name, module, summary in (*_TASKS_000, *_TASKS_001):
         TASKS.register(name, module, summary)
     PERCEPTIONS.register(
         "depth",

@@ -104,17 +104,31 @@ class ObjectInfo:
     """Facts about the manipulated object that a task knows and a stage may need.
 
     kind: "rope", "cloth", ... label: its segmentation label in simulated frames. radius: the
-    cross-section radius (m) of a rod-like object, or None. Stages receive it in ``reset(info)``,
-    so no stage hard-codes a task's constant.
+    cross-section radius (m) of a rod-like object, or None. keypoints: indices into the ground-truth
+    vertices of the material points a keypoint feature follows (001 IV-A: a points in the region
+    of interest), or None. roi: (lower (3,), upper (3,)) world box (m) in which keypoints are
+    chosen, or None for the whole cloud. Stages receive it in ``reset(info)``, so no stage
+    hard-codes a task's constant.
     """
 
     kind: str = "object"
     label: int = OBJECT_LABEL
     radius: float | None = None
+    keypoints: tuple[int, ...] | None = None
+    roi: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
             raise BadInput(f"ObjectInfo.radius must be a positive number of metres or None, got {self.radius}")
+        if self.keypoints is not None:
+            if not self.keypoints or any(not isinstance(i, int | np.integer) or i < 0 for i in self.keypoints):
+                raise BadInput(f"ObjectInfo.keypoints must be non-negative vertex indices, got {self.keypoints!r}")
+            object.__setattr__(self, "keypoints", tuple(int(i) for i in self.keypoints))
+        if self.roi is not None:
+            lower, upper = (as_array(f"ObjectInfo.roi[{k}]", b, (3,), finite=True) for k, b in enumerate(self.roi))
+            if np.any(lower >= upper):
+                raise BadInput(f"ObjectInfo.roi: lower {lower} must lie below upper {upper} on every axis")
+            object.__setattr__(self, "roi", (tuple(map(float, lower)), tuple(map(float, upper))))
 
 
 @dataclass(frozen=True)

@@ -204,17 +204,19 @@ class BlockConfig:
         return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
 
 
-def block_xml(name: str, block: BlockConfig, pos: tuple[float, float, float]) -> str:
-    """The block centred at ``pos`` (vertex bodies ``<name>_<i>``)."""
+def block_xml(name: str, block: BlockConfig, pos: tuple[float, float, float], pins: tuple[int, ...] = ()) -> str:
+    """The block centred at ``pos`` (vertex bodies ``<name>_<i>``); the vertices ``pins`` are fixed
+    to the world where they are built (a clamped end)."""
     count = " ".join(str(c) for c in block.count)
     p = " ".join(f"{v:g}" for v in pos)
+    pin = f'<pin id="{" ".join(str(i) for i in pins)}"/>' if pins else ""
     return f"""
     <flexcomp name="{name}" type="grid" dim="3" count="{count}" spacing="{block.spacing:g} {block.spacing:g}
               {block.spacing:g}" pos="{p}" radius="{block.radius:g}" mass="{block.mass:g}" rgba="{_rgba(block.rgba)}">
       <edge equality="false"/>
       <elasticity young="{block.young * block.stiffness_scale:g}" poisson="{block.poisson:g}"
                   damping="{block.damping:g}"/>
-      <contact selfcollide="none"/>
+      <contact selfcollide="none"/>{pin}
     </flexcomp>"""
 
 

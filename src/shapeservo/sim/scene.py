@@ -1,6 +1,6 @@
-"""A dual-gripper scene from shared pieces: floor, light, camera, two Cartesian grippers, one
-deformable object (``sim/objects.py``) and optional fixed props; compiled with MjSpec, its vertex
-dofs damped, and the grippers' pads attached to the vertices they start on.
+"""A scene from shared pieces: floor, light, camera, a robot (two Cartesian grippers, or the arm of
+``sim/arm.py``), one deformable object (``sim/objects.py``) and optional fixed props; compiled with
+MjSpec, its vertex dofs damped, and the robot's pads attached to the vertices they start on.
 
 A task module composes a scene and sets its parameters; no task writes its own MJCF world.
 """
@@ -14,18 +14,17 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.sim.camera import CameraConfig, camera_xml
-from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, grasp_names, gripper_xml, pad_equalities
+from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, grasp_names, gripper_xml
 from shapeservo.sim.world import SimWorld
 
 OBJECT = "object"  # the flex name of every non-rope task's object: vertex bodies object_<i>
 
 
 @dataclass(frozen=True)
-class SceneConfig:
-    """What every dual-gripper scene shares. solver: "Newton" (rods, blocks) or "CG" (cloth beyond a
-    few hundred vertices, 2.4-3x faster there, SIM_NOTES)."""
+class WorldConfig:
+    """What every scene shares. solver: "Newton" (rods, blocks) or "CG" (cloth beyond a few hundred
+    vertices, 2.4-3x faster there, SIM_NOTES)."""
 
-    grippers: GrippersConfig = field(default_factory=GrippersConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     timestep: float = 0.002
     solver: str = "Newton"
@@ -33,6 +32,13 @@ class SceneConfig:
     def __post_init__(self) -> None:
         if self.solver not in ("Newton", "CG"):
             raise BadInput(f"solver must be 'Newton' or 'CG', got {self.solver!r}")
+
+
+@dataclass(frozen=True)
+class SceneConfig(WorldConfig):
+    """A dual-gripper scene: the world and the grippers."""
+
+    grippers: GrippersConfig = field(default_factory=GrippersConfig)
 
 
 @dataclass(frozen=True)
@@ -44,9 +50,15 @@ class Grasp:
 
 
 def scene_xml(name: str, cfg: SceneConfig, object_xml: str, flex: str, grasp: Grasp, props: str = "") -> str:
-    """The MJCF text of the whole scene; ``props`` are extra worldbody elements (a peg, a table)."""
+    """The MJCF text of a dual-gripper scene; ``props`` are extra worldbody elements (a peg, a table)."""
     pads = [[f"{flex}_{v}" for v in pad] for pad in grasp.pads]
-    grippers, equalities, actuators = gripper_xml(cfg.grippers, [tuple(s) for s in grasp.starts], pads)
+    robot = gripper_xml(cfg.grippers, [tuple(s) for s in grasp.starts], pads)
+    return world_xml(name, cfg, object_xml, robot, props)
+
+
+def world_xml(name: str, cfg: WorldConfig, object_xml: str, robot: tuple[str, str, str], props: str = "") -> str:
+    """The MJCF text of a scene with ``robot``'s (bodies, equalities, actuators) fragments."""
+    bodies, equalities, actuators = robot
     return f"""
 <mujoco model="{name}">
   <option timestep="{cfg.timestep:g}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="{cfg.solver}"/>
@@ -56,7 +68,7 @@ def scene_xml(name: str, cfg: SceneConfig, object_xml: str, flex: str, grasp: Gr
     <light pos="0 -1 2.5" dir="0 0.4 -1" directional="true"/>
     <geom name="floor" type="plane" size="2 2 0.1" rgba="0.75 0.75 0.75 1"/>
     {camera_xml(cfg.camera)}
-    {grippers}{props}
+    {bodies}{props}
     {object_xml}
   </worldbody>
   <equality>{equalities}</equality>
@@ -65,8 +77,14 @@ def scene_xml(name: str, cfg: SceneConfig, object_xml: str, flex: str, grasp: Gr
 
 
 def build_world(xml: str, flex: str, grasp: Grasp, drag: float, twist_damping: float | None = None) -> SimWorld:
-    """Compile ``xml``; damp the object's twist hinges (rods) and its vertex dofs (MJCF rejects both),
-    then attach each gripper's pad to its vertices where they are."""
+    """``compile_world``, then each gripper's pad attached to its vertices where they are."""
+    world = compile_world(xml, flex, drag, twist_damping)
+    attach_pads(world, flex, grasp.pads)
+    return world
+
+
+def compile_world(xml: str, flex: str, drag: float, twist_damping: float | None = None) -> SimWorld:
+    """Compile ``xml``; damp the object's twist hinges (rods) and its vertex dofs (MJCF rejects both)."""
     spec = mujoco.MjSpec.from_string(xml)
     if twist_damping is not None:
         for joint in spec.joints:
@@ -79,9 +97,7 @@ def build_world(xml: str, flex: str, grasp: Grasp, drag: float, twist_damping: f
                                                                    model.body_jntadr[b] + model.body_jntnum[b])
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE]
     model.dof_damping[np.array(dofs, dtype=int)] = drag
-    world = SimWorld(model)
-    attach_pads(world, flex, grasp.pads)
-    return world
+    return SimWorld(model)
 
 
 def attach_pads(world: SimWorld, flex: str, pads: tuple[tuple[int, ...], ...]) -> None:
@@ -105,12 +121,6 @@ def attach_connect(world: SimWorld, equality: str, body: str, flex: str, vertex:
     m.eq_data[k, 0:3] = 0.0 if pull else d.xmat[g].reshape(3, 3).T @ (d.xpos[vb] - d.xpos[g])
     m.eq_data[k, 3:6] = 0.0
     d.eq_active[k] = 1
-
-
-def release_gripper(world: SimWorld, gripper: int) -> None:
-    """Deactivate every connect of gripper ``gripper`` (0 left, 1 right): it lets go of the object."""
-    for k in pad_equalities(world.model, GRIPPER_NAMES[gripper]):
-        world.data.eq_active[k] = 0
 
 
 def kick(world: SimWorld, speed: float = 1e11) -> None:

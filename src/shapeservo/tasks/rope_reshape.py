@@ -73,6 +73,6 @@ class RopeReshapeTask(DualGripperTask):
         vertex = first + steps if gripper == 0 else last - steps
         name = GRIPPER_NAMES[gripper]
         attach_connect(self.world, f"grasp_{name}", f"gripper_{name}", "rope", vertex, pull=True)
-        space = self._grippers.command_space
+        space = self.sim_robot.command_space
         span = (last - first - steps) * self.config.object.spacing
-        self._grippers.command_space = replace(space, max_separation=min(space.max_separation or span, span))
+        self.sim_robot.command_space = replace(space, max_separation=min(space.max_separation or span, span))
