@@ -139,6 +139,25 @@ def test_the_summary_of_known_episodes(tmp_path):
     assert len(list((tmp_path / "results.csv").read_text().splitlines())) == 6
 
 
+def test_keypoint_tasks_get_total_error_funnel_columns_and_a_table_shaped_like_001s(tmp_path):
+    """Two ppc episodes on a keypoint task: total errors 4 and 6 mm, violations 0 and 3; settling
+    times 20 and 30 s: the task's table gains both columns and the Table I section reads 25 s, 5 mm."""
+    metrics = []
+    for seed, total, violations, settle in ((0, 0.004, 0, 20.0), (1, 0.006, 3, 30.0)):
+        m = episode_metrics("arm-v0", "fuzzy", seed, True, settle, settle, 0.002, 0.002)
+        metrics.append({**m, "controller": "ppc", "steady_state_total_point_error_m": total,
+                        "funnel_violations": violations})
+    summary = write_report([row_of(m) for m in metrics], tmp_path)
+    method = summary["tasks"]["arm-v0"]["methods"][0]
+    assert method["funnel_violations"] == {"mean": 1.5, "std": 1.5, "max": 3.0, "n": 2}
+    md = (tmp_path / "summary.md").read_text()
+    assert "| steady-state total keypoint error [mm] | funnel violations [ticks] | seeds |" in md
+    assert "| 5.00 ± 1.00 (n=2) | 2 ± 2 (max 3, n=2) | 2 |" in md
+    assert "| fuzzy+rope-curve+ppc | 25.00 ± 5.00 (n=2) | 5.00 ± 1.00 (n=2) | " in md
+    plain = write_report([row_of(episode_metrics(ROPE, "broyden", 0, True, 1.0, 1.5, 0.001, 0.002))], tmp_path)
+    assert "001 Table I" not in summary_markdown(plain) and "total keypoint" not in summary_markdown(plain)
+
+
 def test_stats_ignore_missing_values():
     assert stats([None, float("nan"), 2.0]) == {"mean": 2.0, "std": 0.0, "max": 2.0, "n": 1}
     assert stats([]) == {"mean": None, "std": None, "max": None, "n": 0}

@@ -230,3 +230,17 @@ def test_funnel_violations_count_ticks_at_or_past_a_bound():
     assert "funnel_violations" not in episode_metrics(plain, 0.1)
     with pytest.raises(BadInput):
         EpisodeLog(**{**log.__dict__, "funnel": funnel[:, :1]})
+
+
+def test_total_point_error_is_the_norm_of_the_stacked_error():
+    """Two keypoints 3 mm and 4 mm off: total 5 mm (the per-point RMS is 5/sqrt(2) mm); a
+    dimensionless feature has no such metric."""
+    n = 30
+    s = np.tile([0.003, 0.0, 0.0, 0.0, 0.004, 0.0], (n, 1))
+    log = EpisodeLog(t=np.arange(n) * 0.1, s=s, s_goal=np.zeros(6), q=np.zeros((n, 1)), u=np.zeros((n, 1)),
+                     gt_error=np.zeros(n), latency_ms={}, feature_point_dim=3, feature_unit="m")
+    m = episode_metrics(log, 0.1)
+    assert m["steady_state_total_point_error_m"] == pytest.approx(0.005)
+    assert m["steady_state_feature_point_rms_m"] == pytest.approx(0.005 / np.sqrt(2))
+    plain = EpisodeLog(**{**log.__dict__, "feature_point_dim": 1, "feature_unit": ""})
+    assert "steady_state_total_point_error_m" not in episode_metrics(plain, 0.1)

@@ -5,7 +5,9 @@ The feature error is per point: the RMS over the feature's points of their error
 metric names say so (``feature_point_rms_m`` for 3-d points in metres, ``feature_component_rms``
 for a dimensionless vector). Settling time is when that error enters its band, max(band_frac e(0),
 band_min), and stays there (001 Table I's t_s); steady-state values are means over the last
-``window_s`` seconds (001's e-bar). Values that do not exist are None, never NaN.
+``window_s`` seconds (001's e-bar). Point features in metres also report the steady state of the
+total point error, the norm of the stacked error (001 Table I's e-bar). Values that do not exist
+are None, never NaN.
 """
 
 from __future__ import annotations
@@ -94,6 +96,9 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
     success_time = log.info.get("success_time_s")
     counts = event_counts(log.events)
     funnel = {} if log.funnel is None else {"funnel_violations": funnel_violations(log)}
+    total = {}
+    if log.feature_point_dim == 3 and log.feature_unit == "m" and len(log.t):  # keypoints (001 Table I's e-bar)
+        total = {"steady_state_total_point_error_m": _num(tail_mean(log.t, total_point_error(log), cfg.window_s))}
     return {
         "success": log.failure_reason is None and success_time is not None,
         "failure_reason": log.failure_reason,
@@ -116,7 +121,14 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         "safety_events": counts.get("safety", 0),
         "latency_ms": latency_table(dict(log.latency_ms)),
         **funnel,
+        **total,
     }
+
+
+def total_point_error(log: EpisodeLog) -> np.ndarray:
+    """(T,) ||s - s_goal||, the norm of the stacked point error: 001's total keypoint position error
+    (sqrt(a) times the per-point RMS of a points), in the feature's unit."""
+    return np.linalg.norm(log.s - log.s_goal, axis=1)
 
 
 def funnel_violations(log: EpisodeLog) -> int:

@@ -30,6 +30,8 @@ COLUMNS = (
     "max_separation_m", "pipeline_p95_ms",
 )
 LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
+TOTAL_ERROR = "steady_state_total_point_error_m"  # point features only
+OPTIONAL = (TOTAL_ERROR, "funnel_violations")  # in the rows (and the tables) of the episodes that have them
 STAGES = ("model", "feature", "controller")
 FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
             "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
@@ -47,6 +49,7 @@ def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
     if metrics.get("feature_error"):
         key = f"steady_state_{metrics['feature_error']}"
         row[key] = metrics.get(key)
+    row.update({k: metrics[k] for k in OPTIONAL if k in metrics})
     return row
 
 
@@ -77,6 +80,7 @@ def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> 
     for task in dict.fromkeys(r["task"] for r in rows):
         task_rows = [r for r in rows if r["task"] == task]
         feature_keys = sorted({k for r in task_rows for k in r if k.startswith("steady_state_feature_")})
+        optional = [k for k in OPTIONAL if any(k in r for r in task_rows)]
         methods = []
         for name in dict.fromkeys(map(method_name, task_rows)):
             group = [r for r in task_rows if method_name(r) == name]
@@ -91,9 +95,10 @@ def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> 
                 **{k: stats(r.get(k) for r in group) for k in feature_keys},
                 "gt_shape_error_m": stats(r["gt_shape_error_m"] for r in group),
                 "pipeline_p95_ms": stats(r["pipeline_p95_ms"] for r in group),
+                **{k: stats(r.get(k) for r in group) for k in optional},
                 "failures": [{"seed": r["seed"], "reason": r["failure_reason"]} for r in group if not r["success"]],
             })
-        tasks[task] = {"feature_errors": feature_keys, "methods": methods}
+        tasks[task] = {"feature_errors": feature_keys, "optional": optional, "methods": methods}
     return {"std": "population (ddof=0)", "overrides": list(overrides), "tasks": tasks}
 
 
@@ -129,27 +134,62 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         lines += ["overrides: " + " ".join(f"`{o}`" for o in summary["overrides"]), ""]
     for task, entry in summary["tasks"].items():
         headers = [feature_error_header(k) for k in entry["feature_errors"]]
+        optional = entry.get("optional", [])
         lines += [
             f"## {task}", "",
             "| model | feature | controller | success | success time [s] | settling time [s] | "
             + "".join(f"{h} | " for h, _ in headers)
-            + "steady-state ground-truth shape error [mm] | pipeline p95 [ms] | seeds |",
-            "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|---|---|",
+            + "steady-state ground-truth shape error [mm] | pipeline p95 [ms] | "
+            + "".join(f"{OPTIONAL_HEADERS[k][0]} | " for k in optional) + "seeds |",
+            "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|---|" + "---|" * len(optional) + "---|",
         ]
         for m in entry["methods"]:
             features = "".join(f"{cell(m[k], scale)} | " for k, (_, scale) in zip(entry["feature_errors"], headers))
+            extra = "".join(f"{optional_cell(k, m[k])} | " for k in optional)
             lines.append(
                 f"| {m['model']} | {m['feature']} | {m['controller']} | {m['successes']}/{m['episodes']} "
                 f"| {cell(m['success_time_s'])} | {cell(m['settling_time_s'])} | {features}"
                 f"{cell(m['gt_shape_error_m'], 1e3, worst=True)} | {cell(m['pipeline_p95_ms'], digits=1)} "
-                f"| {len(m['seeds'])} |")
+                f"| {extra}{len(m['seeds'])} |")
         lines += ["", FOOTNOTE]
         failures = [f"{method_name(m)} seed {f['seed']}: {f['reason']}"
                     for m in entry["methods"] for f in m["failures"]]
         if failures:
             lines += ["", "Failures: " + ", ".join(failures)]
         lines += ["", f"![ground-truth error of every method]({figure_name(task)})", "", FIGURE_NOTE, ""]
-    return "\n".join(lines)
+    return "\n".join(lines + table_i_markdown(summary))
+
+
+OPTIONAL_HEADERS = {TOTAL_ERROR: ("steady-state total keypoint error [mm]", 1e3),
+                    "funnel_violations": ("funnel violations [ticks]", 1.0)}
+
+
+def optional_cell(key: str, s: dict[str, Any]) -> str:
+    """The cell of an OPTIONAL metric: the total error in mm; violations as mean and their max."""
+    scale = OPTIONAL_HEADERS[key][1]
+    return cell(s, scale, digits=0, worst=True) if key == "funnel_violations" else cell(s, scale)
+
+
+def table_i_markdown(summary: dict[str, Any]) -> list[str]:
+    """001 Table I's shape for the tasks whose features are points: a row per method, per task its
+    settling time t_s (successful episodes) and steady-state total keypoint error e-bar (all
+    episodes); no lines when no task has points."""
+    tasks = {t: e for t, e in summary["tasks"].items() if TOTAL_ERROR in e.get("optional", [])}
+    if not tasks:
+        return []
+    rows: dict[str, dict[str, Any]] = {}
+    for task, entry in tasks.items():
+        for m in entry["methods"]:
+            rows.setdefault(method_name(m), {})[task] = m
+    lines = ["## t_s and e-bar across tasks (001 Table I's shape)", "",
+             "| method | " + "".join(f"{t}: t_s [s] | {t}: e-bar [mm] | " for t in tasks),
+             "|---|" + "---|---|" * len(tasks)]
+    for name, per_task in rows.items():
+        cells = "".join(f"{cell(m['settling_time_s'])} | {cell(m[TOTAL_ERROR], 1e3)} | " if m else "n/a | n/a | "
+                        for m in (per_task.get(t) for t in tasks))
+        lines.append(f"| {name} | {cells}")
+    return [*lines, "", "t_s over the successful episodes, e-bar (the norm of the stacked keypoint error over "
+            "the last seconds) over all; mean ± std (n).", ""]
 
 
 def error_curves(rows: Sequence[dict[str, Any]], out: Path, task: str) -> dict[str, list[tuple[np.ndarray, ...]]]:
