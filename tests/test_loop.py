@@ -480,3 +480,21 @@ def test_a_funnel_controller_is_recorded_and_held_on_the_analytic_plant():
     assert np.all(lower < log.s[0] - log.s_goal) and np.all(log.s[0] - log.s_goal < upper)
     assert episode_metrics(log, 0.1)["funnel_violations"] == 0 == ppc.funnel_violations
     assert np.max(np.abs(log.s[-1] - log.s_goal)) < 1e-3
+
+
+def test_a_tasks_after_success_runs_once_the_servo_succeeded_and_lands_in_the_metrics():
+    task, plant = make_task()
+    calls = []
+
+    def after_success(robot):
+        calls.append(robot.state().q.copy())
+        return {"laid": True}
+
+    task.after_success = after_success
+    log = run(task)
+    assert log.failure_reason is None and len(calls) == 1
+    np.testing.assert_allclose(calls[0], plant.q)  # called with the servo's (Safety-wrapped) robot, at the end
+    assert episode_metrics(log, 0.1)["after_success"] == {"laid": True}
+    failed, _ = make_task(success=SuccessConfig(tolerance=1e-9, hold_s=0.5, max_time_s=2.0))
+    failed.after_success = after_success
+    assert run(failed).failure_reason == "timeout" and len(calls) == 1  # no success, no after_success

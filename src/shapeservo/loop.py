@@ -500,6 +500,9 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         if faults is not None:
             faults.arm(ep.t0)
         _servo(ep, s_goal, success, s0)
+        if success.success_time is not None and hasattr(task, "after_success"):
+            phase = "after success"  # a task's last act once its shape is reached (001's scarf descends)
+            info["after_success"] = call_stage("task", task.after_success, robot)
     except Exception as exc:  # the last line of defence: whatever a stage did, the episode is recorded
         error = exc if isinstance(exc, ShapeServoError) else StageFailed("loop", exc)
         failure = _failure_reason(phase, error)

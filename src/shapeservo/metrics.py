@@ -122,6 +122,7 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         "latency_ms": latency_table(dict(log.latency_ms)),
         **funnel,
         **total,
+        **({"after_success": log.info["after_success"]} if "after_success" in log.info else {}),
     }
 
 

@@ -10,6 +10,7 @@ ENV_TASKS = {
     "shapeservo/SheetBend-v0": "sheet-bend-v0",
     "shapeservo/TowelFold-v0": "towel-fold-v0",
     "shapeservo/Sponge-v0": "sponge-v0",
+    "shapeservo/SpongeShape-v0": "sponge-shape-v0",
 }
 
 

@@ -43,7 +43,9 @@ class Task(Protocol):
     object's facts the stages receive in their ``reset(info)``. A task class also names
     ``default_method`` ({"model", "feature", "controller"} -> name): its paper's method, which
     ``shapeservo run TASK`` runs when no stage is named, and ``default_overrides`` (``key=value``
-    strings applied before the user's): the settings that method runs with on this task."""
+    strings applied before the user's): the settings that method runs with on this task. A task
+    may add ``after_success(robot) -> dict``: what it does once the servo has succeeded (001's scarf
+    is laid on the mannequin); its facts land in metrics.json's ``after_success``."""
 
     config: Any
     robot: Robot
