@@ -3,7 +3,8 @@
 Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
 config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
 safety, zero commands, injected faults, tracebacks), errors.png, shape.png (start, goal and reached
-ground-truth shapes, when the task has them), trajectory.npz, and episode.rrd
+ground-truth shapes, when the task has them), funnel.png and keypoints.png (a funnel controller on
+keypoints: each error inside its funnel, each keypoint's path), trajectory.npz, and episode.rrd
 when rerun is asked for and installed.
 """
 
@@ -109,6 +110,11 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
     plot_errors(log, folder / "errors.png", title=title, tolerance=tolerance)
     if shapes is not None and goal_vertices is not None and shapes[0].shape == goal_vertices.shape:
         plot_shapes(shapes[0], goal_vertices, shapes[1], folder / "shape.png", title, tolerance)
+    if log.funnel is not None and log.feature_point_dim == 3 and len(log.t):
+        from shapeservo.viz.keypoint_figures import plot_funnel_errors, plot_keypoint_paths
+
+        plot_funnel_errors(log.t, log.s, log.s_goal, log.funnel, folder / "funnel.png", title)
+        plot_keypoint_paths(log.t, log.s, log.s_goal, folder / "keypoints.png", title)
     np.savez_compressed(
         folder / "trajectory.npz",
         t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,

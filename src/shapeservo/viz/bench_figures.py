@@ -5,10 +5,42 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from shapeservo.types import as_array
+
+
+class Band(NamedTuple):
+    """A method's curve over its episodes: on ``grid`` (G,) their mean, min and max (G,) each, of
+    ``n`` episodes."""
+
+    grid: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    n: int
+
+
+def band_on_grid(episodes: Sequence[tuple[np.ndarray, np.ndarray]]) -> Band | None:
+    """The mean and min-max of episodes (t (T,), value (T,)) each on the times of the longest one:
+    an episode that stopped early keeps its last value. Non-finite samples are left out; None when
+    no episode has a finite one."""
+    finite = []
+    for i, (t, v) in enumerate(episodes):
+        t = as_array(f"episode {i} t", t, (None,))
+        v = as_array(f"episode {i} value", v, t.shape)
+        keep = np.isfinite(v)
+        if keep.any():
+            finite.append((t[keep], v[keep]))
+    if not finite:
+        return None
+    grid = max((t for t, _ in finite), key=lambda t: t[-1])
+    values = np.array([np.interp(grid, t, v) for t, v in finite])
+    return Band(grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0), len(finite))
 
 
 def plot_error_bands(curves: Mapping[str, Sequence[tuple[np.ndarray, ...]]], path: Path, title: str = "") -> Path:
@@ -23,15 +55,12 @@ def plot_error_bands(curves: Mapping[str, Sequence[tuple[np.ndarray, ...]]], pat
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     for i, (method, episodes) in enumerate(curves.items()):
-        finite = [(t[np.isfinite(e)], e[np.isfinite(e)]) for t, e in episodes]
-        finite = [(t, e) for t, e in finite if len(t)]
-        if not finite:
+        band = band_on_grid(episodes)
+        if band is None:
             ax.plot([], [], color=f"C{i}", label=f"{method} (n=0)")
             continue
-        grid = max((t for t, _ in finite), key=lambda t: t[-1])
-        errors = np.array([np.interp(grid, t, e) for t, e in finite]) * 1e3
-        ax.fill_between(grid, errors.min(axis=0), errors.max(axis=0), color=f"C{i}", alpha=0.2, lw=0)
-        ax.plot(grid, errors.mean(axis=0), color=f"C{i}", label=f"{method} (n={len(finite)})")
+        ax.fill_between(band.grid, band.low * 1e3, band.high * 1e3, color=f"C{i}", alpha=0.2, lw=0)
+        ax.plot(band.grid, band.mean * 1e3, color=f"C{i}", label=f"{method} (n={band.n})")
     ax.set_yscale("log")
     ax.set_xlabel("servo time [s]")
     ax.set_ylabel("ground-truth error [mm]\n(mean vertex distance)")

@@ -1,0 +1,160 @@
+"""Matplotlib figures of a keypoint episode and of methods compared on a task (001 V-D, V-E, Figs.
+12-24), drawn on an Agg canvas of their own (the caller's pyplot backend is left alone).
+
+Keypoint features are stacked 3-d points in metres: s (T, m) with m = 3a for a keypoints, point k
+in components 3k..3k+2. Positions are shown in cm, errors in mm, as in ``figures``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from shapeservo.errors import BadInput
+from shapeservo.types import as_array
+from shapeservo.viz.bench_figures import band_on_grid
+from shapeservo.viz.figures import AXES
+
+VIEWS = (("front (x-z)", 0, 2), ("above (x-y)", 0, 1), ("side (y-z)", 1, 2))
+
+
+def keypoint_arrays(t: np.ndarray, s: np.ndarray, s_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """t (T,), s (T, m), s_goal (m,) as arrays; BadInput unless m is a positive multiple of 3 and the
+    shapes agree."""
+    t = as_array("t", t, (None,))
+    s_goal = as_array("s_goal", s_goal, (None,))
+    if len(s_goal) == 0 or len(s_goal) % 3:
+        raise BadInput(f"s_goal: {len(s_goal)} components are not stacked 3-d keypoints (m = 3a, a >= 1)")
+    return t, as_array("s", s, (len(t), len(s_goal))), s_goal
+
+
+def outside_funnel(e: np.ndarray, funnel: np.ndarray) -> np.ndarray:
+    """(T, m) True where the error component e (T, m) is at or past its bound of ``funnel`` (T, 2, m)
+    (lower then upper; 001 (22) bounds are strict, as ``metrics.funnel_violations`` counts them). A
+    NaN error or bound is never outside."""
+    e = as_array("e", e, (None, None))
+    funnel = as_array("funnel", funnel, (*e.shape[:1], 2, e.shape[1]))
+    return (e <= funnel[:, 0]) | (e >= funnel[:, 1])
+
+
+def _save(fig: Figure, path: Path, title: str) -> Path:
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_keypoint_paths(t: np.ndarray, s: np.ndarray, s_goal: np.ndarray, path: Path, title: str = "") -> Path:
+    """Each keypoint's path, t (T,), s (T, 3a), goal s_goal (3a,), seen from the front (x-z), above
+    (x-y) and the side (y-z): a colour per keypoint, hollow circles at the start, filled at the end,
+    stars at the desired positions (001 Figs. 12, 14, 16 (b)). Ticks without a reading (NaN) break
+    the line; the title gives the total keypoint error at the start and the end."""
+    t, s, s_goal = keypoint_arrays(t, s, s_goal)
+    a = len(s_goal) // 3
+    points, goal = s.reshape(len(t), a, 3) * 1e2, s_goal.reshape(a, 3) * 1e2
+    read = np.flatnonzero(np.all(np.isfinite(s), axis=1))
+    fig = Figure(figsize=(13, 4.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+    for ax, (view, i, j) in zip(axes, VIEWS):
+        for k in range(a):
+            colour = f"C{k}"
+            ax.plot(points[:, k, i], points[:, k, j], color=colour, lw=1.2, label=f"keypoint {k + 1}")
+            ax.plot(goal[k, i], goal[k, j], "*", color=colour, ms=12, mec="k", mew=0.5)
+            if len(read):
+                ax.plot(*points[read[0], k, [i, j]], "o", mfc="none", mec=colour, ms=8, mew=1.5)
+                ax.plot(*points[read[-1], k, [i, j]], "o", color=colour, ms=6)
+        ax.set_xlabel(f"{AXES[i]} [cm]")
+        ax.set_ylabel(f"{AXES[j]} [cm]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(view)
+    for marker, label, style in (("o", "start", {"mfc": "none"}), ("o", "end", {}), ("*", "desired", {"ms": 10})):
+        axes[0].plot([], [], marker, color="k", ls="none", label=label, **style)
+    axes[0].legend(loc="best", fontsize=8)
+    if len(read):
+        total = [float(np.linalg.norm(s[i] - s_goal)) * 1e3 for i in (read[0], read[-1])]
+        title = f"{title}\ntotal keypoint error: start {total[0]:.1f} mm, end {total[1]:.1f} mm"
+    return _save(fig, path, title)
+
+
+def plot_funnel_errors(t: np.ndarray, s: np.ndarray, s_goal: np.ndarray, funnel: np.ndarray, path: Path,
+                       title: str = "") -> Path:
+    """The error e = s - s_goal, t (T,), s (T, 3a), s_goal (3a,), of each keypoint (rows) along x, y
+    and z (columns) inside its funnel (T, 2, 3a), lower and upper bounds dashed; components at or
+    past a bound (``outside_funnel``) marked in red (001 Figs. 13, 15, 17). The title counts the
+    ticks with any component outside."""
+    t, s, s_goal = keypoint_arrays(t, s, s_goal)
+    funnel = as_array("funnel", funnel, (len(t), 2, len(s_goal)))
+    e = s - s_goal
+    outside = outside_funnel(e, funnel)
+    a = len(s_goal) // 3
+    fig = Figure(figsize=(11, 1.9 * a + 1.2))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(a, 3, sharex=True, squeeze=False)
+    for k in range(a):
+        for j, axis in enumerate(AXES):
+            c, ax = 3 * k + j, axes[k, j]
+            ax.plot(t, e[:, c] * 1e3, color="C0", lw=1.2, label="error e")
+            ax.plot(t, funnel[:, 0, c] * 1e3, "k--", lw=0.8, label="funnel bounds")
+            ax.plot(t, funnel[:, 1, c] * 1e3, "k--", lw=0.8)
+            if outside[:, c].any():
+                ax.plot(t[outside[:, c]], e[outside[:, c], c] * 1e3, "o", color="red", ms=3, ls="none")
+            if k == 0:
+                ax.set_title(axis)
+            if j == 0:
+                ax.set_ylabel(f"keypoint {k + 1}\ne [mm]")
+    for ax in axes[-1]:
+        ax.set_xlabel("servo time [s]")
+    if outside.any():
+        axes[0, 0].plot([], [], "o", color="red", ms=3, ls="none", label="outside the funnel")
+    axes[0, 0].legend(loc="best", fontsize=7)
+    ticks = int(np.sum(outside.any(axis=1)))
+    return _save(fig, path, f"{title}\n{ticks} of {len(t)} ticks with an error component outside the funnel")
+
+
+def plot_control_inputs(t: np.ndarray, u: np.ndarray, path: Path, title: str = "",
+                        labels: Sequence[str] | None = None) -> Path:
+    """The commands u (T, n), joint velocities in rad/s, against servo time t (T,), one line per
+    joint named by ``labels`` (n; "joint 1".. by default) (001 Fig. 19)."""
+    t = as_array("t", t, (None,))
+    u = as_array("u", u, (len(t), None))
+    labels = [f"joint {i + 1}" for i in range(u.shape[1])] if labels is None else list(labels)
+    if len(labels) != u.shape[1]:
+        raise BadInput(f"labels: {len(labels)} names for {u.shape[1]} inputs")
+    fig = Figure(figsize=(7, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for i, label in enumerate(labels):
+        ax.plot(t, u[:, i], color=f"C{i}", lw=1.2, label=label)
+    ax.set_xlabel("servo time [s]")
+    ax.set_ylabel("joint velocity [rad/s]")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    return _save(fig, path, title)
+
+
+def plot_total_error_comparison(curves: Mapping[str, Sequence[tuple[np.ndarray, np.ndarray]]], path: Path,
+                                title: str = "") -> Path:
+    """The total keypoint error ||s - s_goal|| (m, shown in mm) against servo time, one line per
+    method (001 Figs. 20, 22, 24): ``curves`` maps a method to one (t (T,), total error (T,)) per
+    episode; its line is the mean ``band_on_grid``, with the min-max band when it has more than one
+    episode. A method without finite samples is named in the legend with n=0."""
+    fig = Figure(figsize=(7, 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for i, (method, episodes) in enumerate(curves.items()):
+        band = band_on_grid(episodes)
+        if band is None:
+            ax.plot([], [], color=f"C{i}", label=f"{method} (n=0)")
+            continue
+        if band.n > 1:
+            ax.fill_between(band.grid, band.low * 1e3, band.high * 1e3, color=f"C{i}", alpha=0.2, lw=0)
+        ax.plot(band.grid, band.mean * 1e3, color=f"C{i}", label=f"{method} (n={band.n})")
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("servo time [s]")
+    ax.set_ylabel("total keypoint error [mm]\n||s - s*||")
+    ax.legend(loc="upper right", fontsize=8, title="mean, band: min to max over seeds", title_fontsize=8)
+    return _save(fig, path, title)
