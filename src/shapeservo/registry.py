@@ -118,6 +118,16 @@ def _register_builtins() -> None:
         "shapeservo.features.fpfh_pca:FpfhPcaFeature",
         "extended FPFH of the cloud (normals facing the camera) projected on K principal components (000 IV)",
     )
+    FEATURES.register(
+        "keypoints-oracle",
+        "shapeservo.features.keypoints:OracleKeypointsFeature",
+        "ORACLE: the task's a = 4 keypoint vertices from the simulator (001 IV-B's S)",
+    )
+    FEATURES.register(
+        "keypoints-tracked",
+        "shapeservo.features.keypoints:TrackedKeypointsFeature",
+        "a = 4 points chosen on the first cloud in the region of interest, followed from cloud to cloud",
+    )
     MODELS.register(
         "broyden",
         "shapeservo.models.broyden:BroydenJacobian",

@@ -1,17 +1,19 @@
-"""Every dual-gripper task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
-shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's).
+"""Every simulated task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
+shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's),
+SpongeShape-v0 (paper 001's, the UR10e-like arm).
 
 ## Observation
 Dict: ``cloud`` (N, 3) world points of the object from rendered depth, ``feature`` (m,) and
 ``goal_feature`` (m,) (the task's paper feature by default, or ``feature=``), ``robot_state`` (6,)
-gripper positions. float32. A learned feature (fpfh-pca) is fitted once per task seed, on the
+gripper positions or joint angles. float32. A learned feature (fpfh-pca) is fitted once per task seed, on the
 loop's exploration (``loop.explore_*``) run when that seed is first reset, before the goal
 feature is read.
 
 ## Action
 (6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
-(``grippers.max_speed``, 0.1 m/s); Safety still saturates, keeps the workspace box and the
-gripper distance, and zeroes non-finite actions.
+(``grippers.max_speed``, 0.1 m/s), or the arm's six joint velocities in rad/s (``arm.max_joint_speed``,
+0.04 rad/s); Safety still saturates, keeps the workspace box (joint limits) and the gripper
+distance, and zeroes non-finite actions.
 
 ## Reward
 -(feature error, RMS per point, m) against the goal feature. On a bad frame (no usable cloud)
@@ -57,7 +59,7 @@ class ShapeServoEnv(gym.Env):
         self.max_episode_steps = int(np.ceil(task.success.max_time_s * loop.rate_hz - 1e-9))
         n = run.configs["perception"].num_points
         m = FEATURES.factory(feature)(run.configs["feature"]).dim
-        max_speed = task.grippers.max_speed
+        max_speed = task.command_speed
         self.observation_space = gym.spaces.Dict({
             "cloud": gym.spaces.Box(-np.inf, np.inf, (n, 3), np.float32),
             "feature": gym.spaces.Box(-np.inf, np.inf, (m,), np.float32),

@@ -40,6 +40,11 @@ class SceneConfig(WorldConfig):
 
     grippers: GrippersConfig = field(default_factory=GrippersConfig)
 
+    @property
+    def command_speed(self) -> float:
+        """The robot's per-axis command bound (m/s)."""
+        return self.grippers.max_speed
+
 
 @dataclass(frozen=True)
 class Grasp:

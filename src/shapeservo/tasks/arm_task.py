@@ -69,6 +69,11 @@ class ArmTaskConfig(WorldConfig):
         check_number("joint_range", self.joint_range, above=0, at_most=np.pi)
         check_number("start_settle_s", self.start_settle_s, at_least=0)
 
+    @property
+    def command_speed(self) -> float:
+        """The robot's per-joint command bound (rad/s)."""
+        return self.arm.max_joint_speed
+
 
 class ArmTask(SimTask):
     """A task of one UR10e-like arm holding the object with its pad (001's soft gripper)."""

@@ -1,0 +1,68 @@
+"""Paper 001's arm tasks: the arm is where its DH model says, sponge-shape-v0 builds a pinned bar
+held by the arm's pad with a distinct reachable goal, passes Gymnasium's env checker, and the
+paper's method (fuzzy + keypoints-oracle + ppc) reaches the goal inside its funnels."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import shapeservo.envs  # noqa: F401  (registers the ids)
+from shapeservo.bench.runner import run_one
+from shapeservo.builder import Method, build, resolve
+from shapeservo.sim.arm import ARM_NAME
+from shapeservo.sim.grippers import pad_equalities
+from tests.conftest import SMALL_SIM
+
+SMALL = (*SMALL_SIM, "success.max_time_s=20.0", "loop.explore_samples=30")
+
+
+@pytest.fixture(scope="module")
+def sponge_shape():
+    task = build(resolve("sponge-shape-v0", Method(), 4, SMALL), "task")
+    yield task
+    task.close()
+
+
+@pytest.mark.sim
+def test_the_bar_is_pinned_at_the_clamp_held_at_the_tool_and_its_goal_is_reachable(sponge_shape):
+    task = sponge_shape
+    rest = task.rest_points()
+    clamp = task._face(0)
+    np.testing.assert_allclose(task.ground_truth()[clamp], rest[clamp], atol=1e-9)  # pinned vertices stay put
+    np.testing.assert_allclose(task.goal.vertices[clamp], rest[clamp], atol=1e-9)
+    held = task.tool_vertices(rest)
+    assert len(pad_equalities(task.world.model, ARM_NAME)) == len(held) == 9
+    # the tool centre at the start sits on the held face's centroid (the arm was placed there)
+    np.testing.assert_allclose(task.tool_point(task.start_q), rest[held].mean(axis=0), atol=1e-9)
+    move = np.linalg.norm(task.tool_point(task.goal.q) - task.tool_point(task.start_q))
+    assert 0.02 - 1e-3 <= move <= 0.06 + 1e-3
+    error = np.mean(np.linalg.norm(task.ground_truth() - task.goal.vertices, axis=1))
+    assert error > task.success.tolerance  # the goal is not the start
+    assert task.object_info.keypoints is not None and len(task.object_info.keypoints) == 4
+    assert max(task.object_info.keypoints) < len(rest)
+    frame = task.camera.capture()
+    assert np.count_nonzero(frame.segmentation == task.object_info.label) > 1000
+
+
+@pytest.mark.sim
+def test_the_papers_method_reaches_the_goal_inside_its_funnels(tmp_path):
+    run = resolve("sponge-shape-v0", Method(), 5, SMALL)
+    assert run.method == Method("fuzzy", "keypoints-oracle", "ppc")
+    m = run_one(run, tmp_path)
+    assert m["success"], m["failure_reason"]
+    assert m["gt_shape_error_m"] < 0.005 and m["steady_state_total_point_error_m"] < 0.005
+    assert m["funnel_violations"] == 0
+    assert m["limits"]["within_limits"] and m["limits"]["max_velocity_ratio"] <= 1.0 + 1e-9
+    folder = tmp_path / "sponge-shape-v0" / "fuzzy+keypoints-oracle+ppc" / "seed5"
+    assert (folder / "funnel.png").stat().st_size > 0 and (folder / "keypoints.png").stat().st_size > 0
+
+
+@pytest.mark.sim
+def test_the_sponge_shape_env_passes_the_checker():
+    overrides = (*SMALL, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1")
+    env = gym.make("shapeservo/SpongeShape-v0", overrides=overrides)
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=2)
+    assert obs["cloud"].shape == (512, 3) and info["gt_error"] > 0
+    env.close()
