@@ -498,3 +498,26 @@ def test_a_tasks_after_success_runs_once_the_servo_succeeded_and_lands_in_the_me
     failed, _ = make_task(success=SuccessConfig(tolerance=1e-9, hold_s=0.5, max_time_s=2.0))
     failed.after_success = after_success
     assert run(failed).failure_reason == "timeout" and len(calls) == 1  # no success, no after_success
+
+
+class SingularJacobianModel(BroydenJacobian):
+    """Broyden whose Jacobian estimate turns to zeros, or NaN, after the fit."""
+
+    def __init__(self, bad: float) -> None:
+        super().__init__()
+        self.bad = bad
+
+    def jacobian(self, s, q):
+        return np.full_like(super().jacobian(s, q), self.bad)
+
+
+@pytest.mark.parametrize("bad", [0.0, np.nan])
+def test_a_singular_or_non_finite_jacobian_under_ppc_gives_zero_commands_and_events(bad):
+    task, plant = make_task(success=SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=1.0))
+    ppc = PrescribedPerformance()
+    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), VertexFeature(),
+                      SingularJacobianModel(bad), ppc, LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1,
+                                                                   return_settle_s=0.1, min_time_s=10.0))
+    assert log.failure_reason == "timeout" and np.all(log.u == 0) and np.all(np.isfinite(log.u))
+    zero = [text for _, text in log.events if text.startswith("zero command")]
+    assert len(zero) == len(log.t) and all("Jacobian" in text or "J" in text for text in zero)
