@@ -5,9 +5,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test fuzz bench bench-000 lint clean
+.PHONY: demo test fuzz bench bench-000 bench-001 lint clean
 comma := ,
 TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
+TASKS_001 := sponge-shape-v0
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	@bash scripts/system-deps.sh
@@ -59,6 +60,14 @@ bench-000: $(STAMP)
 	for t in $(subst $(comma), ,$(TASKS_000)); do $(BIN)/shapeservo dataset collect $$t --frames 1000 --seed 0 \
 		--out results/bench/000-offline/$$t.h5; done
 	$(BIN)/shapeservo eval-models results/bench/000-offline/*.h5 --out results/bench/000-offline/eval
+
+# paper 001's Table I and figures: fuzzy, broyden and enn under ppc, oracle and tracked keypoints
+bench-001: $(STAMP)
+	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy,broyden,enn --controller ppc \
+		--feature keypoints-oracle --seeds 0-9 --workers 2 --out results/bench/001-oracle
+	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy --controller ppc \
+		--feature keypoints-tracked --seeds 0-9 --workers 2 --out results/bench/001-tracked
+	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -1,6 +1,6 @@
-"""Real-time factor of every task's physics: simulated seconds per wall second while the grippers
-move (0.02 m/s on every axis, the servo's typical speed) for ``--seconds`` s from the start, one
-thread, no rendering. Tasks are timed one after the other (never two at once).
+"""Real-time factor of every task's physics: simulated seconds per wall second while the robot
+moves (0.02 m/s on every gripper axis, the servo's typical speed; 0.02 rad/s on every arm joint,
+half the arm's limit) for ``--seconds`` s from the start, one thread, no rendering. Tasks are timed one after the other (never two at once).
 
 Usage: python benchmarks/realtime.py --out results/bench/realtime.json [--seconds 5]
 """
@@ -23,7 +23,7 @@ def realtime_factor(task_name: str, seconds: float) -> dict[str, float]:
     task = build(resolve(task_name, Method(), 0, ()), "task")
     try:
         robot, dt = task.robot, 0.1
-        u = 0.02 * np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])  # the grippers apart and together
+        u = 0.02 * np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])  # the grippers apart and together (arm: joints)
         t = time.perf_counter()
         for k in range(int(round(seconds / dt))):
             robot.apply(u if (k // 10) % 2 == 0 else -u, dt)  # back and forth, 1 s each way
