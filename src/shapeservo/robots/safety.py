@@ -28,6 +28,8 @@ BAD_COMMAND = "non_finite_or_bad_shape"
 BAD_STATE = "non_finite_state"
 # rounding allowed on the separation limit, relative to it (1e-12 m on a 1 m limit)
 SEPARATION_RTOL = 1e-12
+# rounding allowed on the velocity limit before a clip counts as an event (the clip itself is exact)
+VELOCITY_RTOL = 1e-12
 # Dykstra iterations: about 1 in 1000 separation-limited commands needs more and falls back to scaling
 DYKSTRA_ITERATIONS = 50
 
@@ -73,7 +75,7 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
         return np.zeros(n), notes
     limit = space.velocity_limit
     clipped = np.clip(u, -limit, limit)
-    if np.any(clipped != u):
+    if np.any(np.abs(u) > limit * (1 + VELOCITY_RTOL)):  # a command saturated to the limit is not saturated again
         notes.append("velocity_saturated")
     # p + u dt in [lower, upper]; outside already, only motions back in pass. Both intervals hold
     # zero, so their intersection bounds u by the velocity limit as well.
