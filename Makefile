@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 .PHONY: demo test fuzz bench bench-000 bench-001 lint clean
 comma := ,
 TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
-TASKS_001 := sponge-shape-v0
+TASKS_001 := sponge-shape-v0,rope-docking-v0,scarf-dressing-v0
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	@bash scripts/system-deps.sh

@@ -10,11 +10,13 @@ from gymnasium.utils.env_checker import check_env
 import shapeservo.envs  # noqa: F401  (registers the ids)
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, build, resolve
+from shapeservo.envs import ENV_TASKS
 from shapeservo.sim.arm import ARM_NAME
 from shapeservo.sim.grippers import pad_equalities
 from tests.conftest import SMALL_SIM
 
 SMALL = (*SMALL_SIM, "success.max_time_s=20.0", "loop.explore_samples=30")
+TASKS_001 = ("sponge-shape-v0", "rope-docking-v0", "scarf-dressing-v0")
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +61,10 @@ def test_the_papers_method_reaches_the_goal_inside_its_funnels(tmp_path):
 
 
 @pytest.mark.sim
-def test_the_sponge_shape_env_passes_the_checker():
+@pytest.mark.parametrize("env_id", [e for e, t in ENV_TASKS.items() if t in TASKS_001])
+def test_each_arm_task_env_passes_the_checker(env_id):
     overrides = (*SMALL, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1")
-    env = gym.make("shapeservo/SpongeShape-v0", overrides=overrides)
+    env = gym.make(env_id, overrides=overrides)
     check_env(env.unwrapped)
     obs, info = env.reset(seed=2)
     assert obs["cloud"].shape == (512, 3) and info["gt_error"] > 0

@@ -86,6 +86,10 @@ _TASKS_000 = (  # paper 000's five dual-arm tasks (000 VII-B, Fig. 10)
 _TASKS_001 = (  # paper 001's arm tasks (001 V-D)
     ("sponge-shape-v0", "shapeservo.tasks.sponge_shape:SpongeShapeTask",
      "a sponge bar clamped at one end, the arm's pad on the other deforms it to a recorded shape (001 task 1)"),
+    ("rope-docking-v0", "shapeservo.tasks.rope_docking:RopeDockingTask",
+     "the arm's pad holds a red rope's end and docks its free end on a static green rope's end (001 task 2)"),
+    ("scarf-dressing-v0", "shapeservo.tasks.scarf_dressing:ScarfDressingTask",
+     "the arm shapes a hanging scarf strip, then descends to lay it on a mannequin's shoulder (001 task 3)"),
 )
 
 

@@ -11,6 +11,8 @@ ENV_TASKS = {
     "shapeservo/TowelFold-v0": "towel-fold-v0",
     "shapeservo/Sponge-v0": "sponge-v0",
     "shapeservo/SpongeShape-v0": "sponge-shape-v0",
+    "shapeservo/RopeDocking-v0": "rope-docking-v0",
+    "shapeservo/ScarfDressing-v0": "scarf-dressing-v0",
 }
 
 

@@ -1,6 +1,6 @@
 """Every simulated task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
 shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's),
-SpongeShape-v0 (paper 001's, the UR10e-like arm).
+SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0 (paper 001's, the UR10e-like arm).
 
 ## Observation
 Dict: ``cloud`` (N, 3) world points of the object from rendered depth, ``feature`` (m,) and

@@ -102,6 +102,10 @@ class ArmTask(SimTask):
         """The linear damping (N s/m) on every vertex dof."""
         return float(self.config.object.drag)
 
+    def object_twist_damping(self) -> float | None:
+        """The damping of a rod's twist hinges, None for an object without them."""
+        return None
+
     def props(self) -> str:
         """Fixed MJCF worldbody elements beside the object (a clamp, a mannequin); none by default."""
         return ""
@@ -127,7 +131,7 @@ class ArmTask(SimTask):
         held = self.tool_vertices(self.rest_points())
         robot = arm_xml(self._arm, pad=[f"{self.flex}_{v}" for v in held])
         world = compile_world(world_xml(self.name, self.config, self.object_xml(), robot, self.props()),
-                              self.flex, self.object_drag())
+                              self.flex, self.object_drag(), self.object_twist_damping())
         for equality, vertex in zip(grasp_names(ARM_NAME, len(held)), held):
             attach_connect(world, equality, "arm_tool", self.flex, vertex)
         return world
