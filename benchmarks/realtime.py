@@ -1,6 +1,7 @@
 """Real-time factor of every task's physics: simulated seconds per wall second while the robot
 moves (0.02 m/s on every gripper axis, the servo's typical speed; 0.02 rad/s on every arm joint,
-half the arm's limit) for ``--seconds`` s from the start, one thread, no rendering. Tasks are timed one after the other (never two at once).
+half the arm's limit) for ``--seconds`` s from the start, one thread, no rendering. Tasks are
+timed one after the other (never two at once).
 
 Usage: python benchmarks/realtime.py --out results/bench/realtime.json [--seconds 5]
 """

@@ -15,14 +15,13 @@ is imported by this module only, which the registry loads when the model is buil
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.models.torch_online import OnlineNet, seeded
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 ACTIVATIONS = ("linear", "relu")
@@ -62,21 +61,13 @@ class DnnConfig:
         check_number("dnn.seed", self.seed, integer=True, at_least=0, at_most=2**63 - 1)
 
 
-@contextmanager
-def _seeded(seed: int) -> Iterator[None]:
-    """torch's global generator seeded with ``seed`` inside the block, restored after it."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        yield
-
-
-class _Network:
+class _Network(OnlineNet):
     """The network, its optimiser and the data scales of one fit; replaced whole by every fit."""
 
     def __init__(self, cfg: DnnConfig, m: int, n: int, ds_scale: float, du_scale: np.ndarray) -> None:
         sizes = (m, *cfg.layers, n)
         modules: list[torch.nn.Module] = []
-        with _seeded(cfg.seed):
+        with seeded(cfg.seed):
             for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
                 modules.append(torch.nn.Linear(a, b))
                 if cfg.activation == "relu" and i < len(sizes) - 2:
@@ -118,23 +109,6 @@ class _Network:
         loss.backward()
         self.optim.step()
         return float(loss.detach())
-
-    def snapshot(self) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
-        """Copies of the weights (flat) and of RMSProp's per-weight state, for ``restore``."""
-        weights = torch.nn.utils.parameters_to_vector(self.params).detach()  # a new tensor
-        return weights, [{k: v.clone() for k, v in self.optim.state[p].items()} for p in self.params]
-
-    def restore(self, saved: tuple[torch.Tensor, list[dict[str, torch.Tensor]]]) -> None:
-        """Put back a ``snapshot``."""
-        weights, states = saved
-        with torch.no_grad():
-            torch.nn.utils.vector_to_parameters(weights, self.params)
-        for p, state in zip(self.params, states):
-            self.optim.state[p] = state
-
-    def finite(self) -> bool:
-        """Whether every weight is finite."""
-        return bool(torch.isfinite(torch.nn.utils.parameters_to_vector(self.params)).all())
 
 
 class DnnInverseModel:

@@ -18,8 +18,6 @@ imported by this module only, which the registry loads when the model is built.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +25,7 @@ import torch
 
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.models.jacobian import damped_solve, least_squares_jacobian
+from shapeservo.models.torch_online import OnlineNet, seeded
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 
@@ -65,15 +64,7 @@ class EnnConfig:
         check_number("enn.seed", self.seed, integer=True, at_least=0, at_most=2**63 - 1)
 
 
-@contextmanager
-def _seeded(seed: int) -> Iterator[None]:
-    """torch's global generator seeded with ``seed`` inside the block, restored after it."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        yield
-
-
-class _Network:
+class _Network(OnlineNet):
     """The network, its optimiser, the scales of one fit and the replay buffer; replaced whole by
     every fit."""
 
@@ -82,7 +73,7 @@ class _Network:
         m, n = J0.shape
         sizes = (m + n, *cfg.layers)
         modules: list[torch.nn.Module] = []
-        with _seeded(cfg.seed):
+        with seeded(cfg.seed):
             for a, b in zip(sizes[:-1], sizes[1:]):
                 modules += [torch.nn.Linear(a, b), torch.nn.Tanh()]
             last = torch.nn.Linear(sizes[-1], m * n)
@@ -140,23 +131,6 @@ class _Network:
         loss.backward()
         self.optim.step()
         return float(loss.detach())
-
-    def snapshot(self) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
-        """Copies of the weights (flat) and of Adam's per-weight state, for ``restore``."""
-        weights = torch.nn.utils.parameters_to_vector(self.params).detach()  # a new tensor
-        return weights, [{k: v.clone() for k, v in self.optim.state[p].items()} for p in self.params]
-
-    def restore(self, saved: tuple[torch.Tensor, list[dict[str, torch.Tensor]]]) -> None:
-        """Put back a ``snapshot``."""
-        weights, states = saved
-        with torch.no_grad():
-            torch.nn.utils.vector_to_parameters(weights, self.params)
-        for p, state in zip(self.params, states):
-            self.optim.state[p] = state
-
-    def finite(self) -> bool:
-        """Whether every weight is finite."""
-        return bool(torch.isfinite(torch.nn.utils.parameters_to_vector(self.params)).all())
 
 
 class EnnJacobian:

@@ -43,14 +43,15 @@ def band_on_grid(episodes: Sequence[tuple[np.ndarray, np.ndarray]]) -> Band | No
     return Band(grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0), len(finite))
 
 
-def plot_error_bands(curves: Mapping[str, Sequence[tuple[np.ndarray, ...]]], path: Path, title: str = "") -> Path:
-    """The ground-truth error (m, shown in mm) against servo time, one line per method: the mean
-    over its episodes with a band from their min to their max.
+def plot_error_bands(curves: Mapping[str, Sequence[tuple[np.ndarray, ...]]], path: Path, title: str = "",
+                     ylabel: str = "ground-truth error [mm]\n(mean vertex distance)", log: bool = True) -> Path:
+    """An error (m, shown in mm; the ground-truth error by default) against servo time, one line
+    per method: the mean over its episodes with a band from their min to their max.
 
-    ``curves``: method -> one (t (T,), gt_error (T,)) per episode. Each episode is interpolated on
+    ``curves``: method -> one (t (T,), error (T,)) per episode. Each episode is interpolated on
     the times of the method's longest one; past its end it keeps its last value (an episode stops
     once its success has held). Non-finite samples are left out; a method without episodes is
-    named in the legend with n=0."""
+    named in the legend with n=0. ``log``: a log y axis, else linear from 0."""
     fig = Figure(figsize=(7, 4.5))
     FigureCanvasAgg(fig)
     ax = fig.subplots()
@@ -61,9 +62,12 @@ def plot_error_bands(curves: Mapping[str, Sequence[tuple[np.ndarray, ...]]], pat
             continue
         ax.fill_between(band.grid, band.low * 1e3, band.high * 1e3, color=f"C{i}", alpha=0.2, lw=0)
         ax.plot(band.grid, band.mean * 1e3, color=f"C{i}", label=f"{method} (n={band.n})")
-    ax.set_yscale("log")
+    if log:
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(bottom=0)
     ax.set_xlabel("servo time [s]")
-    ax.set_ylabel("ground-truth error [mm]\n(mean vertex distance)")
+    ax.set_ylabel(ylabel)
     ax.legend(loc="upper right", fontsize=8, title="mean, band: min to max over seeds", title_fontsize=8)
     if title:
         ax.set_title(title)

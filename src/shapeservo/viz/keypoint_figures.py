@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from shapeservo.errors import BadInput
 from shapeservo.types import as_array
-from shapeservo.viz.bench_figures import band_on_grid
+from shapeservo.viz.bench_figures import plot_error_bands
 from shapeservo.viz.figures import AXES
 
 VIEWS = (("front (x-z)", 0, 2), ("above (x-y)", 0, 1), ("side (y-z)", 1, 2))
@@ -139,22 +139,6 @@ def plot_control_inputs(t: np.ndarray, u: np.ndarray, path: Path, title: str = "
 def plot_total_error_comparison(curves: Mapping[str, Sequence[tuple[np.ndarray, np.ndarray]]], path: Path,
                                 title: str = "") -> Path:
     """The total keypoint error ||s - s_goal|| (m, shown in mm) against servo time, one line per
-    method (001 Figs. 20, 22, 24): ``curves`` maps a method to one (t (T,), total error (T,)) per
-    episode; its line is the mean ``band_on_grid``, with the min-max band when it has more than one
-    episode. A method without finite samples is named in the legend with n=0."""
-    fig = Figure(figsize=(7, 4.5))
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
-    for i, (method, episodes) in enumerate(curves.items()):
-        band = band_on_grid(episodes)
-        if band is None:
-            ax.plot([], [], color=f"C{i}", label=f"{method} (n=0)")
-            continue
-        if band.n > 1:
-            ax.fill_between(band.grid, band.low * 1e3, band.high * 1e3, color=f"C{i}", alpha=0.2, lw=0)
-        ax.plot(band.grid, band.mean * 1e3, color=f"C{i}", label=f"{method} (n={band.n})")
-    ax.set_ylim(bottom=0)
-    ax.set_xlabel("servo time [s]")
-    ax.set_ylabel("total keypoint error [mm]\n||s - s*||")
-    ax.legend(loc="upper right", fontsize=8, title="mean, band: min to max over seeds", title_fontsize=8)
-    return _save(fig, path, title)
+    method (001 Figs. 20, 22, 24), on a linear axis: ``curves`` maps a method to one (t (T,),
+    total error (T,)) per episode, drawn as ``bench_figures.plot_error_bands`` draws them."""
+    return plot_error_bands(curves, path, title, ylabel="total keypoint error [mm]\n||s - s*||", log=False)
