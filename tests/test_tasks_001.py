@@ -69,3 +69,14 @@ def test_each_arm_task_env_passes_the_checker(env_id):
     obs, info = env.reset(seed=2)
     assert obs["cloud"].shape == (512, 3) and info["gt_error"] > 0
     env.close()
+
+
+def test_each_task_runs_ppc_with_its_funnels_from_001_and_other_controllers_untouched():
+    rope = resolve("rope-docking-v0", Method(), 0, ()).configs["controller"]
+    assert rope.rho_inf == (0.012, 0.015, 0.012) and rope.tau == (0.03, 0.03, 0.03)
+    scarf = resolve("scarf-dressing-v0", Method(), 0, ("controller.tau=[1, 1, 1]",)).configs["controller"]
+    assert scarf.rho_inf == (0.02, 0.02, 0.02) and scarf.tau == (1.0, 1.0, 1.0)  # the user's word is last
+    sponge = resolve("sponge-shape-v0", Method(), 0, ()).configs["controller"]
+    assert sponge.rho_inf == (0.01, 0.01, 0.01) and sponge.tau == (0.05, 0.07, 0.07)
+    gain = resolve("rope-docking-v0", Method("broyden", "keypoints-oracle", "gain-servo"), 0, ())
+    assert not hasattr(gain.configs["controller"], "tau")

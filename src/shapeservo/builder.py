@@ -63,7 +63,9 @@ class ResolvedRun:
 
 def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
     """Defaults of every stage, seeds set from ``seed``, then the task's ``default_overrides`` (the
-    settings its paper's method ran with), then the ``key=value`` overrides."""
+    settings its paper's method ran with) and its ``stage_overrides`` of the stages the method
+    names (a stage's settings on this task: 001 V-D's funnels for ppc), then the ``key=value``
+    overrides."""
     method = method.for_task(task)
     classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
@@ -71,7 +73,10 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["loop"] = LoopConfig(seed=seed)
     configs["metrics"] = MetricsConfig()
     configs["faults"] = FaultConfig(seed=seed)
-    tree = parse_overrides((*getattr(TASKS.factory(task), "default_overrides", ()), *overrides))
+    task_class = TASKS.factory(task)
+    staged = getattr(task_class, "stage_overrides", {})
+    named = [o for name in (method.model, method.feature, method.controller) for o in staged.get(name, ())]
+    tree = parse_overrides((*getattr(task_class, "default_overrides", ()), *named, *overrides))
     for key, value in tree.items():
         section = key if key in SECTIONS else "task"
         data = value if section == key else {key: value}

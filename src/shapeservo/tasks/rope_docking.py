@@ -66,6 +66,8 @@ class RopeDockingConfig(ArmTaskConfig):
 class RopeDockingTask(ArmTask):
     config_class = RopeDockingConfig
     default_overrides = (*DEFAULT_001_OVERRIDES, "perception.mask=hsv")
+    stage_overrides = {"ppc": ("controller.rho_inf=[0.012, 0.015, 0.012]",  # 001 V-D task 2's funnels
+                               "controller.tau=[0.03, 0.03, 0.03]")}
     name = "rope-docking-v0"
     flex = "rope"
 

@@ -84,6 +84,8 @@ class ScarfDressingConfig(ArmTaskConfig):
 class ScarfDressingTask(ArmTask):
     config_class = ScarfDressingConfig
     name = "scarf-dressing-v0"
+    stage_overrides = {"ppc": ("controller.rho_inf=[0.02, 0.02, 0.02]",  # 001 V-D task 3's funnels
+                               "controller.tau=[0.05, 0.05, 0.05]")}
 
     def _vertex(self, i: int, j: int) -> int:
         """The vertex index of column i (along x), row j (0 the bottom edge, up z); x fastest."""

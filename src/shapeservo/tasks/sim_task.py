@@ -35,6 +35,7 @@ class SimTask:
     config_class: type
     default_method: dict[str, str]
     default_overrides: tuple[str, ...] = ()
+    stage_overrides: dict[str, tuple[str, ...]] = {}  # stage name -> its settings on this task (builder.resolve)
     name = "sim-task"  # the task id, for messages
     flex = "object"
     holders: tuple[str, ...] = ()  # the names of the pads that hold the object (grippers.grasp_names)

@@ -46,7 +46,7 @@ class SpongeShapeConfig(ArmTaskConfig):
 
 class SpongeShapeTask(ArmTask):
     config_class = SpongeShapeConfig
-    name = "sponge-shape-v0"
+    name = "sponge-shape-v0"  # ppc's defaults are 001 V-D task 1's funnels
 
     def _grid(self, ix: int, iy: int, iz: int) -> int:
         """The vertex index of grid cell (ix, iy, iz) (MuJoCo's order, z fastest)."""
