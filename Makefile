@@ -66,7 +66,7 @@ bench-001: $(STAMP)
 	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy,broyden,enn --controller ppc \
 		--feature keypoints-oracle --seeds 0-9 --workers 2 --out results/bench/001-oracle
 	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy --controller ppc \
-		--feature keypoints-tracked --seeds 0-9 --workers 2 --out results/bench/001-tracked
+		--feature keypoints-tracked --seeds 0-4 --workers 2 --out results/bench/001-tracked
 	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
 
 lint: $(STAMP)
