@@ -99,7 +99,7 @@ def test_funnel_23_remark_3_and_signs_26():
     ctrl = PrescribedPerformance(cfg)
     e0 = np.array([0.05, -0.02, 0.0, -0.10, 0.01, 0.0])
     ctrl.reset(e0, np.zeros(6), 2.0)
-    rho_0 = np.array([1.2 * 0.10 + 1e-3, 1.2 * 0.02 + 1e-3, 0.03])  # z: 1.2 * 0 + 1e-3 < rho_inf: rho_inf
+    rho_0 = np.array([2.0 * 0.10 + 1e-3, 2.0 * 0.02 + 1e-3, 0.03])  # z: 2 * 0 + 1e-3 < rho_inf: rho_inf
     rho_0 = np.tile(rho_0, 2)
     d_lower = np.array([0.5, 1.0, 0.5, 1.0, 0.5, 0.5])  # e_u(0) >= 0: (-mu, 1); e_u(0) < 0: (-1, mu)
     d_upper = np.array([1.0, 0.5, 1.0, 0.5, 1.0, 1.0])

@@ -217,7 +217,7 @@ def test_the_descent_lays_the_scarf_on_the_shoulder(scarf):
     assert facts["draped"]
     assert 0.0 < facts["min_clearance_m"] < scarf.config.contact_margin
     assert facts["contact_vertices"] >= scarf.config.drape_vertices
-    assert facts["descent_m"] == pytest.approx(scarf.config.descent, abs=0.003)
+    assert facts["descent_m"] == pytest.approx(scarf.config.descent, abs=0.003) and facts["orientation_kept"]
 
 
 def test_the_descents_joint_target_lowers_the_flange_and_keeps_its_orientation(scarf):
@@ -225,3 +225,7 @@ def test_the_descents_joint_target_lowers_the_flange_and_keeps_its_orientation(s
     T0, T1 = (dh_forward(x, scarf.sim_robot.cfg.base_pose) for x in (q, scarf.lowered(q, 0.1)))
     np.testing.assert_allclose(T1[:3, 3], T0[:3, 3] - [0, 0, 0.1], atol=1e-8)
     np.testing.assert_allclose(T1[:3, :3], T0[:3, :3], atol=1e-8)
+    # the position alone, by the least joint motion: lowered as far, the joints moved less
+    free = scarf.lowered(q, 0.1, keep_orientation=False)
+    np.testing.assert_allclose(dh_forward(free, scarf.sim_robot.cfg.base_pose)[:3, 3], T1[:3, 3], atol=1e-8)
+    assert np.linalg.norm(free - q) <= np.linalg.norm(scarf.lowered(q, 0.1) - q) + 1e-9

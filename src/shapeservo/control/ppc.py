@@ -64,7 +64,10 @@ class PpcConfig:
     (as a fraction of rho) an error may overshoot past zero. Funnels per keypoint axis (x, y, z):
     rho_0 (m) at the start, or None for Remark 3's "slightly larger than the initial errors":
     rho_0_margin * max over keypoints |e_u(0)| + rho_0_floor on each axis, and never below rho_inf;
-    rho_inf (m) the final radius; tau (1/s) the decay rate. An explicit rho_0 must be >= rho_inf
+    rho_inf (m) the final radius; tau (1/s) the decay rate. The margin is 2: the funnel's guarantee
+    assumes unsaturated commands, and an arm at its 0.04 rad/s bound shrinks an error no faster
+    than it can move (with 1.2, sponge-shape-v0 seed 7's tool-end error met its funnel after 6 s
+    of saturated joints; 001 V-D's task 1 funnel starts at 0.16 m). An explicit rho_0 must be >= rho_inf
     (equal: a constant funnel). damping: relative Tikhonov damping of J^+, the damped_solve
     damping is ``damping`` * ||J||_F^2 / n (the mean squared column norm), so it scales with J's
     units. max_speed: the saturation of max |u_i| (001 V-A: 0.04 rad/s per joint). boundary: an
@@ -75,7 +78,7 @@ class PpcConfig:
     k2: float = 0.01
     mu: float = 1.0
     rho_0: Axes | None = None
-    rho_0_margin: float = 1.2
+    rho_0_margin: float = 2.0
     rho_0_floor: float = 1e-3
     rho_inf: Axes = (0.01, 0.01, 0.01)
     tau: Axes = (0.05, 0.07, 0.07)

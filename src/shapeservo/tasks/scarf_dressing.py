@@ -144,18 +144,20 @@ class ScarfDressingTask(ArmTask):
         beyond = np.abs(d[:, 0]) - c.shoulder_length / 2
         return np.where(beyond > 0, np.hypot(np.maximum(radial, 0.0), beyond), radial)
 
-    def lowered(self, q: np.ndarray, drop: float) -> np.ndarray:
+    def lowered(self, q: np.ndarray, drop: float, keep_orientation: bool = True) -> np.ndarray:
         """(6,) joint angles that put the flange ``drop`` m below where it is at ``q`` (6,), its
-        orientation kept: Newton steps on the DH model with a finite-difference Jacobian."""
+        orientation kept (or, without ``keep_orientation``, the least joint motion that lowers the
+        position alone): Newton steps on the DH model with a finite-difference Jacobian."""
         base = self._arm.base_pose
         goal = dh_forward(q, base)
         goal[2, 3] -= drop
+        rows = 6 if keep_orientation else 3
         x = np.array(q, dtype=float)
         for _ in range(IK_ITERATIONS):
-            e = _pose_error(dh_forward(x, base), goal)
+            e = _pose_error(dh_forward(x, base), goal)[:rows]
             if np.linalg.norm(e) < IK_TOLERANCE:
                 break
-            J = np.stack([e - _pose_error(dh_forward(x + dx, base), goal) for dx in IK_STEP * np.eye(6)],
+            J = np.stack([e - _pose_error(dh_forward(x + dx, base), goal)[:rows] for dx in IK_STEP * np.eye(6)],
                          axis=1) / IK_STEP
             x = x + np.linalg.lstsq(J, e, rcond=None)[0]
         return x
@@ -166,10 +168,19 @@ class ScarfDressingTask(ArmTask):
         Safety-wrapped robot the loop uses. Returns draped (bool: at least ``drape_vertices``
         vertices rest on the shoulder, within ``contact_margin`` of its surface on its upper half,
         and none lies inside it), min_clearance_m, contact_vertices (those resting) and descent_m
-        (the tool's measured drop). Raises BadInput when the lowered pose leaves the joint limits."""
+        (the tool's measured drop), orientation_kept (False when the pose kept would leave the
+        joint limits and the position alone was lowered: the servo may reach the shape with other
+        joint angles than the goal's). Raises BadInput when both leave the joint limits."""
         c, space = self.config, robot.command_space
-        target = self.lowered(robot.state().q, c.descent)
-        if np.any(target < space.position_lower) or np.any(target > space.position_upper):
+        q = robot.state().q
+
+        def inside(x: np.ndarray) -> bool:
+            return bool(np.all(x >= space.position_lower) and np.all(x <= space.position_upper))
+
+        target, kept = self.lowered(q, c.descent), True
+        if not inside(target):
+            target, kept = self.lowered(q, c.descent, keep_orientation=False), False
+        if not inside(target):
             raise BadInput(f"{self.name}: the descent's joint target {np.round(target, 4)} leaves the joint limits")
         tool0 = self.sim_robot.tool_position()
         move_to(robot, target, c.arm.max_joint_speed)
@@ -177,7 +188,8 @@ class ScarfDressingTask(ArmTask):
         gap = self.clearance()
         contacts = int(np.sum((gap < c.contact_margin) & (self.ground_truth()[:, 2] > self.shoulder_axis()[2])))
         return {"draped": bool(contacts >= c.drape_vertices and gap.min() > 0), "min_clearance_m": float(gap.min()),
-                "contact_vertices": contacts, "descent_m": float(tool0[2] - self.sim_robot.tool_position()[2])}
+                "contact_vertices": contacts, "descent_m": float(tool0[2] - self.sim_robot.tool_position()[2]),
+                "orientation_kept": kept}
 
 
 def _pose_error(T: np.ndarray, goal: np.ndarray) -> np.ndarray:
