@@ -3,7 +3,7 @@ moves (0.02 m/s on every gripper axis, the servo's typical speed; 0.02 rad/s on 
 half the arm's limit) for ``--seconds`` s from the start, one thread, no rendering. Tasks are
 timed one after the other (never two at once).
 
-Usage: python benchmarks/realtime.py --out results/bench/realtime.json [--seconds 5]
+Usage: python benchmarks/realtime.py --out results/bench/realtime.json [--seconds 5] [--tasks a,b]
 """
 
 from __future__ import annotations
@@ -39,8 +39,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("results/bench/realtime.json"))
     parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--tasks", default=",".join(TASKS.names()), help="comma-separated task names [all]")
     args = parser.parse_args()
-    results = {name: realtime_factor(name, args.seconds) for name in tqdm(TASKS.names(), desc="tasks")}
+    names = [n for n in args.tasks.split(",") if n]
+    results = {name: realtime_factor(name, args.seconds) for name in tqdm(names, desc="tasks")}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     for name, r in results.items():
