@@ -36,7 +36,7 @@ settings.register_profile("short", max_examples=50, deadline=None, derandomize=T
 settings.register_profile("fuzz", max_examples=int(EXAMPLES or 10_000), deadline=None, derandomize=False,
                           suppress_health_check=_slow_ok)
 PROFILE = settings.get_profile("fuzz" if EXAMPLES else "short")  # applied per test, not loaded globally
-ROPE = ObjectInfo(kind="rope", radius=0.006)
+ROPE = ObjectInfo(kind="rope", radius=0.006, keypoints=(0, 3, 7, 12))  # keypoints for the keypoint features
 
 # stage -> how many examples ran, inputs the types refused to build (a Frame of the wrong shape, a
 # PointCloud with NaN), calls of the stage, those that raised a typed error, and outputs checked
@@ -328,8 +328,8 @@ def test_controller_returns_finite_commands_or_a_typed_error(name: str, model_na
     stage = f"controller {name} ({model_name})"
     COUNTS[stage]["examples"] += 1
     model = build(MODELS, model_name)
-    if session["fit"] is not None:
-        model.fit(exploration(*session["fit"]))
+    if session["fit"] is not None:  # a model may refuse the samples (fuzzy: fewer states than rules)
+        attempt(stage, "model fit", model.fit, exploration(*session["fit"]))
     controller = build(CONTROLLERS, name)
     attempt(stage, "reset", controller.reset, *session["reset"])
     for s, q, t in session["calls"]:
