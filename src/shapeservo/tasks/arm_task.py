@@ -75,6 +75,11 @@ class ArmTaskConfig(WorldConfig):
         return self.arm.max_joint_speed
 
 
+def tool_point(arm: ArmConfig, q: np.ndarray) -> np.ndarray:
+    """(3,) the tool centre point of ``arm`` at joint angles q (6,), world frame (DH model)."""
+    return (dh_forward(q, arm.base_pose) @ [0.0, 0.0, arm.tool_offset, 1.0])[:3]
+
+
 class ArmTask(SimTask):
     """A task of one UR10e-like arm holding the object with its pad (001's soft gripper)."""
 
@@ -111,15 +116,13 @@ class ArmTask(SimTask):
         return ""
 
     # --- shared by the arm tasks --------------------------------------------------------------
-    def arm_config(self) -> ArmConfig:
+    def arm_config(self, points: np.ndarray, held: list[int]) -> ArmConfig:
         """The arm with its base placed so that the tool centre point at q_start sits on the centroid
-        of the held vertices, one pad connect per held vertex, joint limits q_start +- joint_range."""
+        of the ``held`` vertices of ``points`` (V, 3), one pad connect per held vertex, joint limits
+        q_start +- joint_range."""
         cfg = self.config.arm
-        points = self.rest_points()
-        held = self.tool_vertices(points)
         q0 = np.array(cfg.q_start)
-        tcp = dh_forward(q0, replace(cfg, base_position=(0.0, 0.0, 0.0)).base_pose) @ [0, 0, cfg.tool_offset, 1]
-        base = points[held].mean(axis=0) - tcp[:3]
+        base = points[held].mean(axis=0) - tool_point(replace(cfg, base_position=(0.0, 0.0, 0.0)), q0)
         lower = np.maximum(q0 - self.config.joint_range, cfg.joint_lower)
         upper = np.minimum(q0 + self.config.joint_range, cfg.joint_upper)
         return replace(cfg, base_position=tuple(base), joint_lower=tuple(lower), joint_upper=tuple(upper),
@@ -127,8 +130,9 @@ class ArmTask(SimTask):
 
     def build_world(self) -> SimWorld:
         """The scene: the object, the arm at its grasp, the pad holding the vertices where they are."""
-        self._arm = self.arm_config()
-        held = self.tool_vertices(self.rest_points())
+        points = self.rest_points()
+        held = self.tool_vertices(points)
+        self._arm = self.arm_config(points, held)
         robot = arm_xml(self._arm, pad=[f"{self.flex}_{v}" for v in held])
         world = compile_world(world_xml(self.name, self.config, self.object_xml(), robot, self.props()),
                               self.flex, self.object_drag(), self.object_twist_damping())
@@ -141,7 +145,7 @@ class ArmTask(SimTask):
 
     def tool_point(self, q: np.ndarray) -> np.ndarray:
         """(3,) the tool centre point at joint angles q (6,), world frame (DH model)."""
-        return (dh_forward(q, self._arm.base_pose) @ [0, 0, self._arm.tool_offset, 1])[:3]
+        return tool_point(self._arm, q)
 
     def goal_target(self, rng: np.random.Generator) -> np.ndarray:
         """(6,) the start plus seeded joint offsets that move the tool by the goal's distance range,
