@@ -1,11 +1,14 @@
 """MuJoCo: a rendered plane at a known height, divergence detection, closed-loop rope tasks."""
 
+import ast
 import json
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 
+import shapeservo
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput, SimulationDiverged
@@ -99,6 +102,21 @@ def test_no_gl_context_is_a_typed_error():
     env = {**os.environ, "MUJOCO_GL": "glfw", "DISPLAY": ""}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout
     assert "typed: True" in out
+
+
+def test_only_sim_imports_mujoco():
+    """sim/__init__ defaults MUJOCO_GL to egl before mujoco's first import; a module elsewhere that
+    imports mujoco itself can come first and leave a headless `shapeservo run` without a context."""
+    root = Path(shapeservo.__file__).parent
+    offenders = []
+    for path in root.rglob("*.py"):
+        if path.relative_to(root).parts[0] == "sim":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.relative_to(root)}: {n}" for n in names if n.split(".")[0] == "mujoco"]
+    assert offenders == []
 
 
 def test_a_task_that_cannot_be_built_is_a_recorded_failure(tmp_path):

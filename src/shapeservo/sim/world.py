@@ -76,6 +76,16 @@ class SimWorld:
         mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=float), self._state_spec)
         mujoco.mj_forward(self.model, self.data)
 
+    def place_static_body(self, name: str, pos: np.ndarray, rot: np.ndarray) -> None:
+        """Move the world-fixed body ``name`` to ``pos`` (3,) with orientation ``rot`` (3, 3) (columns =
+        its axes in the world frame); a change of the model, kept across ``set_state``."""
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, np.asarray(rot, dtype=float).ravel())
+        body = self.model.body(name).id
+        self.model.body_pos[body] = pos
+        self.model.body_quat[body] = quat
+        mujoco.mj_forward(self.model, self.data)
+
     def flex_vertices(self, flex_id: int = 0) -> np.ndarray:
         """(V, 3) current vertex positions of flex ``flex_id`` in the world frame (a copy)."""
         m = self.model

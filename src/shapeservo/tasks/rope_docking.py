@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-import mujoco
 import numpy as np
 
 from shapeservo.robots.safety import Safety
@@ -116,13 +115,8 @@ class RopeDockingTask(ArmTask):
         r = self.config.object.radius
         up = np.array([0.0, 0.0, 1.0]) - t[2] * t
         z = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.cross(t, [0.0, 1.0, 0.0])
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, np.stack([t, np.cross(z, t), z], axis=1).ravel())
-        m, d = self.world.model, self.world.data
-        body = m.body(DOCK).id
-        m.body_pos[body] = tip + (2 * r + self.config.dock_gap) * t
-        m.body_quat[body] = quat
-        mujoco.mj_forward(m, d)
+        self.world.place_static_body(DOCK, tip + (2 * r + self.config.dock_gap) * t,
+                                     np.stack([t, np.cross(z, t), z], axis=1))
 
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
         """ArmTask's seeded goal; the green rope is placed at its free end before the frame is taken."""
