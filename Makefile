@@ -35,6 +35,7 @@ fuzz: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/perception_speed.py --out results/bench
 	$(BIN)/python benchmarks/fpfh_speed.py --out results/bench/fpfh_speed.json
+	$(BIN)/python benchmarks/cpd_speed.py --out results/bench/cpd_speed.json
 	$(BIN)/python benchmarks/realtime.py --out results/bench/realtime.json
 	$(BIN)/shapeservo bench --task rope-reshape-v0 --models broyden,linear --feature rope-curve \
 		--seeds 0-9 --workers 2 --out results/bench/rope-curve
@@ -65,8 +66,8 @@ bench-000: $(STAMP)
 bench-001: $(STAMP)
 	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy,broyden,enn --controller ppc \
 		--feature keypoints-oracle --seeds 0-9 --workers 2 --out results/bench/001-oracle
-	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy --controller ppc \
-		--feature keypoints-tracked --seeds 0-4 --workers 2 --out results/bench/001-tracked
+	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy,broyden,enn --controller ppc \
+		--feature keypoints-tracked --seeds 0-9 --workers 2 --out results/bench/001-tracked
 	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
 
 lint: $(STAMP)

@@ -7,6 +7,8 @@ ldconfig -p | grep -q 'libEGL.so.1' || missing+=(libegl1)
 ldconfig -p | grep -q 'libGL.so.1' || missing+=(libgl1)
 ldconfig -p | grep -q 'libgomp.so.1' || missing+=(libgomp1)
 ldconfig -p | grep -q 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
+# probreg (a dev extra: a reference the CPD tests compare with) compiles against Eigen's headers
+test -f /usr/include/eigen3/Eigen/Dense || missing+=(libeigen3-dev)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "installing system packages: ${missing[*]}"
   if [ "$(id -u)" -eq 0 ]; then sudo=""; else sudo="sudo"; fi

@@ -207,3 +207,14 @@ def test_the_paper_method_gives_the_same_metrics_on_the_process_pool_and_on_ray(
         del s["tasks"][ROPE]["methods"][0]["pipeline_p95_ms"]
     assert summaries[0] == summaries[1] and summaries[0]["tasks"][ROPE]["methods"][0]["episodes"] == 1
     assert (tmp_path / "ray" / f"gt_error_{ROPE}.png").exists() and not (tmp_path / "ray" / "failures.txt").exists()
+
+
+def test_workers_share_out_the_cores_to_their_thread_pools_and_the_environment_is_restored(monkeypatch):
+    monkeypatch.setattr(sweep.os, "cpu_count", lambda: 8)
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice stands
+    with sweep.threads_per_worker(4):
+        assert sweep.os.environ["OPENBLAS_NUM_THREADS"] == "2" and sweep.os.environ["OMP_NUM_THREADS"] == "3"
+    assert "OPENBLAS_NUM_THREADS" not in sweep.os.environ and sweep.os.environ["OMP_NUM_THREADS"] == "3"
+    with sweep.threads_per_worker(16):
+        assert sweep.os.environ["OPENBLAS_NUM_THREADS"] == "1"

@@ -81,3 +81,19 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_nn)))
     cloud.orient_normals_towards_camera_location(camera[0])
     return np.asarray(cloud.normals)
+
+
+def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
+    """(count,) indices into ``points`` (N, 3) by farthest-point sampling, starting from the point
+    farthest from the centroid (no randomness: the same cloud gives the same choice). BadInput when
+    the cloud has fewer than ``count`` distinct points."""
+    first = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
+    chosen = [first]
+    nearest = np.linalg.norm(points - points[first], axis=1)
+    for _ in range(count - 1):
+        nxt = int(np.argmax(nearest))
+        if not nearest[nxt] > 0:
+            raise BadInput(f"farthest-point sampling: fewer than {count} distinct points")
+        chosen.append(nxt)
+        nearest = np.minimum(nearest, np.linalg.norm(points - points[nxt], axis=1))
+    return np.array(chosen)

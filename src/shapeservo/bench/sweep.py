@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing
+import os
 import re
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
 
 BACKENDS = ("process", "ray")
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 Job = tuple[str, Method, int, tuple[str, ...], str]
 Plan = list[tuple[str, Method]]
@@ -100,6 +103,26 @@ def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
             "traceback": "".join(traceback.format_exception(exc)), "latency_ms": {}}
 
 
+@contextmanager
+def threads_per_worker(workers: int) -> Iterator[None]:
+    """While it lasts, spawned workers start their BLAS and OpenMP pools with the machine's cores
+    shared out among ``workers`` (a variable the user set is kept). Two workers with a pool of two
+    threads each on two cores spin against each other: CPD's and the DNN's small products then
+    run several times slower than on one thread."""
+    share = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    saved = {key: os.environ.get(key) for key in THREAD_VARIABLES}
+    for key in THREAD_VARIABLES:
+        os.environ.setdefault(key, share)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[str, Any]] = run_job,
              desc: str = "bench") -> list[dict[str, Any]]:
     """``episode(job)`` for every job on a spawn process pool, results in job order.
@@ -110,7 +133,7 @@ def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[st
     ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
     results: dict[int, dict[str, Any]] = {}
     again: list[int] = []
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+    with threads_per_worker(workers), ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
         futures = {pool.submit(episode, job): i for i, job in enumerate(jobs)}
         for f in tqdm(as_completed(futures), total=len(futures), desc=desc, unit="episode"):
             i = futures[f]

@@ -6,8 +6,16 @@ region of interest (ROI), a = 4 in its tasks (IV-A, footnote 3). Two stand-ins n
 - keypoints-oracle: ORACLE, the simulator's vertices at the task's indices (ObjectInfo.keypoints),
   simulation only; it separates control from perception.
 - keypoints-tracked: from the cloud alone, a points chosen by farthest-point sampling in the ROI
-  of the start cloud, then followed by rigid registration of the start cloud (whole, then a patch
-  around each keypoint) onto every new cloud.
+  of the start cloud, then followed onto every new cloud by registering the start cloud to it:
+  ``registration="cpd"`` (default), rigid then non-rigid Coherent Point Drift
+  (:mod:`shapeservo.tracking.cpd_tracker`); ``"icp"``, rigid ICP of the whole start cloud, then of
+  a patch around each keypoint.
+
+Which is better depends on the object. On a rope, rigid registration slides along the rope's
+axis, which nothing on a tube's surface pins (rope-docking-v0 at the tool's 0.04 rad/s: ICP up to
+54 mm off, CPD at most 4 mm, whose mixture must cover the whole rope, ends included). On a
+resampled sheet CPD's centroids wander along the surface by millimetres where ICP's patches hold
+(a rigidly moved sheet: CPD at most 8-9 mm, ICP 3-4 mm).
 
 The registration is ICP written here on NumPy/SciPy rather than Open3D's ``registration_icp``:
 Open3D gathers correspondences over threads in no fixed order, so its sums, and its results, may
@@ -25,11 +33,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from shapeservo.cloud_ops import estimate_normals, voxel_downsample
+from shapeservo.cloud_ops import estimate_normals, farthest_point_indices, voxel_downsample
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.tracking.cpd_tracker import CPDTracker, CPDTrackerConfig
 from shapeservo.types import ObjectInfo, Percept, check_number
 
 Roi = tuple[tuple[float, float, float], tuple[float, float, float]]
+REGISTRATIONS = ("cpd", "icp")
 # an ICP iteration whose update moves no coordinate of the transform by more than this has converged
 ICP_TOLERANCE = 1e-9
 # ICP leaves alone the motions whose singular value is below this fraction of the largest. The
@@ -98,12 +108,14 @@ class TrackedKeypointsConfig:
     registration moves; its correspondence distance halves from ``max_step`` (or ``max_jump``)
     down to two voxels. ``normal_radius`` m, ``normal_max_nn``: the neighbourhood of each current
     point's normal. ``min_points``: correspondences a registration needs. ``iterations``: ICP
-    iterations per distance. ``slide_weight``: share of the offset along the
+    iterations per distance. ``registration``: "cpd" or "icp" (the module docstring compares
+    them); ``cpd_*``: the CPD tracker's settings. ``slide_weight``: share of the offset along the
     surface in the whole-cloud registration (see :func:`rigid_step`); on a 20 x 10 cm curved sheet
     of 2000 resampled points, 0 tracks a rigid motion within 0.3 mm but lets the keypoints slide by
     up to 9.5 cm once the sheet twists by 1.5 cm; 0.1 gives 2.5-3.6 mm and 15 mm."""
 
     count: int = 4
+    registration: str = "cpd"
     window: float = 0.02
     max_step: float = 0.02
     max_jump: float = 0.1
@@ -113,9 +125,15 @@ class TrackedKeypointsConfig:
     min_points: int = 10
     iterations: int = 30
     slide_weight: float = 0.1
+    cpd_points: int = 300
+    cpd_beta: float = 1.0
+    cpd_lamb: float = 2.0
+    cpd_w: float = 0.1
 
     def __post_init__(self) -> None:
         check_number("keypoints-tracked.count", self.count, integer=True, at_least=1)
+        if self.registration not in REGISTRATIONS:
+            raise BadInput(f"keypoints-tracked.registration must be one of {REGISTRATIONS}, got {self.registration!r}")
         check_number("keypoints-tracked.window", self.window, above=0)
         check_number("keypoints-tracked.max_step", self.max_step, above=0)
         check_number("keypoints-tracked.max_jump", self.max_jump, at_least=self.max_step)
@@ -125,22 +143,16 @@ class TrackedKeypointsConfig:
         check_number("keypoints-tracked.min_points", self.min_points, integer=True, at_least=6)
         check_number("keypoints-tracked.iterations", self.iterations, integer=True, at_least=1)
         check_number("keypoints-tracked.slide_weight", self.slide_weight, at_least=0, at_most=1)
+        check_number("keypoints-tracked.cpd_points", self.cpd_points, integer=True, at_least=4)
+        check_number("keypoints-tracked.cpd_beta", self.cpd_beta, above=0)
+        check_number("keypoints-tracked.cpd_lamb", self.cpd_lamb, above=0)
+        check_number("keypoints-tracked.cpd_w", self.cpd_w, at_least=0, at_most=0.99)
 
-
-def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
-    """(count,) indices into ``points`` (N, 3) by farthest-point sampling, starting from the point
-    farthest from the centroid (no randomness: the same cloud gives the same choice). BadInput when
-    the cloud has fewer than ``count`` distinct points."""
-    first = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
-    chosen = [first]
-    nearest = np.linalg.norm(points - points[first], axis=1)
-    for _ in range(count - 1):
-        nxt = int(np.argmax(nearest))
-        if not nearest[nxt] > 0:
-            raise BadInput(f"farthest-point sampling: fewer than {count} distinct points")
-        chosen.append(nxt)
-        nearest = np.minimum(nearest, np.linalg.norm(points - points[nxt], axis=1))
-    return np.array(chosen)
+    def tracker_config(self) -> CPDTrackerConfig:
+        """The CPD tracker's settings: the voxel grid, the step between clouds, and a median distance
+        of half the window from the cloud as the mark of a lost track."""
+        return CPDTrackerConfig(points=self.cpd_points, voxel=self.voxel, beta=self.cpd_beta, lamb=self.cpd_lamb,
+                                w=self.cpd_w, max_step=self.max_step, lost=self.window / 2)
 
 
 def rigid_step(points: np.ndarray, targets: np.ndarray, normals: np.ndarray, slide_weight: float,
@@ -211,12 +223,15 @@ def coarse_to_fine(coarse: float, fine: float) -> list[float]:
 @dataclass(frozen=True)
 class _Start:
     """The start cloud the keypoints were chosen on: cloud (M, 3) on the voxel grid, keypoints (a, 3),
-    patches: a arrays (P_k, 3) of its points within the window of each, and the ROI it used."""
+    patches: a arrays (P_k, 3) of its points within the window of each, and the ROI it used; with
+    CPD, the tracker whose reference is ``cloud`` and the keypoints' indices (a,) into it."""
 
     cloud: np.ndarray
     keypoints: np.ndarray
     patches: tuple[np.ndarray, ...]
     roi: Roi | None
+    tracker: CPDTracker | None = None
+    indices: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -242,6 +257,14 @@ class TrackedKeypointsFeature:
     cloud gives the same keypoints (within 1 mm) whether reached frame by frame or by a restart.
     A keypoint with fewer than ``min_points`` current points within ``window`` of its prediction
     is occluded and keeps the prediction; a cloud the start no longer matches is BadInput.
+
+    With ``registration="cpd"`` the start cloud is the CPD tracker's reference (its voxel
+    centroids thinned to ``cpd_points``), the keypoints are chosen among those points, and every
+    cloud registers the reference rigidly, then non-rigidly (``cpd_beta``, ``cpd_lamb`` in CPD's
+    normalised units, ``cpd_w`` the outlier share); the keypoints are the registered reference at
+    their indices. An occluded keypoint (fewer than ``min_points`` within ``window`` of its rigid
+    prediction) takes the rigid step's position, since the non-rigid one folds hidden parts onto
+    the visible rim.
 
     Time order (PointCloud.stamp): a cloud stamped later than the last one read continues from
     it; any other (the first after ``fit`` or ``reset``, or one stamped no later than the last)
@@ -306,14 +329,22 @@ class TrackedKeypointsFeature:
 
     def _choose(self, points: np.ndarray) -> _Start:
         """The start: keypoints by farthest-point sampling among ``points`` (N, 3) inside the ROI."""
-        inside = points
+        tracker = None
+        if self.cfg.registration == "cpd":
+            tracker = CPDTracker(self.cfg.tracker_config())
+            tracker.reset(points)
+            points = tracker.reference
+        inside = np.arange(len(points))
         if self._roi is not None:
             lower, upper = (np.asarray(b) for b in self._roi)
-            inside = points[np.all((points >= lower) & (points <= upper), axis=1)]
+            inside = inside[np.all((points >= lower) & (points <= upper), axis=1)]
         if len(inside) < self.cfg.count:
             raise BadInput(f"keypoints-tracked: {len(inside)} points inside the ROI {self._roi}, need "
                            f"count = {self.cfg.count}")
-        keypoints = inside[farthest_point_indices(inside, self.cfg.count)]
+        indices = inside[farthest_point_indices(points[inside], self.cfg.count)]
+        keypoints = points[indices]
+        if tracker is not None:
+            return _Start(points, keypoints, (), self._roi, tracker, indices)
         tree = cKDTree(points)
         patches = tuple(points[tree.query_ball_point(k, self.cfg.window)] for k in keypoints)
         return _Start(voxel_downsample(points, self.cfg.voxel), keypoints, patches, self._roi)
@@ -326,6 +357,14 @@ class TrackedKeypointsFeature:
             self._last = _Last(stamp, np.eye(4), np.broadcast_to(np.eye(4), (c.count, 4, 4)))
             return self._start.keypoints.flatten()
         start, last = self._start, self._last
+        if start.tracker is not None:
+            if last is None or not stamp > last.stamp:
+                start.tracker.restart()
+            tracked = start.tracker.track(points, stamp)
+            self._last = _Last(stamp, np.eye(4), np.broadcast_to(np.eye(4), (c.count, 4, 4)))
+            predicted = tracked.rigid[start.indices]
+            visible = cKDTree(points).query_ball_point(predicted, c.window, return_length=True) >= c.min_points
+            return np.where(visible[:, None], tracked.points[start.indices], predicted).ravel()
         tree = cKDTree(points)
         # the metric ignores a normal's sign; facing the camera when there is one
         towards = np.zeros(3) if percept.frame is None else percept.frame.camera_position

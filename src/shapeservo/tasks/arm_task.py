@@ -23,8 +23,11 @@ from shapeservo.types import check_number
 
 DEFAULT_001_METHOD = {"model": "fuzzy", "feature": "keypoints-oracle", "controller": "ppc"}  # paper 001's
 # 001 V-D: 100 samples of random motion near the start fit the fuzzy centres; joint moves of up to
-# 0.02 rad (1-2 cm at the tool) at the arm's 0.04 rad/s
-DEFAULT_001_OVERRIDES = ("loop.explore_samples=100", "loop.explore_amplitude=0.02", "loop.explore_speed=0.04")
+# 0.02 rad (1-2 cm at the tool) at the arm's 0.04 rad/s. The servo runs at least 30 s (001's runs
+# last 30-60 s) so that the steady-state window of e-bar (metrics.window_s) lies past the transient
+# rather than at the first moment success has held
+DEFAULT_001_OVERRIDES = ("loop.explore_samples=100", "loop.explore_amplitude=0.02", "loop.explore_speed=0.04",
+                         "loop.min_time_s=30.0")
 
 
 @dataclass(frozen=True)
