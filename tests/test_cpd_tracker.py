@@ -7,7 +7,7 @@ import pytest
 from shapeservo.errors import BadInput
 from shapeservo.tracking.cpd_tracker import CPDTracker, CPDTrackerConfig
 from shapeservo.types import PointCloud
-from tests.test_keypoints import FRAMES, moved, motion, random_uv, sheet
+from tests.test_keypoints import FRAMES, motion, moved, random_uv, sheet
 
 
 def test_the_reference_follows_a_rigidly_moving_resampled_sheet(rng):
