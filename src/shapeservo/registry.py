@@ -107,6 +107,11 @@ def _register_builtins() -> None:
         "shapeservo.perception.depth_pipeline:DepthPerception",
         "mask (segmentation or HSV + depth range), back-project, outlier filter, voxel grid, resample to N",
     )
+    TRACKERS.register(
+        "cpd",
+        "shapeservo.tracking.cpd_tracker:CPDTracker",
+        "the first cloud's points registered onto every cloud by rigid then non-rigid CPD (002 III)",
+    )
     FEATURES.register(
         "rope-curve",
         "shapeservo.features.rope_curve:RopeCurveFeature",
