@@ -297,6 +297,8 @@ class TrackedKeypointsFeature:
         if self._fitted is not None and self._fitted.roi != info.roi:
             self._fitted = None
         self._start, self._last = self._fitted, None
+        if self._start is not None and self._start.tracker is not None:
+            self._start.tracker.restart()
 
     def fit(self, percepts: Sequence[Percept]) -> None:
         """Choose the keypoints on ``percepts[0]``, the start of the exploration; the rest are not read."""
@@ -357,11 +359,8 @@ class TrackedKeypointsFeature:
             self._last = _Last(stamp, np.eye(4), np.broadcast_to(np.eye(4), (c.count, 4, 4)))
             return self._start.keypoints.flatten()
         start, last = self._start, self._last
-        if start.tracker is not None:
-            if last is None or not stamp > last.stamp:
-                start.tracker.restart()
+        if start.tracker is not None:  # the tracker keeps the time order itself; fit and reset restart it
             tracked = start.tracker.track(points, stamp)
-            self._last = _Last(stamp, np.eye(4), np.broadcast_to(np.eye(4), (c.count, 4, 4)))
             predicted = tracked.rigid[start.indices]
             visible = cKDTree(points).query_ball_point(predicted, c.window, return_length=True) >= c.min_points
             return np.where(visible[:, None], tracked.points[start.indices], predicted).ravel()
