@@ -18,7 +18,7 @@ def test_listings():
     assert "rope-reshape-v0" in runner.invoke(cli, ["tasks"]).output
     assert "[default: broyden+rope-curve+gain-servo]" in runner.invoke(cli, ["tasks"]).output
     out = runner.invoke(cli, ["methods"]).output
-    for name in ("rope-curve", "oracle-vertices", "broyden", "linear", "gain-servo"):
+    for name in ("rope-curve", "oracle-vertices", "broyden", "linear", "gain-servo", "cpd"):
         assert name in out
 
 
@@ -120,14 +120,19 @@ def test_feature_error_headers_follow_the_metric_names():
 def test_bench_writes_csv_and_summary(tmp_path):
     sets = [a for s in (*SMALL_SIM, "loop.min_time_s=2.0", "loop.explore_samples=8") for a in ("--set", s)]
     result = CliRunner().invoke(cli, ["bench", "--task", "rope-reshape-v0", "--models", "broyden",
-                                      "--feature", "oracle-vertices", "--seeds", "5", "--workers", "1",
-                                      "--out", str(tmp_path), *sets])
+                                      "--feature", "oracle-vertices", "--tracker", "none,cpd", "--seeds", "5",
+                                      "--workers", "1", "--out", str(tmp_path), *sets])
     assert result.exit_code == 0, result.output
     rows = list(csv.DictReader(open(tmp_path / "results.csv")))
-    assert len(rows) == 1 and rows[0]["model"] == "broyden" and rows[0]["seed"] == "5"
-    assert "| broyden | oracle-vertices | gain-servo |" in (tmp_path / "summary.md").read_text()
+    assert len(rows) == 2 and rows[0]["model"] == "broyden" and rows[0]["seed"] == "5"
+    assert [r["tracker"] for r in rows] == ["", "cpd"]
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| broyden | oracle-vertices | gain-servo |" in summary
+    assert "| broyden | oracle-vertices (tracker cpd) | gain-servo |" in summary
+    tracked = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo+track-cpd" / "seed5" / "metrics.json"
+    assert "tracker" in json.loads(tracked.read_text())["latency_ms"]
     metrics = tmp_path / "rope-reshape-v0" / "broyden+oracle-vertices+gain-servo" / "seed5" / "metrics.json"
     m = json.loads(metrics.read_text())
-    assert set(m["latency_ms"]) >= {"perception", "feature", "model", "control"}
+    assert set(m["latency_ms"]) >= {"perception", "feature", "model", "control"} and "tracker" not in m["latency_ms"]
     assert m["limits"]["within_limits"] and m["limits"]["commands"] > 0
     assert "events" in json.loads((metrics.parent / "events.json").read_text())

@@ -17,24 +17,28 @@ from shapeservo.errors import ConfigError
 from shapeservo.faults import FaultConfig
 from shapeservo.loop import LoopConfig
 from shapeservo.metrics import MetricsConfig
-from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TASKS, Registry
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TASKS, TRACKERS, Registry
 
 # --set keys starting with one of these go to that stage's config; every other key to the task's
-SECTIONS = ("perception", "feature", "model", "controller", "loop", "metrics", "faults")
+SECTIONS = ("perception", "tracker", "feature", "model", "controller", "loop", "metrics", "faults")
 
 
 @dataclass(frozen=True)
 class Method:
-    """Stage names; None takes the task's paper method (its ``default_method``)."""
+    """Stage names; a None model, feature or controller takes the task's paper method (its
+    ``default_method``); tracker None runs without one (the perceived cloud goes to the feature)."""
 
     model: str | None = None
     feature: str | None = None
     controller: str | None = None
     perception: str = "depth"
+    tracker: str | None = None
 
     @property
     def name(self) -> str:
-        return f"{self.model}+{self.feature}+{self.controller}"
+        """model+feature+controller, with +track-<tracker> when there is a tracker (results folders)."""
+        base = f"{self.model}+{self.feature}+{self.controller}"
+        return base if self.tracker is None else f"{base}+track-{self.tracker}"
 
     def for_task(self, task: str) -> Method:
         """This method with every unnamed stage taken from the task's default method."""
@@ -75,10 +79,13 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["faults"] = FaultConfig(seed=seed)
     task_class = TASKS.factory(task)
     staged = getattr(task_class, "stage_overrides", {})
-    named = [o for name in (method.model, method.feature, method.controller) for o in staged.get(name, ())]
+    named = [o for name in (method.model, method.feature, method.controller, method.tracker) if name
+             for o in staged.get(name, ())]
     tree = parse_overrides((*getattr(task_class, "default_overrides", ()), *named, *overrides))
     for key, value in tree.items():
         section = key if key in SECTIONS else "task"
+        if section not in configs:
+            raise ConfigError(f"override {key}=...: this run has no {key} stage (name one, as in --{key} <name>)")
         data = value if section == key else {key: value}
         if section == key and not isinstance(value, dict):
             raise ConfigError(f"override {key}={value!r}: name a field, as in {key}.<field>=...")
@@ -89,15 +96,21 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
 
 
 def _parts(task: str, method: Method) -> dict[str, tuple[Registry[Any], str]]:
-    """part -> (its registry, its name) for the task and the method's stages."""
-    return {"task": (TASKS, task), "perception": (PERCEPTIONS, method.perception),
-            "feature": (FEATURES, method.feature), "model": (MODELS, method.model),
-            "controller": (CONTROLLERS, method.controller)}
+    """part -> (its registry, its name) for the task and the method's stages (the tracker only when named)."""
+    parts = {"task": (TASKS, task), "perception": (PERCEPTIONS, method.perception),
+             "feature": (FEATURES, method.feature), "model": (MODELS, method.model),
+             "controller": (CONTROLLERS, method.controller)}
+    if method.tracker is not None:
+        parts["tracker"] = (TRACKERS, method.tracker)
+    return parts
 
 
 def build(run: ResolvedRun, part: str) -> Any:
-    """The ``part`` ("task", "perception", "feature", "model", "controller") of ``run``, built from
-    its registry with its resolved config (the task also with the run's seed)."""
+    """The ``part`` ("task", "perception", "tracker", "feature", "model", "controller") of ``run``,
+    built from its registry with its resolved config (the task also with the run's seed); the
+    tracker of a method without one is None."""
+    if part == "tracker" and run.method.tracker is None:
+        return None
     parts = _parts(run.task, run.method)
     if part not in parts:
         raise ConfigError(f"build: unknown part {part!r}; known: {sorted(parts)}")

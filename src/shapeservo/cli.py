@@ -10,7 +10,7 @@ import click
 
 from shapeservo.errors import ShapeServoError
 from shapeservo.offline.commands import dataset, eval_models
-from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                     help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
@@ -19,6 +19,13 @@ _preset = click.option("--config", "preset", type=click.Path(exists=True, dir_ok
 _DEFAULT = "the task's paper method"
 _feature = click.option("--feature", default=None, help=f"feature name [default: {_DEFAULT}]")
 _controller = click.option("--controller", default=None, help=f"controller name [default: {_DEFAULT}]")
+_tracker = click.option("--tracker", default=None,
+                        help="tracker between perception and feature, e.g. cpd or graph-tsdf [default: none]")
+NO_TRACKER = "none"  # --tracker none (in a bench list: the same methods without a tracker)
+
+
+def _tracker_name(name: str | None) -> str | None:
+    return None if name in (None, NO_TRACKER) else name
 
 
 @click.group()
@@ -41,8 +48,8 @@ def tasks() -> None:
 
 @cli.command()
 def methods() -> None:
-    """One line per feature, model and controller."""
-    for kind, reg in (("feature", FEATURES), ("model", MODELS), ("controller", CONTROLLERS)):
+    """One line per tracker, feature, model and controller."""
+    for kind, reg in (("tracker", TRACKERS), ("feature", FEATURES), ("model", MODELS), ("controller", CONTROLLERS)):
         for name in reg:
             click.echo(f"{kind:10s} {name:18s} {reg.summary(name)}")
 
@@ -52,19 +59,20 @@ def methods() -> None:
 @click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
+@_tracker
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--out", default="runs", show_default=True, type=click.Path(path_type=Path))
 @click.option("--rerun", is_flag=True, help="also write episode.rrd (needs rerun-sdk)")
 @_preset
 @_set
-def run(task: str, model: str, feature: str, controller: str, seed: int, out: Path, rerun: bool,
-        preset: str | None, overrides: tuple[str, ...]) -> None:
+def run(task: str, model: str, feature: str, controller: str, tracker: str | None, seed: int, out: Path,
+        rerun: bool, preset: str | None, overrides: tuple[str, ...]) -> None:
     """Run one episode and write its results folder."""
     from shapeservo.bench.runner import run_dir, run_one
     from shapeservo.builder import Method, resolve
 
     overrides = _with_preset(preset, overrides)
-    resolved = resolve(task, Method(model, feature, controller), seed, overrides)
+    resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed, overrides)
     metrics = run_one(resolved, out, progress=True, rerun=rerun)
     keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
             f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
@@ -78,6 +86,9 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 @click.option("--feature", "features", default=None, help=f"comma-separated feature names [default: {_DEFAULT}]")
 @click.option("--controller", "controllers", default=None,
               help=f"comma-separated controller names [default: {_DEFAULT}]")
+@click.option("--tracker", "trackers", default=None,
+              help=f"comma-separated tracker names, {NO_TRACKER} for none (e.g. {NO_TRACKER},graph-tsdf) "
+                   "[default: none]")
 @click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
 @click.option("--workers", default=2, show_default=True, type=int,
               help="episodes at once: pool processes, or the CPUs of the local Ray instance")
@@ -88,15 +99,17 @@ def run(task: str, model: str, feature: str, controller: str, seed: int, out: Pa
 @click.option("--out", default="bench", show_default=True, type=click.Path(path_type=Path))
 @_preset
 @_set
-def bench(tasks: str, models: str | None, features: str | None, controllers: str | None, seeds: str, workers: int,
-          backend: str, address: str | None, out: Path, preset: str | None, overrides: tuple[str, ...]) -> None:
+def bench(tasks: str, models: str | None, features: str | None, controllers: str | None, trackers: str | None,
+          seeds: str, workers: int, backend: str, address: str | None, out: Path, preset: str | None,
+          overrides: tuple[str, ...]) -> None:
     """Episodes over tasks x models x features x controllers x seeds; an unnamed stage is each task's
     paper method. OUT gets results.csv, summary.md, summary.json and a figure per task."""
     from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
     overrides = _with_preset(preset, overrides)
     seed_list = parse_seeds(seeds)
-    plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides)  # fails fast
+    plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides,  # fails fast
+                        trackers=[_tracker_name(t) for t in parse_names(trackers)])
     run_bench(plan, seed_list, out, overrides, workers, backend, address)
     click.echo((out / "summary.md").read_text())
 
@@ -106,14 +119,17 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
 @click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
+@_tracker
 @click.option("--seed", default=0, show_default=True, type=int)
 @_set
-def perf(task: str, model: str, feature: str, controller: str, seed: int, overrides: tuple[str, ...]) -> None:
+def perf(task: str, model: str, feature: str, controller: str, tracker: str | None, seed: int,
+         overrides: tuple[str, ...]) -> None:
     """Per-stage latency (ms, p50/p95) of a short episode, as JSON."""
     from shapeservo.bench.runner import run_one
     from shapeservo.builder import Method, resolve
 
-    resolved = resolve(task, Method(model, feature, controller), seed, ("loop.min_time_s=10.0", *overrides))
+    resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed,
+                       ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
                            "latency_ms": metrics["latency_ms"]}, indent=2))

@@ -1,4 +1,5 @@
-"""The servo loop: camera -> perception -> feature -> controller -> Safety -> robot, timed per stage.
+"""The servo loop: camera -> perception -> [tracker] -> feature -> controller -> Safety -> robot,
+timed per stage.
 
 Only Protocols are used here, so the same loop drives a simulated task or a real robot. Before
 servoing, ``explore`` gathers settled random motions around the start to fit the model (001 IV-B
@@ -39,9 +40,20 @@ from shapeservo.perception import Perception
 from shapeservo.robots.motion import MOVE_TIMEOUT_S, MOVE_TOL, hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import Task, mean_vertex_error
-from shapeservo.types import CommandSpace, EpisodeLog, ExplorationBatch, Frame, ObjectInfo, Percept, RobotState
+from shapeservo.tracking import Tracker
+from shapeservo.types import (
+    CommandSpace,
+    EpisodeLog,
+    ExplorationBatch,
+    Frame,
+    ObjectInfo,
+    Percept,
+    PointCloud,
+    RobotState,
+)
 
-STAGES = ("render", "perception", "feature", "model", "control", "physics")
+STAGES = ("render", "perception", "feature", "model", "control", "physics")  # timed on every tick
+TRACKER_STAGE = "tracker"  # timed too when the episode has a tracker
 MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
 EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
 EXPLORE_DRAWS = 100  # offsets drawn for one exploration target before the last one is shrunk to fit
@@ -136,24 +148,53 @@ class FrameGate:
         self.last_stamp = frame.stamp
 
 
+@dataclass
+class TrackerStage:
+    """A Tracker in the loop: the first cloud after ``start()`` becomes its reference (a bad one
+    is retried on the next), every cloud is then answered by it; its BadInput (a bad cloud, a
+    lost track) is a bad frame, any other error StageFailed("tracker")."""
+
+    tracker: Tracker
+    started: bool = False
+
+    def start(self) -> None:
+        """The next cloud begins a new sequence (the goal's, then the episode's)."""
+        self.started = False
+
+    def __call__(self, cloud: PointCloud) -> PointCloud:
+        if not self.started:
+            call_stage(TRACKER_STAGE, self.tracker.reset, cloud, tolerate=(BadInput,))
+            self.started = True
+        tracked = call_stage(TRACKER_STAGE, self.tracker, cloud, tolerate=(BadInput,))
+        if not isinstance(tracked, PointCloud):
+            raise StageFailed(TRACKER_STAGE, TypeError(f"returned {type(tracked).__name__}, expected a PointCloud"))
+        return tracked
+
+
 def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: FrameGate | None = None,
-             now: float | None = None) -> Percept:
-    """Capture and perceive, timing both into ``timer`` (ms). A bad or stale frame raises
-    BadInput; any other failure of a stage raises StageFailed naming it."""
+             now: float | None = None, tracker: TrackerStage | None = None) -> Percept:
+    """Capture, perceive and track (when there is a tracker), timing each into ``timer`` (ms). A
+    bad or stale frame, or a tracker that lost the object, raises BadInput; any other failure of a
+    stage raises StageFailed naming it."""
     t0 = time.perf_counter()
     frame = call_stage("camera", task.camera.capture, tolerate=(BadInput,))
     t1 = time.perf_counter()
     if gate is not None and now is not None:
         gate.check(frame, now)
     cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
-    timer["render"], timer["perception"] = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+    t2 = time.perf_counter()
+    timer["render"], timer["perception"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
+    if tracker is not None:
+        cloud = tracker(cloud)
+        timer[TRACKER_STAGE] = (time.perf_counter() - t2) * 1e3
     return Percept(frame=frame, cloud=cloud, gt_vertices=call_stage("task", task.ground_truth))
 
 
 def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
-            gate: FrameGate | None = None, now: float | None = None) -> tuple[np.ndarray, Percept]:
+            gate: FrameGate | None = None, now: float | None = None,
+            tracker: TrackerStage | None = None) -> tuple[np.ndarray, Percept]:
     """``perceive``, then read the feature (timed too): s (m,) and the percept it was read from."""
-    percept = perceive(task, perception, timer, gate, now)
+    percept = perceive(task, perception, timer, gate, now, tracker)
     t0 = time.perf_counter()
     s = read_feature(feature, percept, tolerate=(BadInput,))
     timer["feature"] = (time.perf_counter() - t0) * 1e3
@@ -249,8 +290,12 @@ class Recorder:
     n: int
     point_dim: int = 1
     unit: str = ""
+    stages: tuple[str, ...] = STAGES
     rows: dict[str, list] = field(default_factory=lambda: defaultdict(list))
-    latency: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in STAGES})
+    latency: dict[str, list[float]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.latency = {k: [] for k in self.stages}
 
     def add(self, t: float, s: np.ndarray, q: np.ndarray, u: np.ndarray, gt: float,
             gt_axis: np.ndarray, timer: dict[str, float], funnel: np.ndarray | None = None) -> None:
@@ -260,7 +305,7 @@ class Recorder:
             self.rows[key].append(value)
         if funnel is not None:
             self.rows["funnel"].append(funnel)
-        for k in STAGES:
+        for k in self.stages:
             self.latency[k].append(timer.get(k, np.nan))
 
     def log(self, s_goal: np.ndarray, events: list[tuple[float, str]], failure: str | None,
@@ -326,6 +371,7 @@ class Episode:
     robot: Safety
     gate: FrameGate
     recorder: Recorder
+    tracker: TrackerStage | None = None
     events: list[tuple[float, str]] = field(default_factory=list)  # (robot clock, text)
     timer: dict[str, float] = field(default_factory=dict)
     t0: float = 0.0  # robot clock at the episode's start, then at the servo's start
@@ -353,7 +399,7 @@ class Episode:
         """One feature reading from a fresh frame (BadInput on a bad or stale one); ``now``: the
         robot's clock when the caller has just read it."""
         now = self.state().stamp if now is None else now
-        return observe(self.task, self.perception, self.feature, self.timer, self.gate, now)[0]
+        return observe(self.task, self.perception, self.feature, self.timer, self.gate, now, self.tracker)[0]
 
     def settled(self, phase: str, read: Callable[[], R]) -> R:
         """``read()`` during setup: a bad frame is an event, then the robot holds one tick and the
@@ -377,7 +423,7 @@ class Episode:
         q0 = self.state().q
 
         def perceived() -> Percept:
-            return perceive(self.task, self.perception, self.timer, self.gate, self.state().stamp)
+            return perceive(self.task, self.perception, self.timer, self.gate, self.state().stamp, self.tracker)
 
         qs, percepts = [q0], [self.settled("explore", perceived)]
         for _ in range(cfg.explore_samples):
@@ -445,20 +491,26 @@ def _failure_reason(phase: str, exc: ShapeServoError) -> str:
 
 def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
                 controller: Controller, cfg: LoopConfig | None = None,
-                faults: FaultHooks | None = None) -> EpisodeLog:
+                faults: FaultHooks | None = None, tracker: Tracker | None = None) -> EpisodeLog:
     """One servo episode on a built task; failures are recorded with their reason, never raised.
 
     The task is reset to its start, the stages are reset with the task's object facts, the model is
     fitted on the exploration, then the servo runs until success has held (after ``min_time_s``)
-    or the task's time limit. The robot is stopped on every exit path."""
+    or the task's time limit. The robot is stopped on every exit path.
+
+    A ``tracker`` answers every cloud before the feature reads it: the goal's cloud as a sequence
+    of its own (the goal was recorded apart from the episode), then the episode's clouds from the
+    exploration's first on, so goal and live clouds reach the feature processed alike."""
     cfg = cfg or LoopConfig()
     info: dict[str, Any] = {"success_time_s": None}
     wall0 = time.perf_counter()
     try:
         robot = Safety(task.robot)  # its watchdog is armed when the servo starts
         dims = call_stage("feature", lambda: (int(feature.dim), int(feature.point_dim), str(feature.unit)))
+        stages = STAGES if tracker is None else (*STAGES, TRACKER_STAGE)
         ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
-                     Recorder(dims[0], robot.command_space.dim, *dims[1:]))
+                     Recorder(dims[0], robot.command_space.dim, *dims[1:], stages=stages),
+                     None if tracker is None else TrackerStage(tracker))
         success = SuccessTracker(task.success.tolerance, task.success.hold_s)
     except Exception as exc:  # not even an episode to run: a log that says why
         error = exc if isinstance(exc, StageFailed) else StageFailed("setup", exc)
@@ -479,7 +531,11 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
-        goal_percept = Percept(goal.frame, call_stage("perception", perception, goal.frame), goal.vertices)
+        goal_cloud = call_stage("perception", perception, goal.frame)
+        if ep.tracker is not None:
+            goal_cloud = ep.tracker(goal_cloud)
+            ep.tracker.start()  # the episode's first cloud is the next reference
+        goal_percept = Percept(goal.frame, goal_cloud, goal.vertices)
         phase = "explore"
         t_explore = ep.state().stamp
         percepts, qs = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed,

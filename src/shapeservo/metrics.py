@@ -22,6 +22,7 @@ from shapeservo.errors import BadInput
 from shapeservo.types import EpisodeLog
 
 PIPELINE_STAGES = ("perception", "feature", "model", "control")
+TRACKED_STAGES = {"tracker"}  # in the pipeline of the episodes that have one
 
 
 @dataclass(frozen=True)
@@ -69,11 +70,12 @@ def tail_mean(t: np.ndarray, values: np.ndarray, window_s: float) -> float | Non
 
 
 def latency_table(latency_ms: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
-    """stage -> {p50, p95} in ms, plus "pipeline" = perception + feature + model + control per tick."""
+    """stage -> {p50, p95} in ms, plus "pipeline" = perception (+ tracker, when there is one) +
+    feature + model + control per tick."""
     table = {}
     stages = dict(latency_ms)
     if all(k in stages for k in PIPELINE_STAGES):
-        stages["pipeline"] = sum(stages[k] for k in PIPELINE_STAGES)
+        stages["pipeline"] = sum(stages[k] for k in (*PIPELINE_STAGES, *(TRACKED_STAGES & stages.keys())))
     for name, v in stages.items():
         v = np.asarray(v)[np.isfinite(v)]
         table[name] = {

@@ -167,17 +167,22 @@ class Frame:
 
 @dataclass(frozen=True)
 class PointCloud:
-    """points: (N, 3) in ``frame``; normals: (N, 3) or None; colors: (N, 3) in [0, 1] or None."""
+    """points: (N, 3) in ``frame``; normals: (N, 3) or None; colors: (N, 3) in [0, 1] or None;
+    viewpoint: (3,) the optical centre of the camera that saw the points, in ``frame``, or None
+    (a tracker's depth fusion projects the cloud from there)."""
 
     points: np.ndarray
     frame: str = "world"
     stamp: float = 0.0
     normals: np.ndarray | None = None
     colors: np.ndarray | None = None
+    viewpoint: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = as_array("PointCloud.points", self.points, (None, 3), finite=True)
         object.__setattr__(self, "points", pts)
+        if self.viewpoint is not None:
+            object.__setattr__(self, "viewpoint", as_array("PointCloud.viewpoint", self.viewpoint, (3,), finite=True))
         for attr in ("normals", "colors"):
             val = getattr(self, attr)
             if val is not None:

@@ -24,7 +24,7 @@ from shapeservo.bench.runner import run_dir
 from shapeservo.builder import Method, ResolvedRun
 
 COLUMNS = (
-    "task", "model", "feature", "controller", "seed", "success", "failure_reason", "success_time_s",
+    "task", "model", "feature", "controller", "tracker", "seed", "success", "failure_reason", "success_time_s",
     "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
     "safety_events", "feature_jumps", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
     "max_separation_m", "pipeline_p95_ms",
@@ -32,7 +32,7 @@ COLUMNS = (
 LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
 TOTAL_ERROR = "steady_state_total_point_error_m"  # point features only
 OPTIONAL = (TOTAL_ERROR, "funnel_violations")  # in the rows (and the tables) of the episodes that have them
-STAGES = ("model", "feature", "controller")
+STAGES = ("model", "feature", "controller", "tracker")
 FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
             "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
             "success k/n and in seeds, never in the times.")
@@ -69,8 +69,13 @@ def stats(values: Iterable[Any]) -> dict[str, float | int | None]:
     return {"mean": float(v.mean()), "std": float(v.std()), "max": float(v.max()), "n": len(v)}
 
 
+def method_of(row: dict[str, Any]) -> Method:
+    """The Method of a row or a summary entry (a row read back from results.csv has "" for no tracker)."""
+    return Method(row["model"], row["feature"], row["controller"], tracker=row.get("tracker") or None)
+
+
 def method_name(row: dict[str, Any]) -> str:
-    return "+".join(str(row[k]) for k in STAGES)
+    return method_of(row).name
 
 
 def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> dict[str, Any]:
@@ -86,7 +91,7 @@ def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> 
             group = [r for r in task_rows if method_name(r) == name]
             ok = [r for r in group if r["success"]]
             methods.append({
-                **{k: group[0][k] for k in STAGES},
+                **{k: group[0].get(k) for k in STAGES},
                 "seeds": [r["seed"] for r in group],
                 "episodes": len(group),
                 "successes": len(ok),
@@ -147,7 +152,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             features = "".join(f"{cell(m[k], scale)} | " for k, (_, scale) in zip(entry["feature_errors"], headers))
             extra = "".join(f"{optional_cell(k, m[k])} | " for k in optional)
             lines.append(
-                f"| {m['model']} | {m['feature']} | {m['controller']} | {m['successes']}/{m['episodes']} "
+                f"| {m['model']} | {feature_cell(m)} | {m['controller']} | {m['successes']}/{m['episodes']} "
                 f"| {cell(m['success_time_s'])} | {cell(m['settling_time_s'])} | {features}"
                 f"{cell(m['gt_shape_error_m'], 1e3, worst=True)} | {cell(m['pipeline_p95_ms'], digits=1)} "
                 f"| {extra}{len(m['seeds'])} |")
@@ -158,6 +163,12 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             lines += ["", "Failures: " + ", ".join(failures)]
         lines += ["", f"![ground-truth error of every method]({figure_name(task)})", "", FIGURE_NOTE, ""]
     return "\n".join(lines + table_i_markdown(summary))
+
+
+def feature_cell(entry: dict[str, Any]) -> str:
+    """The feature, and the tracker whose clouds it reads when there is one."""
+    tracker = entry.get("tracker")
+    return entry["feature"] if not tracker else f"{entry['feature']} (tracker {tracker})"
 
 
 OPTIONAL_HEADERS = {TOTAL_ERROR: ("steady-state total keypoint error [mm]", 1e3),
@@ -198,7 +209,7 @@ def error_curves(rows: Sequence[dict[str, Any]], out: Path, task: str) -> dict[s
     for r in rows:
         if r["task"] != task:
             continue
-        run = ResolvedRun(task, Method(*(r[k] for k in STAGES)), r["seed"], {})
+        run = ResolvedRun(task, method_of(r), r["seed"], {})
         path = run_dir(out, run) / "trajectory.npz"
         episodes = curves.setdefault(method_name(r), [])
         if path.exists():

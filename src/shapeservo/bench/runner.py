@@ -1,6 +1,7 @@
 """One episode from names: build the stages (``shapeservo.builder``), run, write the results folder.
 
-Results land in ``OUT/<task>/<model>+<feature>+<controller>/seed<k>/``: metrics.json,
+Results land in ``OUT/<task>/<method.name>/seed<k>/`` (``<model>+<feature>+<controller>``, with
+``+track-<tracker>`` when there is a tracker): metrics.json,
 config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
 safety, zero commands, injected faults, tracebacks), errors.png, shape.png (start, goal and reached
 ground-truth shapes, when the task has them), funnel.png and keypoints.png (a funnel controller on
@@ -59,6 +60,7 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             build(run, "controller"),
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
+            tracker=build(run, "tracker"),
         )
         limits = audit.report()  # before the reset below restores the task's limits
         shapes = _start_and_reached(built)
@@ -89,7 +91,8 @@ def _finish(run: ResolvedRun, log: EpisodeLog, out: Path | None, tolerance: floa
     metrics = episode_metrics(log, 1.0 / run.configs["loop"].rate_hz, run.configs["metrics"])
     metrics["limits"] = limits
     metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
-                   controller=run.method.controller, seed=run.seed, faults_injected=len(injected or []))
+                   controller=run.method.controller, tracker=run.method.tracker, seed=run.seed,
+                   faults_injected=len(injected or []))
     if out is not None:
         write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [], shapes)
     return metrics

@@ -21,7 +21,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from shapeservo.bench.report import row_of, write_report
+from shapeservo.bench.report import method_name, row_of, write_report
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
@@ -59,9 +59,11 @@ def parse_names(text: str | None) -> list[str]:
 
 
 def plan_methods(tasks: Sequence[str], models: Sequence[str] = (), features: Sequence[str] = (),
-                 controllers: Sequence[str] = (), overrides: Sequence[str] = ()) -> Plan:
+                 controllers: Sequence[str] = (), overrides: Sequence[str] = (),
+                 trackers: Sequence[str | None] = ()) -> Plan:
     """(task, method) for every task and every combination of the named stages, in the order given;
-    an empty stage list is each task's own default (its paper's method). Duplicates are dropped.
+    an empty stage list is each task's own default (its paper's method), an empty tracker list (or
+    a None in it) no tracker. Duplicates are dropped.
 
     Every pair is resolved with ``overrides`` here, so a bad name or override raises ConfigError
     before any episode starts."""
@@ -69,10 +71,10 @@ def plan_methods(tasks: Sequence[str], models: Sequence[str] = (), features: Seq
         raise ConfigError("bench: no task named")
     plan: Plan = []
     for task in tasks:
-        for model, feature, controller in itertools.product(models or [None], features or [None],
-                                                            controllers or [None]):
+        for model, feature, controller, tracker in itertools.product(models or [None], features or [None],
+                                                                     controllers or [None], trackers or [None]):
             try:
-                method = Method(model, feature, controller).for_task(task)
+                method = Method(model, feature, controller, tracker=tracker).for_task(task)
             except UnknownName as exc:  # the task itself
                 raise ConfigError(f"bench: {exc}") from exc
             if (task, method) in plan:
@@ -99,7 +101,8 @@ def failed_metrics(job: Job, exc: BaseException) -> dict[str, Any]:
     task, method, seed, _, _ = job
     method = method.for_task(task)
     return {"task": task, "model": method.model, "feature": method.feature, "controller": method.controller,
-            "seed": seed, "success": False, "failure_reason": f"episode: {type(exc).__name__}: {exc}",
+            "tracker": method.tracker, "seed": seed, "success": False,
+            "failure_reason": f"episode: {type(exc).__name__}: {exc}",
             "traceback": "".join(traceback.format_exception(exc)), "latency_ms": {}}
 
 
@@ -182,7 +185,7 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     failures = out / "failures.txt"
     if crashed:
         failures.write_text("".join(
-            f"== {m['task']} {m['model']}+{m['feature']}+{m['controller']} seed {m['seed']}: {m['failure_reason']}\n"
+            f"== {m['task']} {method_name(m)} seed {m['seed']}: {m['failure_reason']}\n"
             f"{m['traceback']}\n" for m in crashed))
     else:
         failures.unlink(missing_ok=True)  # a stale one from an earlier sweep into the same folder

@@ -95,4 +95,4 @@ class DepthPerception:
         if len(points) < c.min_points:
             raise BadInput(f"perception: {len(points)} points after filtering, need {c.min_points}")
         points = resample(points, c.num_points, self._rng, c.jitter, c.sampling)
-        return PointCloud(points=points, frame="world", stamp=frame.stamp)
+        return PointCloud(points=points, frame="world", stamp=frame.stamp, viewpoint=frame.camera_position)

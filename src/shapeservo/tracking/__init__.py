@@ -1,1 +1,23 @@
 """Tracking: registration of clouds over time (CPD, 002 III), for perception that survives occlusion."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from shapeservo.types import PointCloud
+
+
+class Tracker(Protocol):
+    """The loop's optional stage between Perception and Feature (DESIGN.md).
+
+    ``reset(cloud)`` takes a sequence's first cloud as the reference; ``__call__(cloud)`` answers
+    every cloud of the sequence with a completed, correspondence-consistent one: point i is the
+    same material point in every answer, and parts the camera no longer sees are kept where the
+    tracker infers them. Both raise BadInput on an unusable cloud, and ``__call__`` raises BadInput
+    whose message says "lost track" when the registration has lost the object (the loop then sends
+    zero commands until it finds it again).
+    """
+
+    def reset(self, cloud: PointCloud) -> None: ...
+
+    def __call__(self, cloud: PointCloud) -> PointCloud: ...

@@ -35,7 +35,9 @@ class CPDTrackerConfig:
     width, smoothness weight and outlier share; max_step m: how far a material point moves between
     consecutive clouds at most; step m: how far it typically moves (a continuation's EM starts at
     the last fit's variance plus step^2, capped at max_step^2); lost m: an answer whose median
-    distance to the cloud exceeds this has lost the object; rank: the kernel eigenpairs the
+    distance to the cloud exceeds this plus the cloud's own point spacing (the median distance
+    from a point to its nearest neighbour: a sparse cloud lies farther from any point) has lost
+    the object; rank: the kernel eigenpairs the
     non-rigid step keeps (None: all); iterations, tolerance: each EM's limits. A restart's EM
     starts coarse and needs them tight: at tolerance 1e-3 it stops 5-10 mm short on a 20 cm sheet,
     so that a cloud reached by restart and the same cloud reached frame by frame disagree; at 1e-5
@@ -147,10 +149,12 @@ class CPDTracker:
                                   low_rank=None if c.rank is None else min(c.rank, len(reference)))
         except BadInput as exc:
             raise BadInput(f"cpd tracker: lost track ({exc})") from exc
-        distance = float(np.median(cKDTree(target).query(warped.moved)[0]))
-        if not distance <= c.lost:
+        tree = cKDTree(target)
+        distance = float(np.median(tree.query(warped.moved)[0]))
+        spacing = float(np.median(tree.query(target, k=2)[0][:, 1]))
+        if not distance <= c.lost + spacing:
             raise BadInput(f"cpd tracker: lost track, the registered reference lies {distance:.4f} m (median) "
-                           f"from the cloud, more than {c.lost} m")
+                           f"from the cloud, more than {c.lost} m beyond its point spacing {spacing:.4f} m")
         step = np.eye(4)
         step[:3, :3], step[:3, 3] = rigid.rotation, rigid.translation
         self._last = _Last(float(stamp), step @ start, rigid.sigma2)
@@ -158,4 +162,5 @@ class CPDTracker:
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """The reference moved onto ``cloud``, in its frame and with its stamp."""
-        return PointCloud(self.track(cloud.points, cloud.stamp).points, frame=cloud.frame, stamp=cloud.stamp)
+        return PointCloud(self.track(cloud.points, cloud.stamp).points, frame=cloud.frame, stamp=cloud.stamp,
+                          viewpoint=cloud.viewpoint)

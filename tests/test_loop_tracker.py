@@ -1,0 +1,138 @@
+"""The Tracker stage of the loop: its order (the goal's sequence, then the episode's), its output
+reaching the feature, its latency, a lost track as zero commands; and the names that select it
+(builder, bench plan, CLI)."""
+
+import numpy as np
+import pytest
+
+from shapeservo.bench.sweep import plan_methods
+from shapeservo.builder import Method, build, resolve
+from shapeservo.control.gain_servo import GainServo
+from shapeservo.errors import BadInput, ConfigError
+from shapeservo.loop import LoopConfig, run_episode
+from shapeservo.metrics import latency_table
+from shapeservo.models.broyden import BroydenJacobian
+from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
+from shapeservo.tracking.cpd_tracker import CPDTracker
+from shapeservo.types import PointCloud
+from tests.test_loop import EXPLORE, VertexFeature, make_task
+
+MARK = 0.125  # the recording tracker shifts every cloud by this in x: the feature must see it
+
+
+class RecordingTracker:
+    """Answers each cloud shifted by MARK in x; records resets and calls by the cloud's stamp;
+    loses track (BadInput) for the calls whose index ``lost`` admits."""
+
+    def __init__(self, lost=lambda i: False):
+        self.resets, self.calls, self.lost = [], [], lost
+
+    def reset(self, cloud):
+        self.resets.append((len(self.calls), cloud.stamp))
+
+    def __call__(self, cloud):
+        i = len(self.calls)
+        self.calls.append(cloud.stamp)
+        if self.lost(i):
+            raise BadInput("recording tracker: lost track")
+        return PointCloud(cloud.points + [MARK, 0.0, 0.0], frame=cloud.frame, stamp=cloud.stamp)
+
+
+class CloudCheckingFeature(VertexFeature):
+    """The vertex oracle, which also records the mean x of every cloud it is handed."""
+
+    def __init__(self):
+        super().__init__()
+        self.cloud_x = []
+
+    def __call__(self, percept):
+        self.cloud_x.append(float(percept.cloud.points[:, 0].mean()))
+        return super().__call__(percept)
+
+
+def run(tracker, feature=None, **loop):
+    task, plant = make_task()
+    cfg = LoopConfig(**{"explore_samples": EXPLORE, "explore_settle_s": 0.1, "return_settle_s": 0.1,
+                        "min_time_s": 10.0, **loop})
+    perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01))
+    log = run_episode(task, perception, feature or VertexFeature(), BroydenJacobian(), GainServo(), cfg,
+                      tracker=tracker)
+    return log, plant
+
+
+def test_the_goal_is_a_sequence_of_its_own_then_the_episode_starts_a_new_one():
+    tracker = RecordingTracker()
+    log, _ = run(tracker)
+    assert log.failure_reason is None
+    # reset on the goal's cloud (stamp 0, call 0), then on the exploration's first cloud (call 1)
+    assert tracker.resets[0] == (0, 0.0)
+    assert tracker.resets[1][0] == 1 and len(tracker.resets) == 2
+    # every live cloud after the goal's is tracked, in time order
+    live = tracker.calls[1:]
+    assert len(live) >= EXPLORE + 1 + len(log.t) - 1 and np.all(np.diff(live) > 0)
+
+
+def test_the_feature_reads_the_trackers_cloud_and_the_tracker_is_timed():
+    feature = CloudCheckingFeature()
+    log, _ = run(RecordingTracker(), feature=feature)
+    untracked = CloudCheckingFeature()
+    run(None, feature=untracked)
+    np.testing.assert_allclose(np.array(feature.cloud_x) - np.array(untracked.cloud_x), MARK, atol=1e-9)
+    assert "tracker" in log.latency_ms and np.all(np.isfinite(log.latency_ms["tracker"]))
+    table = latency_table(dict(log.latency_ms))
+    per_tick = sum(log.latency_ms[k] for k in ("perception", "tracker", "feature", "model", "control"))
+    assert table["pipeline"]["p95"] == pytest.approx(np.percentile(per_tick, 95))
+    assert "tracker" not in run(None)[0].latency_ms  # no tracker, no column
+
+
+def test_a_lost_track_gives_zero_commands_and_an_event_never_a_jump():
+    start = 2 + EXPLORE + 10  # the goal's call, the exploration's, the servo start's, then 9 servo ticks
+    tracker = RecordingTracker(lost=lambda i: start <= i < start + 5)
+    log, plant = run(tracker)
+    lost = np.isnan(log.s).any(axis=1)
+    assert lost.sum() == 5
+    np.testing.assert_array_equal(log.u[lost], 0.0)
+    assert sum("lost track" in text for _, text in log.events) == 5
+    assert all(np.all(np.isfinite(u)) for u in plant.sent)
+    # the first command after the loss is no larger than the commands around it (no catch-up jump)
+    after = np.flatnonzero(lost)[-1] + 1
+    assert np.linalg.norm(log.u[after]) <= np.linalg.norm(log.u[np.flatnonzero(lost)[0] - 1]) + 1e-9
+    assert log.failure_reason is None and log.gt_error[-1] < 1e-3
+
+
+def test_a_tracker_that_never_finds_the_object_ends_the_episode_as_bad_frames():
+    tracker = RecordingTracker(lost=lambda i: i > 1 + EXPLORE + 1)
+    log, plant = run(tracker, max_bad_frames=4)
+    assert log.failure_reason == "bad_frames"
+    assert plant.stops >= 1
+
+
+def test_a_tracker_returning_no_cloud_fails_the_episode_naming_it():
+    class Broken(RecordingTracker):
+        def __call__(self, cloud):
+            return cloud.points
+
+    log, plant = run(Broken())
+    assert log.failure_reason.startswith("goal/tracker") and plant.stops >= 1
+
+
+def test_the_cpd_tracker_runs_in_the_loop():
+    log, _ = run(CPDTracker())
+    assert log.failure_reason is None and log.gt_error[-1] < 1e-3
+
+
+def test_a_named_tracker_gets_its_config_its_folder_name_and_is_built():
+    plain = resolve("rope-reshape-v0", Method(), 0)
+    assert "tracker" not in plain.configs and build(plain, "tracker") is None
+    tracked = resolve("rope-reshape-v0", Method(tracker="cpd"), 0, ("tracker.points=120",))
+    assert tracked.configs["tracker"].points == 120
+    assert tracked.method.name == f"{plain.method.name}+track-cpd"
+    assert isinstance(build(tracked, "tracker"), CPDTracker)
+    with pytest.raises(ConfigError, match="no tracker stage"):
+        resolve("rope-reshape-v0", Method(), 0, ("tracker.points=120",))
+
+
+def test_a_bench_plan_runs_the_same_method_with_and_without_a_tracker():
+    plan = plan_methods(["rope-reshape-v0"], trackers=[None, "cpd"])
+    assert [m.tracker for _, m in plan] == [None, "cpd"]
+    assert plan[0][1].model == plan[1][1].model
