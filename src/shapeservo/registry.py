@@ -102,6 +102,11 @@ def _register_builtins() -> None:
     )
     for name, module, summary in (*_TASKS_000, *_TASKS_001):
         TASKS.register(name, module, summary)
+    TASKS.register(
+        "cloth-occluded-v0",
+        "shapeservo.tasks.cloth_occluded:ClothOccludedTask",
+        "a hanging cloth bent to a recorded shape while a moving box hides about 30 % of it (000 VI)",
+    )
     PERCEPTIONS.register(
         "depth",
         "shapeservo.perception.depth_pipeline:DepthPerception",

@@ -15,6 +15,7 @@ import numpy as np
 from shapeservo.errors import BadInput
 from shapeservo.sim.camera import CameraConfig, camera_xml
 from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, grasp_names, gripper_xml
+from shapeservo.sim.occluder import OccluderConfig, occluder_xml
 from shapeservo.sim.world import SimWorld
 
 OBJECT = "object"  # the flex name of every non-rope task's object: vertex bodies object_<i>
@@ -23,11 +24,13 @@ OBJECT = "object"  # the flex name of every non-rope task's object: vertex bodie
 @dataclass(frozen=True)
 class WorldConfig:
     """What every scene shares. solver: "Newton" (rods, blocks) or "CG" (cloth beyond a few hundred
-    vertices, 2.4-3x faster there, SIM_NOTES)."""
+    vertices, 2.4-3x faster there, SIM_NOTES). occluder: what hides part of the object from the
+    camera (``sim/occluder.py``; none by default)."""
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     timestep: float = 0.002
     solver: str = "Newton"
+    occluder: OccluderConfig = field(default_factory=OccluderConfig)
 
     def __post_init__(self) -> None:
         if self.solver not in ("Newton", "CG"):
@@ -73,7 +76,7 @@ def world_xml(name: str, cfg: WorldConfig, object_xml: str, robot: tuple[str, st
     <light pos="0 -1 2.5" dir="0 0.4 -1" directional="true"/>
     <geom name="floor" type="plane" size="2 2 0.1" rgba="0.75 0.75 0.75 1"/>
     {camera_xml(cfg.camera)}
-    {bodies}{props}
+    {bodies}{props}{occluder_xml(cfg.occluder)}
     {object_xml}
   </worldbody>
   <equality>{equalities}</equality>

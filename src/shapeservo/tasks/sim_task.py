@@ -19,6 +19,7 @@ from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import SimCamera
 from shapeservo.sim.grippers import pad_equalities
+from shapeservo.sim.occluder import OccludedCamera, Occluder
 from shapeservo.sim.scene import kick
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal
@@ -88,7 +89,13 @@ class SimTask:
         move_to(safe, self.start_q, self.config.goal.speed)
         hold(safe, self.config.start_settle_s)
         self._start_state = self.world.get_state()
+        occluder = self.config.occluder
+        if occluder.kind != "none":  # sized on the object at the start; the goal's frame clean unless asked
+            self.camera = OccludedCamera(self.camera, Occluder(self.world, self.camera, occluder, self.ground_truth()))
+            self.camera.occluder.active = occluder.goal
         self.goal = self.record_goal(safe, rng)
+        if isinstance(self.camera, OccludedCamera):
+            self.camera.occluder.active = True
         self.reset()
 
     def reachable_target(self, target: np.ndarray) -> np.ndarray:
