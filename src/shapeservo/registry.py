@@ -117,6 +117,11 @@ def _register_builtins() -> None:
         "shapeservo.tracking.cpd_tracker:CPDTracker",
         "the first cloud's points registered onto every cloud by rigid then non-rigid CPD (002 III)",
     )
+    TRACKERS.register(
+        "graph-tsdf",
+        "shapeservo.tracking.graph_tsdf:GraphTSDFTracker",
+        "deformation-graph ARAP tracking alternating with TSDF fusion: a completed surface (000 VI)",
+    )
     FEATURES.register(
         "rope-curve",
         "shapeservo.features.rope_curve:RopeCurveFeature",

@@ -1,0 +1,158 @@
+"""Paper 000's occlusion-removing front end (000 VI): deformation-graph tracking (VI-A) alternating
+with TSDF fusion (VI-B), as a Tracker stage of the loop.
+
+A reference surface lives in a canonical frame (the first cloud's). Each live cloud is answered in
+three steps:
+
+1. tracking: the graph (``tracking/graph.py``, eq. 6-7) moves the reference surface onto the live
+   cloud; the parts the camera does not see follow through the as-rigid-as-possible term;
+2. fusion: the live cloud, z-buffered into the depth image of a virtual camera at its viewpoint
+   (``tracking/fusion.py``), is integrated into the canonical TSDF volume through the estimated
+   deformation (eq. 8 and its weighted update): every voxel centre is warped into the live frame
+   and compared with the depth there; occluded voxels keep what earlier frames saw;
+3. the canonical surface is extracted by marching cubes and, every ``rebase_every`` clouds,
+   becomes the reference (the graph keeps its nodes and transforms); the reference as tracked onto
+   this cloud is the answer: the visible and the previously seen but now occluded parts together.
+
+Departures: the paper fuses the sensor's depth image; the loop hands trackers a segmented cloud
+(only the object's points), so the depth image is rendered from that cloud (which also keeps the
+background out of the volume). The answer's points are the surface's vertices, thinned to one per
+``output_voxel``; point i is not the same material point from one answer to the next (the surface
+grows as the volume fills), so this tracker suits features of the whole cloud (fpfh-pca), and the
+cpd tracker the point-wise ones. The answer lags the fusion by up to ``rebase_every`` - 1 clouds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from shapeservo.cloud_ops import estimate_normals, voxel_downsample
+from shapeservo.errors import BadInput
+from shapeservo.tracking.fusion import TSDFConfig, TSDFVolume, look_at_camera, zbuffer
+from shapeservo.tracking.graph import GraphConfig, GraphTracker
+from shapeservo.types import PointCloud, check_number
+
+MIN_SURFACE = 16  # vertices a surface needs to serve as the reference
+
+
+def _graph() -> GraphConfig:
+    return GraphConfig(max_distance=0.01, iterations=5)
+
+
+def _tsdf() -> TSDFConfig:
+    return TSDFConfig(margin=0.05)
+
+
+@dataclass(frozen=True)
+class GraphTSDFConfig:
+    """pixel_m: the virtual camera's pixel at the object's distance; splat_px: each point's splat
+    radius in pixels; normal_radius m, normal_neighbours: the live normals' neighbourhood (Open3D);
+    track_voxel m: the reference (and the answer) is the surface thinned to one point per cell of
+    this size; rebase_every: the fused surface becomes the reference every that many clouds (a
+    rebase costs about as much as a fit); band m: fusion updates the voxels within this of the
+    surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
+    settings (the graph's correspondences within 1 cm, 5 Gauss-Newton iterations per frame; the
+    volume 5 cm beyond the first cloud)."""
+
+    pixel_m: float = 0.004
+    splat_px: int = 1
+    normal_radius: float = 0.015
+    normal_neighbours: int = 30
+    track_voxel: float = 0.006
+    rebase_every: int = 5
+    band: float = 0.02
+    graph: GraphConfig = field(default_factory=_graph)
+    tsdf: TSDFConfig = field(default_factory=_tsdf)
+
+    def __post_init__(self) -> None:
+        for name in ("pixel_m", "normal_radius", "track_voxel", "band"):
+            check_number(f"graph-tsdf.{name}", getattr(self, name), above=0)
+        check_number("graph-tsdf.splat_px", self.splat_px, integer=True, at_least=0)
+        check_number("graph-tsdf.rebase_every", self.rebase_every, integer=True, at_least=1)
+        check_number("graph-tsdf.normal_neighbours", self.normal_neighbours, integer=True, at_least=3)
+
+
+class GraphTSDFTracker:
+    """``reset(cloud)`` starts the volume and the graph on ``cloud``; ``__call__(cloud)`` -> the
+    completed surface in the live frame. Clouds need their ``viewpoint``. Deterministic."""
+
+    config_class = GraphTSDFConfig
+
+    def __init__(self, cfg: GraphTSDFConfig | None = None) -> None:
+        self.cfg = cfg or GraphTSDFConfig()
+        self._graph = GraphTracker(self.cfg.graph)
+        self._volume: TSDFVolume | None = None
+        self._skin: tuple[np.ndarray, np.ndarray] | None = None  # the voxel centres' skinning (fixed nodes)
+        self.surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
+        self._clouds = 0  # answered since the reset
+
+    def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+        if not isinstance(cloud, PointCloud):
+            raise BadInput(f"graph-tsdf tracker: expected a PointCloud, got {type(cloud).__name__}")
+        if cloud.viewpoint is None:
+            raise BadInput("graph-tsdf tracker: the cloud has no viewpoint (the camera's optical centre)")
+        if len(cloud) < MIN_SURFACE:
+            raise BadInput(f"graph-tsdf tracker: {len(cloud)} points, need at least {MIN_SURFACE}")
+        return cloud.points, cloud.viewpoint
+
+    def _integrate(self, points: np.ndarray, viewpoint: np.ndarray, warped: np.ndarray | None = None,
+                   voxels: np.ndarray | None = None) -> np.ndarray:
+        """Fuse ``points`` seen from ``viewpoint`` into ``voxels`` (all when None) through their
+        ``warped`` centres (None: identity); the new canonical surface (P, 3)."""
+        assert self._volume is not None
+        intrinsics, pose = look_at_camera(viewpoint, points.mean(axis=0), points, self.cfg.pixel_m)
+        depth = zbuffer(points, intrinsics, pose, self.cfg.splat_px)
+        self._volume.integrate(depth, intrinsics, pose, warped, voxels=voxels)
+        surface, _ = self._volume.surface()
+        if len(surface) < MIN_SURFACE:
+            raise BadInput(f"graph-tsdf tracker: the fused surface has {len(surface)} vertices, need {MIN_SURFACE}")
+        return surface
+
+    def reset(self, cloud: PointCloud) -> None:
+        """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
+        points, viewpoint = self._checked(cloud)
+        self._volume = TSDFVolume.around(points, self.cfg.tsdf)
+        try:
+            surface = self._integrate(points, viewpoint, None)
+        except BadInput:
+            self._volume = None
+            raise
+        self._graph.reset(voxel_downsample(surface, self.cfg.track_voxel))
+        self._skin = self._graph.graph.skinning(self._volume.centres())
+        self.surface = surface
+        self._clouds = 0
+
+    def _band(self) -> np.ndarray:
+        """Flat indices of the voxels within ``band`` of the canonical surface (a cube around each)."""
+        assert self._volume is not None
+        volume = self._volume
+        shape = np.array(volume.shape)
+        cells = np.clip(((self.surface - volume.lower) / volume.voxel).astype(int), 0, shape - 1)
+        near = np.zeros(volume.shape, dtype=bool)
+        near[tuple(cells.T)] = True
+        reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
+        return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
+
+    def __call__(self, cloud: PointCloud) -> PointCloud:
+        """Track, fuse, extract (module docstring); the reference, a completed surface, in the live
+        frame. BadInput on a bad cloud or a lost track (the state then stands)."""
+        if self._volume is None or self._skin is None:
+            raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
+        points, viewpoint = self._checked(cloud)
+        c = self.cfg
+        normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
+        fit = self._graph.fit(points, normals)
+        rotations, translations = self._graph.state
+        voxels = self._band()
+        idx, weights = self._skin
+        warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
+                                        skin=(idx[voxels], weights[voxels]))
+        self.surface = self._integrate(points, viewpoint, warped, voxels)
+        self._clouds += 1
+        if self._clouds % c.rebase_every == 0:
+            self._graph.rebase(voxel_downsample(self.surface, c.track_voxel))
+        return PointCloud(fit.warped, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
+

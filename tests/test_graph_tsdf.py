@@ -1,0 +1,124 @@
+"""The graph-tsdf tracker (000 VI) on clouds of a known surface: a still scene stays put, a rigid
+motion is followed, a hidden band is completed from what was seen before, bad clouds and a lost
+track are typed errors that keep the state."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from shapeservo.errors import BadInput
+from shapeservo.registry import TRACKERS
+from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
+from shapeservo.types import PointCloud
+
+VIEWPOINT = np.array([0.0, -0.6, 0.8])
+HALF = (0.1, 0.075)  # the sheet's half-width (x) and half-height (z), m
+
+
+def bend(u, v, amount):
+    """y of a hanging sheet bowed by ``amount`` m at its middle column (0 at the side edges)."""
+    return amount * np.cos(np.pi * u / (2 * HALF[0])) + 0.005 * (v / HALF[1]) ** 2
+
+
+def sheet(amount=0.0, n=2048, seed=0, offset=(0.0, 0.0, 0.0)):
+    """(n, 3) random points on the sheet, centred at (0, 0, 0.75) plus ``offset``."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(-HALF[0], HALF[0], n), rng.uniform(-HALF[1], HALF[1], n)
+    return np.c_[u, bend(u, v, amount), v + 0.75] + offset
+
+
+def truth(amount=0.0, offset=(0.0, 0.0, 0.0), m=150):
+    u, v = (g.ravel() for g in np.meshgrid(np.linspace(-HALF[0], HALF[0], m), np.linspace(-HALF[1], HALF[1], m)))
+    return np.c_[u, bend(u, v, amount), v + 0.75] + offset
+
+
+def cloud(points, stamp, viewpoint=VIEWPOINT):
+    return PointCloud(points, stamp=stamp, viewpoint=viewpoint)
+
+
+def distance_to(surface, points):
+    return cKDTree(surface).query(points)[0]
+
+
+def test_it_is_registered_and_its_config_checks_its_fields():
+    assert isinstance(TRACKERS.factory("graph-tsdf")(), GraphTSDFTracker)
+    for bad in ({"pixel_m": 0.0}, {"splat_px": -1}, {"rebase_every": 0}, {"band": -0.01}, {"normal_neighbours": 2}):
+        with pytest.raises(BadInput):
+            GraphTSDFConfig(**bad)
+
+
+def test_a_still_scene_stays_put_on_the_surface():
+    tracker = GraphTSDFTracker()
+    tracker.reset(cloud(sheet(0.02, seed=0), 0.0))
+    for k in range(1, 7):
+        out = tracker(cloud(sheet(0.02, seed=k), 0.1 * k))
+    reference = tracker._graph.reference  # the canonical surface barely moves (nodes' local twists aside)
+    assert np.linalg.norm(tracker._graph.warp(reference) - reference, axis=1).max() < 0.0025  # half a voxel
+    d = distance_to(truth(0.02), out.points)
+    assert d.mean() < 0.001 and np.percentile(d, 95) < 0.003 and d.max() < 0.01  # the worst: splats past the edges
+    assert out.viewpoint is not None and out.stamp == pytest.approx(0.6)
+    # the answer covers the sheet: every point of the truth has an answer within 8 mm (its spacing is 6 mm)
+    assert distance_to(out.points, truth(0.02)).max() < 0.008
+
+
+def test_a_rigid_motion_is_followed():
+    tracker = GraphTSDFTracker()
+    tracker.reset(cloud(sheet(0.02), 0.0))
+    step = np.array([0.003, 0.001, -0.002])
+    for k in range(1, 8):
+        out = tracker(cloud(sheet(0.02, seed=k, offset=k * step), 0.1 * k))
+    d = distance_to(truth(0.02, offset=7 * step), out.points)
+    assert d.mean() < 0.002
+    # and covers it: the sheet's edges came along (in-plane motion is what point-to-plane alone misses)
+    assert distance_to(out.points, truth(0.02, offset=7 * step)).max() < 0.008  # the answer's spacing is 6 mm
+
+
+def test_a_band_hidden_after_it_was_seen_is_completed_while_the_sheet_bends():
+    tracker = GraphTSDFTracker()
+    tracker.reset(cloud(sheet(0.0), 0.0))
+
+    def band(p):  # 30 % of the width, hidden from the third cloud on
+        return np.abs(p[:, 0] - 0.03) < 0.03
+
+    for k in range(1, 13):
+        amount = 0.002 * k  # bows by 2.4 cm in all
+        points = sheet(amount, seed=k)
+        if k >= 3:
+            points = points[~band(points)]
+        out = tracker(cloud(points, 0.1 * k))
+    surface = truth(0.024)
+    inside = band(out.points)
+    assert inside.sum() > 100  # the hidden band is in the answer
+    hidden_error = distance_to(surface, out.points[inside])
+    assert hidden_error.mean() < 0.004, hidden_error.mean()
+    assert distance_to(surface, out.points[~inside]).mean() < 0.0015
+    assert distance_to(out.points, surface[band(surface)]).max() < 0.008  # the band is covered
+
+
+def test_bad_clouds_are_typed_errors_and_a_lost_track_keeps_the_state():
+    tracker = GraphTSDFTracker()
+    with pytest.raises(BadInput, match="no reference"):
+        tracker(cloud(sheet(), 0.0))
+    with pytest.raises(BadInput, match="viewpoint"):
+        tracker.reset(PointCloud(sheet(), stamp=0.0))
+    with pytest.raises(BadInput, match="points"):
+        tracker.reset(cloud(sheet()[:5], 0.0))
+    with pytest.raises(BadInput):
+        tracker.reset(cloud(np.zeros((0, 3)), 0.0))
+    tracker.reset(cloud(sheet(), 0.0))
+    before = tracker(cloud(sheet(seed=1), 0.1))
+    with pytest.raises(BadInput, match="lost track"):
+        tracker(cloud(sheet(seed=2, offset=(0.3, 0.0, 0.0)), 0.2))
+    after = tracker(cloud(sheet(seed=3), 0.3))
+    assert distance_to(truth(), after.points).mean() < 0.001
+    assert len(after) >= 0.9 * len(before)
+
+
+def test_the_same_clouds_give_the_same_answers():
+    answers = []
+    for _ in range(2):
+        tracker = GraphTSDFTracker()
+        tracker.reset(cloud(sheet(0.01), 0.0))
+        answers.append([tracker(cloud(sheet(0.01 + 0.002 * k, seed=k), 0.1 * k)).points for k in range(1, 4)])
+    for a, b in zip(*answers):
+        np.testing.assert_array_equal(a, b)
