@@ -91,3 +91,12 @@ class SimWorld:
         m = self.model
         start = m.flex_vertadr[flex_id]
         return self.data.flexvert_xpos[start : start + m.flex_vertnum[flex_id]].copy()
+
+    def flex_triangles(self, flex_id: int = 0) -> np.ndarray:
+        """(T, 3) vertex indices (into ``flex_vertices``) of each triangle of a 2-d flex (a shell)."""
+        m = self.model
+        if int(m.flex_dim[flex_id]) != 2:
+            raise BadInput(f"flex {flex_id} has dimension {int(m.flex_dim[flex_id])}; triangles need a 2-d flex")
+        start, count = m.flex_elemdataadr[flex_id], m.flex_elemnum[flex_id]
+        return m.flex_elem[start: start + 3 * count].reshape(count, 3).copy()
+

@@ -39,7 +39,12 @@ MIN_SURFACE = 16  # vertices a surface needs to serve as the reference
 
 
 def _graph() -> GraphConfig:
-    return GraphConfig(max_distance=0.01, iterations=5)
+    """000's lambda_reg = 30 balances a data term over a dense depth image (some 10^4 to 10^5 points
+    on the object); ours sums over about 10^3 (the surface thinned to 6 mm), so the same balance is
+    lambda_reg = 1 (on cloth-occluded-v0's swinging cloth, 30 lets the visible part lag by 7-9 mm
+    within 25 frames, 1 by 2 mm). The point-to-point weight 1 and 10 iterations a frame keep up with
+    motions along the surface (at 0.1 and 5 the answer slid 3 mm behind a 3.7 mm-per-frame shift)."""
+    return GraphConfig(max_distance=0.01, iterations=10, lambda_reg=1.0, lambda_point=1.0)
 
 
 def _tsdf() -> TSDFConfig:
@@ -54,7 +59,7 @@ class GraphTSDFConfig:
     this size; rebase_every: the fused surface becomes the reference every that many clouds (a
     rebase costs about as much as a fit); band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
-    settings (the graph's correspondences within 1 cm, 5 Gauss-Newton iterations per frame; the
+    settings (``_graph``: correspondences within 1 cm, 10 Gauss-Newton iterations per frame; the
     volume 5 cm beyond the first cloud)."""
 
     pixel_m: float = 0.004

@@ -1,0 +1,178 @@
+"""Occlusion-robust perception on a deforming cloth (issue 9; 000 VI, Fig. 8): the raw, the cpd-tracked
+and the graph-tsdf-completed clouds against the ground-truth surface, on the visible and the occluded
+parts, frame by frame, and each tracker's time per frame.
+
+cloth-occluded-v0's cloth (``--occluder mask``: 000 Fig. 8's synthetic mask; ``body``: the box) is
+swung by its grippers along a smooth seeded path (10 Hz frames, 2048-point clouds). The occluder
+stays away for the first ``--clear`` frames (the trackers see the whole cloth once, as the loop's
+exploration does), then hides 30 % of the cloth's width, sweeping across it. Errors are distances
+(mm) from each cloud point to the cloth's rendered surface (the flex mid-surface moved by its
+radius toward the camera, sampled densely); a point is on the occluded part when the occluder hides
+where it projects. Coverage: the share of the occluded ground-truth surface with a cloud point
+within 5 mm (a cloud that leaves the part out gets no error there, and no coverage).
+
+    python benchmarks/occlusion_tracking.py [--frames 150] [--seed 0] [--occluder mask] \
+        [--out results/bench/occlusion]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from shapeservo.builder import Method, build, resolve  # noqa: E402
+from shapeservo.robots.safety import Safety  # noqa: E402
+from shapeservo.tracking.cpd_tracker import CPDTracker  # noqa: E402
+from shapeservo.tracking.graph_tsdf import GraphTSDFTracker  # noqa: E402
+
+COVERED_M = 0.005
+CLOUDS = ("raw", "cpd", "graph-tsdf")
+
+
+def surface_samples(vertices: np.ndarray, triangles: np.ndarray, radius: float, viewpoint: np.ndarray,
+                    per_edge: int = 16) -> np.ndarray:
+    """(S, 3) points on the mesh ``vertices`` (V, 3), ``triangles`` (T, 3), every triangle sampled on a
+    barycentric grid of ``per_edge`` steps and moved by ``radius`` along its normal toward ``viewpoint``."""
+    i, j = np.meshgrid(np.arange(per_edge + 1), np.arange(per_edge + 1), indexing="ij")
+    keep = i + j <= per_edge
+    bary = np.c_[i[keep], j[keep], per_edge - i[keep] - j[keep]] / per_edge  # (B, 3)
+    corners = vertices[triangles]  # (T, 3, 3)
+    points = np.einsum("bc,tcd->tbd", bary, corners)  # (T, B, 3)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    facing = np.sign(np.einsum("td,td->t", normal, viewpoint - corners.mean(axis=1)))
+    return (points + (radius * facing)[:, None, None] * normal[:, None, :]).reshape(-1, 3)
+
+
+def hidden(points: np.ndarray, occluder: Any, camera: Any, t: float) -> np.ndarray:
+    """(N,) whether the occluder hides where each of ``points`` (N, 3) projects at time ``t``."""
+    pose = camera.pose()
+    cam = (points - pose[:3, 3]) @ pose[:3, :3]
+    k, band = camera.intrinsics, occluder.band
+    u, v = k.fx * cam[:, 0] / cam[:, 2] + k.cx, k.fy * cam[:, 1] / cam[:, 2] + k.cy
+    return (np.abs(u - occluder.centre(t)) <= band.width / 2) & (v >= band.v_low - 2) & (v <= band.v_high + 2)
+
+
+def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
+    """(frames, 6) gripper velocities: a seeded sum of two sines per axis, at most ``speed`` m/s."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[:, None] * dt
+    f, phase = rng.uniform(0.05, 0.2, (2, 6)), rng.uniform(0, 2 * np.pi, (2, 6))
+    u = np.sin(2 * np.pi * f[0] * t + phase[0]) + 0.5 * np.sin(2 * np.pi * f[1] * t + phase[1])
+    u[:, 3:] *= -1  # the grippers swing in opposite phases: the cloth bends and twists
+    return speed * u / 1.5
+
+
+def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict[str, Any]:
+    overrides = (f"occluder.kind={occluder}",)
+    resolved = resolve("cloth-occluded-v0", Method(), seed, overrides)
+    task = build(resolved, "task")
+    perception = build(resolved, "perception")
+    trackers = {"cpd": CPDTracker(), "graph-tsdf": GraphTSDFTracker()}
+    rows: list[dict[str, Any]] = []
+    try:
+        task.reset()
+        perception.reset(task.object_info)
+        robot, camera, occ = Safety(task.robot), task.camera, task.camera.occluder
+        triangles, radius = task.world.flex_triangles(0), task.config.object.radius
+        dt = 1.0 / resolved.configs["loop"].rate_hz
+        for k, u in enumerate(tqdm(path(frames, dt, speed, seed), desc="frames", unit="frame")):
+            occ.active = k >= clear
+            frame = camera.capture()
+            cloud = perception(frame)
+            clouds, ms = {"raw": cloud.points}, {}
+            for name, tracker in trackers.items():
+                t0 = time.perf_counter()
+                if k == 0:
+                    tracker.reset(cloud)
+                clouds[name] = tracker(cloud).points
+                ms[name] = (time.perf_counter() - t0) * 1e3
+            truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
+            truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
+            tree = cKDTree(truth)
+            row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
+                                   "points": {n: len(c) for n, c in clouds.items()}}
+            for name, points in clouds.items():
+                d = tree.query(points)[0]
+                part = hidden(points, occ, camera, frame.stamp) if occ.active else np.zeros(len(points), bool)
+                reach = cKDTree(points).query(truth[truth_hidden])[0] if truth_hidden.any() else np.zeros(0)
+                row[name] = {"visible_mm": float(d[~part].mean() * 1e3) if (~part).any() else None,
+                             "occluded_mm": float(d[part].mean() * 1e3) if part.any() else None,
+                             "all_mm": float(d.mean() * 1e3),
+                             "occluded_coverage": float((reach < COVERED_M).mean()) if len(reach) else None}
+            rows.append(row)
+            robot.apply(u, dt)
+    finally:
+        task.close()
+    return {"frames": rows, "seed": seed, "occluder": occluder, "clear_frames": clear,
+            "perception_points": resolved.configs["perception"].num_points}
+
+
+def summary(result: dict[str, Any]) -> dict[str, Any]:
+    """Per cloud: the mean over the occluded frames of each error and coverage; per tracker its
+    median and p95 time per frame and the frames per second of its median."""
+    rows = [r for r in result["frames"] if r["occluded"]]
+    out: dict[str, Any] = {"occluded_frames": len(rows)}
+    for name in CLOUDS:
+        values = {key: [r[name][key] for r in rows if r[name][key] is not None]
+                  for key in ("visible_mm", "occluded_mm", "occluded_coverage")}
+        out[name] = {key: (float(np.mean(v)) if v else None) for key, v in values.items()}
+        out[name]["occluded_mm_p95_over_frames"] = (float(np.percentile(values["occluded_mm"], 95))
+                                                    if values["occluded_mm"] else None)
+    for name in ("cpd", "graph-tsdf"):
+        ms = np.array([r["ms"][name] for r in result["frames"][1:]])
+        out[name].update(ms_p50=float(np.median(ms)), ms_p95=float(np.percentile(ms, 95)),
+                         fps_p50=float(1e3 / np.median(ms)))
+    return out
+
+
+def figure(result: dict[str, Any], path: Path) -> None:
+    """000 Fig. 8's bottom row: each cloud's error against the frame, on the visible and occluded parts."""
+    rows = result["frames"]
+    frame = [r["frame"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    for ax, key, title in zip(axes, ("visible_mm", "occluded_mm"), ("visible part", "occluded part")):
+        for name in CLOUDS:
+            ax.plot(frame, [np.nan if r[name][key] is None else r[name][key] for r in rows], label=name)
+        ax.axvline(result["clear_frames"], color="0.5", ls=":", lw=1)
+        ax.set(title=title, xlabel="frame (10 Hz)")
+    axes[0].set_ylabel("mean distance to the ground-truth surface [mm]")
+    axes[1].legend()
+    fig.suptitle(f"cloth-occluded-v0, {result['occluder']} occluder from frame {result['clear_frames']}, "
+                 f"seed {result['seed']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=150)
+    parser.add_argument("--clear", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--occluder", default="mask", choices=("mask", "body"))
+    parser.add_argument("--speed", type=float, default=0.03, help="m/s, the grippers' top speed on the path")
+    parser.add_argument("--out", type=Path, default=Path("results/bench/occlusion"))
+    args = parser.parse_args()
+    result = run(args.frames, args.clear, args.seed, args.occluder, args.speed)
+    result["summary"] = summary(result)
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = f"{args.occluder}_seed{args.seed}"
+    (args.out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    figure(result, args.out / f"{name}.png")
+    print(json.dumps(result["summary"], indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""docs/benchmarks.md's table of 001's tasks with tracked keypoints, from the episodes' metrics.json.
+
+Reads every ``<task>/<method>/seed<k>/metrics.json`` under the folders given (one sweep, or a sweep
+split over several runs: a later folder's episode replaces an earlier one of the same task, model
+and seed) and prints one markdown row per task and model, in the order of ``--tasks`` and ``--models``: successes, t_s (the feature
+error's settling time, over the successful episodes that settled), e-bar (steady-state total
+keypoint error), the ground-truth error at the end, funnel violations, the feature's p95 latency
+(median over the episodes) and the failed seeds.
+
+    python benchmarks/paper001_tracked_table.py results/bench/001-tracked results/bench/001-tracked-scarf
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shapeservo.bench.report import stats
+
+HEADER = ("| task | model | success | t_s [s] | e-bar of the tracker's keypoints [mm] | ground-truth error at the end "
+          "[mm] | funnel violations [ticks], mean (max) | feature p95 [ms], median over episodes | failed seeds |")
+
+
+def mean_std(values: list[Any], scale: float = 1.0) -> str:
+    s = stats(values)
+    if not s["n"]:
+        return "- (n=0)"
+    text = f"{s['mean'] * scale:.2f} ± {s['std'] * scale:.2f}"
+    return text if s["n"] == len(values) else f"{text} (n={s['n']})"
+
+
+def row(task: str, model: str, episodes: list[dict[str, Any]]) -> str:
+    ok = [m for m in episodes if m["success"]]
+    t_s = [m["settling_time_s"] for m in ok]
+    gt = [m["final_gt_error_m"] for m in episodes]
+    violations = [m.get("funnel_violations") or 0 for m in episodes]
+    feature_p95 = [m["latency_ms"]["feature"]["p95"] for m in episodes if m["latency_ms"].get("feature")]
+    failed = ",".join(str(m["seed"]) for m in sorted(episodes, key=lambda m: m["seed"]) if not m["success"])
+    gt_stats = stats(gt)
+    return (f"| {task} | {model} | {len(ok)}/{len(episodes)} | {mean_std(t_s) if ok else '- (n=0)'} "
+            f"| {mean_std([m.get('steady_state_total_point_error_m') for m in episodes], 1e3)} "
+            f"| {mean_std(gt, 1e3)} (max {gt_stats['max'] * 1e3:.1f}) "
+            f"| {np.mean(violations):.0f} (max {max(violations)}) | {np.median(feature_p95):.0f} | {failed or '-'} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("folders", nargs="+", type=Path)
+    parser.add_argument("--tasks", default="sponge-shape-v0,rope-docking-v0,scarf-dressing-v0")
+    parser.add_argument("--models", default="fuzzy,broyden,enn")
+    args = parser.parse_args()
+    episodes: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for folder in args.folders:
+        for path in sorted(folder.glob("*/*/seed*/metrics.json")):
+            metrics = json.loads(path.read_text())
+            episodes[(metrics["task"], metrics["model"], metrics["seed"])] = metrics
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for (task, model, _), metrics in episodes.items():
+        groups[(task, model)].append(metrics)
+    print(HEADER)
+    print("|---" * 9 + "|")
+    for task in args.tasks.split(","):
+        for model in args.models.split(","):
+            if groups.get((task, model)):
+                print(row(task, model, groups[(task, model)]))
+
+
+if __name__ == "__main__":
+    main()
