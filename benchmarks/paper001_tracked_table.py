@@ -2,10 +2,10 @@
 
 Reads every ``<task>/<method>/seed<k>/metrics.json`` under the folders given (one sweep, or a sweep
 split over several runs: a later folder's episode replaces an earlier one of the same task, model
-and seed) and prints one markdown row per task and model, in the order of ``--tasks`` and ``--models``: successes, t_s (the feature
-error's settling time, over the successful episodes that settled), e-bar (steady-state total
-keypoint error), the ground-truth error at the end, funnel violations, the feature's p95 latency
-(median over the episodes) and the failed seeds.
+and seed) and prints one markdown row per task and model, in the order of ``--tasks`` and
+``--models``: successes, t_s (the feature error's settling time, over the successful episodes that
+settled), e-bar (steady-state total keypoint error), the ground-truth error at the end, funnel
+violations, the feature's p95 latency (median over the episodes) and the failed seeds.
 
     python benchmarks/paper001_tracked_table.py results/bench/001-tracked results/bench/001-tracked-scarf
 """
