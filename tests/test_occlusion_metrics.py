@@ -1,0 +1,63 @@
+"""The definitions behind benchmarks/occlusion_tracking.py's table, on constructed cases: the ground-
+truth surface samples, which points the occluder hides, and the summary over occluded frames."""
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from shapeservo.sim.occluder import Band
+from shapeservo.types import CameraIntrinsics
+
+# by path: an installed package named "benchmarks" (a dependency's) shadows the folder
+_SPEC = importlib.util.spec_from_file_location(
+    "occlusion_tracking", Path(__file__).parents[1] / "benchmarks" / "occlusion_tracking.py")
+occlusion_tracking = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(occlusion_tracking)
+hidden, summary = occlusion_tracking.hidden, occlusion_tracking.summary
+surface_samples = occlusion_tracking.surface_samples
+
+
+def test_surface_samples_cover_each_triangle_moved_by_the_radius_toward_the_viewpoint():
+    vertices = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    samples = surface_samples(vertices, np.array([[0, 1, 2]]), radius=0.003, viewpoint=np.array([0.2, 0.2, 5.0]),
+                              per_edge=4)
+    assert len(samples) == 15  # (4 + 1)(4 + 2) / 2 barycentric grid points
+    np.testing.assert_allclose(samples[:, 2], 0.003)
+    assert np.all(samples[:, :2] >= -1e-12) and np.all(samples[:, :2].sum(axis=1) <= 1 + 1e-12)
+    below = surface_samples(vertices, np.array([[0, 2, 1]]), 0.003, np.array([0.2, 0.2, -5.0]), per_edge=4)
+    np.testing.assert_allclose(below[:, 2], -0.003)  # the winding does not matter, the viewpoint does
+
+
+def test_a_point_is_hidden_where_it_projects_into_the_band():
+    intrinsics = CameraIntrinsics(100, 80, 100.0, 100.0, 49.5, 39.5)
+    camera = SimpleNamespace(intrinsics=intrinsics, pose=lambda: np.eye(4))  # looking along +z from the origin
+    occluder = SimpleNamespace(band=Band(u_mid=50.0, u_amplitude=20.0, width=10.0, v_low=20.0, v_high=60.0),
+                               centre=lambda t: 50.0 + 20.0 * t)
+    # columns u = 100 x / z + 49.5: x = 0 -> 49.5, x = 0.1 -> 59.5 (at z = 1)
+    points = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.3, 1.0], [0.1, 0.0, 2.0]])
+    np.testing.assert_array_equal(hidden(points, occluder, camera, 0.0), [True, False, False, True])
+    np.testing.assert_array_equal(hidden(points, occluder, camera, 0.5), [False, True, False, False])
+
+
+def test_the_summary_averages_over_occluded_frames_only():
+    def cloud(visible, occluded, coverage):
+        return {"visible_mm": visible, "occluded_mm": occluded, "occluded_coverage": coverage}
+
+    frames = [
+        {"occluded": False, "ms": {"cpd": 10.0, "graph-tsdf": 50.0},
+         "raw": cloud(9.0, None, None), "cpd": cloud(9.0, None, None), "graph-tsdf": cloud(9.0, None, None)},
+        {"occluded": True, "ms": {"cpd": 20.0, "graph-tsdf": 40.0},
+         "raw": cloud(1.0, None, 0.0), "cpd": cloud(2.0, 4.0, 0.5), "graph-tsdf": cloud(2.0, 6.0, 1.0)},
+        {"occluded": True, "ms": {"cpd": 30.0, "graph-tsdf": 60.0},
+         "raw": cloud(3.0, None, 0.0), "cpd": cloud(2.0, None, 0.0), "graph-tsdf": cloud(4.0, 2.0, 0.5)},
+    ]
+    s = summary({"frames": frames})
+    assert s["occluded_frames"] == 2
+    assert s["raw"]["visible_mm"] == 2.0 and s["raw"]["occluded_mm"] is None
+    assert s["cpd"]["occluded_mm"] == 4.0 and s["cpd"]["occluded_coverage"] == 0.25
+    assert s["graph-tsdf"]["occluded_mm"] == 4.0 and s["graph-tsdf"]["visible_mm"] == 3.0
+    # times over every frame after the first (the first includes the reset)
+    assert s["graph-tsdf"]["ms_p50"] == 50.0 and s["graph-tsdf"]["fps_p50"] == pytest.approx(20.0)
