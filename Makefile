@@ -48,6 +48,8 @@ bench: $(STAMP)
 	$(BIN)/shapeservo perf > results/bench/perf.json
 	$(BIN)/python benchmarks/faults.py --seeds 300-304 --out results/bench/faults
 	$(BIN)/python benchmarks/fpfh_noise.py --out results/bench/fpfh_noise.json
+	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder mask --out results/bench/occlusion
+	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder body --out results/bench/occlusion
 
 # paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
 bench-000: $(STAMP)
@@ -69,6 +71,7 @@ bench-001: $(STAMP)
 	$(BIN)/shapeservo bench --task $(TASKS_001) --models fuzzy,broyden,enn --controller ppc \
 		--feature keypoints-tracked --seeds 0-9 --workers 2 --out results/bench/001-tracked
 	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
+	$(BIN)/python benchmarks/paper001_tracked_table.py results/bench/001-tracked
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
