@@ -18,15 +18,17 @@ MAX_COORDINATE = 1e6
 MAX_VOXELS_PER_AXIS = 2**30
 
 
-def _checked_points(points: np.ndarray, op: str) -> np.ndarray:
-    """``points`` as a float64 (N, 3) array; BadInput naming ``op`` unless every coordinate is
-    finite with |x| <= MAX_COORDINATE m."""
+def checked_points(points: np.ndarray, op: str, minimum: int = 0) -> np.ndarray:
+    """``points`` as a float64 (N, 3) array; BadInput naming ``op`` unless N >= ``minimum`` and
+    every coordinate is finite with |x| <= MAX_COORDINATE m."""
     try:
         pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise BadInput(f"{op}: points cannot be read as a float array ({exc})") from exc
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise BadInput(f"{op}: points must have shape (N, 3), got {pts.shape}")
+    if len(pts) < minimum:
+        raise BadInput(f"{op}: {len(pts)} points, need at least {minimum}")
     if pts.size and not np.all(np.abs(pts) <= MAX_COORDINATE):
         bad = pts[~np.all(np.abs(pts) <= MAX_COORDINATE, axis=1)][0]
         raise BadInput(f"{op}: coordinates must be finite and within {MAX_COORDINATE:g} m, got a point {bad}")
@@ -44,7 +46,7 @@ def remove_statistical_outliers(points: np.ndarray, neighbours: int = 20, std_ra
     """
     check_number("outlier filter: neighbours", neighbours, integer=True, at_least=1)
     check_number("outlier filter: std_ratio", std_ratio, above=0)
-    points = _checked_points(points, "outlier filter")
+    points = checked_points(points, "outlier filter")
     if len(points) <= neighbours:
         return points
     _, kept = _o3d_cloud(points).remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
@@ -54,7 +56,7 @@ def remove_statistical_outliers(points: np.ndarray, neighbours: int = 20, std_ra
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """(N, 3) -> (M, 3): the centroid of the points in every occupied ``voxel`` m cell."""
     check_number("voxel size", voxel, above=0)
-    points = _checked_points(points, "voxel grid")
+    points = checked_points(points, "voxel grid")
     if len(points) == 0:
         return points
     extent = float(np.max(np.ptp(points, axis=0)))
@@ -71,8 +73,8 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
     three neighbours gets Open3D's default (0, 0, 1), flipped likewise."""
     check_number("normals: radius", radius, above=0)
     check_number("normals: max_nn", max_nn, integer=True, at_least=3)
-    points = _checked_points(points, "normals")
-    camera = _checked_points(np.atleast_2d(towards), "normals: towards")
+    points = checked_points(points, "normals")
+    camera = checked_points(np.atleast_2d(towards), "normals: towards")
     if camera.shape != (1, 3):
         raise BadInput(f"normals: towards must be one position (3,), got shape {np.shape(towards)}")
     if len(points) == 0:

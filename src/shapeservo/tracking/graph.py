@@ -69,7 +69,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from shapeservo.cloud_ops import farthest_point_indices
+from shapeservo.cloud_ops import checked_points, farthest_point_indices
 from shapeservo.errors import BadInput
 from shapeservo.tracking.cpd import one_blas_thread
 from shapeservo.types import check_number
@@ -121,21 +121,6 @@ class GraphConfig:
         check_number("graph.tolerance", self.tolerance, at_least=0)
 
 
-def _points(name: str, value: np.ndarray, minimum: int) -> np.ndarray:
-    """``value`` as a float64 (N, 3) array of finite points, N >= minimum; BadInput naming ``name``."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise BadInput(f"{name}: cannot be read as a float array ({exc})") from exc
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise BadInput(f"{name}: expected shape (N, 3), got {arr.shape}")
-    if len(arr) < minimum:
-        raise BadInput(f"{name}: {len(arr)} points, need at least {minimum}")
-    if not np.all(np.isfinite(arr)):
-        raise BadInput(f"{name}: contains non-finite values")
-    return arr
-
-
 def _transforms(rotations: np.ndarray, translations: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     """rotations (K, 3, 3) and translations (K, 3) as finite float64 arrays; BadInput otherwise."""
     R = np.asarray(rotations, dtype=np.float64)
@@ -182,7 +167,7 @@ class DeformationGraph:
     @classmethod
     def from_points(cls, points: np.ndarray, cfg: GraphConfig) -> DeformationGraph:
         """The graph of min(cfg.nodes, distinct points) nodes on ``points`` (M, 3), M >= 4 distinct."""
-        pts = _points("deformation graph: reference", points, MIN_POINTS)
+        pts = checked_points(points, "deformation graph: reference", MIN_POINTS)
         distinct = len(np.unique(pts, axis=0))
         if distinct < MIN_POINTS:
             raise BadInput(f"deformation graph: the reference has {distinct} distinct points, need {MIN_POINTS}")
@@ -203,7 +188,7 @@ class DeformationGraph:
     def skinning(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """S(p) and w_k of eq. (6) for ``points`` (P, 3): (P, k) node indices, nearest first, and
         (P, k) weights exp(-|p - g_k|^2 / (2 sigma^2)) / Z summing to 1."""
-        pts = _points("graph skinning: points", points, 0)
+        pts = checked_points(points, "graph skinning: points", 0)
         if not len(pts):
             return np.zeros((0, self.k), dtype=np.intp), np.zeros((0, self.k))
         distance, idx = self._tree.query(pts, k=self.k)
@@ -217,7 +202,7 @@ class DeformationGraph:
              skin: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Eq. (6): ``points`` (P, 3) moved by the node transforms, rotations (K, 3, 3) and
         translations (K, 3); ``skin``: a precomputed ``skinning(points)``. Returns (P, 3)."""
-        pts = _points("graph warp: points", points, 0)
+        pts = checked_points(points, "graph warp: points", 0)
         R, t = _transforms(rotations, translations, len(self.nodes))
         idx, w = self.skinning(pts) if skin is None else skin
         if idx.shape != (len(pts), self.k) or w.shape != idx.shape:
@@ -332,7 +317,7 @@ class GraphTracker:
     def reset(self, reference: np.ndarray) -> None:
         """Take ``reference`` (M, 3), M >= 4 distinct points: build the graph, precompute the
         skinning of eq. (6) and the normal equations' summation, and set every transform to the identity."""
-        ref = _points("graph tracker: reference", reference, MIN_POINTS).copy()
+        ref = checked_points(reference, "graph tracker: reference", MIN_POINTS).copy()
         graph = DeformationGraph.from_points(ref, self.cfg)
         self._prepare(graph, ref)
         K = len(graph)
@@ -343,7 +328,7 @@ class GraphTracker:
         """Take ``reference`` (M, 3) in the same reference frame as the graph's (a reference grown
         by fusion, 000 VI-B), keeping the graph's nodes and their current transforms."""
         graph = self._need()
-        self._prepare(graph, _points("graph tracker: reference", reference, MIN_POINTS).copy())
+        self._prepare(graph, checked_points(reference, "graph tracker: reference", MIN_POINTS).copy())
 
     def _prepare(self, graph: DeformationGraph, ref: np.ndarray) -> None:
         """The skinning of ``ref`` (M, 3) on ``graph`` and the normal equations' summation."""
@@ -406,8 +391,8 @@ class GraphTracker:
         BadInput on bad clouds, or when fewer than 10% of the reference points find a
         correspondence (lost track); the previous state then stands."""
         self._need()
-        live = _points("graph tracker: live", live, MIN_POINTS)
-        normals = _points("graph tracker: live normals", live_normals, 0)
+        live = checked_points(live, "graph tracker: live", MIN_POINTS)
+        normals = checked_points(live_normals, "graph tracker: live normals", 0)
         if normals.shape != live.shape:
             raise BadInput(f"graph tracker: live normals must have the live cloud's shape {live.shape}, "
                            f"got {normals.shape}")
