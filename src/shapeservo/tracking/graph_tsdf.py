@@ -11,15 +11,18 @@ three steps:
    deformation (eq. 8 and its weighted update): every voxel centre is warped into the live frame
    and compared with the depth there; occluded voxels keep what earlier frames saw;
 3. the canonical surface is extracted by marching cubes and, every ``rebase_every`` clouds,
-   becomes the reference (the graph keeps its nodes and transforms); the reference as tracked onto
-   this cloud is the answer: the visible and the previously seen but now occluded parts together.
+   becomes the reference (the graph keeps its nodes and transforms).
+
+The answer is the completed cloud: the live points (what the camera sees, as it sees it) and the
+reference as tracked onto this cloud where no live point lies within ``gap`` (the previously seen
+but now occluded parts).
 
 Departures: the paper fuses the sensor's depth image; the loop hands trackers a segmented cloud
 (only the object's points), so the depth image is rendered from that cloud (which also keeps the
-background out of the volume). The answer's points are the surface's vertices, thinned to one per
-``output_voxel``; point i is not the same material point from one answer to the next (the surface
-grows as the volume fills), so this tracker suits features of the whole cloud (fpfh-pca), and the
-cpd tracker the point-wise ones. The answer lags the fusion by up to ``rebase_every`` - 1 clouds.
+background out of the volume). The paper's answer is the warped model alone; ours keeps the
+camera's own points where it has them (the model's visible part lags the cloth by millimetres).
+Point i is not the same material point from one answer to the next, so this tracker suits features
+of the whole cloud (fpfh-pca), and the cpd tracker the point-wise ones.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import estimate_normals, voxel_downsample
 from shapeservo.errors import BadInput
@@ -57,7 +61,8 @@ class GraphTSDFConfig:
     radius in pixels; normal_radius m, normal_neighbours: the live normals' neighbourhood (Open3D);
     track_voxel m: the reference (and the answer) is the surface thinned to one point per cell of
     this size; rebase_every: the fused surface becomes the reference every that many clouds (a
-    rebase costs about as much as a fit); band m: fusion updates the voxels within this of the
+    rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
+    farther than this from every live point; band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
     settings (``_graph``: correspondences within 1 cm, 10 Gauss-Newton iterations per frame; the
     volume 5 cm beyond the first cloud)."""
@@ -68,12 +73,13 @@ class GraphTSDFConfig:
     normal_neighbours: int = 30
     track_voxel: float = 0.006
     rebase_every: int = 5
+    gap: float = 0.006
     band: float = 0.02
     graph: GraphConfig = field(default_factory=_graph)
     tsdf: TSDFConfig = field(default_factory=_tsdf)
 
     def __post_init__(self) -> None:
-        for name in ("pixel_m", "normal_radius", "track_voxel", "band"):
+        for name in ("pixel_m", "normal_radius", "track_voxel", "gap", "band"):
             check_number(f"graph-tsdf.{name}", getattr(self, name), above=0)
         check_number("graph-tsdf.splat_px", self.splat_px, integer=True, at_least=0)
         check_number("graph-tsdf.rebase_every", self.rebase_every, integer=True, at_least=1)
@@ -142,8 +148,9 @@ class GraphTSDFTracker:
         return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
-        """Track, fuse, extract (module docstring); the reference, a completed surface, in the live
-        frame. BadInput on a bad cloud or a lost track (the state then stands)."""
+        """Track, fuse, extract (module docstring); the completed cloud: the live points and the
+        tracked reference where they leave a gap. BadInput on a bad cloud or a lost track (the
+        state then stands)."""
         if self._volume is None or self._skin is None:
             raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
         points, viewpoint = self._checked(cloud)
@@ -159,5 +166,7 @@ class GraphTSDFTracker:
         self._clouds += 1
         if self._clouds % c.rebase_every == 0:
             self._graph.rebase(voxel_downsample(self.surface, c.track_voxel))
-        return PointCloud(fit.warped, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
+        unseen = cKDTree(points).query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
+        completed = np.concatenate([points, fit.warped[unseen]])
+        return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
 
