@@ -125,3 +125,33 @@ def test_the_same_clouds_give_the_same_answers():
         answers.append([tracker(cloud(sheet(0.01 + 0.002 * k, seed=k), 0.1 * k)).points for k in range(1, 4)])
     for a, b in zip(*answers):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_part_hidden_from_the_start_joins_the_model_once_seen_and_stays_when_hidden_again():
+    def band(p):
+        return np.abs(p[:, 0] + 0.04) < 0.03
+
+    tracker = GraphTSDFTracker()
+    start = sheet(0.01, seed=0)
+    tracker.reset(cloud(start[~band(start)], 0.0))
+    reference = len(tracker._graph.reference)
+    for k in range(1, 11):  # the band in view from the first cloud after the reset on
+        tracker(cloud(sheet(0.01, seed=k), 0.1 * k))
+    assert len(tracker._graph.reference) > reference  # the band grew into the reference
+    for k in range(11, 14):  # hidden again: completed from the model
+        points = sheet(0.01, seed=k)
+        out = tracker(cloud(points[~band(points)], 0.1 * k))
+    surface = truth(0.01)
+    assert band(out.points).sum() > 50
+    assert distance_to(surface, out.points[band(out.points)]).mean() < 0.002
+    assert distance_to(out.points, surface[band(surface)]).max() < 0.01
+
+
+def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
+    tracker = GraphTSDFTracker()
+    tracker.reset(cloud(sheet(), 0.0))
+    reference = tracker._graph.reference
+    layer = reference + [0.0, 0.012, 0.0]  # 12 mm off the sheet along its normal (y)
+    normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
+    tracker._grow(np.concatenate([reference, layer]), np.concatenate([normals, normals]))
+    assert len(tracker._graph.reference) == len(reference)

@@ -10,8 +10,9 @@ three steps:
    (``tracking/fusion.py``), is integrated into the canonical TSDF volume through the estimated
    deformation (eq. 8 and its weighted update): every voxel centre is warped into the live frame
    and compared with the depth there; occluded voxels keep what earlier frames saw;
-3. the canonical surface is extracted by marching cubes and, every ``rebase_every`` clouds,
-   becomes the reference (the graph keeps its nodes and transforms).
+3. the canonical surface is extracted by marching cubes and, every ``rebase_every`` clouds, the
+   parts of it that extend the reference sideways (surface first seen now) join the reference
+   (the graph keeps its nodes and transforms; the reference's own points never move).
 
 The answer is the completed cloud: the live points (what the camera sees, as it sees it) and the
 reference as tracked onto this cloud where no live point lies within ``gap`` (the previously seen
@@ -59,8 +60,8 @@ def _tsdf() -> TSDFConfig:
 class GraphTSDFConfig:
     """pixel_m: the virtual camera's pixel at the object's distance; splat_px: each point's splat
     radius in pixels; normal_radius m, normal_neighbours: the live normals' neighbourhood (Open3D);
-    track_voxel m: the reference (and the answer) is the surface thinned to one point per cell of
-    this size; rebase_every: the fused surface becomes the reference every that many clouds (a
+    track_voxel m: the reference is the surface thinned to one point per cell of this size;
+    rebase_every: the fused surface's new parts join the reference every that many clouds (a
     rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
     farther than this from every live point; band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
@@ -110,28 +111,50 @@ class GraphTSDFTracker:
         return cloud.points, cloud.viewpoint
 
     def _integrate(self, points: np.ndarray, viewpoint: np.ndarray, warped: np.ndarray | None = None,
-                   voxels: np.ndarray | None = None) -> np.ndarray:
+                   voxels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Fuse ``points`` seen from ``viewpoint`` into ``voxels`` (all when None) through their
-        ``warped`` centres (None: identity); the new canonical surface (P, 3)."""
+        ``warped`` centres (None: identity); the new canonical surface (P, 3) and its normals (P, 3)."""
         assert self._volume is not None
         intrinsics, pose = look_at_camera(viewpoint, points.mean(axis=0), points, self.cfg.pixel_m)
         depth = zbuffer(points, intrinsics, pose, self.cfg.splat_px)
         self._volume.integrate(depth, intrinsics, pose, warped, voxels=voxels)
-        surface, _ = self._volume.surface()
+        surface, normals = self._volume.surface()
         if len(surface) < MIN_SURFACE:
             raise BadInput(f"graph-tsdf tracker: the fused surface has {len(surface)} vertices, need {MIN_SURFACE}")
-        return surface
+        return surface, normals
+
+    def _thinned(self, surface: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The surface thinned to ``track_voxel``, each point with the normal of its nearest vertex."""
+        points = voxel_downsample(surface, self.cfg.track_voxel)
+        return points, normals[cKDTree(surface).query(points)[1]]
+
+    def _grow(self, surface: np.ndarray, normals: np.ndarray) -> None:
+        """Add to the reference the fused surface's points that extend it sideways: farther than
+        one ``track_voxel`` from every reference point, but within half of one of its tangent plane
+        there. A point off that plane is a second layer that a misplaced warp fused beside the
+        surface, not new surface: the reference's own points never move, so the warp's errors do
+        not feed back into it (with the whole fused surface as the reference they did: on
+        cloth-occluded-v0 the occluded part's error grew from 7 to 10 mm over 150 frames)."""
+        points, point_normals = self._thinned(surface, normals)
+        distance, nearest = cKDTree(self._reference).query(points)
+        offset = np.abs(np.einsum("ij,ij->i", points - self._reference[nearest], self._reference_normals[nearest]))
+        new = (distance > self.cfg.track_voxel) & (offset < self.cfg.track_voxel / 2)
+        if new.any():
+            self._reference = np.concatenate([self._reference, points[new]])
+            self._reference_normals = np.concatenate([self._reference_normals, point_normals[new]])
+            self._graph.rebase(self._reference)
 
     def reset(self, cloud: PointCloud) -> None:
         """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
         points, viewpoint = self._checked(cloud)
         self._volume = TSDFVolume.around(points, self.cfg.tsdf)
         try:
-            surface = self._integrate(points, viewpoint, None)
+            surface, normals = self._integrate(points, viewpoint, None)
         except BadInput:
             self._volume = None
             raise
-        self._graph.reset(voxel_downsample(surface, self.cfg.track_voxel))
+        self._reference, self._reference_normals = self._thinned(surface, normals)
+        self._graph.reset(self._reference)
         self._skin = self._graph.graph.skinning(self._volume.centres())
         self.surface = surface
         self._clouds = 0
@@ -162,10 +185,10 @@ class GraphTSDFTracker:
         idx, weights = self._skin
         warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
                                         skin=(idx[voxels], weights[voxels]))
-        self.surface = self._integrate(points, viewpoint, warped, voxels)
+        self.surface, normals = self._integrate(points, viewpoint, warped, voxels)
         self._clouds += 1
         if self._clouds % c.rebase_every == 0:
-            self._graph.rebase(voxel_downsample(self.surface, c.track_voxel))
+            self._grow(self.surface, normals)
         unseen = cKDTree(points).query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
         completed = np.concatenate([points, fit.warped[unseen]])
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
