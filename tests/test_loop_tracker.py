@@ -8,7 +8,7 @@ import pytest
 from shapeservo.bench.sweep import plan_methods
 from shapeservo.builder import Method, build, resolve
 from shapeservo.control.gain_servo import GainServo
-from shapeservo.errors import BadInput, ConfigError
+from shapeservo.errors import BadInput, ConfigError, TrackLost
 from shapeservo.loop import LoopConfig, run_episode
 from shapeservo.metrics import latency_table
 from shapeservo.models.broyden import BroydenJacobian
@@ -22,10 +22,11 @@ MARK = 0.125  # the recording tracker shifts every cloud by this in x: the featu
 
 class RecordingTracker:
     """Answers each cloud shifted by MARK in x; records resets and calls by the cloud's stamp;
-    loses track (BadInput) for the calls whose index ``lost`` admits."""
+    loses track (TrackLost) for the calls whose index ``lost`` admits, and calls a cloud bad
+    (BadInput) for those ``bad`` admits."""
 
-    def __init__(self, lost=lambda i: False):
-        self.resets, self.calls, self.lost = [], [], lost
+    def __init__(self, lost=lambda i: False, bad=lambda i: False):
+        self.resets, self.calls, self.lost, self.bad = [], [], lost, bad
 
     def reset(self, cloud):
         self.resets.append((len(self.calls), cloud.stamp))
@@ -34,7 +35,9 @@ class RecordingTracker:
         i = len(self.calls)
         self.calls.append(cloud.stamp)
         if self.lost(i):
-            raise BadInput("recording tracker: lost track")
+            raise TrackLost("recording tracker: lost track")
+        if self.bad(i):
+            raise BadInput("recording tracker: a bad cloud")
         return PointCloud(cloud.points + [MARK, 0.0, 0.0], frame=cloud.frame, stamp=cloud.stamp)
 
 
@@ -93,6 +96,8 @@ def test_a_lost_track_gives_zero_commands_and_an_event_never_a_jump():
     assert lost.sum() == 5
     np.testing.assert_array_equal(log.u[lost], 0.0)
     assert sum("lost track" in text for _, text in log.events) == 5
+    # each lost track starts the tracker over on the next cloud
+    assert [i for i, _ in tracker.resets[2:]] == list(range(start + 1, start + 6))
     assert all(np.all(np.isfinite(u)) for u in plant.sent)
     # the first command after the loss is no larger than the commands around it (no catch-up jump)
     after = np.flatnonzero(lost)[-1] + 1
@@ -136,3 +141,12 @@ def test_a_bench_plan_runs_the_same_method_with_and_without_a_tracker():
     plan = plan_methods(["rope-reshape-v0"], trackers=[None, "cpd"])
     assert [m.tracker for _, m in plan] == [None, "cpd"]
     assert plan[0][1].model == plan[1][1].model
+
+
+def test_a_bad_cloud_is_a_bad_frame_but_keeps_the_tracker_going():
+    start = 2 + EXPLORE + 10
+    tracker = RecordingTracker(bad=lambda i: start <= i < start + 3)
+    log, _ = run(tracker)
+    assert np.isnan(log.s).any(axis=1).sum() == 3
+    assert len(tracker.resets) == 2  # no restart: only a lost track starts it over
+    assert log.failure_reason is None

@@ -11,6 +11,10 @@ class BadInput(ShapeServoError, ValueError):
     """An array, frame, cloud or argument does not have the shape, type or values expected."""
 
 
+class TrackLost(BadInput):
+    """A tracker's registration no longer matches the cloud: it has lost the object."""
+
+
 class SimulationDiverged(ShapeServoError, RuntimeError):
     """The physics produced a non-finite state or MuJoCo raised an instability warning."""
 

@@ -33,6 +33,7 @@ from shapeservo.errors import (
     SingularJacobian,
     StageFailed,
     StaleFrame,
+    TrackLost,
 )
 from shapeservo.features import Feature
 from shapeservo.models import DeformationModel
@@ -152,7 +153,9 @@ class FrameGate:
 class TrackerStage:
     """A Tracker in the loop: the first cloud after ``start()`` becomes its reference (a bad one
     is retried on the next), every cloud is then answered by it; its BadInput (a bad cloud, a
-    lost track) is a bad frame, any other error StageFailed("tracker")."""
+    lost track) is a bad frame, any other error StageFailed("tracker"). After a lost track
+    (TrackLost) the next cloud starts it over: what it inferred of hidden parts is lost, the
+    stream of answers goes on."""
 
     tracker: Tracker
     started: bool = False
@@ -165,7 +168,11 @@ class TrackerStage:
         if not self.started:
             call_stage(TRACKER_STAGE, self.tracker.reset, cloud, tolerate=(BadInput,))
             self.started = True
-        tracked = call_stage(TRACKER_STAGE, self.tracker, cloud, tolerate=(BadInput,))
+        try:
+            tracked = call_stage(TRACKER_STAGE, self.tracker, cloud, tolerate=(BadInput,))
+        except TrackLost:
+            self.started = False
+            raise
         if not isinstance(tracked, PointCloud):
             raise StageFailed(TRACKER_STAGE, TypeError(f"returned {type(tracked).__name__}, expected a PointCloud"))
         return tracked

@@ -13,9 +13,9 @@ class Tracker(Protocol):
     ``reset(cloud)`` takes a sequence's first cloud as the reference; ``__call__(cloud)`` answers
     every cloud of the sequence with a completed, correspondence-consistent one: point i is the
     same material point in every answer, and parts the camera no longer sees are kept where the
-    tracker infers them. Both raise BadInput on an unusable cloud, and ``__call__`` raises BadInput
-    whose message says "lost track" when the registration has lost the object (the loop then sends
-    zero commands until it finds it again).
+    tracker infers them. Both raise BadInput on an unusable cloud, and ``__call__`` raises
+    TrackLost (a BadInput) when the registration has lost the object: the loop then sends a zero
+    command and starts the tracker over on the next cloud.
     """
 
     def reset(self, cloud: PointCloud) -> None: ...

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import farthest_point_indices, voxel_downsample
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, TrackLost
 from shapeservo.tracking.cpd import nonrigid_cpd, rigid_cpd
 from shapeservo.types import PointCloud, check_number
 
@@ -148,12 +148,12 @@ class CPDTracker:
                                   tolerance=c.tolerance, sigma2=max(rigid.sigma2, (c.voxel / 2) ** 2),
                                   low_rank=None if c.rank is None else min(c.rank, len(reference)))
         except BadInput as exc:
-            raise BadInput(f"cpd tracker: lost track ({exc})") from exc
+            raise TrackLost(f"cpd tracker: lost track ({exc})") from exc
         tree = cKDTree(target)
         distance = float(np.median(tree.query(warped.moved)[0]))
         spacing = float(np.median(tree.query(target, k=2)[0][:, 1]))
         if not distance <= c.lost + spacing:
-            raise BadInput(f"cpd tracker: lost track, the registered reference lies {distance:.4f} m (median) "
+            raise TrackLost(f"cpd tracker: lost track, the registered reference lies {distance:.4f} m (median) "
                            f"from the cloud, more than {c.lost} m beyond its point spacing {spacing:.4f} m")
         step = np.eye(4)
         step[:3, :3], step[:3, 3] = rigid.rotation, rigid.translation

@@ -70,7 +70,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from shapeservo.cloud_ops import checked_points, farthest_point_indices
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, TrackLost
 from shapeservo.tracking.cpd import one_blas_thread
 from shapeservo.types import check_number
 
@@ -413,7 +413,7 @@ class GraphTracker:
             distance, nearest = tree.query(warped, distance_upper_bound=c.max_distance)
             visible = np.isfinite(distance)
             if int(visible.sum()) < needed:
-                raise BadInput(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
+                raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
             found = np.where(visible, nearest, 0)
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
