@@ -114,6 +114,24 @@ def test_the_papers_energy_follows_a_rigid_motion_onto_a_resampled_cloud(rng):
     assert error.max() < 2e-4 and error.mean() < 1e-4, (error.max(), error.mean())
 
 
+def test_a_huber_weight_keeps_a_patch_of_wrong_points_from_pulling_the_surface_off():
+    points, normals = dome(*grid())
+    R, t = rigid(2.0, [0.003, -0.002, 0.002])
+    live, live_normals = points @ R.T + t, normals @ R.T
+    moved = live.copy()
+    patch = np.linalg.norm(points[:, :2] - [0.05, 0.05], axis=1) < 0.02  # lifted 12 mm off the surface
+    moved[patch] += 0.012 * live_normals[patch]
+    pulled = {}
+    for robust in (None, 0.003):
+        tracker = GraphTracker(GraphConfig(robust=robust, max_distance=0.02, lambda_reg=1.0, lambda_point=1.0))
+        tracker.reset(points)
+        for _ in range(8):
+            fit = tracker.fit(moved, live_normals)
+        pulled[robust] = np.linalg.norm(fit.warped - live, axis=1)[patch].mean()
+    # measured: 4.2 mm off the true surface unweighted, 2.5 mm with the Huber weight
+    assert pulled[0.003] < 0.75 * pulled[None]
+
+
 def test_an_in_plane_slide_is_seen_only_with_the_point_to_point_term():
     points, normals = flat(*grid())  # grid spacing 5.1 mm; the slide stays under half of it
     slide = np.array([0.002, 0.0015, 0.0])
@@ -322,7 +340,7 @@ def test_a_lost_object_raises_and_keeps_the_state():
 @pytest.mark.parametrize("field, value", [
     ("nodes", 3), ("nodes", 4.5), ("k", 0), ("sigma", 0.0), ("sigma", float("nan")), ("neighbours", 0),
     ("lambda_data", -1.0), ("lambda_reg", -0.1), ("lambda_point", float("inf")), ("max_distance", 0.0),
-    ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9),
+    ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9), ("robust", 0.0),
 ])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):

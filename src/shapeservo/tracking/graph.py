@@ -88,7 +88,8 @@ class GraphConfig:
     k: nearest nodes per point (S in eq. 6); sigma m: skinning width (None: the mean distance from a
     node to its nearest other node); neighbours: graph edges per node, its nearest other nodes (N(i)
     in eq. 7); lambda_data, lambda_reg: eq. (7)'s weights; lambda_point: the point-to-point weight
-    (0: the paper's energy); max_distance m: farther correspondences are rejected; iterations:
+    (0: the paper's energy); robust m: a data residual longer than this weighs by Huber's rule,
+    as if it grew linearly (None: least squares); max_distance m: farther correspondences are rejected; iterations:
     Gauss-Newton iterations per fit; damping: added to the normal equations' diagonal; tolerance:
     a fit stops once the largest translation (m) or rotation (rad) increment is below it."""
 
@@ -99,6 +100,7 @@ class GraphConfig:
     lambda_data: float = 1.0
     lambda_reg: float = 30.0
     lambda_point: float = 0.1
+    robust: float | None = None
     max_distance: float = 0.02
     iterations: int = 10
     damping: float = 1e-6
@@ -115,6 +117,8 @@ class GraphConfig:
         if not self.lambda_data + self.lambda_point > 0:
             raise BadInput("graph.lambda_data and graph.lambda_point are both 0: no term sees the live cloud")
         check_number("graph.max_distance", self.max_distance, above=0)
+        if self.robust is not None:
+            check_number("graph.robust", self.robust, above=0)
         check_number("graph.iterations", self.iterations, integer=True, at_least=1)
         # > 0: keeps the normal equations of an unseen node with collinear neighbours solvable
         check_number("graph.damping", self.damping, above=0)
@@ -448,6 +452,9 @@ class GraphTracker:
             root = math.sqrt(c.lambda_point)
             L = (math.sqrt(c.lambda_point + c.lambda_data) - root) * n[:, :, None] * n[:, None, :]
             L[:, [0, 1, 2], [0, 1, 2]] += root
+        if c.robust is not None:  # Huber: a residual beyond the threshold weighs as if linear
+            norm = np.linalg.norm(diff, axis=1)
+            L = L * np.sqrt(np.minimum(1.0, c.robust / np.maximum(norm, 1e-12)))[:, None, None]
         # row l of L_m d p~ / d (omega_k, delta_k) = w_k ((a_k x l)^T, l^T), as l^T (-[a_k]_x) = (a_k x l)^T
         r = L.shape[1]
         rows = np.empty((M + 1, r, k, 6))  # row M stays zero: the padding of the chunks in _solve

@@ -48,8 +48,11 @@ def _graph() -> GraphConfig:
     on the object); ours sums over about 10^3 (the surface thinned to 6 mm), so the same balance is
     lambda_reg = 1 (on cloth-occluded-v0's swinging cloth, 30 lets the visible part lag by 7-9 mm
     within 25 frames, 1 by 2 mm). The point-to-point weight 1 and 10 iterations a frame keep up with
-    motions along the surface (at 0.1 and 5 the answer slid 3 mm behind a 3.7 mm-per-frame shift)."""
-    return GraphConfig(max_distance=0.01, iterations=10, lambda_reg=1.0, lambda_point=1.0)
+    motions along the surface (at 0.1 and 5 the answer slid 3 mm behind a 3.7 mm-per-frame shift).
+    Correspondences within 2 cm under a Huber weight beyond 3 mm: within 1 cm and unweighted the
+    swinging cloth's motion outran them, within 2 cm unweighted a hidden part next to the visible
+    one was drawn onto its rim."""
+    return GraphConfig(max_distance=0.02, robust=0.003, iterations=10, lambda_reg=1.0, lambda_point=1.0)
 
 
 def _tsdf() -> TSDFConfig:
@@ -65,7 +68,7 @@ class GraphTSDFConfig:
     rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
     farther than this from every live point; band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
-    settings (``_graph``: correspondences within 1 cm, 10 Gauss-Newton iterations per frame; the
+    settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the
     volume 5 cm beyond the first cloud)."""
 
     pixel_m: float = 0.004
