@@ -22,7 +22,7 @@ from shapeservo.errors import BadInput
 from shapeservo.types import EpisodeLog
 
 PIPELINE_STAGES = ("perception", "feature", "model", "control")
-TRACKED_STAGES = {"tracker"}  # in the pipeline of the episodes that have one
+OPTIONAL_PIPELINE_STAGES = ("tracker",)  # in the pipeline of the episodes that have one
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ def latency_table(latency_ms: dict[str, np.ndarray]) -> dict[str, dict[str, floa
     table = {}
     stages = dict(latency_ms)
     if all(k in stages for k in PIPELINE_STAGES):
-        stages["pipeline"] = sum(stages[k] for k in (*PIPELINE_STAGES, *(TRACKED_STAGES & stages.keys())))
+        stages["pipeline"] = sum(stages[k] for k in (*PIPELINE_STAGES, *OPTIONAL_PIPELINE_STAGES) if k in stages)
     for name, v in stages.items():
         v = np.asarray(v)[np.isfinite(v)]
         table[name] = {

@@ -11,9 +11,10 @@ class Tracker(Protocol):
     """The loop's optional stage between Perception and Feature (DESIGN.md).
 
     ``reset(cloud)`` takes a sequence's first cloud as the reference; ``__call__(cloud)`` answers
-    every cloud of the sequence with a completed, correspondence-consistent one: point i is the
-    same material point in every answer, and parts the camera no longer sees are kept where the
-    tracker infers them. Both raise BadInput on an unusable cloud, and ``__call__`` raises
+    every cloud of the sequence with one in which the parts the camera no longer sees are kept
+    where the tracker infers them. ``cpd`` answers correspondence-consistently (point i is the same
+    material point in every answer); ``graph-tsdf`` answers the completed surface, whose points are
+    not (it suits whole-cloud features). Both raise BadInput on an unusable cloud, and ``__call__`` raises
     TrackLost (a BadInput) when the registration has lost the object: the loop then sends a zero
     command and starts the tracker over on the next cloud.
     """

@@ -129,8 +129,8 @@ class CPDTracker:
 
     def track(self, points: np.ndarray, stamp: float) -> Tracked:
         """The reference registered onto ``points`` (N, 3) stamped ``stamp`` s. BadInput when the
-        cloud is unusable or the registration has lost the object (the last answer then stands for
-        the next cloud)."""
+        cloud is unusable, TrackLost when the registration has lost the object (the last answer
+        then stands for the next cloud)."""
         c = self.cfg
         reference = self.reference
         target = self._thinned(points)

@@ -392,8 +392,8 @@ class GraphTracker:
     def fit(self, live: np.ndarray, live_normals: np.ndarray) -> GraphFit:
         """Register the reference onto ``live`` (N, 3) with unit normals ``live_normals`` (N, 3):
         Gauss-Newton on eq. (7) (plus the point-to-point term) from the last fit's transforms.
-        BadInput on bad clouds, or when fewer than 10% of the reference points find a
-        correspondence (lost track); the previous state then stands."""
+        BadInput on bad clouds, TrackLost when fewer than 10% of the reference points find a
+        correspondence; the previous state then stands."""
         self._need()
         live = checked_points(live, "graph tracker: live", MIN_POINTS)
         normals = checked_points(live_normals, "graph tracker: live normals", 0)

@@ -102,6 +102,7 @@ class GraphTSDFTracker:
         self._volume: TSDFVolume | None = None
         self._skin: tuple[np.ndarray, np.ndarray] | None = None  # the voxel centres' skinning (fixed nodes)
         self.surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
+        self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical, set by reset
         self._clouds = 0  # answered since the reset
 
     def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
@@ -136,8 +137,8 @@ class GraphTSDFTracker:
         one ``track_voxel`` from every reference point, but within half of one of its tangent plane
         there. A point off that plane is a second layer that a misplaced warp fused beside the
         surface, not new surface: the reference's own points never move, so the warp's errors do
-        not feed back into it (with the whole fused surface as the reference they did: on
-        cloth-occluded-v0 the occluded part's error grew from 7 to 10 mm over 150 frames)."""
+        not feed back into it (with the whole fused surface as the reference they did: over four
+        150-frame runs of cloth-occluded-v0 the occluded part's error averaged 8.3 mm against 7.0)."""
         points, point_normals = self._thinned(surface, normals)
         distance, nearest = cKDTree(self._reference).query(points)
         offset = np.abs(np.einsum("ij,ij->i", points - self._reference[nearest], self._reference_normals[nearest]))
@@ -175,8 +176,8 @@ class GraphTSDFTracker:
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """Track, fuse, extract (module docstring); the completed cloud: the live points and the
-        tracked reference where they leave a gap. BadInput on a bad cloud or a lost track (the
-        state then stands)."""
+        tracked reference where they leave a gap. BadInput on a bad cloud; TrackLost when the graph
+        has lost the object (its state then stands)."""
         if self._volume is None or self._skin is None:
             raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
         points, viewpoint = self._checked(cloud)
