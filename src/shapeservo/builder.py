@@ -81,16 +81,48 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     staged = getattr(task_class, "stage_overrides", {})
     named = [o for name in (method.model, method.feature, method.controller, method.tracker) if name
              for o in staged.get(name, ())]
-    tree = parse_overrides((*getattr(task_class, "default_overrides", ()), *named, *overrides))
-    for key, value in tree.items():
+    _override(configs, (*getattr(task_class, "default_overrides", ()), *named, *overrides))
+    return ResolvedRun(task, method, seed, configs)
+
+
+def _override(configs: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> None:
+    """Apply ``key=value`` overrides to ``configs`` (part -> config) in place; a key outside
+    SECTIONS goes to the task's config."""
+    for key, value in parse_overrides(overrides).items():
         section = key if key in SECTIONS else "task"
+        if section not in configs and section == "task":
+            raise ConfigError(f"override {key}=...: the task's setting, and a replay builds no task (only "
+                              f"{', '.join(SECTIONS)} settings apply)")
         if section not in configs:
             raise ConfigError(f"override {key}=...: this run has no {key} stage (name one, as in --{key} <name>)")
         data = value if section == key else {key: value}
         if section == key and not isinstance(value, dict):
             raise ConfigError(f"override {key}={value!r}: name a field, as in {key}.<field>=...")
         configs[section] = from_dict(type(configs[section]), data, base=configs[section], path=section)
-    return ResolvedRun(task, method, seed, configs)
+
+
+def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
+    """The ResolvedRun of a recorded run's dict (``ResolvedRun.as_dict()``) with the stages of
+    ``method`` (None: the recorded one): a stage named as recorded keeps its recorded config, a
+    stage named anew starts from its defaults (tracker "none": without one); then the
+    ``key=value`` overrides of the stages. The task is not rebuilt (a replay needs none)."""
+    try:
+        names = {part: run[part] for part in ("model", "feature", "controller", "perception", "tracker")}
+        seed, task, saved = int(run["seed"]), str(run["task"]), dict(run["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"a recorded run needs task, seed, config and every stage's name: {exc}") from exc
+    chosen = Method(**{part: getattr(method, part) or names[part] for part in names})
+    if chosen.tracker == "none":
+        chosen = dataclasses.replace(chosen, tracker=None)
+    configs: dict[str, Any] = {}
+    parts = {"loop": LoopConfig, "metrics": MetricsConfig, "faults": FaultConfig}
+    parts.update({part: registry.factory(name).config_class
+                  for part, (registry, name) in _parts(task, chosen).items() if part != "task"})
+    for part, cls in parts.items():
+        same = part not in names or names[part] == getattr(chosen, part)
+        configs[part] = from_dict(cls, saved[part], path=part) if same and part in saved else cls()
+    _override(configs, overrides)
+    return ResolvedRun(task, chosen, seed, configs)
 
 
 

@@ -55,29 +55,64 @@ def methods() -> None:
 
 
 @cli.command()
-@click.argument("task")
+@click.argument("task", required=False)
 @click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
 @_tracker
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--out", default="runs", show_default=True, type=click.Path(path_type=Path))
+@click.option("--yes", is_flag=True, help="real devices: do not ask before the robot's first motion")
 @click.option("--rerun", is_flag=True, help="also write episode.rrd (needs rerun-sdk)")
+@click.option("--record", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="also record the session (every frame, robot state and command) as a ROS 2 bag "
+                   "in RECORD/session, metrics.json beside it (shapeservo replay RECORD)")
 @_preset
 @_set
-def run(task: str, model: str, feature: str, controller: str, tracker: str | None, seed: int, out: Path,
-        rerun: bool, preset: str | None, overrides: tuple[str, ...]) -> None:
-    """Run one episode and write its results folder."""
+def run(task: str | None, model: str, feature: str, controller: str, tracker: str | None, seed: int, out: Path,
+        yes: bool, rerun: bool, record: Path | None, preset: str | None, overrides: tuple[str, ...]) -> None:
+    """Run one episode and write its results folder. TASK may be left to the --config file's
+    ``task:`` (a lab file: the loop on real devices, docs/hardware.md)."""
     from shapeservo.bench.runner import run_dir, run_one
     from shapeservo.builder import Method, resolve
 
+    task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed, overrides)
-    metrics = run_one(resolved, out, progress=True, rerun=rerun)
+    if getattr(TASKS.factory(task), "real", False) and not yes:
+        robot = resolved.configs["task"].robot
+        click.confirm(f"{task} moves the {robot.kind} robot at {robot.host} (dry run: {robot.dry_run}) within "
+                      f"velocity limits {robot.command_space().velocity_limit.tolist()}; go on?", abort=True)
+    metrics = run_one(resolved, out, progress=True, rerun=rerun, record=record)
     keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
             f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
     click.echo(json.dumps({k: metrics.get(k) for k in keys}))
-    click.echo(f"results in {run_dir(out, resolved)}")
+    click.echo(f"results in {run_dir(out, resolved)}" + (f"; session recorded in {record}" if record else ""))
+
+
+@cli.command()
+@click.argument("recording", type=click.Path(exists=True, path_type=Path))
+@click.option("--model", default=None, help="model name [default: the recorded one]")
+@click.option("--feature", default=None, help="feature name [default: the recorded one]")
+@click.option("--tracker", default=None, help="tracker name, none for none [default: the recorded one]")
+@click.option("--out", default=None, type=click.Path(file_okay=False, path_type=Path),
+              help="[default: RECORDING/replay]")
+@_set
+def replay(recording: Path, model: str | None, feature: str | None, tracker: str | None, out: Path | None,
+           overrides: tuple[str, ...]) -> None:
+    """Run perception, tracker, feature and model open loop over a recorded session (the folder
+    of ``run --record``, or its bag); write trajectory.npz, replay.json and features.png."""
+    from shapeservo.builder import Method
+    from shapeservo.recording import SESSION
+    from shapeservo.replay import replay as replay_session
+    from shapeservo.replay import summary, write
+
+    bag = recording / SESSION if (recording / SESSION).is_dir() else recording
+    result = replay_session(bag, Method(model, feature, tracker=tracker), overrides, progress=True)
+    folder = write(result, out or (bag.parent / "replay"))
+    brief = {k: v for k, v in summary(result).items() if k != "events"}
+    click.echo(json.dumps(brief))
+    click.echo(f"replay in {folder}")
 
 
 @cli.command()
@@ -133,6 +168,44 @@ def perf(task: str, model: str, feature: str, controller: str, tracker: str | No
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
                            "latency_ms": metrics["latency_ms"]}, indent=2))
+
+
+def _task(task: str | None, preset: str | None) -> str:
+    """TASK, else the one the --config file names."""
+    from shapeservo.config import preset_task
+
+    named = preset_task(preset) if preset else None
+    if task is None and named is None:
+        raise click.UsageError("name a TASK, or a --config file with a task: line (a lab file)")
+    if task is not None and named is not None and task != named:
+        raise click.UsageError(f"TASK {task} and --config {preset}'s task {named} differ")
+    return task or named
+
+
+@cli.group()
+def goal() -> None:
+    """Goals on real devices."""
+
+
+@goal.command("capture")
+@click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="the lab file (its camera)")
+@click.option("--out", default="goal.npz", show_default=True, type=click.Path(dir_okay=False, path_type=Path))
+@_set
+def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
+    """Capture the goal's frame from the lab's camera into OUT (the lab file's goal: names it)."""
+    from shapeservo.builder import Method, resolve
+    from shapeservo.tasks.lab import make_camera, save_frame
+
+    task = _task(None, preset)
+    lab = resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"]
+    camera = make_camera(lab.camera)
+    try:
+        frame = camera.capture()
+    finally:
+        camera.close()
+    click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
+               f"in {save_frame(out, frame)}")
 
 
 def _with_preset(preset: str | None, overrides: tuple[str, ...]) -> tuple[str, ...]:

@@ -124,14 +124,31 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     return tree
 
 
-def preset_overrides(path: str | Path) -> list[str]:
-    """A YAML preset (a nested mapping of config fields) as ``key.sub=value`` overrides."""
+PRESET_TASK = "task"  # a preset's top-level key naming the task it is for (a lab file's lab-v0)
+
+
+def _preset_tree(path: str | Path) -> Mapping[str, Any]:
     try:
         tree = load_yaml(Path(path).read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"preset {path}: cannot read it as YAML ({exc})") from exc
     if not isinstance(tree, Mapping):
         raise ConfigError(f"preset {path}: expected a mapping of config fields at the top level")
+    return tree
+
+
+def preset_task(path: str | Path) -> str | None:
+    """The task a YAML preset names at its top (``task: lab-v0``), or None."""
+    task = _preset_tree(path).get(PRESET_TASK)
+    if task is not None and not isinstance(task, str):
+        raise ConfigError(f"preset {path}: {PRESET_TASK} must be a task name, got {task!r}")
+    return task
+
+
+def preset_overrides(path: str | Path) -> list[str]:
+    """A YAML preset (a nested mapping of config fields; ``task`` at its top names its task and is
+    no field) as ``key.sub=value`` overrides."""
+    tree = {k: v for k, v in _preset_tree(path).items() if k != PRESET_TASK}
 
     def flat(node: Mapping[str, Any], prefix: str) -> list[str]:
         items: list[str] = []

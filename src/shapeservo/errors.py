@@ -54,6 +54,12 @@ class StaleFrame(BadInput):
     """A camera frame is not newer than the last one, or older than the loop accepts."""
 
 
+class RobotFault(ShapeServoError, RuntimeError):
+    """A real device stopped or cannot go on: a robot's protective or emergency stop, a lost
+    connection, a tripped controller watchdog, a camera that cannot stream. The episode stops and
+    records why."""
+
+
 class FrameDropped(BadInput):
     """The camera delivered no frame for this capture."""
 

@@ -28,6 +28,7 @@ from shapeservo.errors import (
     BadInput,
     GraspLost,
     NotFitted,
+    RobotFault,
     ShapeServoError,
     SimulationDiverged,
     SingularJacobian,
@@ -54,6 +55,7 @@ from shapeservo.types import (
 )
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")  # timed on every tick
+SERVO_START = "servo start"  # the phase (and a recorded frame's role) of the servo's first reading
 TRACKER_STAGE = "tracker"  # timed too when the episode has a tracker
 MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
 EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
@@ -111,6 +113,18 @@ class LoopConfig:
             raise BadInput(f"loop.explore_samples must be at least 2, got {self.explore_samples}")
         if self.max_bad_frames < 1:
             raise BadInput(f"loop.max_bad_frames must be at least 1, got {self.max_bad_frames}")
+
+
+class Observer(Protocol):
+    """Sees what an episode's stages see, in order (``shapeservo run --record``): ``frame`` every
+    captured frame with its role ("explore", "servo start", "servo"), the robot coordinate q (n,)
+    the loop pairs it with (an exploration sample's settled q) and the robot's clock when it was
+    asked for; ``tick`` every servo tick's robot clock, q (n,) and the command u (n,) Safety sent
+    (a servo frame's clock is its tick's)."""
+
+    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float) -> None: ...
+
+    def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None: ...
 
 
 class FaultHooks(Protocol):
@@ -179,13 +193,16 @@ class TrackerStage:
 
 
 def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: FrameGate | None = None,
-             now: float | None = None, tracker: TrackerStage | None = None) -> Percept:
-    """Capture, perceive and track (when there is a tracker), timing each into ``timer`` (ms). A
-    bad or stale frame, or a tracker that lost the object, raises BadInput; any other failure of a
-    stage raises StageFailed naming it."""
+             now: float | None = None, tracker: TrackerStage | None = None,
+             seen: Callable[[Frame], None] | None = None) -> Percept:
+    """Capture, perceive and track (when there is a tracker), timing each into ``timer`` (ms);
+    ``seen(frame)`` right after the capture. A bad or stale frame, or a tracker that lost the
+    object, raises BadInput; any other failure of a stage raises StageFailed naming it."""
     t0 = time.perf_counter()
     frame = call_stage("camera", task.camera.capture, tolerate=(BadInput,))
     t1 = time.perf_counter()
+    if seen is not None:
+        seen(frame)
     if gate is not None and now is not None:
         gate.check(frame, now)
     cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
@@ -199,9 +216,10 @@ def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: 
 
 def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
             gate: FrameGate | None = None, now: float | None = None,
-            tracker: TrackerStage | None = None) -> tuple[np.ndarray, Percept]:
+            tracker: TrackerStage | None = None,
+            seen: Callable[[Frame], None] | None = None) -> tuple[np.ndarray, Percept]:
     """``perceive``, then read the feature (timed too): s (m,) and the percept it was read from."""
-    percept = perceive(task, perception, timer, gate, now, tracker)
+    percept = perceive(task, perception, timer, gate, now, tracker, seen)
     t0 = time.perf_counter()
     s = read_feature(feature, percept, tolerate=(BadInput,))
     timer["feature"] = (time.perf_counter() - t0) * 1e3
@@ -226,6 +244,22 @@ def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseEx
     if not np.all(np.isfinite(s)):
         raise BadInput(f"feature: non-finite values in {s}")
     return s
+
+
+def exploration_batch(feature: Feature, percepts: list[Percept], qs: list[np.ndarray],
+                      events: list[tuple[float, str]]) -> ExplorationBatch:
+    """The settled (s, q) of the exploration, read with the fitted feature; a sample whose
+    feature cannot be read is left out with an event (its neighbours still pair up)."""
+    kept_s, kept_q = [], []
+    for percept, q in zip(percepts, qs):
+        try:
+            kept_s.append(read_feature(feature, percept, tolerate=(BadInput,)))
+            kept_q.append(q)
+        except BadInput as exc:
+            events.append((percept.frame.stamp, f"bad frame (explore): {exc}"))
+    if len(kept_s) < 2:
+        raise BadFrames(f"{len(kept_s)} readable exploration samples, need at least 2")
+    return ExplorationBatch(s=np.array(kept_s), q=np.array(kept_q))
 
 
 def check_state(state: RobotState) -> None:
@@ -379,34 +413,46 @@ class Episode:
     gate: FrameGate
     recorder: Recorder
     tracker: TrackerStage | None = None
+    observer: Observer | None = None
     events: list[tuple[float, str]] = field(default_factory=list)  # (robot clock, text)
     timer: dict[str, float] = field(default_factory=dict)
     t0: float = 0.0  # robot clock at the episode's start, then at the servo's start
+    last_stamp: float = float("nan")  # the robot clock at the last state read
 
     @property
     def dt(self) -> float:
         return 1.0 / self.cfg.rate_hz
 
     def state(self) -> RobotState:
-        return call_stage("robot", self.robot.state)
+        state = call_stage("robot", self.robot.state)
+        self.last_stamp = state.stamp
+        return state
 
     def clock(self) -> float:
-        """The robot's clock (s) for an event's time; NaN when the robot cannot tell."""
+        """The robot's clock (s) for an event's time; when the robot cannot tell (a real robot
+        after a fault), its clock at the last state read (NaN before any)."""
         try:
             return self.robot.state().stamp
         except Exception:  # an event's time must not hide the failure being recorded
-            return float("nan")
+            return self.last_stamp
 
     def servo_events(self) -> list[tuple[float, str]]:
         """Every event (the loop's and Safety's) on the servo clock, t - t0: negative before the servo."""
         events = self.events + [(e.time, f"safety: {e.kind}: {e.detail}") for e in self.robot.events]
         return sorted(((round(t - self.t0, 9), text) for t, text in events), key=lambda e: e[0])
 
-    def read(self, now: float | None = None) -> np.ndarray:
-        """One feature reading from a fresh frame (BadInput on a bad or stale one); ``now``: the
-        robot's clock when the caller has just read it."""
-        now = self.state().stamp if now is None else now
-        return observe(self.task, self.perception, self.feature, self.timer, self.gate, now, self.tracker)[0]
+    def seen(self, role: str, q: np.ndarray, clock: float) -> Callable[[Frame], None] | None:
+        """The observer's frame hook for a capture of ``role`` paired with q (n,) at the robot's
+        ``clock``; None without an observer."""
+        observer = self.observer
+        return None if observer is None else lambda frame: observer.frame(role, frame, q, clock)
+
+    def read(self, state: RobotState | None = None, role: str = "servo") -> np.ndarray:
+        """One feature reading from a fresh frame (BadInput on a bad or stale one); ``state``: the
+        robot's, when the caller has just read it."""
+        state = self.state() if state is None else state
+        return observe(self.task, self.perception, self.feature, self.timer, self.gate, state.stamp, self.tracker,
+                       self.seen(role, state.q, state.stamp))[0]
 
     def settled(self, phase: str, read: Callable[[], R]) -> R:
         """``read()`` during setup: a bad frame is an event, then the robot holds one tick and the
@@ -421,7 +467,7 @@ class Episode:
         raise BadFrames(f"{self.cfg.max_bad_frames} consecutive bad frames during {phase}")
 
     def read_settled(self, phase: str) -> np.ndarray:
-        return self.settled(phase, self.read)
+        return self.settled(phase, lambda: self.read(role=phase))
 
     def explore(self, rng: np.random.Generator) -> tuple[list[Percept], list[np.ndarray]]:
         """Settled random offsets around the current q: the percept and q (n,) at the start and
@@ -429,10 +475,14 @@ class Episode:
         cfg, robot = self.cfg, self.robot
         q0 = self.state().q
 
-        def perceived() -> Percept:
-            return perceive(self.task, self.perception, self.timer, self.gate, self.state().stamp, self.tracker)
+        def perceived(q: np.ndarray) -> Callable[[], Percept]:
+            def capture() -> Percept:
+                now = self.state().stamp
+                return perceive(self.task, self.perception, self.timer, self.gate, now, self.tracker,
+                                self.seen("explore", q, now))
+            return capture
 
-        qs, percepts = [q0], [self.settled("explore", perceived)]
+        qs, percepts = [q0], [self.settled("explore", perceived(q0))]
         for _ in range(cfg.explore_samples):
             target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
             call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "target")
@@ -440,24 +490,10 @@ class Episode:
             state = self.state()
             check_state(state)
             qs.append(state.q)
-            percepts.append(self.settled("explore", perceived))
+            percepts.append(self.settled("explore", perceived(state.q)))
         call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
         call_stage("robot", hold, robot, cfg.return_settle_s, self.dt)
         return percepts, qs
-
-    def exploration_batch(self, percepts: list[Percept], qs: list[np.ndarray]) -> ExplorationBatch:
-        """The settled (s, q) of the exploration, read with the fitted feature; a sample whose
-        feature cannot be read is left out with an event (its neighbours still pair up)."""
-        kept_s, kept_q = [], []
-        for percept, q in zip(percepts, qs):
-            try:
-                kept_s.append(read_feature(self.feature, percept, tolerate=(BadInput,)))
-                kept_q.append(q)
-            except BadInput as exc:
-                self.events.append((percept.frame.stamp, f"bad frame (explore): {exc}"))
-        if len(kept_s) < 2:
-            raise BadFrames(f"{len(kept_s)} readable exploration samples, need at least 2")
-        return ExplorationBatch(s=np.array(kept_s), q=np.array(kept_q))
 
     def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,
                 t: float) -> np.ndarray:
@@ -485,8 +521,11 @@ class BadFrames(ShapeServoError):
 
 def _failure_reason(phase: str, exc: ShapeServoError) -> str:
     """The failure_reason of an episode ended by ``exc``: "diverged", "bad_frames", "grasp_lost",
-    or "<phase>/<stage>: <error>: <message>"."""
+    "robot_fault: <message>" (a real robot's protective stop and the like), or
+    "<phase>/<stage>: <error>: <message>"."""
     error = exc.error if isinstance(exc, StageFailed) else exc
+    if isinstance(error, RobotFault):
+        return f"robot_fault: {error}"
     if isinstance(error, SimulationDiverged):
         return "diverged"
     if isinstance(error, BadFrames):
@@ -498,7 +537,8 @@ def _failure_reason(phase: str, exc: ShapeServoError) -> str:
 
 def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
                 controller: Controller, cfg: LoopConfig | None = None,
-                faults: FaultHooks | None = None, tracker: Tracker | None = None) -> EpisodeLog:
+                faults: FaultHooks | None = None, tracker: Tracker | None = None,
+                observer: Observer | None = None) -> EpisodeLog:
     """One servo episode on a built task; failures are recorded with their reason, never raised.
 
     The task is reset to its start, the stages are reset with the task's object facts, the model is
@@ -507,7 +547,8 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
 
     A ``tracker`` answers every cloud before the feature reads it: the goal's cloud as a sequence
     of its own (the goal was recorded apart from the episode), then the episode's clouds from the
-    exploration's first on, so goal and live clouds reach the feature processed alike."""
+    exploration's first on, so goal and live clouds reach the feature processed alike. An
+    ``observer`` sees every captured frame and servo tick (``Observer``)."""
     cfg = cfg or LoopConfig()
     info: dict[str, Any] = {"success_time_s": None}
     wall0 = time.perf_counter()
@@ -517,7 +558,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         stages = STAGES if tracker is None else (*STAGES, TRACKER_STAGE)
         ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
                      Recorder(dims[0], robot.command_space.dim, *dims[1:], stages=stages),
-                     None if tracker is None else TrackerStage(tracker))
+                     None if tracker is None else TrackerStage(tracker), observer)
         success = SuccessTracker(task.success.tolerance, task.success.hold_s)
     except Exception as exc:  # not even an episode to run: a log that says why
         error = exc if isinstance(exc, StageFailed) else StageFailed("setup", exc)
@@ -551,12 +592,12 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         phase = "goal"
         s_goal = read_feature(feature, goal_percept)
         phase = "explore"
-        batch = ep.exploration_batch(percepts, qs)
+        batch = exploration_batch(feature, percepts, qs, ep.events)
         call_stage("model", model.fit, batch)
         info["explore_samples"] = len(batch.ds)
         info["explore_time_s"] = ep.state().stamp - t_explore
         phase = "servo"
-        s0 = ep.read_settled("servo start")
+        s0 = ep.read_settled(SERVO_START)
         ep.t0 = ep.state().stamp
         call_stage("control", controller.reset, s0, s_goal, 0.0)
         robot.watchdog_s = cfg.watchdog_s
@@ -606,7 +647,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         gt, gt_axis = ground_truth_error(task)
         u = np.zeros(robot.command_space.dim)
         try:
-            s = ep.read(state.stamp) if pending is None else pending
+            s = ep.read(state) if pending is None else pending
             pending = None
             bad_run = 0
         except BadInput as exc:
@@ -627,6 +668,8 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         tp = time.perf_counter()
         sent = call_stage("robot", robot.apply, u, ep.dt)
         ep.timer["physics"] = (time.perf_counter() - tp) * 1e3
+        if ep.observer is not None:
+            ep.observer.tick(state.stamp, q, sent)
         ep.recorder.add(t, s, q, sent, gt, gt_axis, ep.timer, funnel_bounds(ep.controller, t))
         success.update(t, gt)
         if cfg.stop_on_success and success.success_time is not None and t >= cfg.min_time_s:

@@ -107,6 +107,11 @@ def _register_builtins() -> None:
         "shapeservo.tasks.cloth_occluded:ClothOccludedTask",
         "a hanging cloth bent to a recorded shape while a moving box hides about 30 % of it (000 VI)",
     )
+    TASKS.register(
+        "lab-v0",
+        "shapeservo.tasks.lab:LabTask",
+        "real devices from a lab file: a RealSense or a ROS bag, a UR arm over ur_rtde (docs/hardware.md)",
+    )
     PERCEPTIONS.register(
         "depth",
         "shapeservo.perception.depth_pipeline:DepthPerception",

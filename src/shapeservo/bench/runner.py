@@ -25,6 +25,7 @@ from shapeservo.errors import SimulationDiverged, StageFailed
 from shapeservo.faults import FaultyTask, with_faults
 from shapeservo.loop import Recorder, call_stage, run_episode
 from shapeservo.metrics import episode_metrics
+from shapeservo.recording import SESSION, SessionRecorder
 from shapeservo.robots.audit import LimitAudit
 from shapeservo.types import EpisodeLog
 
@@ -33,8 +34,11 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
     return Path(out) / run.task / run.method.name / f"seed{run.seed}"
 
 
-def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False) -> dict[str, Any]:
-    """Build, run and (when ``out`` is given) write one episode; returns its metrics.
+def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False,
+            record: Path | None = None) -> dict[str, Any]:
+    """Build, run and (when ``out`` is given) write one episode; returns its metrics. ``record``:
+    a folder that gets the session's bag (``record``/session, ``recording.py``) and a copy of
+    metrics.json beside it.
 
     A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
     recorded failure with its reason, as a failing episode is, so a sweep goes on past it."""
@@ -50,7 +54,12 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
                                            {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
         return _finish(run, log, out, None, None, rerun)
     audit = built.robot = LimitAudit(built.robot)  # below Safety: measures what reaches the robot
+    recorder = None
     try:
+        if record is not None:
+            record.mkdir(parents=True, exist_ok=True)
+            recorder = SessionRecorder(record / SESSION, run.as_dict(), built.object_info, built.goal.frame,
+                                       built.robot.command_space.labels)
         task = with_faults(built, c["faults"])
         log = run_episode(
             task,
@@ -61,13 +70,19 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
             tracker=build(run, "tracker"),
+            observer=recorder,
         )
         limits = audit.report()  # before the reset below restores the task's limits
         shapes = _start_and_reached(built)
     finally:
         built.close()
+        if recorder is not None:
+            recorder.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
-    return _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
+    metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
+    if record is not None:
+        (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics
 
 
 def _start_and_reached(task: Any) -> tuple[np.ndarray, np.ndarray] | None:

@@ -83,3 +83,29 @@ def plot_shapes(start: np.ndarray, goal: np.ndarray, reached: np.ndarray, path: 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
+
+
+def plot_feature_trajectory(t: np.ndarray, s: np.ndarray, s_goal: np.ndarray, model_error: np.ndarray, path: Path,
+                            title: str = "") -> Path:
+    """features.png of a replay against servo time t (T,): the distance |s - s_goal| of the
+    features s (T, m) to the goal's (m,), the first components of s - s_goal, and the model's
+    prediction error (T,) per tick (NaN where it had nothing to predict)."""
+    fig = Figure(figsize=(7, 7.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3, 1, sharex=True)
+    e = s - s_goal
+    axes[0].plot(t, np.linalg.norm(e, axis=1))
+    axes[0].set_ylabel("|s - s_goal|")
+    for i in range(min(6, e.shape[1])):
+        axes[1].plot(t, e[:, i], lw=1, label=f"s{i}")
+    if e.shape[1]:
+        axes[1].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[1].set_ylabel("s - s_goal,\nfirst components")
+    axes[2].plot(t, model_error, ".", ms=3)
+    axes[2].set_ylabel("|J du - ds|, the model's\nprediction error per tick")
+    axes[-1].set_xlabel("servo time [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path

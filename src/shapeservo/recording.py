@@ -1,0 +1,181 @@
+"""A session in one ROS 2 bag (mcap): every frame an episode captured, its goal, and every servo
+tick's robot state and command (``shapeservo run ... --record DIR``; issue 12).
+
+Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
+
+- ``/camera/...`` (``robots/rosbag.py``'s defaults): each captured frame's depth (32FC1), colour
+  (rgb8), labels (32SC1, simulated frames), CameraInfo and camera pose;
+- ``/shapeservo/goal/camera/...``: the goal's frame, the same way;
+- ``/shapeservo/frames`` (std_msgs/String, JSON): one entry per capture, in order: its stamp,
+  its role in the loop ("explore", "servo start", "servo"), the robot coordinate q the loop
+  paired it with, the robot's clock when the loop asked for it (a servo frame's is its tick's),
+  and ``repeat`` when the camera gave the previous frame again (not stored twice);
+- ``/shapeservo/state``, ``/shapeservo/command`` (sensor_msgs/JointState): every servo tick's q
+  and the command u Safety sent, named by the command space's labels;
+- ``/shapeservo/run`` (std_msgs/String, JSON): the run (task, stages, seed, every config), the
+  object's facts the stages were reset with, the command labels.
+
+``read_session`` reads it back for ``shapeservo replay``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.robots.rosbag import (
+    COLOR_TOPIC,
+    DEPTH_TOPIC,
+    INFO_TOPIC,
+    POSE_TOPIC,
+    SEGMENTATION_TOPIC,
+    BagWriter,
+    RosbagCameraConfig,
+    bag_topics,
+    read_joint_states,
+    read_texts,
+)
+from shapeservo.types import Frame, ObjectInfo
+
+RUN_TOPIC = "/shapeservo/run"
+FRAMES_TOPIC = "/shapeservo/frames"
+STATE_TOPIC = "/shapeservo/state"
+COMMAND_TOPIC = "/shapeservo/command"
+GOAL_PREFIX = "/shapeservo/goal"
+SESSION = "session"  # the bag's folder in a --record folder
+FORMAT = 1  # the layout above; read_session refuses another
+ROLES = ("explore", "servo start", "servo")
+
+
+class SessionRecorder:
+    """The loop's Observer (``loop.Observer``) writing a new bag at ``path``: ``run`` is the
+    resolved run as a dict (``ResolvedRun.as_dict()``), ``info`` the object's facts, ``goal`` the
+    goal's frame, ``labels`` the command space's. ``close()`` (or the context) finishes the bag."""
+
+    def __init__(self, path: str | Path, run: dict[str, Any], info: ObjectInfo, goal: Frame,
+                 labels: tuple[str, ...]) -> None:
+        self.path = Path(path)
+        self.labels = tuple(labels)
+        self._bag = BagWriter(self.path, storage="mcap", depth_encoding="32FC1")
+        self._last: float | None = None
+        header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels)}
+        self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header))
+        self._bag.write_frame(goal, prefix=GOAL_PREFIX)
+
+    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float) -> None:
+        repeat = self._last is not None and frame.stamp <= self._last
+        if not repeat:
+            self._bag.write_frame(frame)
+            self._last = frame.stamp
+        entry = {"stamp": frame.stamp, "role": role, "q": np.asarray(q, dtype=float).tolist(), "clock": clock,
+                 "repeat": repeat}
+        self._bag.write_text(FRAMES_TOPIC, max(frame.stamp, self._last or 0.0), json.dumps(entry))
+
+    def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None:
+        self._bag.write_joint_state(STATE_TOPIC, stamp, q, self.labels)
+        self._bag.write_joint_state(COMMAND_TOPIC, stamp, u, self.labels)
+
+    def close(self) -> None:
+        self._bag.close()
+
+    def __enter__(self) -> SessionRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One capture of the session: its frame's stamp, its role, the q (n,) the loop paired it
+    with, the robot's clock then, and whether it repeats the previous frame (then no frame of its
+    own lies in the bag)."""
+
+    stamp: float
+    role: str
+    q: np.ndarray
+    clock: float
+    repeat: bool
+
+
+@dataclass(frozen=True)
+class Session:
+    """A recorded session: ``run`` (the resolved run's dict), ``object_info``, ``labels``, the
+    goal's and the episode's camera streams (``RosbagCameraConfig``), ``frames`` the captures in
+    order, and the servo ticks: ``tick_t`` (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
+
+    path: Path
+    run: dict[str, Any]
+    object_info: ObjectInfo
+    labels: tuple[str, ...]
+    goal_camera: RosbagCameraConfig
+    camera: RosbagCameraConfig
+    frames: tuple[FrameEntry, ...]
+    tick_t: np.ndarray
+    tick_q: np.ndarray
+    tick_u: np.ndarray
+
+
+def _camera(path: Path, prefix: str, topics: dict[str, str]) -> RosbagCameraConfig:
+    """The stream of topics led by ``prefix``; colour and labels where the bag has them."""
+    def present(topic: str) -> str | None:
+        return prefix + topic if prefix + topic in topics else None
+
+    return RosbagCameraConfig(str(path), depth_topic=prefix + DEPTH_TOPIC, color_topic=present(COLOR_TOPIC),
+                              info_topic=prefix + INFO_TOPIC, pose_topic=prefix + POSE_TOPIC, pair_tolerance=0.0,
+                              segmentation_topic=present(SEGMENTATION_TOPIC))
+
+
+def _json(path: Path, topic: str, text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CorruptFile(f"{path}: topic {topic}: not JSON ({exc})") from exc
+    if not isinstance(value, dict):
+        raise CorruptFile(f"{path}: topic {topic}: expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _entry(path: Path, item: dict[str, Any]) -> FrameEntry:
+    try:
+        entry = FrameEntry(float(item["stamp"]), str(item["role"]), np.asarray(item["q"], dtype=float),
+                           float(item["clock"]), bool(item["repeat"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptFile(f"{path}: topic {FRAMES_TOPIC}: a malformed entry {item!r} ({exc})") from exc
+    if entry.role not in ROLES:
+        raise CorruptFile(f"{path}: topic {FRAMES_TOPIC}: unknown role {entry.role!r}, expected one of {ROLES}")
+    return entry
+
+
+def read_session(path: str | Path) -> Session:
+    """The session recorded at ``path`` by SessionRecorder; CorruptFile when it cannot be read or
+    is not one, BadInput naming the topic when one is missing."""
+    path = Path(path)
+    runs = read_texts(path, RUN_TOPIC)
+    if len(runs) != 1:
+        raise CorruptFile(f"{path}: topic {RUN_TOPIC}: expected one run description, got {len(runs)}")
+    header = _json(path, RUN_TOPIC, runs[0])
+    if header.get("format") != FORMAT:
+        raise CorruptFile(f"{path}: recording format {header.get('format')!r}, this version reads {FORMAT}")
+    try:
+        info = ObjectInfo(**header["object_info"])
+        labels = tuple(str(label) for label in header["labels"])
+        run = dict(header["run"])
+    except (KeyError, TypeError, BadInput) as exc:
+        raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
+    frames = tuple(_entry(path, _json(path, FRAMES_TOPIC, text)) for text in read_texts(path, FRAMES_TOPIC))
+    topics = bag_topics(path)
+    n = len(labels)
+    (t, q), (t_u, u) = (read_joint_states(path, topic) if topic in topics else (np.zeros(0), np.zeros((0, n)))
+                        for topic in (STATE_TOPIC, COMMAND_TOPIC))
+    if not np.array_equal(t, t_u) or q.shape != (len(t), n) or u.shape != (len(t), n):
+        raise CorruptFile(f"{path}: {STATE_TOPIC} and {COMMAND_TOPIC} must hold one {n}-vector per tick, stamped "
+                          f"alike; got {q.shape} and {u.shape}")
+    return Session(path, run, info, labels, _camera(path, GOAL_PREFIX, topics), _camera(path, "", topics),
+                   frames, t, q, u)

@@ -1,0 +1,207 @@
+"""Perception, tracking, feature and model, open loop, over a recorded session (``shapeservo replay``).
+
+The frames go through the stages in the order the loop captured them, each to the use the loop
+made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own),
+then the exploration's frames, on which a learned feature fits and from which the model fits, then
+the servo's start and its ticks. So a session replayed with the stages it ran with reads the same
+features as the live run (to float rounding); other stages read what they would have seen on the
+same frames. The model learns online from the recorded motions (its observe of every tick) and,
+when it is a Jacobian model, says how well it predicted each tick's feature change before seeing it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from shapeservo.builder import Method, ResolvedRun, build, recorded
+from shapeservo.errors import BadInput, CorruptFile, NotFitted, SingularJacobian
+from shapeservo.loop import SERVO_START, TRACKER_STAGE, TrackerStage, call_stage, exploration_batch, read_feature
+from shapeservo.recording import FrameEntry, Session, read_session
+from shapeservo.robots.rosbag import RosbagCamera
+from shapeservo.types import Frame, Percept
+
+STAGES = ("perception", TRACKER_STAGE, "feature", "model")
+
+
+@dataclass
+class Replay:
+    """What a replay read: per servo tick t (T,) s on the servo clock, s (T, m) (NaN where the
+    frame was bad), q and u (T, n) as recorded, model_error (T,) |J ds_predicted - ds| (NaN where
+    there was nothing to predict or no Jacobian); s_goal (m,); ms: per stage, the time (ms) of
+    every call; events: (stamp, text)."""
+
+    run: ResolvedRun
+    t: np.ndarray
+    s: np.ndarray
+    s_goal: np.ndarray
+    q: np.ndarray
+    u: np.ndarray
+    model_error: np.ndarray
+    ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    events: list[tuple[float, str]] = field(default_factory=list)
+
+
+class _Stages:
+    """The replayed run's perception, tracker, feature and model, each call timed."""
+
+    def __init__(self, run: ResolvedRun, session: Session) -> None:
+        self.perception, self.feature = build(run, "perception"), build(run, "feature")
+        self.model = build(run, "model")
+        tracker = build(run, "tracker")
+        self.tracker = None if tracker is None else TrackerStage(tracker)
+        self.ms: dict[str, list[float]] = defaultdict(list)
+        info = session.object_info
+        call_stage("perception", lambda: self.perception.reset(info))
+        call_stage("feature", lambda: self.feature.reset(info))
+
+    def timed(self, stage: str, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        """``fn(*args, **kwargs)``, its time (ms) kept under ``stage``."""
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.ms[stage].append((time.perf_counter() - t0) * 1e3)
+
+    def percept(self, frame: Frame) -> Percept:
+        """Perceive and track one frame; BadInput on a bad one, as in the loop."""
+        cloud = self.timed("perception", call_stage, "perception", self.perception, frame, tolerate=(BadInput,))
+        if self.tracker is not None:
+            cloud = self.timed(TRACKER_STAGE, self.tracker, cloud)
+        return Percept(frame=frame, cloud=cloud)
+
+    def read(self, percept: Percept) -> np.ndarray:
+        return self.timed("feature", read_feature, self.feature, percept, tolerate=(BadInput,))
+
+
+def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
+    """Every capture with its frame (a repeat takes the previous one)."""
+    camera = RosbagCamera(session.camera)
+    out: list[tuple[FrameEntry, Frame]] = []
+    try:
+        for entry in session.frames:
+            frame = out[-1][1] if entry.repeat and out else camera.capture()
+            if abs(frame.stamp - entry.stamp) > 1e-6:
+                raise CorruptFile(f"{session.path}: the frame stamped {frame.stamp:.9f} s is listed as "
+                                  f"{entry.stamp:.9f} s in /shapeservo/frames: the streams do not match")
+            out.append((entry, frame))
+    finally:
+        camera.close()
+    return out
+
+
+def _goal(session: Session) -> Frame:
+    camera = RosbagCamera(session.goal_camera)
+    try:
+        return camera.capture()
+    finally:
+        camera.close()
+
+
+def replay(path: str | Path, method: Method | None = None, overrides: tuple[str, ...] = (),
+           progress: bool = False) -> Replay:
+    """Replay the session at ``path`` with the recorded stages, or those ``method`` names (tracker
+    "none": without one), and ``key=value`` overrides of their configs."""
+    session = read_session(path)
+    run = recorded(session.run, method or Method(), overrides)
+    stages = _Stages(run, session)
+    events: list[tuple[float, str]] = []
+    goal = stages.percept(_goal(session))
+    if stages.tracker is not None:
+        stages.tracker.start()  # the episode's first cloud is the next reference, as in the loop
+    explore: list[tuple[Percept, np.ndarray]] = []
+    s0: np.ndarray | None = None
+    by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading
+    s_goal: np.ndarray | None = None
+    for entry, frame in tqdm(_frames(session), desc="replay", unit="frame", disable=not progress):
+        if entry.role != "explore" and s_goal is None:
+            s_goal = _fit(stages, goal, explore, events)
+        try:
+            percept = stages.percept(frame)
+            s = None if entry.role == "explore" else stages.read(percept)
+        except BadInput as exc:
+            events.append((entry.clock, f"bad frame ({entry.role}): {exc}"))
+            continue
+        if entry.role == "explore":
+            explore.append((percept, entry.q))
+        elif entry.role == SERVO_START:
+            s0 = s if s0 is None else s0  # the first readable one, as the loop's settled read
+        else:
+            by_clock[_ns(entry.clock)] = s
+    if s_goal is None:
+        s_goal = _fit(stages, goal, explore, events)
+    m, ticks = stages.feature.dim, len(session.tick_t)
+    missing = np.full(m, np.nan)  # a tick whose frame was bad or never came
+    s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(_ns(clock), missing)
+                        for k, clock in enumerate(session.tick_t)]).reshape(ticks, m)
+    t = np.round(session.tick_t - (session.tick_t[0] if ticks else 0.0), 9)
+    model_error = _online(stages, s_ticks, session.tick_q, events)
+    return Replay(run, t, s_ticks, s_goal, session.tick_q, session.tick_u, model_error, stages.ms, events)
+
+
+def _ns(stamp: float) -> int:
+    return int(round(stamp * 1e9))
+
+
+def _fit(stages: _Stages, goal: Percept, explore: list[tuple[Percept, np.ndarray]],
+         events: list[tuple[float, str]]) -> np.ndarray:
+    """The feature's fit on the exploration's percepts, the goal's s (m,), the model's fit."""
+    percepts = [p for p, _ in explore]
+    call_stage("feature", stages.feature.fit, percepts)
+    s_goal = read_feature(stages.feature, goal)
+    batch = exploration_batch(stages.feature, percepts, [q for _, q in explore], events)
+    call_stage("model", stages.model.fit, batch)
+    return s_goal
+
+
+def _online(stages: _Stages, s: np.ndarray, q: np.ndarray, events: list[tuple[float, str]]) -> np.ndarray:
+    """The model's observe of every pair of readable consecutive ticks, and before it the error
+    |J(s_prev, q_prev) dq - ds| of its prediction (NaN where it cannot predict)."""
+    model = stages.model
+    error = np.full(len(s), np.nan)
+    for k in range(1, len(s)):
+        if not (np.all(np.isfinite(s[k])) and np.all(np.isfinite(s[k - 1]))):
+            continue
+        ds, dq = s[k] - s[k - 1], q[k] - q[k - 1]
+        tolerated = (SingularJacobian, NotFitted, BadInput)
+        try:
+            if hasattr(model, "jacobian"):
+                error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ dq - ds))
+            stages.timed("model", call_stage, "model", model.observe, s[k], q[k], ds, dq, tolerate=tolerated)
+        except tolerated as exc:
+            events.append((float(k), f"model: {exc}"))
+    return error
+
+
+def summary(result: Replay) -> dict[str, Any]:
+    """Ticks, bad frames, the model's prediction error and each stage's latency (p50 / p95 ms)."""
+    finite = result.model_error[np.isfinite(result.model_error)]
+    return {
+        "task": result.run.task, "method": result.run.method.name, "seed": result.run.seed,
+        "ticks": len(result.t), "bad_servo_frames": int(np.sum(~np.all(np.isfinite(result.s), axis=1))),
+        "model_prediction_error_rms": float(np.sqrt(np.mean(finite**2))) if len(finite) else None,
+        "latency_ms": {stage: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+                               "calls": len(v)} for stage, v in result.ms.items() if v},
+        "events": [{"t": t, "text": text} for t, text in result.events],
+    }
+
+
+def write(result: Replay, out: Path) -> Path:
+    """``out``/trajectory.npz (t, s, s_goal, q, u, model_error), replay.json and features.png."""
+    from shapeservo.viz.figures import plot_feature_trajectory
+
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "trajectory.npz", t=result.t, s=result.s, s_goal=result.s_goal, q=result.q,
+                        u=result.u, model_error=result.model_error)
+    (out / "replay.json").write_text(json.dumps(summary(result), indent=2) + "\n")
+    title = f"replay: {result.run.task} {result.run.method.name} seed {result.run.seed}"
+    plot_feature_trajectory(result.t, result.s, result.s_goal, result.model_error, out / "features.png", title)
+    return out

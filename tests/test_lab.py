@@ -1,0 +1,124 @@
+"""lab-v0: the loop on "real" devices from a lab file, here a ROS bag of rendered frames as the
+camera and the ur_rtde fake as the arm: goal capture, the question before the first motion, dry
+run by default, limits from the file, the end of the recording as bad frames."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from shapeservo.builder import Method, build, resolve
+from shapeservo.cli import cli
+from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.robots.rosbag import SEGMENTATION_TOPIC, BagWriter
+from shapeservo.robots.safety import Safety
+from shapeservo.tasks.lab import LabConfig, LabTask, load_frame, save_frame
+from tests.conftest import SMALL_SIM
+from tests.fake_rtde import FakeController, fake_modules
+
+pytestmark = pytest.mark.sim
+
+FRAMES = 18
+SPEED = 0.02  # m/s, the file's tool speed limit
+BOX = ([-0.5, -0.8, 0.0, -3.2, -3.2, -3.2], [0.5, 0.2, 0.8, 3.2, 3.2, 3.2])
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    """A ROS 2 bag of a simulated rope swung by its grippers, with the frames' labels."""
+    path = tmp_path_factory.mktemp("lab") / "camera"
+    run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo"), 0, SMALL_SIM)
+    task = build(run, "task")
+    robot = Safety(task.robot)
+    try:
+        with BagWriter(path) as writer:
+            for k in range(FRAMES):
+                writer.write_frame(task.camera.capture())
+                robot.apply(0.02 * np.sin(0.5 * k + np.arange(6)), 0.1)
+    finally:
+        task.close()
+    return path
+
+
+def _lab(tmp_path: Path, bag: Path, **robot) -> Path:
+    lab = {"task": "lab-v0",
+           "camera": {"kind": "rosbag", "rosbag": {"path": str(bag), "color_topic": None,
+                                                   "segmentation_topic": SEGMENTATION_TOPIC}},
+           "robot": {"host": "192.0.2.1", "kind": "tool_twist", "velocity_limit": [SPEED] * 3 + [0.1] * 3,
+                     "position_lower": BOX[0], "position_upper": BOX[1], **robot},
+           "object": "rope", "goal": str(tmp_path / "goal.npz"),
+           "success": {"max_time_s": 3.0, "hold_s": 1.0},
+           "perception": {"mask": "segmentation"},  # a recording of a simulated camera carries labels
+           "feature": {"components": 2, "pose": False},
+           "loop": {"explore_samples": 7, "explore_amplitude": 0.01, "max_bad_frames": 3}}
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(lab))
+    return path
+
+
+def _run(lab: Path, out: Path, *extra: str, stdin: str | None = None):
+    return CliRunner().invoke(cli, ["run", "--config", str(lab), "--model", "broyden", "--feature", "fpfh-pca",
+                                    "--controller", "gain-servo", "--out", str(out), *extra], input=stdin)
+
+
+@pytest.fixture
+def arm(monkeypatch) -> FakeController:
+    controller = FakeController()
+    for name, module in fake_modules(controller).items():
+        monkeypatch.setitem(sys.modules, name, module)
+    return controller
+
+
+def test_goal_capture_then_a_run_within_the_files_limits(bag, tmp_path, arm):
+    lab = _lab(tmp_path, bag, dry_run=False)
+    captured = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal.npz")])
+    assert captured.exit_code == 0, captured.output
+    assert load_frame(tmp_path / "goal.npz").depth.shape == (240, 320)
+    result = _run(lab, tmp_path / "out", "--yes")
+    assert result.exit_code == 0, result.output
+    metrics = yaml.safe_load(next((tmp_path / "out").rglob("metrics.json")).read_text())
+    # the recording ends during the servo: its end is bad frames, and the episode says so
+    assert metrics["failure_reason"] == "bad_frames" and not metrics["success"]
+    sent = [np.array(call.args[0]) for call in arm.calls_to("speedL")]
+    assert len(sent) > 100  # the exploration's moves and the servo's ticks, at the RTDE rate
+    assert max(np.abs(v[:3]).max() for v in sent) <= SPEED + 1e-12
+    assert arm.calls_to("speedStop")  # stopped at the end
+    assert not arm.calls_to("speedJ")
+
+
+def test_the_run_asks_before_the_first_motion_and_a_no_moves_nothing(bag, tmp_path, arm):
+    save_frame(tmp_path / "goal.npz", _first_frame(bag))
+    result = _run(_lab(tmp_path, bag, dry_run=False), tmp_path / "out", stdin="n\n")
+    assert result.exit_code != 0 and "go on?" in result.output and "192.0.2.1" in result.output
+    assert not arm.calls_to("speedL", "speedJ")
+
+
+def test_the_robot_is_a_dry_run_unless_the_file_says_otherwise(bag, tmp_path, arm):
+    save_frame(tmp_path / "goal.npz", _first_frame(bag))
+    assert LabConfig().robot.dry_run
+    result = _run(_lab(tmp_path, bag), tmp_path / "out", "--yes")
+    assert result.exit_code == 0, result.output
+    assert not arm.calls_to("speedL", "speedJ", "speedStop")  # a dry run opens no control interface
+
+
+def test_a_lab_without_a_goal_or_with_a_broken_one_says_so(tmp_path):
+    with pytest.raises(BadInput, match="goal capture"):
+        LabTask(LabConfig())
+    (tmp_path / "goal.npz").write_bytes(b"not a frame")
+    with pytest.raises(CorruptFile, match="goal.npz"):
+        load_frame(tmp_path / "goal.npz")
+    result = CliRunner().invoke(cli, ["run", "--model", "broyden"])
+    assert result.exit_code != 0 and "name a TASK" in result.output
+
+
+def _first_frame(bag: Path):
+    from shapeservo.robots.rosbag import RosbagCamera, RosbagCameraConfig
+
+    camera = RosbagCamera(RosbagCameraConfig(str(bag), color_topic=None, segmentation_topic=SEGMENTATION_TOPIC))
+    try:
+        return camera.capture()
+    finally:
+        camera.close()

@@ -1,0 +1,123 @@
+"""Session recording (``run --record``) and open-loop replay (``shapeservo replay``): a simulated
+episode replayed with its own stages reads the same features; the bag holds what the loop saw, in
+order; bad recordings give typed errors naming the file and the topic."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shapeservo.bench.runner import run_dir, run_one
+from shapeservo.builder import Method, recorded, resolve
+from shapeservo.errors import BadInput, ConfigError, CorruptFile
+from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, read_session
+from shapeservo.replay import replay, summary, write
+from shapeservo.robots.rosbag import BagWriter, read_texts
+from tests.conftest import SMALL_SIM
+
+pytestmark = pytest.mark.sim
+
+EXPLORE = 8
+LABELS = ("left_x", "left_y", "left_z", "right_x", "right_y", "right_z")
+SETTINGS = (*SMALL_SIM, f"loop.explore_samples={EXPLORE}", "success.max_time_s=4.0", "loop.min_time_s=3.0",
+            "model.step=0.4")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> tuple[Path, Path, dict]:
+    """A recorded rope-reshape episode: (the --record folder, its results folder, its metrics)."""
+    root = tmp_path_factory.mktemp("session")
+    run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo"), 5, SETTINGS)
+    metrics = run_one(run, root / "out", record=root / "rec")
+    return root / "rec", run_dir(root / "out", run), metrics
+
+
+def test_a_replay_with_the_recorded_stages_reads_the_live_features(session, tmp_path):
+    rec, results, metrics = session
+    live = np.load(results / "trajectory.npz")
+    result = replay(rec / SESSION)
+    assert result.run.method.name == "broyden+rope-curve+gain-servo" and result.run.seed == 5
+    assert result.s.shape == live["s"].shape and len(result.s) > 20
+    assert np.abs(result.s - live["s"]).max() < 1e-12  # float rounding at most
+    assert np.abs(result.s_goal - live["s_goal"]).max() < 1e-12
+    assert np.array_equal(result.t, live["t"]) and np.array_equal(result.u, live["u"])
+    assert np.array_equal(result.q, live["q"])
+    # broyden learns online from the recorded motions; its one-tick prediction is finite after the first tick
+    assert np.isfinite(result.model_error[1:]).mean() > 0.9
+    brief = summary(result)
+    assert brief["ticks"] == len(live["t"]) and brief["bad_servo_frames"] == 0
+    assert set(brief["latency_ms"]) == {"perception", "feature", "model"}
+    out = write(result, tmp_path / "replay")
+    assert {p.name for p in out.iterdir()} == {"trajectory.npz", "replay.json", "features.png"}
+    assert json.loads((out / "replay.json").read_text())["method"] == "broyden+rope-curve+gain-servo"
+    assert json.loads((rec / "metrics.json").read_text())["success"] == metrics["success"]
+
+
+def test_the_bag_holds_every_capture_in_the_loops_order(session):
+    rec, results, _ = session
+    s = read_session(rec / SESSION)
+    roles = [f.role for f in s.frames]
+    assert roles[: EXPLORE + 1] == ["explore"] * (EXPLORE + 1)  # the start, then each sample, all readable
+    assert roles[EXPLORE + 1] == "servo start" and set(roles[EXPLORE + 2:]) <= {"servo"}
+    assert roles.count("servo") == len(s.tick_t) - 1  # the first tick reads the servo start's frame
+    stamps = [f.stamp for f in s.frames]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert s.labels == LABELS and s.tick_q.shape == s.tick_u.shape == (len(s.tick_t), 6)
+    assert s.run["task"] == "rope-reshape-v0" and s.object_info.kind == "rope"
+    # the servo frames' robot clock is their tick's
+    servo_clocks = [f.clock for f in s.frames if f.role == "servo"]
+    assert np.allclose(servo_clocks, s.tick_t[1:], atol=1e-9)
+
+
+def test_another_stage_on_the_same_frames_and_a_recorded_stage_keeps_its_config(session):
+    rec, _, _ = session
+    s = read_session(rec / SESSION)
+    same = recorded(s.run, Method())
+    assert same.configs["model"].step == 0.4  # the recorded --set
+    other = recorded(s.run, Method(model="linear"))
+    assert other.method.model == "linear" and other.configs["feature"] == same.configs["feature"]
+    assert recorded(s.run, Method(tracker="cpd")).method.tracker == "cpd"
+    assert recorded(s.run, Method(tracker="none")).method.tracker is None
+    with pytest.raises(ConfigError, match="replay builds no task"):
+        recorded(s.run, Method(), ("object.length=1.0",))
+    result = replay(rec / SESSION, Method(model="linear"))
+    assert np.abs(result.s - replay(rec / SESSION).s).max() < 1e-12  # the features do not depend on the model
+
+
+def _copy(rec: Path, tmp_path: Path) -> tuple[Path, Path]:
+    bag = tmp_path / SESSION
+    shutil.copytree(rec / SESSION, bag)
+    return bag, next(bag.glob("*.mcap"))
+
+
+def test_a_truncated_recording_is_a_corrupt_file_naming_it(session, tmp_path):
+    bag, data = _copy(session[0], tmp_path)
+    os.truncate(data, data.stat().st_size // 2)
+    with pytest.raises(CorruptFile, match=str(bag)):
+        replay(bag)
+
+
+def test_a_bag_without_the_sessions_topics_names_the_missing_one(session, tmp_path):
+    bag = tmp_path / "plain"
+    with BagWriter(bag) as writer:
+        writer.write_text("/other", 0.0, "{}")
+    with pytest.raises(BadInput, match=f"no topic '{RUN_TOPIC}'"):
+        read_session(bag)
+    with pytest.raises(CorruptFile, match="format"):
+        _session_with(tmp_path / "old", session[0], lambda header: {**header, "format": 0})
+    with pytest.raises(CorruptFile, match="incomplete run description"):
+        _session_with(tmp_path / "broken", session[0], lambda header: {k: v for k, v in header.items()
+                                                                        if k != "object_info"})
+
+
+def _session_with(path: Path, rec: Path, change) -> None:
+    """A bag with the recorded session's run description changed, then read back."""
+    header = json.loads(read_texts(rec / SESSION, RUN_TOPIC)[0])
+    with BagWriter(path) as writer:
+        writer.write_text(RUN_TOPIC, 0.0, json.dumps(change(header)))
+        writer.write_text(FRAMES_TOPIC, 0.0, json.dumps({"stamp": 0.0, "role": "explore", "q": [0.0],
+                                                         "clock": 0.0, "repeat": False}))
+    read_session(path)
