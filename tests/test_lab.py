@@ -122,3 +122,15 @@ def _first_frame(bag: Path):
         return camera.capture()
     finally:
         camera.close()
+
+
+def test_the_example_lab_file_resolves_to_a_dry_run_within_its_limits():
+    from shapeservo.config import preset_overrides, preset_task
+
+    path = Path(__file__).parents[1] / "configs" / "lab.example.yaml"
+    run = resolve(preset_task(path), Method(), 0, preset_overrides(path))
+    lab = run.configs["task"]
+    assert run.task == "lab-v0" and lab.robot.dry_run and lab.camera.kind == "realsense"
+    space = lab.robot.command_space()
+    assert space.kind == "tool_twist" and np.all(space.velocity_limit[:3] <= 0.02)
+    assert run.configs["perception"].mask == "hsv"

@@ -313,3 +313,13 @@ def test_labels_text_and_a_second_stream_round_trip(frames, tmp_path):
                    info_topic="/goal" + INFO_TOPIC, pose_topic="/goal" + POSE_TOPIC)
     assert len(goal) == 1 and np.array_equal(goal[0].depth, frames[0].depth)
     assert read_texts(path, "/notes") == ['{"role": "explore"}', "second"]
+
+
+def test_a_compressed_bag_replays_the_same_and_only_mcap_compresses(frames, tmp_path):
+    plain, packed = _write(tmp_path / "plain", frames), _write(tmp_path / "packed", frames, compress=True)
+    size = {p: sum(f.stat().st_size for f in p.iterdir()) for p in (plain, packed)}
+    assert size[packed] < size[plain] / 2  # the rendered frames' flat background packs well
+    assert all(np.array_equal(a.depth, b.depth) and np.array_equal(a.rgb, b.rgb)
+               for a, b in zip(_replay(plain), _replay(packed), strict=True))
+    with pytest.raises(BadInput, match="mcap"):
+        BagWriter(tmp_path / "db", storage="sqlite3", compress=True)

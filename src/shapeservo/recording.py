@@ -1,4 +1,4 @@
-"""A session in one ROS 2 bag (mcap): every frame an episode captured, its goal, and every servo
+"""A session in one ROS 2 bag (mcap, zstd chunks): every frame an episode captured, its goal, and every servo
 tick's robot state and command (``shapeservo run ... --record DIR``; issue 12).
 
 Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
@@ -62,7 +62,7 @@ class SessionRecorder:
                  labels: tuple[str, ...]) -> None:
         self.path = Path(path)
         self.labels = tuple(labels)
-        self._bag = BagWriter(self.path, storage="mcap", depth_encoding="32FC1")
+        self._bag = BagWriter(self.path, storage="mcap", depth_encoding="32FC1", compress=True)
         self._last: float | None = None
         header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels)}
         self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header))
