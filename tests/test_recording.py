@@ -14,7 +14,7 @@ from shapeservo.bench.runner import run_dir, run_one
 from shapeservo.builder import Method, recorded, resolve
 from shapeservo.errors import BadInput, ConfigError, CorruptFile
 from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, read_session
-from shapeservo.replay import replay, summary, write
+from shapeservo.replay import max_abs_difference, replay, summary, write
 from shapeservo.robots.rosbag import BagWriter, read_texts
 from tests.conftest import SMALL_SIM
 
@@ -54,6 +54,7 @@ def test_a_replay_with_the_recorded_stages_reads_the_live_features(session, tmp_
     assert {p.name for p in out.iterdir()} == {"trajectory.npz", "replay.json", "features.png"}
     assert json.loads((out / "replay.json").read_text())["method"] == "broyden+rope-curve+gain-servo"
     assert json.loads((rec / "metrics.json").read_text())["success"] == metrics["success"]
+    assert max_abs_difference(result, rec / "trajectory.npz") < 1e-12  # run --record's copy of the live s
 
 
 def test_the_bag_holds_every_capture_in_the_loops_order(session):

@@ -104,13 +104,16 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     of ``run --record``, or its bag); write trajectory.npz, replay.json and features.png."""
     from shapeservo.builder import Method
     from shapeservo.recording import SESSION
+    from shapeservo.replay import max_abs_difference, summary, write
     from shapeservo.replay import replay as replay_session
-    from shapeservo.replay import summary, write
 
     bag = recording / SESSION if (recording / SESSION).is_dir() else recording
     result = replay_session(bag, Method(model, feature, tracker=tracker), overrides, progress=True)
     folder = write(result, out or (bag.parent / "replay"))
     brief = {k: v for k, v in summary(result).items() if k != "events"}
+    live = bag.parent / "trajectory.npz"  # run --record's copy of the live features
+    if live.is_file():
+        brief["max_abs_diff_to_live_s"] = max_abs_difference(result, live)
     click.echo(json.dumps(brief))
     click.echo(f"replay in {folder}")
 

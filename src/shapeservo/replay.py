@@ -194,6 +194,17 @@ def summary(result: Replay) -> dict[str, Any]:
     }
 
 
+def max_abs_difference(result: Replay, live: Path) -> float | None:
+    """max |s_replay - s_live| over the ticks and components both read (a live run's
+    trajectory.npz); None when their shapes differ or no tick was read by both."""
+    with np.load(live) as data:
+        s = data["s"]
+    if s.shape != result.s.shape:
+        return None
+    both = np.isfinite(s) & np.isfinite(result.s)
+    return float(np.max(np.abs(s - result.s)[both])) if both.any() else None
+
+
 def write(result: Replay, out: Path) -> Path:
     """``out``/trajectory.npz (t, s, s_goal, q, u, model_error), replay.json and features.png."""
     from shapeservo.viz.figures import plot_feature_trajectory

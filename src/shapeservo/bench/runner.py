@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -37,8 +38,8 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
 def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False,
             record: Path | None = None) -> dict[str, Any]:
     """Build, run and (when ``out`` is given) write one episode; returns its metrics. ``record``:
-    a folder that gets the session's bag (``record``/session, ``recording.py``) and a copy of
-    metrics.json beside it.
+    a folder that gets the session's bag (``record``/session, ``recording.py``) and copies of
+    metrics.json and (with ``out``) trajectory.npz beside it.
 
     A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
     recorded failure with its reason, as a failing episode is, so a sweep goes on past it."""
@@ -82,6 +83,8 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
     if record is not None:
         (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        if out is not None:  # the live features, which shapeservo replay compares its own with
+            shutil.copyfile(run_dir(out, run) / "trajectory.npz", record / "trajectory.npz")
     return metrics
 
 
