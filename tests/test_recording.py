@@ -41,8 +41,8 @@ def test_a_replay_with_the_recorded_stages_reads_the_live_features(session, tmp_
     result = replay(rec / SESSION)
     assert result.run.method.name == "broyden+rope-curve+gain-servo" and result.run.seed == 5
     assert result.s.shape == live["s"].shape and len(result.s) > 20
-    assert np.abs(result.s - live["s"]).max() < 1e-12  # float rounding at most
-    assert np.abs(result.s_goal - live["s_goal"]).max() < 1e-12
+    assert np.array_equal(result.s, live["s"])  # 64FC1 depth, exact stamps and poses: bit for bit
+    assert np.array_equal(result.s_goal, live["s_goal"])
     assert np.array_equal(result.t, live["t"]) and np.array_equal(result.u, live["u"])
     assert np.array_equal(result.q, live["q"])
     # broyden learns online from the recorded motions; its one-tick prediction is finite after the first tick
@@ -54,7 +54,7 @@ def test_a_replay_with_the_recorded_stages_reads_the_live_features(session, tmp_
     assert {p.name for p in out.iterdir()} == {"trajectory.npz", "replay.json", "features.png"}
     assert json.loads((out / "replay.json").read_text())["method"] == "broyden+rope-curve+gain-servo"
     assert json.loads((rec / "metrics.json").read_text())["success"] == metrics["success"]
-    assert max_abs_difference(result, rec / "trajectory.npz") < 1e-12  # run --record's copy of the live s
+    assert max_abs_difference(result, rec / "trajectory.npz") == 0.0  # run --record's copy of the live s
 
 
 def test_the_bag_holds_every_capture_in_the_loops_order(session):

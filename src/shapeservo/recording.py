@@ -3,17 +3,18 @@ tick's robot state and command (``shapeservo run ... --record DIR``; issue 12).
 
 Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
 
-- ``/camera/...`` (``robots/rosbag.py``'s defaults): each captured frame's depth (32FC1), colour
+- ``/camera/...`` (``robots/rosbag.py``'s defaults): each captured frame's depth (64FC1), colour
   (rgb8), labels (32SC1, simulated frames), CameraInfo and camera pose;
 - ``/shapeservo/goal/camera/...``: the goal's frame, the same way;
 - ``/shapeservo/frames`` (std_msgs/String, JSON): one entry per capture, in order: its stamp,
   its role in the loop ("explore", "servo start", "servo"), the robot coordinate q the loop
   paired it with, the robot's clock when the loop asked for it (a servo frame's is its tick's),
+  its stamp and camera pose exactly (the bag's stamps are nanoseconds, its poses quaternions),
   and ``repeat`` when the camera gave the previous frame again (not stored twice);
 - ``/shapeservo/state``, ``/shapeservo/command`` (sensor_msgs/JointState): every servo tick's q
   and the command u Safety sent, named by the command space's labels;
 - ``/shapeservo/run`` (std_msgs/String, JSON): the run (task, stages, seed, every config), the
-  object's facts the stages were reset with, the command labels.
+  object's facts the stages were reset with, the command labels, the goal frame's exact stamp and pose.
 
 ``read_session`` reads it back for ``shapeservo replay``.
 """
@@ -62,9 +63,10 @@ class SessionRecorder:
                  labels: tuple[str, ...]) -> None:
         self.path = Path(path)
         self.labels = tuple(labels)
-        self._bag = BagWriter(self.path, storage="mcap", depth_encoding="32FC1", compress=True)
+        self._bag = BagWriter(self.path, storage="mcap", depth_encoding="64FC1", compress=True)
         self._last: float | None = None
-        header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels)}
+        header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels),
+                  "goal": _exact(goal)}
         self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header))
         self._bag.write_frame(goal, prefix=GOAL_PREFIX)
 
@@ -73,7 +75,7 @@ class SessionRecorder:
         if not repeat:
             self._bag.write_frame(frame)
             self._last = frame.stamp
-        entry = {"stamp": frame.stamp, "role": role, "q": np.asarray(q, dtype=float).tolist(), "clock": clock,
+        entry = {**_exact(frame), "role": role, "q": np.asarray(q, dtype=float).tolist(), "clock": clock,
                  "repeat": repeat}
         self._bag.write_text(FRAMES_TOPIC, max(frame.stamp, self._last or 0.0), json.dumps(entry))
 
@@ -91,13 +93,25 @@ class SessionRecorder:
         self.close()
 
 
+def _exact(frame: Frame) -> dict[str, Any]:
+    """A frame's stamp and pose as JSON numbers (Python writes a float's shortest exact repr)."""
+    return {"stamp": frame.stamp, "pose": frame.T_world_cam.tolist()}
+
+
+def exactly(frame: Frame, entry: dict[str, Any] | FrameEntry) -> Frame:
+    """``frame`` (read from the bag) with the exact stamp and pose of its ``entry``."""
+    stamp, pose = (entry.stamp, entry.pose) if isinstance(entry, FrameEntry) else (entry["stamp"], entry["pose"])
+    return dataclasses.replace(frame, stamp=float(stamp), T_world_cam=np.asarray(pose, dtype=float))
+
+
 @dataclass(frozen=True)
 class FrameEntry:
-    """One capture of the session: its frame's stamp, its role, the q (n,) the loop paired it
-    with, the robot's clock then, and whether it repeats the previous frame (then no frame of its
-    own lies in the bag)."""
+    """One capture of the session: its frame's stamp and pose (4, 4), its role, the q (n,) the
+    loop paired it with, the robot's clock then, and whether it repeats the previous frame (then no
+    frame of its own lies in the bag)."""
 
     stamp: float
+    pose: np.ndarray
     role: str
     q: np.ndarray
     clock: float
@@ -107,7 +121,8 @@ class FrameEntry:
 @dataclass(frozen=True)
 class Session:
     """A recorded session: ``run`` (the resolved run's dict), ``object_info``, ``labels``, the
-    goal's and the episode's camera streams (``RosbagCameraConfig``), ``frames`` the captures in
+    goal's and the episode's camera streams (``RosbagCameraConfig``), ``goal`` the goal frame's
+    exact stamp and pose, ``frames`` the captures in
     order, and the servo ticks: ``tick_t`` (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
 
     path: Path
@@ -116,6 +131,7 @@ class Session:
     labels: tuple[str, ...]
     goal_camera: RosbagCameraConfig
     camera: RosbagCameraConfig
+    goal: dict[str, Any]
     frames: tuple[FrameEntry, ...]
     tick_t: np.ndarray
     tick_q: np.ndarray
@@ -144,8 +160,9 @@ def _json(path: Path, topic: str, text: str) -> dict[str, Any]:
 
 def _entry(path: Path, item: dict[str, Any]) -> FrameEntry:
     try:
-        entry = FrameEntry(float(item["stamp"]), str(item["role"]), np.asarray(item["q"], dtype=float),
-                           float(item["clock"]), bool(item["repeat"]))
+        entry = FrameEntry(float(item["stamp"]), np.asarray(item["pose"], dtype=float).reshape(4, 4),
+                           str(item["role"]), np.asarray(item["q"], dtype=float), float(item["clock"]),
+                           bool(item["repeat"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise CorruptFile(f"{path}: topic {FRAMES_TOPIC}: a malformed entry {item!r} ({exc})") from exc
     if entry.role not in ROLES:
@@ -167,7 +184,9 @@ def read_session(path: str | Path) -> Session:
         info = ObjectInfo(**header["object_info"])
         labels = tuple(str(label) for label in header["labels"])
         run = dict(header["run"])
-    except (KeyError, TypeError, BadInput) as exc:
+        goal = {"stamp": float(header["goal"]["stamp"]),
+                "pose": np.asarray(header["goal"]["pose"], dtype=float).reshape(4, 4)}
+    except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
     frames = tuple(_entry(path, _json(path, FRAMES_TOPIC, text)) for text in read_texts(path, FRAMES_TOPIC))
     topics = bag_topics(path)
@@ -177,5 +196,5 @@ def read_session(path: str | Path) -> Session:
     if not np.array_equal(t, t_u) or q.shape != (len(t), n) or u.shape != (len(t), n):
         raise CorruptFile(f"{path}: {STATE_TOPIC} and {COMMAND_TOPIC} must hold one {n}-vector per tick, stamped "
                           f"alike; got {q.shape} and {u.shape}")
-    return Session(path, run, info, labels, _camera(path, GOAL_PREFIX, topics), _camera(path, "", topics),
+    return Session(path, run, info, labels, _camera(path, GOAL_PREFIX, topics), _camera(path, "", topics), goal,
                    frames, t, q, u)

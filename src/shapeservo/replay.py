@@ -25,7 +25,7 @@ from tqdm import tqdm
 from shapeservo.builder import Method, ResolvedRun, build, recorded
 from shapeservo.errors import BadInput, CorruptFile, NotFitted, SingularJacobian
 from shapeservo.loop import SERVO_START, TRACKER_STAGE, TrackerStage, call_stage, exploration_batch, read_feature
-from shapeservo.recording import FrameEntry, Session, read_session
+from shapeservo.recording import FrameEntry, Session, exactly, read_session
 from shapeservo.robots.rosbag import RosbagCamera
 from shapeservo.types import Frame, Percept
 
@@ -88,11 +88,14 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
     out: list[tuple[FrameEntry, Frame]] = []
     try:
         for entry in session.frames:
-            frame = out[-1][1] if entry.repeat and out else camera.capture()
+            if entry.repeat and out:
+                out.append((entry, out[-1][1]))
+                continue
+            frame = camera.capture()
             if abs(frame.stamp - entry.stamp) > 1e-6:
                 raise CorruptFile(f"{session.path}: the frame stamped {frame.stamp:.9f} s is listed as "
                                   f"{entry.stamp:.9f} s in /shapeservo/frames: the streams do not match")
-            out.append((entry, frame))
+            out.append((entry, exactly(frame, entry)))
     finally:
         camera.close()
     return out
@@ -101,7 +104,7 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
 def _goal(session: Session) -> Frame:
     camera = RosbagCamera(session.goal_camera)
     try:
-        return camera.capture()
+        return exactly(camera.capture(), session.goal)
     finally:
         camera.close()
 

@@ -1,7 +1,7 @@
 """RGB-D recordings in ROS 1 and ROS 2 bags, read and written without a ROS installation.
 
-``RosbagCamera`` replays a bag as a Camera: sensor_msgs/Image depth (16UC1 millimetres or 32FC1
-metres), optional rgb8/bgr8 colour paired to each depth image by header stamp, intrinsics from the
+``RosbagCamera`` replays a bag as a Camera: sensor_msgs/Image depth (16UC1 millimetres, 32FC1
+or 64FC1 metres), optional rgb8/bgr8 colour paired to each depth image by header stamp, intrinsics from the
 first sensor_msgs/CameraInfo, and the camera pose either fixed in the config or from a recorded
 geometry_msgs/PoseStamped topic. ``BagWriter`` records Frames and sensor_msgs/JointState (robot
 state q, commands u) into a new bag; ``read_joint_states`` reads those back.
@@ -32,7 +32,8 @@ COLOR_TOPIC = "/camera/color/image_raw"
 INFO_TOPIC = "/camera/color/camera_info"
 POSE_TOPIC = "/camera/pose"
 SEGMENTATION_TOPIC = "/camera/segmentation/image_raw"  # simulated frames' object labels (32SC1)
-DEPTH_ENCODINGS = ("16UC1", "32FC1")  # REP 118: 16UC1 in millimetres, 32FC1 in metres
+# REP 118: 16UC1 in millimetres, 32FC1 in metres; 64FC1 (metres, a float64 depth kept bit for bit) for sessions
+DEPTH_ENCODINGS = ("16UC1", "32FC1", "64FC1")
 COLOR_ENCODINGS = ("rgb8", "bgr8")
 STORAGES = ("mcap", "sqlite3")
 
@@ -42,8 +43,8 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 STRING = "std_msgs/msg/String"
 
-_PIXELS = {"16UC1": ("uint16", 1), "32FC1": ("float32", 1), "rgb8": ("uint8", 3), "bgr8": ("uint8", 3),
-           "32SC1": ("int32", 1)}
+_PIXELS = {"16UC1": ("uint16", 1), "32FC1": ("float32", 1), "64FC1": ("float64", 1), "rgb8": ("uint8", 3),
+           "bgr8": ("uint8", 3), "32SC1": ("int32", 1)}
 _MM = 1e-3  # metres per 16UC1 unit
 _NS = 1_000_000_000  # nanoseconds per second
 _IDENTITY = tuple(tuple(float(v) for v in row) for row in np.eye(4))
@@ -108,13 +109,13 @@ def _pixels(msg: Any, topic: str, dtype: str, channels: int) -> np.ndarray:
 
 
 def decode_depth(msg: Any, topic: str, encodings: Sequence[str] = DEPTH_ENCODINGS) -> np.ndarray:
-    """(H, W) float64 metres from a 16UC1 (mm) or 32FC1 (m) Image; non-finite or negative -> 0."""
+    """(H, W) float64 metres from a 16UC1 (mm), 32FC1 or 64FC1 (m) Image; non-finite or negative -> 0."""
     if msg.encoding not in encodings:
         raise BadInput(f"topic {topic}: depth encoding {msg.encoding!r}, expected one of {tuple(encodings)}")
     if msg.encoding == "16UC1":
         depth = _pixels(msg, topic, "u2", 1)[..., 0] * _MM
     else:
-        depth = _pixels(msg, topic, "f4", 1)[..., 0].astype(np.float64)
+        depth = _pixels(msg, topic, "f8" if msg.encoding == "64FC1" else "f4", 1)[..., 0].astype(np.float64)
     depth[~(np.isfinite(depth) & (depth > 0))] = 0.0  # REP 117: NaN, +-inf mean no return
     return depth
 
@@ -390,19 +391,19 @@ class RosbagCamera:
 
 
 def encode_depth(depth: np.ndarray, encoding: str) -> np.ndarray:
-    """Pixels of depth (H, W) m as 16UC1 (mm, 0 beyond 65.535 m) or 32FC1 (m); 0 = no return."""
+    """Pixels of depth (H, W) m as 16UC1 (mm, 0 beyond 65.535 m), 32FC1 or 64FC1 (m); 0 = no return."""
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
     if encoding == "16UC1":
         mm = np.rint(d / _MM)
         return np.where(mm <= np.iinfo(np.uint16).max, mm, 0).astype(np.uint16)
-    return d.astype(np.float32)
+    return d.astype(np.float64 if encoding == "64FC1" else np.float32)
 
 
 class BagWriter:
     """Records Frames and joint states into a new bag; a context manager that closes it on exit.
 
     path: a ``.bag`` file (ROS 1) or a folder (ROS 2, ``storage`` "mcap" or "sqlite3"); it must
-    not exist. Each frame writes depth (``depth_encoding`` 32FC1 or 16UC1), colour (rgb8, when the
+    not exist. Each frame writes depth (``depth_encoding`` 32FC1, 16UC1 or 64FC1), colour (rgb8, when the
     frame has one), CameraInfo (K and P from the intrinsics, no distortion) and the camera pose as
     a PoseStamped in ``world_frame``. Stamps must increase on every topic (else StaleFrame).
     ``compress``: zstd chunks (mcap only; a simulated session's 60 MB bag shrinks to 0.5 MB).
