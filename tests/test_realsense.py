@@ -3,6 +3,7 @@ MuJoCo depth + colour, recorded to .db3 with rs.recorder and played back through
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -146,8 +147,9 @@ def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([cKDTree(b).query(a)[0], cKDTree(a).query(b)[0]])
 
 
-def assert_same_cloud(frame: Frame, truth: Frame) -> None:
-    """The loop's perception sees the same object in ``frame`` as in the rendered ``truth``."""
+def assert_same_cloud(frame: Frame, truth: Frame, exact: bool = False) -> None:
+    """The loop's perception sees the same object in ``frame`` as in the rendered ``truth``;
+    ``exact``: the very cloud of ``truth`` as the camera would have given it."""
     perception = DepthPerception(PERCEPTION)
     mask = perception.mask(frame)
     np.testing.assert_array_equal(mask, perception.mask(truth))  # colour is stored losslessly
@@ -160,6 +162,11 @@ def assert_same_cloud(frame: Frame, truth: Frame) -> None:
     # way (here 1 of about 280), which also moves the centroid of the voxel it shared
     gap = nearest_distances(perception(frame).points, DepthPerception(PERCEPTION)(truth).points)
     assert np.median(gap) < UNITS / 2 and np.mean(gap < 1e-3) > 0.95
+    if exact:  # the rendered frame as the camera gives it: z16 steps of the depth units (float32 in
+        # librealsense, as are the intrinsics: the points agree to 2e-9 m, point for point)
+        quantised = dataclasses.replace(truth, depth=to_z16(truth.depth) * float(np.float32(UNITS)))
+        np.testing.assert_allclose(DepthPerception(PERCEPTION)(frame).points,
+                                   DepthPerception(PERCEPTION)(quantised).points, rtol=0, atol=1e-8)
 
 
 def test_a_recording_of_rendered_frames_plays_back_the_same_depth_colour_and_cloud(rendered, recording):
@@ -176,7 +183,7 @@ def test_a_recording_of_rendered_frames_plays_back_the_same_depth_colour_and_clo
         np.testing.assert_array_equal(frame.depth > 0, truth.depth > 0)
         assert np.max(np.abs(frame.depth - truth.depth)) <= UNITS / 2 + 1e-6
         np.testing.assert_allclose(frame.T_world_cam, T)
-        assert_same_cloud(frame, truth)
+        assert_same_cloud(frame, truth, exact=True)
 
 
 def test_depth_aligned_to_an_identical_colour_camera_gives_the_same_cloud(rendered, recording):

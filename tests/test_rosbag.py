@@ -1,6 +1,7 @@
 """Bags: rendered frames written by BagWriter replay through RosbagCamera unchanged (ROS 1 and 2,
 16UC1 and 32FC1), joint states round trip, and bad bags raise typed errors naming file and topic."""
 
+import dataclasses
 import os
 import re
 import shutil
@@ -27,6 +28,7 @@ from shapeservo.robots.rosbag import (
     decode_color,
     decode_depth,
     decode_intrinsics,
+    encode_depth,
     read_joint_states,
     read_texts,
 )
@@ -118,6 +120,10 @@ def test_replayed_frames_give_the_rendered_cloud(frames, tmp_path):
         pts16 = backproject(got16.depth, got16.intrinsics, got16.T_world_cam, mask)
         pts = backproject(want.depth, want.intrinsics, want.T_world_cam, mask)
         assert np.max(np.linalg.norm(pts16 - pts, axis=1)) < 1e-3
+        # and the whole pipeline gives the cloud of the rendered frame rounded to the millimetre
+        # (16UC1's step), point for point, up to the pose's quaternion rounding
+        rounded = dataclasses.replace(want, depth=encode_depth(want.depth, "16UC1") * 1e-3)
+        np.testing.assert_allclose(perception(got16).points, perception(rounded).points, rtol=0, atol=1e-12)
 
 
 def test_depth_only_replay_with_a_fixed_pose_and_near_stamps(frames, tmp_path):
