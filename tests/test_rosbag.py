@@ -91,13 +91,14 @@ def _replay(path: Path, **kwargs) -> list[Frame]:
 
 @pytest.mark.parametrize("name, storage, encoding", [
     ("mcap32", "mcap", "32FC1"), ("sqlite16", "sqlite3", "16UC1"), ("ros1.bag", "mcap", "32FC1"),
+    ("mcap64", "mcap", "64FC1"),
 ])
 def test_written_frames_replay_unchanged(frames, tmp_path, name, storage, encoding):
     path = _write(tmp_path / name, frames, storage=storage, depth_encoding=encoding)
     replay = _replay(path, pose_topic=POSE_TOPIC, pair_tolerance=0.0)
     assert len(replay) == len(frames)
     assert np.all(np.diff([f.stamp for f in replay]) > 0)
-    tol = 0.0 if encoding == "32FC1" else 5e-4  # 16UC1 rounds to the millimetre
+    tol = 5e-4 if encoding == "16UC1" else 0.0  # 16UC1 rounds to the millimetre
     for got, want in zip(replay, frames):
         assert got.intrinsics == want.intrinsics
         assert abs(got.stamp - want.stamp) < 1e-9
