@@ -9,7 +9,10 @@ exploration does), then hides 30 % of the cloth's width, sweeping across it. Err
 (mm) from each cloud point to the cloth's rendered surface (the flex mid-surface moved by its
 radius toward the camera, sampled densely); a point is on the occluded part when the occluder hides
 where it projects. Coverage: the share of the occluded ground-truth surface with a cloud point
-within 5 mm (a cloud that leaves the part out gets no error there, and no coverage).
+within 5 mm (a cloud that leaves the part out gets no error there, and no coverage). Time per
+frame: each tracker's calls in the run (the simulation and the other tracker between them), and
+then again on the run's clouds back to back, a fresh tracker alone ("alone": the rate it sustains;
+graph-tsdf fuses a cloud on a second thread while it tracks the next).
 
     python benchmarks/occlusion_tracking.py [--frames 150] [--seed 0] [--occluder mask] \
         [--out results/bench/occlusion]
@@ -81,6 +84,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
     perception = build(resolved, "perception")
     trackers = {"cpd": CPDTracker(), "graph-tsdf": GraphTSDFTracker()}
     rows: list[dict[str, Any]] = []
+    seen = []  # the raw clouds, for the trackers' timing alone
     try:
         task.reset()
         perception.reset(task.object_info)
@@ -91,6 +95,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             occ.active = k >= clear
             frame = camera.capture()
             cloud = perception(frame)
+            seen.append(cloud)
             clouds, ms = {"raw": cloud.points}, {}
             for name, tracker in trackers.items():
                 t0 = time.perf_counter()
@@ -115,13 +120,26 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             robot.apply(u, dt)
     finally:
         task.close()
-    return {"frames": rows, "seed": seed, "occluder": occluder, "clear_frames": clear,
+    alone = {name: alone_ms(type(tracker), seen) for name, tracker in trackers.items()}
+    return {"frames": rows, "seed": seed, "occluder": occluder, "clear_frames": clear, "alone_ms": alone,
             "perception_points": resolved.configs["perception"].num_points}
+
+
+def alone_ms(tracker_class: type, clouds: list[Any]) -> list[float]:
+    """ms of each call but the first of a fresh ``tracker_class()`` answering ``clouds`` back to back."""
+    tracker = tracker_class()
+    tracker.reset(clouds[0])
+    out = []
+    for cloud in clouds:
+        t0 = time.perf_counter()
+        tracker(cloud)
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out[1:]
 
 
 def summary(result: dict[str, Any]) -> dict[str, Any]:
     """Per cloud: the mean over the occluded frames of each error and coverage; per tracker its
-    median and p95 time per frame and the frames per second of its median."""
+    median and p95 time per frame in the run and alone, and the frames per second of its median alone."""
     rows = [r for r in result["frames"] if r["occluded"]]
     out: dict[str, Any] = {"occluded_frames": len(rows)}
     for name in CLOUDS:
@@ -132,8 +150,10 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
                                                     if values["occluded_mm"] else None)
     for name in ("cpd", "graph-tsdf"):
         ms = np.array([r["ms"][name] for r in result["frames"][1:]])
+        alone = np.array(result["alone_ms"][name])
         out[name].update(ms_p50=float(np.median(ms)), ms_p95=float(np.percentile(ms, 95)),
-                         fps_p50=float(1e3 / np.median(ms)))
+                         alone_ms_p50=float(np.median(alone)), alone_ms_p95=float(np.percentile(alone, 95)),
+                         fps_p50=float(1e3 / np.median(alone)))
     return out
 
 

@@ -2,6 +2,8 @@
 motion is followed, a hidden band is completed from what was seen before, bad clouds and a lost
 track are typed errors that keep the state."""
 
+import time
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -155,3 +157,24 @@ def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
     normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
     tracker._grow(np.concatenate([reference, layer]), np.concatenate([normals, normals]))
     assert len(tracker._graph.reference) == len(reference)
+
+
+def test_the_answers_do_not_depend_on_how_long_fusion_takes(monkeypatch):
+    """Fusion runs on a worker thread while the next cloud is tracked: a slow worker changes nothing."""
+    # 11 clouds: two rebases (every 5th), whose grown reference takes effect a call later
+    clouds = [cloud(sheet(0.01 + 0.002 * k, seed=k), 0.1 * k) for k in range(11)]
+
+    def answers() -> list[np.ndarray]:
+        tracker = GraphTSDFTracker()
+        tracker.reset(clouds[0])
+        return [tracker(c).points for c in clouds]
+
+    fast = answers()
+    fuse = GraphTSDFTracker._fuse
+
+    def slow(self, *args):
+        time.sleep(0.05)  # longer than a fit of these clouds
+        return fuse(self, *args)
+
+    monkeypatch.setattr(GraphTSDFTracker, "_fuse", slow)
+    assert all(np.array_equal(a, b) for a, b in zip(fast, answers(), strict=True))

@@ -54,10 +54,13 @@ def test_the_summary_averages_over_occluded_frames_only():
         {"occluded": True, "ms": {"cpd": 30.0, "graph-tsdf": 60.0},
          "raw": cloud(3.0, None, 0.0), "cpd": cloud(2.0, None, 0.0), "graph-tsdf": cloud(4.0, 2.0, 0.5)},
     ]
-    s = summary({"frames": frames})
+    s = summary({"frames": frames, "alone_ms": {"cpd": [15.0, 25.0, 35.0], "graph-tsdf": [30.0, 40.0, 90.0]}})
     assert s["occluded_frames"] == 2
     assert s["raw"]["visible_mm"] == 2.0 and s["raw"]["occluded_mm"] is None
     assert s["cpd"]["occluded_mm"] == 4.0 and s["cpd"]["occluded_coverage"] == 0.25
     assert s["graph-tsdf"]["occluded_mm"] == 4.0 and s["graph-tsdf"]["visible_mm"] == 3.0
     # times over every frame after the first (the first includes the reset)
-    assert s["graph-tsdf"]["ms_p50"] == 50.0 and s["graph-tsdf"]["fps_p50"] == pytest.approx(20.0)
+    assert s["graph-tsdf"]["ms_p50"] == 50.0
+    # frames per second from the tracker's time alone (back to back), its median
+    assert s["graph-tsdf"]["alone_ms_p50"] == 40.0 and s["graph-tsdf"]["fps_p50"] == pytest.approx(25.0)
+    assert s["cpd"]["alone_ms_p50"] == 25.0

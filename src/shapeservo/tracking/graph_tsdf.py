@@ -18,6 +18,13 @@ The answer is the completed cloud: the live points (what the camera sees, as it 
 reference as tracked onto this cloud where no live point lies within ``gap`` (the previously seen
 but now occluded parts).
 
+Steps 2-3 of a cloud give the next cloud's tracking nothing but, every ``rebase_every`` clouds,
+the grown reference, so they run on a worker thread while the next cloud is tracked (the second
+core): a cloud is answered once it is tracked and its fusion is joined during the next call, after
+that call's tracking; a cloud whose fusion grows the reference waits for it before answering. The
+answers are those of running the steps one after the other, whatever the threads' timing.
+``flush()`` waits for the last fusion (to read ``surface``).
+
 Departures: the paper fuses the sensor's depth image; the loop hands trackers a segmented cloud
 (only the object's points), so the depth image is rendered from that cloud (which also keeps the
 background out of the volume). The paper's answer is the warped model alone; ours keeps the
@@ -28,6 +35,7 @@ of the whole cloud (fpfh-pca), and the cpd tracker the point-wise ones.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -104,6 +112,8 @@ class GraphTSDFTracker:
         self.surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
         self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical, set by reset
         self._clouds = 0  # answered since the reset
+        self._worker: ThreadPoolExecutor | None = None  # fuses the last cloud while the next one is tracked
+        self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None
 
     def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
         if not isinstance(cloud, PointCloud):
@@ -133,24 +143,47 @@ class GraphTSDFTracker:
         return points, normals[cKDTree(surface).query(points)[1]]
 
     def _grow(self, surface: np.ndarray, normals: np.ndarray) -> None:
-        """Add to the reference the fused surface's points that extend it sideways: farther than
-        one ``track_voxel`` from every reference point, but within half of one of its tangent plane
-        there. A point off that plane is a second layer that a misplaced warp fused beside the
-        surface, not new surface: the reference's own points never move, so the warp's errors do
-        not feed back into it (with the whole fused surface as the reference they did: over four
-        150-frame runs of cloth-occluded-v0 the occluded part's error averaged 8.3 mm against 7.0)."""
+        """Add to the reference (and rebase the graph on) what ``_grown`` finds new in the fused surface."""
+        grown = self._grown(surface, normals)
+        if grown is not None:
+            self._rebase(*grown)
+
+    def _rebase(self, reference: np.ndarray, normals: np.ndarray) -> None:
+        self._reference, self._reference_normals = reference, normals
+        self._graph.rebase(reference)
+
+    def _grown(self, surface: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The reference (M', 3) and its normals with the fused surface's points that extend it
+        sideways (None: nothing new): farther than one ``track_voxel`` from every reference point,
+        but within half of one of its tangent plane there. A point off that plane is a second layer
+        that a misplaced warp fused beside the surface, not new surface: the reference's own points
+        never move, so the warp's errors do not feed back into it (with the whole fused surface as
+        the reference they did: over four 150-frame runs of cloth-occluded-v0 the occluded part's
+        error averaged 8.3 mm against 7.0)."""
         points, point_normals = self._thinned(surface, normals)
         distance, nearest = cKDTree(self._reference).query(points)
         offset = np.abs(np.einsum("ij,ij->i", points - self._reference[nearest], self._reference_normals[nearest]))
         new = (distance > self.cfg.track_voxel) & (offset < self.cfg.track_voxel / 2)
-        if new.any():
-            self._reference = np.concatenate([self._reference, points[new]])
-            self._reference_normals = np.concatenate([self._reference_normals, point_normals[new]])
-            self._graph.rebase(self._reference)
+        if not new.any():
+            return None
+        return (np.concatenate([self._reference, points[new]]),
+                np.concatenate([self._reference_normals, point_normals[new]]))
+
+    def flush(self) -> None:
+        """Wait for the last cloud's fusion and let what it added to the reference take effect;
+        its BadInput (a fused surface too small to go on with) comes out here."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            grown = pending.result()
+            if grown is not None:
+                self._rebase(*grown)
 
     def reset(self, cloud: PointCloud) -> None:
         """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
         points, viewpoint = self._checked(cloud)
+        if self._pending is not None:  # the last sequence's fusion: let it end, keep nothing of it
+            self._pending.exception()
+            self._pending = None
         self._volume = TSDFVolume.around(points, self.cfg.tsdf)
         try:
             surface, normals = self._integrate(points, viewpoint, None)
@@ -174,6 +207,18 @@ class GraphTSDFTracker:
         reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
         return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
 
+    def _fuse(self, points: np.ndarray, viewpoint: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+              rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """Fusion of one tracked cloud (steps 2-3): its points (N, 3) integrated through the node
+        transforms, the surface extracted, and (``rebase``) the grown reference, or None."""
+        assert self._volume is not None and self._skin is not None
+        voxels = self._band()
+        idx, weights = self._skin
+        warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
+                                        skin=(idx[voxels], weights[voxels]))
+        self.surface, normals = self._integrate(points, viewpoint, warped, voxels)
+        return self._grown(self.surface, normals) if rebase else None
+
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """Track, fuse, extract (module docstring); the completed cloud: the live points and the
         tracked reference where they leave a gap. BadInput on a bad cloud; TrackLost when the graph
@@ -183,16 +228,16 @@ class GraphTSDFTracker:
         points, viewpoint = self._checked(cloud)
         c = self.cfg
         normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
-        fit = self._graph.fit(points, normals)
+        fit = self._graph.fit(points, normals)  # while the last cloud is fused
+        self.flush()
         rotations, translations = self._graph.state
-        voxels = self._band()
-        idx, weights = self._skin
-        warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
-                                        skin=(idx[voxels], weights[voxels]))
-        self.surface, normals = self._integrate(points, viewpoint, warped, voxels)
         self._clouds += 1
-        if self._clouds % c.rebase_every == 0:
-            self._grow(self.surface, normals)
+        rebase = self._clouds % c.rebase_every == 0
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="graph-tsdf fusion")
+        self._pending = self._worker.submit(self._fuse, points, viewpoint, rotations, translations, rebase)
+        if rebase:  # the next cloud is tracked on the grown reference
+            self.flush()
         unseen = cKDTree(points).query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
         completed = np.concatenate([points, fit.warped[unseen]])
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
