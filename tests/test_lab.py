@@ -134,3 +134,15 @@ def test_the_example_lab_file_resolves_to_a_dry_run_within_its_limits():
     space = lab.robot.command_space()
     assert space.kind == "tool_twist" and np.all(space.velocity_limit[:3] <= 0.02)
     assert run.configs["perception"].mask == "hsv"
+
+
+def test_lab_tasks_run_one_episode_at_a_time_and_a_failed_setup_is_an_error(bag, tmp_path, arm):
+    lab = _lab(tmp_path, bag, dry_run=False)  # its goal file does not exist
+    for command in (["bench", "--task", "lab-v0", "--config", str(lab)], ["perf", "--task", "lab-v0"]):
+        result = CliRunner().invoke(cli, command)
+        assert result.exit_code != 0 and "runs on real devices" in result.output
+    result = _run(lab, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))
+    assert result.exit_code != 0 and "could not be set up" in result.output
+    assert "session recorded" not in result.output and not arm.calls_to("speedL")
+    capture = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal")])
+    assert capture.exit_code != 0 and ".npz" in capture.output

@@ -82,7 +82,7 @@ def test_another_stage_on_the_same_frames_and_a_recorded_stage_keeps_its_config(
     assert other.method.model == "linear" and other.configs["feature"] == same.configs["feature"]
     assert recorded(s.run, Method(tracker="cpd")).method.tracker == "cpd"
     assert recorded(s.run, Method(tracker="none")).method.tracker is None
-    with pytest.raises(ConfigError, match="replay builds no task"):
+    with pytest.raises(ConfigError, match="a replay runs only the"):
         recorded(s.run, Method(), ("object.length=1.0",))
     result = replay(rec / SESSION, Method(model="linear"))
     assert np.abs(result.s - replay(rec / SESSION).s).max() < 1e-12  # the features do not depend on the model
@@ -112,6 +112,8 @@ def test_a_bag_without_the_sessions_topics_names_the_missing_one(session, tmp_pa
     with pytest.raises(CorruptFile, match="incomplete run description"):
         _session_with(tmp_path / "broken", session[0], lambda header: {k: v for k, v in header.items()
                                                                         if k != "object_info"})
+    with pytest.raises(CorruptFile, match="q must be 6 finite numbers"):
+        _session_with(tmp_path / "short", session[0], lambda header: header)  # its one entry has q (1,)
 
 
 def _session_with(path: Path, rec: Path, change) -> None:
@@ -119,6 +121,25 @@ def _session_with(path: Path, rec: Path, change) -> None:
     header = json.loads(read_texts(rec / SESSION, RUN_TOPIC)[0])
     with BagWriter(path) as writer:
         writer.write_text(RUN_TOPIC, 0.0, json.dumps(change(header)))
-        writer.write_text(FRAMES_TOPIC, 0.0, json.dumps({"stamp": 0.0, "role": "explore", "q": [0.0],
-                                                         "clock": 0.0, "repeat": False}))
+        writer.write_text(FRAMES_TOPIC, 0.0, json.dumps({"stamp": 0.0, "pose": np.eye(4).tolist(), "role": "explore",
+                                                         "q": [0.0], "clock": 0.0, "refused": None,
+                                                         "repeat": False}))
     read_session(path)
+
+
+def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path):
+    """A frozen camera (the loop's frame gate refuses its repeats) recorded and replayed alike."""
+    run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo"), 3,
+                  (*SETTINGS, "faults.freeze_prob=0.3"))
+    run_one(run, tmp_path / "out", record=tmp_path / "rec")
+    s = read_session(tmp_path / "rec" / SESSION)
+    refused = [f for f in s.frames if f.refused is not None]
+    assert refused and all("not newer" in f.refused and f.repeat for f in refused)
+    result = replay(tmp_path / "rec" / SESSION)
+    assert max_abs_difference(result, tmp_path / "rec" / "trajectory.npz") == 0.0
+    assert sum("not newer" in text for _, text in result.events) == len(refused)
+
+
+def test_only_the_replayed_stages_settings_may_change(session):
+    with pytest.raises(ConfigError, match="a replay runs only the"):
+        replay(session[0] / SESSION, overrides=("faults.drop_prob=0.5",))

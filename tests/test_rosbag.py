@@ -330,3 +330,12 @@ def test_a_compressed_bag_replays_the_same_and_only_mcap_compresses(frames, tmp_
                for a, b in zip(_replay(plain), _replay(packed), strict=True))
     with pytest.raises(BadInput, match="mcap"):
         BagWriter(tmp_path / "db", storage="sqlite3", compress=True)
+
+
+def test_a_closed_writer_and_a_stamp_beyond_int64_nanoseconds_are_bad_input(frames, tmp_path):
+    bag = BagWriter(tmp_path / "bag")
+    with pytest.raises(BadInput, match="<= 9.2e"):  # a stamp in nanoseconds passed as seconds
+        bag.write_text("/t", 1.7e18, "x")
+    bag.close()
+    with pytest.raises(BadInput, match="closed"):
+        bag.write_text("/t", 1.0, "x")

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from shapeservo.control.gain_servo import GainServo
 from shapeservo.errors import BadInput, RobotFault
@@ -135,6 +136,9 @@ def test_dry_run_sends_nothing_and_logs_the_commands(monkeypatch):
     q0 = controller.q.copy()
     safe = Safety(robot)
     servo(safe, q0 + 0.1, ticks=10)
+    # the state is where the arm would be: the measured q plus the commands' integral, so the
+    # servo converges on its target without the arm moving (10 ticks of gain 2 at 0.1 s)
+    np.testing.assert_allclose(robot.state().q, q0 + 0.1 * (1 - 0.8**10), atol=1e-9)
     safe.stop()
     robot.close()
     assert [c for c in controller.calls if c.interface == "control"] == []
@@ -143,6 +147,15 @@ def test_dry_run_sends_nothing_and_logs_the_commands(monkeypatch):
     assert robot.commands[0].function == "speedJ"
     np.testing.assert_allclose(robot.commands[0].velocity, 0.2)  # gain 2 x 0.1 rad, within the 0.3 rad/s limit
     assert controller.time == pytest.approx(1.0)  # each apply still takes its dt
+
+
+def test_the_tool_pose_is_the_tcp_position_and_rotation_vector_as_a_transform():
+    robot, _ = make_robot()
+    T = robot.tool_pose()
+    expected = Rotation.from_rotvec(HOME_TCP[3:]).as_matrix()
+    np.testing.assert_allclose(T[:3, :3], expected, atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], HOME_TCP[:3])
+    np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
 
 
 @pytest.mark.parametrize("overrides", [

@@ -90,9 +90,6 @@ def _override(configs: dict[str, Any], overrides: list[str] | tuple[str, ...]) -
     SECTIONS goes to the task's config."""
     for key, value in parse_overrides(overrides).items():
         section = key if key in SECTIONS else "task"
-        if section not in configs and section == "task":
-            raise ConfigError(f"override {key}=...: the task's setting, and a replay builds no task (only "
-                              f"{', '.join(SECTIONS)} settings apply)")
         if section not in configs:
             raise ConfigError(f"override {key}=...: this run has no {key} stage (name one, as in --{key} <name>)")
         data = value if section == key else {key: value}
@@ -105,7 +102,8 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     """The ResolvedRun of a recorded run's dict (``ResolvedRun.as_dict()``) with the stages of
     ``method`` (None: the recorded one): a stage named as recorded keeps its recorded config, a
     stage named anew starts from its defaults (tracker "none": without one); then the
-    ``key=value`` overrides of the stages. The task is not rebuilt (a replay needs none)."""
+    ``key=value`` overrides of the stages a replay runs (perception, tracker, feature, model).
+    The task is not rebuilt (a replay needs none)."""
     try:
         names = {part: run[part] for part in ("model", "feature", "controller", "perception", "tracker")}
         seed, task, saved = int(run["seed"]), str(run["task"]), dict(run["config"])
@@ -121,6 +119,11 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     for part, cls in parts.items():
         same = part not in names or names[part] == getattr(chosen, part)
         configs[part] = from_dict(cls, saved[part], path=part) if same and part in saved else cls()
+    replayed = ("perception", "tracker", "feature", "model")
+    for key in parse_overrides(overrides):
+        if key not in replayed:
+            raise ConfigError(f"override {key}...: a replay runs only the {', '.join(replayed)} stages, "
+                              "so only their settings apply")
     _override(configs, overrides)
     return ResolvedRun(task, chosen, seed, configs)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -75,19 +76,24 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     ``task:`` (a lab file: the loop on real devices, docs/hardware.md)."""
     from shapeservo.bench.runner import run_dir, run_one
     from shapeservo.builder import Method, resolve
+    from shapeservo.recording import SESSION
 
     task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed, overrides)
-    if getattr(TASKS.factory(task), "real", False) and not yes:
+    real = _real(task)
+    if real and not yes:
         robot = resolved.configs["task"].robot
         click.confirm(f"{task} moves the {robot.kind} robot at {robot.host} (dry run: {robot.dry_run}) within "
                       f"velocity limits {robot.command_space().velocity_limit.tolist()}; go on?", abort=True)
     metrics = run_one(resolved, out, progress=True, rerun=rerun, record=record)
+    if real and str(metrics.get("failure_reason")).startswith("build/"):
+        raise click.ClickException(f"{task}: the devices could not be set up: {metrics['failure_reason']}")
     keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
             f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
     click.echo(json.dumps({k: metrics.get(k) for k in keys}))
-    click.echo(f"results in {run_dir(out, resolved)}" + (f"; session recorded in {record}" if record else ""))
+    recorded = record is not None and (record / SESSION).is_dir()
+    click.echo(f"results in {run_dir(out, resolved)}" + (f"; session recorded in {record}" if recorded else ""))
 
 
 @cli.command()
@@ -145,6 +151,8 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
     from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
     overrides = _with_preset(preset, overrides)
+    for task in parse_names(tasks):
+        _simulated_only(task, "bench")
     seed_list = parse_seeds(seeds)
     plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides,  # fails fast
                         trackers=[_tracker_name(t) for t in parse_names(trackers)])
@@ -166,11 +174,23 @@ def perf(task: str, model: str, feature: str, controller: str, tracker: str | No
     from shapeservo.bench.runner import run_one
     from shapeservo.builder import Method, resolve
 
+    _simulated_only(task, "perf")
     resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed,
                        ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
                            "latency_ms": metrics["latency_ms"]}, indent=2))
+
+
+def _real(task: str) -> bool:
+    """Whether ``task`` runs on real devices (lab-v0)."""
+    return bool(getattr(TASKS.factory(task), "real", False))
+
+
+def _simulated_only(task: str, command: str) -> None:
+    if _real(task):
+        raise click.UsageError(f"{task} runs on real devices: one episode at a time, with shapeservo run "
+                               f"(which asks first); {command} sweeps simulated tasks only")
 
 
 def _task(task: str | None, preset: str | None) -> str:
@@ -196,17 +216,27 @@ def goal() -> None:
 @click.option("--out", default="goal.npz", show_default=True, type=click.Path(dir_okay=False, path_type=Path))
 @_set
 def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
-    """Capture the goal's frame from the lab's camera into OUT (the lab file's goal: names it)."""
+    """Capture the goal's frame from the lab's camera into OUT, an .npz (the lab file's goal: names it)."""
     from shapeservo.builder import Method, resolve
-    from shapeservo.tasks.lab import make_camera, save_frame
+    from shapeservo.robots.ur import URRobot
+    from shapeservo.tasks.lab import lab_camera, save_frame
 
+    if out.suffix != ".npz" or not out.parent.is_dir():
+        raise click.UsageError(f"--out {out}: name an .npz file in an existing folder")
     task = _task(None, preset)
     lab = resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"]
-    camera = make_camera(lab.camera)
+    # an eye-in-hand camera reads the tool pose: from a connection that sends nothing
+    eye_in_hand = lab.camera.kind == "realsense" and lab.camera.realsense.hand_eye is not None
+    arm = URRobot(dataclasses.replace(lab.robot, dry_run=True)) if eye_in_hand else None
     try:
-        frame = camera.capture()
+        camera = lab_camera(lab, arm)
+        try:
+            frame = camera.capture()
+        finally:
+            camera.close()
     finally:
-        camera.close()
+        if arm is not None:
+            arm.close()
     click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
                f"in {save_frame(out, frame)}")
 

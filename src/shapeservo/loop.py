@@ -118,11 +118,11 @@ class LoopConfig:
 class Observer(Protocol):
     """Sees what an episode's stages see, in order (``shapeservo run --record``): ``frame`` every
     captured frame with its role ("explore", "servo start", "servo"), the robot coordinate q (n,)
-    the loop pairs it with (an exploration sample's settled q) and the robot's clock when it was
-    asked for; ``tick`` every servo tick's robot clock, q (n,) and the command u (n,) Safety sent
-    (a servo frame's clock is its tick's)."""
+    the loop pairs it with (an exploration sample's settled q), the robot's clock when it was
+    asked for, and why the frame gate refused it (None: accepted); ``tick`` every servo tick's
+    robot clock, q (n,) and the command u (n,) Safety sent (a servo frame's clock is its tick's)."""
 
-    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float) -> None: ...
+    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float, refused: str | None) -> None: ...
 
     def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None: ...
 
@@ -194,17 +194,23 @@ class TrackerStage:
 
 def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: FrameGate | None = None,
              now: float | None = None, tracker: TrackerStage | None = None,
-             seen: Callable[[Frame], None] | None = None) -> Percept:
+             seen: Callable[[Frame, str | None], None] | None = None) -> Percept:
     """Capture, perceive and track (when there is a tracker), timing each into ``timer`` (ms);
-    ``seen(frame)`` right after the capture. A bad or stale frame, or a tracker that lost the
-    object, raises BadInput; any other failure of a stage raises StageFailed naming it."""
+    ``seen(frame, refused)`` after the frame gate (refused: why it refused the frame, else None).
+    A bad or stale frame, or a tracker that lost the object, raises BadInput; any other failure of
+    a stage raises StageFailed naming it."""
     t0 = time.perf_counter()
     frame = call_stage("camera", task.camera.capture, tolerate=(BadInput,))
     t1 = time.perf_counter()
-    if seen is not None:
-        seen(frame)
     if gate is not None and now is not None:
-        gate.check(frame, now)
+        try:
+            gate.check(frame, now)
+        except StaleFrame as exc:
+            if seen is not None:
+                seen(frame, str(exc))
+            raise
+    if seen is not None:
+        seen(frame, None)
     cloud = call_stage("perception", perception, frame, tolerate=(BadInput,))
     t2 = time.perf_counter()
     timer["render"], timer["perception"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
@@ -217,7 +223,7 @@ def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: 
 def observe(task: Task, perception: Perception, feature: Feature, timer: dict[str, float],
             gate: FrameGate | None = None, now: float | None = None,
             tracker: TrackerStage | None = None,
-            seen: Callable[[Frame], None] | None = None) -> tuple[np.ndarray, Percept]:
+            seen: Callable[[Frame, str | None], None] | None = None) -> tuple[np.ndarray, Percept]:
     """``perceive``, then read the feature (timed too): s (m,) and the percept it was read from."""
     percept = perceive(task, perception, timer, gate, now, tracker, seen)
     t0 = time.perf_counter()
@@ -441,11 +447,11 @@ class Episode:
         events = self.events + [(e.time, f"safety: {e.kind}: {e.detail}") for e in self.robot.events]
         return sorted(((round(t - self.t0, 9), text) for t, text in events), key=lambda e: e[0])
 
-    def seen(self, role: str, q: np.ndarray, clock: float) -> Callable[[Frame], None] | None:
+    def seen(self, role: str, q: np.ndarray, clock: float) -> Callable[[Frame, str | None], None] | None:
         """The observer's frame hook for a capture of ``role`` paired with q (n,) at the robot's
         ``clock``; None without an observer."""
         observer = self.observer
-        return None if observer is None else lambda frame: observer.frame(role, frame, q, clock)
+        return None if observer is None else lambda frame, refused: observer.frame(role, frame, q, clock, refused)
 
     def read(self, state: RobotState | None = None, role: str = "servo") -> np.ndarray:
         """One feature reading from a fresh frame (BadInput on a bad or stale one); ``state``: the

@@ -10,7 +10,8 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
   its role in the loop ("explore", "servo start", "servo"), the robot coordinate q the loop
   paired it with, the robot's clock when the loop asked for it (a servo frame's is its tick's),
   its stamp and camera pose exactly (the bag's stamps are nanoseconds, its poses quaternions),
-  and ``repeat`` when the camera gave the previous frame again (not stored twice);
+  ``refused``: why the loop's frame gate refused it (null: accepted), and ``repeat`` when the
+  camera gave the previous frame again (a frozen camera; not stored twice);
 - ``/shapeservo/state``, ``/shapeservo/command`` (sensor_msgs/JointState): every servo tick's q
   and the command u Safety sent, named by the command space's labels;
 - ``/shapeservo/run`` (std_msgs/String, JSON): the run (task, stages, seed, every config), the
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,31 +59,47 @@ ROLES = ("explore", "servo start", "servo")
 class SessionRecorder:
     """The loop's Observer (``loop.Observer``) writing a new bag at ``path``: ``run`` is the
     resolved run as a dict (``ResolvedRun.as_dict()``), ``info`` the object's facts, ``goal`` the
-    goal's frame, ``labels`` the command space's. ``close()`` (or the context) finishes the bag."""
+    goal's frame, ``labels`` the command space's. ``close()`` (or the context) finishes the bag.
+    A write that fails is a CorruptFile naming the bag (the episode then stops: a recording with
+    holes would replay something else)."""
 
     def __init__(self, path: str | Path, run: dict[str, Any], info: ObjectInfo, goal: Frame,
                  labels: tuple[str, ...]) -> None:
         self.path = Path(path)
         self.labels = tuple(labels)
         self._bag = BagWriter(self.path, storage="mcap", depth_encoding="64FC1", compress=True)
-        self._last: float | None = None
+        self._last: Frame | None = None  # the last frame stored
+        self._logged = -1.0  # the last entry's log time (s): entries must be logged in order
         header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels),
                   "goal": _exact(goal)}
-        self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header))
-        self._bag.write_frame(goal, prefix=GOAL_PREFIX)
+        self._write(lambda: (self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header)),
+                             self._bag.write_frame(goal, prefix=GOAL_PREFIX)))
 
-    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float) -> None:
-        repeat = self._last is not None and frame.stamp <= self._last
-        if not repeat:
-            self._bag.write_frame(frame)
-            self._last = frame.stamp
+    def _write(self, write: Callable[[], object]) -> None:
+        try:
+            write()
+        except BadInput as exc:
+            raise CorruptFile(f"{self.path}: the session cannot be recorded ({exc})") from exc
+
+    def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float, refused: str | None) -> None:
+        last = self._last
+        repeat = last is not None and frame.stamp <= last.stamp
+        same = last is not None and np.array_equal(frame.depth, last.depth) and \
+            np.array_equal(frame.T_world_cam, last.T_world_cam)
+        if repeat and not same:
+            raise CorruptFile(f"{self.path}: a frame stamped {frame.stamp} s, older than the last one recorded "
+                              f"({last.stamp} s) and not the same frame, cannot be recorded in order")
+        self._logged = max(frame.stamp, self._logged + 1e-9)
         entry = {**_exact(frame), "role": role, "q": np.asarray(q, dtype=float).tolist(), "clock": clock,
-                 "repeat": repeat}
-        self._bag.write_text(FRAMES_TOPIC, max(frame.stamp, self._last or 0.0), json.dumps(entry))
+                 "refused": refused, "repeat": repeat}
+        if not repeat:
+            self._write(lambda: self._bag.write_frame(frame))
+            self._last = frame
+        self._write(lambda: self._bag.write_text(FRAMES_TOPIC, self._logged, json.dumps(entry)))
 
     def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None:
-        self._bag.write_joint_state(STATE_TOPIC, stamp, q, self.labels)
-        self._bag.write_joint_state(COMMAND_TOPIC, stamp, u, self.labels)
+        self._write(lambda: (self._bag.write_joint_state(STATE_TOPIC, stamp, q, self.labels),
+                             self._bag.write_joint_state(COMMAND_TOPIC, stamp, u, self.labels)))
 
     def close(self) -> None:
         self._bag.close()
@@ -107,14 +125,15 @@ def exactly(frame: Frame, entry: dict[str, Any] | FrameEntry) -> Frame:
 @dataclass(frozen=True)
 class FrameEntry:
     """One capture of the session: its frame's stamp and pose (4, 4), its role, the q (n,) the
-    loop paired it with, the robot's clock then, and whether it repeats the previous frame (then no
-    frame of its own lies in the bag)."""
+    loop paired it with, the robot's clock then, why the frame gate refused it (None: accepted),
+    and whether it repeats the previous frame (then no frame of its own lies in the bag)."""
 
     stamp: float
     pose: np.ndarray
     role: str
     q: np.ndarray
     clock: float
+    refused: str | None
     repeat: bool
 
 
@@ -158,15 +177,20 @@ def _json(path: Path, topic: str, text: str) -> dict[str, Any]:
     return value
 
 
-def _entry(path: Path, item: dict[str, Any]) -> FrameEntry:
+def _entry(path: Path, item: dict[str, Any], n: int) -> FrameEntry:
+    """One /shapeservo/frames entry of a session whose robot has n coordinates."""
+    bad = f"{path}: topic {FRAMES_TOPIC}: a malformed entry {item!r}"
     try:
+        refused = item["refused"]
         entry = FrameEntry(float(item["stamp"]), np.asarray(item["pose"], dtype=float).reshape(4, 4),
                            str(item["role"]), np.asarray(item["q"], dtype=float), float(item["clock"]),
-                           bool(item["repeat"]))
+                           None if refused is None else str(refused), bool(item["repeat"]))
     except (KeyError, TypeError, ValueError) as exc:
-        raise CorruptFile(f"{path}: topic {FRAMES_TOPIC}: a malformed entry {item!r} ({exc})") from exc
+        raise CorruptFile(f"{bad} ({exc})") from exc
     if entry.role not in ROLES:
         raise CorruptFile(f"{path}: topic {FRAMES_TOPIC}: unknown role {entry.role!r}, expected one of {ROLES}")
+    if entry.q.shape != (n,) or not (np.all(np.isfinite(entry.q)) and np.all(np.isfinite(entry.pose))):
+        raise CorruptFile(f"{bad}: q must be {n} finite numbers and the pose a finite 4 x 4")
     return entry
 
 
@@ -188,11 +212,12 @@ def read_session(path: str | Path) -> Session:
                 "pose": np.asarray(header["goal"]["pose"], dtype=float).reshape(4, 4)}
     except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
-    frames = tuple(_entry(path, _json(path, FRAMES_TOPIC, text)) for text in read_texts(path, FRAMES_TOPIC))
-    topics = bag_topics(path)
     n = len(labels)
+    frames = tuple(_entry(path, _json(path, FRAMES_TOPIC, text), n) for text in read_texts(path, FRAMES_TOPIC))
+    topics = bag_topics(path)
     (t, q), (t_u, u) = (read_joint_states(path, topic) if topic in topics else (np.zeros(0), np.zeros((0, n)))
                         for topic in (STATE_TOPIC, COMMAND_TOPIC))
+    q, u = (v.reshape(0, n) if not len(v) else v for v in (q, u))  # a topic without messages
     if not np.array_equal(t, t_u) or q.shape != (len(t), n) or u.shape != (len(t), n):
         raise CorruptFile(f"{path}: {STATE_TOPIC} and {COMMAND_TOPIC} must hold one {n}-vector per tick, stamped "
                           f"alike; got {q.shape} and {u.shape}")

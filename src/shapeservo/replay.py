@@ -3,10 +3,11 @@
 The frames go through the stages in the order the loop captured them, each to the use the loop
 made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own),
 then the exploration's frames, on which a learned feature fits and from which the model fits, then
-the servo's start and its ticks. So a session replayed with the stages it ran with reads the same
-features as the live run (to float rounding); other stages read what they would have seen on the
-same frames. The model learns online from the recorded motions (its observe of every tick) and,
-when it is a Jacobian model, says how well it predicted each tick's feature change before seeing it.
+the servo's start and its ticks; a frame the loop's frame gate refused is a bad frame here too. So
+a session replayed with the stages it ran with reads the live run's features exactly; other
+stages read what they would have seen on the same frames. The model learns online from the
+recorded motions (its observe of every tick) and, when it is a Jacobian model, says how well it
+predicted each tick's feature change before seeing it.
 """
 
 from __future__ import annotations
@@ -127,6 +128,9 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     for entry, frame in tqdm(_frames(session), desc="replay", unit="frame", disable=not progress):
         if entry.role != "explore" and s_goal is None:
             s_goal = _fit(stages, goal, explore, events)
+        if entry.refused is not None:  # the live loop's frame gate refused it: a bad frame, never perceived
+            events.append((entry.clock, f"bad frame ({entry.role}): {entry.refused}"))
+            continue
         try:
             percept = stages.percept(frame)
             s = None if entry.role == "explore" else stages.read(percept)
@@ -158,6 +162,9 @@ def _fit(stages: _Stages, goal: Percept, explore: list[tuple[Percept, np.ndarray
          events: list[tuple[float, str]]) -> np.ndarray:
     """The feature's fit on the exploration's percepts, the goal's s (m,), the model's fit."""
     percepts = [p for p, _ in explore]
+    if len(percepts) < 2:
+        raise BadInput(f"the recording holds {len(percepts)} readable exploration frames, need 2: the live run "
+                       "ended in its exploration (its metrics.json says why)")
     call_stage("feature", stages.feature.fit, percepts)
     s_goal = read_feature(stages.feature, goal)
     batch = exploration_batch(stages.feature, percepts, [q for _, q in explore], events)

@@ -68,6 +68,9 @@ def _is_ros1(path: Path) -> bool:
     return path.suffix == ".bag"  # the rule rosbags' AnyReader decides by
 
 
+MAX_STAMP = 9.2e9  # s: a bag's nanosecond stamps are int64 (about 292 years)
+
+
 def _to_ns(stamp: float) -> int:
     return int(round(stamp * _NS))
 
@@ -475,6 +478,8 @@ class BagWriter:
 
     def _write(self, topic: str, ns: int, msg: Any) -> None:
         """Serialise ``msg`` onto ``topic``, logged at its stamp ``ns``."""
+        if self._writer is None:
+            raise BadInput(f"{self.path}: the bag is closed; nothing more can be written to it")
         msgtype = msg.__msgtype__
         if topic not in self._connections:
             self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=self._store)
@@ -507,7 +512,7 @@ class BagWriter:
     def write_image(self, topic: str, stamp: float, pixels: np.ndarray, encoding: str) -> None:
         """One Image of pixels in ``encoding``: (H, W) uint16 16UC1, (H, W) float32 32FC1 or
         (H, W, 3) uint8 rgb8 / bgr8; rows packed, little-endian."""
-        check_number(f"{topic} stamp", stamp, at_least=0)
+        check_number(f"{topic} stamp (s)", stamp, at_least=0, at_most=MAX_STAMP)
         if encoding not in _PIXELS:
             raise BadInput(f"{topic}: encoding {encoding!r}, expected one of {tuple(_PIXELS)}")
         dtype, channels = _PIXELS[encoding]
@@ -525,7 +530,7 @@ class BagWriter:
         """Depth, colour and segmentation (those it has), CameraInfo and pose of ``frame``, all
         stamped ``frame.stamp``, on the writer's topics, each led by ``prefix`` (a second camera
         stream in the same bag, e.g. "/goal")."""
-        check_number("frame.stamp", frame.stamp, at_least=0)
+        check_number("frame.stamp (s)", frame.stamp, at_least=0, at_most=MAX_STAMP)
         ns, t = _to_ns(frame.stamp), {key: prefix + topic for key, topic in self.topics.items()}
         self.write_image(t["depth"], frame.stamp, encode_depth(frame.depth, self.depth_encoding), self.depth_encoding)
         if frame.rgb is not None:
@@ -537,7 +542,7 @@ class BagWriter:
 
     def write_joint_state(self, topic: str, stamp: float, values: np.ndarray, labels: Sequence[str]) -> None:
         """One sensor_msgs/JointState on ``topic``: positions values (n,) named by ``labels`` (n)."""
-        check_number(f"{topic} stamp", stamp, at_least=0)
+        check_number(f"{topic} stamp (s)", stamp, at_least=0, at_most=MAX_STAMP)
         values = as_array(f"{topic} values", values, (None,), finite=True)
         labels = tuple(labels)
         if len(labels) != len(values) or not all(isinstance(s, str) for s in labels):
@@ -549,7 +554,7 @@ class BagWriter:
 
     def write_text(self, topic: str, stamp: float, text: str) -> None:
         """One std_msgs/String on ``topic``, logged at ``stamp`` s."""
-        check_number(f"{topic} stamp", stamp, at_least=0)
+        check_number(f"{topic} stamp (s)", stamp, at_least=0, at_most=MAX_STAMP)
         self._write(topic, _to_ns(stamp), self._msg(STRING, data=str(text)))
 
     def close(self) -> None:

@@ -8,8 +8,10 @@ period of ``URConfig.frequency`` (as ur_rtde's speedJ example does: ``initPeriod
 when no command arrives for 1 / ``watchdog_hz`` s (a crashed or stalled process, a lost network).
 A protective or emergency stop, another safety stop, a lost connection or a stopped control script
 raises RobotFault from ``state()`` and ``apply()``; the loop records it as "robot_fault: ..." and
-stops. With ``dry_run`` no control interface is opened: commands are checked and logged (and kept
-in ``URRobot.commands``), the state is read from the robot, nothing moves. Wrap the robot in
+stops. With ``dry_run`` no control interface is opened: commands are checked, logged (and kept in
+``URRobot.commands``) and integrated, nothing moves; ``state()`` reports where the arm would be,
+the measured q plus the integrated commands (first order for a tool twist's rotation vector), so
+an exploration and a servo run through (on a camera that sees the arm stand still). Wrap the robot in
 ``Safety`` as the loop does; URRobot refuses a non-finite or over-limit command on its own too.
 
 The RTDE watchdog wants a steady command stream from construction on: a pause between commands
@@ -41,6 +43,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput, RobotFault
 from shapeservo.robots.safety import BAD_COMMAND, BAD_STATE, safe_command
@@ -161,6 +164,7 @@ class URRobot:
         self._control = None
         self._function = "speedJ" if cfg.kind == JOINT_VELOCITY else "speedL"
         self._reading = "getActualQ" if cfg.kind == JOINT_VELOCITY else "getActualTCPPose"
+        self._dry_offset = np.zeros(6)  # dry run: the commands' integral, added to the measured q
         if cfg.dry_run:
             logger.info("URRobot %s: dry run, no command will be sent", cfg.host)
             return
@@ -169,11 +173,21 @@ class URRobot:
             raise RobotFault(f"{cfg.host}: setWatchdog({cfg.watchdog_hz}) refused")
 
     def state(self) -> RobotState:
-        """q (6,) measured (joint angles, or TCP position and rotation vector) and the controller's
-        clock; RobotFault when the arm is stopped by its safety system or the link is down."""
+        """q (6,) measured (joint angles, or TCP position and rotation vector; in dry run plus the
+        integrated commands) and the controller's clock; RobotFault when the arm is stopped by its
+        safety system or the link is down."""
         self._check_faults()
         q = as_array(f"URRobot {self._reading}", getattr(self._receive, self._reading)(), (6,))
-        return RobotState(q, stamp=float(self._receive.getTimestamp()))
+        return RobotState(q + self._dry_offset, stamp=float(self._receive.getTimestamp()))
+
+    def tool_pose(self) -> np.ndarray:
+        """(4, 4) the measured tool (TCP) pose in the base frame, from getActualTCPPose's position
+        and rotation vector (an eye-in-hand camera's ``tool_pose``)."""
+        self._check_faults()
+        pose = as_array("URRobot getActualTCPPose", self._receive.getActualTCPPose(), (6,), finite=True)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rotation.from_rotvec(np.array(pose[3:])).as_matrix(), pose[:3]
+        return T
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         """Move with velocity u (6,) for dt s, in round(dt * frequency) control periods (at least
@@ -187,6 +201,7 @@ class URRobot:
             logger.info("URRobot %s dry run: %s(%s, %g) for %g s", self.cfg.host, self._function,
                         command.tolist(), self.cfg.acceleration, dt)
             self._sleep(dt)
+            self._dry_offset = self._dry_offset + command * dt
             return
         self._stream(command, dt)
 

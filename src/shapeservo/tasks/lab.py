@@ -64,9 +64,17 @@ class LabConfig:
     success: SuccessConfig = field(default_factory=SuccessConfig)
 
 
-def make_camera(cfg: LabCameraConfig) -> Camera:
-    """The lab's camera, opened."""
-    return RealSenseCamera(cfg.realsense) if cfg.kind == "realsense" else RosbagCamera(cfg.rosbag)
+def lab_camera(cfg: LabConfig, arm: URRobot | None = None) -> Camera:
+    """The lab's camera, opened; an eye-in-hand RealSense (``hand_eye`` set) reads ``arm``'s tool
+    pose at every capture (BadInput without an arm)."""
+    camera = cfg.camera
+    if camera.kind == "rosbag":
+        return RosbagCamera(camera.rosbag)
+    if camera.realsense.hand_eye is None:
+        return RealSenseCamera(camera.realsense)
+    if arm is None:
+        raise BadInput("lab-v0: an eye-in-hand camera (camera.realsense.hand_eye) needs the arm's tool pose")
+    return RealSenseCamera(camera.realsense, tool_pose=arm.tool_pose)
 
 
 def save_frame(path: str | Path, frame: Frame) -> Path:
@@ -126,11 +134,11 @@ class LabTask:
         self.goal = Goal(frame=load_frame(config.goal), vertices=None)
         self.success = config.success
         self.object_info = ObjectInfo(kind=config.object)
-        camera = make_camera(config.camera)
+        self._arm = URRobot(config.robot)
         try:
-            self._arm = URRobot(config.robot)
+            camera = lab_camera(config, self._arm)
         except BaseException:
-            camera.close()
+            self._arm.close()
             raise
         self.robot: Robot = self._arm  # a runner may wrap it (LimitAudit); close() closes the arm itself
         self.camera = RobotClockCamera(camera, self._arm)
