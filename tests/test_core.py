@@ -102,10 +102,10 @@ def test_presets_become_overrides(tmp_path):
 def test_shipped_presets_resolve():
     from pathlib import Path
 
-    from shapeservo.config import preset_overrides
+    from shapeservo.config import preset_overrides, preset_task
 
     for preset in sorted(Path(__file__).parent.parent.joinpath("configs").glob("*.yaml")):
-        resolve("rope-reshape-v0", Method(), 0, preset_overrides(preset))
+        resolve(preset_task(preset) or "rope-reshape-v0", Method(), 0, preset_overrides(preset))
 
 
 def _point_log(k: int, offset: float) -> EpisodeLog:

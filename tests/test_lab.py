@@ -146,3 +146,26 @@ def test_lab_tasks_run_one_episode_at_a_time_and_a_failed_setup_is_an_error(bag,
     assert "session recorded" not in result.output and not arm.calls_to("speedL")
     capture = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal")])
     assert capture.exit_code != 0 and ".npz" in capture.output
+
+
+def test_a_goal_given_as_a_feature_is_the_servos_goal_and_replays(bag, tmp_path, arm):
+    lab = _lab(tmp_path, bag, dry_run=False)
+    np.savez(tmp_path / "goal.npz", s=[0.5, -0.5])  # fpfh-pca with 2 components and no pose block
+    result = _run(lab, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))
+    assert result.exit_code == 0, result.output
+    live = np.load(tmp_path / "rec" / "trajectory.npz")
+    np.testing.assert_array_equal(live["s_goal"], [0.5, -0.5])
+    from shapeservo.recording import SESSION
+    from shapeservo.replay import max_abs_difference, replay
+
+    replayed = replay(tmp_path / "rec" / SESSION)
+    assert replayed.s_goal.tolist() == [0.5, -0.5]
+    assert max_abs_difference(replayed, tmp_path / "rec" / "trajectory.npz") == 0.0
+
+
+def test_a_goal_feature_of_another_size_stops_the_episode_saying_so(bag, tmp_path, arm):
+    np.savez(tmp_path / "goal.npz", s=[0.5, -0.5, 1.0])  # the run's feature has 2 components
+    result = _run(_lab(tmp_path, bag, dry_run=False), tmp_path / "out", "--yes")
+    assert result.exit_code == 0, result.output
+    metrics = yaml.safe_load(next((tmp_path / "out").rglob("metrics.json")).read_text())
+    assert "2 components" in metrics["failure_reason"]

@@ -151,11 +151,11 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
     from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
     overrides = _with_preset(preset, overrides)
-    for task in parse_names(tasks):
-        _simulated_only(task, "bench")
     seed_list = parse_seeds(seeds)
     plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides,  # fails fast
                         trackers=[_tracker_name(t) for t in parse_names(trackers)])
+    for task in parse_names(tasks):
+        _simulated_only(task, "bench")
     run_bench(plan, seed_list, out, overrides, workers, backend, address)
     click.echo((out / "summary.md").read_text())
 

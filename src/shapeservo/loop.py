@@ -52,6 +52,7 @@ from shapeservo.types import (
     Percept,
     PointCloud,
     RobotState,
+    as_array,
 )
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")  # timed on every tick
@@ -250,6 +251,26 @@ def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseEx
     if not np.all(np.isfinite(s)):
         raise BadInput(f"feature: non-finite values in {s}")
     return s
+
+
+def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | None,
+                  tracker: TrackerStage | None) -> Percept:
+    """The goal's percept: its frame perceived and, with a tracker, tracked as a sequence of its
+    own (the goal was recorded apart from the episode); the tracker then starts over."""
+    cloud = call_stage("perception", perception, frame)
+    if tracker is not None:
+        cloud = tracker(cloud)
+        tracker.start()  # the episode's first cloud is the next reference
+    return Percept(frame, cloud, vertices)
+
+
+def given_goal(feature: Feature, s: Any) -> np.ndarray:
+    """A goal given as its feature s: (feature.dim,) finite numbers, else BadInput."""
+    try:
+        return as_array("goal feature s", s, (feature.dim,), finite=True)
+    except BadInput as exc:
+        raise BadInput(f"{exc} (the goal file's feature must be the run's feature, of {feature.dim} components)") \
+            from exc
 
 
 def exploration_batch(feature: Feature, percepts: list[Percept], qs: list[np.ndarray],
@@ -585,18 +606,14 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
-        goal_cloud = call_stage("perception", perception, goal.frame)
-        if ep.tracker is not None:
-            goal_cloud = ep.tracker(goal_cloud)
-            ep.tracker.start()  # the episode's first cloud is the next reference
-        goal_percept = Percept(goal.frame, goal_cloud, goal.vertices)
+        goal_percept = None if goal.frame is None else perceive_goal(perception, goal.frame, goal.vertices, ep.tracker)
         phase = "explore"
         t_explore = ep.state().stamp
         percepts, qs = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed,
                                                                               spawn_key=(EXPLORE_STREAM,))))
         call_stage("feature", feature.fit, percepts)  # a learned feature (PCA of 000 IV-B) fits here
         phase = "goal"
-        s_goal = read_feature(feature, goal_percept)
+        s_goal = read_feature(feature, goal_percept) if goal_percept is not None else given_goal(feature, goal.s)
         phase = "explore"
         batch = exploration_batch(feature, percepts, qs, ep.events)
         call_stage("model", model.fit, batch)

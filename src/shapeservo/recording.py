@@ -5,7 +5,7 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
 
 - ``/camera/...`` (``robots/rosbag.py``'s defaults): each captured frame's depth (64FC1), colour
   (rgb8), labels (32SC1, simulated frames), CameraInfo and camera pose;
-- ``/shapeservo/goal/camera/...``: the goal's frame, the same way;
+- ``/shapeservo/goal/camera/...``: the goal's frame, the same way (a goal given as a feature has none);
 - ``/shapeservo/frames`` (std_msgs/String, JSON): one entry per capture, in order: its stamp,
   its role in the loop ("explore", "servo start", "servo"), the robot coordinate q the loop
   paired it with, the robot's clock when the loop asked for it (a servo frame's is its tick's),
@@ -15,7 +15,8 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
 - ``/shapeservo/state``, ``/shapeservo/command`` (sensor_msgs/JointState): every servo tick's q
   and the command u Safety sent, named by the command space's labels;
 - ``/shapeservo/run`` (std_msgs/String, JSON): the run (task, stages, seed, every config), the
-  object's facts the stages were reset with, the command labels, the goal frame's exact stamp and pose.
+  object's facts the stages were reset with, the command labels, the goal frame's exact stamp and
+  pose (or the goal feature s).
 
 ``read_session`` reads it back for ``shapeservo replay``.
 """
@@ -44,6 +45,7 @@ from shapeservo.robots.rosbag import (
     read_joint_states,
     read_texts,
 )
+from shapeservo.tasks import Goal
 from shapeservo.types import Frame, ObjectInfo
 
 RUN_TOPIC = "/shapeservo/run"
@@ -59,21 +61,23 @@ ROLES = ("explore", "servo start", "servo")
 class SessionRecorder:
     """The loop's Observer (``loop.Observer``) writing a new bag at ``path``: ``run`` is the
     resolved run as a dict (``ResolvedRun.as_dict()``), ``info`` the object's facts, ``goal`` the
-    goal's frame, ``labels`` the command space's. ``close()`` (or the context) finishes the bag.
-    A write that fails is a CorruptFile naming the bag (the episode then stops: a recording with
-    holes would replay something else)."""
+    task's goal (its frame, or its feature), ``labels`` the command space's. ``close()`` (or the
+    context) finishes the bag. A write that fails is a CorruptFile naming the bag (the episode then
+    stops: a recording with holes would replay something else)."""
 
-    def __init__(self, path: str | Path, run: dict[str, Any], info: ObjectInfo, goal: Frame,
+    def __init__(self, path: str | Path, run: dict[str, Any], info: ObjectInfo, goal: Goal,
                  labels: tuple[str, ...]) -> None:
         self.path = Path(path)
         self.labels = tuple(labels)
         self._bag = BagWriter(self.path, storage="mcap", depth_encoding="64FC1", compress=True)
         self._last: Frame | None = None  # the last frame stored
         self._logged = -1.0  # the last entry's log time (s): entries must be logged in order
+        given = {"s": np.asarray(goal.s, dtype=float).tolist()} if goal.frame is None else _exact(goal.frame)
         header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels),
-                  "goal": _exact(goal)}
-        self._write(lambda: (self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header)),
-                             self._bag.write_frame(goal, prefix=GOAL_PREFIX)))
+                  "goal": given}
+        self._write(lambda: self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header)))
+        if goal.frame is not None:
+            self._write(lambda: self._bag.write_frame(goal.frame, prefix=GOAL_PREFIX))
 
     def _write(self, write: Callable[[], object]) -> None:
         try:
@@ -140,15 +144,16 @@ class FrameEntry:
 @dataclass(frozen=True)
 class Session:
     """A recorded session: ``run`` (the resolved run's dict), ``object_info``, ``labels``, the
-    goal's and the episode's camera streams (``RosbagCameraConfig``), ``goal`` the goal frame's
-    exact stamp and pose, ``frames`` the captures in
+    goal's and the episode's camera streams (``RosbagCameraConfig``; no goal stream for a goal
+    given as its feature), ``goal`` the goal frame's exact stamp and pose, or its feature s,
+    ``frames`` the captures in
     order, and the servo ticks: ``tick_t`` (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
 
     path: Path
     run: dict[str, Any]
     object_info: ObjectInfo
     labels: tuple[str, ...]
-    goal_camera: RosbagCameraConfig
+    goal_camera: RosbagCameraConfig | None
     camera: RosbagCameraConfig
     goal: dict[str, Any]
     frames: tuple[FrameEntry, ...]
@@ -208,8 +213,9 @@ def read_session(path: str | Path) -> Session:
         info = ObjectInfo(**header["object_info"])
         labels = tuple(str(label) for label in header["labels"])
         run = dict(header["run"])
-        goal = {"stamp": float(header["goal"]["stamp"]),
-                "pose": np.asarray(header["goal"]["pose"], dtype=float).reshape(4, 4)}
+        given = header["goal"]
+        goal = ({"s": np.asarray(given["s"], dtype=float)} if "s" in given else
+                {"stamp": float(given["stamp"]), "pose": np.asarray(given["pose"], dtype=float).reshape(4, 4)})
     except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
     n = len(labels)
@@ -221,5 +227,5 @@ def read_session(path: str | Path) -> Session:
     if not np.array_equal(t, t_u) or q.shape != (len(t), n) or u.shape != (len(t), n):
         raise CorruptFile(f"{path}: {STATE_TOPIC} and {COMMAND_TOPIC} must hold one {n}-vector per tick, stamped "
                           f"alike; got {q.shape} and {u.shape}")
-    return Session(path, run, info, labels, _camera(path, GOAL_PREFIX, topics), _camera(path, "", topics), goal,
-                   frames, t, q, u)
+    goal_camera = None if "s" in goal else _camera(path, GOAL_PREFIX, topics)
+    return Session(path, run, info, labels, goal_camera, _camera(path, "", topics), goal, frames, t, q, u)

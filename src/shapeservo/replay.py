@@ -25,7 +25,16 @@ from tqdm import tqdm
 
 from shapeservo.builder import Method, ResolvedRun, build, recorded
 from shapeservo.errors import BadInput, CorruptFile, NotFitted, SingularJacobian
-from shapeservo.loop import SERVO_START, TRACKER_STAGE, TrackerStage, call_stage, exploration_batch, read_feature
+from shapeservo.loop import (
+    SERVO_START,
+    TRACKER_STAGE,
+    TrackerStage,
+    call_stage,
+    exploration_batch,
+    given_goal,
+    perceive_goal,
+    read_feature,
+)
 from shapeservo.recording import FrameEntry, Session, exactly, read_session
 from shapeservo.robots.rosbag import RosbagCamera
 from shapeservo.types import Frame, Percept
@@ -103,6 +112,7 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
 
 
 def _goal(session: Session) -> Frame:
+    assert session.goal_camera is not None
     camera = RosbagCamera(session.goal_camera)
     try:
         return exactly(camera.capture(), session.goal)
@@ -118,16 +128,15 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     run = recorded(session.run, method or Method(), overrides)
     stages = _Stages(run, session)
     events: list[tuple[float, str]] = []
-    goal = stages.percept(_goal(session))
-    if stages.tracker is not None:
-        stages.tracker.start()  # the episode's first cloud is the next reference, as in the loop
+    goal = None if session.goal_camera is None else perceive_goal(stages.perception, _goal(session), None,
+                                                                  stages.tracker)
     explore: list[tuple[Percept, np.ndarray]] = []
     s0: np.ndarray | None = None
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading
     s_goal: np.ndarray | None = None
     for entry, frame in tqdm(_frames(session), desc="replay", unit="frame", disable=not progress):
         if entry.role != "explore" and s_goal is None:
-            s_goal = _fit(stages, goal, explore, events)
+            s_goal = _fit(stages, goal, explore, events, session.goal.get("s"))
         if entry.refused is not None:  # the live loop's frame gate refused it: a bad frame, never perceived
             events.append((entry.clock, f"bad frame ({entry.role}): {entry.refused}"))
             continue
@@ -144,7 +153,7 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
         else:
             by_clock[_ns(entry.clock)] = s
     if s_goal is None:
-        s_goal = _fit(stages, goal, explore, events)
+        s_goal = _fit(stages, goal, explore, events, session.goal.get("s"))
     m, ticks = stages.feature.dim, len(session.tick_t)
     missing = np.full(m, np.nan)  # a tick whose frame was bad or never came
     s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(_ns(clock), missing)
@@ -158,15 +167,16 @@ def _ns(stamp: float) -> int:
     return int(round(stamp * 1e9))
 
 
-def _fit(stages: _Stages, goal: Percept, explore: list[tuple[Percept, np.ndarray]],
-         events: list[tuple[float, str]]) -> np.ndarray:
-    """The feature's fit on the exploration's percepts, the goal's s (m,), the model's fit."""
+def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.ndarray]],
+         events: list[tuple[float, str]], given: np.ndarray | None) -> np.ndarray:
+    """The feature's fit on the exploration's percepts, the goal's s (m,) (read from its percept,
+    or ``given``), the model's fit."""
     percepts = [p for p, _ in explore]
     if len(percepts) < 2:
         raise BadInput(f"the recording holds {len(percepts)} readable exploration frames, need 2: the live run "
                        "ended in its exploration (its metrics.json says why)")
     call_stage("feature", stages.feature.fit, percepts)
-    s_goal = read_feature(stages.feature, goal)
+    s_goal = given_goal(stages.feature, given) if goal is None else read_feature(stages.feature, goal)
     batch = exploration_batch(stages.feature, percepts, [q for _, q in explore], events)
     call_stage("model", stages.model.fit, batch)
     return s_goal

@@ -59,7 +59,7 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     try:
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
-            recorder = SessionRecorder(record / SESSION, run.as_dict(), built.object_info, built.goal.frame,
+            recorder = SessionRecorder(record / SESSION, run.as_dict(), built.object_info, built.goal,
                                        built.robot.command_space.labels)
         task = with_faults(built, c["faults"])
         log = run_episode(

@@ -31,11 +31,18 @@ class SuccessConfig:
 
 @dataclass(frozen=True)
 class Goal:
-    """What the servo must reach: the goal frame and, in simulation, the goal vertices (V, 3)."""
+    """What the servo must reach: the goal frame and, in simulation, the goal vertices (V, 3);
+    or (a real task's feature file) the goal feature s (m,) itself, for the feature it was read
+    with, and no frame."""
 
-    frame: Frame
+    frame: Frame | None
     vertices: np.ndarray | None
     q: np.ndarray | None = None
+    s: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if (self.frame is None) == (self.s is None):
+            raise BadInput("Goal: give the goal's frame or its feature s, one of them")
 
 
 class Task(Protocol):

@@ -54,8 +54,8 @@ class LabCameraConfig:
 @dataclass(frozen=True)
 class LabConfig:
     """camera, robot (dry run unless turned off), object: its kind ("cloth", "rope", ...), goal:
-    the goal frame's file (``shapeservo goal capture``), success: the servo's time limit (there is
-    no ground truth to succeed on)."""
+    the goal's file, a frame (``shapeservo goal capture``) or a feature (an .npz holding ``s``, for
+    the run's feature), success: the servo's time limit (there is no ground truth to succeed on)."""
 
     camera: LabCameraConfig = field(default_factory=LabCameraConfig)
     robot: URConfig = field(default_factory=lambda: URConfig(host=URSIM_HOST, dry_run=True))
@@ -86,6 +86,18 @@ def save_frame(path: str | Path, frame: Frame) -> Path:
     np.savez_compressed(path, depth=frame.depth, T_world_cam=frame.T_world_cam, stamp=frame.stamp,
                         intrinsics=np.array([k.width, k.height, k.fx, k.fy, k.cx, k.cy]), **extra)
     return path
+
+
+def load_goal(path: str | Path) -> Goal:
+    """The goal in ``path``: a frame (``save_frame``) or a feature, an .npz with ``s`` (m,)."""
+    path = Path(path)
+    try:
+        with np.load(path) as data:
+            if "s" in data:
+                return Goal(frame=None, vertices=None, s=np.array(data["s"], dtype=float))
+    except (OSError, ValueError) as exc:
+        raise CorruptFile(f"{path}: not a goal file ({exc})") from exc
+    return Goal(frame=load_frame(path), vertices=None)
 
 
 def load_frame(path: str | Path) -> Frame:
@@ -131,7 +143,7 @@ class LabTask:
             raise BadInput("lab-v0: goal is empty; capture one (shapeservo goal capture --config LAB --out "
                            "goal.npz) and name it in the lab file")
         self.config, self.seed = config, seed
-        self.goal = Goal(frame=load_frame(config.goal), vertices=None)
+        self.goal = load_goal(config.goal)
         self.success = config.success
         self.object_info = ObjectInfo(kind=config.object)
         self._arm = URRobot(config.robot)
