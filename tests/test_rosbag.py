@@ -225,7 +225,7 @@ def _raw_bag(path: Path, frame: Frame, encoding: str, stamps_s: list[float]) -> 
 def test_a_wrong_depth_encoding_names_the_topic_and_encoding(frames, tmp_path):
     path = _raw_bag(tmp_path / "mono", frames[0], "mono8", [1.0])
     camera = RosbagCamera(RosbagCameraConfig(str(path), color_topic=None))
-    with pytest.raises(BadInput, match=f"topic {DEPTH_TOPIC}: depth encoding 'mono8'"):
+    with pytest.raises(BadInput, match=f"{re.escape(str(path))}: topic {DEPTH_TOPIC}: depth encoding 'mono8'"):
         camera.capture()
     camera.close()
     good = _write(tmp_path / "u16", frames[:1], depth_encoding="16UC1")

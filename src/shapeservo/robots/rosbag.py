@@ -324,7 +324,10 @@ class RosbagCamera:
         messages.close()
         if first is None:
             raise BadInput(f"{self.path}: topic {topic} holds no CameraInfo message")
-        return decode_intrinsics(first[1], topic)
+        try:
+            return decode_intrinsics(first[1], topic)
+        except BadInput as exc:
+            raise BadInput(f"{self.path}: {exc}") from exc
 
     def pose(self) -> np.ndarray:
         """T_world_cam (4, 4), OpenCV axes: the configured one, or the last captured frame's."""
@@ -338,7 +341,11 @@ class RosbagCamera:
         topic, msg = item
         ns = _check_newer(self.path, topic, _header_ns(msg), self._last[topic])
         self._last[topic] = ns
-        self._queues[topic].append((ns, self._decoders[topic](msg, topic)))
+        try:
+            decoded = self._decoders[topic](msg, topic)
+        except BadInput as exc:
+            raise BadInput(f"{self.path}: {exc}") from exc
+        self._queues[topic].append((ns, decoded))
         return True
 
     def _next_depth(self) -> tuple[int, np.ndarray]:
