@@ -389,9 +389,10 @@ class GraphTracker:
         graph = self._need()
         return graph.warp(points, self._rotations, self._translations)
 
-    def fit(self, live: np.ndarray, live_normals: np.ndarray) -> GraphFit:
+    def fit(self, live: np.ndarray, live_normals: np.ndarray, tree: cKDTree | None = None) -> GraphFit:
         """Register the reference onto ``live`` (N, 3) with unit normals ``live_normals`` (N, 3):
-        Gauss-Newton on eq. (7) (plus the point-to-point term) from the last fit's transforms.
+        Gauss-Newton on eq. (7) (plus the point-to-point term) from the last fit's transforms;
+        ``tree``: a cKDTree of ``live`` the caller built (and queries too), else one is built.
         BadInput on bad clouds, TrackLost when fewer than 10% of the reference points find a
         correspondence; the previous state then stands."""
         self._need()
@@ -403,7 +404,9 @@ class GraphTracker:
         length = np.linalg.norm(normals, axis=1)
         if not np.all(length > 1e-12):
             raise BadInput("graph tracker: live normals contain zero vectors")
-        return self._fit(live, normals / length[:, None], cKDTree(live))
+        if tree is not None and tree.n != len(live):
+            raise BadInput(f"graph tracker: the tree holds {tree.n} points, the live cloud {len(live)}")
+        return self._fit(live, normals / length[:, None], cKDTree(live) if tree is None else tree)
 
     @one_blas_thread
     def _fit(self, live: np.ndarray, normals: np.ndarray, tree: cKDTree) -> GraphFit:
@@ -422,11 +425,12 @@ class GraphTracker:
             found = np.where(visible, nearest, 0)
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
             target = np.where(visible[:, None], live[found], warped)
-            terms = self._terms(visible, warped - target, normals[found], a, R, t)
-            if done == c.iterations or step < c.tolerance:
+            final = done == c.iterations or step < c.tolerance
+            terms = self._terms(visible, warped - target, normals[found], a, R, t, jacobian=not final)
+            if final:
                 break
             dx = self._solve(terms)
-            R = (Rotation.from_rotvec(dx[:, :3]) * Rotation.from_matrix(R)).as_matrix()
+            R = np.matmul(Rotation.from_rotvec(dx[:, :3]).as_matrix(), R)  # R_k <- exp(omega_k) R_k
             t = t + dx[:, 3:]
             step = float(np.max(np.abs(dx)))
             done += 1
@@ -439,9 +443,10 @@ class GraphTracker:
         return out
 
     def _terms(self, visible: np.ndarray, diff: np.ndarray, n: np.ndarray, a: np.ndarray, R: np.ndarray,
-               t: np.ndarray) -> _Terms:
+               t: np.ndarray, jacobian: bool = True) -> _Terms:
         """The linearisation at the state (R, t): diff (M, 3) p~_m - p_d (0 where unseen), n (M, 3)
-        the correspondences' normals, a (M, k, 3) the rotated offsets R_k (p_m - g_k)."""
+        the correspondences' normals, a (M, k, 3) the rotated offsets R_k (p_m - g_k); without
+        ``jacobian`` the residuals alone (the final state's energy), its rows empty."""
         c = self.cfg
         w = self._weights * visible[:, None]  # (M, k): an unseen point's rows vanish
         M, k = w.shape
@@ -455,8 +460,14 @@ class GraphTracker:
         if c.robust is not None:  # Huber: a residual beyond the threshold weighs as if linear
             norm = np.linalg.norm(diff, axis=1)
             L = L * np.sqrt(np.minimum(1.0, c.robust / np.maximum(norm, 1e-12)))[:, None, None]
-        # row l of L_m d p~ / d (omega_k, delta_k) = w_k ((a_k x l)^T, l^T), as l^T (-[a_k]_x) = (a_k x l)^T
+        reg = math.sqrt(c.lambda_reg)
+        edges, b = self._graph._edges(R, t)
+        E = len(self._edge_columns)
+        residuals, edge_residuals = np.einsum("mrc,mc->mr", L, diff), reg * edges.reshape(E, 3)
         r = L.shape[1]
+        if not jacobian:
+            return _Terms(np.zeros((0, r, 6 * k)), residuals, np.zeros((0, 3, 9)), edge_residuals)
+        # row l of L_m d p~ / d (omega_k, delta_k) = w_k ((a_k x l)^T, l^T), as l^T (-[a_k]_x) = (a_k x l)^T
         rows = np.empty((M + 1, r, k, 6))  # row M stays zero: the padding of the chunks in _solve
         rows[M] = 0.0
         x, y, z = (a[:, None, :, i] for i in range(3))  # (M, 1, k)
@@ -466,13 +477,9 @@ class GraphTracker:
         out[..., 3:] = L[:, :, None, :]
         out *= w[:, None, :, None]
         # d (T_i g_j - T_j g_j) / d (omega_i, delta_i, delta_j) = (-[b_ij]_x, I, -I)
-        edges, b = self._graph._edges(R, t)
-        E = len(self._edge_columns)
         eye = np.broadcast_to(np.eye(3), (E, 3, 3))
-        reg = math.sqrt(c.lambda_reg)
         edge_rows = reg * np.concatenate([-_skew(b.reshape(E, 3)), eye, -eye], axis=2)
-        return _Terms(rows.reshape(M + 1, r, 6 * k), np.einsum("mrc,mc->mr", L, diff), edge_rows,
-                      reg * edges.reshape(E, 3))
+        return _Terms(rows.reshape(M + 1, r, 6 * k), residuals, edge_rows, edge_residuals)
 
     def _solve(self, terms: _Terms) -> np.ndarray:
         """The increment (K, 6), (omega_k, delta_k) per node: (J^T J + damping I) dx = -J^T r."""

@@ -228,7 +228,8 @@ class GraphTSDFTracker:
         points, viewpoint = self._checked(cloud)
         c = self.cfg
         normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
-        fit = self._graph.fit(points, normals)  # while the last cloud is fused
+        tree = cKDTree(points)
+        fit = self._graph.fit(points, normals, tree)  # while the last cloud is fused
         self.flush()
         rotations, translations = self._graph.state
         self._clouds += 1
@@ -238,7 +239,7 @@ class GraphTSDFTracker:
         self._pending = self._worker.submit(self._fuse, points, viewpoint, rotations, translations, rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
-        unseen = cKDTree(points).query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
+        unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
         completed = np.concatenate([points, fit.warped[unseen]])
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
 
