@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -13,6 +14,16 @@ from shapeservo.metrics import feature_error_name
 from shapeservo.types import EpisodeLog
 
 AXES = ("x", "y", "z")
+
+
+def _save(fig: Figure, bottom: Axes, path: Path, title: str) -> Path:
+    """Label the bottom axes with servo time, title the figure, save it to ``path``."""
+    bottom.set_xlabel("servo time [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
 
 
 def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float | None = None) -> Path:
@@ -51,12 +62,7 @@ def plot_errors(log: EpisodeLog, path: Path, title: str = "", tolerance: float |
             ax.legend(loc="upper right", fontsize=8)
         ax.set_ylabel(label)
         ax.set_yscale("symlog", linthresh=1.0)
-    axes[-1].set_xlabel("servo time [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, axes[-1], path, title)
 
 
 def plot_shapes(start: np.ndarray, goal: np.ndarray, reached: np.ndarray, path: Path, title: str = "",
@@ -103,9 +109,4 @@ def plot_feature_trajectory(t: np.ndarray, s: np.ndarray, s_goal: np.ndarray, mo
     axes[1].set_ylabel("s - s_goal,\nfirst components")
     axes[2].plot(t, model_error, ".", ms=3)
     axes[2].set_ylabel("|J du - ds|, the model's\nprediction error per tick")
-    axes[-1].set_xlabel("servo time [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, axes[-1], path, title)
