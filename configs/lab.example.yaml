@@ -27,8 +27,8 @@ goal: goal.npz               # shapeservo goal capture writes it
 success:
   max_time_s: 30.0           # no ground truth on a real object: the servo runs this long
 perception:
-  mask: hsv                  # the object's colour, in HSV (hue in [0, 1), wrapping)
-  hue_range: [0.9, 0.05]
+  mask: hsv                  # the object's colour, in HSV: hue in degrees [0, 360], wrapping through 0
+  hue_range: [330, 20]       # a red cloth
   min_saturation: 0.4
   min_value: 0.2
   depth_range: [0.3, 1.5]

@@ -133,7 +133,7 @@ def test_the_example_lab_file_resolves_to_a_dry_run_within_its_limits():
     assert run.task == "lab-v0" and lab.robot.dry_run and lab.camera.kind == "realsense"
     space = lab.robot.command_space()
     assert space.kind == "tool_twist" and np.all(space.velocity_limit[:3] <= 0.02)
-    assert run.configs["perception"].mask == "hsv"
+    assert run.configs["perception"].mask == "hsv" and run.configs["perception"].hue_range == (330.0, 20.0)
 
 
 def test_lab_tasks_run_one_episode_at_a_time_and_a_failed_setup_is_an_error(bag, tmp_path, arm):
