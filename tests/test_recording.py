@@ -143,3 +143,15 @@ def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path
 def test_only_the_replayed_stages_settings_may_change(session):
     with pytest.raises(ConfigError, match="a replay runs only the"):
         replay(session[0] / SESSION, overrides=("faults.drop_prob=0.5",))
+
+
+def test_the_cli_replays_the_record_folder_or_the_bags_file_alike(session, tmp_path):
+    from click.testing import CliRunner
+
+    from shapeservo.cli import cli
+
+    rec = session[0]
+    for target in (rec, next((rec / SESSION).glob("*.mcap"))):
+        result = CliRunner().invoke(cli, ["replay", str(target), "--out", str(tmp_path / target.name)])
+        assert result.exit_code == 0, result.output
+        assert '"max_abs_diff_to_live_s": 0.0' in result.output  # the live trajectory beside the bag found

@@ -114,6 +114,8 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     from shapeservo.replay import replay as replay_session
 
     bag = recording / SESSION if (recording / SESSION).is_dir() else recording
+    if bag.is_file() and bag.suffix == ".mcap":  # the bag's own file: its folder is the bag
+        bag = bag.parent
     result = replay_session(bag, Method(model, feature, tracker=tracker), overrides, progress=True)
     folder = write(result, out or (bag.parent / "replay"))
     brief = {k: v for k, v in summary(result).items() if k != "events"}
