@@ -318,6 +318,8 @@ def test_bad_references_live_clouds_and_calls_before_reset_are_typed_errors(rng)
             tracker.fit(live, live_normals)
     with pytest.raises(BadInput, match="shape"):
         tracker.fit(points, normals[:-1])
+    with pytest.raises(BadInput, match="tree holds"):  # a caller's tree of another cloud
+        tracker.fit(points, normals, cKDTree(points[:-1]))
     assert np.abs(tracker.state[1]).max() == 0  # nothing above moved the state
 
 

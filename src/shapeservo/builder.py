@@ -112,14 +112,13 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     chosen = Method(**{part: getattr(method, part) or names[part] for part in names})
     if chosen.tracker == "none":
         chosen = dataclasses.replace(chosen, tracker=None)
-    configs: dict[str, Any] = {}
-    parts = {"loop": LoopConfig, "metrics": MetricsConfig, "faults": FaultConfig}
-    parts.update({part: registry.factory(name).config_class
-                  for part, (registry, name) in _parts(task, chosen).items() if part != "task"})
-    for part, cls in parts.items():
-        same = part not in names or names[part] == getattr(chosen, part)
-        configs[part] = from_dict(cls, saved[part], path=part) if same and part in saved else cls()
     replayed = ("perception", "tracker", "feature", "model")
+    configs: dict[str, Any] = {}
+    for part, (registry, name) in _parts(task, chosen).items():
+        if part in replayed:
+            cls = registry.factory(name).config_class
+            same = names[part] == getattr(chosen, part) and part in saved
+            configs[part] = from_dict(cls, saved[part], path=part) if same else cls()
     for key in parse_overrides(overrides):
         if key not in replayed:
             raise ConfigError(f"override {key}...: a replay runs only the {', '.join(replayed)} stages, "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -220,25 +219,15 @@ def goal() -> None:
 def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     """Capture the goal's frame from the lab's camera into OUT, an .npz (the lab file's goal: names it)."""
     from shapeservo.builder import Method, resolve
-    from shapeservo.robots.ur import URRobot
-    from shapeservo.tasks.lab import lab_camera, save_frame
+    from shapeservo.tasks.lab import capture_goal, save_frame
 
     if out.suffix != ".npz" or not out.parent.is_dir():
         raise click.UsageError(f"--out {out}: name an .npz file in an existing folder")
     task = _task(None, preset)
-    lab = resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"]
-    # an eye-in-hand camera reads the tool pose: from a connection that sends nothing
-    eye_in_hand = lab.camera.kind == "realsense" and lab.camera.realsense.hand_eye is not None
-    arm = URRobot(dataclasses.replace(lab.robot, dry_run=True)) if eye_in_hand else None
-    try:
-        camera = lab_camera(lab, arm)
-        try:
-            frame = camera.capture()
-        finally:
-            camera.close()
-    finally:
-        if arm is not None:
-            arm.close()
+    if not _real(task):
+        raise click.UsageError(f"--config {preset}: goal capture reads a lab file's camera (task: lab-v0), "
+                               f"not {task}'s")
+    frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"])
     click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
                f"in {save_frame(out, frame)}")
 

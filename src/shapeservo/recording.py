@@ -61,8 +61,8 @@ ROLES = ("explore", "servo start", "servo")
 class SessionRecorder:
     """The loop's Observer (``loop.Observer``) writing a new bag at ``path``: ``run`` is the
     resolved run as a dict (``ResolvedRun.as_dict()``), ``info`` the object's facts, ``goal`` the
-    task's goal (its frame, or its feature), ``labels`` the command space's. ``close()`` (or the
-    context) finishes the bag. A write that fails is a CorruptFile naming the bag (the episode then
+    task's goal (its frame, or its feature), ``labels`` the command space's. ``close()`` finishes
+    the bag. A write that fails is a CorruptFile naming the bag (the episode then
     stops: a recording with holes would replay something else)."""
 
     def __init__(self, path: str | Path, run: dict[str, Any], info: ObjectInfo, goal: Goal,
@@ -88,9 +88,8 @@ class SessionRecorder:
     def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float, refused: str | None) -> None:
         last = self._last
         repeat = last is not None and frame.stamp <= last.stamp
-        same = last is not None and np.array_equal(frame.depth, last.depth) and \
-            np.array_equal(frame.T_world_cam, last.T_world_cam)
-        if repeat and not same:
+        if repeat and not (np.array_equal(frame.depth, last.depth) and np.array_equal(frame.T_world_cam,
+                                                                                      last.T_world_cam)):
             raise CorruptFile(f"{self.path}: a frame stamped {frame.stamp} s, older than the last one recorded "
                               f"({last.stamp} s) and not the same frame, cannot be recorded in order")
         self._logged = max(frame.stamp, self._logged + 1e-9)
@@ -108,21 +107,15 @@ class SessionRecorder:
     def close(self) -> None:
         self._bag.close()
 
-    def __enter__(self) -> SessionRecorder:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 def _exact(frame: Frame) -> dict[str, Any]:
     """A frame's stamp and pose as JSON numbers (Python writes a float's shortest exact repr)."""
     return {"stamp": frame.stamp, "pose": frame.T_world_cam.tolist()}
 
 
-def exactly(frame: Frame, entry: dict[str, Any] | FrameEntry) -> Frame:
-    """``frame`` (read from the bag) with the exact stamp and pose of its ``entry``."""
-    stamp, pose = (entry.stamp, entry.pose) if isinstance(entry, FrameEntry) else (entry["stamp"], entry["pose"])
+def exactly(frame: Frame, stamp: float, pose: np.ndarray) -> Frame:
+    """``frame`` (read from the bag) with its exact ``stamp`` (s) and ``pose`` (4, 4), as recorded
+    beside it (the bag's own are nanoseconds and a quaternion)."""
     return dataclasses.replace(frame, stamp=float(stamp), T_world_cam=np.asarray(pose, dtype=float))
 
 

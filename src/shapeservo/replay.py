@@ -16,7 +16,7 @@ import json
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +36,8 @@ from shapeservo.loop import (
     read_feature,
 )
 from shapeservo.recording import FrameEntry, Session, exactly, read_session
-from shapeservo.robots.rosbag import RosbagCamera
+from shapeservo.robots.rosbag import RosbagCamera, to_ns
 from shapeservo.types import Frame, Percept
-
-STAGES = ("perception", TRACKER_STAGE, "feature", "model")
 
 
 @dataclass
@@ -47,7 +45,7 @@ class Replay:
     """What a replay read: per servo tick t (T,) s on the servo clock, s (T, m) (NaN where the
     frame was bad), q and u (T, n) as recorded, model_error (T,) |J ds_predicted - ds| (NaN where
     there was nothing to predict or no Jacobian); s_goal (m,); ms: per stage, the time (ms) of
-    every call; events: (stamp, text)."""
+    every call; events: (the robot's clock, text)."""
 
     run: ResolvedRun
     t: np.ndarray
@@ -56,8 +54,8 @@ class Replay:
     q: np.ndarray
     u: np.ndarray
     model_error: np.ndarray
-    ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
-    events: list[tuple[float, str]] = field(default_factory=list)
+    ms: dict[str, list[float]]
+    events: list[tuple[float, str]]
 
 
 class _Stages:
@@ -105,7 +103,7 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
             if abs(frame.stamp - entry.stamp) > 1e-6:
                 raise CorruptFile(f"{session.path}: the frame stamped {frame.stamp:.9f} s is listed as "
                                   f"{entry.stamp:.9f} s in /shapeservo/frames: the streams do not match")
-            out.append((entry, exactly(frame, entry)))
+            out.append((entry, exactly(frame, entry.stamp, entry.pose)))
     finally:
         camera.close()
     return out
@@ -115,7 +113,7 @@ def _goal(session: Session) -> Frame:
     assert session.goal_camera is not None
     camera = RosbagCamera(session.goal_camera)
     try:
-        return exactly(camera.capture(), session.goal)
+        return exactly(camera.capture(), session.goal["stamp"], session.goal["pose"])
     finally:
         camera.close()
 
@@ -151,20 +149,16 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
         elif entry.role == SERVO_START:
             s0 = s if s0 is None else s0  # the first readable one, as the loop's settled read
         else:
-            by_clock[_ns(entry.clock)] = s
+            by_clock[to_ns(entry.clock)] = s
     if s_goal is None:
         s_goal = _fit(stages, goal, explore, events, session.goal.get("s"))
     m, ticks = stages.feature.dim, len(session.tick_t)
     missing = np.full(m, np.nan)  # a tick whose frame was bad or never came
-    s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(_ns(clock), missing)
+    s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(to_ns(clock), missing)
                         for k, clock in enumerate(session.tick_t)]).reshape(ticks, m)
     t = np.round(session.tick_t - (session.tick_t[0] if ticks else 0.0), 9)
-    model_error = _online(stages, s_ticks, session.tick_q, events)
+    model_error = _online(stages, session.tick_t, s_ticks, session.tick_q, events)
     return Replay(run, t, s_ticks, s_goal, session.tick_q, session.tick_u, model_error, stages.ms, events)
-
-
-def _ns(stamp: float) -> int:
-    return int(round(stamp * 1e9))
 
 
 def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.ndarray]],
@@ -182,22 +176,24 @@ def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.
     return s_goal
 
 
-def _online(stages: _Stages, s: np.ndarray, q: np.ndarray, events: list[tuple[float, str]]) -> np.ndarray:
-    """The model's observe of every pair of readable consecutive ticks, and before it the error
-    |J(s_prev, q_prev) dq - ds| of its prediction (NaN where it cannot predict)."""
+def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
+            events: list[tuple[float, str]]) -> np.ndarray:
+    """The model's observe of every pair of readable consecutive ticks (at the robot's ``clock``
+    (T,)), and before it the error |J(s_prev, q_prev) dq - ds| of its prediction (NaN where it
+    cannot predict)."""
     model = stages.model
     error = np.full(len(s), np.nan)
+    tolerated = (SingularJacobian, NotFitted, BadInput)
     for k in range(1, len(s)):
         if not (np.all(np.isfinite(s[k])) and np.all(np.isfinite(s[k - 1]))):
             continue
         ds, dq = s[k] - s[k - 1], q[k] - q[k - 1]
-        tolerated = (SingularJacobian, NotFitted, BadInput)
         try:
             if hasattr(model, "jacobian"):
                 error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ dq - ds))
             stages.timed("model", call_stage, "model", model.observe, s[k], q[k], ds, dq, tolerate=tolerated)
         except tolerated as exc:
-            events.append((float(k), f"model: {exc}"))
+            events.append((float(clock[k]), f"model: {exc}"))
     return error
 
 

@@ -71,7 +71,8 @@ def _is_ros1(path: Path) -> bool:
 MAX_STAMP = 9.2e9  # s: a bag's nanosecond stamps are int64 (about 292 years)
 
 
-def _to_ns(stamp: float) -> int:
+def to_ns(stamp: float) -> int:
+    """A stamp (s) as the bag's nanoseconds."""
     return int(round(stamp * _NS))
 
 
@@ -358,7 +359,7 @@ class RosbagCamera:
 
     def _partner(self, topic: str, ns: int) -> Any:
         """The message on ``topic`` whose stamp is nearest ``ns``, within the pairing tolerance."""
-        tol = _to_ns(self.cfg.pair_tolerance)
+        tol = to_ns(self.cfg.pair_tolerance)
         queue = self._queues[topic]
         while (not queue or queue[-1][0] <= ns + tol) and self._pull():
             pass
@@ -528,7 +529,7 @@ class BagWriter:
         if pixels.dtype != dtype or pixels.ndim != ndim or pixels.shape[2:] != (channels,) * (ndim - 2):
             raise BadInput(f"{topic}: {encoding} needs (H, W{', 3' * (ndim - 2)}) {dtype} pixels, "
                            f"got {pixels.shape} {pixels.dtype}")
-        ns, (h, w) = _to_ns(stamp), pixels.shape[:2]
+        ns, (h, w) = to_ns(stamp), pixels.shape[:2]
         data = np.ascontiguousarray(pixels, dtype=np.dtype(dtype).newbyteorder("<")).view(np.uint8).reshape(-1)
         self._write(topic, ns, self._msg(IMAGE, header=self._header(topic, ns, self.frame_id), height=h, width=w,
                                          encoding=encoding, is_bigendian=0, step=data.size // h, data=data))
@@ -538,7 +539,7 @@ class BagWriter:
         stamped ``frame.stamp``, on the writer's topics, each led by ``prefix`` (a second camera
         stream in the same bag, e.g. "/goal")."""
         check_number("frame.stamp (s)", frame.stamp, at_least=0, at_most=MAX_STAMP)
-        ns, t = _to_ns(frame.stamp), {key: prefix + topic for key, topic in self.topics.items()}
+        ns, t = to_ns(frame.stamp), {key: prefix + topic for key, topic in self.topics.items()}
         self.write_image(t["depth"], frame.stamp, encode_depth(frame.depth, self.depth_encoding), self.depth_encoding)
         if frame.rgb is not None:
             self.write_image(t["color"], frame.stamp, frame.rgb, "rgb8")
@@ -554,7 +555,7 @@ class BagWriter:
         labels = tuple(labels)
         if len(labels) != len(values) or not all(isinstance(s, str) for s in labels):
             raise BadInput(f"{topic}: need one label (str) per value, got {len(labels)} for {len(values)} values")
-        ns = _to_ns(stamp)
+        ns = to_ns(stamp)
         msg = self._msg(JOINT_STATE, header=self._header(topic, ns, ""), name=list(labels),
                         position=np.array(values), velocity=np.zeros(0), effort=np.zeros(0))
         self._write(topic, ns, msg)
@@ -562,7 +563,7 @@ class BagWriter:
     def write_text(self, topic: str, stamp: float, text: str) -> None:
         """One std_msgs/String on ``topic``, logged at ``stamp`` s."""
         check_number(f"{topic} stamp (s)", stamp, at_least=0, at_most=MAX_STAMP)
-        self._write(topic, _to_ns(stamp), self._msg(STRING, data=str(text)))
+        self._write(topic, to_ns(stamp), self._msg(STRING, data=str(text)))
 
     def close(self) -> None:
         """Write the bag's index and metadata; later calls do nothing."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,17 +65,37 @@ class LabConfig:
     success: SuccessConfig = field(default_factory=SuccessConfig)
 
 
+def eye_in_hand(cfg: LabConfig) -> bool:
+    """Whether the lab's camera rides on the arm (a RealSense with ``hand_eye``)."""
+    return cfg.camera.kind == "realsense" and cfg.camera.realsense.hand_eye is not None
+
+
 def lab_camera(cfg: LabConfig, arm: URRobot | None = None) -> Camera:
-    """The lab's camera, opened; an eye-in-hand RealSense (``hand_eye`` set) reads ``arm``'s tool
-    pose at every capture (BadInput without an arm)."""
+    """The lab's camera, opened; an eye-in-hand one reads ``arm``'s tool pose at every capture
+    (BadInput without an arm)."""
     camera = cfg.camera
     if camera.kind == "rosbag":
         return RosbagCamera(camera.rosbag)
-    if camera.realsense.hand_eye is None:
+    if not eye_in_hand(cfg):
         return RealSenseCamera(camera.realsense)
     if arm is None:
         raise BadInput("lab-v0: an eye-in-hand camera (camera.realsense.hand_eye) needs the arm's tool pose")
     return RealSenseCamera(camera.realsense, tool_pose=arm.tool_pose)
+
+
+def capture_goal(cfg: LabConfig) -> Frame:
+    """One frame of the lab's camera; an eye-in-hand camera reads the tool pose over a connection
+    that sends nothing (a dry run)."""
+    arm = URRobot(dataclasses.replace(cfg.robot, dry_run=True)) if eye_in_hand(cfg) else None
+    try:
+        camera = lab_camera(cfg, arm)
+        try:
+            return camera.capture()
+        finally:
+            camera.close()
+    finally:
+        if arm is not None:
+            arm.close()
 
 
 def save_frame(path: str | Path, frame: Frame) -> Path:
@@ -89,15 +110,17 @@ def save_frame(path: str | Path, frame: Frame) -> Path:
 
 
 def load_goal(path: str | Path) -> Goal:
-    """The goal in ``path``: a frame (``save_frame``) or a feature, an .npz with ``s`` (m,)."""
+    """The goal in ``path``: a frame (``save_frame``) or a feature, an .npz holding ``s`` (m,);
+    CorruptFile naming the file when it is neither."""
     path = Path(path)
     try:
         with np.load(path) as data:
             if "s" in data:
                 return Goal(frame=None, vertices=None, s=np.array(data["s"], dtype=float))
-    except (OSError, ValueError) as exc:
-        raise CorruptFile(f"{path}: not a goal file ({exc})") from exc
-    return Goal(frame=load_frame(path), vertices=None)
+            return Goal(frame=_frame(data), vertices=None)
+    except (OSError, KeyError, ValueError, BadInput) as exc:
+        raise CorruptFile(f"{path}: not a goal (a frame from shapeservo goal capture, or an .npz holding s): "
+                          f"{exc}") from exc
 
 
 def load_frame(path: str | Path) -> Frame:
@@ -105,13 +128,18 @@ def load_frame(path: str | Path) -> Frame:
     path = Path(path)
     try:
         with np.load(path) as data:
-            w, h, fx, fy, cx, cy = data["intrinsics"]
-            return Frame(depth=data["depth"], intrinsics=CameraIntrinsics(int(w), int(h), fx, fy, cx, cy),
-                         T_world_cam=data["T_world_cam"], stamp=float(data["stamp"]),
-                         rgb=data["rgb"] if "rgb" in data else None,
-                         segmentation=data["segmentation"] if "segmentation" in data else None)
+            return _frame(data)
     except (OSError, KeyError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: not a goal frame (shapeservo goal capture writes one): {exc}") from exc
+
+
+def _frame(data: Any) -> Frame:
+    """The Frame of ``save_frame``'s arrays (an open .npz)."""
+    w, h, fx, fy, cx, cy = data["intrinsics"]
+    return Frame(depth=data["depth"], intrinsics=CameraIntrinsics(int(w), int(h), fx, fy, cx, cy),
+                 T_world_cam=data["T_world_cam"], stamp=float(data["stamp"]),
+                 rgb=data["rgb"] if "rgb" in data else None,
+                 segmentation=data["segmentation"] if "segmentation" in data else None)
 
 
 class RobotClockCamera:

@@ -231,12 +231,11 @@ class GraphTSDFTracker:
         tree = cKDTree(points)
         fit = self._graph.fit(points, normals, tree)  # while the last cloud is fused
         self.flush()
-        rotations, translations = self._graph.state
         self._clouds += 1
         rebase = self._clouds % c.rebase_every == 0
         if self._worker is None:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="graph-tsdf fusion")
-        self._pending = self._worker.submit(self._fuse, points, viewpoint, rotations, translations, rebase)
+        self._pending = self._worker.submit(self._fuse, points, viewpoint, fit.rotations, fit.translations, rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
         unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
