@@ -292,6 +292,8 @@ def test_model_returns_finite_commands_or_a_typed_error(name: str, session: dict
         ok, out = attempt(stage, op, getattr(model, op), *call_args)
         if ok and op == "fit":
             sizes = fitted_sizes(args)
+        elif ok and op == "observe" and not getattr(model, "fits_exploration", True):
+            continue  # a model that learns from teaching (002's) has nothing to refuse unfitted
         elif ok:
             assert sizes is not None, f"{stage}: {op} returned before any fit succeeded"
             m, n = sizes

@@ -52,6 +52,8 @@ from shapeservo.types import (
     Percept,
     PointCloud,
     RobotState,
+    TeachRecord,
+    TeachSample,
     as_array,
 )
 
@@ -67,8 +69,10 @@ R = TypeVar("R")
 @dataclass(frozen=True)
 class LoopConfig:
     """rate_hz: control rate. explore_*: the initial-model exploration (samples of settled random
-    offsets of up to ``explore_amplitude`` m per axis). The servo stops once the task's success
-    holds and at least ``min_time_s`` s have passed (``stop_on_success``), or at the task's limit.
+    offsets of up to ``explore_amplitude`` m per axis); ``explore_samples`` 0 explores nothing and
+    fits neither feature nor model (a method that learns from teaching, 002's, or needs no fit).
+    The servo stops once the task's success holds and at least ``min_time_s`` s have passed
+    (``stop_on_success``), or at the task's limit.
 
     max_bad_frames: that many consecutive bad frames end the episode. max_frame_age_s: a frame
     older than this (robot clock minus frame stamp), or stamped ahead of the robot's clock by more,
@@ -110,8 +114,8 @@ class LoopConfig:
                 raise BadInput(f"loop.{name} must be positive or null, got {value}")
         if not MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ:
             raise BadInput(f"loop.rate_hz must lie in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz, got {self.rate_hz}")
-        if self.explore_samples < 2:
-            raise BadInput(f"loop.explore_samples must be at least 2, got {self.explore_samples}")
+        if self.explore_samples == 1 or self.explore_samples < 0:
+            raise BadInput(f"loop.explore_samples must be 0 (no exploration) or at least 2, got {self.explore_samples}")
         if self.max_bad_frames < 1:
             raise BadInput(f"loop.max_bad_frames must be at least 1, got {self.max_bad_frames}")
 
@@ -264,6 +268,13 @@ def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | N
     return Percept(frame, cloud, vertices)
 
 
+def perceive_teaching(perception: Perception, records: tuple[TeachRecord, ...]) -> list[TeachSample]:
+    """What a task taught (002 III: known forces and the frames of the shapes before and after),
+    perceived into the clouds a teach-and-transfer model learns from."""
+    return [TeachSample(r.force, call_stage("perception", perception, r.initial),
+                        call_stage("perception", perception, r.final)) for r in records]
+
+
 def given_goal(feature: Feature, s: Any) -> np.ndarray:
     """A goal given as its feature s: (feature.dim,) finite numbers, else BadInput."""
     try:
@@ -358,6 +369,7 @@ class Recorder:
     n: int
     point_dim: int = 1
     unit: str = ""
+    ordered: bool = True
     stages: tuple[str, ...] = STAGES
     rows: dict[str, list] = field(default_factory=lambda: defaultdict(list))
     latency: dict[str, list[float]] = field(init=False)
@@ -387,7 +399,7 @@ class Recorder:
             gt_error=np.array(r["gt"]), gt_axis_error=np.array(r["gt_axis"]).reshape(ticks, 3),
             latency_ms={k: np.array(v) for k, v in self.latency.items()},
             events=tuple(events), failure_reason=failure, info=info,
-            feature_point_dim=self.point_dim, feature_unit=self.unit, funnel=funnel,
+            feature_point_dim=self.point_dim, feature_unit=self.unit, funnel=funnel, feature_ordered=self.ordered,
         )
 
 
@@ -581,7 +593,8 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     wall0 = time.perf_counter()
     try:
         robot = Safety(task.robot)  # its watchdog is armed when the servo starts
-        dims = call_stage("feature", lambda: (int(feature.dim), int(feature.point_dim), str(feature.unit)))
+        dims = call_stage("feature", lambda: (int(feature.dim), int(feature.point_dim), str(feature.unit),
+                                              bool(getattr(feature, "ordered", True))))
         stages = STAGES if tracker is None else (*STAGES, TRACKER_STAGE)
         ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
                      Recorder(dims[0], robot.command_space.dim, *dims[1:], stages=stages),
@@ -607,17 +620,24 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         phase = "goal"
         goal = task.goal
         goal_percept = None if goal.frame is None else perceive_goal(perception, goal.frame, goal.vertices, ep.tracker)
+        teaching = getattr(task, "teaching", None)
+        if teaching and hasattr(model, "teach"):
+            phase = "teach"
+            samples = perceive_teaching(perception, tuple(teaching))
+            call_stage("model", model.teach, samples)
         phase = "explore"
         t_explore = ep.state().stamp
-        percepts, qs = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed,
-                                                                              spawn_key=(EXPLORE_STREAM,))))
-        call_stage("feature", feature.fit, percepts)  # a learned feature (PCA of 000 IV-B) fits here
+        if cfg.explore_samples:
+            percepts, qs = ep.explore(np.random.default_rng(np.random.SeedSequence(cfg.seed,
+                                                                                  spawn_key=(EXPLORE_STREAM,))))
+            call_stage("feature", feature.fit, percepts)  # a learned feature (PCA of 000 IV-B) fits here
         phase = "goal"
         s_goal = read_feature(feature, goal_percept) if goal_percept is not None else given_goal(feature, goal.s)
         phase = "explore"
-        batch = exploration_batch(feature, percepts, qs, ep.events)
-        call_stage("model", model.fit, batch)
-        info["explore_samples"] = len(batch.ds)
+        if cfg.explore_samples:
+            batch = exploration_batch(feature, percepts, qs, ep.events)
+            call_stage("model", model.fit, batch)
+        info["explore_samples"] = len(batch.ds) if cfg.explore_samples else 0
         info["explore_time_s"] = ep.state().stamp - t_explore
         phase = "servo"
         s0 = ep.read_settled(SERVO_START)
@@ -630,6 +650,9 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         if success.success_time is not None and hasattr(task, "after_success"):
             phase = "after success"  # a task's last act once its shape is reached (001's scarf descends)
             info["after_success"] = call_stage("task", task.after_success, robot)
+        if hasattr(task, "final_metrics"):
+            phase = "evaluation"  # measures of the final shape only the task can take (002's Chamfer)
+            info["task_metrics"] = call_stage("task", task.final_metrics)
     except Exception as exc:  # the last line of defence: whatever a stage did, the episode is recorded
         error = exc if isinstance(exc, ShapeServoError) else StageFailed("loop", exc)
         failure = _failure_reason(phase, error)
@@ -654,7 +677,8 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
     clock). The first tick uses ``s0``, read at the same instant for the controller's reset."""
     cfg, robot, task = ep.cfg, ep.robot, ep.task
     point_dim = ep.recorder.point_dim
-    jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" else None
+    # a set of points (a cloud) has no per-point motion to check
+    jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" and ep.recorder.ordered else None
     s_prev = q_prev = None
     pending: np.ndarray | None = s0
     bad_run = 0

@@ -3,11 +3,13 @@
 The feature error is per point: the RMS over the feature's points of their error norm
 (``EpisodeLog.feature_error``), so its values and bands mean the same for 8 or 16 points; its
 metric names say so (``feature_point_rms_m`` for 3-d points in metres, ``feature_component_rms``
-for a dimensionless vector). Settling time is when that error enters its band, max(band_frac e(0),
-band_min), and stays there (001 Table I's t_s); steady-state values are means over the last
-``window_s`` seconds (001's e-bar). Point features in metres also report the steady state of the
-total point error, the norm of the stacked error (001 Table I's e-bar). Values that do not exist
-are None, never NaN.
+for a dimensionless vector; ``feature_chamfer_m`` for an unordered cloud). Settling time is when
+that error enters its band, max(band_frac e(0), band_min), and stays there (001 Table I's t_s);
+steady-state values are means over the last ``window_s`` seconds (001's e-bar). Point features
+in metres also report the steady state of the total point error, the norm of the stacked error
+(001 Table I's e-bar). Values that do not exist
+are None, never NaN. A task's own measures of the final shape (``final_metrics``: 002's
+Chamfer and Hausdorff distances, force error) join the top level.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ class MetricsConfig:
 
 def feature_error_name(log: EpisodeLog) -> str:
     """The name of the episode's feature error: what is averaged, and its unit."""
-    kind = "point_rms" if log.feature_point_dim > 1 else "component_rms"
+    kind = "chamfer" if not log.feature_ordered else "point_rms" if log.feature_point_dim > 1 else "component_rms"
     return f"feature_{kind}" + (f"_{log.feature_unit}" if log.feature_unit else "")
 
 
@@ -99,7 +101,8 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
     counts = event_counts(log.events)
     funnel = {} if log.funnel is None else {"funnel_violations": funnel_violations(log)}
     total = {}
-    if log.feature_point_dim == 3 and log.feature_unit == "m" and len(log.t):  # keypoints (001 Table I's e-bar)
+    points3 = log.feature_point_dim == 3 and log.feature_unit == "m" and log.feature_ordered
+    if points3 and len(log.t):  # keypoints (001 Table I's e-bar)
         total = {"steady_state_total_point_error_m": _num(tail_mean(log.t, total_point_error(log), cfg.window_s))}
     return {
         "success": log.failure_reason is None and success_time is not None,
@@ -125,6 +128,7 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         **funnel,
         **total,
         **({"after_success": log.info["after_success"]} if "after_success" in log.info else {}),
+        **log.info.get("task_metrics", {}),
     }
 
 

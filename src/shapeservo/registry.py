@@ -108,6 +108,11 @@ def _register_builtins() -> None:
         "a hanging cloth bent to a recorded shape while a moving box hides about 30 % of it (000 VI)",
     )
     TASKS.register(
+        "dough-indent-v0",
+        "shapeservo.tasks.dough:DoughIndentTask",
+        "a plastic dough disc, a three-finger hand presses one indentation unlike every taught one (002 IV-A)",
+    )
+    TASKS.register(
         "lab-v0",
         "shapeservo.tasks.lab:LabTask",
         "real devices from a lab file: a RealSense or a ROS bag, a UR arm over ur_rtde (docs/hardware.md)",
@@ -152,6 +157,16 @@ def _register_builtins() -> None:
         "shapeservo.features.keypoints:TrackedKeypointsFeature",
         "a = 4 points chosen on the first cloud in the region of interest, followed from cloud to cloud",
     )
+    FEATURES.register(
+        "cloud",
+        "shapeservo.features.cloud_points:CloudPointsFeature",
+        "the cloud itself: a farthest-point subset, an unordered set (002's teach-and-transfer)",
+    )
+    MODELS.register(
+        "teach-library",
+        "shapeservo.models.teach_library:TeachLibrary",
+        "taught forces and shapes; a force transferred to a desired shape by rigid then non-rigid CPD (002 III)",
+    )
     MODELS.register(
         "broyden",
         "shapeservo.models.broyden:BroydenJacobian",
@@ -192,6 +207,11 @@ def _register_builtins() -> None:
         "ppc",
         "shapeservo.control.ppc:PrescribedPerformance",
         "prescribed-performance control: per-axis funnels, error transformation, J^+ law (29) (001 IV-C)",
+    )
+    CONTROLLERS.register(
+        "teach-transfer",
+        "shapeservo.control.teach_transfer:TeachTransfer",
+        "plans forces from the start and desired clouds with teach-library, presses them with the hand (002 III-C)",
     )
     CONTROLLERS.register(
         "gain-servo",

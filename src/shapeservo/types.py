@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -137,7 +137,9 @@ class Frame:
 
     depth: (H, W) metres along the optical axis; 0 or NaN where there is no return.
     rgb: (H, W, 3) uint8 or None. segmentation: (H, W) int32 object labels or None (simulation).
-    T_world_cam: (4, 4) pose of the camera (OpenCV axes) in the world.
+    T_world_cam: (4, 4) pose of the camera (OpenCV axes) in the world. views: the frames other
+    cameras captured at the same instant (002's two Ensenso cameras), fused by perception into
+    one cloud; each has its own size, intrinsics and pose, and no views of its own.
     """
 
     depth: np.ndarray
@@ -146,6 +148,7 @@ class Frame:
     stamp: float = 0.0
     rgb: np.ndarray | None = None
     segmentation: np.ndarray | None = None
+    views: tuple[Frame, ...] = ()
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -158,6 +161,15 @@ class Frame:
         if self.segmentation is not None:
             seg = as_array("Frame.segmentation", self.segmentation, (h, w), np.int32)
             object.__setattr__(self, "segmentation", seg)
+        views = tuple(self.views)
+        if any(not isinstance(v, Frame) or v.views for v in views):
+            raise BadInput("Frame.views must be Frames without views of their own")
+        object.__setattr__(self, "views", views)
+
+    @property
+    def all_views(self) -> tuple[Frame, ...]:
+        """This frame (without its views) and every view, the captures perception fuses."""
+        return (self if not self.views else replace(self, views=()), *self.views)
 
     @property
     def camera_position(self) -> np.ndarray:
@@ -193,6 +205,50 @@ class PointCloud:
 
 
 @dataclass(frozen=True)
+class Force:
+    """A force applied to the object (002 III): its application ``point`` (3,) and unit
+    ``direction`` (3,) in the world frame (m), its ``magnitude`` in N (>= 0)."""
+
+    point: np.ndarray
+    direction: np.ndarray
+    magnitude: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point", as_array("Force.point", self.point, (3,), finite=True))
+        d = as_array("Force.direction", self.direction, (3,), finite=True)
+        norm = float(np.linalg.norm(d))
+        if not norm > 0:
+            raise BadInput("Force.direction must be a non-zero vector")
+        object.__setattr__(self, "direction", as_array("Force.direction", d / norm, (3,)))
+        check_number("Force.magnitude", self.magnitude, at_least=0)
+        object.__setattr__(self, "magnitude", float(self.magnitude))
+
+    @property
+    def vector(self) -> np.ndarray:
+        """(3,) magnitude times direction, N."""
+        return self.magnitude * self.direction
+
+
+@dataclass(frozen=True)
+class TeachRecord:
+    """One taught force (002 III, the teach scenario): the known ``force`` applied to the object's
+    initial shape, seen in frame ``initial`` before and in frame ``final`` after (the hand gone)."""
+
+    force: Force
+    initial: Frame
+    final: Frame
+
+
+@dataclass(frozen=True)
+class TeachSample:
+    """A TeachRecord perceived: the force and the clouds PC_init, PC_teach of the two shapes."""
+
+    force: Force
+    initial: PointCloud
+    final: PointCloud
+
+
+@dataclass(frozen=True)
 class Percept:
     """What a Feature reads: the frame, its (tracked) cloud, and in simulation the ground truth.
 
@@ -219,6 +275,10 @@ class CommandSpace:
     position_lower / position_upper: (n,) bounds of the integrated coordinate q (the workspace box
     for Cartesian commands, joint limits for joint commands). max_separation: for two stacked
     Cartesian points (n = 6), the largest distance (m) allowed between q[:3] and q[3:], or None.
+    force_axes: the components that are force setpoints (N) rather than velocities, as a hand's
+    force-controlled fingers (kind "force", 002 III-C): there u_i is the setpoint itself, q_i the
+    measured force and q_target_i the setpoint in force; [position_lower_i, position_upper_i] bounds
+    the setpoint (the fingertip force limit) and velocity_limit_i its rate of change (N/s).
     """
 
     kind: str
@@ -227,6 +287,7 @@ class CommandSpace:
     position_lower: np.ndarray
     position_upper: np.ndarray
     max_separation: float | None = None
+    force_axes: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.labels)
@@ -241,12 +302,23 @@ class CommandSpace:
                 raise BadInput(f"CommandSpace.max_separation must be a positive number, got {self.max_separation}")
         if np.any(self.velocity_limit <= 0):
             raise BadInput(f"CommandSpace.velocity_limit must be positive, got {self.velocity_limit}")
+        axes = tuple(self.force_axes)
+        if len(set(axes)) != len(axes) or any(not isinstance(i, int | np.integer) or not 0 <= i < n for i in axes):
+            raise BadInput(f"CommandSpace.force_axes must be distinct component indices below {n}, got {axes!r}")
+        object.__setattr__(self, "force_axes", tuple(int(i) for i in axes))
         if np.any(self.position_lower >= self.position_upper):
             raise BadInput("CommandSpace: position_lower must lie below position_upper on every axis")
 
     @property
     def dim(self) -> int:
         return len(self.labels)
+
+    @property
+    def velocity_axes(self) -> np.ndarray:
+        """(n,) bool: the components that are velocities (every one but ``force_axes``)."""
+        mask = np.ones(self.dim, dtype=bool)
+        mask[list(self.force_axes)] = False
+        return mask
 
     def contains(self, q: np.ndarray) -> bool:
         """Whether coordinates q (n,) lie inside the position bounds and the separation limit."""
@@ -325,6 +397,8 @@ class EpisodeLog:
     (3 and "m" for stacked 3-d points; 1 and "" for a dimensionless vector such as PCA scores).
     funnel: (T, 2, m) the controller's bounds on the error s - s_goal at each tick, lower then
     upper (a funnel controller's, 001 (22)), or None for a controller without bounds.
+    feature_ordered: False when s stacks an unordered set of points (a cloud): its error is then
+    the symmetric Chamfer distance to the goal's set, not a per-point difference.
     """
 
     t: np.ndarray
@@ -341,6 +415,7 @@ class EpisodeLog:
     feature_point_dim: int = 1
     feature_unit: str = ""
     funnel: np.ndarray | None = None
+    feature_ordered: bool = True
 
     def __post_init__(self) -> None:
         t = as_array("EpisodeLog.t", self.t, (None,))
@@ -363,7 +438,15 @@ class EpisodeLog:
     def feature_error(self) -> np.ndarray:
         """(T,) RMS over the feature's points of their error norm, sqrt(mean_k ||s_k - s*_k||^2):
         a per-point error (per-component RMS when points have one component), in ``feature_unit``;
-        it does not grow with the number of points."""
+        it does not grow with the number of points. An unordered feature: the symmetric Chamfer
+        distance of each tick's set to the goal's (``chamfer_distance``); NaN where s is not read."""
         k = len(self.s_goal) // self.feature_point_dim
+        if not self.feature_ordered:
+            from shapeservo.distances import chamfer_distance  # scipy stays out of a bare import of types
+
+            goal = self.s_goal.reshape(k, self.feature_point_dim)
+            return np.array([chamfer_distance(s.reshape(k, self.feature_point_dim), goal) if np.all(np.isfinite(s))
+                             else np.nan for s in self.s])
         e = (self.s - self.s_goal).reshape(len(self.t), k, self.feature_point_dim)
         return np.sqrt(np.mean(np.sum(e**2, axis=2), axis=1))
+

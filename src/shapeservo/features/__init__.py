@@ -18,7 +18,9 @@ class Feature(Protocol):
     per-point error. ``reset(info)`` starts an episode: it forgets every frame-to-frame state and
     takes the object's facts (radius, label) from the task. learned: whether ``fit`` learns from
     data (then a user of the feature outside the loop, the env or ``dataset collect``, fits it on an
-    exploration before reading any feature).
+    exploration before reading any feature). A feature may set ``ordered = False`` when s stacks
+    an unordered set of points (a cloud, 002): the loop then measures its error as a Chamfer
+    distance and checks no per-point jump.
     """
 
     dim: int

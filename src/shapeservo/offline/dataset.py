@@ -18,8 +18,6 @@ temporary file in the same folder, then renamed, so a crash never leaves half a 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +32,7 @@ from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
+from shapeservo.offline.files import atomic_path, attr_text
 from shapeservo.perception import Perception
 from shapeservo.robots.motion import move_to
 from shapeservo.robots.safety import Safety
@@ -200,25 +199,16 @@ def record(task: Task, perception: Perception, feature: Feature, cfg: LoopConfig
 
 def save(dataset: OfflineDataset, path: str | Path) -> Path:
     """Write ``dataset`` to ``path`` (HDF5, the module's format) atomically; its folder is created."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for name in ARRAYS:
-                f.create_dataset(name, data=getattr(dataset, name))
-            f.attrs.update({
-                "format": FORMAT, "format_version": FORMAT_VERSION, "task": dataset.task,
-                "feature": dataset.feature, "feature_unit": dataset.feature_unit, "seed": dataset.seed,
-                "rate_hz": dataset.rate_hz, "shapeservo_version": dataset.version,
-                "command_labels": json.dumps(list(dataset.command_labels)), "config": json.dumps(dataset.config),
-            })
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for name in ARRAYS:
+            f.create_dataset(name, data=getattr(dataset, name))
+        f.attrs.update({
+            "format": FORMAT, "format_version": FORMAT_VERSION, "task": dataset.task,
+            "feature": dataset.feature, "feature_unit": dataset.feature_unit, "seed": dataset.seed,
+            "rate_hz": dataset.rate_hz, "shapeservo_version": dataset.version,
+            "command_labels": json.dumps(list(dataset.command_labels)), "config": json.dumps(dataset.config),
+        })
+    return Path(path)
 
 
 def load(path: str | Path) -> OfflineDataset:
@@ -230,7 +220,7 @@ def load(path: str | Path) -> OfflineDataset:
     try:
         with h5py.File(path, "r") as f:
             attrs = dict(f.attrs)
-            if _text(attrs.get("format")) != FORMAT:
+            if attr_text(attrs.get("format")) != FORMAT:
                 raise CorruptFile(f"{path}: not a shapeservo offline dataset (attribute format is "
                                   f"{attrs.get('format')!r}, expected {FORMAT!r})")
             version = attrs.get("format_version")
@@ -241,18 +231,12 @@ def load(path: str | Path) -> OfflineDataset:
                 raise CorruptFile(f"{path}: no dataset {', '.join(missing)}")
             arrays = {k: f[k][()] for k in ARRAYS}
         return OfflineDataset(
-            task=_text(attrs["task"]), feature=_text(attrs["feature"]), seed=int(attrs["seed"]),
-            rate_hz=float(attrs["rate_hz"]), command_labels=tuple(json.loads(_text(attrs["command_labels"]))),
-            feature_unit=_text(attrs["feature_unit"]), version=_text(attrs["shapeservo_version"]),
-            config=json.loads(_text(attrs["config"])), **arrays)
+            task=attr_text(attrs["task"]), feature=attr_text(attrs["feature"]), seed=int(attrs["seed"]),
+            rate_hz=float(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
+            feature_unit=attr_text(attrs["feature_unit"]), version=attr_text(attrs["shapeservo_version"]),
+            config=json.loads(attr_text(attrs["config"])), **arrays)
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput and JSON errors are ValueErrors
         raise CorruptFile(f"{path}: cannot read the dataset ({type(exc).__name__}: {exc})") from exc
 
-
-def _text(value: Any) -> str | None:
-    """An HDF5 string attribute as str (h5py gives bytes for fixed-length strings), else None."""
-    if isinstance(value, bytes | np.bytes_):
-        return value.decode("utf-8", errors="replace")
-    return value if isinstance(value, str) else None

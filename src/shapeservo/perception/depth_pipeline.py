@@ -86,8 +86,11 @@ class DepthPerception:
         return hsv_depth_mask(frame, c.hue_range, c.min_saturation, c.min_value, c.depth_range)
 
     def __call__(self, frame: Frame) -> PointCloud:
+        """The object's cloud; a frame with views (several cameras) fuses every view's points
+        before filtering (002's two cameras), the cloud's viewpoint the first camera's."""
         c = self.cfg
-        points = backproject(frame.depth, frame.intrinsics, frame.T_world_cam, self.mask(frame))
+        points = np.concatenate([backproject(v.depth, v.intrinsics, v.T_world_cam, self.mask(v))
+                                 for v in frame.all_views])
         if len(points) < c.min_points:
             raise BadInput(f"perception: {len(points)} object points with valid depth, need {c.min_points}")
         points = remove_statistical_outliers(points, c.outlier_neighbours, c.outlier_std)

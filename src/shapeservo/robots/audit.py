@@ -17,7 +17,9 @@ class LimitAudit:
     """Robot protocol over ``robot`` that forwards everything and records, over every ``apply``:
     the largest |u_i| / velocity_limit_i, the largest distance (m) by which the actuator target
     after the command (q_target + u dt, or q + u dt) or the measured q lay outside the workspace
-    box, and the largest separation (m) of the two target points against ``max_separation``."""
+    box, and the largest separation (m) of the two target points against ``max_separation``. On
+    a hand's force axes (CommandSpace.force_axes) the command is a setpoint: its rate is its
+    change per second, and how far (N) it lay beyond the fingertip force limit is kept apart."""
 
     robot: Robot
     commands: int = 0
@@ -25,6 +27,7 @@ class LimitAudit:
     max_target_excess_m: float = 0.0
     max_measured_excess_m: float = 0.0
     max_separation_m: float = 0.0
+    max_force_excess_n: float = 0.0
     non_finite: int = 0
 
     @property
@@ -43,10 +46,14 @@ class LimitAudit:
             self.non_finite += 1
         else:
             base = state.q_target if state.q_target is not None else state.q
-            target = base + u * dt
-            self.max_velocity_ratio = max(self.max_velocity_ratio, float(np.max(np.abs(u) / space.velocity_limit)))
-            self.max_target_excess_m = max(self.max_target_excess_m, _box_excess(target, space))
-            self.max_measured_excess_m = max(self.max_measured_excess_m, _box_excess(state.q, space))
+            target, rate, moved = base + u * dt, u.copy(), space.velocity_axes
+            forces = list(space.force_axes)  # setpoints: the target is u itself, the rate its change
+            target[forces], rate[forces] = u[forces], (u[forces] - base[forces]) / dt
+            self.max_velocity_ratio = max(self.max_velocity_ratio, float(np.max(np.abs(rate) / space.velocity_limit)))
+            self.max_target_excess_m = max(self.max_target_excess_m, _box_excess(target, space, moved))
+            self.max_measured_excess_m = max(self.max_measured_excess_m, _box_excess(state.q, space, moved))
+            if forces:
+                self.max_force_excess_n = max(self.max_force_excess_n, _box_excess(target, space, ~moved))
             if space.max_separation is not None:
                 self.max_separation_m = max(self.max_separation_m, float(np.linalg.norm(target[:3] - target[3:])))
         self.robot.apply(u, dt)
@@ -65,20 +72,24 @@ class LimitAudit:
             "max_measured_workspace_excess_m": self.max_measured_excess_m,
             "max_separation_m": self.max_separation_m if space.max_separation is not None else None,
             "separation_limit_m": space.max_separation,
+            "max_force_excess_n": self.max_force_excess_n if space.force_axes else None,
             "within_limits": self.within_limits,
         }
 
     @property
     def within_limits(self) -> bool:
         """No non-finite command, no |u_i| above its limit (1e-9 relative), no target outside the
-        box or beyond the separation limit by more than 1 µm."""
+        box or beyond the separation limit by more than 1 µm, no force setpoint beyond its limit."""
         space = self.robot.command_space
-        over = [self.non_finite > 0, self.max_velocity_ratio > 1 + 1e-9, self.max_target_excess_m > 1e-6]
+        over = [self.non_finite > 0, self.max_velocity_ratio > 1 + 1e-9, self.max_target_excess_m > 1e-6,
+                self.max_force_excess_n > 1e-9]
         if space.max_separation is not None:
             over.append(self.max_separation_m > space.max_separation + 1e-6)
         return not any(over)
 
 
-def _box_excess(q: np.ndarray, space: CommandSpace) -> float:
-    """How far (m) ``q`` (n,) lies outside the box of ``space``; 0 inside."""
-    return float(max(np.max(q - space.position_upper), np.max(space.position_lower - q), 0.0))
+def _box_excess(q: np.ndarray, space: CommandSpace, axes: np.ndarray) -> float:
+    """How far ``q`` (n,) lies outside the box of ``space`` on the ``axes`` (n,) bool; 0 inside."""
+    if not axes.any():
+        return 0.0
+    return float(max(np.max((q - space.position_upper)[axes]), np.max((space.position_lower - q)[axes]), 0.0))

@@ -5,7 +5,9 @@ The command actually sent satisfies |u_i| <= velocity_limit_i, keeps p + u dt in
 [position_lower, position_upper] (p: the actuator target q_target when the robot reports it, else
 the measured q) and keeps the distance between the two stacked points of p + u dt within
 ``max_separation``; a point already outside the box, or a pair already further apart, may only
-move back. Any command that is not n finite numbers becomes zero and an event; so does a
+move back. A force axis (a hand's fingertip force setpoint, CommandSpace.force_axes) is never sent
+beyond its force limit [position_lower, position_upper] and moves at most velocity_limit N/s.
+Any command that is not n finite numbers becomes zero and an event; so does a
 non-finite robot state, after which the robot is also stopped.
 """
 
@@ -51,7 +53,7 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
     "non_finite_or_bad_shape". q, q_target: (n,) measured coordinates and actuator targets (the
     limits apply to q_target when given); a non-finite one gives zero and "non_finite_state".
     Returns u_safe (n,), finite, and the kinds among "velocity_saturated", "workspace_limited",
-    "separation_limited". Raises BadInput for a non-positive or non-finite ``dt`` or a q /
+    "separation_limited", "force_limited". Raises BadInput for a non-positive or non-finite ``dt`` or a q /
     q_target that is not (n,).
     """
     real = isinstance(dt, int | float | np.integer | np.floating) and not isinstance(dt, bool)
@@ -73,23 +75,41 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
         notes.append(BAD_STATE)
     if notes:
         return np.zeros(n), notes
-    limit = space.velocity_limit
+    limit, velocity = space.velocity_limit, space.velocity_axes
     clipped = np.clip(u, -limit, limit)
-    if np.any(np.abs(u) > limit * (1 + VELOCITY_RTOL)):  # a command saturated to the limit is not saturated again
+    if np.any((np.abs(u) > limit * (1 + VELOCITY_RTOL)) & velocity):  # saturated to the limit: not again
         notes.append("velocity_saturated")
     # p + u dt in [lower, upper]; outside already, only motions back in pass. Both intervals hold
     # zero, so their intersection bounds u by the velocity limit as well.
     lo = np.maximum(np.minimum((space.position_lower - p) / dt, 0.0), -limit)
     hi = np.minimum(np.maximum((space.position_upper - p) / dt, 0.0), limit)
     boxed = np.clip(clipped, lo, hi)
-    if np.any(boxed != clipped):
+    if np.any((boxed != clipped) & velocity):
         notes.append("workspace_limited")
+    if space.force_axes:
+        boxed = limit_forces(u, boxed, p, dt, space, notes)
     if space.max_separation is not None:
         limited = limit_separation(boxed, p, dt, space.max_separation, lo, hi)
         if not np.array_equal(limited, boxed):
             notes.append("separation_limited")
         boxed = limited
     return boxed, notes
+
+
+def limit_forces(u: np.ndarray, sent: np.ndarray, p: np.ndarray, dt: float, space: CommandSpace,
+                 notes: list[str]) -> np.ndarray:
+    """``sent`` (n,) with its force axes replaced by the setpoints u_f moved at most
+    velocity_limit_f dt from the current setpoints p_f and then clipped into [position_lower_f,
+    position_upper_f]: the force limit holds whatever the rate allows; "force_limited" in
+    ``notes`` when a setpoint was changed."""
+    f = list(space.force_axes)
+    step = space.velocity_limit[f] * dt
+    setpoint = np.clip(np.clip(u[f], p[f] - step, p[f] + step), space.position_lower[f], space.position_upper[f])
+    if np.any(setpoint != u[f]):
+        notes.append("force_limited")
+    sent = sent.copy()
+    sent[f] = setpoint
+    return sent
 
 
 def limit_separation(u: np.ndarray, p: np.ndarray, dt: float, max_separation: float,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -125,3 +125,21 @@ class SimCamera:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+class MultiViewCamera:
+    """Camera protocol over several SimCameras rendered at the same instant (002's two Ensenso
+    cameras): ``capture()`` is the first camera's frame with the others' as its ``views``."""
+
+    def __init__(self, cameras: list[SimCamera]) -> None:
+        if not cameras:
+            raise BadInput("MultiViewCamera needs at least one camera")
+        self.cameras = list(cameras)
+
+    def capture(self) -> Frame:
+        first, *others = (c.capture() for c in self.cameras)
+        return replace(first, views=tuple(others))
+
+    def close(self) -> None:
+        for camera in self.cameras:
+            camera.close()

@@ -52,7 +52,10 @@ class Task(Protocol):
     ``shapeservo run TASK`` runs when no stage is named, and ``default_overrides`` (``key=value``
     strings applied before the user's): the settings that method runs with on this task. A task
     may add ``after_success(robot) -> dict``: what it does once the servo has succeeded (001's scarf
-    is laid on the mannequin); its facts land in metrics.json's ``after_success``."""
+    is laid on the mannequin); its facts land in metrics.json's ``after_success``. A task may hold
+    ``teaching`` (TeachRecords: known forces and the frames before and after, 002 III), which the
+    loop perceives and hands to a model with ``teach``; and ``final_metrics() -> dict``, its own
+    measures of the final shape (002's Chamfer and Hausdorff distances), merged into metrics.json."""
 
     config: Any
     robot: Robot

@@ -1,0 +1,307 @@
+"""002's teach-and-transfer model: taught forces with their shapes, and the transfer F' = T(F) of a
+taught force to a desired shape by rigid then non-rigid CPD (002 III-A, III-B).
+
+``teach(samples)`` keeps each taught force F (point p on the initial surface, direction d,
+magnitude f) with the clouds of the shape before (PC_init) and after (PC_teach). On each PC_teach
+the dent is read along F's line: the points within ``probe_radius`` of the line p + t d give the
+dent's bottom h = p + delta d (delta: the dent's depth); over the library, (delta, f) pairs are
+the material's taught force-depth curve.
+
+``plan(initial, desired)`` -> [F']:
+
+1. Beyond 002 (its stated limitation): the test's initial cloud is registered to the taught
+   initial by rigid CPD with scale, T0: taught frame -> test frame; the desired cloud is taken
+   back into the taught frame by T0^-1.
+2. Each PC_teach is registered to the desired by rigid CPD (002 III). A disc's likelihood is
+   nearly flat in yaw (only the dent tells the turns apart, and EM stays near where it starts),
+   so the registration starts turned by the angle between the dents (``dent_azimuth``: where
+   the rim of PC_teach, and of the desired, lies farthest inside PC_init's); where no dent is
+   seen, from ``yaw_starts`` turns, the best kept. The taught force whose registration fits
+   best is chosen: the smallest RMS difference between the rims (``rim_profile``) of the moved
+   PC_teach and of the desired (a Chamfer distance is dominated by how the two clouds were
+   sampled, a few mm, against dents of one or two).
+3. Non-rigid CPD (002 eqs. 8-9) from the rigidly moved PC_teach onto the desired, started at the
+   rigid fit's variance, gives the displacement field v. The taught force is moved by
+   T = v o (R, t): p_r = R p + t, d' = R d, h_r = R h + t; v(h_r) = T(h) - h_r moves the dent:
+   its part along d' deepens it, delta' = delta + v(h_r) . d', its part across d' moves the
+   point, p' = p_r + v(h_r) - (v(h_r) . d') d'; f' = the taught curve at delta' (linear between
+   taught depths, extrapolated by the end segments, clipped to ``force_margin`` beyond the
+   taught magnitudes).
+4. F' is taken to the test's frame by T0.
+
+The DeformationModel protocol's velocity inverse does not apply (``command`` raises NotFitted);
+``observe`` and ``fit`` learn nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shapeservo.cloud_ops import farthest_point_subset
+from shapeservo.errors import BadInput, NotFitted
+from shapeservo.tracking.cpd import nonrigid_cpd, rigid_cpd
+from shapeservo.types import ExplorationBatch, Force, TeachSample, as_array, check_number
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> scale * rotation @ x + translation."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
+
+    def inverse(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, float) - self.translation) @ self.rotation / self.scale
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+
+def map_force(force: Force, transform: Similarity) -> Force:
+    """``force`` moved by a similarity: its point by the whole transform, its direction by the
+    rotation, its magnitude unchanged."""
+    return Force(transform(force.point[None])[0], transform.rotation @ force.direction, force.magnitude)
+
+
+def yaw_rotation(angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` rad about z."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rigid_multistart(target: np.ndarray, source: np.ndarray, turns: list[float], w: float, scale: bool,
+                     iterations: int) -> tuple[Similarity, float]:
+    """The best (smallest final sigma^2) of rigid CPDs of ``source`` (M, 3) onto ``target`` (N, 3),
+    each started with the source turned about the vertical through its centroid by one of
+    ``turns`` (rad); (the composed similarity, its sigma^2)."""
+    centre = source.mean(axis=0)
+    fits = []
+    for angle in turns:
+        turn = yaw_rotation(angle)
+        result = rigid_cpd(target, (source - centre) @ turn.T + centre, w=w, scale=scale, max_iterations=iterations)
+        translation = result.scale * result.rotation @ (centre - turn @ centre) + result.translation
+        fits.append((Similarity(float(result.scale), result.rotation @ turn, translation), float(result.sigma2)))
+    return min(fits, key=lambda fit: fit[1])
+
+
+def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tuple[float, float]) -> np.ndarray:
+    """(sectors,) the median distance (m) from the vertical through ``centre`` of the points of
+    ``points`` (N, 3) in each azimuth sector whose height lies in ``band`` (fractions of the
+    cloud's height range): the object's rim as seen from its axis; NaN in an empty sector."""
+    z = points[:, 2]
+    lo, hi = z.min() + np.multiply(band, np.ptp(z))
+    side = points[(z >= lo) & (z <= hi)]
+    radius = np.linalg.norm(side[:, :2] - centre[:2], axis=1)
+    angle = np.arctan2(side[:, 1] - centre[1], side[:, 0] - centre[0])
+    sector = ((angle + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
+    return np.array([np.median(radius[sector == k]) if np.any(sector == k) else np.nan for k in range(sectors)])
+
+
+RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
+
+
+def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, sectors: int = RIM_SECTORS,
+                 band: tuple[float, float] = RIM_BAND) -> float | None:
+    """The azimuth (rad, about the vertical through ``reference``'s centroid) where the rim of
+    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3) (``rim_profile``,
+    smoothed over neighbouring sectors), None when nowhere by more than ``threshold`` m. Made for
+    002's presses on the side of a roughly round object; it only starts the rigid registration."""
+    centre = reference.mean(axis=0)
+    deficit = rim_profile(reference, centre, sectors, band) - rim_profile(shape, centre, sectors, band)
+    deficit = np.nan_to_num(deficit, nan=0.0)
+    smooth = (deficit + np.roll(deficit, 1) + np.roll(deficit, -1)) / 3
+    peak = int(np.argmax(smooth))
+    if not smooth[peak] > threshold:
+        return None
+    return float(-np.pi + (peak + 0.5) * 2 * np.pi / sectors)
+
+
+@dataclass(frozen=True)
+class TeachLibraryConfig:
+    """points: cloud points each registration uses (farthest-point subsets). yaw_starts: rigid
+    CPD restarts about the vertical, equally spaced, where no change locates a dent;
+    change_threshold (m): a rim that lies this far inside the initial's is a dent (its azimuth
+    starts the rigid registration of a taught shape onto the desired).
+    w: CPD's outlier weight (002's mu). beta, lamb: the non-rigid kernel width and smoothness
+    weight (in CPD's normalised units: the target's RMS radius is 1, so beta 0.3 is a few cm on
+    a 10 cm dough, local enough to move a dent).
+    probe_radius (m): how near F's line the dent's points lie. register_initial: step 1 (off:
+    the test's initial dough is taken to be the taught one, as 002). force_margin: how far (a
+    fraction) beyond the taught magnitudes a transferred force may go."""
+
+    points: int = 400
+    yaw_starts: int = 12
+    change_threshold: float = 0.0005
+    w: float = 0.05
+    rigid_iterations: int = 60
+    beta: float = 0.3
+    lamb: float = 1.0
+    nonrigid_iterations: int = 60
+    probe_radius: float = 0.004
+    register_initial: bool = True
+    force_margin: float = 0.15
+
+    def __post_init__(self) -> None:
+        for name in ("yaw_starts", "rigid_iterations", "nonrigid_iterations"):
+            check_number(f"model.{name}", getattr(self, name), integer=True, at_least=1)
+        check_number("model.points", self.points, integer=True, at_least=8)
+        check_number("model.w", self.w, at_least=0, at_most=0.99)
+        for name in ("beta", "lamb", "probe_radius", "change_threshold"):
+            check_number(f"model.{name}", getattr(self, name), above=0)
+        check_number("model.force_margin", self.force_margin, at_least=0)
+
+
+@dataclass(frozen=True)
+class Taught:
+    """One library entry: the sample, its registration subsets, its dent (head (3,), depth m) and
+    the azimuth where the press changed it (``changed_azimuth``; None when nothing changed)."""
+
+    sample: TeachSample
+    initial: np.ndarray
+    final: np.ndarray
+    head: np.ndarray
+    depth: float
+    changed: float | None
+
+
+@dataclass(frozen=True)
+class Transfer:
+    """What one ``plan`` found: the chosen entry, every entry's rigid-fit rim difference (m), the
+    desired dent's azimuth (rad, None when none was seen),
+    the initial registration T0, the chosen entry's rigid registration and its non-rigid result
+    (the moved cloud), the transferred depth (m) and the Force planned (test frame)."""
+
+    chosen: int
+    scores: tuple[float, ...]
+    dent_azimuth: float | None
+    initial_registration: Similarity
+    rigid: Similarity
+    rigid_moved: np.ndarray
+    nonrigid_moved: np.ndarray
+    depth: float
+    force: Force
+
+
+def dent(final: np.ndarray, force: Force, radius: float) -> tuple[np.ndarray, float]:
+    """The dent's bottom (3,) and depth (m) on cloud ``final`` (N, 3) along the line of ``force``:
+    the median advance along d of the points within ``radius`` of the line, between 5 mm behind
+    the point and a quarter of the cloud's extent ahead of it (depth 0 and the point itself when
+    no point is that near)."""
+    rel = final - force.point
+    along = rel @ force.direction
+    across = np.linalg.norm(rel - np.outer(along, force.direction), axis=1)
+    reach = 0.25 * float(np.max(np.ptp(final, axis=0)))
+    near = (across < radius) & (along > -0.005) & (along < reach)
+    if not near.any():
+        return force.point.copy(), 0.0
+    depth = max(float(np.median(along[near])), 0.0)
+    return force.point + depth * force.direction, depth
+
+
+class TeachLibrary:
+    """DeformationModel of 002: see the module docstring."""
+
+    config_class = TeachLibraryConfig
+    fits_exploration = False  # it learns from teaching: observe answers before any fit
+
+    def __init__(self, cfg: TeachLibraryConfig | None = None) -> None:
+        self.cfg = cfg or TeachLibraryConfig()
+        self.entries: list[Taught] = []
+        self.last: Transfer | None = None
+
+    def _subset(self, points: np.ndarray) -> np.ndarray:
+        points = as_array("teach-library cloud", points, (None, 3), finite=True)
+        if len(points) <= self.cfg.points:
+            return points
+        return farthest_point_subset(points, self.cfg.points)
+
+    def teach(self, samples: list[TeachSample]) -> None:
+        """Keep the taught samples (replacing any before) and read each one's dent."""
+        if not samples:
+            raise BadInput("teach-library: no taught samples")
+        entries = []
+        for sample in samples:
+            head, depth = dent(sample.final.points, sample.force, self.cfg.probe_radius)
+            initial, final = self._subset(sample.initial.points), self._subset(sample.final.points)
+            entries.append(Taught(sample, initial, final, head, depth,
+                                  dent_azimuth(final, initial, self.cfg.change_threshold)))
+        self.entries = entries
+
+    def force_for_depth(self, depth: float) -> float:
+        """The taught force-depth curve at ``depth`` (m): linear between the taught (depth,
+        magnitude) pairs, by the end segments beyond them, clipped to the taught magnitudes
+        widened by ``force_margin``."""
+        depths = np.array([e.depth for e in self.entries])
+        forces = np.array([e.sample.force.magnitude for e in self.entries])
+        order = np.argsort(depths)
+        depths, forces = depths[order], forces[order]
+        lo, hi = forces.min() * (1 - self.cfg.force_margin), forces.max() * (1 + self.cfg.force_margin)
+        distinct = np.unique(depths)
+        if len(distinct) < 2:  # one depth taught: proportional to it
+            f = forces.mean() * depth / depths[0] if depths[0] > 0 else forces.mean()
+        elif depth <= depths[0] or depth >= depths[-1]:
+            i = (0, 1) if depth <= depths[0] else (-2, -1)
+            slope = (forces[i[1]] - forces[i[0]]) / max(depths[i[1]] - depths[i[0]], 1e-9)
+            f = forces[i[0]] + slope * (depth - depths[i[0]])
+        else:
+            f = float(np.interp(depth, depths, forces))
+        return float(np.clip(f, lo, hi))
+
+    def plan(self, initial: np.ndarray, desired: np.ndarray) -> list[Force]:
+        """The force(s) to apply to the test's ``initial`` cloud (N, 3) for the ``desired`` one
+        (M, 3), world frame; NotFitted before ``teach``."""
+        if not self.entries:
+            raise NotFitted("teach-library: nothing taught yet (the task has no teaching)")
+        c = self.cfg
+        initial, desired = self._subset(initial), self._subset(desired)
+        spread = [2 * np.pi * k / c.yaw_starts for k in range(c.yaw_starts)]
+        t0 = Similarity.identity()
+        reference = self.entries[0].initial
+        if c.register_initial:
+            t0, _ = rigid_multistart(initial, reference, spread, c.w, True, c.rigid_iterations)
+        desired_ref = t0.inverse(desired)
+        wanted = dent_azimuth(desired_ref, reference, c.change_threshold)
+        fits = []
+        for e in self.entries:
+            turns = [wanted - e.changed] if wanted is not None and e.changed is not None else spread
+            fits.append(rigid_multistart(desired_ref, e.final, turns, c.w, False, c.rigid_iterations))
+        centre = reference.mean(axis=0)
+        rim = rim_profile(desired_ref, centre, RIM_SECTORS, RIM_BAND)
+        scores = tuple(float(np.sqrt(np.nanmean((rim_profile(fit(e.final), centre, RIM_SECTORS, RIM_BAND) - rim)**2)))
+                       for (fit, _), e in zip(fits, self.entries))
+        k = int(np.argmin(scores))
+        entry, (rigid, residual) = self.entries[k], fits[k]
+        moved = rigid(entry.final)
+        # from the rigid fit's variance: started at CPD's default (the clouds' whole spread) the
+        # field slides points along the surface by centimetres even between identical clouds
+        field = nonrigid_cpd(desired_ref, moved, beta=c.beta, lamb=c.lamb, w=c.w, max_iterations=c.nonrigid_iterations,
+                             sigma2=residual)
+        taught = map_force(entry.sample.force, rigid)
+        head = rigid(entry.head[None])[0]
+        shift = field.warp(head[None])[0] - head
+        along = float(shift @ taught.direction)
+        depth = entry.depth + along
+        point = taught.point + shift - along * taught.direction
+        planned = map_force(Force(point, taught.direction, self.force_for_depth(depth)), t0)
+        self.last = Transfer(k, scores, wanted, t0, rigid, moved, field.moved, depth, planned)
+        return [planned]
+
+    # --- the DeformationModel protocol ---------------------------------------------------------
+    def fit(self, batch: ExplorationBatch) -> None:
+        """Nothing to fit from an exploration (the library learns from teaching); BadInput for
+        anything but an ExplorationBatch."""
+        if not isinstance(batch, ExplorationBatch):
+            raise BadInput(f"teach-library: fit takes an ExplorationBatch, got {type(batch).__name__}")
+
+    def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None:
+        """Nothing to learn online (``fits_exploration`` False: the loop may call this unfitted)."""
+
+    def command(self, s: np.ndarray, q: np.ndarray, ds_wanted: np.ndarray) -> np.ndarray:
+        raise NotFitted("teach-library plans forces (teach-transfer controller); it has no velocity command")

@@ -1,0 +1,70 @@
+"""Paper 002's dough in MuJoCo: a press leaves a dent that stays, an untouched dough stays put, a
+reset brings back the plastic state, and dough-indent-v0 runs the paper's teach-and-transfer
+method end to end (teaching cached in a library, the press within the hand's force limit)."""
+
+import numpy as np
+import pytest
+
+from shapeservo.bench.runner import run_one
+from shapeservo.builder import Method, resolve
+from shapeservo.robots.motion import hold
+from shapeservo.robots.safety import Safety
+from shapeservo.sim.dough import DoughConfig
+from shapeservo.tasks.dough import DoughPose, DoughTaskConfig, PressSpec, applied_presses, build_world, execute
+
+SMALL_DOUGH = DoughConfig(count=(7, 3))
+SETTLE_MM = 0.05  # what a settled dough may move in 2 s, pressed or not
+SMALL_RUN = ("dough.count=[7, 3]", "teach.magnitudes=[2.5, 3.5]", "success.max_time_s=20.0")
+
+
+def moved_mm(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.linalg.norm(a - b, axis=1)) * 1e3)
+
+
+@pytest.fixture(scope="module")
+def small_world():
+    cfg = DoughTaskConfig(dough=SMALL_DOUGH)
+    built = build_world(cfg, DoughPose(), "dough-test")
+    yield cfg, built
+    built.close()
+
+
+@pytest.mark.sim
+def test_an_indentation_persists_after_release_and_an_untouched_dough_does_not_drift(small_world):
+    cfg, built = small_world
+    world, hand = built.world, built.hand
+    world.set_state(built.start)
+    rest = world.flex_vertices(0)
+    hold(Safety(hand), 2.0)
+    assert moved_mm(world.flex_vertices(0), rest) < SETTLE_MM  # untouched: stays put
+    hand.contact_log = []
+    execute(built, [PressSpec(0.0, 0.5, 3.5).force(cfg.dough, DoughPose())], cfg.press)
+    (force, _), = applied_presses(hand.contact_log)
+    assert abs(force.magnitude - 3.5) < 0.6  # finger 3's contact reached the asked force (its PID's overshoot)
+    pressed = world.flex_vertices(0)
+    dent = rest - pressed
+    assert moved_mm(pressed, rest) > 1.0  # the dent stays after the finger has opened and the hand left
+    tip = int(np.argmax(rest[:, 0] * (np.abs(rest[:, 1]) < 1e-6)))  # the rim vertex at azimuth 0
+    assert dent[tip, 0] > 0.5e-3  # pushed in, towards the axis
+    hold(Safety(hand), 2.0)
+    assert moved_mm(world.flex_vertices(0), pressed) < SETTLE_MM  # and does not creep back
+    plastic = world.data.plastic.copy()
+    assert np.any(plastic != 0)
+    world.set_state(built.start)  # the reset state carries the plastic strain: back to untouched
+    np.testing.assert_allclose(world.flex_vertices(0), rest, atol=1e-9)
+    assert not np.any(world.data.plastic)
+
+
+@pytest.mark.sim
+def test_the_papers_method_presses_once_within_the_force_limit(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPESERVO_CACHE", str(tmp_path / "cache"))
+    run = resolve("dough-indent-v0", Method(), 3, SMALL_RUN)
+    assert run.method == Method("teach-library", "cloud", "teach-transfer")
+    m = run_one(run, tmp_path)
+    assert m["failure_reason"] in (None, "timeout"), m["failure_reason"]
+    assert m["presses_executed"] == m["presses_desired"] == 1
+    assert m["limits"]["within_limits"] and m["limits"]["max_force_excess_n"] == 0.0
+    for key in ("chamfer_m", "hausdorff_m", "force_error_n", "chamfer_untouched_m", "support_imprint_m"):
+        assert np.isfinite(m[key]), key
+    assert m["feature_error"] == "feature_chamfer_m"
+    assert list((tmp_path / "cache" / "teach").glob("dough-indent-v0-*.h5"))  # the teaching was cached
