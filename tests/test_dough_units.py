@@ -16,10 +16,12 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
+from shapeservo.control.teach_transfer import TeachTransfer
 from shapeservo.distances import chamfer_distance, hausdorff_distance, nearest_distances
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.errors import BadInput, CorruptFile, PlanFailed
 from shapeservo.features.cloud_points import CloudPointsConfig, CloudPointsFeature
 from shapeservo.metrics import episode_metrics
+from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.models.teach_library import (
     Similarity,
     TeachLibrary,
@@ -121,8 +123,9 @@ def test_a_fingertip_force_beyond_its_limit_is_never_commanded(u, frac, current,
     sent, kinds = safe_command(u, q, dt, FORCE_SPACE, q_target=q_target)
     if np.all(np.isfinite(u)):
         check_hand_command(sent, u, q_target, dt, kinds)
-    else:
-        assert np.array_equal(sent, np.zeros(7)) and kinds == [BAD_COMMAND]
+    else:  # the hand holds still: velocities zero, each setpoint held where it is, inside the limit
+        held = np.clip(np.nan_to_num(current, nan=0.0, posinf=0.0, neginf=0.0), 0.0, FORCE_LIMIT)
+        assert np.array_equal(sent, np.concatenate([np.zeros(4), held])) and kinds == [BAD_COMMAND]
 
 
 @pytest.mark.parametrize("current, asked, dt, expected", [
@@ -141,11 +144,11 @@ def test_force_setpoints_are_rate_limited_then_clipped_into_the_force_limit(curr
     assert ("force_limited" in kinds) == bool(np.any(sent[4:] != u[4:]))
 
 
-def test_nan_on_one_axis_zeroes_the_whole_hand_command():
-    q = np.array([0.0, 0.0, 0.2, 0.0, 3.0, 3.0, 3.0])
+def test_nan_on_one_axis_stops_the_arm_and_holds_the_fingers_forces():
+    q = np.array([0.0, 0.0, 0.2, 0.0, 3.0, 2.0, 3.5])
     u = np.array([0.05, 0.0, 0.0, 0.0, 3.0, np.nan, 3.0])
-    sent, kinds = safe_command(u, q, 0.01, FORCE_SPACE, q_target=q)
-    assert np.array_equal(sent, np.zeros(7)) and kinds == [BAD_COMMAND]
+    sent, kinds = safe_command(u, q, 0.01, FORCE_SPACE, q_target=q)  # a bad command mid-press does not open the hand
+    assert np.array_equal(sent, [0.0, 0.0, 0.0, 0.0, 3.0, 2.0, 3.5]) and kinds == [BAD_COMMAND]
 
 
 # --- 3. CommandSpace with force axes ---------------------------------------------------------------------------
@@ -536,3 +539,20 @@ def test_the_cloud_feature_stacks_a_deterministic_farthest_point_subset():
 def test_the_cloud_feature_refuses_too_few_points(cloud):
     with pytest.raises(BadInput):
         cloud_feature(cloud, 16)
+
+
+# --- 12. the controller's failures end the episode; a skipped tick holds the hand's forces ------------------------
+
+def test_teach_transfer_without_a_plan_fails_loudly_instead_of_commanding_zero():
+    cloud = np.random.default_rng(SEED).normal(size=(50, 3)) * 0.02
+    for model in (BroydenJacobian(), TeachLibrary()):  # no plan at all; nothing taught
+        controller = TeachTransfer()
+        controller.reset(cloud.ravel(), cloud.ravel(), 0.0)
+        with pytest.raises(PlanFailed):
+            controller(cloud.ravel(), np.zeros(7), 0.0, model)
+
+
+def test_the_hold_command_keeps_force_setpoints_within_their_limit():
+    np.testing.assert_array_equal(FORCE_SPACE.hold(np.array([0.1, 0.2, 0.3, 0.4, 2.0, 12.0, np.nan])),
+                                  [0.0, 0.0, 0.0, 0.0, 2.0, FORCE_LIMIT, 0.0])
+    np.testing.assert_array_equal(FORCE_SPACE.hold(None), np.zeros(7))

@@ -50,6 +50,11 @@ class CorruptFile(ShapeServoError, OSError):
     """A dataset, checkpoint or recording on disk cannot be read back."""
 
 
+class PlanFailed(ShapeServoError, RuntimeError):
+    """A planning controller could not plan (a model that cannot plan, nothing taught): the
+    episode ends as a failure that says so, not as a run of zero commands."""
+
+
 class StaleFrame(BadInput):
     """A camera frame is not newer than the last one, or older than the loop accepts."""
 

@@ -457,6 +457,7 @@ class Episode:
     timer: dict[str, float] = field(default_factory=dict)
     t0: float = 0.0  # robot clock at the episode's start, then at the servo's start
     last_stamp: float = float("nan")  # the robot clock at the last state read
+    last_target: np.ndarray | None = None  # the robot's q_target at this tick (a hand's force setpoints)
 
     @property
     def dt(self) -> float:
@@ -539,7 +540,7 @@ class Episode:
         """Update the model with the last motion, then ask the controller at servo time ``t``; a
         zero command (and an event) when the model cannot be inverted or rejects its input."""
         tm = tc = time.perf_counter()
-        u = np.zeros(len(q))
+        u = self.robot.command_space.hold(self.last_target)
         tolerated = (SingularJacobian, NotFitted, BadInput)
         try:
             if s_prev is not None and q_prev is not None:
@@ -549,7 +550,7 @@ class Episode:
                           q.shape)
         except tolerated as exc:
             self.events.append((self.t0 + t, f"zero command: {exc}"))
-            u = np.zeros(len(q))
+            u = self.robot.command_space.hold(self.last_target)
         self.timer["model"], self.timer["control"] = (tc - tm) * 1e3, (time.perf_counter() - tc) * 1e3
         return u
 
@@ -692,7 +693,8 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         if pending is None:
             ep.timer.clear()
         gt, gt_axis = ground_truth_error(task)
-        u = np.zeros(robot.command_space.dim)
+        ep.last_target = state.q_target
+        u = robot.command_space.hold(state.q_target)  # a skipped tick holds still (and a hand's forces)
         try:
             s = ep.read(state) if pending is None else pending
             pending = None

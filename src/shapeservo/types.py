@@ -313,6 +313,17 @@ class CommandSpace:
     def dim(self) -> int:
         return len(self.labels)
 
+    def hold(self, q_target: np.ndarray | None) -> np.ndarray:
+        """(n,) the command that keeps the robot where it is: zero velocities, and on the force
+        axes the setpoints ``q_target`` holds now, clipped into the force limit (0 where it is
+        None or not finite), so a skipped tick does not open a hand's fingers mid-press."""
+        u = np.zeros(self.dim)
+        if self.force_axes and q_target is not None:
+            f = list(self.force_axes)
+            held = np.nan_to_num(np.asarray(q_target, dtype=float)[f], nan=0.0, posinf=0.0, neginf=0.0)
+            u[f] = np.clip(held, self.position_lower[f], self.position_upper[f])  # never past the force limit
+        return u
+
     @property
     def velocity_axes(self) -> np.ndarray:
         """(n,) bool: the components that are velocities (every one but ``force_axes``)."""

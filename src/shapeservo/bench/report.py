@@ -31,7 +31,8 @@ COLUMNS = (
 )
 LIMIT_COLUMNS = ("within_limits", "max_velocity_ratio", "max_separation_m")
 TOTAL_ERROR = "steady_state_total_point_error_m"  # point features only
-OPTIONAL = (TOTAL_ERROR, "funnel_violations")  # in the rows (and the tables) of the episodes that have them
+SHAPE_002 = ("chamfer_m", "hausdorff_m", "chamfer_untouched_m", "force_error_n", "support_imprint_m")  # dough
+OPTIONAL = (TOTAL_ERROR, "funnel_violations", *SHAPE_002)  # in the rows (and the tables) of the episodes that have them
 STAGES = ("model", "feature", "controller", "tracker")
 FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
             "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
@@ -111,11 +112,11 @@ def feature_error_header(key: str) -> tuple[str, float]:
     """Column header and scale for a feature-error metric ``key``, steady_state_feature_<kind>[_<unit>]
     as metrics.feature_error_name builds it; metres are shown in mm."""
     name = key.removeprefix("steady_state_feature_")
-    kind = next((k for k in ("point_rms", "component_rms") if name.startswith(k)), None)
+    kind = next((k for k in ("point_rms", "component_rms", "chamfer") if name.startswith(k)), None)
     if kind is None:
         return key, 1.0
     unit = name.removeprefix(kind).lstrip("_")
-    what = "RMS per point" if kind == "point_rms" else "RMS per component"
+    what = {"point_rms": "RMS per point", "component_rms": "RMS per component", "chamfer": "Chamfer distance"}[kind]
     scale, shown = (1e3, "mm") if unit == "m" else (1.0, unit)
     return f"steady-state feature error, {what}" + (f" [{shown}]" if shown else ""), scale
 
@@ -172,7 +173,12 @@ def feature_cell(entry: dict[str, Any]) -> str:
 
 
 OPTIONAL_HEADERS = {TOTAL_ERROR: ("steady-state total keypoint error [mm]", 1e3),
-                    "funnel_violations": ("funnel violations [ticks]", 1.0)}
+                    "funnel_violations": ("funnel violations [ticks]", 1.0),
+                    "chamfer_m": ("Chamfer, achieved to desired [mm]", 1e3),
+                    "hausdorff_m": ("Hausdorff, achieved to desired [mm]", 1e3),
+                    "chamfer_untouched_m": ("Chamfer, untouched to desired [mm]", 1e3),
+                    "force_error_n": ("force error [N]", 1.0),
+                    "support_imprint_m": ("supporting fingers' imprint [mm]", 1e3)}
 
 
 def optional_cell(key: str, s: dict[str, Any]) -> str:

@@ -51,8 +51,9 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     except StageFailed as exc:
         reason = "diverged" if isinstance(exc.error, SimulationDiverged) else f"build/{exc}"
         events = [(0.0, f"build: {exc}"), (0.0, f"traceback:\n{exc.traceback}")]
-        log = Recorder(feature.dim, 0, feature.point_dim, feature.unit).log(np.zeros(feature.dim), events, reason,
-                                           {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
+        recorder = Recorder(feature.dim, 0, feature.point_dim, feature.unit, getattr(feature, "ordered", True))
+        log = recorder.log(np.zeros(feature.dim), events, reason,
+                           {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
         return _finish(run, log, out, None, None, rerun)
     audit = built.robot = LimitAudit(built.robot)  # below Safety: measures what reaches the robot
     recorder = None

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, NotFitted, PlanFailed, ShapeServoError
 from shapeservo.robots.press import PressConfig, PressExecutor
-from shapeservo.types import Force
+from shapeservo.types import Force, as_array, check_number
 
 
 @dataclass(frozen=True)
@@ -20,34 +20,52 @@ class TeachTransferConfig:
     press: PressConfig = field(default_factory=PressConfig)
 
 
+def within_height(force: Force, cloud: np.ndarray) -> Force:
+    """``force`` with its point's height clipped into the height range of ``cloud`` (N, 3): a
+    press above or below the object would close the fingers on nothing (or on each other)."""
+    z = float(np.clip(force.point[2], cloud[:, 2].min(), cloud[:, 2].max()))
+    return Force(np.array([force.point[0], force.point[1], z]), force.direction, force.magnitude)
+
+
 class TeachTransfer:
     """Controller protocol for a hand (command space "force") and a cloud feature (s: stacked
     points). At the first tick it asks ``model.plan(start cloud, desired cloud)`` for the forces
-    (a model without ``plan`` is a BadInput), then each tick returns the press executor's command
-    for the measured q; once every press is done, zero (hand still, fingers open). ``forces``:
-    the plan, once made."""
+    (a model without ``plan``, or a plan that fails, is PlanFailed: the episode ends saying so;
+    each force's height is kept within the start cloud's),
+    then each tick returns the press executor's command for the measured q; once every press is
+    done, zero (hand still, fingers open). ``forces``: the plan, once made."""
 
     config_class = TeachTransferConfig
 
     def __init__(self, cfg: TeachTransferConfig | None = None) -> None:
         self.cfg = cfg or TeachTransferConfig()
         self.forces: list[Force] | None = None
+        self._start: np.ndarray | None = None
 
     def reset(self, s0: np.ndarray, s_goal: np.ndarray, t0: float) -> None:
-        if len(s0) % 3 or len(s_goal) % 3:
+        s0 = as_array("teach-transfer s0", s0, (None,), finite=True)
+        s_goal = as_array("teach-transfer s_goal", s_goal, (None,), finite=True)
+        if len(s0) % 3 or len(s_goal) % 3 or not len(s0) or not len(s_goal):
             raise BadInput("teach-transfer: s must stack 3-d points (a cloud feature)")
-        self._start, self._goal = np.reshape(s0, (-1, 3)), np.reshape(s_goal, (-1, 3))
-        self._last_t = t0
+        check_number("teach-transfer t0", t0)
+        self._start, self._goal = s0.reshape(-1, 3), s_goal.reshape(-1, 3)
+        self._last_t = float(t0)
         self.forces = None
         self._executor = PressExecutor(self.cfg.press)
 
     def __call__(self, s: np.ndarray, q: np.ndarray, t: float, model: Any) -> np.ndarray:
-        if len(q) != 7:
-            raise BadInput(f"teach-transfer: needs a hand's 7-component state (TCP, yaw, 3 forces), got {len(q)}")
+        q = as_array("teach-transfer q (a hand's TCP x, y, z, yaw and 3 finger forces)", q, (7,), finite=True)
+        check_number("teach-transfer t", t)
+        if self._start is None:
+            raise NotFitted("teach-transfer: reset(s0, s_goal, t0) first")
         if self.forces is None:
             if not hasattr(model, "plan"):
-                raise BadInput(f"teach-transfer: model {type(model).__name__} cannot plan forces (use teach-library)")
-            self.forces = list(model.plan(self._start, self._goal))
+                raise PlanFailed(f"teach-transfer: model {type(model).__name__} cannot plan forces (use teach-library)")
+            try:
+                planned = model.plan(self._start, self._goal)
+            except ShapeServoError as exc:  # the same clouds would fail again on every tick
+                raise PlanFailed(f"teach-transfer: no plan: {type(exc).__name__}: {exc}") from exc
+            self.forces = [within_height(f, self._start) for f in planned]
             self._executor.start(self.forces, self._start.mean(axis=0), float(self._start[:, 2].max()))
         dt, self._last_t = max(t - self._last_t, 0.0), t
         return self._executor(q, dt)

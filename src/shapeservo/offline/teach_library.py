@@ -6,7 +6,8 @@ Layout: attributes ``format`` ("shapeservo-teach-library"), ``format_version``, 
 forces, so a library of another dough is never used by mistake), ``config`` (JSON) and
 ``shapeservo_version``; one group ``record_<k>`` per taught force with ``force_point`` (3,),
 ``force_direction`` (3,), attribute ``force_magnitude`` (N), and groups ``initial`` / ``final``,
-each a frame: one group ``view_<j>`` per camera with ``depth`` (H, W), ``segmentation``,
+each a frame: one group ``view_<j>`` per camera with ``depth`` (H, W), ``segmentation`` and
+``rgb`` where the frame has them,
 ``T_world_cam`` (4, 4), attribute ``intrinsics`` (JSON) and ``stamp``.
 """
 
@@ -34,8 +35,9 @@ def _write_frame(group: h5py.Group, frame: Frame) -> None:
     for j, view in enumerate(frame.all_views):
         g = group.create_group(f"view_{j}")
         g.create_dataset("depth", data=view.depth, compression="gzip")
-        if view.segmentation is not None:
-            g.create_dataset("segmentation", data=view.segmentation, compression="gzip")
+        for name in ("segmentation", "rgb"):
+            if getattr(view, name) is not None:
+                g.create_dataset(name, data=getattr(view, name), compression="gzip")
         g.create_dataset("T_world_cam", data=view.T_world_cam)
         g.attrs.update({"intrinsics": json.dumps(asdict(view.intrinsics)), "stamp": view.stamp})
 
@@ -45,9 +47,10 @@ def _read_frame(group: h5py.Group) -> Frame:
     for j in range(len(group)):
         g = group[f"view_{j}"]
         seg = g["segmentation"][()] if "segmentation" in g else None
+        rgb = g["rgb"][()] if "rgb" in g else None
         intrinsics = CameraIntrinsics(**json.loads(attr_text(g.attrs["intrinsics"])))
         views.append(Frame(depth=g["depth"][()], intrinsics=intrinsics, T_world_cam=g["T_world_cam"][()],
-                           stamp=float(g.attrs["stamp"]), segmentation=seg))
+                           stamp=float(g.attrs["stamp"]), segmentation=seg, rgb=rgb))
     if not views:
         raise CorruptFile(f"{group.name}: a frame without views")
     return replace(views[0], views=tuple(views[1:]))
@@ -84,7 +87,7 @@ def load_library(path: str | Path, key: str | None = None) -> list[TeachRecord]:
             if key is not None and attr_text(f.attrs.get("key")) != key:
                 raise CorruptFile(f"{path}: taught on another object, hand or set of forces (key "
                                   f"{attr_text(f.attrs.get('key'))}, this task's is {key}); teach again "
-                                  "(shapeservo teach) or point teach.library elsewhere")
+                                  "(delete the file) or point teach.library elsewhere")
             records = []
             for k in range(len([name for name in f if name.startswith("record_")])):
                 g = f[f"record_{k}"]

@@ -38,9 +38,15 @@ class ForcePID:
         self.fingers = fingers
         self.reset()
 
-    def reset(self) -> None:
-        self.integral = np.zeros(self.fingers)
-        self._last: np.ndarray | None = None
+    def reset(self, fingers: np.ndarray | None = None) -> None:
+        """Forget the integral and the last error, of every finger or of the ``fingers`` (k,) bool."""
+        if fingers is None or not hasattr(self, "integral"):
+            self.integral = np.zeros(self.fingers)
+            self._last: np.ndarray | None = None
+            return
+        self.integral[fingers] = 0.0
+        if self._last is not None:
+            self._last[fingers] = 0.0
 
     def update(self, force: np.ndarray, setpoint: np.ndarray, dt: float) -> np.ndarray:
         """Closing speeds (k,) m/s for measured forces and setpoints (k,) N over a step of dt s."""

@@ -34,7 +34,8 @@ class PressConfig:
     limits anyway). support_force: fingers 1 and 2's
     contact force (N). force_tolerance: how close finger 3's measured force must stay to f (N)
     for ``settle_s`` s. gain: the position loop's 1/s; position_tolerance (m, rad for yaw).
-    Timeouts (s) end a phase that cannot finish: ``contact_timeout_s`` (no contact),
+    Timeouts (s) end a phase that cannot finish: ``move_timeout_s`` (lift, travel, descend: a
+    target the workspace refuses), ``contact_timeout_s`` (no contact),
     ``press_timeout_s`` (the force never settles). open_s: how long the fingers open before the
     hand lifts."""
 
@@ -48,13 +49,14 @@ class PressConfig:
     force_rate: float = 4.0
     gain: float = 6.0
     position_tolerance: float = 1e-3
+    move_timeout_s: float = 15.0
     contact_timeout_s: float = 8.0
     press_timeout_s: float = 8.0
     open_s: float = 1.2
 
     def __post_init__(self) -> None:
         for name in ("clearance", "park", "speed", "yaw_rate", "support_force", "force_tolerance", "force_rate", "gain",
-                     "position_tolerance", "contact_timeout_s", "press_timeout_s", "open_s"):
+                     "position_tolerance", "move_timeout_s", "contact_timeout_s", "press_timeout_s", "open_s"):
             check_number(f"press.{name}", getattr(self, name), above=0)
         check_number("press.settle_s", self.settle_s, at_least=0)
 
@@ -131,18 +133,21 @@ class PressExecutor:
         pose = self._poses[min(self._index, len(self._poses) - 1)]  # the last lift has no next press
         held = q[4:]
         elapsed = self._clock - self._entered
+        stuck = self._phase in ("lift", "travel", "descend") and elapsed > c.move_timeout_s
+        if stuck:
+            self.timeouts.append((self._index, self._phase))
         if self._phase == "lift":
             last = self._index >= len(self.forces)
             arm, there = self._move(q, np.array([q[0], q[1], self._park_z if last else self._safe_z, q[3]]))
-            if there:
+            if there or stuck:
                 self._enter("done" if last else "travel")
         elif self._phase == "travel":
             arm, there = self._move(q, np.array([pose[0], pose[1], self._safe_z, pose[3]]))
-            if there:
+            if there or stuck:
                 self._enter("descend")
         elif self._phase == "descend":
             arm, there = self._move(q, pose)
-            if there:
+            if there or stuck:
                 self._enter("close")
         elif self._phase == "close":
             contact = np.array([c.support_force, c.support_force, 2 * c.support_force])

@@ -7,8 +7,8 @@ the measured q) and keeps the distance between the two stacked points of p + u d
 ``max_separation``; a point already outside the box, or a pair already further apart, may only
 move back. A force axis (a hand's fingertip force setpoint, CommandSpace.force_axes) is never sent
 beyond its force limit [position_lower, position_upper] and moves at most velocity_limit N/s.
-Any command that is not n finite numbers becomes zero and an event; so does a
-non-finite robot state, after which the robot is also stopped.
+Any command that is not n finite numbers becomes zero (on force axes: the setpoints held) and an
+event; so does a non-finite robot state, after which the robot is also stopped.
 """
 
 from __future__ import annotations
@@ -73,8 +73,8 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
         notes.append(BAD_COMMAND)
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))):
         notes.append(BAD_STATE)
-    if notes:
-        return np.zeros(n), notes
+    if notes:  # hold still; a hand's force setpoints stay where they are when they are finite
+        return space.hold(p if BAD_STATE not in notes else None), notes
     limit, velocity = space.velocity_limit, space.velocity_axes
     clipped = np.clip(u, -limit, limit)
     if np.any((np.abs(u) > limit * (1 + VELOCITY_RTOL)) & velocity):  # saturated to the limit: not again

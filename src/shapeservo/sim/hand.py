@@ -4,7 +4,8 @@ The arm moves the hand's tool centre point (TCP: on the hand's axis, at the heig
 fingertip centres) in x, y, z and turns it about the vertical (yaw); slide joints with position
 actuators whose targets the commanded velocity moves, as the grippers of ``sim/grippers.py``.
 Each finger is a fingertip sphere on a slide joint that closes horizontally towards the hand's
-axis (its rod up to the palm does not collide, a simplified fingertip actuation). Finger 3 sits
+axis (its rod up to the palm does not collide, nor do the fingertips with each other: a
+simplified fingertip actuation). Finger 3 sits
 on the hand's +x side and closes along -x; fingers 1 and 2 sit on the -x side, ``finger_spread``
 m either side of the axis, and close along +x, opposite finger 3 as the BarrettHand's.
 
@@ -107,7 +108,8 @@ def hand_xml(cfg: HandConfig, tcp: tuple[float, float, float]) -> tuple[str, str
         fingers.append(
             f'<body name="{name}" pos="{b}"><joint name="{name}_slide" type="slide" axis="{a}" '
             f'range="0 {cfg.travel:.6g}" limited="true"/>'
-            f'<geom name="{name}_tip" {tip} mass="0.02" rgba="0.3 0.3 0.35 1" friction="0.8"/>'
+            f'<geom name="{name}_tip" {tip} mass="0.02" rgba="0.3 0.3 0.35 1" friction="0.8" '
+            'contype="2" conaffinity="1"/>'
             f'<geom type="capsule" fromto="0 0 0 0 0 {cfg.palm_height:g}" size="{cfg.tip_radius / 2:g}" '
             'mass="0.01" contype="0" conaffinity="0" rgba="0.3 0.3 0.35 1"/></body>')
     t = " ".join(f"{v:.6g}" for v in tcp)
@@ -215,6 +217,7 @@ class SimHand:
             if self.contact_log is not None:
                 self.contact_log.append((world.time, vectors, points))
             speed = np.where(self._setpoint > 0, self._pid.update(forces, self._setpoint, h), -cfg.open_speed)
+            self._pid.reset(self._setpoint <= 0)  # an opening finger starts its next contact afresh
             d.ctrl[self._finger_act] = np.clip(d.ctrl[self._finger_act] + speed * h, 0.0, cfg.travel)
             world.step(1)
 

@@ -23,7 +23,7 @@ the force error between the executed and the goal's press, and the supporting fi
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,7 @@ from shapeservo.sim.dough import DoughConfig, disc_mesh, dough_xml, place
 from shapeservo.sim.hand import FINGERS, PALM, HandConfig, SimHand, hand_xml
 from shapeservo.sim.scene import OBJECT, WorldConfig, compile_world, world_xml
 from shapeservo.sim.world import SimWorld
-from shapeservo.tasks import Goal, SuccessConfig
+from shapeservo.tasks import Goal, SuccessConfig, mean_vertex_error
 from shapeservo.types import OBJECT_LABEL, Force, ObjectInfo, TeachRecord, check_number
 
 DEFAULT_002_METHOD = {"model": "teach-library", "feature": "cloud", "controller": "teach-transfer"}
@@ -96,7 +96,7 @@ class TeachConfig:
 
     azimuths_deg: tuple[float, ...] = (0.0,)
     heights: tuple[float, ...] = (0.5,)
-    magnitudes: tuple[float, ...] = (3.5, 4.0, 4.5)
+    magnitudes: tuple[float, ...] = (2.5, 3.0, 3.5)
     pose: DoughPose = field(default_factory=DoughPose)
     library: str = ""
 
@@ -105,6 +105,8 @@ class TeachConfig:
             raise BadInput("teach: needs at least one azimuth, height and magnitude")
         for m in self.magnitudes:
             check_number("teach.magnitudes[]", m, above=0)
+        for h in self.heights:
+            check_number("teach.heights[]", h, at_least=0, at_most=1)
 
     def specs(self) -> list[PressSpec]:
         return [PressSpec(a, h, m) for a in self.azimuths_deg for h in self.heights for m in self.magnitudes]
@@ -118,7 +120,7 @@ class DoughGoalConfig:
 
     azimuth_deg: tuple[float, float] = (0.0, 360.0)
     height: tuple[float, float] = (0.5, 0.5)
-    magnitude: tuple[float, float] = (3.4, 4.6)
+    magnitude: tuple[float, float] = (2.4, 3.6)
     min_azimuth_gap_deg: float = 20.0
     min_magnitude_gap: float = 0.1
 
@@ -127,6 +129,8 @@ class DoughGoalConfig:
             lo, hi = getattr(self, name)
             check_number(f"goal.{name}[1]", hi, at_least=lo)
         check_number("goal.magnitude[0]", self.magnitude[0], above=0)
+        check_number("goal.height[0]", self.height[0], at_least=0)
+        check_number("goal.height[1]", self.height[1], at_most=1)
         check_number("goal.min_azimuth_gap_deg", self.min_azimuth_gap_deg, at_least=0, at_most=90)
         check_number("goal.min_magnitude_gap", self.min_magnitude_gap, at_least=0)
 
@@ -134,7 +138,12 @@ class DoughGoalConfig:
 @dataclass(frozen=True)
 class DoughTaskConfig(WorldConfig):
     """The world (``camera`` and ``camera2`` on opposite sides), the dough and where it lies
-    (``pose``), the hand, the press, teaching, the goal, success, the start's settling time (s)."""
+    (``pose``), the hand, the press, teaching, the goal, success, the start's settling time (s).
+
+    Success: the mean vertex error to the goal below ``success_fraction`` of the untouched
+    dough's, held ``success.hold_s`` up to the end (its ``tolerance`` is set from the goal: a dent
+    moves a few percent of the vertices, so one fixed tolerance in mm would pass doing nothing
+    on a shallow goal and fail a good press on a deep one)."""
 
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(
         width=320, height=240, position=(0.22, -0.3, 0.3), lookat=(0.0, 0.0, 0.01)))
@@ -147,15 +156,27 @@ class DoughTaskConfig(WorldConfig):
     press: PressConfig = field(default_factory=PressConfig)
     teach: TeachConfig = field(default_factory=TeachConfig)
     goal: DoughGoalConfig = field(default_factory=DoughGoalConfig)
-    success: SuccessConfig = field(default_factory=lambda: SuccessConfig(tolerance=0.0003, hold_s=1.0,
-                                                                         max_time_s=30.0))
+    success: SuccessConfig = field(default_factory=lambda: SuccessConfig(hold_s=1.0, max_time_s=30.0))
+    success_fraction: float = 0.5
     start_settle_s: float = 0.5
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if (self.camera2.width, self.camera2.height) != (self.camera.width, self.camera.height):
             raise BadInput("camera2 must render the same image size as camera")
+        limit = self.hand.force_limit
+        if max(*self.teach.magnitudes, self.goal.magnitude[1]) > limit:
+            raise BadInput(f"teach.magnitudes and goal.magnitude must stay within hand.force_limit {limit} N")
+        reach = self.hand.open_reach - self.hand.tip_radius
+        for name, pose in (("pose", self.pose), ("teach.pose", self.teach.pose)):
+            if pose.scale * self.dough.radius >= reach - 0.005:
+                raise BadInput(f"{name}.scale {pose.scale}: a dough of radius {pose.scale * self.dough.radius:.3f} m "
+                               f"does not fit between the open fingertips (hand.open_reach less a tip: {reach:.3f} m)")
+        if self.dough.contact_solref < 2 * self.timestep:
+            raise BadInput(f"dough.contact_solref {self.dough.contact_solref} s must be at least two physics steps "
+                           f"({2 * self.timestep} s)")
         check_number("start_settle_s", self.start_settle_s, at_least=0)
+        check_number("success_fraction", self.success_fraction, above=0, at_most=1)
 
 
 @dataclass
@@ -268,6 +289,8 @@ class DoughIndentTask:
             execute(built, [self.goal_force], self.config.press)
             self.goal_presses = applied_presses(self.hand.contact_log)
             self.goal = Goal(frame=self.camera.capture(), vertices=self.ground_truth())
+            untouched = mean_vertex_error(self.rest_vertices, self.goal.vertices)
+            self.success = replace(self.config.success, tolerance=max(self.config.success_fraction * untouched, 1e-9))
             self.reset()
         except BaseException:
             built.close()

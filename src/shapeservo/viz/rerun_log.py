@@ -23,11 +23,12 @@ def log_episode(log: EpisodeLog, path: Path, name: str = "shapeservo") -> Path:
     if points3:
         rec.log("world/goal", rr.Points3D(log.s_goal.reshape(-1, 3), colors=[0, 200, 0], radii=0.004),
                 static=True)
+    errors = log.feature_error  # computed once: a cloud feature's is a Chamfer distance per tick
     for i, t in enumerate(log.t):
         rec.set_time("servo", duration=float(t))
         if points3 and np.all(np.isfinite(log.s[i])):
             rec.log("world/feature", rr.Points3D(log.s[i].reshape(-1, 3), colors=[220, 80, 20], radii=0.004))
-        rec.log(f"error/{feature_error_name(log)}", rr.Scalars(float(log.feature_error[i])))
+        rec.log(f"error/{feature_error_name(log)}", rr.Scalars(float(errors[i])))
         rec.log("error/ground_truth_m", rr.Scalars(float(log.gt_error[i])))
         rec.log("command/u", rr.Scalars(log.u[i]))
     rec.flush()
