@@ -68,3 +68,5 @@ def test_the_papers_method_presses_once_within_the_force_limit(tmp_path, monkeyp
         assert np.isfinite(m[key]), key
     assert m["feature_error"] == "feature_chamfer_m"
     assert list((tmp_path / "cache" / "teach").glob("dough-indent-v0-*.h5"))  # the teaching was cached
+    folder = tmp_path / "dough-indent-v0" / "teach-library+cloud+teach-transfer" / "seed3"
+    assert (folder / "transfer.png").stat().st_size > 0  # 002's figures of the plan

@@ -63,11 +63,12 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             recorder = SessionRecorder(record / SESSION, run.as_dict(), built.object_info, built.goal,
                                        built.robot.command_space.labels)
         task = with_faults(built, c["faults"])
+        model = build(run, "model")
         log = run_episode(
             task,
             build(run, "perception"),
             feature,
-            build(run, "model"),
+            model,
             build(run, "controller"),
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
@@ -82,6 +83,12 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             recorder.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
     metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
+    transfer = getattr(model, "last", None)  # a teach-and-transfer plan: 002's figures of it
+    if out is not None and transfer is not None and len(log.t):
+        from shapeservo.viz.transfer_figures import plot_transfer
+
+        plot_transfer(transfer, model.entries, log.s[-1].reshape(-1, 3), run_dir(out, run) / "transfer.png",
+                      f"{run.task} {run.method.name} seed {run.seed}")
     if record is not None:
         (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         if out is not None:  # the live features, which shapeservo replay compares its own with

@@ -174,13 +174,14 @@ class Taught:
 @dataclass(frozen=True)
 class Transfer:
     """What one ``plan`` found: the chosen entry, every entry's rigid-fit rim difference (m), the
-    desired dent's azimuth (rad, None when none was seen),
+    desired dent's azimuth (rad, None when none was seen), the desired cloud in the taught frame,
     the initial registration T0, the chosen entry's rigid registration and its non-rigid result
     (the moved cloud), the transferred depth (m) and the Force planned (test frame)."""
 
     chosen: int
     scores: tuple[float, ...]
     dent_azimuth: float | None
+    desired: np.ndarray
     initial_registration: Similarity
     rigid: Similarity
     rigid_moved: np.ndarray
@@ -290,7 +291,7 @@ class TeachLibrary:
         depth = entry.depth + along
         point = taught.point + shift - along * taught.direction
         planned = map_force(Force(point, taught.direction, self.force_for_depth(depth)), t0)
-        self.last = Transfer(k, scores, wanted, t0, rigid, moved, field.moved, depth, planned)
+        self.last = Transfer(k, scores, wanted, desired_ref, t0, rigid, moved, field.moved, depth, planned)
         return [planned]
 
     # --- the DeformationModel protocol ---------------------------------------------------------
