@@ -317,8 +317,16 @@ def control_sessions(draw: st.DrawFn) -> dict[str, Any]:
     return {"n": n, "fit": fit, "reset": reset, "calls": calls}
 
 
+def controller_models(controller: str) -> list[str]:
+    """The models a controller is fuzzed with: every one, or for a planning controller (its
+    ``plans_with``) those and one that cannot plan (its PlanFailed path), not every learned model's
+    costly fit again."""
+    planning = getattr(CONTROLLERS.factory(controller), "plans_with", None)
+    return MODELS.names() if planning is None else [m for m in MODELS.names() if m in (*planning, "linear")]
+
+
 def controller_cases() -> list[Any]:
-    cases = [pytest.param(c, m, id=f"{c}-{m}") for c in CONTROLLERS.names() for m in MODELS.names()]
+    cases = [pytest.param(c, m, id=f"{c}-{m}") for c in CONTROLLERS.names() for m in controller_models(c)]
     return cases or [pytest.param(None, None, marks=pytest.mark.skip(reason="no controller and model registered"))]
 
 

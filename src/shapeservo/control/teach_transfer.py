@@ -36,6 +36,7 @@ class TeachTransfer:
     done, zero (hand still, fingers open). ``forces``: the plan, once made."""
 
     config_class = TeachTransferConfig
+    plans_with = ("teach-library",)  # the models that can plan its forces (any other: PlanFailed)
 
     def __init__(self, cfg: TeachTransferConfig | None = None) -> None:
         self.cfg = cfg or TeachTransferConfig()
