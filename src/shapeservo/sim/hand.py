@@ -188,8 +188,11 @@ class SimHand:
 
     def finger_forces(self) -> np.ndarray:
         """(3,) the force each fingertip pushes with along its closing direction (N, >= 0 in contact)."""
-        forces, _ = self.tip_contacts()
-        return np.einsum("ij,ij->i", forces, self.closing_directions())
+        return self._pushing(self.tip_contacts()[0])
+
+    def _pushing(self, vectors: np.ndarray) -> np.ndarray:
+        """(3,) each fingertip's force vector (3, 3) along its closing direction."""
+        return np.einsum("ij,ij->i", vectors, self.closing_directions())
 
     def state(self) -> RobotState:
         """q: (7,) TCP x, y, z, yaw and measured finger forces; q_target: the arm's actuator targets
@@ -213,7 +216,7 @@ class SimHand:
         for _ in range(world.steps_for(dt)):
             d.ctrl[self._arm_act] += u[:4] * h
             vectors, points = self.tip_contacts()
-            forces = np.einsum("ij,ij->i", vectors, self.closing_directions())
+            forces = self._pushing(vectors)
             if self.contact_log is not None:
                 self.contact_log.append((world.time, vectors, points))
             speed = np.where(self._setpoint > 0, self._pid.update(forces, self._setpoint, h), -cfg.open_speed)
