@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from shapeservo.errors import ShapeServoError
-from shapeservo.offline.commands import dataset, eval_models
+from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, train
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -35,6 +35,8 @@ def cli() -> None:
 
 cli.add_command(dataset)  # shapeservo dataset collect TASK ... (000 VII-B's offline data)
 cli.add_command(eval_models)  # shapeservo eval-models FILE.h5 ... (000 Table I, Fig. 9)
+cli.add_command(train)  # shapeservo train keypoints --data DIR --out DIR (001 IV-A)
+cli.add_command(eval_keypoints)  # shapeservo eval-keypoints --weights W --data DIR --out DIR
 
 
 @cli.command()

@@ -158,6 +158,11 @@ def _register_builtins() -> None:
         "a = 4 points chosen on the first cloud in the region of interest, followed from cloud to cloud",
     )
     FEATURES.register(
+        "keypoints-learned",
+        "shapeservo.features.keypoints_learned:LearnedKeypointsFeature",
+        "a = 4 keypoints of 001's self-supervised network (train with shapeservo train keypoints)",
+    )
+    FEATURES.register(
         "cloud",
         "shapeservo.features.cloud_points:CloudPointsFeature",
         "the cloud itself: a farthest-point subset, an unordered set (002's teach-and-transfer)",

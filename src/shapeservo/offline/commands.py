@@ -1,5 +1,6 @@
-"""Click commands of the offline datasets: ``shapeservo dataset collect`` and ``shapeservo eval-models``
-(the CLI adds them with ``cli.add_command``). The work is imported when a command runs, so the
+"""Click commands of the offline datasets and trainings: ``shapeservo dataset collect``, ``shapeservo
+dataset keypoints``, ``shapeservo train keypoints``, ``shapeservo eval-models`` and ``shapeservo
+eval-keypoints`` (the CLI adds them with ``cli.add_command``). The work is imported when a command runs, so the
 ``shapeservo`` command starts without h5py, mujoco or torch."""
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import click
 
 @click.group()
 def dataset() -> None:
-    """Offline datasets of feature and gripper velocities (paper 000 VII-B)."""
+    """Offline datasets: feature and gripper velocities (000 VII-B), keypoint clouds (001 V-C)."""
 
 
 @dataset.command()
@@ -56,4 +57,78 @@ def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed:
     (out / "results.json").write_text(json.dumps(results, indent=2))
     plot_activation_mae(results, out / "activation_mae.png")
     click.echo(table)
+    click.echo(f"results in {out}")
+
+
+@dataset.command("keypoints")
+@click.argument("task")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="the folder to record into (a killed run resumes there)")
+@click.option("--clouds", default=600, show_default=True, type=click.IntRange(min=2), help="clouds in all")
+@click.option("--sequences", default=10, show_default=True, type=click.IntRange(min=1),
+              help="goals (sequence j runs the task's seed SEED + j)")
+@click.option("--static-fraction", default=1 / 3, show_default="1/3", type=click.FloatRange(0, 1),
+              help="the share of each sequence's clouds read at rest at its goal")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="override a task config field")
+def keypoints_dataset(task: str, out: Path, clouds: int, sequences: int, static_fraction: float, seed: int,
+                      overrides: tuple[str, ...]) -> None:
+    """Record TASK's point-cloud sequences for the keypoint network (001 V-C: 400 moving, 200 static)."""
+    from shapeservo.offline.keypoint_dataset import KeypointDatasetConfig, record
+
+    cfg = KeypointDatasetConfig(clouds=clouds, sequences=sequences, static_fraction=static_fraction)
+    data = record(task, out, cfg, seed=seed, overrides=overrides)
+    click.echo(f"{out}: {data.num_clouds} clouds of {data.task} in {len(data.sequences)} sequences")
+
+
+@click.group()
+def train() -> None:
+    """Offline training of the learned features (001's keypoint network)."""
+
+
+@train.command("keypoints")
+@click.option("--data", required=True, type=click.Path(file_okay=False, exists=True, path_type=Path),
+              help="a folder recorded by shapeservo dataset keypoints")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="folder for checkpoint.pt, keypoints.pt, metrics.json and loss.png")
+@click.option("--epochs", default=None, type=click.IntRange(min=1), help="[default: 30]")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--resume", is_flag=True, help="go on from the folder's last checkpoint")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="override a training field, e.g. net.aggregation=max or lambda_geo=0")
+def train_keypoints(data: Path, out: Path, epochs: int | None, seed: int, resume: bool,
+                    overrides: tuple[str, ...]) -> None:
+    """Train the self-supervised keypoint network (001 IV-A) on a recorded keypoint dataset."""
+    from shapeservo.config import from_dict, parse_overrides
+    from shapeservo.offline.keypoint_dataset import load
+    from shapeservo.offline.keypoint_training import KeypointTrainConfig
+    from shapeservo.offline.keypoint_training import train as run_training
+
+    fields = parse_overrides(overrides) | {"seed": seed} | ({"epochs": epochs} if epochs else {})
+    cfg = from_dict(KeypointTrainConfig, fields, path="train")
+    metrics = run_training(load(data), out, cfg, resume=resume)
+    click.echo(f"{out}: {metrics['epochs_done']} epochs, loss {metrics['loss'][-1]:.4g}, "
+               f"{metrics['wall_time_s']:.0f} s")
+
+
+@click.command("eval-keypoints")
+@click.option("--weights", required=True, type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="a trained detector (keypoints.pt)")
+@click.option("--data", required=True, type=click.Path(file_okay=False, exists=True, path_type=Path),
+              help="held-out sequences (shapeservo dataset keypoints with another seed)")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="folder for results.json and keypoints.png")
+def eval_keypoints(weights: Path, data: Path, out: Path) -> None:
+    """Score a keypoint detector against the simulator's ground truth: drift on the material,
+    reconstruction Chamfer, inference time (001 V-C; the paper shows only pictures)."""
+    from shapeservo.offline.keypoint_dataset import load
+    from shapeservo.offline.keypoint_eval import evaluate, plot_sequence
+
+    dataset = load(data)
+    results = evaluate(weights, dataset)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    plot_sequence(weights, dataset, out / "keypoints.png")
+    click.echo(f"drift {100 * results['drift_m']:.2f} cm (chosen {100 * results['drift_selected_m']:.2f} cm), "
+               f"reconstruction {1000 * results['chamfer_m']:.1f} mm, {results['inference_ms']:.1f} ms per cloud")
     click.echo(f"results in {out}")

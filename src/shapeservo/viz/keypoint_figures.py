@@ -142,3 +142,31 @@ def plot_total_error_comparison(curves: Mapping[str, Sequence[tuple[np.ndarray, 
     method (001 Figs. 20, 22, 24), on a linear axis: ``curves`` maps a method to one (t (T,),
     total error (T,)) per episode, drawn as ``bench_figures.plot_error_bands`` draws them."""
     return plot_error_bands(curves, path, title, ylabel="total keypoint error [mm]\n||s - s*||", log=False)
+
+
+def plot_keypoints_on_clouds(clouds: Sequence[np.ndarray], keypoints: np.ndarray, selected: Sequence[int],
+                             path: Path, labels: Sequence[str] = (), title: str = "") -> Path:
+    """001 Fig. 10: the detected keypoints drawn on the clouds of a sequence, one 3-d panel per
+    cloud (C clouds of (N, 3) points, m), keypoints (C, K, 3) one colour per keypoint id in every
+    panel, the ``selected`` (the servo's a) drawn larger and ringed; positions in cm."""
+    keypoints = as_array("keypoints", keypoints, (len(clouds), None, 3))
+    fig = Figure(figsize=(3.2 * len(clouds), 3.6))
+    FigureCanvasAgg(fig)
+    chosen = set(int(k) for k in selected)
+    lo = np.min([c.min(axis=0) for c in clouds], axis=0) * 1e2
+    hi = np.max([c.max(axis=0) for c in clouds], axis=0) * 1e2
+    for i, (cloud, kp) in enumerate(zip(clouds, keypoints)):
+        ax = fig.add_subplot(1, len(clouds), i + 1, projection="3d")
+        pts = np.asarray(cloud)[:: max(1, len(cloud) // 800)] * 1e2
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1, c="0.7", depthshade=False)
+        for k, p in enumerate(kp * 1e2):
+            big = k in chosen
+            ax.scatter(*p, s=60 if big else 18, color=f"C{k % 10}", edgecolors="k" if big else "none",
+                       linewidths=1.2, depthshade=False, marker="o" if k < 10 else "^")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(np.maximum(hi - lo, 1e-3))
+        ax.set_title(labels[i] if i < len(labels) else f"cloud {i}", fontsize=9)
+        ax.tick_params(labelsize=6)
+    return _save(fig, path, title)

@@ -1,0 +1,115 @@
+"""keypoints-learned: 001's self-supervised keypoint detector as a servo feature (001 IV-A, IV-B).
+
+The trained network (``shapeservo train keypoints``, :mod:`shapeservo.offline.keypoint_training`)
+finds K keypoints on the cloud, each a softmax-weighted mean of the cloud's points (eq. 1); the
+feature stacks a of them, S in R^{3a}, in the world frame (m). Which a: the ones chosen at
+training inside the task's region of interest (001 footnote 3), or ``keypoint_ids``. The weights
+come from ``weights`` (``--set feature.weights=PATH`` to a ``keypoints.pt``). No ground truth is
+read: it runs unchanged on a real camera's cloud of the trained size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shapeservo.errors import BadInput, NotFitted
+from shapeservo.features.keypoint_net import prepare
+from shapeservo.features.keypoint_weights import build_net, load_checkpoint, net_config, normalisation_of, num_points_of
+from shapeservo.types import ObjectInfo, Percept, as_array, check_number
+
+
+@dataclass(frozen=True)
+class LearnedKeypointsConfig:
+    """weights: a trained detector file ("" until one is given); count: a, the keypoints in s;
+    keypoint_ids: which of the K (None: the ones chosen at training)."""
+
+    weights: str = ""
+    count: int = 4
+    keypoint_ids: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.weights, str):
+            raise BadInput(f"keypoints-learned.weights must be a file path, got {self.weights!r}")
+        check_number("keypoints-learned.count", self.count, integer=True, at_least=1)
+        if self.keypoint_ids is not None:
+            if len(self.keypoint_ids) != self.count:
+                raise BadInput(f"keypoints-learned.keypoint_ids: {self.keypoint_ids!r} must name count = "
+                               f"{self.count} keypoints")
+            for i, k in enumerate(self.keypoint_ids):
+                check_number(f"keypoints-learned.keypoint_ids[{i}]", k, integer=True, at_least=0)
+
+
+class Detector:
+    """A trained detector file (``keypoints.pt``, or a training's ``checkpoint.pt``):
+    ``keypoints(points (N, 3)) -> (K, 3)`` and ``__call__(points) -> (keypoints (K, 3),
+    reconstruction (R, 3))``, world frame (m);
+    ``selected``: the ids chosen at training for the servo. CorruptFile for a damaged or foreign
+    file, BadInput for a cloud of another size than the network's or with non-finite points."""
+
+    def __init__(self, path: Path) -> None:
+        state = load_checkpoint(path)
+        self.cfg = net_config(state, path)
+        self.net = build_net(state, path).eval()
+        self.norm = normalisation_of(state, path)
+        self.num_points = num_points_of(state, path)
+        self.selected = tuple(int(k) for k in state.get("selected") or ())
+
+    def _input(self, points: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
+        x = self.norm.apply(as_array("keypoint detector cloud", points, (self.num_points, 3), finite=True))
+        return x, torch.as_tensor(x, dtype=torch.float32)[None]
+
+    @torch.no_grad()
+    def keypoints(self, points: np.ndarray) -> np.ndarray:
+        """(K, 3) the keypoints on ``points`` (N, 3) by the encoder alone (what the servo needs)."""
+        x, tensor = self._input(points)
+        return self.norm.undo(self.net.encode(tensor, prepare(x, self.cfg))[1][0].numpy().astype(np.float64))
+
+    @torch.no_grad()
+    def __call__(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x, tensor = self._input(points)
+        out = self.net(tensor, prepare(x, self.cfg))
+        return (self.norm.undo(out.keypoints[0].numpy().astype(np.float64)),
+                self.norm.undo(out.reconstruction[0].numpy().astype(np.float64)))
+
+
+class LearnedKeypointsFeature:
+    """s (3a,): the detector's chosen keypoints on the cloud (N, 3), world frame; BadInput for a
+    cloud of another size than the network was trained on or with non-finite points; NotFitted
+    while no weights are given."""
+
+    learned = False
+    config_class = LearnedKeypointsConfig
+    point_dim = 3
+    unit = "m"
+
+    def __init__(self, cfg: LearnedKeypointsConfig | None = None) -> None:
+        self.cfg = cfg or LearnedKeypointsConfig()
+        self.dim = 3 * self.cfg.count
+        self._detector: Detector | None = None
+        if self.cfg.weights:
+            self._detector = detector = Detector(Path(self.cfg.weights))
+            ids = self.cfg.keypoint_ids if self.cfg.keypoint_ids is not None else detector.selected
+            if len(ids) != self.cfg.count:
+                raise BadInput(f"keypoints-learned: {self.cfg.weights} chose {len(ids)} keypoints, count is "
+                               f"{self.cfg.count}; set feature.keypoint_ids")
+            if max(ids) >= detector.cfg.num_keypoints:
+                raise BadInput(f"keypoints-learned: keypoint id {max(ids)} of a network of "
+                               f"{detector.cfg.num_keypoints} keypoints")
+            self._ids = np.asarray(ids, dtype=int)
+
+    def reset(self, info: ObjectInfo) -> None:
+        """Nothing carries over between clouds: each is detected on its own."""
+
+    def fit(self, percepts: Sequence[Percept]) -> None:
+        """Nothing to learn online (the network is trained offline)."""
+
+    def __call__(self, percept: Percept) -> np.ndarray:
+        if self._detector is None:
+            raise NotFitted("keypoints-learned: no weights; train a detector (shapeservo train keypoints) "
+                            "and pass it with --set feature.weights=PATH")
+        return self._detector.keypoints(percept.cloud.points)[self._ids].ravel()

@@ -1,0 +1,286 @@
+"""Point-cloud sequences that train the self-supervised keypoint network (001 V-C).
+
+001 V-C records, per object, 600 clouds of 2048 points: 400 along slow motions from the initial to
+desired shapes and 200 static at the desired ones. ``record`` does the same in simulation:
+sequence j builds the task with seed ``seed + j`` (its own goal), moves the robot through Safety
+from the start to the goal's coordinates in equal joint steps at the goal's speed, reading one
+cloud after each step, then holds still and reads the static clouds. Clouds come from the task's
+rendered depth through its method's perception (2048 points, 0.5 mm jitter on duplicates, as 001).
+Each cloud's geodesic distances are computed once here (``offline.geodesic.anchor_geodesics``):
+the geodesic loss (001 eqs. 11-12) reads them at training time.
+
+Layout of ``DIR``: ``manifest.json`` (format, version, task, seed, the split of clouds into
+sequences, the geodesic settings, the object's region of interest) and one HDF5 file per
+sequence, ``seq_<j>.h5``: ``points`` (F, N, 3) float32 world frame (m), ``static`` (F,) bool,
+``q`` (F, n), ``geodesic/anchors`` (F, M), ``geodesic/assignment`` (F, N), ``geodesic/distances``
+(F, M, M) float16 (m); and, for evaluation only (training never reads them), the simulator's
+``vertices`` (F, V, 3) and ``rest_vertices`` (V, 3), the object at the task's start. Every file is
+written whole to a temporary name and renamed, so a killed run loses at most the sequence it was
+recording, and a rerun with the same arguments records only the sequences still missing.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+import shapeservo
+from shapeservo.builder import Method, build, resolve
+from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.loop import call_stage
+from shapeservo.offline.files import atomic_path, attr_text
+from shapeservo.offline.geodesic import AnchorGeodesics, anchor_geodesics
+from shapeservo.robots.motion import hold, move_to
+from shapeservo.robots.safety import Safety
+from shapeservo.types import check_number
+
+FORMAT = "shapeservo-keypoint-dataset"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+STATIC_SETTLE_S = 1.0  # the object settles at the goal before the static clouds are read
+STATIC_INTERVAL_S = 0.1
+
+
+@dataclass(frozen=True)
+class KeypointDatasetConfig:
+    """clouds: in all (001 V-C: 600), split evenly over ``sequences`` goals; ``static_fraction`` of
+    each sequence's clouds are read at rest at its goal (001: 200 of 600). Geodesics: ``anchors``
+    farthest-point anchors and a ``geodesic_k``-nearest-neighbour graph per cloud."""
+
+    clouds: int = 600
+    sequences: int = 10
+    static_fraction: float = 1 / 3
+    anchors: int = 256
+    geodesic_k: int = 10
+
+    def __post_init__(self) -> None:
+        check_number("clouds", self.clouds, integer=True, at_least=2)
+        check_number("sequences", self.sequences, integer=True, at_least=1)
+        check_number("static_fraction", self.static_fraction, at_least=0, at_most=1)
+        check_number("anchors", self.anchors, integer=True, at_least=2)
+        check_number("geodesic_k", self.geodesic_k, integer=True, at_least=1)
+        if self.clouds < 2 * self.sequences:
+            raise BadInput(f"clouds: {self.clouds} cannot make {self.sequences} sequences of at least 2 clouds")
+
+    def split(self, sequence: int) -> tuple[int, int]:
+        """(moving, static) clouds of sequence ``sequence``: the clouds shared evenly, the first
+        sequences taking the remainder; at least one moving cloud (the start)."""
+        count = self.clouds // self.sequences + (sequence < self.clouds % self.sequences)
+        static = min(int(round(count * self.static_fraction)), count - 1)
+        return count - static, static
+
+
+@dataclass(frozen=True)
+class KeypointSequence:
+    """One recorded sequence (see the module's docstring for the arrays and their units)."""
+
+    index: int
+    seed: int
+    points: np.ndarray
+    static: np.ndarray
+    q: np.ndarray
+    geodesics: tuple[AnchorGeodesics, ...]
+    vertices: np.ndarray
+    rest_vertices: np.ndarray
+
+
+@dataclass(frozen=True)
+class KeypointDataset:
+    """A recorded dataset: its manifest and its sequences in order."""
+
+    path: Path
+    manifest: dict[str, Any]
+    sequences: tuple[KeypointSequence, ...]
+
+    @property
+    def task(self) -> str:
+        return str(self.manifest["task"])
+
+    @property
+    def roi(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        roi = self.manifest.get("roi")
+        return None if roi is None else (tuple(roi[0]), tuple(roi[1]))
+
+    @property
+    def num_clouds(self) -> int:
+        return sum(len(s.points) for s in self.sequences)
+
+
+def sequence_path(out: Path, index: int) -> Path:
+    return out / f"seq_{index:04d}.h5"
+
+
+def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = None, seed: int = 0,
+           overrides: tuple[str, ...] = (), progress: bool = True) -> KeypointDataset:
+    """Record the dataset of ``task_name`` into folder ``out`` (see the module's docstring); the
+    sequences already there (a killed run's) are kept and not recorded again. BadInput when ``out``
+    holds another dataset (task, seed or split)."""
+    cfg = cfg or KeypointDatasetConfig()
+    out = Path(out)
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "task": task_name, "seed": seed,
+                "config": asdict(cfg), "overrides": list(overrides), "shapeservo_version": shapeservo.__version__}
+    _claim(out, manifest)
+    missing = [j for j in range(cfg.sequences) if not _readable(sequence_path(out, j))]
+    total = sum(sum(cfg.split(j)) for j in missing)
+    with tqdm(total=total, desc=f"keypoint clouds {task_name}", unit="cloud", disable=not progress) as bar:
+        for j in missing:
+            roi = _record_sequence(task_name, out, cfg, j, seed + j, overrides, bar.update)
+            if "roi" not in manifest:
+                manifest["roi"] = roi
+                _write_manifest(out, manifest)
+    return load(out)
+
+
+def _claim(out: Path, manifest: dict[str, Any]) -> None:
+    """Write the manifest into ``out``, or check that the one there describes the same dataset."""
+    path = out / MANIFEST
+    if path.exists():
+        old = _read_manifest(out)
+        same = ("task", "seed", "config", "overrides")
+        if any(old.get(k) != manifest[k] for k in same):
+            raise BadInput(f"{out} holds another keypoint dataset ({', '.join(f'{k}={old.get(k)!r}' for k in same)}); "
+                           "record into a new folder")
+        manifest.update({k: v for k, v in old.items() if k == "roi"})
+        return
+    _write_manifest(out, manifest)
+
+
+def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    with atomic_path(out / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=2))
+
+
+def _record_sequence(task_name: str, out: Path, cfg: KeypointDatasetConfig, index: int, seed: int,
+                     overrides: tuple[str, ...], tick: Callable[[int], Any]) -> list[list[float]] | None:
+    """Record sequence ``index`` with task seed ``seed`` into its file; returns the object's ROI."""
+    run = resolve(task_name, Method(), seed, overrides)
+    perception = build(run, "perception")
+    task = call_stage("task", build, run, "task")
+    try:
+        call_stage("task", task.reset)
+        perception.reset(task.object_info)
+        rest = task.ground_truth()
+        moving, static = cfg.split(index)
+        clouds: list[np.ndarray] = []
+        vertices: list[np.ndarray] = []
+        qs: list[np.ndarray] = []
+
+        def read() -> None:
+            frame = task.camera.capture()
+            try:
+                clouds.append(perception(frame).points)
+            except BadInput as exc:
+                raise BadInput(f"{task_name} sequence {index} (seed {seed}), cloud {len(clouds)}: {exc}") from exc
+            vertices.append(task.ground_truth())
+            qs.append(robot.state().q)
+            tick(1)
+
+        with Safety(task.robot) as robot:
+            q0, goal = robot.state().q, task.goal.q
+            speed = task.config.goal.speed
+            for k in range(moving):
+                if k:
+                    move_to(robot, q0 + (goal - q0) * k / max(moving - 1, 1), speed)
+                read()
+            hold(robot, STATIC_SETTLE_S)
+            for _ in range(static):
+                hold(robot, STATIC_INTERVAL_S)
+                read()
+        roi = task.object_info.roi
+    finally:
+        task.close()
+    points = np.asarray(clouds)
+    geodesics = [anchor_geodesics(p, anchors=min(cfg.anchors, len(p)), k=cfg.geodesic_k) for p in points]
+    static_flags = np.arange(len(points)) >= moving
+    _write_sequence(sequence_path(out, index), index, seed, points, static_flags, np.asarray(qs), geodesics,
+                    np.asarray(vertices), rest)
+    return None if roi is None else [list(map(float, roi[0])), list(map(float, roi[1]))]
+
+
+def _write_sequence(path: Path, index: int, seed: int, points: np.ndarray, static: np.ndarray, q: np.ndarray,
+                    geodesics: list[AnchorGeodesics], vertices: np.ndarray, rest: np.ndarray) -> None:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "index": index, "seed": seed})
+        f.create_dataset("points", data=points.astype(np.float32))
+        f.create_dataset("static", data=static)
+        f.create_dataset("q", data=q)
+        g = f.create_group("geodesic")
+        g.create_dataset("anchors", data=np.stack([x.anchors for x in geodesics]).astype(np.int32))
+        g.create_dataset("assignment", data=np.stack([x.assignment for x in geodesics]).astype(np.int32))
+        g.create_dataset("distances", data=np.stack([x.distances for x in geodesics]).astype(np.float16))
+        f.create_dataset("vertices", data=vertices.astype(np.float32))
+        f.create_dataset("rest_vertices", data=rest)
+
+
+def _read_manifest(out: Path) -> dict[str, Any]:
+    path = out / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CorruptFile(f"{path}: cannot read the keypoint dataset's manifest ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise CorruptFile(f"{path}: not a shapeservo keypoint dataset (format {manifest.get('format')!r}, "
+                          f"expected {FORMAT!r})" if isinstance(manifest, dict) else f"{path}: not a manifest")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise CorruptFile(f"{path}: format version {manifest.get('format_version')}, this shapeservo reads "
+                          f"{FORMAT_VERSION}")
+    return manifest
+
+
+def _readable(path: Path) -> bool:
+    """Whether ``path`` is a whole sequence file (a killed run leaves none half-written, but a
+    damaged disk or a foreign file may)."""
+    try:
+        _read_sequence(path)
+    except CorruptFile:
+        return False
+    return True
+
+
+def _read_sequence(path: Path) -> KeypointSequence:
+    if not path.is_file():
+        raise CorruptFile(f"{path}: no such sequence file")
+    try:
+        with h5py.File(path, "r") as f:
+            if attr_text(f.attrs.get("format")) != FORMAT or f.attrs.get("format_version") != FORMAT_VERSION:
+                raise CorruptFile(f"{path}: not a sequence of a shapeservo keypoint dataset "
+                                  f"(format {f.attrs.get('format')!r} version {f.attrs.get('format_version')!r})")
+            points = f["points"][()].astype(np.float64)
+            g = f["geodesic"]
+            anchors, assignment, distances = g["anchors"][()], g["assignment"][()], g["distances"][()]
+            seq = KeypointSequence(
+                index=int(f.attrs["index"]), seed=int(f.attrs["seed"]), points=points,
+                static=f["static"][()].astype(bool), q=f["q"][()],
+                geodesics=tuple(AnchorGeodesics(anchors=a.astype(np.int64), assignment=s.astype(np.int64),
+                                                distances=d.astype(np.float32))
+                                for a, s, d in zip(anchors, assignment, distances)),
+                vertices=f["vertices"][()].astype(np.float64), rest_vertices=f["rest_vertices"][()])
+    except CorruptFile:
+        raise
+    except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
+        raise CorruptFile(f"{path}: cannot read the sequence ({type(exc).__name__}: {exc})") from exc
+    frames = len(seq.points)
+    if seq.points.ndim != 3 or seq.points.shape[2] != 3 or not np.isfinite(seq.points).all() or frames < 1 \
+            or len(seq.static) != frames or len(seq.geodesics) != frames or len(seq.vertices) != frames:
+        raise CorruptFile(f"{path}: arrays of inconsistent shapes or non-finite points")
+    return seq
+
+
+def load(out: str | Path) -> KeypointDataset:
+    """The dataset in folder ``out``; CorruptFile naming the file when the manifest or a sequence
+    is missing, truncated, foreign or of another version."""
+    out = Path(out)
+    manifest = _read_manifest(out)
+    try:
+        count = int(manifest["config"]["sequences"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptFile(f"{out / MANIFEST}: no sequence count ({exc})") from exc
+    sequences = tuple(_read_sequence(sequence_path(out, j)) for j in range(count))
+    return KeypointDataset(path=out, manifest=manifest, sequences=sequences)

@@ -1,0 +1,71 @@
+"""A trained keypoint detector scored against the simulator's ground truth (001 V-C shows only
+pictures; these are the numbers behind them).
+
+- Semantic consistency: where on the material each keypoint lies in every frame of held-out
+  sequences (``offline.material.material_coordinates``: the keypoint mapped through the local
+  deformed-to-rest map of the object's mesh onto the object at its start); a keypoint's drift is
+  its mean distance on the material from its mean material position over the sequence (m).
+  ``drift_m`` averages every keypoint and sequence, ``drift_selected_m`` the a the servo uses.
+- Reconstruction: the Chamfer distance between the decoder's reconstruction and the input cloud,
+  the mean of the two directed mean nearest-neighbour distances (m, world units).
+- Inference time per cloud on this CPU: sampling and grouping plus the encoder, what the servo
+  runs (ms, median and 95th percentile).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from shapeservo.features.keypoints_learned import Detector
+from shapeservo.offline.keypoint_dataset import KeypointDataset
+from shapeservo.offline.material import drift, material_coordinates
+from shapeservo.viz.keypoint_figures import plot_keypoints_on_clouds
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2 for clouds a (P, 3) and b (Q, 3), in their unit."""
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
+
+
+def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
+    """The scores above for detector ``weights`` on every sequence of ``data``."""
+    detector = Detector(Path(weights))
+    drifts, chamfers, times = [], [], []
+    for seq in data.sequences:
+        material = []
+        for points, vertices in zip(seq.points, seq.vertices):
+            t0 = time.perf_counter()
+            detector.keypoints(points)
+            times.append((time.perf_counter() - t0) * 1e3)
+            keypoints, reconstruction = detector(points)
+            chamfers.append(chamfer_distance(reconstruction, points))
+            material.append(material_coordinates(keypoints, vertices, seq.rest_vertices))
+        drifts.append(drift(np.asarray(material)))
+    per_keypoint = np.mean(drifts, axis=0)
+    selected = list(detector.selected) or list(range(len(per_keypoint)))
+    return {
+        "task": data.task, "weights": str(weights), "data": str(data.path), "sequences": len(data.sequences),
+        "clouds": data.num_clouds, "drift_m": float(np.mean(drifts)), "drift_max_m": float(np.max(drifts)),
+        "drift_selected_m": float(np.mean(np.asarray(drifts)[:, selected])),
+        "drift_selected_max_m": float(np.max(np.asarray(drifts)[:, selected])),
+        "drift_per_keypoint_m": per_keypoint.tolist(), "drift_per_sequence_m": np.mean(drifts, axis=1).tolist(),
+        "selected": selected, "chamfer_m": float(np.mean(chamfers)),
+        "inference_ms": float(np.median(times)), "inference_p95_ms": float(np.percentile(times, 95)),
+    }
+
+
+def plot_sequence(weights: Path, data: KeypointDataset, path: Path, panels: int = 5) -> Path:
+    """001 Fig. 10 on the first sequence of ``data``: ``panels`` clouds from its start to its goal
+    with the keypoints drawn on them."""
+    detector = Detector(Path(weights))
+    seq = data.sequences[0]
+    frames = np.unique(np.linspace(0, len(seq.points) - 1, panels).round().astype(int))
+    keypoints = np.asarray([detector(seq.points[f])[0] for f in frames])
+    labels = [f"frame {f}" + (" (static)" if seq.static[f] else "") for f in frames]
+    return plot_keypoints_on_clouds([seq.points[f] for f in frames], keypoints, detector.selected, path, labels,
+                                    title=f"{data.task}: learned keypoints along sequence {seq.index}")

@@ -1,0 +1,211 @@
+"""The keypoint network's dataset, training, files and feature (001 IV-A, V-C) on small synthetic
+sequences (a bending strip of known shape) and one tiny simulated recording."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shapeservo.errors import BadInput, CorruptFile, NotFitted
+from shapeservo.features.keypoint_net import KeypointNetConfig
+from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
+from shapeservo.offline import keypoint_dataset as kd
+from shapeservo.offline.geodesic import anchor_geodesics
+from shapeservo.offline.keypoint_eval import chamfer_distance, evaluate
+from shapeservo.offline.keypoint_training import (
+    CHECKPOINT,
+    DETECTOR,
+    KeypointTrainConfig,
+    epoch_batches,
+    train,
+)
+from shapeservo.types import Percept, PointCloud
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+POINTS = 256
+NET = KeypointNetConfig(num_keypoints=6, counts=(64, 16, 4), radii=(0.2, 0.4, 0.8),
+                        neighbours=8, channels=(16, 32, 64))
+
+
+def strip(bend: float, rng: np.random.Generator, n: int = POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """A 20 x 4 cm strip bent by ``bend`` (rad over its length): n random surface points and its
+    5 x 3 grid of 'mesh vertices', both through the same analytic bending map."""
+    def bent(uv: np.ndarray) -> np.ndarray:
+        u, v = uv[:, 0], uv[:, 1]
+        if abs(bend) < 1e-9:
+            return np.stack([u, v, np.zeros_like(u)], axis=1)
+        r = 0.2 / bend
+        return np.stack([r * np.sin(u / r), v, r * (1 - np.cos(u / r))], axis=1)
+    uv = np.column_stack([rng.uniform(0, 0.2, n), rng.uniform(-0.02, 0.02, n)])
+    grid = np.array([(u, v) for u in np.linspace(0, 0.2, 5) for v in (-0.02, 0.0, 0.02)])
+    return bent(uv), bent(grid)
+
+
+def write_dataset(out: Path, sequences: int = 3, frames: int = 8, seed: int = 0) -> kd.KeypointDataset:
+    """A dataset folder of ``sequences`` bending sequences written with the recorder's own writer."""
+    rng = np.random.default_rng(seed)
+    cfg = kd.KeypointDatasetConfig(clouds=sequences * frames, sequences=sequences, anchors=32, geodesic_k=8)
+    manifest = {"format": kd.FORMAT, "format_version": kd.FORMAT_VERSION, "task": "synthetic-strip", "seed": seed,
+                "config": cfg.__dict__, "overrides": [], "roi": [[-1, -1, -1], [1, 1, 1]]}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / kd.MANIFEST).write_text(json.dumps(manifest))
+    for j in range(sequences):
+        goal = 0.5 + 0.5 * j
+        bends = [goal * min(k / (frames // 2), 1.0) for k in range(frames)]
+        clouds, verts = zip(*(strip(b, rng) for b in bends))
+        rest = strip(0.0, rng)[1]
+        kd._write_sequence(kd.sequence_path(out, j), j, seed + j, np.asarray(clouds),
+                           np.arange(frames) >= frames // 2, np.zeros((frames, 6)),
+                           [anchor_geodesics(c, anchors=32, k=8) for c in clouds], np.asarray(verts), rest)
+    return kd.load(out)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> kd.KeypointDataset:
+    return write_dataset(tmp_path_factory.mktemp("strip"))
+
+
+def small(epochs: int = 2, **kw: object) -> KeypointTrainConfig:
+    return KeypointTrainConfig(net=NET, epochs=epochs, groups=2, frames=4, selected=2, **kw)
+
+
+def test_split_gives_every_cloud_and_a_third_static() -> None:
+    cfg = kd.KeypointDatasetConfig(clouds=600, sequences=10)
+    splits = [cfg.split(j) for j in range(10)]
+    assert sum(m + s for m, s in splits) == 600 and sum(s for _, s in splits) == 200
+    odd = kd.KeypointDatasetConfig(clouds=7, sequences=2, static_fraction=1.0)
+    assert [sum(odd.split(j)) for j in range(2)] == [4, 3] and all(m >= 1 for m, _ in map(odd.split, range(2)))
+    with pytest.raises(BadInput):
+        kd.KeypointDatasetConfig(clouds=3, sequences=2)
+
+
+def test_epoch_batches_cover_every_frame_and_depend_on_seed_and_epoch_only() -> None:
+    sizes = [8, 6, 5]
+    batches = epoch_batches(sizes, groups=2, frames=4, seed=3, epoch=1)
+    seen = {(g[0], f) for b in batches for g in b for f in g[1:]}
+    assert seen == {(s, f) for s, n in enumerate(sizes) for f in range(n)}
+    assert all(len(g) == 5 for b in batches for g in b)
+    assert batches == epoch_batches(sizes, 2, 4, 3, 1) and batches != epoch_batches(sizes, 2, 4, 3, 2)
+
+
+def test_a_tiny_run_lowers_the_loss_and_writes_its_files(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    metrics = train(dataset, tmp_path, small(epochs=4), progress=False)
+    assert metrics["epochs_done"] == 4 and len(metrics["loss"]) == 4 and metrics["wall_time_s"] > 0
+    assert metrics["loss"][-1] < metrics["loss"][0]
+    for name in (CHECKPOINT, DETECTOR, "metrics.json", "loss.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert json.loads((tmp_path / "metrics.json").read_text())["loss"] == metrics["loss"]
+    assert len(metrics["selected"]) == 2
+
+
+def test_resume_continues_with_identical_state(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    whole = train(dataset, tmp_path / "whole", small(epochs=3), progress=False)
+    part = train(dataset, tmp_path / "cut", small(epochs=3), progress=False, stop_after=1)
+    assert part["epochs_done"] == 1 and not (tmp_path / "cut" / DETECTOR).exists()
+    resumed = train(dataset, tmp_path / "cut", small(epochs=3), resume=True, progress=False)
+    assert resumed["loss"] == whole["loss"]
+    a = torch.load(tmp_path / "whole" / DETECTOR, weights_only=True)["model"]
+    b = torch.load(tmp_path / "cut" / DETECTOR, weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(BadInput, match="other settings"):
+        train(dataset, tmp_path / "cut", small(epochs=3, lr=0.5), resume=True, progress=False)
+
+
+def test_same_seed_same_weights_and_another_seed_others(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    runs = [train(dataset, tmp_path / f"r{i}", small(epochs=1, seed=s), progress=False)
+            for i, s in enumerate((0, 0, 1))]
+    assert runs[0]["loss"] == runs[1]["loss"] != runs[2]["loss"]
+
+
+def test_a_corrupt_or_foreign_checkpoint_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    train(dataset, tmp_path, small(epochs=1), progress=False)
+    good = tmp_path / DETECTOR
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:300])
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    wrong = tmp_path / "wrong.pt"
+    state = torch.load(good, weights_only=True)
+    state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
+    torch.save(state, wrong)
+    for path, why in ((truncated, "cannot read"), (foreign, "not a shapeservo"), (wrong, "do not fit"),
+                      (tmp_path / "missing.pt", "no such file")):
+        with pytest.raises(CorruptFile, match=why):
+            Detector(path)
+    with pytest.raises(CorruptFile):
+        train(dataset, tmp_path / "elsewhere", small(epochs=1), resume=True, progress=False)
+
+
+def test_feature_reads_the_chosen_keypoints_and_refuses_bad_clouds(dataset: kd.KeypointDataset,
+                                                                    tmp_path: Path) -> None:
+    train(dataset, tmp_path, small(epochs=1), progress=False)
+    detector = Detector(tmp_path / DETECTOR)
+    feature = LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=2))
+    points = dataset.sequences[0].points[0]
+    s = feature(Percept(frame=None, cloud=PointCloud(points=points)))
+    keypoints, reconstruction = detector(points)
+    assert s.shape == (6,) and np.allclose(s, keypoints[list(detector.selected)].ravel())
+    assert np.all(keypoints >= points.min(axis=0) - 1e-6) and np.all(keypoints <= points.max(axis=0) + 1e-6)  # float32
+    assert reconstruction.shape == (NET.counts[0], 3)
+    chosen = LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=2,
+                                                            keypoint_ids=(5, 0)))
+    assert np.allclose(chosen(Percept(frame=None, cloud=PointCloud(points=points))), keypoints[[5, 0]].ravel())
+    with pytest.raises(BadInput, match="cloud"):
+        feature(Percept(frame=None, cloud=PointCloud(points=points[:-1])))
+    nan = points.copy()
+    nan[3, 1] = np.nan
+    with pytest.raises(BadInput, match="finite"):
+        detector(nan)
+    with pytest.raises(BadInput, match="chose 2 keypoints"):
+        LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=3))
+    with pytest.raises(NotFitted, match="feature.weights"):
+        LearnedKeypointsFeature()(Percept(frame=None, cloud=PointCloud(points=points)))
+
+
+def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    # a -> b: 1; b -> a: (1 + 3) / 2
+    assert chamfer_distance(np.zeros((1, 3)), np.array([[0.0, 0, 1], [0, 0, 3]])) == pytest.approx((1 + 2) / 2)
+    train(dataset, tmp_path, small(epochs=1), progress=False)
+    results = evaluate(tmp_path / DETECTOR, dataset)
+    assert results["clouds"] == dataset.num_clouds and len(results["drift_per_keypoint_m"]) == NET.num_keypoints
+    assert 0 <= results["drift_m"] <= results["drift_max_m"] < 0.2 and results["inference_ms"] > 0
+    assert 0 < results["chamfer_m"] < 0.2
+
+
+def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset.path, copy)
+    seq = kd.sequence_path(copy, 1)
+    seq.write_bytes(seq.read_bytes()[:1000])
+    with pytest.raises(CorruptFile, match="seq_0001"):
+        kd.load(copy)
+    (copy / kd.MANIFEST).write_text("{not json")
+    with pytest.raises(CorruptFile, match="manifest"):
+        kd.load(copy)
+    with pytest.raises(CorruptFile):
+        kd.load(tmp_path / "nothing")
+
+
+@pytest.mark.sim
+def test_recording_resumes_without_recomputing_a_finished_sequence(tmp_path: Path) -> None:
+    """sponge-shape-v0, 2 sequences of 3 clouds: a killed run (its last sequence missing) resumes
+    with that sequence alone, identical to the one recorded the first time."""
+    cfg = kd.KeypointDatasetConfig(clouds=6, sequences=2, anchors=64)
+    data = kd.record("sponge-shape-v0", tmp_path, cfg, seed=4, progress=False)
+    assert data.num_clouds == 6 and [int(s.static.sum()) for s in data.sequences] == [1, 1]
+    assert data.sequences[0].points.shape == (3, 2048, 3) and data.roi is not None
+    first, second = kd.sequence_path(tmp_path, 0), kd.sequence_path(tmp_path, 1)
+    stamp, original = first.stat().st_mtime_ns, kd._read_sequence(second)
+    second.unlink()
+    again = kd.record("sponge-shape-v0", tmp_path, cfg, seed=4, progress=False)
+    assert first.stat().st_mtime_ns == stamp
+    assert np.array_equal(again.sequences[1].points, original.points)
+    assert not np.allclose(again.sequences[1].vertices[-1], again.sequences[0].vertices[-1])  # two goals
+    with pytest.raises(BadInput, match="another keypoint dataset"):
+        kd.record("sponge-shape-v0", tmp_path, replace(cfg, clouds=8), seed=4, progress=False)
