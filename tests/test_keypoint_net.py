@@ -22,7 +22,7 @@ from shapeservo.features.keypoint_net import (
     skeleton_heat,
     total_loss,
 )
-from shapeservo.features.point_hierarchy import farthest_point_sample, hierarchy
+from shapeservo.features.point_hierarchy import Level, ball_query, farthest_point_sample, hierarchy
 
 TINY = KeypointNetConfig(num_keypoints=5, counts=(32, 16, 4), radii=(0.4, 0.8, 1.6), neighbours=6,
                          channels=(8, 16, 16), grid=8)
@@ -345,3 +345,22 @@ def test_forward_refuses_bad_input(bad: str) -> None:
 def test_config_refuses_bad_values(change: dict) -> None:
     with pytest.raises(BadInput):
         KeypointNetConfig(**{**TINY.__dict__, **change})
+
+
+def test_keypoints_do_not_depend_on_the_order_of_the_centres() -> None:
+    """``hierarchy`` keeps its centres sorted by index (cheaper); in the order of choice the
+    network finds the same keypoints."""
+    points = clouds(1)[0]
+    levels, previous = [], points
+    for count, radius in zip(TINY.counts, TINY.radii):
+        centres = farthest_point_sample(previous, count, ordered=True)
+        levels.append(Level(centres, ball_query(previous, previous[centres], radius, TINY.neighbours)))
+        previous = previous[centres]
+    torch.manual_seed(0)
+    net = KeypointNet(TINY).eval()
+    x = torch.tensor(points, dtype=torch.float32)[None]
+    with torch.no_grad():
+        sorted_order = net.encode(x, prepare(points, TINY))[1]
+        chosen_order = net.encode(x, level_tensors([levels]))[1]
+    assert not np.array_equal(levels[0].centres, hierarchy(points, TINY.counts, TINY.radii, TINY.neighbours)[0].centres)
+    torch.testing.assert_close(sorted_order, chosen_order, rtol=0, atol=1e-5)

@@ -111,7 +111,7 @@ def test_hierarchy_levels_index_the_previous_level() -> None:
         assert level.centres.dtype == np.int64 and level.neighbours.dtype == np.int64
         assert len(np.unique(level.centres)) == count
         assert level.centres.min() >= 0 and level.centres.max() < len(previous)
-        np.testing.assert_array_equal(level.centres, farthest_point_indices(previous, count))
+        np.testing.assert_array_equal(level.centres, np.sort(farthest_point_indices(previous, count)))
         np.testing.assert_array_equal(level.neighbours, brute_ball_query(previous, previous[level.centres], radius, k))
         previous = previous[level.centres]
 

@@ -20,10 +20,11 @@ from shapeservo.errors import BadInput
 from shapeservo.types import as_array, check_number
 
 
-def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
+def farthest_point_sample(points: np.ndarray, count: int, ordered: bool = True) -> np.ndarray:
     """(count,) int64 indices into ``points`` (N, 3) by farthest-point sampling from the point
-    farthest from the centroid, in the order chosen: the result of
-    ``cloud_ops.farthest_point_indices``, through Open3D's sampler. Where two points are equally far
+    farthest from the centroid, in the order chosen (``ordered``; else sorted by index, which is
+    all a set-abstraction level needs, its result being the same for any order of its centres):
+    the result of ``cloud_ops.farthest_point_indices``, through Open3D's sampler. Where two points are equally far
     but for rounding (a regular lattice) the two may take different ones: Open3D compares squared
     distances, the reference their roots. BadInput for a wrong shape, non-finite values or fewer
     than ``count`` distinct points."""
@@ -39,6 +40,8 @@ def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
     # first of equal points as the reference's argmax picks, then recover the order of choice.
     _, row = cKDTree(unique, balanced_tree=False).query(chosen, k=1)  # unbalanced: as exact, a fifth faster to build
     indices = first_of_unique[row]
+    if not ordered:
+        return np.sort(indices)
     return indices[_order_of_choice(pts[indices], int(np.flatnonzero(indices == first)[0]))]
 
 
@@ -125,7 +128,7 @@ def hierarchy(
     level_points = checked_points(points, "hierarchy", minimum=counts[0])
     levels = []
     for count, radius in zip(counts, radii):
-        centres = farthest_point_sample(level_points, count)
+        centres = farthest_point_sample(level_points, count, ordered=False)  # the network ignores their order
         levels.append(Level(centres, ball_query(level_points, level_points[centres], radius, k)))
         level_points = level_points[centres]
     return tuple(levels)

@@ -8,6 +8,8 @@ pictures; these are the numbers behind them).
   ``drift_m`` averages every keypoint and sequence, ``drift_selected_m`` the a the servo uses.
 - Reconstruction: the Chamfer distance between the decoder's reconstruction and the input cloud,
   the mean of the two directed mean nearest-neighbour distances (m, world units).
+- Collapse: how many of the K keypoints lie within ``COLLAPSE_M`` of another one (mean over the
+  clouds); softmax keypoints whose weights spread over the whole cloud gather near its centroid.
 - Inference time per cloud on this CPU: sampling and grouping plus the encoder, what the servo
   runs (ms, median and 95th percentile).
 """
@@ -26,16 +28,25 @@ from shapeservo.offline.keypoint_dataset import KeypointDataset
 from shapeservo.offline.material import drift, material_coordinates
 from shapeservo.viz.keypoint_figures import plot_keypoints_on_clouds
 
+COLLAPSE_M = 0.005
+
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
     """(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2 for clouds a (P, 3) and b (Q, 3), in their unit."""
     return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
 
 
+def collapsed(keypoints: np.ndarray, within: float = COLLAPSE_M) -> int:
+    """How many of ``keypoints`` (K, 3) have another keypoint within ``within`` (m)."""
+    gaps = np.linalg.norm(keypoints[:, None] - keypoints[None], axis=-1)
+    np.fill_diagonal(gaps, np.inf)
+    return int(np.sum(gaps.min(axis=1) < within))
+
+
 def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
     """The scores above for detector ``weights`` on every sequence of ``data``."""
     detector = Detector(Path(weights))
-    drifts, chamfers, times = [], [], []
+    drifts, chamfers, times, collapses = [], [], [], []
     for seq in data.sequences:
         material = []
         for points, vertices in zip(seq.points, seq.vertices):
@@ -44,6 +55,7 @@ def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
             times.append((time.perf_counter() - t0) * 1e3)
             keypoints, reconstruction = detector(points)
             chamfers.append(chamfer_distance(reconstruction, points))
+            collapses.append(collapsed(keypoints))
             material.append(material_coordinates(keypoints, vertices, seq.rest_vertices))
         drifts.append(drift(np.asarray(material)))
     per_keypoint = np.mean(drifts, axis=0)
@@ -54,7 +66,7 @@ def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
         "drift_selected_m": float(np.mean(np.asarray(drifts)[:, selected])),
         "drift_selected_max_m": float(np.max(np.asarray(drifts)[:, selected])),
         "drift_per_keypoint_m": per_keypoint.tolist(), "drift_per_sequence_m": np.mean(drifts, axis=1).tolist(),
-        "selected": selected, "chamfer_m": float(np.mean(chamfers)),
+        "selected": selected, "chamfer_m": float(np.mean(chamfers)), "collapsed": float(np.mean(collapses)),
         "inference_ms": float(np.median(times)), "inference_p95_ms": float(np.percentile(times, 95)),
     }
 
