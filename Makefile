@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test fuzz bench bench-000 bench-001 lint clean
+.PHONY: demo test fuzz bench bench-000 bench-001 bench-001-learned lint clean
 comma := ,
 TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
 TASKS_001 := sponge-shape-v0,rope-docking-v0,scarf-dressing-v0
@@ -72,6 +72,31 @@ bench-001: $(STAMP)
 		--feature keypoints-tracked --seeds 0-9 --workers 2 --out results/bench/001-tracked
 	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
 	$(BIN)/python benchmarks/paper001_tracked_table.py results/bench/001-tracked
+
+# 001 IV-A's learned keypoints: per task 600 training clouds (seeds 100-109) and 300 held-out ones
+# (1000-1004), the network trained and scored, then the servo on seeds 0-9; the sponge's ablations
+KP := results/kp
+bench-001-learned: $(STAMP)
+	for t in $(subst $(comma), ,$(TASKS_001)); do \
+		$(BIN)/shapeservo dataset keypoints $$t --out $(KP)/$$t-train --seed 100 && \
+		$(BIN)/shapeservo dataset keypoints $$t --out $(KP)/$$t-test --seed 1000 --clouds 300 --sequences 5 && \
+		$(BIN)/shapeservo train keypoints --data $(KP)/$$t-train --out $(KP)/$$t-wfa && \
+		$(BIN)/shapeservo eval-keypoints --weights $(KP)/$$t-wfa/keypoints.pt --data $(KP)/$$t-test \
+			--out $(KP)/$$t-wfa-eval && \
+		$(BIN)/shapeservo bench --task $$t --models fuzzy --controller ppc --feature keypoints-learned \
+			--set feature.weights=$(KP)/$$t-wfa/keypoints.pt --seeds 0-9 --workers 2 \
+			--out results/bench/001-learned-$$t || exit 1; \
+	done
+	$(BIN)/shapeservo train keypoints --data $(KP)/sponge-shape-v0-train --out $(KP)/sponge-shape-v0-max \
+		--set net.aggregation=max
+	$(BIN)/shapeservo train keypoints --data $(KP)/sponge-shape-v0-train --out $(KP)/sponge-shape-v0-nogeo \
+		--set lambda_geo=0
+	for v in max nogeo; do $(BIN)/shapeservo eval-keypoints --weights $(KP)/sponge-shape-v0-$$v/keypoints.pt \
+		--data $(KP)/sponge-shape-v0-test --out $(KP)/sponge-shape-v0-$$v-eval || exit 1; done
+	$(BIN)/python benchmarks/keypoint_table.py $(foreach v,wfa max nogeo,$(v)=$(KP)/sponge-shape-v0-$(v)-eval:$(KP)/sponge-shape-v0-$(v)) \
+		$(foreach t,rope-docking-v0 scarf-dressing-v0,$(t)=$(KP)/$(t)-wfa-eval:$(KP)/$(t)-wfa)
+	$(BIN)/python benchmarks/keypoint_speed.py --data $(KP)/sponge-shape-v0-test \
+		--weights $(KP)/sponge-shape-v0-wfa/keypoints.pt --out results/bench/keypoint_speed.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -18,6 +18,7 @@ def row(name: str, evaluation: Path, training: Path) -> str:
         name, r["task"], f"{m['epochs_done']}", f"{m['wall_time_s'] / 60:.1f}", f"{m['loss'][-1]:.4f}",
         f"{100 * r['drift_m']:.2f} (max {100 * r['drift_max_m']:.2f})",
         f"{100 * r['drift_selected_m']:.2f} (max {100 * r['drift_selected_max_m']:.2f})",
+        f"{100 * r['goal_shift_selected_m']:.2f} (max {100 * r['goal_shift_selected_max_m']:.2f})",
         f"{r['collapsed']:.1f}", f"{1000 * r['chamfer_m']:.1f}", f"{r['inference_ms']:.1f}",
     ]
     return "| " + " | ".join(cells) + " |"
@@ -28,8 +29,9 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", metavar="NAME=EVAL_DIR:TRAIN_DIR")
     args = parser.parse_args()
     print("| variant | task | epochs | training [min] | final L_all | drift, all K [cm] | drift, the servo's a [cm] "
-          "| keypoints within 5 mm of another | reconstruction Chamfer [mm] | inference [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| start-to-goal shift of the a [cm] | keypoints within 5 mm of another | reconstruction Chamfer [mm] "
+          "| inference [ms] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for item in args.runs:
         name, _, dirs = item.partition("=")
         evaluation, _, training = dirs.partition(":")

@@ -177,6 +177,7 @@ def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path)
     results = evaluate(tmp_path / DETECTOR, dataset)
     assert results["clouds"] == dataset.num_clouds and len(results["drift_per_keypoint_m"]) == NET.num_keypoints
     assert 0 <= results["drift_m"] <= results["drift_max_m"] < 0.2 and results["inference_ms"] > 0
+    assert 0 <= results["goal_shift_selected_m"] <= results["goal_shift_selected_max_m"] < 0.2
     assert 0 < results["chamfer_m"] < 0.2 and 0 <= results["collapsed"] <= NET.num_keypoints
 
 

@@ -6,6 +6,9 @@ pictures; these are the numbers behind them).
   deformed-to-rest map of the object's mesh onto the object at its start); a keypoint's drift is
   its mean distance on the material from its mean material position over the sequence (m).
   ``drift_m`` averages every keypoint and sequence, ``drift_selected_m`` the a the servo uses.
+  What a servo needs most is that a keypoint marks the same material at the start and at the goal:
+  ``goal_shift_selected_m``, the distance on the material between the chosen keypoints at a
+  sequence's first cloud and their mean over its static clouds (at the goal).
 - Reconstruction: the Chamfer distance between the decoder's reconstruction and the input cloud,
   the mean of the two directed mean nearest-neighbour distances (m, world units).
 - Collapse: how many of the K keypoints lie within ``COLLAPSE_M`` of another one (mean over the
@@ -46,7 +49,7 @@ def collapsed(keypoints: np.ndarray, within: float = COLLAPSE_M) -> int:
 def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
     """The scores above for detector ``weights`` on every sequence of ``data``."""
     detector = Detector(Path(weights))
-    drifts, chamfers, times, collapses = [], [], [], []
+    drifts, chamfers, times, collapses, shifts = [], [], [], [], []
     for seq in data.sequences:
         material = []
         for points, vertices in zip(seq.points, seq.vertices):
@@ -58,6 +61,8 @@ def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
             collapses.append(collapsed(keypoints))
             material.append(material_coordinates(keypoints, vertices, seq.rest_vertices))
         drifts.append(drift(np.asarray(material)))
+        at_goal = np.asarray(material)[seq.static].mean(axis=0) if seq.static.any() else material[-1]
+        shifts.append(np.linalg.norm(at_goal - material[0], axis=1))
     per_keypoint = np.mean(drifts, axis=0)
     selected = list(detector.selected) or list(range(len(per_keypoint)))
     return {
@@ -66,6 +71,8 @@ def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
         "drift_selected_m": float(np.mean(np.asarray(drifts)[:, selected])),
         "drift_selected_max_m": float(np.max(np.asarray(drifts)[:, selected])),
         "drift_per_keypoint_m": per_keypoint.tolist(), "drift_per_sequence_m": np.mean(drifts, axis=1).tolist(),
+        "goal_shift_selected_m": float(np.mean(np.asarray(shifts)[:, selected])),
+        "goal_shift_selected_max_m": float(np.max(np.asarray(shifts)[:, selected])),
         "selected": selected, "chamfer_m": float(np.mean(chamfers)), "collapsed": float(np.mean(collapses)),
         "inference_ms": float(np.median(times)), "inference_p95_ms": float(np.percentile(times, 95)),
     }
