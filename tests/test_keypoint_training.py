@@ -17,7 +17,7 @@ from shapeservo.features.keypoint_net import KeypointNetConfig
 from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
 from shapeservo.offline import keypoint_dataset as kd
 from shapeservo.offline.geodesic import anchor_geodesics
-from shapeservo.offline.keypoint_eval import chamfer_distance, collapsed, evaluate
+from shapeservo.offline.keypoint_eval import collapsed, evaluate
 from shapeservo.offline.keypoint_training import (
     CHECKPOINT,
     DETECTOR,
@@ -169,8 +169,6 @@ def test_feature_reads_the_chosen_keypoints_and_refuses_bad_clouds(dataset: kd.K
 
 
 def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
-    # a -> b: 1; b -> a: (1 + 3) / 2
-    assert chamfer_distance(np.zeros((1, 3)), np.array([[0.0, 0, 1], [0, 0, 3]])) == pytest.approx((1 + 2) / 2)
     assert collapsed(np.array([[0.0, 0, 0], [0.004, 0, 0], [0.1, 0, 0]])) == 2
     assert collapsed(np.array([[0.0, 0, 0], [0.006, 0, 0]])) == 0
     train(dataset, tmp_path, small(epochs=1), progress=False)

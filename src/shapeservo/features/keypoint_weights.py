@@ -61,9 +61,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def net_config(state: dict[str, Any], path: Path) -> KeypointNetConfig:
     try:
-        raw = dict(state["net"])
-        return KeypointNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-    except (KeyError, TypeError, ValueError) as exc:
+        return KeypointNetConfig(**dict(state["net"]))
+    except (KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: no valid network config ({type(exc).__name__}: {exc})") from exc
 
 

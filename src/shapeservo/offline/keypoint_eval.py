@@ -24,19 +24,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from shapeservo.distances import chamfer_distance
 from shapeservo.features.keypoints_learned import Detector
 from shapeservo.offline.keypoint_dataset import KeypointDataset
 from shapeservo.offline.material import drift, material_coordinates
 from shapeservo.viz.keypoint_figures import plot_keypoints_on_clouds
 
 COLLAPSE_M = 0.005
-
-
-def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2 for clouds a (P, 3) and b (Q, 3), in their unit."""
-    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
 
 
 def collapsed(keypoints: np.ndarray, within: float = COLLAPSE_M) -> int:

@@ -37,14 +37,7 @@ import torch
 from tqdm import tqdm
 
 from shapeservo.errors import BadInput
-from shapeservo.features.keypoint_net import (
-    KeypointNet,
-    KeypointNetConfig,
-    chamfer_loss,
-    farthest_point_loss,
-    geodesic_loss,
-    level_tensors,
-)
+from shapeservo.features.keypoint_net import KeypointNet, KeypointNetConfig, LossWeights, level_tensors, total_loss
 from shapeservo.features.keypoint_weights import (
     FORMAT,
     FORMAT_VERSION,
@@ -145,18 +138,17 @@ def epoch_batches(sizes: Sequence[int], groups: int, frames: int, seed: int, epo
 
 def batch_loss(net: KeypointNet, clouds: list[list[_Cloud]], batch: list[list[int]],
                cfg: KeypointTrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_all of eq. 13 on one batch and its three parts."""
+    """L_all of eq. 13 on one batch (``keypoint_net.total_loss``) and its parts: loss, sim, far, geo."""
     items = [clouds[g[0]][f] for g in batch for f in g[1:]]
     s, t = len(batch), cfg.frames
-    out = net(torch.stack([c.points for c in items]), level_tensors([c.levels for c in items]))
-    sim = chamfer_loss(out.reconstruction, torch.stack([c.points for c in items]))
-    far = farthest_point_loss(out.keypoints, torch.stack([c.spread for c in items]))
-    weights = out.weights.reshape(s, t, *out.weights.shape[1:])
-    assignment = torch.stack([c.assignment for c in items]).reshape(s, t, -1)
+    points = torch.stack([c.points for c in items])
+    out = net(points, level_tensors([c.levels for c in items]))
     distances = torch.stack([c.distances for c in items])
-    geo = geodesic_loss(weights, assignment, distances.reshape(s, t, *distances.shape[1:]))
-    total = cfg.lambda_sim * sim + cfg.lambda_far * far + cfg.lambda_geo * geo
-    return total, {k: float(v.detach()) for k, v in (("loss", total), ("sim", sim), ("far", far), ("geo", geo))}
+    total, parts = total_loss(out, points, torch.stack([c.spread for c in items]),
+                              torch.stack([c.assignment for c in items]).reshape(s, t, -1),
+                              distances.reshape(s, t, *distances.shape[1:]),
+                              LossWeights(sim=cfg.lambda_sim, far=cfg.lambda_far, geo=cfg.lambda_geo))
+    return total, {"loss": parts["total"], "sim": parts["sim"], "far": parts["far"], "geo": parts["geo"]}
 
 
 def _dataset_id(data: KeypointDataset) -> dict[str, Any]:
