@@ -139,7 +139,9 @@ class Frame:
     rgb: (H, W, 3) uint8 or None. segmentation: (H, W) int32 object labels or None (simulation).
     T_world_cam: (4, 4) pose of the camera (OpenCV axes) in the world. views: the frames other
     cameras captured at the same instant (002's two Ensenso cameras), fused by perception into
-    one cloud; each has its own size, intrinsics and pose, and no views of its own.
+    one cloud; each has its own size, intrinsics and pose, and no views of its own. history: the
+    frames this camera's stream delivered just before this one, newest first (003 III-B averages
+    the last three depth images); each without views or history of its own.
     """
 
     depth: np.ndarray
@@ -149,6 +151,7 @@ class Frame:
     rgb: np.ndarray | None = None
     segmentation: np.ndarray | None = None
     views: tuple[Frame, ...] = ()
+    history: tuple[Frame, ...] = ()
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -162,9 +165,13 @@ class Frame:
             seg = as_array("Frame.segmentation", self.segmentation, (h, w), np.int32)
             object.__setattr__(self, "segmentation", seg)
         views = tuple(self.views)
-        if any(not isinstance(v, Frame) or v.views for v in views):
+        if any(not isinstance(v, Frame) or v.views or v.history for v in views):
             raise BadInput("Frame.views must be Frames without views of their own")
         object.__setattr__(self, "views", views)
+        history = tuple(self.history)
+        if any(not isinstance(f, Frame) or f.views or f.history for f in history):
+            raise BadInput("Frame.history must be Frames without views or history of their own")
+        object.__setattr__(self, "history", history)
 
     @property
     def all_views(self) -> tuple[Frame, ...]:

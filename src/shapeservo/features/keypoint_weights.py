@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from shapeservo.errors import CorruptFile
 from shapeservo.features.keypoint_net import KeypointNet, KeypointNetConfig
+from shapeservo.offline.files import read_torch_file
 
 FORMAT = "shapeservo-keypoint-net"
 FORMAT_VERSION = 1
@@ -44,19 +44,7 @@ class Normalisation:
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint or detector file, checked to be ours; CorruptFile otherwise."""
-    if not path.is_file():
-        raise CorruptFile(f"{path}: no such file")
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a damaged file
-        raise CorruptFile(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CorruptFile(f"{path}: not a shapeservo keypoint network (format "
-                          f"{state.get('format') if isinstance(state, dict) else type(state).__name__!r})")
-    if state.get("format_version") != FORMAT_VERSION:
-        raise CorruptFile(f"{path}: format version {state.get('format_version')}, this shapeservo reads "
-                          f"{FORMAT_VERSION}")
-    return state
+    return read_torch_file(path, FORMAT, FORMAT_VERSION, "keypoint network")
 
 
 def net_config(state: dict[str, Any], path: Path) -> KeypointNetConfig:

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from shapeservo.errors import BadInput, CorruptFile
+
+MANIFEST = "manifest.json"  # the file that describes a dataset folder
 
 
 @contextmanager
@@ -33,3 +38,66 @@ def attr_text(value: Any) -> str | None:
     if isinstance(value, bytes | np.bytes_):
         return value.decode("utf-8", errors="replace")
     return value if isinstance(value, str) else None
+
+
+def write_torch_file(path: Path, fmt: str, version: int, state: dict[str, Any]) -> None:
+    """``state`` saved by ``torch.save`` at ``path`` atomically, tagged with ``fmt`` and ``version``."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save({"format": fmt, "format_version": version, **state}, tmp)
+
+
+def read_torch_file(path: Path, fmt: str, version: int, what: str) -> dict[str, Any]:
+    """A file of ``write_torch_file`` read with ``torch.load(weights_only=True)`` and checked to be
+    ``fmt`` at ``version``; CorruptFile naming ``path`` and ``what`` it should be otherwise."""
+    import torch
+
+    if not path.is_file():
+        raise CorruptFile(f"{path}: no such file")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a damaged file
+        raise CorruptFile(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise CorruptFile(f"{path}: not a shapeservo {what} (format "
+                          f"{state.get('format') if isinstance(state, dict) else type(state).__name__!r})")
+    if state.get("format_version") != version:
+        raise CorruptFile(f"{path}: format version {state.get('format_version')}, this shapeservo reads {version}")
+    return state
+
+
+def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    """``out``/manifest.json, written atomically."""
+    with atomic_path(out / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=2))
+
+
+def read_manifest(out: Path, fmt: str, version: int, what: str) -> dict[str, Any]:
+    """The manifest of dataset folder ``out``; CorruptFile when it is unreadable, not of format
+    ``fmt`` (a ``what``, for the message) or of another version."""
+    path = out / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CorruptFile(f"{path}: cannot read the {what}'s manifest ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        raise CorruptFile(f"{path}: not a shapeservo {what} (format {manifest.get('format')!r}, "
+                          f"expected {fmt!r})" if isinstance(manifest, dict) else f"{path}: not a manifest")
+    if manifest.get("format_version") != version:
+        raise CorruptFile(f"{path}: format version {manifest.get('format_version')}, this shapeservo reads {version}")
+    return manifest
+
+
+def claim(out: Path, manifest: dict[str, Any], same: Sequence[str], what: str) -> dict[str, Any]:
+    """Write ``manifest`` into folder ``out`` (a new dataset), or check that the one there describes
+    the same dataset (equal values of the keys ``same``) and return it: a resumed recording goes on
+    into it. BadInput when it describes another one."""
+    if not (out / MANIFEST).exists():
+        write_manifest(out, manifest)
+        return manifest
+    old = read_manifest(out, manifest["format"], manifest["format_version"], what)
+    if any(old.get(k) != manifest[k] for k in same):
+        raise BadInput(f"{out} holds another {what} ({', '.join(f'{k}={old.get(k)!r}' for k in same)}); "
+                       "record into a new folder")
+    return old

@@ -21,7 +21,6 @@ recording, and a rerun with the same arguments records only the sequences still 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ import shapeservo
 from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.loop import call_stage
-from shapeservo.offline.files import atomic_path, attr_text
+from shapeservo.offline.files import MANIFEST, atomic_path, attr_text, claim, read_manifest, write_manifest
 from shapeservo.offline.geodesic import AnchorGeodesics, anchor_geodesics
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
@@ -43,7 +42,7 @@ from shapeservo.types import check_number
 
 FORMAT = "shapeservo-keypoint-dataset"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
+WHAT = "keypoint dataset"
 STATIC_SETTLE_S = 1.0  # the object settles at the goal before the static clouds are read
 STATIC_INTERVAL_S = 0.1
 
@@ -126,7 +125,8 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
     out = Path(out)
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "task": task_name, "seed": seed,
                 "config": asdict(cfg), "overrides": list(overrides), "shapeservo_version": shapeservo.__version__}
-    _claim(out, manifest)
+    manifest.update({k: v for k, v in claim(out, manifest, ("task", "seed", "config", "overrides"), WHAT).items()
+                     if k == "roi"})
     missing = [j for j in range(cfg.sequences) if not _readable(sequence_path(out, j))]
     total = sum(sum(cfg.split(j)) for j in missing)
     with tqdm(total=total, desc=f"keypoint clouds {task_name}", unit="cloud", disable=not progress) as bar:
@@ -134,27 +134,8 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
             roi = _record_sequence(task_name, out, cfg, j, seed + j, overrides, bar.update)
             if "roi" not in manifest:
                 manifest["roi"] = roi
-                _write_manifest(out, manifest)
+                write_manifest(out, manifest)
     return load(out)
-
-
-def _claim(out: Path, manifest: dict[str, Any]) -> None:
-    """Write the manifest into ``out``, or check that the one there describes the same dataset."""
-    path = out / MANIFEST
-    if path.exists():
-        old = _read_manifest(out)
-        same = ("task", "seed", "config", "overrides")
-        if any(old.get(k) != manifest[k] for k in same):
-            raise BadInput(f"{out} holds another keypoint dataset ({', '.join(f'{k}={old.get(k)!r}' for k in same)}); "
-                           "record into a new folder")
-        manifest.update({k: v for k, v in old.items() if k == "roi"})
-        return
-    _write_manifest(out, manifest)
-
-
-def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
-    with atomic_path(out / MANIFEST) as tmp:
-        tmp.write_text(json.dumps(manifest, indent=2))
 
 
 def _record_sequence(task_name: str, out: Path, cfg: KeypointDatasetConfig, index: int, seed: int,
@@ -219,21 +200,6 @@ def _write_sequence(path: Path, index: int, seed: int, points: np.ndarray, stati
         f.create_dataset("rest_vertices", data=rest)
 
 
-def _read_manifest(out: Path) -> dict[str, Any]:
-    path = out / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise CorruptFile(f"{path}: cannot read the keypoint dataset's manifest ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise CorruptFile(f"{path}: not a shapeservo keypoint dataset (format {manifest.get('format')!r}, "
-                          f"expected {FORMAT!r})" if isinstance(manifest, dict) else f"{path}: not a manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise CorruptFile(f"{path}: format version {manifest.get('format_version')}, this shapeservo reads "
-                          f"{FORMAT_VERSION}")
-    return manifest
-
-
 def _readable(path: Path) -> bool:
     """Whether ``path`` is a whole sequence file (a killed run leaves none half-written, but a
     damaged disk or a foreign file may)."""
@@ -277,7 +243,7 @@ def load(out: str | Path) -> KeypointDataset:
     """The dataset in folder ``out``; CorruptFile naming the file when the manifest or a sequence
     is missing, truncated, foreign or of another version."""
     out = Path(out)
-    manifest = _read_manifest(out)
+    manifest = read_manifest(out, FORMAT, FORMAT_VERSION, WHAT)
     try:
         count = int(manifest["config"]["sequences"])
     except (KeyError, TypeError, ValueError) as exc:

@@ -46,7 +46,7 @@ from shapeservo.features.keypoint_weights import (
     normalisation_of,
 )
 from shapeservo.features.point_hierarchy import Level, farthest_point_sample, hierarchy
-from shapeservo.offline.files import atomic_path
+from shapeservo.offline.files import atomic_path, write_torch_file
 from shapeservo.offline.keypoint_dataset import KeypointDataset
 from shapeservo.types import check_number
 
@@ -241,8 +241,7 @@ def _plain(value: Any) -> Any:
 
 
 def _save(path: Path, state: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, "format_version": FORMAT_VERSION, **state}, tmp)
+    write_torch_file(path, FORMAT, FORMAT_VERSION, state)
 
 
 @torch.no_grad()

@@ -10,7 +10,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput, RenderingUnavailable
 from shapeservo.sim.world import SimWorld
-from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame
+from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame, check_number
 
 # Segmentation labels written into Frame.segmentation: 0 background, OBJECT_LABEL (types.py, the one
 # definition; a task hands it to perception in its ObjectInfo) the manipulated object, 2 the robot.
@@ -21,7 +21,10 @@ _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """A camera at ``position`` looking at ``lookat`` (world, m); ``max_range`` m, farther reads 0."""
+    """A camera at ``position`` looking at ``lookat`` (world, m, or its body's frame when mounted on
+    one); ``max_range`` m, farther reads 0. rgb / segmentation: render those passes too.
+    depth_noise: the standard deviation (m) of seeded Gaussian noise on every returned depth pixel
+    (0: the exact render)."""
 
     width: int = 640
     height: int = 480
@@ -30,12 +33,15 @@ class CameraConfig:
     lookat: tuple[float, float, float] = (0.0, 0.0, 0.62)
     max_range: float = 3.0
     rgb: bool = False
+    segmentation: bool = True
+    depth_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
             raise BadInput(f"camera: image must be at least 8x8, got {self.width}x{self.height}")
         if not 1.0 < self.fovy < 170.0:
             raise BadInput(f"camera.fovy must lie in (1, 170) degrees, got {self.fovy}")
+        check_number("camera.depth_noise", self.depth_noise, at_least=0)
 
 
 def look_at_axes(position: np.ndarray, lookat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,12 +69,14 @@ class SimCamera:
     """Camera protocol: ``capture()`` renders depth (and segmentation, optionally RGB) into a Frame.
 
     Flex pixels are labelled OBJECT_LABEL, geoms of ``robot_bodies`` ROBOT_LABEL, the rest 0.
+    ``seed`` seeds the depth noise (``cfg.depth_noise``).
     """
 
     def __init__(self, world: SimWorld, cfg: CameraConfig, name: str = "rgbd",
-                 robot_bodies: tuple[str, ...] = ()) -> None:
+                 robot_bodies: tuple[str, ...] = (), seed: int = 0) -> None:
         self.world = world
         self.cfg = cfg
+        self._noise = np.random.default_rng(seed)
         m = world.model
         self._cam = m.camera(name).id
         self.intrinsics = CameraIntrinsics.from_fovy(cfg.width, cfg.height, float(m.cam_fovy[self._cam]))
@@ -81,6 +89,11 @@ class SimCamera:
             ) from exc
         robot_ids = {m.body(b).id for b in robot_bodies}
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
+
+    def reseed(self, seed: int | list[int]) -> None:
+        """Restart the depth noise's stream from ``seed`` (a recording that must not depend on
+        what the camera rendered before)."""
+        self._noise = np.random.default_rng(seed)
 
     def pose(self) -> np.ndarray:
         """T_world_cam (4, 4) with OpenCV camera axes."""
@@ -105,10 +118,15 @@ class SimCamera:
         depth = r.render().astype(np.float64)
         r.disable_depth_rendering()
         depth[~(depth < self.cfg.max_range)] = 0.0  # no return beyond the range (and at the far plane)
-        r.enable_segmentation_rendering()
-        r.update_scene(d, camera=self._cam)
-        labels = self._labels(r.render())
-        r.disable_segmentation_rendering()
+        if self.cfg.depth_noise > 0:
+            returned = depth > 0
+            depth[returned] += self._noise.normal(0.0, self.cfg.depth_noise, int(returned.sum()))
+        labels = None
+        if self.cfg.segmentation:
+            r.enable_segmentation_rendering()
+            r.update_scene(d, camera=self._cam)
+            labels = self._labels(r.render())
+            r.disable_segmentation_rendering()
         return Frame(
             depth=depth,
             intrinsics=self.intrinsics,
@@ -143,3 +161,44 @@ class MultiViewCamera:
     def close(self) -> None:
         for camera in self.cameras:
             camera.close()
+
+
+class StreamCamera:
+    """Camera protocol over a SimCamera that streams at ``rate_hz`` of simulated time (003's 30 Hz
+    Azure Kinect beside a 7 Hz controller): while ``streaming``, a pre-step callback renders a frame
+    whenever the clock passes the next frame time and keeps the last ``keep``; ``capture()`` is the
+    newest with the ones before it as its ``history`` (newest first). Not streaming, or before the
+    first frame, or after the clock went back (a reset), it renders now and has no history."""
+
+    def __init__(self, camera: SimCamera, rate_hz: float = 30.0, keep: int = 3) -> None:
+        check_number("stream rate_hz", rate_hz, above=0)
+        check_number("stream keep", keep, integer=True, at_least=1)
+        self.camera, self.world = camera, camera.world
+        self.period, self.keep = 1.0 / rate_hz, keep
+        self.intrinsics = camera.intrinsics
+        self.streaming = False
+        self._frames: list[Frame] = []
+        self.world.pre_step.append(self._tick)
+
+    def _tick(self) -> None:
+        if not self.streaming:
+            return
+        now = self.world.time
+        if self._frames and now < self._frames[0].stamp:  # the clock went back: a reset
+            self._frames.clear()
+        if not self._frames or now >= self._frames[0].stamp + self.period - 1e-9:
+            self._frames = [self.camera.capture(), *self._frames][: self.keep]
+
+    def capture(self) -> Frame:
+        frames = self._frames
+        if not (self.streaming and frames and frames[0].stamp <= self.world.time):
+            return self.camera.capture()
+        return replace(frames[0], history=tuple(frames[1:]))
+
+    def pose(self) -> np.ndarray:
+        return self.camera.pose()
+
+    def close(self) -> None:
+        if self._tick in self.world.pre_step:
+            self.world.pre_step.remove(self._tick)
+        self.camera.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import mujoco
 import numpy as np
 
@@ -17,12 +19,14 @@ _INSTABILITY_WARNINGS = (
 class SimWorld:
     """Owns ``model`` and ``data``; the only place physics is advanced.
 
-    ``pre_step`` callbacks run before every ``mj_step`` (a robot ramps its actuator targets there).
+    ``pre_step`` callbacks run before every ``mj_step``, in order: a kinematic body follows its
+    path there (003's tool and hands), a camera stream renders its frames at its own rate.
     """
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
+        self.pre_step: list[Callable[[], None]] = []
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         mujoco.mj_forward(self.model, self.data)
 
@@ -57,6 +61,8 @@ class SimWorld:
         for _ in range(n):
             if dctrl is not None:
                 d.ctrl += dctrl
+            for callback in self.pre_step:
+                callback()
             mujoco.mj_step(m, d)
             if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
                 raise SimulationDiverged(f"non-finite state at t={d.time:.3f} s")
