@@ -261,3 +261,61 @@ def test_stop_and_close_are_idempotent_and_disarm_the_watchdog():
 def test_watchdog_timeout_must_be_positive(watchdog_s):
     with pytest.raises(BadInput, match="watchdog_s"):
         Safety(FakeRobot(), watchdog_s=watchdog_s)
+
+
+# 003 III-D: the estimate behind a command may be at most 1.5 control periods old at 7 Hz
+AGE_LIMIT = 1.5 / 7
+SMALL = np.array([0.01, -0.02, 0.0, 0.0, 0.01, 0.0])  # inside every limit of SPACE_SEP from FakeRobot's q
+
+
+def test_a_fresh_estimate_passes_the_command_unchanged():
+    robot = FakeRobot()  # robot clock 1.5 s
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    np.testing.assert_array_equal(safety.apply(SMALL, 0.1, estimate_stamp=1.4), SMALL)  # 0.1 s old
+    np.testing.assert_array_equal(robot.sent, [SMALL])
+    assert robot.stops == 0 and safety.events == []
+
+
+@pytest.mark.parametrize("stamp, age", [(1.2, 0.3), (1.8, -0.3)])  # 0.3 s old; 0.3 s ahead of the robot's clock
+def test_a_stale_estimate_sends_the_hold_stops_and_records_one_event(stamp, age):
+    robot = FakeRobot()
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    np.testing.assert_array_equal(safety.apply(SMALL, 0.1, estimate_stamp=stamp), np.zeros(6))
+    np.testing.assert_array_equal(robot.sent, [np.zeros(6)])
+    assert robot.stops == 1
+    [event] = safety.events
+    assert (event.kind, event.time) == ("stale_estimate", 1.5)
+    assert f"is {age:.6g} s old" in event.detail and f"limit {AGE_LIMIT} s" in event.detail
+    np.testing.assert_array_equal(safety.apply(SMALL, 0.1, estimate_stamp=1.45), SMALL)  # a fresh one moves again
+    assert robot.stops == 1
+
+
+def test_no_estimate_stamp_or_no_limit_never_trips_the_check():
+    robot = FakeRobot()
+    np.testing.assert_array_equal(Safety(robot, max_estimate_age_s=AGE_LIMIT).apply(SMALL, 0.1), SMALL)
+    unchecked = Safety(robot)
+    np.testing.assert_array_equal(unchecked.apply(SMALL, 0.1, estimate_stamp=-100.0), SMALL)
+    assert robot.stops == 0 and unchecked.events == []
+
+
+def test_an_estimate_stamp_that_is_not_a_time_is_stale():
+    robot = FakeRobot()
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    np.testing.assert_array_equal(safety.apply(SMALL, 0.1, estimate_stamp=np.nan), np.zeros(6))
+    assert robot.stops == 1 and [e.kind for e in safety.events] == ["stale_estimate"]
+
+
+def test_a_stale_estimate_holds_a_hands_force_setpoints():
+    space = CommandSpace("force", ("x", "f"), np.array([0.1, 5.0]), np.array([-1.0, 0.0]), np.array([1.0, 10.0]),
+                         force_axes=(1,))
+    robot = FakeRobot(q=(0.2, 3.0), q_target=np.array([0.2, 4.0]))
+    robot.command_space = space
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    np.testing.assert_array_equal(safety.apply([0.05, 6.0], 0.1, estimate_stamp=1.0), [0.0, 4.0])
+    assert robot.stops == 1 and [e.kind for e in safety.events] == ["stale_estimate"]
+
+
+@pytest.mark.parametrize("age", [0.0, -1.0, np.nan, np.inf])
+def test_estimate_age_limit_must_be_positive(age):
+    with pytest.raises(BadInput, match="max_estimate_age_s"):
+        Safety(FakeRobot(), max_estimate_age_s=age)

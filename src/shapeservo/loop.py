@@ -80,7 +80,9 @@ class LoopConfig:
     consecutive good frames (RMS per point) is treated as a slipped grasp for that tick: zero
     command, no model update; None disables it (features in other units are not checked).
     watchdog_s: during the servo, Safety stops the robot when no command came for that long (wall
-    clock); None disables it.
+    clock); None disables it. max_estimate_age_periods: the servo's stale-estimate limit in control
+    periods (003 III-D: 1.5); Safety stops the robot when the estimate behind a command is older
+    (robot clock minus the stamp of the frame it was computed from); None disables it.
     """
 
     rate_hz: float = 10.0
@@ -95,6 +97,7 @@ class LoopConfig:
     stop_on_success: bool = True
     min_time_s: float = 10.0
     watchdog_s: float | None = 5.0
+    max_estimate_age_periods: float | None = None
     seed: int = 0
     progress: bool = False
 
@@ -108,7 +111,7 @@ class LoopConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise BadInput(f"loop.{name} must be a number >= 0, got {value}")
-        for name in ("max_feature_jump_m", "watchdog_s"):
+        for name in ("max_feature_jump_m", "watchdog_s", "max_estimate_age_periods"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
                 raise BadInput(f"loop.{name} must be positive or null, got {value}")
@@ -487,12 +490,13 @@ class Episode:
         observer = self.observer
         return None if observer is None else lambda frame, refused: observer.frame(role, frame, q, clock, refused)
 
-    def read(self, state: RobotState | None = None, role: str = "servo") -> np.ndarray:
-        """One feature reading from a fresh frame (BadInput on a bad or stale one); ``state``: the
-        robot's, when the caller has just read it."""
+    def read(self, state: RobotState | None = None, role: str = "servo") -> tuple[np.ndarray, float]:
+        """One feature reading s (m,) from a fresh frame (BadInput on a bad or stale one) and that
+        frame's stamp (robot clock, s); ``state``: the robot's, when the caller has just read it."""
         state = self.state() if state is None else state
-        return observe(self.task, self.perception, self.feature, self.timer, self.gate, state.stamp, self.tracker,
-                       self.seen(role, state.q, state.stamp))[0]
+        s, percept = observe(self.task, self.perception, self.feature, self.timer, self.gate, state.stamp,
+                             self.tracker, self.seen(role, state.q, state.stamp))
+        return s, percept.frame.stamp
 
     def settled(self, phase: str, read: Callable[[], R]) -> R:
         """``read()`` during setup: a bad frame is an event, then the robot holds one tick and the
@@ -506,7 +510,7 @@ class Episode:
                     call_stage("robot", hold, self.robot, self.dt, self.dt)
         raise BadFrames(f"{self.cfg.max_bad_frames} consecutive bad frames during {phase}")
 
-    def read_settled(self, phase: str) -> np.ndarray:
+    def read_settled(self, phase: str) -> tuple[np.ndarray, float]:
         return self.settled(phase, lambda: self.read(role=phase))
 
     def explore(self, rng: np.random.Generator) -> tuple[list[Percept], list[np.ndarray]]:
@@ -641,13 +645,15 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         info["explore_samples"] = len(batch.ds) if cfg.explore_samples else 0
         info["explore_time_s"] = ep.state().stamp - t_explore
         phase = "servo"
-        s0 = ep.read_settled(SERVO_START)
+        s0, stamp0 = ep.read_settled(SERVO_START)
         ep.t0 = ep.state().stamp
         call_stage("control", controller.reset, s0, s_goal, 0.0)
         robot.watchdog_s = cfg.watchdog_s
+        periods = cfg.max_estimate_age_periods
+        robot.max_estimate_age_s = None if periods is None else periods / cfg.rate_hz
         if faults is not None:
             faults.arm(ep.t0)
-        _servo(ep, s_goal, success, s0)
+        _servo(ep, s_goal, success, (s0, stamp0))
         if success.success_time is not None and hasattr(task, "after_success"):
             phase = "after success"  # a task's last act once its shape is reached (001's scarf descends)
             info["after_success"] = call_stage("task", task.after_success, robot)
@@ -673,15 +679,17 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     return ep.recorder.log(s_goal, ep.servo_events(), failure, info)
 
 
-def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndarray) -> None:
+def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tuple[np.ndarray, float]) -> None:
     """The servo ticks until success has held past ``min_time_s`` or the task's time limit (robot
-    clock). The first tick uses ``s0``, read at the same instant for the controller's reset."""
+    clock). The first tick uses ``first``, s0 (m,) and its frame's stamp, read at the same instant
+    for the controller's reset. Each command goes to Safety with the stamp of the frame it was
+    computed from (its stale-estimate check); a tick without a good frame holds, with no stamp."""
     cfg, robot, task = ep.cfg, ep.robot, ep.task
     point_dim = ep.recorder.point_dim
     # a set of points (a cloud) has no per-point motion to check
     jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" and ep.recorder.ordered else None
     s_prev = q_prev = None
-    pending: np.ndarray | None = s0
+    pending: tuple[np.ndarray, float] | None = first
     bad_run = 0
     n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz - 1e-9))
     for _ in tqdm(range(n_ticks), desc="servo", unit="tick", disable=not cfg.progress, leave=False):
@@ -695,8 +703,9 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
         gt, gt_axis = ground_truth_error(task)
         ep.last_target = state.q_target
         u = robot.command_space.hold(state.q_target)  # a skipped tick holds still (and a hand's forces)
+        stamp: float | None = None  # of the frame u is computed from; a bad frame's hold needs none
         try:
-            s = ep.read(state) if pending is None else pending
+            s, stamp = ep.read(state) if pending is None else pending
             pending = None
             bad_run = 0
         except BadInput as exc:
@@ -715,7 +724,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, s0: np.ndar
                 u = ep.command(s, q, s_prev, q_prev, t)
             s_prev, q_prev = s, q
         tp = time.perf_counter()
-        sent = call_stage("robot", robot.apply, u, ep.dt)
+        sent = call_stage("robot", robot.apply, u, ep.dt, stamp)
         ep.timer["physics"] = (time.perf_counter() - tp) * 1e3
         if ep.observer is not None:
             ep.observer.tick(state.stamp, q, sent)

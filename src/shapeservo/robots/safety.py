@@ -1,5 +1,5 @@
 """Safety: wraps any Robot; velocity saturation, a workspace box, a gripper separation limit,
-a watchdog, and a zero command (and a stop) on bad input.
+a watchdog, a stale-estimate stop, and a zero command (and a stop) on bad input.
 
 The command actually sent satisfies |u_i| <= velocity_limit_i, keeps p + u dt inside
 [position_lower, position_upper] (p: the actuator target q_target when the robot reports it, else
@@ -8,7 +8,9 @@ the measured q) and keeps the distance between the two stacked points of p + u d
 move back. A force axis (a hand's fingertip force setpoint, CommandSpace.force_axes) is never sent
 beyond its force limit [position_lower, position_upper] and moves at most velocity_limit N/s.
 Any command that is not n finite numbers becomes zero (on force axes: the setpoints held) and an
-event; so does a non-finite robot state, after which the robot is also stopped.
+event; so does a non-finite robot state, after which the robot is also stopped. A command computed
+from an estimate older than ``max_estimate_age_s`` on the robot's clock (003 III-D: 1.5 control
+periods) is not obeyed either: the hold command is sent, the robot stopped, and an event recorded.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from shapeservo.types import CommandSpace, RobotState, as_array
 
 BAD_COMMAND = "non_finite_or_bad_shape"
 BAD_STATE = "non_finite_state"
+STALE_ESTIMATE = "stale_estimate"
 # rounding allowed on the separation limit, relative to it (1e-12 m on a 1 m limit)
 SEPARATION_RTOL = 1e-12
 # rounding allowed on the velocity limit before a clip counts as an event (the clip itself is exact)
@@ -177,15 +180,21 @@ class Safety:
     the watchdog never stops the robot in the middle of an ``apply`` or ``state``; reads that
     bypass Safety (camera, ground truth) are not serialised with it. ``with Safety(robot) as safe:
     ...`` closes (stops) on exit.
+    max_estimate_age_s: when set, an ``apply`` whose ``estimate_stamp`` lies more than this before
+    (or after) the robot's clock sends the hold command instead of ``u``, stops the robot and records
+    "stale_estimate" (003 III-D: the robot stops on an estimate older than 1.5 control periods); it
+    may be set later too (the loop sets it for the servo phase).
     events: what Safety changed or did, in order.
     """
 
     def __init__(self, robot: Robot, watchdog_s: float | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        if watchdog_s is not None and not (np.isfinite(watchdog_s) and watchdog_s > 0):
-            raise BadInput(f"Safety.watchdog_s must be a positive number of seconds or None, got {watchdog_s}")
+                 clock: Callable[[], float] = time.monotonic, max_estimate_age_s: float | None = None) -> None:
+        for name, value in (("watchdog_s", watchdog_s), ("max_estimate_age_s", max_estimate_age_s)):
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise BadInput(f"Safety.{name} must be a positive number of seconds or None, got {value}")
         self.robot = robot
         self.watchdog_s = watchdog_s
+        self.max_estimate_age_s = max_estimate_age_s
         self.clock = clock
         self.events: list[SafetyEvent] = []
         self._cond = threading.Condition()
@@ -201,23 +210,31 @@ class Safety:
         with self._cond:
             return self.robot.state()
 
-    def apply(self, u: Any, dt: float) -> np.ndarray:
+    def apply(self, u: Any, dt: float, estimate_stamp: float | None = None) -> np.ndarray:
         """Send the safe version of ``u`` for ``dt`` s; returns what was sent (n,).
 
-        A non-finite robot state sends nothing and stops the robot. Raises BadInput for a
-        non-positive or non-finite ``dt``.
+        estimate_stamp: the time (robot clock, s) of the estimate ``u`` was computed from; with
+        ``max_estimate_age_s`` set, a stale one sends the hold command and stops the robot. None:
+        not checked. A non-finite robot state sends nothing and stops the robot. Raises BadInput
+        for a non-positive or non-finite ``dt``.
         """
         with self._cond:
             state = self.robot.state()
+            stale = self._stale(state.stamp, estimate_stamp)
+            if stale is not None:  # nothing computed from it moves the robot: hold as for a bad command
+                u = self.command_space.hold(state.q if state.q_target is None else state.q_target)
             sent, notes = safe_command(u, state.q, dt, self.command_space, q_target=state.q_target)
             for kind in notes:
                 detail = (f"q {_describe(state.q)}, q_target {_describe(state.q_target)}" if kind == BAD_STATE
                           else f"requested {_describe(u)}, sent {_describe(sent)}")
                 self.events.append(SafetyEvent(state.stamp, kind, detail))
-            if BAD_STATE in notes:  # no step from a state that is not finite (it would diverge first)
+            if stale is not None:
+                self.events.append(SafetyEvent(state.stamp, STALE_ESTIMATE, stale))
+            if BAD_STATE not in notes:  # no step from a state that is not finite (it would diverge first)
+                self.robot.apply(sent, dt)
+            if BAD_STATE in notes or stale is not None:
                 self._stop_locked()
             else:
-                self.robot.apply(sent, dt)
                 self._arm(state.stamp)
         return sent
 
@@ -240,6 +257,18 @@ class Safety:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+    def _stale(self, now: float, estimate_stamp: float | None) -> str | None:
+        """The event detail when an estimate stamped ``estimate_stamp`` is stale at robot time
+        ``now`` (off by more than max_estimate_age_s either way, or not a time); None when fresh
+        or unchecked."""
+        limit = self.max_estimate_age_s
+        if limit is None or estimate_stamp is None:
+            return None
+        age = now - estimate_stamp
+        if abs(age) <= limit:
+            return None
+        return f"estimate from robot time {estimate_stamp} is {age:.6g} s old at {now} (limit {limit} s); held, stopped"
 
     def _stop_locked(self) -> None:
         self._last_apply = None
