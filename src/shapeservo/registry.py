@@ -113,6 +113,11 @@ def _register_builtins() -> None:
         "a plastic dough disc, a three-finger hand presses one indentation unlike every taught one (002 IV-A)",
     )
     TASKS.register(
+        "ply-comanip-v0",
+        "shapeservo.tasks.ply_comanip:PlyComanipTask",
+        "a human's hands and the robot's tool carry a ply; keep it at rest from a tool camera's depth (003)",
+    )
+    TASKS.register(
         "lab-v0",
         "shapeservo.tasks.lab:LabTask",
         "real devices from a lab file: a RealSense or a ROS bag, a UR arm over ur_rtde (docs/hardware.md)",
@@ -163,6 +168,16 @@ def _register_builtins() -> None:
         "a = 4 keypoints of 001's self-supervised network (train with shapeservo train keypoints)",
     )
     FEATURES.register(
+        "depth-cnn",
+        "shapeservo.features.depth_cnn:DepthCnnFeature",
+        "the human-robot displacement from the frame's ply depth, by a CNN ensemble (003 III-B, III-C)",
+    )
+    FEATURES.register(
+        "oracle-displacement",
+        "shapeservo.features.oracle_displacement:OracleDisplacementFeature",
+        "ORACLE: ply-comanip-v0's true human-robot displacement, to judge the twist servo alone (003)",
+    )
+    FEATURES.register(
         "cloud",
         "shapeservo.features.cloud_points:CloudPointsFeature",
         "the cloud itself: a farthest-point subset, an unordered set (002's teach-and-transfer)",
@@ -208,6 +223,11 @@ def _register_builtins() -> None:
         "online neural-network Jacobian estimator [s; q] -> J, trained on |ds - J du|^2 (001's ENN baseline); "
         "needs shapeservo[learn]",
     )
+    MODELS.register(
+        "none",
+        "shapeservo.models.no_model:NoModel",
+        "no deformation model, for a controller that needs none (twist-servo, 003 III-D)",
+    )
     CONTROLLERS.register(
         "ppc",
         "shapeservo.control.ppc:PrescribedPerformance",
@@ -222,6 +242,11 @@ def _register_builtins() -> None:
         "gain-servo",
         "shapeservo.control.gain_servo:GainServo",
         "u = -lambda J^+ (s - s*), damped pseudo-inverse, saturated (000 III)",
+    )
+    CONTROLLERS.register(
+        "twist-servo",
+        "shapeservo.control.twist_servo:TwistServo",
+        "tool twist u = gain (d - d_ref), each axis clipped to max_speed (5 cm/s); needs no model (003 III-D)",
     )
 
 

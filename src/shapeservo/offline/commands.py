@@ -32,6 +32,24 @@ def collect(task: str, frames: int, out: Path, seed: int, feature: str | None, o
     click.echo(f"{out}: {len(data.t)} frames of {data.task} ({data.feature}), {len(data.du)} velocity pairs")
 
 
+@dataset.command("ply")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="the folder to record into (a rerun there records only what is missing)")
+@click.option("--fraction", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True, max=1),
+              help="the share of each placement's grid displacements to record (seeded)")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1), help="worker processes")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="override a field of ply-comanip-v0's config, e.g. camera.depth_noise=0.003")
+def ply(out: Path, fraction: float, workers: int, seed: int, overrides: tuple[str, ...]) -> None:
+    """Record 003 III-A's ply dataset: every grid displacement of every hand placement, two images each."""
+    from shapeservo.offline.ply_dataset import PlyDatasetConfig, record
+
+    data = record(out, PlyDatasetConfig(fraction=fraction), seed=seed, overrides=overrides, workers=workers)
+    click.echo(f"{out}: {len(data)} images of {data.size}x{data.size} over {len(set(data.groups().tolist()))} "
+               "displacements")
+
+
 @click.command("eval-models")
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -109,6 +127,47 @@ def train_keypoints(data: Path, out: Path, epochs: int | None, seed: int, resume
     metrics = run_training(load(data), out, cfg, resume=resume)
     click.echo(f"{out}: {metrics['epochs_done']} epochs, loss {metrics['loss'][-1]:.4g}, "
                f"{metrics['wall_time_s']:.0f} s")
+
+
+@train.command("ply")
+@click.option("--data", required=True, type=click.Path(file_okay=False, exists=True, path_type=Path),
+              help="a folder recorded by shapeservo dataset ply")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="folder for the checkpoints, ensemble.pt, metrics.json, loss.png and the Optuna study")
+@click.option("--epochs", default=None, type=click.IntRange(min=1), help="most epochs per net [default: 30]")
+@click.option("--resume", is_flag=True, help="go on from the folder's last checkpoints")
+@click.option("--tune/--no-tune", "tune_nets", default=True, show_default=True,
+              help="search each net's lr, batch, dropout and weight decay with Optuna first (003 III-C); a "
+                   "killed search resumes from OUT/optuna.db")
+@click.option("--trials", default=None, type=click.IntRange(min=1),
+              help="Optuna trials per net [default: 4, or 50 with --paper-budget]")
+@click.option("--paper-budget", is_flag=True,
+              help="tune on all training positions, 30 epochs per fold, 50 trials (days on a CPU) instead of "
+                   "3 epochs on 1000 samples")
+@click.option("--reference", is_flag=True,
+              help="also train the paper code's net as a reference row (minutes per epoch on a CPU)")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="override a training field, e.g. patience=5 or reference_epochs=10")
+def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets: bool, trials: int | None,
+              paper_budget: bool, reference: bool, seed: int, overrides: tuple[str, ...]) -> None:
+    """Train 003 III-C's ensemble of three depth CNNs (ply displacement) on a recorded ply dataset and
+    score it on held-out grid positions."""
+    from shapeservo.config import from_dict, parse_overrides
+    from shapeservo.offline.ply_dataset import load
+    from shapeservo.offline.ply_training import PAPER_BUDGET, PlyTrainConfig, train_ensemble, tune
+
+    fields = parse_overrides(overrides) | {"seed": seed} | ({"epochs": epochs} if epochs else {})
+    cfg = from_dict(PlyTrainConfig, fields, path="train")
+    samples = load(data)
+    budget = (dict(PAPER_BUDGET) if paper_budget else {}) | ({"trials": trials} if trials else {})
+    members = ("a", "b", "c")
+    params = {m: tune(samples, out, m, seed=seed, cfg=cfg, **budget) for m in members} if tune_nets else {}
+    metrics = train_ensemble(samples, out, cfg, resume=resume, members=members, reference=reference, params=params)
+    test = metrics["test"]
+    rows = [f"{name} {100 * test[name]['mean_error_m']:.2f} cm" for name in (*members, "ensemble", "reference")
+            if name in test]
+    click.echo(f"{out}: mean displacement error on {test['positions']} held-out positions: {', '.join(rows)}")
 
 
 @click.command("eval-keypoints")

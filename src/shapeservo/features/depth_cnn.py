@@ -1,0 +1,87 @@
+"""depth-cnn: 003's displacement estimate as a feature: the frame's ply depth, preprocessed and
+averaged over the camera's last three frames (003 III-B), through the CNN ensemble (003 III-C):
+s = d_est (3,), the human-robot displacement in m (tool axes).
+
+The ensemble comes from ``weights`` (``--set feature.weights=PATH`` to an ``ensemble.pt`` that
+``shapeservo train ply`` wrote); the preprocessing is the one its dataset was recorded with (in the
+file's meta), so live images match the training images. It reads only the Frame, never ground truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shapeservo.errors import BadInput, CorruptFile, NotFitted
+from shapeservo.features.ply_cnn import PlyEnsemble, load_ensemble
+from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
+from shapeservo.types import ObjectInfo, Percept
+
+
+@dataclass(frozen=True)
+class DepthCnnConfig:
+    """weights: a trained ensemble file ("" until one is given)."""
+
+    weights: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.weights, str):
+            raise BadInput(f"depth-cnn.weights must be a file path, got {self.weights!r}")
+
+
+def preprocessing_of(ensemble: PlyEnsemble, path: Path) -> PlyPreprocessConfig:
+    """The preprocessing the ensemble's training images had (its meta holds the dataset's manifest)."""
+    try:
+        return PlyPreprocessConfig.from_dict(ensemble.meta["config"]["preprocess"])
+    except (KeyError, TypeError, BadInput) as exc:
+        raise CorruptFile(f"{path}: the ensemble names no preprocessing of its dataset ({exc})") from exc
+
+
+class DepthCnnFeature:
+    """Feature protocol: s = d_est (3,) m from ``percept.frame``. NotFitted without weights."""
+
+    config_class = DepthCnnConfig
+    dim = 3
+    point_dim = 3
+    unit = "m"
+    learned = False  # trained offline; nothing to fit on an exploration
+
+    def __init__(self, cfg: DepthCnnConfig | None = None) -> None:
+        self.cfg = cfg or DepthCnnConfig()
+        self._stages: tuple[PlyPreprocessor, PlyEnsemble] | None = None
+        if self.cfg.weights:
+            path = Path(self.cfg.weights)
+            ensemble = load_ensemble(path)
+            preprocess = PlyPreprocessor(preprocessing_of(ensemble, path))
+            if preprocess.cfg.size != ensemble.size:
+                raise CorruptFile(f"{path}: the nets read {ensemble.size}-pixel images, the preprocessing "
+                                  f"gives {preprocess.cfg.size}")
+            self._stages = (preprocess, ensemble)
+
+    def _fitted(self) -> tuple[PlyPreprocessor, PlyEnsemble]:
+        if self._stages is None:
+            raise NotFitted("depth-cnn has no ensemble: train one with `shapeservo train ply`, then "
+                            "--set feature.weights=PATH/ensemble.pt")
+        return self._stages
+
+    def reset(self, info: ObjectInfo) -> None:
+        """Nothing to forget: the average is over the frame's own history."""
+
+    def fit(self, percepts: Sequence[Percept]) -> None:
+        """Nothing to fit online (003 trains offline)."""
+
+    def image(self, percept: Percept) -> np.ndarray:
+        """(S, S) float32 the averaged, preprocessed depth the nets read."""
+        preprocess, _ = self._fitted()
+        if not isinstance(percept, Percept) or percept.frame is None:
+            raise BadInput("depth-cnn reads the frame of a Percept, got "
+                           f"{'no frame' if isinstance(percept, Percept) else type(percept).__name__}")
+        return preprocess(percept.frame)
+
+    def __call__(self, percept: Percept) -> np.ndarray:
+        """(3,) d_est (m)."""
+        image = self.image(percept)
+        return self._fitted()[1].predict(image[None])[0]
