@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test fuzz bench bench-000 bench-001 bench-001-learned lint clean
+.PHONY: demo test fuzz bench bench-000 bench-001 bench-001-learned bench-003 lint clean
 comma := ,
 TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
 TASKS_001 := sponge-shape-v0,rope-docking-v0,scarf-dressing-v0
@@ -97,6 +97,20 @@ bench-001-learned: $(STAMP)
 		$(foreach t,rope-docking-v0 scarf-dressing-v0,$(t)=$(KP)/$(t)-wfa-eval:$(KP)/$(t)-wfa)
 	$(BIN)/python benchmarks/keypoint_speed.py --data $(KP)/sponge-shape-v0-test \
 		--weights $(KP)/sponge-shape-v0-wfa/keypoints.pt --out results/bench/keypoint_speed.json
+
+# paper 003 on ply-comanip-v0: the dataset (18 min with 2 workers), the ensemble tuned and trained with the
+# reference net (about 1 h), the per-frame latency, the step responses and manual guidance (docs/benchmarks.md)
+PLY := results/ply
+bench-003: $(STAMP)
+	$(BIN)/shapeservo dataset ply --out $(PLY)/data --workers 2
+	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/net --reference
+	mkdir -p results/bench
+	$(BIN)/shapeservo perf --task ply-comanip-v0 --set feature.weights=$(PLY)/net/ensemble.pt \
+		> results/bench/003-perf.json
+	$(BIN)/python benchmarks/ply_experiments.py --weights $(PLY)/net/ensemble.pt --seeds 0-2 \
+		--out results/bench/003-experiments
+	$(BIN)/python benchmarks/ply_experiments.py --feature oracle-displacement --seeds 0 \
+		--out results/bench/003-experiments-oracle
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
