@@ -43,18 +43,20 @@ GUIDANCE = (("x", 0.12), ("z", -0.10), ("y", 0.10), ("x", -0.20))
 
 @dataclass
 class TruthObserver:
-    """Loop observer: at every servo frame, the true displacement and the hands' midpoint (m)."""
+    """Loop observer: at every servo frame, by the robot's clock, the true displacement and the
+    hands' midpoint (m) (a retried frame at the same clock replaces the first)."""
 
     task: Any
-    clock: list[float] = field(default_factory=list)
-    d_true: list[np.ndarray] = field(default_factory=list)
-    hands: list[np.ndarray] = field(default_factory=list)
+    seen: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def frame(self, role: str, frame: Frame, q: np.ndarray, clock: float, refused: str | None) -> None:
         if role.startswith("servo"):
-            self.clock.append(clock)
-            self.d_true.append(self.task.displacement())
-            self.hands.append(self.task.hands.midpoint())
+            self.seen[round(clock, 9)] = (self.task.displacement(), self.task.hands.midpoint())
+
+    def at(self, clocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) d and (T, 3) the hands' midpoint at each of ``clocks`` (T,) (robot clock, s)."""
+        rows = [self.seen[round(float(c), 9)] for c in clocks]
+        return np.array([r[0] for r in rows]).reshape(-1, 3), np.array([r[1] for r in rows]).reshape(-1, 3)
 
     def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None:
         """Nothing: the frames carry what this observer records."""
@@ -73,10 +75,11 @@ def run(name: str, seed: int, feature: str, weights: Path | None, overrides: tup
     finally:
         task.close()
     metrics = episode_metrics(log, 1 / resolved.configs["loop"].rate_hz, resolved.configs["metrics"])
-    t0 = observer.clock[0] if observer.clock else 0.0
-    n = min(len(log.t), len(observer.d_true))
-    t, d_est, u, q = log.t[:n], log.s[:n], log.u[:n], log.q[:n]
-    d_true, hands = np.array(observer.d_true[:n]), np.array(observer.hands[:n])
+    t0 = min(observer.seen, default=0.0)  # the servo's start on the robot's clock
+    good = np.all(np.isfinite(log.s), axis=1)  # ticks with a reading (a bad frame's row is NaN)
+    t, d_est, u, q = log.t[good], log.s[good], log.u[good], log.q[good]
+    d_true, hands = observer.at(t + t0)
+    n = len(t)
     d_ref = log.s_goal
     error = np.linalg.norm(d_true - d_ref, axis=1)
     estimate = np.linalg.norm(d_est - d_true, axis=1)
@@ -88,7 +91,7 @@ def run(name: str, seed: int, feature: str, weights: Path | None, overrides: tup
               "estimation_error_mean_m": float(np.nanmean(estimate)) if n else None,
               "estimation_error_max_m": float(np.nanmax(estimate)) if n else None,
               "ticks": n, "latency_ms": metrics["latency_ms"]}
-    if spans:
+    if n and spans:  # without a reading (the failure says why) there is nothing to score or plot
         moving = np.zeros(n, bool)
         for start, end in spans:
             moving |= (t + t0 >= start) & (t + t0 <= end)
@@ -96,12 +99,11 @@ def run(name: str, seed: int, feature: str, weights: Path | None, overrides: tup
                       tracking_error_moving_mean_m=float(error[moving].mean()) if moving.any() else None,
                       tracking_error_still_mean_m=float(error[~moving].mean()) if (~moving).any() else None)
         plot_guidance(t, q, hands - d_ref, [(a - t0, b - t0) for a, b in spans], folder / "guidance.png", title)
-    else:
+    elif n:
         settled = error <= 0.01
-        inside = np.flatnonzero(~settled)
-        result["settled_within_1cm"] = bool(n and settled[-1])
-        result["settling_time_s"] = (float(t[inside[-1] + 1]) if len(inside) and inside[-1] + 1 < n
-                                     else (0.0 if not len(inside) else None))
+        outside = np.flatnonzero(~settled)
+        result["settled_within_1cm"] = bool(settled[-1])
+        result["settling_time_s"] = (None if not settled[-1] else float(t[outside[-1] + 1]) if len(outside) else 0.0)
         plot_step_response(t, d_est, d_true, d_ref, u, folder / "step.png", title)
     np.savez_compressed(folder / "trajectory.npz", t=t, d_est=d_est, d_true=d_true, hands=hands, q=q, u=u)
     (folder / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -116,6 +118,8 @@ def main() -> None:
     parser.add_argument("--placement", type=int, default=4, help="the hands' placement (0..8)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
+    if args.feature == "depth-cnn" and args.weights is None:
+        parser.error("depth-cnn needs --weights (an ensemble.pt of `shapeservo train ply`)")
     runs = [(name, (f"start=[{','.join(map(str, d))}]", "success.max_time_s=30", "loop.stop_on_success=false"))
             for name, d in STEPS.items()]
     moves = ",".join(f"[{axis},{length}]" for axis, length in GUIDANCE)
@@ -129,6 +133,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     for r in results:
+        if not r["ticks"]:
+            print(f"{r['name']:12s} seed {r['seed']}: no servo tick ({r['failure']})")
+            continue
         extra = (f"tracking mean {r['tracking_error_mean_m'] * 1e3:.1f} mm max {r['tracking_error_max_m'] * 1e3:.1f} mm"
                  if "tracking_error_mean_m" in r else f"settled {r['settled_within_1cm']} at {r['settling_time_s']}")
         print(f"{r['name']:12s} seed {r['seed']}: final |d - d_ref| {r['final_error_m'] * 1e3:.1f} mm, "

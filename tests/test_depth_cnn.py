@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from shapeservo.builder import Method, build, resolve
-from shapeservo.errors import CorruptFile, NotFitted
+from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.depth_cnn import DepthCnnConfig, DepthCnnFeature
 from shapeservo.features.ply_cnn import VARIANTS, PlyEnsemble, Scaling, build_net, save_ensemble
 from shapeservo.loop import run_episode
@@ -58,9 +58,24 @@ def test_depth_cnn_reads_the_frame_through_the_recorded_preprocessing(tmp_path: 
     feature = DepthCnnFeature(DepthCnnConfig(weights=str(tmp_path / "e.pt")))
     percept = ply_percept((0.5, 0.7, 2.0))
     np.testing.assert_allclose(feature(percept), [0.01, 0.6, -0.02], atol=1e-6)
-    image = feature.image(percept)  # the crop is the ply: the mean of the newest two frames
-    np.testing.assert_allclose(image, PlyPreprocessor(preprocess)(percept.frame))
-    np.testing.assert_allclose(image[10:-10, 10:-10], 0.6, atol=1e-6)
+    image = feature.image(percept)  # the crop is the ply: the mean of the newest two frames, 0.5 and 0.7 m
+    assert image.shape == (128, 128)
+    np.testing.assert_allclose(image, 0.6, atol=1e-6)
+
+    class MeanDepth:  # an "ensemble" whose d is the image's mean depth on every axis
+        def predict(self, images: np.ndarray) -> np.ndarray:
+            return np.repeat(images.mean(axis=(1, 2))[:, None], 3, axis=1)
+
+    feature._stages = (PlyPreprocessor(preprocess), MeanDepth())
+    np.testing.assert_allclose(feature(ply_percept((0.4, 0.8))), [0.6, 0.6, 0.6], atol=1e-6)
+    np.testing.assert_allclose(feature(ply_percept((0.4,))), [0.4, 0.4, 0.4], atol=1e-6)  # no history yet
+    with pytest.raises(BadInput, match="frame"):
+        feature(Percept(frame=None, cloud=None))
+    other = dataclasses.asdict(CameraIntrinsics.from_fovy(64, 64, 70.0))  # another lens than the frames'
+    constant_ensemble(tmp_path / "other.pt", (0.0, 0.6, 0.0),
+                      {"config": {"preprocess": preprocess.to_dict()}, "intrinsics": other})
+    with pytest.raises(BadInput, match="camera"):
+        DepthCnnFeature(DepthCnnConfig(weights=str(tmp_path / "other.pt")))(percept)
     constant_ensemble(tmp_path / "bare.pt", (0.0, 0.6, 0.0), {})
     with pytest.raises(CorruptFile, match="preprocessing"):
         DepthCnnFeature(DepthCnnConfig(weights=str(tmp_path / "bare.pt")))

@@ -71,12 +71,12 @@ def test_the_variants_differ_in_blocks_kernels_and_strides() -> None:
 
 
 def test_the_reference_net_has_the_parameters_counted_by_hand() -> None:
-    # input BatchNorm2d(1), then BatchNorm2d(c_in) before each 5x5 convolution: 2 parameters per channel
-    batch_norm = 2 * (1 + 1 + 32 + 64 * 4)
+    # BatchNorm2d(c_in) before each 5x5 convolution (the first one's is the input's): 2 parameters per channel
+    batch_norm = 2 * (1 + 32 + 64 * 4)
     convs = (25 * 1 * 32 + 32) + (25 * 32 * 64 + 64) + 4 * (25 * 64 * 64 + 64)
     dense = (16 * 16 * 64 * 500 + 500) + (500 * 100 + 100) + (100 * 3 + 3)
-    assert batch_norm + convs + dense == 8_705_435
-    assert sum(p.numel() for p in ReferenceNet().parameters()) == 8_705_435
+    assert batch_norm + convs + dense == 8_705_433
+    assert sum(p.numel() for p in ReferenceNet().parameters()) == 8_705_433
     cfg = reference_config()
     assert (cfg.channels, cfg.kernel, cfg.fc, cfg.dropout) == ((32, 64, 64, 64, 64, 64), 5, (500, 100), 0.25)
 

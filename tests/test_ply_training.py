@@ -164,7 +164,7 @@ def test_the_reference_net_trains_with_the_paper_codes_settings(samples: PlySamp
     metrics = train_ensemble(samples, tmp_path, quick(epochs=1, reference_epochs=1), progress=False, members=("c",),
                              reference=True)
     ref = metrics["members"]["reference"]
-    assert ref["kind"] == "reference" and ref["loss"] == "mse" and ref["epochs_done"] == 1
+    assert ref["kind"] == "reference" and ref["epochs_done"] == 1
     assert ref["params"] == {"lr": 4.6e-5, "batch": 64, "weight_decay": 1e-5, "dropout": 0.25}
     reference = load_ensemble(tmp_path / "reference.pt")
     assert reference.names == ("reference",) and load_ensemble(tmp_path / ENSEMBLE).names == ("c",)

@@ -3,7 +3,9 @@ hue segmentation on a render, and the dataset's resume and corruption errors."""
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -119,37 +121,49 @@ def _tiny() -> PlyDatasetConfig:
 def test_dataset_cut_short_resumes_and_damage_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     out = tmp_path / "ply"
     cfg = _tiny()
-    real_run = ply_dataset._run
+    real_write, real_move = ply_dataset._write_slice, ply_dataset.move_to
+    writes, moves = [], []
 
-    def killed_after_three(todo, *args):
-        for k, item in enumerate(real_run(todo, *args)):
-            yield item
-            if k == 2:
-                raise KeyboardInterrupt
+    def killed_after_the_fourth_write(*args, **kwargs):
+        real_write(*args, **kwargs)
+        writes.append(args[0].name)
+        if len(writes) == 4:  # slice 0 whole (2 points + the final file), slice 1's first point
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(ply_dataset, "_run", killed_after_three)
+    def counted_move(*args, **kwargs):
+        moves.append(1)
+        return real_move(*args, **kwargs)
+
+    monkeypatch.setattr(ply_dataset, "_write_slice", killed_after_the_fourth_write)
+    monkeypatch.setattr(ply_dataset, "move_to", counted_move)
     with pytest.raises(KeyboardInterrupt):
         record(out, cfg, seed=5, overrides=QUICK, progress=False)
     work = slices(cfg, 9, seed=5)
-    done = [s for s in work if slice_path(out, s).exists()]
-    assert len(done) == 3
-    stamps = {s: slice_path(out, s).stat().st_mtime_ns for s in done}
+    assert slice_path(out, work[0]).exists() and not slice_path(out, work[1]).exists()
+    assert ply_dataset.partial_path(out, work[1]).exists()  # its first point kept
+    stamp = slice_path(out, work[0]).stat().st_mtime_ns
     with pytest.raises(CorruptFile, match="missing"):
         load(out)
-    recorded = []
-    monkeypatch.setattr(ply_dataset, "_run", lambda todo, *args: (recorded.extend(todo), *real_run(todo, *args))[1:])
+    monkeypatch.setattr(ply_dataset, "_write_slice", real_write)
     data = record(out, cfg, seed=5, overrides=QUICK, progress=False)
-    assert len(recorded) == 6 and not set(recorded) & set(done)  # nothing finished is recorded again
-    assert {s: slice_path(out, s).stat().st_mtime_ns for s in done} == stamps
+    assert len(moves) == 9 * 2  # every grid point visited once over both runs: nothing recomputed
+    assert slice_path(out, work[0]).stat().st_mtime_ns == stamp
+    assert not any(p.name.endswith(".partial.h5") for p in out.iterdir())
     assert len(data) == 9 * 2 * 2 and data.images.shape[1:] == (128, 128)
     np.testing.assert_allclose(data.displacement, cfg.grid.displacements()[data.position], atol=1e-9)
     assert data.meta["intrinsics"]["width"] == 256 and data.meta["seed"] == 5
+    with h5py.File(slice_path(out, work[3]), "r") as f:  # each file names its grid, camera and preprocessing
+        assert json.loads(f.attrs["intrinsics"])["fx"] == pytest.approx(data.meta["intrinsics"]["fx"])
+        assert json.loads(f.attrs["grid"])["step"] == 0.05 and json.loads(f.attrs["preprocess"])["size"] == 128
     assert np.all(data.images.max(axis=(1, 2)) > 0)
     shots = data.images.reshape(-1, 2, 128, 128)
     assert 1e-4 < float(np.abs(shots[:, 0] - shots[:, 1]).mean()) < 5e-3  # the camera's noise differs
     with pytest.raises(BadInput, match="another ply dataset"):
         record(out, cfg, seed=6, overrides=QUICK, progress=False)
     victim = slice_path(out, work[4])
+    shutil.copyfile(slice_path(out, work[0]), victim)  # another placement's slice under this name
+    with pytest.raises(CorruptFile, match="holds placement 0"):
+        load(out)
     victim.write_bytes(victim.read_bytes()[:200])  # truncated
     with pytest.raises(CorruptFile, match=victim.name):
         load(out)
@@ -162,3 +176,13 @@ def test_dataset_cut_short_resumes_and_damage_is_a_clear_error(tmp_path: Path, m
     (out / "manifest.json").write_text("{")
     with pytest.raises(CorruptFile, match="manifest"):
         load(out)
+
+
+def test_a_fraction_keeps_every_tool_target_inside_the_workspace():
+    """The hands take the placement at the slice's first grid point, whatever the fraction keeps."""
+    cfg = PlyDatasetConfig(fraction=0.2)
+    grid, scene = cfg.grid.displacements(), PlySceneConfig()
+    for s in slices(cfg, 9, seed=0):
+        targets = np.array([0.0, 0.0, scene.height]) + grid[s.origin] - grid[list(s.positions)]
+        assert np.all(targets >= np.array(scene.workspace_lower) + 0.02)
+        assert np.all(targets <= np.array(scene.workspace_upper) - 0.02)

@@ -319,3 +319,45 @@ def test_a_stale_estimate_holds_a_hands_force_setpoints():
 def test_estimate_age_limit_must_be_positive(age):
     with pytest.raises(BadInput, match="max_estimate_age_s"):
         Safety(FakeRobot(), max_estimate_age_s=age)
+
+
+class RealTimeRobot(FakeRobot):
+    """A robot whose clock runs in real time between commands, as a real arm's does."""
+
+    def __init__(self):
+        super().__init__()
+        self.t0 = time.monotonic()
+
+    def state(self):
+        return RobotState(self.q, 1.5 + time.monotonic() - self.t0, q_target=self.q_target)
+
+
+def test_the_watchdog_stops_a_robot_whose_last_estimate_grows_stale():
+    """No command follows a fresh estimate: once it is older than the limit, the robot stops."""
+    robot = RealTimeRobot()
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    np.testing.assert_array_equal(safety.apply(SMALL, 0.1, estimate_stamp=robot.state().stamp), SMALL)
+    assert robot.stops == 0
+    deadline = time.monotonic() + 5.0
+    while robot.stops == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert robot.stops == 1 and [e.kind for e in safety.events] == ["stale_estimate"]
+    assert "no command from a fresh estimate" in safety.events[0].detail
+    age = safety.events[0].time - 1.5  # the robot's clock when it fired, minus the estimate's
+    assert AGE_LIMIT < age < AGE_LIMIT + 0.2  # within a poll (a quarter of the limit) and some scheduling
+    safety.close()
+
+
+def test_a_robot_whose_clock_stands_still_between_commands_is_never_stopped_by_the_expiry():
+    robot = FakeRobot()  # clock fixed at 1.5 s: a simulation between ticks
+    safety = Safety(robot, max_estimate_age_s=AGE_LIMIT)
+    safety.apply(SMALL, 0.1, estimate_stamp=1.45)
+    time.sleep(3 * AGE_LIMIT)
+    assert robot.stops == 0 and safety.events == []
+    safety.close()
+    assert robot.stops == 1
+
+
+def test_an_estimate_stamp_of_the_wrong_type_is_a_typed_error():
+    with pytest.raises(BadInput, match="estimate_stamp"):
+        Safety(FakeRobot(), max_estimate_age_s=AGE_LIMIT).apply(SMALL, 0.1, estimate_stamp="now")

@@ -149,10 +149,11 @@ class LateClock:
         return self.plant.time - self.lag
 
 
-@pytest.mark.parametrize("lag, stale", [(0.1, False), (0.3, True)])
+@pytest.mark.parametrize("lag, stale", [(0.05, False), (0.3, True)])
 def test_the_loop_stops_the_robot_on_estimates_older_than_its_limit(lag, stale):
-    """003 at 7 Hz with a 1.5-period limit (0.214 s): frames 0.1 s old servo, 0.3 s old (within the
-    frame gate's 0.5 s) never move the robot; each such tick holds, stops and is an event."""
+    """003 at 7 Hz with a 1.5-period limit (0.214 s): frames 0.05 s old servo (0.19 s old by the end
+    of their tick), 0.3 s old (within the frame gate's 0.5 s) never move the robot; each such tick
+    holds, stops and is an event."""
     rng = np.random.default_rng(7)
     plant = LinearPlant(rng.normal(size=(24, 6)) * 0.5, np.zeros(6))
     task = PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera(clock=LateClock(plant, lag)),

@@ -68,6 +68,15 @@ def check_number(
         raise BadInput(f"{name} must be {want}, got {value!r}")
 
 
+def check_numbers(name: str, value: Any, n: int) -> tuple[float, ...]:
+    """``value`` as a tuple of ``n`` finite floats; raises BadInput naming ``name`` otherwise."""
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray) or len(value) != n:
+        raise BadInput(f"{name} must be {n} numbers, got {value!r}")
+    for k, v in enumerate(value):
+        check_number(f"{name}[{k}]", v)
+    return tuple(float(v) for v in value)
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics of a ``width`` x ``height`` image: focal lengths and principal point in pixels."""

@@ -4,13 +4,14 @@ s = d_est (3,), the human-robot displacement in m (tool axes).
 
 The ensemble comes from ``weights`` (``--set feature.weights=PATH`` to an ``ensemble.pt`` that
 ``shapeservo train ply`` wrote); the preprocessing is the one its dataset was recorded with (in the
-file's meta), so live images match the training images. It reads only the Frame, never ground truth.
+file's meta), so live images match the training images, and a frame of another camera than the
+dataset's is refused. It reads only the Frame, never ground truth.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,7 @@ class DepthCnnFeature:
     def __init__(self, cfg: DepthCnnConfig | None = None) -> None:
         self.cfg = cfg or DepthCnnConfig()
         self._stages: tuple[PlyPreprocessor, PlyEnsemble] | None = None
+        self._camera: dict[str, float] | None = None
         if self.cfg.weights:
             path = Path(self.cfg.weights)
             ensemble = load_ensemble(path)
@@ -60,6 +62,7 @@ class DepthCnnFeature:
                 raise CorruptFile(f"{path}: the nets read {ensemble.size}-pixel images, the preprocessing "
                                   f"gives {preprocess.cfg.size}")
             self._stages = (preprocess, ensemble)
+            self._camera = ensemble.meta.get("intrinsics")  # the dataset's camera, when it names one
 
     def _fitted(self) -> tuple[PlyPreprocessor, PlyEnsemble]:
         if self._stages is None:
@@ -79,6 +82,10 @@ class DepthCnnFeature:
         if not isinstance(percept, Percept) or percept.frame is None:
             raise BadInput("depth-cnn reads the frame of a Percept, got "
                            f"{'no frame' if isinstance(percept, Percept) else type(percept).__name__}")
+        seen = asdict(percept.frame.intrinsics)
+        if self._camera is not None and any(not np.isclose(seen[k], v) for k, v in self._camera.items()):
+            raise BadInput(f"depth-cnn: the frame's camera {seen} is not the one its nets were trained on "
+                           f"{self._camera}: the estimate would mean nothing")
         return preprocess(percept.frame)
 
     def __call__(self, percept: Percept) -> np.ndarray:

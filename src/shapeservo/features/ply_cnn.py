@@ -85,9 +85,9 @@ class VggConfig:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """The paper code's net: BatchNorm2d(1) on the input, then 5 x 5 convolutions (padding 2, stride 1)
-    with ``channels``, each preceded by a BatchNorm2d and followed by ReLU, a 2 x 2 max-pool after
-    every second one; then the hidden fully-connected layers ``fc``, each with ReLU and dropout."""
+    """The paper code's net: 5 x 5 convolutions (padding 2, stride 1) with ``channels``, each
+    preceded by a BatchNorm2d (the first one's on the input) and followed by ReLU, a 2 x 2 max-pool
+    after every second one; then the hidden fully-connected layers ``fc``, each with ReLU and dropout."""
 
     channels: tuple[int, ...] = (32, 64, 64, 64, 64, 64)
     kernel: int = 5
@@ -155,7 +155,7 @@ class ReferenceNet(nn.Module):
         cfg = cfg or reference_config()
         self.cfg, self.size = cfg, size
         side = cfg.feature_side(size)
-        layers: list[nn.Module] = [nn.BatchNorm2d(1)]
+        layers: list[nn.Module] = []  # the first convolution's batch norm is the input's
         channels = 1
         for i, out in enumerate(cfg.channels):
             layers += [nn.BatchNorm2d(channels), nn.Conv2d(channels, out, cfg.kernel, padding=cfg.kernel // 2),

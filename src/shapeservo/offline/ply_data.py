@@ -22,8 +22,8 @@ class PlySamples:
     images: (N, S, S) float32, preprocessed depth (m; 0 where masked out), S = 128 by default.
     displacement: (N, 3) float64, the human-robot displacement d (m) in the tool frame, the label.
     placement: (N,) int, the hand placement (0..8). position: (N,) int, the grid position within a
-    placement (0..454). shot: (N,) int, which image of that position. meta: the dataset's facts
-    (grid, placements, camera intrinsics, preprocessing, seed).
+    placement (0..391 on 003's grid, ``ply_dataset.PlyGrid``). shot: (N,) int, which image of that
+    position. meta: the dataset's facts (grid, placements, camera intrinsics, preprocessing, seed).
     """
 
     images: np.ndarray

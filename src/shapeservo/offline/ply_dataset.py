@@ -7,17 +7,22 @@ of 0.05 m steps over those ranges has 455 points (455 = 5 x 7 x 13), so the rang
 states explicitly, decide; 9 placements x 392 x 2 images = 7056 samples.
 
 The work is cut into slices, one per (placement, grid x): the world is reset, the hands take the
-placement, then the tool visits the slice's (z, y) points in a snake (continuous motion through
-Safety, 5 cm moves settle in about 0.4 s), and at each point ``shots`` images are taken 1/30 s
-apart (the camera's rate: they differ by its depth noise). A slice does not depend on what ran
-before it (its own reset and its own seeded noise), so slices run in any order on any number of
-worker processes and a rerun after a kill records only the missing ones.
+placement at the slice's first grid point, then the tool visits the slice's (z, y) points in a
+snake (continuous motion through Safety, 5 cm moves settle in about 0.4 s), and at each point
+``shots`` images are taken 1/30 s apart (the camera's rate: they differ by its depth noise, seeded
+per grid point). Nothing depends on what ran before (each slice has its own reset), so slices run in
+any order on any number of worker processes. After every grid point the slice's images so far are
+written whole to a partial file (``.p<placement>_x<i>.partial.h5``); a rerun after a kill records
+only the missing slices and, within a cut slice, only its missing points: no finished image is
+recomputed or lost.
 
 Layout of ``DIR``: ``manifest.json`` (format, version, seed, the grid, the placements, the fraction,
 the camera intrinsics, the preprocessing, the task overrides) and one HDF5 file per slice,
 ``p<placement>_x<i>.h5``: ``images`` (n, S, S) float32 preprocessed depth (m, 0 = masked out;
 ``perception/ply_preprocess.py``), ``displacement`` (n, 3) d (m, tool axes), ``position`` (n,) the
-grid index, ``shot`` (n,), ``tool`` (n, 3) and ``hands`` (n, 2, 3) the poses (m, tool axes).
+grid index, ``shot`` (n,), ``tool`` (n, 3) and ``hands`` (n, 2, 3) the poses (m, tool axes); its
+attributes: format, version, placement, grid x index, seed, and as JSON the grid, the camera
+intrinsics and the preprocessing.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ import json
 import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field, replace
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +41,14 @@ import numpy as np
 from tqdm import tqdm
 
 import shapeservo
-from shapeservo.config import apply_overrides
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.config import apply_overrides, to_dict
+from shapeservo.errors import BadInput, CorruptFile, ShapeServoError
 from shapeservo.offline.files import atomic_path, attr_text, claim, read_manifest, write_manifest
 from shapeservo.offline.ply_data import PlySamples
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
-from shapeservo.types import check_number
+from shapeservo.types import check_number, check_numbers
 
 FORMAT = "shapeservo-ply-dataset"
 FORMAT_VERSION = 1
@@ -63,9 +69,9 @@ class PlyGrid:
     def __post_init__(self) -> None:
         check_number("grid.step", self.step, above=0)
         for axis in "xyz":
-            lo, hi = getattr(self, axis)
-            check_number(f"grid.{axis}[0]", lo)
+            lo, hi = check_numbers(f"grid.{axis}", getattr(self, axis), 2)
             check_number(f"grid.{axis}[1]", hi, at_least=lo)
+            object.__setattr__(self, axis, (lo, hi))
 
     def values(self, axis: str) -> np.ndarray:
         """(k,) the grid's values along ``axis`` ("x", "y" or "z")."""
@@ -103,11 +109,14 @@ class PlyDatasetConfig:
 @dataclass(frozen=True)
 class Slice:
     """One unit of work: placement ``placement``, grid x index ``column``, the grid positions
-    (indices into ``PlyGrid.displacements``) in the order the tool visits them."""
+    (indices into ``PlyGrid.displacements``) in the order the tool visits them, and ``origin``: the
+    grid position the hands take the placement at (the slice's first before any fraction is kept,
+    so every tool target of the slice lies within the grid's span of it)."""
 
     placement: int
     column: int
     positions: tuple[int, ...]
+    origin: int
 
 
 def slices(cfg: PlyDatasetConfig, placements: int, seed: int) -> list[Slice]:
@@ -118,17 +127,23 @@ def slices(cfg: PlyDatasetConfig, placements: int, seed: int) -> list[Slice]:
     for p in range(placements):
         for i in range(nx):
             order = [(i * nz + k) * ny + (j if k % 2 == 0 else ny - 1 - j) for k in range(nz) for j in range(ny)]
+            origin = order[0]
             if cfg.fraction < 1:
                 rng = np.random.default_rng([seed, p, i])
                 keep = max(1, int(round(cfg.fraction * len(order))))
                 chosen = set(rng.choice(len(order), size=keep, replace=False).tolist())
                 order = [o for n, o in enumerate(order) if n in chosen]
-            out.append(Slice(p, i, tuple(order)))
+            out.append(Slice(p, i, tuple(order), origin))
     return out
 
 
 def slice_path(out: Path, s: Slice) -> Path:
     return out / f"p{s.placement}_x{s.column}.h5"
+
+
+def partial_path(out: Path, s: Slice) -> Path:
+    """Where a slice being recorded keeps the grid points it has finished."""
+    return out / f".p{s.placement}_x{s.column}.partial.h5"
 
 
 def record(out: str | Path, cfg: PlyDatasetConfig | None = None, seed: int = 0, overrides: tuple[str, ...] = (),
@@ -141,34 +156,32 @@ def record(out: str | Path, cfg: PlyDatasetConfig | None = None, seed: int = 0, 
     cfg = cfg or PlyDatasetConfig()
     check_number("workers", workers, integer=True, at_least=1)
     out = Path(out)
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "seed": seed, "config": _plain(asdict(cfg)),
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "seed": seed, "config": to_dict(cfg),
                 "overrides": list(overrides), "placements": [list(p) for p in PLACEMENTS],
                 "grid": cfg.grid.displacements().tolist(), "shapeservo_version": shapeservo.__version__}
     manifest = claim(out, manifest, ("seed", "config", "overrides"), WHAT)
-    todo = [s for s in slices(cfg, len(PLACEMENTS), seed) if not _finished(slice_path(out, s))]
+    work = slices(cfg, len(PLACEMENTS), seed)
+    todo = [s for s in work if not _finished(slice_path(out, s), s, seed)]
     total = sum(len(s.positions) for s in todo) * cfg.shots
     with tqdm(total=total, desc="ply dataset", unit="image", disable=not progress) as bar:
-        for s, intrinsics in _run(todo, out, cfg, seed, overrides, workers):
+        for s in _run(todo, out, cfg, seed, overrides, workers):
             bar.update(len(s.positions) * cfg.shots)
-            if "intrinsics" not in manifest:
-                manifest["intrinsics"] = intrinsics  # known once a world was built
-                write_manifest(out, manifest)
+    if "intrinsics" not in manifest:  # known once a world was built: every slice file has them
+        with h5py.File(slice_path(out, work[0]), "r") as f:
+            manifest["intrinsics"] = json.loads(attr_text(f.attrs["intrinsics"]) or "{}")
+        write_manifest(out, manifest)
     return load(out)
 
 
-def _plain(value: Any) -> Any:
-    """``value`` with tuples as lists: what JSON gives back, so a manifest compares equal after a round trip."""
-    return json.loads(json.dumps(value))
-
-
 def _run(todo: list[Slice], out: Path, cfg: PlyDatasetConfig, seed: int, overrides: tuple[str, ...],
-         workers: int) -> Iterator[tuple[Slice, dict[str, Any]]]:
-    """Record the slices ``todo``, yielding each with the camera's intrinsics as it finishes."""
+         workers: int) -> Iterator[Slice]:
+    """Record the slices ``todo``, yielding each as it finishes."""
     if workers == 1 or len(todo) <= 1:
         recorder = SliceRecorder(cfg, seed, overrides)
         try:
             for s in todo:
-                yield s, recorder.record(s, out)
+                recorder.record(s, out)
+                yield s
         finally:
             recorder.close()
         return
@@ -176,8 +189,13 @@ def _run(todo: list[Slice], out: Path, cfg: PlyDatasetConfig, seed: int, overrid
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
                              initargs=(cfg, seed, overrides)) as pool:
         futures = {pool.submit(_record_in_worker, s, out): s for s in todo}
-        for future in as_completed(futures):
-            yield futures[future], future.result()
+        try:
+            for future in as_completed(futures):
+                future.result()
+                yield futures[future]
+        except BrokenProcessPool as exc:
+            raise ShapeServoError(f"a ply dataset worker died ({exc}); rerun to go on where it stopped, with "
+                                  "--workers 1 to see the worker's own error") from exc
 
 
 _WORKER: SliceRecorder | None = None
@@ -188,10 +206,10 @@ def _init_worker(cfg: PlyDatasetConfig, seed: int, overrides: tuple[str, ...]) -
     _WORKER = SliceRecorder(cfg, seed, overrides)
 
 
-def _record_in_worker(s: Slice, out: Path) -> dict[str, Any]:
+def _record_in_worker(s: Slice, out: Path) -> None:
     if _WORKER is None:
         raise RuntimeError("ply dataset worker used before its initializer ran")
-    return _WORKER.record(s, out)
+    _WORKER.record(s, out)
 
 
 class SliceRecorder:
@@ -206,17 +224,28 @@ class SliceRecorder:
         self.preprocess = PlyPreprocessor(cfg.preprocess)
         self.grid = cfg.grid.displacements()
 
-    def record(self, s: Slice, out: Path) -> dict[str, Any]:
-        """Record slice ``s`` into its file; returns the camera's intrinsics (a dict)."""
+    def record(self, s: Slice, out: Path) -> None:
+        """Record slice ``s`` into its file, going on from its partial file when a run was cut."""
         task, cfg = self.task, self.cfg
-        task.camera.camera.reseed([self.seed, s.placement, s.column])
-        task.place(s.placement, self.grid[s.positions[0]])
-        midpoint = task.hands.midpoint()
+        i = task.camera.intrinsics
+        facts = {"grid": to_dict(cfg.grid), "preprocess": cfg.preprocess.to_dict(),
+                 "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}}
+        partial = partial_path(out, s)
         rows: dict[str, list[Any]] = {k: [] for k in ("images", "displacement", "position", "shot", "tool", "hands")}
+        if partial.exists():  # a cut run's finished points
+            done = _read_slice(partial, s, self.seed, whole=False)
+            for key in rows:
+                rows[key] = list(done[key])
+        finished = set(int(p) for p in rows["position"])
+        task.place(s.placement, self.grid[s.origin])
+        midpoint = task.hands.midpoint()
         with Safety(task.robot) as robot:
             for position in s.positions:
+                if position in finished:
+                    continue
                 move_to(robot, midpoint - self.grid[position], cfg.move_speed)
                 hold(robot, cfg.settle_s)
+                task.camera.camera.reseed([self.seed, s.placement, position])
                 for shot in range(cfg.shots):
                     if shot:
                         task.settle(SHOT_INTERVAL_S)
@@ -228,48 +257,65 @@ class SliceRecorder:
                                        ("position", position), ("shot", shot), ("tool", robot.state().q),
                                        ("hands", task.hands.positions())):
                         rows[key].append(value)
-        _write_slice(slice_path(out, s), s, self.seed, {k: np.asarray(v) for k, v in rows.items()})
-        i = task.camera.intrinsics
-        return {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
+                _write_slice(partial, s, self.seed, rows, facts, compress=False)
+        _write_slice(slice_path(out, s), s, self.seed, rows, facts, compress=True)
+        partial.unlink(missing_ok=True)
 
     def close(self) -> None:
         self.task.close()
 
 
-def _write_slice(path: Path, s: Slice, seed: int, arrays: dict[str, np.ndarray]) -> None:
+ROWS = ("images", "displacement", "position", "shot", "tool", "hands")
+
+
+def _write_slice(path: Path, s: Slice, seed: int, rows: dict[str, list[Any]], facts: dict[str, Any],
+                 compress: bool) -> None:
+    """The rows (one per image) of slice ``s`` into ``path``, whole; gzip when ``compress``."""
+    images = np.asarray(rows["images"], dtype=np.float32)
+    packing = {"compression": "gzip", "compression_opts": 4, "chunks": (1, *images.shape[1:])} if compress else {}
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "placement": s.placement,
-                        "column": s.column, "seed": seed})
-        f.create_dataset("images", data=arrays["images"].astype(np.float32), compression="gzip", compression_opts=4,
-                         chunks=(1, *arrays["images"].shape[1:]))
-        for key in ("displacement", "position", "shot", "tool", "hands"):
-            f.create_dataset(key, data=arrays[key])
+                        "column": s.column, "seed": seed, **{k: json.dumps(v) for k, v in facts.items()}})
+        f.create_dataset("images", data=images, **packing)
+        for key in ROWS[1:]:
+            f.create_dataset(key, data=np.asarray(rows[key]))
 
 
-def _finished(path: Path) -> bool:
-    """Whether slice file ``path`` is there (whole: files are renamed into place when complete);
-    CorruptFile when one is there but damaged or foreign, which a rerun must not overwrite blindly."""
+def _finished(path: Path, s: Slice, seed: int) -> bool:
+    """Whether slice ``s``'s file ``path`` is there (whole: files are renamed into place when
+    complete); CorruptFile when one is there but damaged or foreign, which a rerun must not
+    overwrite blindly."""
     if not path.exists():
         return False
-    _read_slice(path)
+    _read_slice(path, s, seed)
     return True
 
 
-def _read_slice(path: Path) -> dict[str, np.ndarray]:
+def _read_slice(path: Path, s: Slice, seed: int, whole: bool = True) -> dict[str, np.ndarray]:
+    """The arrays of slice ``s``'s file (or, not ``whole``, its partial file: a prefix of its
+    points); CorruptFile when it is unreadable, not ours, of another slice or seed, or incomplete."""
     try:
         with h5py.File(path, "r") as f:
             if attr_text(f.attrs.get("format")) != FORMAT or f.attrs.get("format_version") != FORMAT_VERSION:
                 raise CorruptFile(f"{path}: not a slice of a shapeservo ply dataset (format "
                                   f"{f.attrs.get('format')!r} version {f.attrs.get('format_version')!r})")
-            arrays = {k: f[k][()] for k in ("images", "displacement", "position", "shot")}
-            arrays["placement"] = np.full(len(arrays["position"]), int(f.attrs["placement"]))
+            owner = (int(f.attrs["placement"]), int(f.attrs["column"]), int(f.attrs["seed"]))
+            arrays = {k: f[k][()] for k in ROWS}
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:
         raise CorruptFile(f"{path}: cannot read the slice ({type(exc).__name__}: {exc})") from exc
+    if owner != (s.placement, s.column, seed):
+        raise CorruptFile(f"{path}: holds placement {owner[0]}, grid x {owner[1]}, seed {owner[2]}; this dataset "
+                          f"expects placement {s.placement}, grid x {s.column}, seed {seed}")
     n = len(arrays["images"])
-    if arrays["images"].ndim != 3 or any(len(arrays[k]) != n for k in arrays) or n == 0:
+    if arrays["images"].ndim != 3 or any(len(arrays[k]) != n for k in ROWS) or (whole and n == 0):
         raise CorruptFile(f"{path}: arrays of inconsistent shapes")
+    visited = list(dict.fromkeys(int(p) for p in arrays["position"]))  # in the order the tool came
+    expected = list(s.positions) if whole else list(s.positions[: len(visited)])
+    if visited != expected:
+        raise CorruptFile(f"{path}: its grid points {visited[:5]}... are not the slice's {expected[:5]}...")
+    arrays["placement"] = np.full(n, s.placement)
     return arrays
 
 
@@ -290,8 +336,9 @@ def load(out: str | Path) -> PlySamples:
         path = slice_path(out, s)
         if not path.exists():
             raise CorruptFile(f"{path}: missing; rerun `shapeservo dataset ply --out {out}` to record it")
-        parts.append(_read_slice(path))
-    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        parts.append(_read_slice(path, s, seed))
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in ("images", "displacement", "position", "shot",
+                                                                     "placement")}
     order = np.lexsort((arrays["shot"], arrays["position"], arrays["placement"]))
     try:
         return PlySamples(images=arrays["images"][order].astype(np.float32),

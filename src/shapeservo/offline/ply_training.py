@@ -12,7 +12,8 @@ Augmentation on the fly (003 III-C: "pepper and Gaussian noises and random trans
 integer translation with zero fill, Gaussian noise on the ply's pixels, pepper pixels set to 0 or to
 the largest depth. Loss: the squared error summed over the three axes (m^2), averaged over the
 batch; the reference net (``ReferenceNet``) is trained with the paper code's settings (Adam at
-4.6e-5, weight decay 1e-5, batches of 64, MSE, patience 10).
+4.6e-5, weight decay 1e-5, batches of 64, patience 10, and its loss: the squared error summed over
+the axes, which its code computes under the name MSE).
 
 Files in the output folder: ``checkpoint_<member>.pt`` per net (rewritten atomically after every
 epoch: weights, optimiser, RNG states, best-so-far, patience count, history, so ``resume`` goes on
@@ -73,9 +74,10 @@ class PlyTrainConfig:
     the largest translation (px) per axis; reference_*: the paper code's settings for the reference
     net (its epochs apart: one takes many minutes on a CPU); seed: splits, weights and augmentation.
 
-    Sized for 2 CPU cores: over 8190 samples of 128 x 128 (5242 training, 1310 validation per net)
-    an epoch of variant a, b, c took 18, 19, 16 s on 2 threads, so 30 epochs of the three take about
-    27 min; an epoch of the reference net took 8.6 min."""
+    Sized for 2 CPU cores: over 8190 synthetic samples of 128 x 128 (5242 training, 1310 validation
+    per net) an epoch of variant a, b, c took 18, 19, 16 s on 2 threads, so 30 epochs of the three
+    take about 27 min (the 7056 of ``shapeservo dataset ply`` a sixth less); an epoch of the
+    reference net took 8.6 min."""
 
     epochs: int = 30
     batch: int = 64
@@ -109,8 +111,7 @@ class PlyTrainConfig:
 
 @dataclass(frozen=True)
 class _Member:
-    """One net to train: its config and optimiser settings; mse: the loss averaged over the axes
-    (the paper code's MSELoss) instead of summed."""
+    """One net to train: its config and optimiser settings."""
 
     name: str
     config: NetConfig
@@ -118,7 +119,6 @@ class _Member:
     batch: int
     weight_decay: float
     epochs: int
-    mse: bool = False
 
     def hyper(self) -> dict[str, Any]:
         return {"lr": self.lr, "batch": self.batch, "weight_decay": self.weight_decay,
@@ -190,10 +190,10 @@ def augment(images: np.ndarray, cfg: PlyTrainConfig, depth: float, rng: np.rando
 # ----------------------------------------------------------------------------- training
 
 
-def batch_loss(predicted: torch.Tensor, target: torch.Tensor, mse: bool = False) -> torch.Tensor:
-    """Mean over the batch of the squared error (B, 3) m summed over the axes (averaged, ``mse``)."""
+def batch_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of the squared error (B, 3) m summed over the axes."""
     squared = (predicted - target).square()
-    return (squared.mean(dim=1) if mse else squared.sum(dim=1)).mean()
+    return squared.sum(dim=1).mean()
 
 
 @dataclass
@@ -272,7 +272,7 @@ class _Run:
             images = augment(data.images[batch], cfg, data.scaling.depth, self.rng)
             self.optimiser.zero_grad()
             predicted = data.scaling.displacement(self.net(data.scaling.inputs(torch.from_numpy(images))))
-            loss = batch_loss(predicted, data.targets[batch], member.mse)
+            loss = batch_loss(predicted, data.targets[batch])
             if not torch.isfinite(loss):
                 raise BadInput(f"ply CNN {member.name} diverged at epoch {self.epoch} (loss {float(loss)}); lower lr")
             loss.backward()
@@ -281,7 +281,7 @@ class _Run:
         return total / len(order)
 
     def validate(self, data: _Data, index: np.ndarray, member: _Member) -> float:
-        return float(batch_loss(data.predict(self.net, index), data.targets[index], member.mse))
+        return float(batch_loss(data.predict(self.net, index), data.targets[index]))
 
     def fit(self, data: _Data, train: np.ndarray, val: np.ndarray, member: _Member, cfg: PlyTrainConfig,
             after_epoch: Callable[[_Run], None] | None = None, progress: bool = False) -> None:
@@ -330,7 +330,7 @@ def _members(cfg: PlyTrainConfig, names: Sequence[str], reference: bool,
                            float(p.get("weight_decay", cfg.weight_decay)), cfg.epochs))
     if reference:
         out.append(_Member(REFERENCE_NAME, reference_config(), cfg.reference_lr, cfg.reference_batch,
-                           cfg.reference_weight_decay, cfg.reference_epochs, mse=True))
+                           cfg.reference_weight_decay, cfg.reference_epochs))
     return out
 
 
@@ -387,7 +387,7 @@ def _train_ensemble(samples: PlySamples, out: Path, cfg: PlyTrainConfig, resume:
         seed = member_seed(cfg.seed, member.name)
         train, val = member_split(samples, rest, cfg.validation_fraction, seed)
         settings = {"member": member.name, "kind": kind_of(member.config), "config": to_dict(member.config),
-                    "hyper": member.hyper(), "mse": member.mse, "train": common, "data": data_id}
+                    "hyper": member.hyper(), "train": common, "data": data_id}
         run = _Run.start(member, samples.size, seed)
         checkpoint = out / f"checkpoint_{member.name}.pt"
         if resume and checkpoint.exists():
@@ -404,7 +404,7 @@ def _train_ensemble(samples: PlySamples, out: Path, cfg: PlyTrainConfig, resume:
             "kind": settings["kind"], "config": settings["config"], "params": member.hyper(), "seed": seed,
             "train_samples": len(train), "validation_samples": len(val), "epochs_done": run.epoch,
             "stopped_early": run.stopped, "best_epoch": run.best_epoch, "best_validation_loss": run.best_loss,
-            "loss": "mse" if member.mse else "sum_sq", "train_loss": run.history["train"],
+            "train_loss": run.history["train"],
             "validation_loss": run.history["validation"], "wall_s": run.history["wall_s"],
             "wall_time_s": float(sum(run.history["wall_s"]))}
     ensemble_names = [m.name for m in members if m.name != REFERENCE_NAME]
@@ -479,9 +479,10 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
     positions never enter), of which a ``seed``-ed ``subsample`` (None: all). The study,
     ``ply-<variant>`` in ``storage`` (default ``sqlite:///<out>/optuna.db``), is loaded when it exists:
     only the trials missing to ``trials`` completed ones run (one left running by a killed process is
-    marked failed). Trial k samples with TPESampler(seed=seed + k), so a resumed study draws what an
-    uninterrupted one would (one sampler for all would redraw the first trials' values). Every trial
-    is written to ``<out>/optuna_<variant>.json``."""
+    marked failed and run again). The k-th completed trial samples with TPESampler(seed=seed + k), so
+    a resumed study draws what an uninterrupted one would (one sampler for all would redraw the first
+    trials' values). A study of other data, another test split or another budget is a BadInput.
+    Every trial is written to ``<out>/optuna_<variant>.json``."""
     import optuna
     from sklearn.model_selection import GroupKFold
 
@@ -515,6 +516,12 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
     study_name = f"ply-{variant}"
     study = optuna.create_study(study_name=study_name, storage=storage or f"sqlite:///{out}/optuna.db",
                                 direction="minimize", load_if_exists=True)
+    setup = {"data": fingerprint(samples), "test_fraction": cfg.test_fraction, "split_seed": cfg.seed, "seed": seed,
+             "folds": folds, "epochs": epochs, "subsample": subsample}
+    if study.user_attrs.get("setup", setup) != setup:  # its trials saw other data or another test split
+        raise BadInput(f"{out}/optuna.db holds a study {study_name!r} of other data or settings "
+                       f"({study.user_attrs['setup']}); tune into a new folder")
+    study.set_user_attr("setup", setup)
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         study.tell(t.number, state=optuna.trial.TrialState.FAIL)
     previous = torch.are_deterministic_algorithms_enabled()
@@ -524,7 +531,7 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
             while (done := len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))) \
                     < trials:
                 bar.n = done
-                study.sampler = optuna.samplers.TPESampler(seed=seed + len(study.trials))
+                study.sampler = optuna.samplers.TPESampler(seed=seed + done)  # the k-th completed trial's
                 study.optimize(objective, n_trials=1)
             bar.n = done
             bar.refresh()

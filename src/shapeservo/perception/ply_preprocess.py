@@ -18,16 +18,7 @@ import scipy.sparse as sparse
 from shapeservo import config
 from shapeservo.errors import BadInput, ConfigError
 from shapeservo.perception.masks import depth_range_mask, hsv_depth_mask
-from shapeservo.types import Frame, check_number
-
-
-def _numbers(name: str, value: Any, n: int) -> tuple[float, ...]:
-    """``value`` as a tuple of ``n`` finite floats, or BadInput naming ``name``."""
-    if not (isinstance(value, tuple | list) and len(value) == n):
-        raise BadInput(f"{name} must be a sequence of {n} numbers, got {value!r}")
-    for i, v in enumerate(value):
-        check_number(f"{name}[{i}]", v)
-    return tuple(float(v) for v in value)
+from shapeservo.types import Frame, check_number, check_numbers
 
 
 @dataclass(frozen=True)
@@ -50,13 +41,13 @@ class PlyPreprocessConfig:
     def __post_init__(self) -> None:
         check_number("ply_preprocess.depth_max", self.depth_max, above=0)
         if self.hue_range is not None:
-            hue = _numbers("ply_preprocess.hue_range", self.hue_range, 2)
+            hue = check_numbers("ply_preprocess.hue_range", self.hue_range, 2)
             for i, h in enumerate(hue):
                 check_number(f"ply_preprocess.hue_range[{i}]", h, at_least=0, at_most=360)
             object.__setattr__(self, "hue_range", hue)
         check_number("ply_preprocess.min_saturation", self.min_saturation, at_least=0, at_most=1)
         check_number("ply_preprocess.min_value", self.min_value, at_least=0, at_most=1)
-        crop = _numbers("ply_preprocess.crop", self.crop, 4)
+        crop = check_numbers("ply_preprocess.crop", self.crop, 4)
         for i, c in enumerate(crop):
             check_number(f"ply_preprocess.crop[{i}]", c, at_least=0, at_most=1)
         top, bottom, left, right = crop

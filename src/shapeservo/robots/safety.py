@@ -182,8 +182,13 @@ class Safety:
     ...`` closes (stops) on exit.
     max_estimate_age_s: when set, an ``apply`` whose ``estimate_stamp`` lies more than this before
     (or after) the robot's clock sends the hold command instead of ``u``, stops the robot and records
-    "stale_estimate" (003 III-D: the robot stops on an estimate older than 1.5 control periods); it
-    may be set later too (the loop sets it for the servo phase).
+    "stale_estimate" (003 III-D: the robot stops on an estimate older than 1.5 control periods); and
+    after an ``apply`` with a fresh estimate the watchdog thread reads the robot's clock (every
+    quarter of the limit, of ``clock``) and stops the robot, with the same event, once that
+    estimate grows older than the limit before another command comes: a robot left moving on its
+    last command stops in time. A simulated robot's clock stands still between commands: there it
+    fires only when an estimate's age plus the tick it was used for passes the limit (the robot is
+    then already still). It may be set later too (the loop sets it for the servo phase).
     events: what Safety changed or did, in order.
     """
 
@@ -200,6 +205,7 @@ class Safety:
         self._cond = threading.Condition()
         self._last_apply: float | None = None  # clock time of the last apply; None while disarmed
         self._last_stamp = 0.0  # robot time of the last apply
+        self._estimate: float | None = None  # robot time of the estimate behind it; None: none to watch
         self._watchdog: threading.Thread | None = None
 
     @property
@@ -235,7 +241,7 @@ class Safety:
             if BAD_STATE in notes or stale is not None:
                 self._stop_locked()
             else:
-                self._arm(state.stamp)
+                self._arm(state.stamp, estimate_stamp if self.max_estimate_age_s is not None else None)
         return sent
 
     def stop(self) -> None:
@@ -265,39 +271,59 @@ class Safety:
         limit = self.max_estimate_age_s
         if limit is None or estimate_stamp is None:
             return None
+        if isinstance(estimate_stamp, bool) or not isinstance(estimate_stamp, int | float | np.integer | np.floating):
+            raise BadInput(f"Safety.apply: estimate_stamp must be a time in s (robot clock) or None, "
+                           f"got {estimate_stamp!r}")
         age = now - estimate_stamp
         if abs(age) <= limit:
             return None
         return f"estimate from robot time {estimate_stamp} is {age:.6g} s old at {now} (limit {limit} s); held, stopped"
 
     def _stop_locked(self) -> None:
-        self._last_apply = None
+        self._last_apply = self._estimate = None
         self._cond.notify_all()
         self.robot.stop()
 
-    def _arm(self, stamp: float) -> None:
-        if self.watchdog_s is None:
-            return
-        self._last_apply = self.clock()
-        self._last_stamp = stamp
-        if self._watchdog is None:
-            self._watchdog = threading.Thread(target=self._watch, args=(self.watchdog_s,),
-                                              name="shapeservo-safety-watchdog", daemon=True)
+    def _arm(self, stamp: float, estimate: float | None) -> None:
+        """After an apply at robot time ``stamp`` from the estimate stamped ``estimate`` (None: none
+        to watch): (re)start the command watchdog and the estimate's expiry."""
+        self._last_apply = None if self.watchdog_s is None else self.clock()
+        self._last_stamp, self._estimate = stamp, estimate
+        if self._watchdog is None and (self._last_apply is not None or estimate is not None):
+            self._watchdog = threading.Thread(target=self._watch, name="shapeservo-safety-watchdog", daemon=True)
             self._watchdog.start()
 
-    def _watch(self, timeout: float) -> None:
+    def _watch(self) -> None:
         """The watchdog thread: runs while armed; the lock is free only while it waits."""
         with self._cond:
             try:
-                while self._last_apply is not None:
-                    remaining = self._last_apply + timeout - self.clock()
-                    if remaining <= 0:
-                        self.events.append(SafetyEvent(
-                            self._last_stamp, "watchdog",
-                            f"no command within {timeout} s after the one at robot time {self._last_stamp}; stopped"))
-                        self._stop_locked()
+                while self._last_apply is not None or self._estimate is not None:
+                    waits = []
+                    if self._last_apply is not None and self.watchdog_s is not None:
+                        timeout = self.watchdog_s
+                        remaining = self._last_apply + timeout - self.clock()
+                        if remaining <= 0:
+                            self.events.append(SafetyEvent(
+                                self._last_stamp, "watchdog",
+                                f"no command within {timeout} s after the one at robot time {self._last_stamp}; "
+                                "stopped"))
+                            self._stop_locked()
+                            break
+                        # capped, so a clock other than wall time is still read at least every timeout
+                        waits.append(min(remaining, timeout))
+                    limit = self.max_estimate_age_s
+                    if self._estimate is not None and limit is not None:
+                        now = self.robot.state().stamp
+                        if now - self._estimate > limit:
+                            self.events.append(SafetyEvent(
+                                now, STALE_ESTIMATE, f"no command from a fresh estimate: the last one, from robot "
+                                f"time {self._estimate}, is {now - self._estimate:.6g} s old at {now} (limit "
+                                f"{limit} s); stopped"))
+                            self._stop_locked()
+                            break
+                        waits.append(limit / 4)
+                    if not waits:
                         break
-                    # capped, so a clock other than wall time is still read at least every timeout
-                    self._cond.wait(min(remaining, timeout))
+                    self._cond.wait(min(waits))
             finally:
                 self._watchdog = None

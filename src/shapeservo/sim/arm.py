@@ -24,7 +24,7 @@ import numpy as np
 from shapeservo.errors import BadInput
 from shapeservo.sim.grippers import grasp_names, pad_equalities
 from shapeservo.sim.world import SimWorld
-from shapeservo.types import CommandSpace, RobotState, as_array, check_number
+from shapeservo.types import CommandSpace, RobotState, as_array, check_number, check_numbers
 
 ARM_NAME = "arm"  # its connects are grasp_arm, grasp_arm_1, ... (grippers.grasp_names)
 JOINTS = tuple(f"q{i}" for i in range(1, 7))
@@ -92,15 +92,6 @@ def dh_forward(q: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
     return dh_frames(q, base)[6]
 
 
-def _numbers(name: str, value: object, n: int) -> tuple[float, ...]:
-    """``value`` as a tuple of n finite floats; raises BadInput naming ``arm.name`` otherwise."""
-    if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray) or len(value) != n:
-        raise BadInput(f"arm.{name} must be {n} numbers, got {value!r}")
-    for k, v in enumerate(value):
-        check_number(f"arm.{name}[{k}]", v)
-    return tuple(float(v) for v in value)
-
-
 @dataclass(frozen=True)
 class ArmConfig:
     """A simulated UR10e.
@@ -133,10 +124,10 @@ class ArmConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "base_position", _numbers("base_position", self.base_position, 3))
+        set_(self, "base_position", check_numbers("arm.base_position", self.base_position, 3))
         check_number("arm.base_yaw", self.base_yaw)
         for name in ("joint_lower", "joint_upper", "q_start"):
-            set_(self, name, _numbers(name, getattr(self, name), 6))
+            set_(self, name, check_numbers(f"arm.{name}", getattr(self, name), 6))
         for k, (lo, hi, q, hw) in enumerate(zip(self.joint_lower, self.joint_upper, self.q_start, UR10E_JOINT_LIMIT)):
             if not -hw <= lo < hi <= hw:
                 raise BadInput(f"arm joint q{k + 1}: needs -{hw:.4g} <= joint_lower < joint_upper <= {hw:.4g} rad "
@@ -147,12 +138,12 @@ class ArmConfig:
             check_number(f"arm.{name}", getattr(self, name), above=0)
         for name in ("armature", "joint_damping"):
             check_number(f"arm.{name}", getattr(self, name), at_least=0)
-        set_(self, "pad_half_size", _numbers("pad_half_size", self.pad_half_size, 3))
+        set_(self, "pad_half_size", check_numbers("arm.pad_half_size", self.pad_half_size, 3))
         for k, h in enumerate(self.pad_half_size):
             check_number(f"arm.pad_half_size[{k}]", h, above=0)
         if isinstance(self.pad_offsets, str) or not isinstance(self.pad_offsets, Sequence) or not self.pad_offsets:
             raise BadInput(f"arm.pad_offsets must be one or more (x, y) points, got {self.pad_offsets!r}")
-        offsets = tuple(_numbers(f"pad_offsets[{k}]", p, 2) for k, p in enumerate(self.pad_offsets))
+        offsets = tuple(check_numbers(f"arm.pad_offsets[{k}]", p, 2) for k, p in enumerate(self.pad_offsets))
         for k, (x, y) in enumerate(offsets):
             if abs(x) > self.pad_half_size[0] or abs(y) > self.pad_half_size[1]:
                 raise BadInput(f"arm.pad_offsets[{k}] = ({x}, {y}) m lies outside the pad face "

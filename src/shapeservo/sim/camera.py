@@ -178,6 +178,7 @@ class StreamCamera:
         self.intrinsics = camera.intrinsics
         self.streaming = False
         self._frames: list[Frame] = []
+        self._next = 0.0  # when the stream's next frame is due (simulated s)
         self.world.pre_step.append(self._tick)
 
     def _tick(self) -> None:
@@ -186,8 +187,12 @@ class StreamCamera:
         now = self.world.time
         if self._frames and now < self._frames[0].stamp:  # the clock went back: a reset
             self._frames.clear()
-        if not self._frames or now >= self._frames[0].stamp + self.period - 1e-9:
+        if not self._frames:
+            self._next = now
+        if now >= self._next - 1e-9:  # frame k at the first step at or after t_0 + k / rate_hz
             self._frames = [self.camera.capture(), *self._frames][: self.keep]
+            while self._next <= now + 1e-9:
+                self._next += self.period
 
     def capture(self) -> Frame:
         frames = self._frames

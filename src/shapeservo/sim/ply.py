@@ -18,9 +18,10 @@ import mujoco
 import numpy as np
 
 from shapeservo.errors import BadInput
+from shapeservo.sim.arm import rot_z
 from shapeservo.sim.camera import CameraConfig, camera_xml
 from shapeservo.sim.objects import SheetConfig, sheet_xml
-from shapeservo.sim.scene import WorldConfig, attach_connect, compile_world
+from shapeservo.sim.scene import WorldConfig, attach_connect, compile_world, model_options
 from shapeservo.sim.world import SimWorld
 from shapeservo.types import CommandSpace, RobotState, as_array, check_number
 
@@ -41,8 +42,7 @@ def _ply() -> SheetConfig:
 
 def rotation(yaw: float) -> np.ndarray:
     """(3, 3) the tool frame's axes in the world: a turn of ``yaw`` rad about world z."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot_z(yaw)[:3, :3]
 
 
 @dataclass(frozen=True)
@@ -139,9 +139,7 @@ def scene_xml(cfg: PlySceneConfig, name: str = "ply-comanip") -> str:
                  'solref="0.002 1" active="false"/>' for hand in HANDS for k in range(2)]
     return f"""
 <mujoco model="{name}">
-  <option timestep="{cfg.timestep!r}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="{cfg.solver}"/>
-  <visual><quality shadowsize="0"/><global offwidth="{cfg.camera.width}" offheight="{cfg.camera.height}"/>
-    <map znear="0.05" zfar="{cfg.camera.max_range * 2:g}"/></visual>
+  {model_options(cfg)}
   <worldbody>
     <light pos="0 0.5 3" dir="0 0 -1" directional="true"/>
     <geom name="floor" type="plane" size="3 3 0.1" rgba="0.75 0.75 0.75 1"/>

@@ -69,9 +69,7 @@ def world_xml(name: str, cfg: WorldConfig, object_xml: str, robot: tuple[str, st
     bodies, equalities, actuators = robot
     return f"""
 <mujoco model="{name}">
-  <option timestep="{cfg.timestep:g}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="{cfg.solver}"/>
-  <visual><quality shadowsize="0"/><global offwidth="{cfg.camera.width}" offheight="{cfg.camera.height}"/>
-    <map znear="0.05" zfar="{cfg.camera.max_range * 2:g}"/></visual>
+  {model_options(cfg)}
   <worldbody>
     <light pos="0 -1 2.5" dir="0 0.4 -1" directional="true"/>
     <geom name="floor" type="plane" size="2 2 0.1" rgba="0.75 0.75 0.75 1"/>
@@ -82,6 +80,15 @@ def world_xml(name: str, cfg: WorldConfig, object_xml: str, robot: tuple[str, st
   <equality>{equalities}</equality>
   <actuator>{actuators}</actuator>
 </mujoco>"""
+
+
+def model_options(cfg: WorldConfig) -> str:
+    """The ``<option>`` and ``<visual>`` elements every scene shares: the discrete integrator flex
+    elasticity needs, no shadows (RGB renders 5-10x faster), an offscreen buffer of the camera's size."""
+    option = f'timestep="{cfg.timestep!r}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="{cfg.solver}"'
+    return f"""<option {option}/>
+  <visual><quality shadowsize="0"/><global offwidth="{cfg.camera.width}" offheight="{cfg.camera.height}"/>
+    <map znear="0.05" zfar="{cfg.camera.max_range * 2:g}"/></visual>"""
 
 
 def build_world(xml: str, flex: str, grasp: Grasp, drag: float, twist_damping: float | None = None) -> SimWorld:
