@@ -7,7 +7,7 @@ from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
 from shapeservo.errors import BadInput
 from shapeservo.perception.backproject import backproject
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
-from shapeservo.perception.masks import hsv_depth_mask, rgb_to_hsv
+from shapeservo.perception.masks import hsv_channels, hsv_depth_mask, in_colour_range, rgb_to_hsv
 from shapeservo.perception.resample import resample
 from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo
 from tests.conftest import plane_frame
@@ -203,3 +203,18 @@ def test_stride_resampling_is_deterministic_evenly_ranked_and_exact_in_count():
     assert up.shape == (25, 3) and {tuple(p) for p in up} == {tuple(p) for p in points[:10]}
     with pytest.raises(BadInput, match="sampling"):
         resample(points, 10, rng, sampling="fps")
+
+
+def test_the_colour_table_answers_as_converting_every_pixel():
+    """hsv_depth_mask looks colours up in a table built from the same conversion: the same mask."""
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    rgb[:8] = (30, 40, 200)  # blue: in the range below
+    depth = rng.uniform(0.1, 2.0, (48, 64))
+    frame = Frame(depth=depth, intrinsics=CameraIntrinsics.from_fovy(64, 48, 60.0), T_world_cam=np.eye(4), rgb=rgb)
+    for hue_range in ((200.0, 260.0), (340.0, 20.0)):  # and one that wraps through 0
+        got = hsv_depth_mask(frame, hue_range, 0.2, 0.03, (0.05, 1.2))
+        want = in_colour_range(*hsv_channels(rgb), hue_range, 0.2, 0.03) & (depth >= 0.05) & (depth <= 1.2)
+        np.testing.assert_array_equal(got, want)
+        assert 0 < got.sum() < got.size
+    assert hsv_depth_mask(frame, (200.0, 260.0), 0.2, 0.03, (0.0, 3.0))[:8].all()
