@@ -54,8 +54,11 @@ class TruthObserver:
             self.seen[round(clock, 9)] = (self.task.displacement(), self.task.hands.midpoint())
 
     def at(self, clocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(T, 3) d and (T, 3) the hands' midpoint at each of ``clocks`` (T,) (robot clock, s)."""
-        rows = [self.seen[round(float(c), 9)] for c in clocks]
+        """(T, 3) d and (T, 3) the hands' midpoint at each of ``clocks`` (T,) (robot clock, s; the
+        nearest frame's, which lies within rounding of it)."""
+        keys = np.array(sorted(self.seen))
+        nearest = np.abs(keys[None, :] - np.asarray(clocks)[:, None]).argmin(axis=1) if len(clocks) else []
+        rows = [self.seen[keys[k]] for k in nearest]
         return np.array([r[0] for r in rows]).reshape(-1, 3), np.array([r[1] for r in rows]).reshape(-1, 3)
 
     def tick(self, stamp: float, q: np.ndarray, u: np.ndarray) -> None:
