@@ -98,12 +98,14 @@ bench-001-learned: $(STAMP)
 	$(BIN)/python benchmarks/keypoint_speed.py --data $(KP)/sponge-shape-v0-test \
 		--weights $(KP)/sponge-shape-v0-wfa/keypoints.pt --out results/bench/keypoint_speed.json
 
-# paper 003 on ply-comanip-v0: the dataset (18 min with 2 workers), the ensemble tuned and trained with the
-# reference net (about 1 h), the per-frame latency, the step responses and manual guidance (docs/benchmarks.md)
+# paper 003 on ply-comanip-v0: the dataset (11-18 min with 2 workers), the ensemble tuned and trained (32 min),
+# the reference net beside one member (30 min), the per-tick latency, the step responses and manual guidance
+# (docs/benchmarks.md)
 PLY := results/ply
 bench-003: $(STAMP)
 	$(BIN)/shapeservo dataset ply --out $(PLY)/data --workers 2
-	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/net --reference
+	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/net
+	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/ref --no-tune --members c --reference
 	mkdir -p results/bench
 	$(BIN)/shapeservo perf --task ply-comanip-v0 --set feature.weights=$(PLY)/net/ensemble.pt \
 		> results/bench/003-perf.json

@@ -146,11 +146,13 @@ def train_keypoints(data: Path, out: Path, epochs: int | None, seed: int, resume
                    "3 epochs on 1000 samples")
 @click.option("--reference", is_flag=True,
               help="also train the paper code's net as a reference row (minutes per epoch on a CPU)")
+@click.option("--members", default="a,b,c", show_default=True,
+              help="the ensemble's variants (comma-separated, of a, b, c)")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="override a training field, e.g. patience=5 or reference_epochs=10")
 def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets: bool, trials: int | None,
-              paper_budget: bool, reference: bool, seed: int, overrides: tuple[str, ...]) -> None:
+              paper_budget: bool, reference: bool, members: str, seed: int, overrides: tuple[str, ...]) -> None:
     """Train 003 III-C's ensemble of three depth CNNs (ply displacement) on a recorded ply dataset and
     score it on held-out grid positions."""
     from shapeservo.config import from_dict, parse_overrides
@@ -161,11 +163,11 @@ def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets
     cfg = from_dict(PlyTrainConfig, fields, path="train")
     samples = load(data)
     budget = (dict(PAPER_BUDGET) if paper_budget else {}) | ({"trials": trials} if trials else {})
-    members = ("a", "b", "c")
-    params = {m: tune(samples, out, m, seed=seed, cfg=cfg, **budget) for m in members} if tune_nets else {}
-    metrics = train_ensemble(samples, out, cfg, resume=resume, members=members, reference=reference, params=params)
+    names = tuple(m.strip() for m in members.split(",") if m.strip())
+    params = {m: tune(samples, out, m, seed=seed, cfg=cfg, **budget) for m in names} if tune_nets else {}
+    metrics = train_ensemble(samples, out, cfg, resume=resume, members=names, reference=reference, params=params)
     test = metrics["test"]
-    rows = [f"{name} {100 * test[name]['mean_error_m']:.2f} cm" for name in (*members, "ensemble", "reference")
+    rows = [f"{name} {100 * test[name]['mean_error_m']:.2f} cm" for name in (*names, "ensemble", "reference")
             if name in test]
     click.echo(f"{out}: mean displacement error on {test['positions']} held-out positions: {', '.join(rows)}")
 
