@@ -267,7 +267,7 @@ class SimTool:
         world.pre_step.append(self._integrate)
 
     def _integrate(self) -> None:
-        if self._body.path is None and np.any(self._velocity):
+        if np.any(self._velocity):
             self._body.shift(self._velocity * self.world.timestep)
 
     def state(self) -> RobotState:
