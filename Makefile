@@ -105,7 +105,8 @@ PLY := results/ply
 bench-003: $(STAMP)
 	$(BIN)/shapeservo dataset ply --out $(PLY)/data --workers 2
 	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/net
-	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/ref --no-tune --members c --reference
+	$(BIN)/shapeservo train ply --data $(PLY)/data --out $(PLY)/ref --no-tune --members c --reference \
+		--set epochs=1
 	mkdir -p results/bench
 	$(BIN)/shapeservo perf --task ply-comanip-v0 --set feature.weights=$(PLY)/net/ensemble.pt \
 		> results/bench/003-perf.json

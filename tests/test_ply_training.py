@@ -125,6 +125,8 @@ def test_a_tiny_run_lowers_the_validation_loss_and_writes_its_files(samples: Ply
         assert m["params"] == {"lr": 1e-3, "batch": 16, "weight_decay": 1e-5, "dropout": 0.25}
     for name in ("checkpoint_a.pt", ENSEMBLE, METRICS, "loss.png"):
         assert (tmp_path / name).stat().st_size > 0
+    last = torch.load(tmp_path / "checkpoint_a.pt", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+    assert last == pytest.approx(1e-3 * 0.9 ** 4)  # epoch e trains at lr * lr_decay^e
     assert json.loads((tmp_path / METRICS).read_text()) == metrics
     ensemble = load_ensemble(tmp_path / ENSEMBLE)
     truth = samples.displacement[test]
@@ -161,10 +163,14 @@ def test_a_resumed_run_ends_bit_identical_to_an_uninterrupted_one(samples: PlySa
 
 
 def test_the_reference_net_trains_with_the_paper_codes_settings(samples: PlySamples, tmp_path: Path) -> None:
-    metrics = train_ensemble(samples, tmp_path, quick(epochs=1, reference_epochs=1), progress=False, members=("c",),
-                             reference=True)
+    train_ensemble(samples, tmp_path, quick(epochs=1, reference_epochs=1), progress=False, members=("c",),
+                   reference=True)
+    metrics = train_ensemble(samples, tmp_path, quick(epochs=1, reference_epochs=2), progress=False, members=("c",),
+                             reference=True, resume=True)
     ref = metrics["members"]["reference"]
-    assert ref["kind"] == "reference" and ref["epochs_done"] == 1
+    assert ref["kind"] == "reference" and ref["epochs_done"] == 2
+    state = torch.load(tmp_path / "checkpoint_reference.pt", weights_only=True)
+    assert state["optimizer"]["param_groups"][0]["lr"] == 4.6e-5  # no decay: the paper code's constant lr
     assert ref["params"] == {"lr": 4.6e-5, "batch": 64, "weight_decay": 1e-5, "dropout": 0.25}
     reference = load_ensemble(tmp_path / "reference.pt")
     assert reference.names == ("reference",) and load_ensemble(tmp_path / ENSEMBLE).names == ("c",)
