@@ -98,8 +98,8 @@ bench-001-learned: $(STAMP)
 	$(BIN)/python benchmarks/keypoint_speed.py --data $(KP)/sponge-shape-v0-test \
 		--weights $(KP)/sponge-shape-v0-wfa/keypoints.pt --out results/bench/keypoint_speed.json
 
-# paper 003 on ply-comanip-v0: the dataset (13-18 min with 2 workers), the ensemble tuned and trained (32 min),
-# the reference net beside one member (30 min), the per-tick latency, the step responses and manual guidance
+# paper 003 on ply-comanip-v0: the dataset (13-18 min with 2 workers), the ensemble tuned and trained (45 min),
+# the reference net beside one member (20 min idle), the per-tick latency, the step responses and manual guidance
 # (docs/benchmarks.md)
 PLY := results/ply
 bench-003: $(STAMP)
