@@ -114,7 +114,7 @@ def test_augmentation_is_seeded_and_does_what_it_says(samples: PlySamples) -> No
 
 
 def test_a_tiny_run_lowers_the_validation_loss_and_writes_its_files(samples: PlySamples, tmp_path: Path) -> None:
-    metrics = train_ensemble(samples, tmp_path, quick(epochs=5), progress=False)
+    metrics = train_ensemble(samples, tmp_path, quick(epochs=5, lr_decay=0.9), progress=False)
     rest, test = split_positions(samples, 0.2, 0)
     for name in ("a", "b", "c"):
         m = metrics["members"][name]

@@ -134,7 +134,7 @@ def train_keypoints(data: Path, out: Path, epochs: int | None, seed: int, resume
               help="a folder recorded by shapeservo dataset ply")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="folder for the checkpoints, ensemble.pt, metrics.json, loss.png and the Optuna study")
-@click.option("--epochs", default=None, type=click.IntRange(min=1), help="most epochs per net [default: 30]")
+@click.option("--epochs", default=None, type=click.IntRange(min=1), help="most epochs per net [default: 40]")
 @click.option("--resume", is_flag=True, help="go on from the folder's last checkpoints")
 @click.option("--tune/--no-tune", "tune_nets", default=True, show_default=True,
               help="search each net's lr, batch, dropout and weight decay with Optuna first (003 III-C); a "

@@ -81,9 +81,8 @@ class PlyTrainConfig:
     pixels (at 128 px about 9 mm each where the hands hold the ply) teaches the nets to ignore it.
     On ``shapeservo dataset ply``'s data, member c (30 epochs at lr_decay 0.9) scored 1.08 cm on
     the held-out positions with shift_px = 4 against 0.95 cm with 0, and its error on its own
-    training images fell from 0.94 to 0.73 cm. With a constant lr (the
-    first version) the three members' validation losses jumped 2-5x between epochs to the end and
-    c scored 1.36 cm.
+    training images fell from 0.94 to 0.73 cm. With a constant lr (the first version) the three
+    members' validation losses jumped 2-5x between epochs to the end and c scored 1.36 cm.
 
     Sized for 2 CPU cores: over 8190 synthetic samples of 128 x 128 (5242 training, 1310 validation
     per net) an epoch of variant a, b, c took 18, 19, 16 s on 2 threads, so 40 epochs of the three
