@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 import mujoco
@@ -262,6 +263,38 @@ def test_frames_out_of_order_are_stale_naming_file_and_stream(rendered, tmp_path
         for _ in range(3):
             camera.capture()
         with pytest.raises(StaleFrame, match=r"shuffled.db3: depth frame 3 at 0.0660 s is older"):
+            camera.capture()
+    finally:
+        camera.close()
+
+
+class LatePipeline:
+    """A pipeline whose frames reach the reader ``delay_s`` late, as under a loaded machine: the
+    playback has read the whole file ahead and stopped while its frames are still on their way."""
+
+    def __init__(self, pipeline, delay_s: float) -> None:
+        self._pipeline, self._delay_s = pipeline, delay_s
+
+    def try_wait_for_frames(self, timeout_ms: int):
+        time.sleep(min(timeout_ms / 1e3, self._delay_s))
+        if timeout_ms / 1e3 <= self._delay_s:
+            return False, None
+        return self._pipeline.try_wait_for_frames(int(timeout_ms - 1e3 * self._delay_s))
+
+    def __getattr__(self, name):
+        return getattr(self._pipeline, name)
+
+
+def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, recording):
+    pose = tuple(map(tuple, rendered[0].T_world_cam))
+    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=1000))
+    camera._pipeline = LatePipeline(camera._pipeline, delay_s=0.3)
+    try:
+        for truth in rendered:
+            assert_same_cloud(camera.capture(), truth)
+        with pytest.raises(FrameDropped, match=r"scene.db3: end of the recording after 4 frames"):
+            camera.capture()
+        with pytest.raises(FrameDropped, match="end of the recording"):  # at once, without another wait
             camera.capture()
     finally:
         camera.close()

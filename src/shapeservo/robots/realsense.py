@@ -32,9 +32,6 @@ Matrix4 = tuple[tuple[float, ...], ...]
 
 # colour encodings a frame can be read from: (channels, the channel order that gives RGB)
 _COLOUR_ENCODINGS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4, [0, 1, 2]), "bgra8": (4, [2, 1, 0])}
-# a recording has ended when its playback had stopped this long before a wait that found no frame
-# (a playback that is not real time holds its frames back until they are read)
-_END_OF_RECORDING_WAIT_S = 0.1
 
 
 def _import_realsense() -> ModuleType:
@@ -131,6 +128,7 @@ class RealSenseCamera:
         self._playback: Any = None  # the playback device of a recording
         self._last_stamp: dict[str, float] = {}
         self._delivered = 0
+        self._ended = False  # a recording's playback stopped and a whole wait passed without a frame
         self._started = False
         self.intrinsics = self._start(self._stream_config())
         filters = ((cfg.spatial_filter, rs.spatial_filter), (cfg.temporal_filter, rs.temporal_filter),
@@ -210,17 +208,21 @@ class RealSenseCamera:
 
     def _wait(self, deadline: float) -> Any:
         """The next frameset as the pipeline delivers it; FrameDropped when none comes before
-        ``deadline`` (time.monotonic()) or the recording has ended."""
-        while True:
-            ended = self._playback is not None and self._playback.current_status() == self._rs.playback_status.stopped
-            wait_s = min(deadline - time.monotonic(), _END_OF_RECORDING_WAIT_S)
-            ok, frames = self._pipeline.try_wait_for_frames(max(1, int(wait_s * 1e3)))
+        ``deadline`` (time.monotonic()), naming the end of a recording whose playback has stopped.
+
+        A stopped playback may still have frames on their way through the pipeline's threads (it
+        reads ahead), so the end of a recording is only declared once the whole wait has passed
+        empty; after that, later waits on it fail at once."""
+        if not self._ended:
+            wait_ms = max(1, int((deadline - time.monotonic()) * 1e3))
+            ok, frames = self._pipeline.try_wait_for_frames(wait_ms)
             if ok:
                 return frames
-            if ended:
-                raise FrameDropped(f"{self.source}: end of the recording after {self._delivered} frames")
-            if time.monotonic() >= deadline:
+            self._ended = self._playback is not None and \
+                self._playback.current_status() == self._rs.playback_status.stopped
+            if not self._ended:
                 raise FrameDropped(f"{self.source}: no new frames within {self.cfg.timeout_ms} ms")
+        raise FrameDropped(f"{self.source}: end of the recording after {self._delivered} frames")
 
     def _new_stamps(self, frames: Any) -> dict[str, float] | None:
         """Stream -> stamp (s) of the frameset's frames; None when it repeats a frame already
