@@ -100,6 +100,21 @@ def test_a_rigid_motion_is_found_at_every_node():
     assert fit.visible.all() and fit.rms < 1e-8
 
 
+def test_with_predict_a_steady_motion_is_met_where_the_fit_starts():
+    points, normals = dome(*grid())
+    step = np.array([0.002, -0.001, 0.0015])  # 2.7 mm a frame, the same every frame
+    iterations = {}
+    for predict in (0.0, 1.0):
+        tracker = GraphTracker(GraphConfig(predict=predict, iterations=60, tolerance=1e-10))
+        tracker.reset(points)
+        iterations[predict] = [tracker.fit(points + k * step, normals).iterations for k in range(1, 5)]
+        assert np.linalg.norm(tracker.warp(points) - (points + 4 * step), axis=1).max() < 1e-9
+    # from the last state every fit has 2.7 mm to go; repeating the last motion starts it at the
+    # answer once one motion is known, so its first update is already below the tolerance
+    assert iterations[0.0] == [3, 3, 3, 3]
+    assert iterations[1.0] == [3, 1, 1, 1]
+
+
 def test_the_papers_energy_follows_a_rigid_motion_onto_a_resampled_cloud(rng):
     # lambda_point = 0 (eq. 7 exactly) on a live cloud sampled anew: point-to-plane converges in a few
     # iterations to within sampling error (measured: 4 iterations, 46 um worst, 21 um mean)
@@ -343,6 +358,7 @@ def test_a_lost_object_raises_and_keeps_the_state():
     ("nodes", 3), ("nodes", 4.5), ("k", 0), ("sigma", 0.0), ("sigma", float("nan")), ("neighbours", 0),
     ("lambda_data", -1.0), ("lambda_reg", -0.1), ("lambda_point", float("inf")), ("max_distance", 0.0),
     ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9), ("robust", 0.0),
+    ("predict", -0.1), ("predict", 1.5),
 ])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):

@@ -91,7 +91,9 @@ class GraphConfig:
     (0: the paper's energy); robust m: a data residual longer than this weighs by Huber's rule,
     as if it grew linearly (None: least squares); max_distance m: farther correspondences are rejected; iterations:
     Gauss-Newton iterations per fit; damping: added to the normal equations' diagonal; tolerance:
-    a fit stops once the largest translation (m) or rotation (rad) increment is below it."""
+    a fit stops once the largest translation (m) or rotation (rad) increment is below it; predict:
+    how much of each node's motion over the last fit a fit starts from, beyond that fit's state
+    (0: from the last state, as 000; 1: constant velocity, its rotation and translation repeated)."""
 
     nodes: int = 64
     k: int = 4
@@ -105,6 +107,7 @@ class GraphConfig:
     iterations: int = 10
     damping: float = 1e-6
     tolerance: float = 1e-6
+    predict: float = 0.0
 
     def __post_init__(self) -> None:
         check_number("graph.nodes", self.nodes, integer=True, at_least=MIN_POINTS)
@@ -123,6 +126,7 @@ class GraphConfig:
         # > 0: keeps the normal equations of an unseen node with collinear neighbours solvable
         check_number("graph.damping", self.damping, above=0)
         check_number("graph.tolerance", self.tolerance, at_least=0)
+        check_number("graph.predict", self.predict, at_least=0, at_most=1)
 
 
 def _transforms(rotations: np.ndarray, translations: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -327,6 +331,17 @@ class GraphTracker:
         K = len(graph)
         self._rotations = np.tile(np.eye(3), (K, 1, 1))
         self._translations = np.zeros((K, 3))
+        self._motion = (self._rotations.copy(), self._translations.copy())  # the last fit's, per node
+
+    def _predicted(self) -> tuple[np.ndarray, np.ndarray]:
+        """The state a fit starts from: each node's last transform with ``predict`` times its last
+        motion applied again, R <- exp(predict log dR) R with dR = R_t R_{t-1}^T, and t <- t + predict dt."""
+        R, t = self._rotations, self._translations
+        if self.cfg.predict == 0:
+            return R, t
+        turn, shift = self._motion
+        step = Rotation.from_matrix(turn).as_rotvec() * self.cfg.predict
+        return np.matmul(Rotation.from_rotvec(step).as_matrix(), R), t + self.cfg.predict * shift
 
     def rebase(self, reference: np.ndarray) -> None:
         """Take ``reference`` (M, 3) in the same reference frame as the graph's (a reference grown
@@ -413,7 +428,7 @@ class GraphTracker:
         c = self.cfg
         M = len(self._reference)
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
-        R, t = self._rotations, self._translations
+        R, t = self._predicted()
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
@@ -436,6 +451,7 @@ class GraphTracker:
             done += 1
         diff = (warped - target)[visible]
         rms = float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+        self._motion = (np.matmul(R, self._rotations.transpose(0, 2, 1)), t - self._translations)
         self._rotations, self._translations = R, t
         out = GraphFit(R.copy(), t.copy(), warped, visible, rms, done, terms.energy)
         for arr in (out.rotations, out.translations, out.warped, out.visible):

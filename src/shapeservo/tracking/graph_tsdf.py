@@ -59,8 +59,15 @@ def _graph() -> GraphConfig:
     motions along the surface (at 0.1 and 5 the answer slid 3 mm behind a 3.7 mm-per-frame shift).
     Correspondences within 2 cm under a Huber weight beyond 3 mm: within 1 cm and unweighted the
     swinging cloth's motion outran them, within 2 cm unweighted a hidden part next to the visible
-    one was drawn onto its rim."""
-    return GraphConfig(max_distance=0.02, robust=0.003, iterations=10, lambda_reg=1.0, lambda_point=1.0)
+    one was drawn onto its rim. Damping 0.1: with the regulariser this weak, a cluster of nodes
+    whose points lose their correspondences during a fit turns freely (on mask seed 0 at frame 23
+    six such nodes turned by 53 degrees and moved up to 11 cm in one fit, and the occluded part's
+    error went from 7 to 21 mm); the damping, large beside an unseen node's rotational terms and
+    small beside a seen node's data, holds them. Half the last motion repeated (predict 0.5) starts
+    each fit nearer the swinging cloth: over six 150-frame runs of cloth-occluded-v0 the occluded
+    part's error went from 5.62 to 5.21 mm with the damping, and to 5.07 with both (at 1 it rose)."""
+    return GraphConfig(max_distance=0.02, robust=0.003, iterations=10, lambda_reg=1.0, lambda_point=1.0,
+                       damping=0.1, predict=0.5)
 
 
 def _tsdf() -> TSDFConfig:
