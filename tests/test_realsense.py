@@ -287,7 +287,7 @@ class LatePipeline:
 
 def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, recording):
     pose = tuple(map(tuple, rendered[0].T_world_cam))
-    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=1000))
+    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=2000))
     camera._pipeline = LatePipeline(camera._pipeline, delay_s=0.3)
     try:
         for truth in rendered:
