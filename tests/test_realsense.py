@@ -257,8 +257,11 @@ def test_missing_streams_and_wrong_encodings_are_bad_input_naming_file_and_strea
 
 
 def test_frames_out_of_order_are_stale_naming_file_and_stream(rendered, tmp_path):
-    path = record(tmp_path / "shuffled.db3", rendered, stamps_ms=[0.0, 33.0, 100.0, 66.0])
-    camera = RealSenseCamera(RealSenseConfig(recording=str(path)))
+    # depth alone: with a colour stream beside it, how the pipeline's syncer pairs frames whose
+    # stamps run backwards is librealsense's to decide, and on a loaded machine it has delivered
+    # only the first frameset (twice on CI); the check under test is per stream either way
+    path = record(tmp_path / "shuffled.db3", rendered, stamps_ms=[0.0, 33.0, 100.0, 66.0], colour=None)
+    camera = RealSenseCamera(RealSenseConfig(recording=str(path), colour=False, align_to_colour=False))
     try:
         for _ in range(3):
             camera.capture()
