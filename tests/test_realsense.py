@@ -259,7 +259,7 @@ def test_missing_streams_and_wrong_encodings_are_bad_input_naming_file_and_strea
 def test_frames_out_of_order_are_stale_naming_file_and_stream(rendered, tmp_path):
     # depth alone: with a colour stream beside it, how the pipeline's syncer pairs frames whose
     # stamps run backwards is librealsense's to decide, and on a loaded machine it has delivered
-    # only the first frameset (twice on CI); the check under test is per stream either way
+    # only the first frameset (on CI and in a clean-clone make test); the check is per stream either way
     path = record(tmp_path / "shuffled.db3", rendered, stamps_ms=[0.0, 33.0, 100.0, 66.0], colour=None)
     camera = RealSenseCamera(RealSenseConfig(recording=str(path), colour=False, align_to_colour=False))
     try:
@@ -277,8 +277,10 @@ class LatePipeline:
 
     def __init__(self, pipeline, delay_s: float) -> None:
         self._pipeline, self._delay_s = pipeline, delay_s
+        self.waits = 0
 
     def try_wait_for_frames(self, timeout_ms: int):
+        self.waits += 1
         time.sleep(min(timeout_ms / 1e3, self._delay_s))
         if timeout_ms / 1e3 <= self._delay_s:
             return False, None
@@ -291,14 +293,16 @@ class LatePipeline:
 def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, recording):
     pose = tuple(map(tuple, rendered[0].T_world_cam))
     camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=2000))
-    camera._pipeline = LatePipeline(camera._pipeline, delay_s=0.3)
+    camera._pipeline = late = LatePipeline(camera._pipeline, delay_s=0.3)
     try:
         for truth in rendered:
             assert_same_cloud(camera.capture(), truth)
         with pytest.raises(FrameDropped, match=r"scene.db3: end of the recording after 4 frames"):
             camera.capture()
-        with pytest.raises(FrameDropped, match="end of the recording"):  # at once, without another wait
+        waits = late.waits
+        with pytest.raises(FrameDropped, match="end of the recording after 4 frames"):
             camera.capture()
+        assert late.waits == waits  # once the end is known, a capture does not wait again
     finally:
         camera.close()
 
