@@ -12,9 +12,9 @@ from shapeservo.robots.safety import Safety
 from shapeservo.sim.dough import DoughConfig
 from shapeservo.tasks.dough import DoughPose, DoughTaskConfig, PressSpec, applied_presses, build_world, execute
 
-SMALL_DOUGH = DoughConfig(count=(7, 3))
+SMALL_DOUGH = DoughConfig(count=(9, 5), cells=(4, 4, 2))
 SETTLE_MM = 0.05  # what a settled dough may move in 2 s, pressed or not
-SMALL_RUN = ("dough.count=[7, 3]", "teach.magnitudes=[2.5, 3.5]", "success.max_time_s=20.0")
+SMALL_RUN = ("dough.count=[9, 5]", "dough.cells=[4, 4, 2]", "teach.magnitudes=[2.5, 3.5]", "success.max_time_s=20.0")
 
 
 def moved_mm(a: np.ndarray, b: np.ndarray) -> float:
@@ -44,7 +44,8 @@ def test_an_indentation_persists_after_release_and_an_untouched_dough_does_not_d
     pressed = world.flex_vertices(0)
     dent = rest - pressed
     assert moved_mm(pressed, rest) > 1.0  # the dent stays after the finger has opened and the hand left
-    tip = int(np.argmax(rest[:, 0] * (np.abs(rest[:, 1]) < 1e-6)))  # the rim vertex at azimuth 0
+    tip = int(np.argmin(np.linalg.norm(rest - [cfg.dough.radius, 0.0, 0.5 * cfg.dough.height], axis=1)))
+    assert np.allclose(rest[tip], [cfg.dough.radius, 0.0, 0.5 * cfg.dough.height], atol=1e-3)  # the pressed rim vertex
     assert dent[tip, 0] > 0.5e-3  # pushed in, towards the axis
     hold(Safety(hand), 2.0)
     assert moved_mm(world.flex_vertices(0), pressed) < SETTLE_MM  # and does not creep back

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
-from shapeservo.control.teach_transfer import TeachTransfer
+from shapeservo.control.teach_transfer import TeachTransfer, within_height
 from shapeservo.distances import chamfer_distance, hausdorff_distance, nearest_distances
 from shapeservo.errors import BadInput, CorruptFile, PlanFailed
 from shapeservo.features.cloud_points import CloudPointsConfig, CloudPointsFeature
@@ -27,7 +27,9 @@ from shapeservo.models.teach_library import (
     TeachLibrary,
     TeachLibraryConfig,
     dent,
+    dent_azimuth,
     map_force,
+    turn_dent_onto,
     yaw_rotation,
 )
 from shapeservo.offline.teach_library import library_key, load_library, save_library
@@ -368,6 +370,25 @@ def test_a_taught_dent_rotated_about_the_axis_gives_the_rotated_force(taught):
     check_planned(library.plan(initial, desired), expected, 0.1, 10.0, np.inf)
 
 
+@pytest.mark.parametrize("azimuth_deg", [-143.0, 7.0, 61.0])
+def test_dent_azimuth_finds_a_dent_between_sector_centres(azimuth_deg):
+    initial = disc_cloud(np.random.default_rng(SEED))
+    turn = yaw_rotation(np.radians(azimuth_deg))
+    found = dent_azimuth(dented(initial, 0.003) @ turn.T, initial, 0.0005)
+    assert abs(np.degrees(found) - azimuth_deg) < 3.0  # the sectors are 10 degrees wide
+
+
+def test_turn_dent_onto_turns_a_registration_off_in_yaw_so_the_dent_lies_where_wanted():
+    initial = disc_cloud(np.random.default_rng(SEED))
+    final = dented(initial, 0.003)  # its dent at azimuth 0
+    off = Similarity(1.0, yaw_rotation(np.radians(25.0)), np.array([0.002, -0.001, 0.0]))  # a fit 25 degrees off
+    turned = turn_dent_onto(off, final, initial, np.radians(-40.0), 0.0005)
+    assert abs(np.degrees(dent_azimuth(turned(final), initial, 0.0005)) + 40.0) < 3.0
+    np.testing.assert_allclose(turned.rotation, yaw_rotation(np.radians(-40.0)), atol=0.05)  # a pure yaw, 65 back
+    np.testing.assert_allclose(turned(final).mean(axis=0), off(final).mean(axis=0), atol=1e-12)  # about its centroid
+    assert turn_dent_onto(off, initial, initial, 1.0, 0.0005) is off  # no dent to turn by: unchanged
+
+
 # --- 8. the teach library file ---------------------------------------------------------------------------------
 
 def camera_view(rng: np.random.Generator, width: int, height: int, stamp: float) -> Frame:
@@ -542,6 +563,16 @@ def test_the_cloud_feature_refuses_too_few_points(cloud):
 
 
 # --- 12. the controller's failures end the episode; a skipped tick holds the hand's forces ------------------------
+
+@pytest.mark.parametrize("z, lowest, expected", [(0.015, 0.02, 0.025), (0.03, 0.02, 0.03), (0.05, 0.02, 0.04),
+                                                 (-0.01, 0.0, 0.005), (0.01, 0.1, 0.04)])
+def test_a_planned_press_is_kept_between_the_lowest_height_and_the_clouds_top(z, lowest, expected):
+    cloud = np.array([[0.0, 0.0, 0.005], [0.01, 0.0, 0.04], [0.0, 0.01, 0.02]])  # bottom 5 mm, top 40 mm
+    force = within_height(Force(np.array([0.05, 0.0, z]), np.array([-1.0, 0.0, 0.0]), 2.0), cloud, lowest)
+    np.testing.assert_allclose(force.point, [0.05, 0.0, expected], atol=1e-15)
+    np.testing.assert_array_equal(force.direction, [-1.0, 0.0, 0.0])
+    assert force.magnitude == 2.0
+
 
 def test_teach_transfer_without_a_plan_fails_loudly_instead_of_commanding_zero():
     cloud = np.random.default_rng(SEED).normal(size=(50, 3)) * 0.02

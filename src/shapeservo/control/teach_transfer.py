@@ -15,15 +15,24 @@ from shapeservo.types import Force, as_array, check_number
 
 @dataclass(frozen=True)
 class TeachTransferConfig:
-    """press: how each planned force is executed (``robots/press.py``)."""
+    """press: how each planned force is executed (``robots/press.py``). lowest: the lowest press
+    height above the start cloud's bottom (m): the fingertips (18 mm spheres on the default
+    hand) must close above the table, not on it (a transfer 5 mm low once ground finger 3 into
+    the table at 18 N)."""
 
     press: PressConfig = field(default_factory=PressConfig)
+    lowest: float = 0.02
+
+    def __post_init__(self) -> None:
+        check_number("controller.lowest", self.lowest, at_least=0)
 
 
-def within_height(force: Force, cloud: np.ndarray) -> Force:
-    """``force`` with its point's height clipped into the height range of ``cloud`` (N, 3): a
-    press above or below the object would close the fingers on nothing (or on each other)."""
-    z = float(np.clip(force.point[2], cloud[:, 2].min(), cloud[:, 2].max()))
+def within_height(force: Force, cloud: np.ndarray, lowest: float = 0.0) -> Force:
+    """``force`` with its point's height clipped into the height range of ``cloud`` (N, 3), at
+    least ``lowest`` m above its bottom (at most its top): a press above or below the object
+    would close the fingers on nothing (or on each other), one too low on the table."""
+    top = float(cloud[:, 2].max())
+    z = float(np.clip(force.point[2], min(float(cloud[:, 2].min()) + lowest, top), top))
     return Force(np.array([force.point[0], force.point[1], z]), force.direction, force.magnitude)
 
 
@@ -31,7 +40,7 @@ class TeachTransfer:
     """Controller protocol for a hand (command space "force") and a cloud feature (s: stacked
     points). At the first tick it asks ``model.plan(start cloud, desired cloud)`` for the forces
     (a model without ``plan``, or a plan that fails, is PlanFailed: the episode ends saying so;
-    each force's height is kept within the start cloud's),
+    each force's height is kept within the start cloud's, ``lowest`` above its bottom),
     then each tick returns the press executor's command for the measured q; once every press is
     done, zero (hand still, fingers open). ``forces``: the plan, once made."""
 
@@ -66,7 +75,7 @@ class TeachTransfer:
                 planned = model.plan(self._start, self._goal)
             except ShapeServoError as exc:  # the same clouds would fail again on every tick
                 raise PlanFailed(f"teach-transfer: no plan: {type(exc).__name__}: {exc}") from exc
-            self.forces = [within_height(f, self._start) for f in planned]
+            self.forces = [within_height(f, self._start, self.cfg.lowest) for f in planned]
             self._executor.start(self.forces, self._start.mean(axis=0), float(self._start[:, 2].max()))
         dt, self._last_t = max(t - self._last_t, 0.0), t
         return self._executor(q, dt)

@@ -13,13 +13,14 @@ the material's taught force-depth curve.
    initial by rigid CPD with scale, T0: taught frame -> test frame; the desired cloud is taken
    back into the taught frame by T0^-1.
 2. Each PC_teach is registered to the desired by rigid CPD (002 III). A disc's likelihood is
-   nearly flat in yaw (only the dent tells the turns apart, and EM stays near where it starts),
-   so the registration starts turned by the angle between the dents (``dent_azimuth``: where
-   the rim of PC_teach, and of the desired, lies farthest inside PC_init's); where no dent is
-   seen, from ``yaw_starts`` turns, the best kept. The taught force whose registration fits
-   best is chosen: the smallest RMS difference between the rims (``rim_profile``) of the moved
-   PC_teach and of the desired (a Chamfer distance is dominated by how the two clouds were
-   sampled, a few mm, against dents of one or two).
+   nearly flat in yaw (only the dent tells the turns apart), so the registration starts turned
+   by the angle between the dents (``dent_azimuth``: where the rim of PC_teach, and of the
+   desired, lies farthest inside PC_init's), and after EM it is turned back about the vertical
+   so the dents line up (``turn_dent_onto``: EM drifts 20-40 degrees towards lining up how two
+   cameras sampled the clouds); where no dent is seen, from ``yaw_starts`` turns, the best kept.
+   The taught force whose registration fits best is chosen: the smallest RMS difference between
+   the rims (``rim_profile``) of the moved PC_teach and of the desired (a Chamfer distance is
+   dominated by how the two clouds were sampled, a few mm, against dents of one or two).
 3. Non-rigid CPD (002 eqs. 8-9) from the rigidly moved PC_teach onto the desired, started at the
    rigid fit's variance, gives the displacement field v. The taught force is moved by
    T = v o (R, t): p_r = R p + t, d' = R d, h_r = R h + t; v(h_r) = T(h) - h_r moves the dent:
@@ -92,35 +93,77 @@ def rigid_multistart(target: np.ndarray, source: np.ndarray, turns: list[float],
 
 
 def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tuple[float, float]) -> np.ndarray:
-    """(sectors,) the median distance (m) from the vertical through ``centre`` of the points of
-    ``points`` (N, 3) in each azimuth sector whose height lies in ``band`` (fractions of the
-    cloud's height range): the object's rim as seen from its axis; NaN in an empty sector."""
+    """(sectors,) the outer edge (m: the RIM_PERCENTILE-th percentile of the distances from the
+    vertical through ``centre``) of the points of ``points`` (N, 3) in each azimuth sector whose
+    height lies in ``band`` (fractions of the cloud's height range): the object's rim as seen
+    from its axis; NaN in an empty sector. The band reaches the top face: two cameras never see
+    the whole side of a round object (each misses where the side turns away from it), but they
+    see the top's edge all round, and the percentile keeps the top's inner points out."""
     z = points[:, 2]
     lo, hi = z.min() + np.multiply(band, np.ptp(z))
     side = points[(z >= lo) & (z <= hi)]
     radius = np.linalg.norm(side[:, :2] - centre[:2], axis=1)
     angle = np.arctan2(side[:, 1] - centre[1], side[:, 0] - centre[0])
     sector = ((angle + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
-    return np.array([np.median(radius[sector == k]) if np.any(sector == k) else np.nan for k in range(sectors)])
+    return np.array([np.percentile(radius[sector == k], RIM_PERCENTILE) if np.any(sector == k) else np.nan
+                     for k in range(sectors)])
 
 
-RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
+RIM_SECTORS, RIM_BAND, RIM_PERCENTILE = 36, (0.25, 0.75), 50  # 10 degree sectors of the middle half of the height
+
+
+def without_offset(deficit: np.ndarray, dent_sectors: int = 3) -> np.ndarray:
+    """A rim deficit (sectors,) (NaN: unseen) less what a shape a little larger, smaller or off
+    centre gives (a + b cos + c sin of the azimuth, fitted by least squares away from the peak
+    sector and ``dent_sectors`` either side of it, where the dent is); unseen sectors 0. A
+    registration's sub-millimetre shift would otherwise read as a dent as deep as the shift."""
+    sectors = len(deficit)
+    angle = 2 * np.pi * (np.arange(sectors) + 0.5) / sectors
+    seen = np.isfinite(deficit)
+    basis = np.column_stack([np.ones(sectors), np.cos(angle), np.sin(angle)])
+    peak = int(np.nanargmax(deficit)) if seen.any() else 0
+    away = np.abs((np.arange(sectors) - peak + sectors // 2) % sectors - sectors // 2) > dent_sectors
+    fit = seen & away
+    if fit.sum() < 6:  # too little of the rim seen to tell an offset from a dent
+        return np.nan_to_num(deficit, nan=0.0)
+    coefficients = np.linalg.lstsq(basis[fit], deficit[fit], rcond=None)[0]
+    return np.where(seen, deficit - basis @ coefficients, 0.0)
 
 
 def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, sectors: int = RIM_SECTORS,
                  band: tuple[float, float] = RIM_BAND) -> float | None:
     """The azimuth (rad, about the vertical through ``reference``'s centroid) where the rim of
-    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3) (``rim_profile``,
-    smoothed over neighbouring sectors), None when nowhere by more than ``threshold`` m. Made for
-    002's presses on the side of a roughly round object; it only starts the rigid registration."""
+    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3) (``rim_profile``): the
+    deficit's peak sector (``without_offset``), refined to the centroid of the deficit over it and its two neighbours
+    either side; None when nowhere by more than ``threshold`` m. Made for 002's presses on the
+    side of a roughly round object; it only starts the rigid registration."""
     centre = reference.mean(axis=0)
-    deficit = rim_profile(reference, centre, sectors, band) - rim_profile(shape, centre, sectors, band)
-    deficit = np.nan_to_num(deficit, nan=0.0)
+    deficit = without_offset(rim_profile(reference, centre, sectors, band) - rim_profile(shape, centre, sectors, band))
     smooth = (deficit + np.roll(deficit, 1) + np.roll(deficit, -1)) / 3
     peak = int(np.argmax(smooth))
     if not smooth[peak] > threshold:
         return None
-    return float(-np.pi + (peak + 0.5) * 2 * np.pi / sectors)
+    offsets = np.arange(-2, 3)
+    weights = np.clip(deficit[(peak + offsets) % sectors], 0.0, None)
+    shift = float(weights @ offsets / weights.sum()) if weights.sum() > 0 else 0.0
+    return float((peak + shift + 0.5) * 2 * np.pi / sectors % (2 * np.pi) - np.pi)
+
+
+def turn_dent_onto(fit: Similarity, final: np.ndarray, reference: np.ndarray, wanted: float,
+                   threshold: float) -> Similarity:
+    """``fit`` (a rigid registration of the taught ``final`` cloud) turned about the vertical
+    through its image's centroid so that the moved cloud's dent lies at azimuth ``wanted`` (rad,
+    about ``reference``'s centroid, as ``dent_azimuth``). A disc's CPD likelihood is nearly flat in
+    yaw, and EM started at the dents' angle drifts 20-40 degrees to line up how the two clouds
+    were sampled (two cameras' dense and sparse parts) instead of their dents; the dents fix the
+    yaw, CPD the rest. ``fit`` unchanged when the moved cloud shows no dent."""
+    moved = fit(final)
+    seen = dent_azimuth(moved, reference, threshold)
+    if seen is None:
+        return fit
+    turn = yaw_rotation(wanted - seen)
+    pivot = moved.mean(axis=0)
+    return Similarity(fit.scale, turn @ fit.rotation, turn @ (fit.translation - pivot) + pivot)
 
 
 @dataclass(frozen=True)
@@ -271,8 +314,12 @@ class TeachLibrary:
         wanted = dent_azimuth(desired_ref, reference, c.change_threshold)
         fits = []
         for e in self.entries:
-            turns = [wanted - e.changed] if wanted is not None and e.changed is not None else spread
-            fits.append(rigid_multistart(desired_ref, e.final, turns, c.w, False, c.rigid_iterations))
+            if wanted is not None and e.changed is not None:
+                fit, residual = rigid_multistart(desired_ref, e.final, [wanted - e.changed], c.w, False,
+                                                 c.rigid_iterations)
+                fits.append((turn_dent_onto(fit, e.final, reference, wanted, c.change_threshold), residual))
+            else:
+                fits.append(rigid_multistart(desired_ref, e.final, spread, c.w, False, c.rigid_iterations))
         centre = reference.mean(axis=0)
         rim = rim_profile(desired_ref, centre, RIM_SECTORS, RIM_BAND)
         scores = tuple(float(np.sqrt(np.nanmean((rim_profile(fit(e.final), centre, RIM_SECTORS, RIM_BAND) - rim)**2)))

@@ -49,7 +49,7 @@ DEFAULT_002_OVERRIDES = ("loop.explore_samples=0", "loop.stop_on_success=false",
                          "perception.voxel=0.002")
 PRESS_TICK_S = 0.1  # the task's own presses (teaching, the goal) run at the loop's default rate
 PRESS_LIMIT_S = 120.0  # a press sequence that has not finished by then is a failed task build
-CRUSHED_M = 0.008  # a vertex moved farther by a press: the elements under the finger collapsed
+CRUSHED_FRACTION = 0.5  # a press moving a vertex farther than this fraction of the radius tore the dough
 CONTACT_N = 1.0  # finger 3 pushing with more than this is in a press (contact: 2 x 0.1 N asked, 0.65 N at impact)
 
 
@@ -150,6 +150,7 @@ class DoughTaskConfig(WorldConfig):
     camera2: CameraConfig = field(default_factory=lambda: CameraConfig(
         width=320, height=240, position=(-0.22, 0.3, 0.3), lookat=(0.0, 0.0, 0.01)))
     timestep: float = 0.004
+    solver: str = "CG"  # 2x Newton's speed on the dough's grid nodes, same dents
     dough: DoughConfig = field(default_factory=DoughConfig)
     pose: DoughPose = field(default_factory=DoughPose)
     hand: HandConfig = field(default_factory=HandConfig)
@@ -223,10 +224,9 @@ def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
     over it out of the cameras' view, both cameras; settled, its start state kept."""
     rest, tets = disc_mesh(cfg.dough)
     points = place(rest, (*pose.position, 0.0), np.deg2rad(pose.yaw_deg), pose.scale)
-    bottom = np.flatnonzero(np.isclose(rest[:, 2], 0.0))
     top = pose.scale * cfg.dough.height
     bodies, actuators = hand_xml(cfg.hand, (*pose.position, top + cfg.press.park))
-    xml = world_xml(name, cfg, dough_xml(OBJECT, cfg.dough, points, tets, bottom),
+    xml = world_xml(name, cfg, dough_xml(OBJECT, cfg.dough, points, tets),
                     (bodies, "", actuators), props=camera_xml(cfg.camera2, name="rgbd2"))
     world = compile_world(xml, OBJECT, drag=0.0)
     robot_bodies = (PALM, *FINGERS)
@@ -245,8 +245,8 @@ def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
 def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
     """Press ``forces`` in order on ``built``'s dough with the press executor, through Safety;
     SimulationDiverged when the sequence does not finish within PRESS_LIMIT_S, or when a press
-    moved a vertex farther than CRUSHED_M (the elements under the finger collapsed: a force past
-    what this dough holds)."""
+    moved a vertex farther than CRUSHED_FRACTION of the dough's radius (a force past what
+    this dough holds)."""
     safe = Safety(built.hand)
     executor = PressExecutor(press)
     vertices = built.world.flex_vertices(0)
@@ -258,9 +258,10 @@ def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
     else:
         raise SimulationDiverged(f"a press sequence did not finish within {PRESS_LIMIT_S} s")
     moved = float(np.max(np.linalg.norm(built.world.flex_vertices(0) - vertices, axis=1)))
-    if moved > CRUSHED_M:
+    limit = CRUSHED_FRACTION * 0.5 * float(np.ptp(vertices[:, 0]))
+    if moved > limit:
         raise SimulationDiverged(f"a press moved a dough vertex by {moved * 1e3:.1f} mm (more than "
-                                 f"{CRUSHED_M * 1e3:g}): the elements under the finger collapsed")
+                                 f"{limit * 1e3:.1f}, {CRUSHED_FRACTION:g} of its radius): the dough tore")
 
 
 class DoughIndentTask:
