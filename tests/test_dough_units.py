@@ -378,6 +378,23 @@ def test_dent_azimuth_finds_a_dent_between_sector_centres(azimuth_deg):
     assert abs(np.degrees(found) - azimuth_deg) < 3.0  # the sectors are 10 degrees wide
 
 
+def test_a_dent_where_the_side_is_unseen_is_found_on_the_top_edge():
+    rng = np.random.default_rng(SEED)
+    turn = yaw_rotation(np.radians(35.0))
+    initial = disc_cloud(rng) @ turn.T
+    shape = dented(disc_cloud(rng), 0.004)
+    top = np.isclose(shape[:, 2], HEIGHT)
+    shape = shape[~(top & (np.linalg.norm(shape[:, :2], axis=1) > RADIUS - 0.004) & (np.abs(shape[:, 1]) < 0.008))]
+    shape = shape @ turn.T  # a dent at 35 degrees that reaches the top's edge (4 mm in there)
+    def blind(cloud):  # the cameras see no side between 10 and 60 degrees
+        azimuth = np.degrees(np.arctan2(cloud[:, 1], cloud[:, 0]))
+        return cloud[~((cloud[:, 2] < HEIGHT) & (azimuth > 10.0) & (azimuth < 60.0))]
+    initial, shape = blind(initial), blind(shape)
+    assert dent_azimuth(shape, initial, 0.0005) is None  # the side shows no dent
+    assert abs(np.degrees(dent_azimuth(shape, initial, 0.0005, 0.002)) - 35.0) < 6.0
+    assert dent_azimuth(initial, initial, 0.0005, 0.002) is None  # and nothing where there is none
+
+
 def test_turn_dent_onto_turns_a_registration_off_in_yaw_so_the_dent_lies_where_wanted():
     initial = disc_cloud(np.random.default_rng(SEED))
     final = dented(initial, 0.003)  # its dent at azimuth 0

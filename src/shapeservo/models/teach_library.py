@@ -24,10 +24,13 @@ the material's taught force-depth curve.
 3. Non-rigid CPD (002 eqs. 8-9) from the rigidly moved PC_teach onto the desired, started at the
    rigid fit's variance, gives the displacement field v. The taught force is moved by
    T = v o (R, t): p_r = R p + t, d' = R d, h_r = R h + t; v(h_r) = T(h) - h_r moves the dent:
-   its part along d' deepens it, delta' = delta + v(h_r) . d', its part across d' moves the
-   point, p' = p_r + v(h_r) - (v(h_r) . d') d'; f' = the taught curve at delta' (linear between
-   taught depths, extrapolated by the end segments, clipped to ``force_margin`` beyond the
-   taught magnitudes).
+   its part along d' deepens it, delta' = delta + v(h_r) . d'; with ``shift_point`` its part
+   across d' moves the point, p' = p_r + v(h_r) - (v(h_r) . d') d' (002's F' = T(F) in full;
+   off by default: on dough-indent-v0's seeds 0-9 that shift put the press 1-17 degrees farther
+   from the goal's dent than p_r, never nearer: where a camera missed the side, the field pulls
+   the taught dent towards the nearest seen points); f' = the taught curve at delta' (linear
+   between taught depths, extrapolated by the end segments, clipped to ``force_margin`` beyond
+   the taught magnitudes).
 4. F' is taken to the test's frame by T0.
 
 The DeformationModel protocol's velocity inverse does not apply (``command`` raises NotFitted);
@@ -92,24 +95,26 @@ def rigid_multistart(target: np.ndarray, source: np.ndarray, turns: list[float],
     return min(fits, key=lambda fit: fit[1])
 
 
-def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tuple[float, float]) -> np.ndarray:
-    """(sectors,) the outer edge (m: the RIM_PERCENTILE-th percentile of the distances from the
-    vertical through ``centre``) of the points of ``points`` (N, 3) in each azimuth sector whose
-    height lies in ``band`` (fractions of the cloud's height range): the object's rim as seen
-    from its axis; NaN in an empty sector. The band reaches the top face: two cameras never see
-    the whole side of a round object (each misses where the side turns away from it), but they
-    see the top's edge all round, and the percentile keeps the top's inner points out."""
+def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tuple[float, float],
+                percentile: float = 50.0) -> np.ndarray:
+    """(sectors,) the ``percentile``-th percentile of the distances (m) from the vertical through
+    ``centre`` of the points of ``points`` (N, 3) in each azimuth sector whose height lies in
+    ``band`` (fractions of the cloud's height range): the object's rim as seen from its axis
+    (the median of the side by default); NaN in an empty sector."""
     z = points[:, 2]
     lo, hi = z.min() + np.multiply(band, np.ptp(z))
     side = points[(z >= lo) & (z <= hi)]
     radius = np.linalg.norm(side[:, :2] - centre[:2], axis=1)
     angle = np.arctan2(side[:, 1] - centre[1], side[:, 0] - centre[0])
     sector = ((angle + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
-    return np.array([np.percentile(radius[sector == k], RIM_PERCENTILE) if np.any(sector == k) else np.nan
+    return np.array([np.percentile(radius[sector == k], percentile) if np.any(sector == k) else np.nan
                      for k in range(sectors)])
 
 
-RIM_SECTORS, RIM_BAND, RIM_PERCENTILE = 36, (0.25, 0.75), 50  # 10 degree sectors of the middle half of the height
+RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
+# the top face's outer edge: two cameras never see the whole side of a round object (each misses
+# where the side turns away from it, about 40 degrees on either side here) but see the top all round
+EDGE_BAND, EDGE_PERCENTILE = (0.85, 1.0), 98.0
 
 
 def without_offset(deficit: np.ndarray, dent_sectors: int = 3) -> np.ndarray:
@@ -130,15 +135,31 @@ def without_offset(deficit: np.ndarray, dent_sectors: int = 3) -> np.ndarray:
     return np.where(seen, deficit - basis @ coefficients, 0.0)
 
 
-def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, sectors: int = RIM_SECTORS,
-                 band: tuple[float, float] = RIM_BAND) -> float | None:
+def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, edge_threshold: float | None = None,
+                 sectors: int = RIM_SECTORS) -> float | None:
     """The azimuth (rad, about the vertical through ``reference``'s centroid) where the rim of
-    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3) (``rim_profile``): the
-    deficit's peak sector (``without_offset``), refined to the centroid of the deficit over it and its two neighbours
-    either side; None when nowhere by more than ``threshold`` m. Made for 002's presses on the
+    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3): the peak sector of the
+    side's deficit (``rim_profile``, ``without_offset``), refined to the centroid of the deficit
+    over it and its two neighbours either side; None when nowhere by more than ``threshold`` m.
+    With ``edge_threshold``, a dent the side shows nowhere is looked for on the top face's edge
+    (EDGE_BAND) in the sectors where either cloud's side was not seen, by more than
+    ``edge_threshold`` m (the edge is noisier and dents less there). Made for 002's presses on the
     side of a roughly round object; it only starts the rigid registration."""
     centre = reference.mean(axis=0)
-    deficit = without_offset(rim_profile(reference, centre, sectors, band) - rim_profile(shape, centre, sectors, band))
+    side = [rim_profile(cloud, centre, sectors, RIM_BAND) for cloud in (reference, shape)]
+    found = deficit_peak(without_offset(side[0] - side[1]), threshold)
+    if found is None and edge_threshold is not None:
+        edge = [rim_profile(cloud, centre, sectors, EDGE_BAND, EDGE_PERCENTILE) for cloud in (reference, shape)]
+        unseen = np.isnan(side[0]) | np.isnan(side[1])
+        found = deficit_peak(np.where(unseen, np.nan_to_num(edge[0] - edge[1], nan=0.0), 0.0), edge_threshold)
+    return found
+
+
+def deficit_peak(deficit: np.ndarray, threshold: float) -> float | None:
+    """The azimuth (rad) of the peak of a rim deficit (sectors,) smoothed over neighbouring
+    sectors, refined to the centroid of the deficit over it and two sectors either side; None
+    when the smoothed peak is not above ``threshold`` m."""
+    sectors = len(deficit)
     smooth = (deficit + np.roll(deficit, 1) + np.roll(deficit, -1)) / 3
     peak = int(np.argmax(smooth))
     if not smooth[peak] > threshold:
@@ -149,16 +170,17 @@ def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, sec
     return float((peak + shift + 0.5) * 2 * np.pi / sectors % (2 * np.pi) - np.pi)
 
 
-def turn_dent_onto(fit: Similarity, final: np.ndarray, reference: np.ndarray, wanted: float,
+def turn_dent_onto(fit: Similarity, final: np.ndarray, initial: np.ndarray, wanted: float,
                    threshold: float) -> Similarity:
     """``fit`` (a rigid registration of the taught ``final`` cloud) turned about the vertical
-    through its image's centroid so that the moved cloud's dent lies at azimuth ``wanted`` (rad,
-    about ``reference``'s centroid, as ``dent_azimuth``). A disc's CPD likelihood is nearly flat in
+    through its image's centroid so that the moved cloud's dent (against the taught ``initial``
+    moved alike, so both were seen from the same cameras) lies at azimuth ``wanted`` (rad, as
+    ``dent_azimuth``). A disc's CPD likelihood is nearly flat in
     yaw, and EM started at the dents' angle drifts 20-40 degrees to line up how the two clouds
     were sampled (two cameras' dense and sparse parts) instead of their dents; the dents fix the
     yaw, CPD the rest. ``fit`` unchanged when the moved cloud shows no dent."""
     moved = fit(final)
-    seen = dent_azimuth(moved, reference, threshold)
+    seen = dent_azimuth(moved, fit(initial), threshold)
     if seen is None:
         return fit
     turn = yaw_rotation(wanted - seen)
@@ -171,17 +193,20 @@ class TeachLibraryConfig:
     """points: cloud points each registration uses (farthest-point subsets). yaw_starts: rigid
     CPD restarts about the vertical, equally spaced, where no change locates a dent;
     change_threshold (m): a rim that lies this far inside the initial's is a dent (its azimuth
-    starts the rigid registration of a taught shape onto the desired).
+    starts the rigid registration of a taught shape onto the desired); edge_threshold (m): the
+    same on the top face's edge, where the cameras miss the side (``dent_azimuth``).
     w: CPD's outlier weight (002's mu). beta, lamb: the non-rigid kernel width and smoothness
     weight (in CPD's normalised units: the target's RMS radius is 1, so beta 0.3 is a few cm on
     a 10 cm dough, local enough to move a dent).
     probe_radius (m): how near F's line the dent's points lie. register_initial: step 1 (off:
     the test's initial dough is taken to be the taught one, as 002). force_margin: how far (a
-    fraction) beyond the taught magnitudes a transferred force may go."""
+    fraction) beyond the taught magnitudes a transferred force may go. shift_point: move the
+    press point by the non-rigid field across the force too (step 3)."""
 
     points: int = 400
     yaw_starts: int = 12
     change_threshold: float = 0.0005
+    edge_threshold: float = 0.002
     w: float = 0.05
     rigid_iterations: int = 60
     beta: float = 0.3
@@ -190,13 +215,14 @@ class TeachLibraryConfig:
     probe_radius: float = 0.004
     register_initial: bool = True
     force_margin: float = 0.15
+    shift_point: bool = False
 
     def __post_init__(self) -> None:
         for name in ("yaw_starts", "rigid_iterations", "nonrigid_iterations"):
             check_number(f"model.{name}", getattr(self, name), integer=True, at_least=1)
         check_number("model.points", self.points, integer=True, at_least=8)
         check_number("model.w", self.w, at_least=0, at_most=0.99)
-        for name in ("beta", "lamb", "probe_radius", "change_threshold"):
+        for name in ("beta", "lamb", "probe_radius", "change_threshold", "edge_threshold"):
             check_number(f"model.{name}", getattr(self, name), above=0)
         check_number("model.force_margin", self.force_margin, at_least=0)
 
@@ -311,13 +337,13 @@ class TeachLibrary:
         if c.register_initial:
             t0, _ = rigid_multistart(initial, reference, spread, c.w, True, c.rigid_iterations)
         desired_ref = t0.inverse(desired)
-        wanted = dent_azimuth(desired_ref, reference, c.change_threshold)
+        wanted = dent_azimuth(desired_ref, reference, c.change_threshold, c.edge_threshold)
         fits = []
         for e in self.entries:
             if wanted is not None and e.changed is not None:
                 fit, residual = rigid_multistart(desired_ref, e.final, [wanted - e.changed], c.w, False,
                                                  c.rigid_iterations)
-                fits.append((turn_dent_onto(fit, e.final, reference, wanted, c.change_threshold), residual))
+                fits.append((turn_dent_onto(fit, e.final, e.initial, wanted, c.change_threshold), residual))
             else:
                 fits.append(rigid_multistart(desired_ref, e.final, spread, c.w, False, c.rigid_iterations))
         centre = reference.mean(axis=0)
@@ -336,7 +362,7 @@ class TeachLibrary:
         shift = field.warp(head[None])[0] - head
         along = float(shift @ taught.direction)
         depth = entry.depth + along
-        point = taught.point + shift - along * taught.direction
+        point = taught.point + shift - along * taught.direction if c.shift_point else taught.point
         planned = map_force(Force(point, taught.direction, self.force_for_depth(depth)), t0)
         self.last = Transfer(k, scores, wanted, desired_ref, t0, rigid, moved, field.moved, depth, planned)
         return [planned]

@@ -55,8 +55,8 @@ class DoughConfig:
 
     Measured on the default disc (timestep 4 ms, CG solver) with an 18 mm fingertip pressed at
     half height under force control (``robots/press.py``): see docs/benchmarks.md for the
-    force-depth curve and its spread over azimuths. 0.6x real time while a press is in contact,
-    about 0.8x without (on this machine's kind)."""
+    force-depth curve and its spread over azimuths. 0.53x real time while a press is in contact
+    (benchmarks/dough_dents.py, on this machine's kind)."""
 
     radius: float = 0.05
     height: float = 0.04
