@@ -138,9 +138,9 @@ def without_offset(deficit: np.ndarray, dent_sectors: int = 3) -> np.ndarray:
 def dent_azimuth(shape: np.ndarray, reference: np.ndarray, threshold: float, edge_threshold: float | None = None,
                  sectors: int = RIM_SECTORS) -> float | None:
     """The azimuth (rad, about the vertical through ``reference``'s centroid) where the rim of
-    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3): the peak sector of the
-    side's deficit (``rim_profile``, ``without_offset``), refined to the centroid of the deficit
-    over it and its two neighbours either side; None when nowhere by more than ``threshold`` m.
+    ``shape`` (N, 3) lies farthest inside the rim of ``reference`` (M, 3): the peak of the side's
+    deficit (``rim_profile``, ``without_offset``, ``deficit_peak``); None when nowhere by more
+    than ``threshold`` m.
     With ``edge_threshold``, a dent the side shows nowhere is looked for on the top face's edge
     (EDGE_BAND) in the sectors where either cloud's side was not seen, by more than
     ``edge_threshold`` m (the edge is noisier and dents less there). Made for 002's presses on the
@@ -175,10 +175,10 @@ def turn_dent_onto(fit: Similarity, final: np.ndarray, initial: np.ndarray, want
     """``fit`` (a rigid registration of the taught ``final`` cloud) turned about the vertical
     through its image's centroid so that the moved cloud's dent (against the taught ``initial``
     moved alike, so both were seen from the same cameras) lies at azimuth ``wanted`` (rad, as
-    ``dent_azimuth``). A disc's CPD likelihood is nearly flat in
-    yaw, and EM started at the dents' angle drifts 20-40 degrees to line up how the two clouds
-    were sampled (two cameras' dense and sparse parts) instead of their dents; the dents fix the
-    yaw, CPD the rest. ``fit`` unchanged when the moved cloud shows no dent."""
+    ``dent_azimuth``). A disc's CPD likelihood is nearly flat in yaw, and EM started at the
+    dents' angle drifts 20-40 degrees to line up how the two clouds were sampled (two cameras'
+    dense and sparse parts) instead of their dents; the dents fix the yaw, CPD the rest. ``fit``
+    unchanged when the moved cloud shows no dent."""
     moved = fit(final)
     seen = dent_azimuth(moved, fit(initial), threshold)
     if seen is None:
