@@ -26,9 +26,9 @@ the material's taught force-depth curve.
    T = v o (R, t): p_r = R p + t, d' = R d, h_r = R h + t; v(h_r) = T(h) - h_r moves the dent:
    its part along d' deepens it, delta' = delta + v(h_r) . d'; with ``shift_point`` its part
    across d' moves the point, p' = p_r + v(h_r) - (v(h_r) . d') d' (002's F' = T(F) in full;
-   off by default: on dough-indent-v0's seeds 0-9 that shift put the press 1-17 degrees farther
-   from the goal's dent than p_r, never nearer: where a camera missed the side, the field pulls
-   the taught dent towards the nearest seen points); f' = the taught curve at delta' (linear
+   off by default: on dough-indent-v0's seeds 0-9 that shift, 1-17 degrees, took the press 1-12
+   degrees farther from the goal's dent than p_r on 8 seeds and 1 degree nearer on 2: where a
+   camera missed the side, the field pulls the taught dent towards the nearest seen points); f' = the taught curve at delta' (linear
    between taught depths, extrapolated by the end segments, clipped to ``force_margin`` beyond
    the taught magnitudes).
 4. F' is taken to the test's frame by T0.
