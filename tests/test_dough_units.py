@@ -362,6 +362,14 @@ def test_a_desired_shape_equal_to_a_taught_one_gives_back_the_taught_force(taugh
     check_planned(library.plan(initial, samples[k].final.points), samples[k].force, 0.02, 2.0, 0.002)
 
 
+@pytest.mark.parametrize("k", range(len(TAUGHT)))
+def test_with_the_non_rigid_point_shift_a_taught_shape_still_gives_back_its_force(taught, k):
+    _, samples, initial = taught
+    library = TeachLibrary(TeachLibraryConfig(yaw_starts=6, shift_point=True))
+    library.teach(samples)
+    check_planned(library.plan(initial, samples[k].final.points), samples[k].force, 0.02, 2.0, 0.002)
+
+
 def test_a_taught_dent_rotated_about_the_axis_gives_the_rotated_force(taught):
     library, _, initial = taught
     turn = yaw_rotation(np.radians(120.0))

@@ -28,9 +28,9 @@ the material's taught force-depth curve.
    across d' moves the point, p' = p_r + v(h_r) - (v(h_r) . d') d' (002's F' = T(F) in full;
    off by default: on dough-indent-v0's seeds 0-9 that shift, 1-17 degrees, took the press 1-12
    degrees farther from the goal's dent than p_r on 8 seeds and 1 degree nearer on 2: where a
-   camera missed the side, the field pulls the taught dent towards the nearest seen points); f' = the taught curve at delta' (linear
-   between taught depths, extrapolated by the end segments, clipped to ``force_margin`` beyond
-   the taught magnitudes).
+   camera missed the side, the field pulls the taught dent towards the nearest seen points);
+   f' = the taught curve at delta' (linear between taught depths, extrapolated by the end
+   segments, clipped to ``force_margin`` beyond the taught magnitudes).
 4. F' is taken to the test's frame by T0.
 
 The DeformationModel protocol's velocity inverse does not apply (``command`` raises NotFitted);
@@ -113,7 +113,7 @@ def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tupl
 
 RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
 # the top face's outer edge: two cameras never see the whole side of a round object (each misses
-# where the side turns away from it, about 40 degrees on either side here) but see the top all round
+# where the side turns away from it: 40-50 degrees around two azimuths here) but see the top all round
 EDGE_BAND, EDGE_PERCENTILE = (0.85, 1.0), 98.0
 
 

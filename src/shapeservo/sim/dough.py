@@ -166,21 +166,21 @@ def place(points: np.ndarray, position: np.ndarray, yaw: float, scale: float = 1
     return scale * np.asarray(points, float) @ rot.T + np.asarray(position, float)
 
 
-def dough_xml(name: str, cfg: DoughConfig, points: np.ndarray, tets: np.ndarray, pin_bottom: bool = True) -> str:
+def dough_xml(name: str, cfg: DoughConfig, points: np.ndarray, tets: np.ndarray) -> str:
     """The ``<flexcomp type="direct" dof="trilinear">`` of the dough with vertices ``points`` (V,
-    3, world) and tetrahedra ``tets`` (E, 4) over ``cfg.cells`` grid cells; with ``pin_bottom``
-    the grid's bottom layer of nodes is fixed where it is built (dough sticks to its board)."""
+    3, world) and tetrahedra ``tets`` (E, 4) over ``cfg.cells`` grid cells, the grid's bottom
+    layer of nodes fixed where it is built (dough sticks to its board)."""
     point = " ".join(f"{v:.6f}" for v in np.asarray(points, float).ravel())
     element = " ".join(str(int(i)) for i in np.asarray(tets).ravel())
     rgba = " ".join(f"{c:g}" for c in cfg.rgba)
     solimp = " ".join(f"{v:g}" for v in cfg.contact_solimp)
     cx, cy, cz = cfg.cells
-    pin = f'<pin gridrange="0 0 0 {cx} {cy} 0"/>' if pin_bottom else ""
     return f"""
     <flexcomp name="{name}" type="direct" dim="3" dof="trilinear" cellcount="{cx} {cy} {cz}" point="{point}"
               element="{element}" radius="{cfg.radius_contact:g}" mass="{cfg.mass:g}" rgba="{rgba}">
       <edge equality="false"/>
       <elasticity young="{cfg.young:g}" poisson="{cfg.poisson:g}" damping="{cfg.damping:g}"
                   yield="{cfg.yield_strain:g}"/>
-      <contact selfcollide="none" friction="{cfg.friction:g}" solref="{cfg.contact_solref:g} 1" solimp="{solimp}"/>{pin}
+      <contact selfcollide="none" friction="{cfg.friction:g}" solref="{cfg.contact_solref:g} 1" solimp="{solimp}"/>
+      <pin gridrange="0 0 0 {cx} {cy} 0"/>
     </flexcomp>"""
