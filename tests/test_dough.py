@@ -11,6 +11,7 @@ from shapeservo.robots.motion import hold
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.dough import DoughConfig
 from shapeservo.tasks.dough import DoughPose, DoughTaskConfig, PressSpec, applied_presses, build_world, execute
+from shapeservo.types import Force
 
 SMALL_DOUGH = DoughConfig(count=(9, 5), cells=(4, 4, 2))
 SETTLE_MM = 0.05  # what a settled dough may move in 2 s, pressed or not
@@ -71,3 +72,46 @@ def test_the_papers_method_presses_once_within_the_force_limit(tmp_path, monkeyp
     assert list((tmp_path / "cache" / "teach").glob("dough-indent-v0-*.h5"))  # the teaching was cached
     folder = tmp_path / "dough-indent-v0" / "teach-library+cloud+teach-transfer" / "seed3"
     assert (folder / "transfer.png").stat().st_size > 0  # 002's figures of the plan
+
+
+# --- dough-square-v0: the mould ---------------------------------------------------------------------------------
+
+SQUARE_SMALL = ("dough.count=[9, 5]", "dough.cells=[4, 4, 2]", "offsets=[0.0]", "teach.azimuths_deg=[0, 180]")
+PRESS_N, FLAT_MM = 8.0, 3.0  # an 8 N press through a plate flattens the small dough's side 5.0 mm
+
+
+@pytest.mark.sim
+def test_a_press_through_the_mould_flattens_its_side_and_the_plate_springs_back_to_the_frame():
+    cfg = resolve("dough-square-v0", Method(), 0, SQUARE_SMALL).configs["task"]
+    built = build_world(cfg, DoughPose(), "dough-square-test")
+    try:
+        world = built.world
+        rest = world.flex_vertices(0)
+        slides = [world.model.jnt_qposadr[world.model.joint(f"plate{k}_slide").id] for k in range(4)]
+        top = rest[:, 2] > 0.9 * cfg.dough.height
+        x = cfg.mould.outer(cfg.dough.radius)
+        execute(built, [Force(np.array([x, 0.0, 0.5 * cfg.dough.height]), np.array([-1.0, 0.0, 0.0]), PRESS_N)],
+                cfg.press)
+        pressed = world.flex_vertices(0)
+        assert rest[top, 0].max() - pressed[top, 0].max() > FLAT_MM * 1e-3  # the top's rim at azimuth 0 came in
+        assert pressed[top, 0].min() - rest[top, 0].min() > -1e-3  # the far side held by its plate (0.4 mm)
+        assert np.all(np.abs(world.data.qpos[slides]) < 0.5e-3)  # every plate back at its frame
+    finally:
+        built.close()
+
+
+@pytest.mark.sim
+def test_dough_square_plans_a_press_per_side_with_each_sides_own_force(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHAPESERVO_CACHE", str(tmp_path / "cache"))
+    run = resolve("dough-square-v0", Method(), 5, (*SQUARE_SMALL, "success.max_time_s=40.0"))
+    assert run.method == Method("teach-library", "cloud", "teach-transfer")
+    m = run_one(run, tmp_path)
+    assert m["failure_reason"] in (None, "timeout"), m["failure_reason"]
+    assert m["presses_executed"] == m["presses_desired"] == 2
+    assert m["limits"]["within_limits"] and m["limits"]["max_force_excess_n"] == 0.0
+    for key in ("chamfer_m", "hausdorff_m", "force_error_n", "chamfer_untouched_m", "support_imprint_m"):
+        assert np.isfinite(m[key]), key
+    assert m["chamfer_m"] < m["chamfer_untouched_m"]  # the presses came nearer the desired shape than none
+    assert m["force_error_n"] < 1.5  # per press, the goal's sides 4.5-7.5 N
+    folder = tmp_path / "dough-square-v0" / "teach-library+cloud+teach-transfer" / "seed5"
+    assert (folder / "transfer.png").stat().st_size > 0

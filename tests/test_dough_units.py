@@ -29,6 +29,7 @@ from shapeservo.models.teach_library import (
     dent,
     dent_azimuth,
     map_force,
+    nearest_variance,
     turn_dent_onto,
     yaw_rotation,
 )
@@ -316,7 +317,7 @@ def dented(points: np.ndarray, depth: float, flat: float = 0.006, edge: float = 
 def taught() -> tuple[TeachLibrary, list[TeachSample], np.ndarray]:
     """A library taught the three presses of TAUGHT on one disc (the library's 400 points, 6 yaw starts)."""
     initial = disc_cloud(np.random.default_rng(SEED))
-    samples = [TeachSample(Force(PRESS.point, PRESS.direction, f), PointCloud(initial),
+    samples = [TeachSample((Force(PRESS.point, PRESS.direction, f),), PointCloud(initial),
                            PointCloud(dented(initial, depth))) for depth, f in TAUGHT]
     library = TeachLibrary(TeachLibraryConfig(yaw_starts=6))
     library.teach(samples)
@@ -326,15 +327,15 @@ def taught() -> tuple[TeachLibrary, list[TeachSample], np.ndarray]:
 def test_dent_reads_each_taught_depth(taught):
     library, samples, _ = taught
     for (depth, _), sample, entry in zip(TAUGHT, samples, library.entries):
-        head, read = dent(sample.final.points, sample.force, library.cfg.probe_radius)
-        assert abs(read - depth) < 5e-4 and read == entry.depth
+        head, read = dent(sample.final.points, sample.forces[0], library.cfg.probe_radius)
+        assert abs(read - depth) < 5e-4 and read == entry.depths[0]
         np.testing.assert_allclose(head, PRESS.point + read * PRESS.direction, atol=1e-15)
     assert dent(samples[0].initial.points, PRESS, library.cfg.probe_radius)[1] == pytest.approx(0.0, abs=1e-4)
 
 
 def test_force_for_depth_passes_through_the_taught_pairs_and_is_clipped_beyond_the_margin(taught):
     library = taught[0]
-    depths = [e.depth for e in library.entries]
+    depths = [e.depths[0] for e in library.entries]
     for depth, (_, force) in zip(depths, TAUGHT):
         assert library.force_for_depth(depth) == pytest.approx(force, abs=1e-12)
     between = [library.force_for_depth(d) for d in np.linspace(depths[0], depths[-1], 101)]
@@ -359,7 +360,7 @@ def check_planned(planned: list[Force], expected: Force, magnitude_n: float, ang
 @pytest.mark.parametrize("k", range(len(TAUGHT)))
 def test_a_desired_shape_equal_to_a_taught_one_gives_back_the_taught_force(taught, k):
     library, samples, initial = taught
-    check_planned(library.plan(initial, samples[k].final.points), samples[k].force, 0.02, 2.0, 0.002)
+    check_planned(library.plan(initial, samples[k].final.points), samples[k].forces[0], 0.02, 2.0, 0.002)
 
 
 @pytest.mark.parametrize("k", range(len(TAUGHT)))
@@ -367,7 +368,7 @@ def test_with_the_non_rigid_point_shift_a_taught_shape_still_gives_back_its_forc
     _, samples, initial = taught
     library = TeachLibrary(TeachLibraryConfig(yaw_starts=6, shift_point=True))
     library.teach(samples)
-    check_planned(library.plan(initial, samples[k].final.points), samples[k].force, 0.02, 2.0, 0.002)
+    check_planned(library.plan(initial, samples[k].final.points), samples[k].forces[0], 0.02, 2.0, 0.002)
 
 
 def test_a_taught_dent_rotated_about_the_axis_gives_the_rotated_force(taught):
@@ -414,6 +415,68 @@ def test_turn_dent_onto_turns_a_registration_off_in_yaw_so_the_dent_lies_where_w
     assert turn_dent_onto(off, initial, initial, 1.0, 0.0005) is off  # no dent to turn by: unchanged
 
 
+def test_a_desired_shape_equal_to_a_taught_sequence_gives_back_each_of_its_forces_in_order():
+    """Two taught sequences of two presses (azimuths 0 and 180), one side dented as by 1.0 N and the other as by
+    1.4 N (TAUGHT), the sides swapped between them: each one's shape gives back its own presses, in its order."""
+    initial = disc_cloud(np.random.default_rng(SEED))
+    turn = yaw_rotation(np.pi)
+    lines = (PRESS, Force(turn @ PRESS.point, turn @ PRESS.direction, 1.0))
+    (shallow, weak), (deep, strong) = TAUGHT[0], TAUGHT[2]
+
+    def both(depth0: float, depth180: float) -> np.ndarray:
+        return dented(dented(initial, depth0) @ turn.T, depth180) @ turn.T
+
+    samples = [TeachSample(tuple(Force(line.point, line.direction, f) for line, f in zip(lines, forces)),
+                           PointCloud(initial), PointCloud(both(*depths)))
+               for depths, forces in (((shallow, deep), (weak, strong)), ((deep, shallow), (strong, weak)))]
+    library = TeachLibrary(TeachLibraryConfig(fixture=True))
+    library.teach(samples)
+    for sample in samples:
+        planned = library.plan(initial, sample.final.points)
+        assert len(planned) == 2 and library.last.forces == tuple(planned)
+        for force, taught in zip(planned, sample.forces):
+            check_planned([force], taught, 0.02, 2.0, 0.002)
+
+
+def test_with_depth_read_on_the_desired_a_dent_between_two_taught_ones_gets_the_force_between():
+    """Taught both sides at 1 and at 3 mm (1.0 and 1.4 N); desired 2 mm on one side and 3 mm on the other: the
+    depths read on the desired cloud give 1.2 N (the taught curve, linear between) and 1.4 N."""
+    initial = disc_cloud(np.random.default_rng(SEED))
+    turn = yaw_rotation(np.pi)
+    lines = (PRESS, Force(turn @ PRESS.point, turn @ PRESS.direction, 1.0))
+
+    def both(depth0: float, depth180: float) -> np.ndarray:
+        return dented(dented(initial, depth0) @ turn.T, depth180) @ turn.T
+
+    samples = [TeachSample(tuple(Force(line.point, line.direction, f) for line in lines), PointCloud(initial),
+                           PointCloud(both(depth, depth))) for depth, f in (TAUGHT[0], TAUGHT[2])]
+    library = TeachLibrary(TeachLibraryConfig(fixture=True, depth_from="desired"))
+    library.teach(samples)
+    planned = library.plan(initial, both(TAUGHT[1][0], TAUGHT[2][0]))
+    assert [f.magnitude for f in planned] == pytest.approx([TAUGHT[1][1], TAUGHT[2][1]], abs=0.03)
+    assert np.array_equal(library.last.rigid.rotation, np.eye(3)) and not library.last.rigid.translation.any()
+
+
+def test_nearest_variance_of_a_shifted_sparse_grid_is_its_shift_squared_over_three():
+    grid = grid_points(5, 0.01)  # 1 cm apart, so each point's nearest is its own shifted copy
+    assert nearest_variance(grid, grid + [0.003, 0.0, 0.0]) == pytest.approx(0.003 ** 2 / 3, rel=1e-12)
+    assert nearest_variance(grid, grid) == 1e-8  # the floor CPD needs
+
+
+def test_a_dent_hidden_behind_a_mould_is_read_beside_the_line_on_the_top_face():
+    """A top face whose rim at azimuth 0 was flattened 3 mm in; a press from 9 mm outside it (a plate's outer
+    face) below the top: the line's own points are hidden, the band beside it reads 9 + 3 mm."""
+    rng = np.random.default_rng(SEED)
+    r, a = RADIUS * np.sqrt(rng.uniform(0.0, 1.0, 6000)), rng.uniform(-np.pi, np.pi, 6000)
+    top = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(6000, HEIGHT)])
+    top = top[top[:, 0] < RADIUS - 0.003]
+    force = Force(np.array([RADIUS + 0.009, 0.0, HEIGHT / 2]), np.array([-1.0, 0.0, 0.0]), 1.0)
+    assert dent(top, force, 0.004) == (pytest.approx(force.point), 0.0)  # nothing on the line
+    head, depth = dent(top, force, 0.004, band=(0.0, 1.0))
+    assert depth == pytest.approx(0.012, abs=5e-4)
+    np.testing.assert_allclose(head, force.point + depth * force.direction, atol=1e-15)
+
+
 # --- 8. the teach library file ---------------------------------------------------------------------------------
 
 def camera_view(rng: np.random.Generator, width: int, height: int, stamp: float) -> Frame:
@@ -442,8 +505,9 @@ def assert_same_frame(a: Frame, b: Frame) -> None:
 @pytest.fixture
 def library_file(tmp_path) -> tuple:
     rng = np.random.default_rng(SEED)
-    records = [TeachRecord(Force(rng.normal(size=3), rng.normal(size=3), f), two_view_frame(rng, 1.0 + k),
-                           two_view_frame(rng, 2.0 + k)) for k, f in enumerate((0.75, 1.5))]
+    records = [TeachRecord(tuple(Force(rng.normal(size=3), rng.normal(size=3), f) for f in forces),
+                           two_view_frame(rng, 1.0 + k), two_view_frame(rng, 2.0 + k))
+               for k, forces in enumerate(((0.75,), (1.5, 2.5, 0.5)))]  # a single press and a sequence
     config = {"object": "dough", "forces": [0.75, 1.5]}
     key = library_key(config)
     path = save_library(tmp_path / "teach" / "library.h5", records, task="dough", key=key, config=config)
@@ -455,9 +519,11 @@ def test_the_teach_library_file_restores_forces_and_every_view_exactly(library_f
     loaded = load_library(path, key)
     assert len(loaded) == len(records)
     for got, want in zip(loaded, records):
-        np.testing.assert_array_equal(got.force.point, want.force.point)
-        np.testing.assert_array_equal(got.force.direction, want.force.direction)
-        assert got.force.magnitude == want.force.magnitude
+        assert len(got.forces) == len(want.forces)
+        for a, b in zip(got.forces, want.forces):
+            np.testing.assert_array_equal(a.point, b.point)
+            np.testing.assert_array_equal(a.direction, b.direction)
+            assert a.magnitude == b.magnitude
         assert_same_frame(got.initial, want.initial)
         assert_same_frame(got.final, want.final)
     assert library_key({"forces": [0.75, 1.5], "object": "dough"}) == key != library_key({"object": "dough"})
@@ -492,12 +558,12 @@ def test_a_spoilt_or_foreign_teach_library_is_a_corrupt_file_naming_its_path(lib
 
 # --- 9. the press executor on a scripted hand ------------------------------------------------------------------
 
-def run_press(force: Force, centre: np.ndarray, top: float, cfg: PressConfig, dt: float = 0.01):
-    """Run a PressExecutor on a hand whose TCP integrates its velocity and whose fingers measure, each tick, the
-    setpoint of the tick before (in contact, a perfect force loop); the executor, (phase, q, u) per tick and the
-    final q."""
+def run_press(force: Force | list[Force], centre: np.ndarray, top: float, cfg: PressConfig, dt: float = 0.01):
+    """Run a PressExecutor (one force or a sequence) on a hand whose TCP integrates its velocity and whose fingers
+    measure, each tick, the setpoint of the tick before (in contact, a perfect force loop); the executor, (phase,
+    q, u) per tick and the final q."""
     executor = PressExecutor(cfg)
-    executor.start([force], centre, top)
+    executor.start(force if isinstance(force, list) else [force], centre, top)
     q, ticks = np.array([0.15, -0.1, top + 0.01, 0.3, 0.0, 0.0, 0.0]), []
     for _ in range(20000):
         if executor.done:
@@ -526,6 +592,51 @@ def test_the_press_executor_runs_its_phases_in_order_and_ramps_finger_3_to_the_f
     assert finger3.max() == force.magnitude and last_setpoints.tolist() == [cfg.support_force] * 2 + [1.3]
     assert q[2] == pytest.approx(top + cfg.park, abs=cfg.position_tolerance)  # parked out of view
     assert all(np.array_equal(executor(q, dt), np.zeros(7)) for _ in range(3))
+
+
+def test_presses_along_one_side_slide_there_at_the_press_height_and_others_lift_first():
+    cfg, top, centre = PressConfig(), 0.03, np.zeros(3)
+    side = [Force(np.array([0.06, y, 0.015]), np.array([-1.0, 0.0, 0.0]), 1.0) for y in (-0.01, 0.01)]
+    other = Force(np.array([0.0, 0.06, 0.015]), np.array([0.0, -1.0, 0.0]), 1.0)
+    executor, ticks, _ = run_press([*side, other], centre, top, cfg)
+    assert executor.done and executor.timeouts == []
+    press = ["close", "press", "open"]
+    assert [phase for _, phase, _ in executor.log] == ["lift", "travel", "descend", *press, "descend", *press,
+                                                      "lift", "travel", "descend", *press, "lift", "done"]
+    between = [q_ for phase, q_, _ in ticks if phase == "descend"]
+    assert max(q_[2] for q_ in between) <= top + cfg.clearance + cfg.position_tolerance
+
+
+def contact_log(pushes: list[tuple[float, float, float]], dt: float = 0.01) -> list:
+    """A hand's contact log of 10 s: finger 3 pushing (along -x, at x = 0.05) with each (start s, end s, force N)."""
+    log = []
+    for t in np.arange(0.0, 10.0, dt):
+        f = sum(force for start, end, force in pushes if start <= t < end)
+        vectors = np.zeros((3, 3))
+        vectors[2, 0] = -f
+        log.append((float(t), vectors, np.array([[-0.05, 0.01, 0.02], [-0.05, -0.01, 0.02], [0.05, 0.0, 0.02]])))
+    return log
+
+
+def test_pushes_less_than_merge_s_apart_are_one_press_at_their_peak():
+    from shapeservo.tasks.dough import MERGE_S, applied_presses
+
+    bounce = [(1.0, 2.0, 5.0), (2.0 + 0.5 * MERGE_S, 2.5 + 0.5 * MERGE_S, 2.0)]  # a plate springing after the finger
+    (force, support), = applied_presses(contact_log(bounce))
+    assert force.magnitude == 5.0 and np.allclose(force.direction, [-1.0, 0.0, 0.0]) and support.shape == (2, 3)
+    apart = [(1.0, 2.0, 5.0), (2.0 + 2 * MERGE_S, 3.0 + 2 * MERGE_S, 3.0)]
+    assert [f.magnitude for f, _ in applied_presses(contact_log(apart))] == [5.0, 3.0]
+    assert applied_presses(contact_log([(1.0, 2.0, 0.5)])) == []  # contact, no press
+    assert applied_presses([]) == []
+
+
+def test_a_teach_record_needs_a_sequence_of_forces():
+    frame = two_view_frame(np.random.default_rng(SEED), 1.0)
+    with pytest.raises(BadInput, match="forces"):
+        TeachRecord((), frame, frame)
+    with pytest.raises(BadInput, match="forces"):
+        TeachRecord(PRESS, frame, frame)  # a bare Force, not a sequence
+    assert TeachRecord([PRESS], frame, frame).forces == (PRESS,)
 
 
 def test_press_pose_is_on_the_force_line_nearest_the_centre_turned_to_close_along_it():

@@ -274,7 +274,7 @@ def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | N
 def perceive_teaching(perception: Perception, records: tuple[TeachRecord, ...]) -> list[TeachSample]:
     """What a task taught (002 III: known forces and the frames of the shapes before and after),
     perceived into the clouds a teach-and-transfer model learns from."""
-    return [TeachSample(r.force, call_stage("perception", perception, r.initial),
+    return [TeachSample(r.forces, call_stage("perception", perception, r.initial),
                         call_stage("perception", perception, r.final)) for r in records]
 
 

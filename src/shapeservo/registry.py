@@ -113,6 +113,11 @@ def _register_builtins() -> None:
         "a plastic dough disc, a three-finger hand presses one indentation unlike every taught one (002 IV-A)",
     )
     TASKS.register(
+        "dough-square-v0",
+        "shapeservo.tasks.dough_square:DoughSquareTask",
+        "the dough disc in a four-plate mould, pressed four times along each side into a square (002 IV-B)",
+    )
+    TASKS.register(
         "ply-comanip-v0",
         "shapeservo.tasks.ply_comanip:PlyComanipTask",
         "a human's hands and the robot's tool carry a ply; keep it at rest from a tool camera's depth (003)",

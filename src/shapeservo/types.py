@@ -247,21 +247,36 @@ class Force:
 
 @dataclass(frozen=True)
 class TeachRecord:
-    """One taught force (002 III, the teach scenario): the known ``force`` applied to the object's
-    initial shape, seen in frame ``initial`` before and in frame ``final`` after (the hand gone)."""
+    """One taught press sequence (002 III, the teach scenario): the known ``forces``, applied in
+    order to the object's initial shape (one for a single press), seen in frame ``initial``
+    before and in frame ``final`` after (the hand gone)."""
 
-    force: Force
+    forces: tuple[Force, ...]
     initial: Frame
     final: Frame
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "forces", taught_forces("TeachRecord", self.forces))
 
 
 @dataclass(frozen=True)
 class TeachSample:
-    """A TeachRecord perceived: the force and the clouds PC_init, PC_teach of the two shapes."""
+    """A TeachRecord perceived: the forces and the clouds PC_init, PC_teach of the two shapes."""
 
-    force: Force
+    forces: tuple[Force, ...]
     initial: PointCloud
     final: PointCloud
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "forces", taught_forces("TeachSample", self.forces))
+
+
+def taught_forces(name: str, forces: Any) -> tuple[Force, ...]:
+    """``forces`` as a non-empty tuple of Forces, else BadInput."""
+    forces = tuple(forces) if isinstance(forces, (list, tuple)) else forces
+    if not isinstance(forces, tuple) or not forces or not all(isinstance(f, Force) for f in forces):
+        raise BadInput(f"{name}.forces must be a non-empty sequence of Force, got {forces!r}")
+    return forces
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,12 @@ class TeachTransferConfig:
     """press: how each planned force is executed (``robots/press.py``). lowest: the lowest press
     height above the start cloud's bottom (m): the fingertips (18 mm spheres on the default
     hand) must close above the table, not on it (a transfer 5 mm low once ground finger 3 into
-    the table at 18 N)."""
+    the table at 18 N). clip_height: keep each press within the start cloud's heights (off
+    where a fixture hides the side, so the cloud shows only the top: dough-square-v0's mould)."""
 
     press: PressConfig = field(default_factory=PressConfig)
     lowest: float = 0.02
+    clip_height: bool = True
 
     def __post_init__(self) -> None:
         check_number("controller.lowest", self.lowest, at_least=0)
@@ -40,7 +42,8 @@ class TeachTransfer:
     """Controller protocol for a hand (command space "force") and a cloud feature (s: stacked
     points). At the first tick it asks ``model.plan(start cloud, desired cloud)`` for the forces
     (a model without ``plan``, or a plan that fails, is PlanFailed: the episode ends saying so;
-    each force's height is kept within the start cloud's, ``lowest`` above its bottom),
+    each force's height is kept within the start cloud's, ``lowest`` above its bottom, unless
+    ``clip_height`` is off),
     then each tick returns the press executor's command for the measured q; once every press is
     done, zero (hand still, fingers open). ``forces``: the plan, once made."""
 
@@ -75,7 +78,8 @@ class TeachTransfer:
                 planned = model.plan(self._start, self._goal)
             except ShapeServoError as exc:  # the same clouds would fail again on every tick
                 raise PlanFailed(f"teach-transfer: no plan: {type(exc).__name__}: {exc}") from exc
-            self.forces = [within_height(f, self._start, self.cfg.lowest) for f in planned]
+            self.forces = [within_height(f, self._start, self.cfg.lowest) for f in planned] if self.cfg.clip_height \
+                else list(planned)
             self._executor.start(self.forces, self._start.mean(axis=0), float(self._start[:, 2].max()))
         dt, self._last_t = max(t - self._last_t, 0.0), t
         return self._executor(q, dt)

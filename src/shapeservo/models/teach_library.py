@@ -1,13 +1,17 @@
 """002's teach-and-transfer model: taught forces with their shapes, and the transfer F' = T(F) of a
 taught force to a desired shape by rigid then non-rigid CPD (002 III-A, III-B).
 
-``teach(samples)`` keeps each taught force F (point p on the initial surface, direction d,
-magnitude f) with the clouds of the shape before (PC_init) and after (PC_teach). On each PC_teach
-the dent is read along F's line: the points within ``probe_radius`` of the line p + t d give the
-dent's bottom h = p + delta d (delta: the dent's depth); over the library, (delta, f) pairs are
-the material's taught force-depth curve.
+``teach(samples)`` keeps each taught press sequence (one force for a single press, several for
+002 IV-B's presses through a mould) with the clouds of the shape before (PC_init) and after
+(PC_teach). Each force F (point p where the finger meets the object or the mould, direction d,
+magnitude f) leaves a dent read on PC_teach along F's line: the points within ``probe_radius``
+of the line p + t d give the dent's bottom h = p + delta d (delta: its depth behind p); with
+``probe_band``, the points within ``probe_radius`` of the line's vertical plane in that band of
+heights, the nearest of them (a mould hides the side the finger pressed; its top shows the
+flattened face). The k-th presses of the library's entries give the k-th press's taught
+force-depth curve, its (delta, f) pairs.
 
-``plan(initial, desired)`` -> [F']:
+``plan(initial, desired)`` -> [F'_1, ...] (the chosen entry's presses, in its order):
 
 1. Beyond 002 (its stated limitation): the test's initial cloud is registered to the taught
    initial by rigid CPD with scale, T0: taught frame -> test frame; the desired cloud is taken
@@ -17,20 +21,25 @@ the material's taught force-depth curve.
    by the angle between the dents (``dent_azimuth``: where the rim of PC_teach, and of the
    desired, lies farthest inside PC_init's), and after EM it is turned back about the vertical
    so the dents line up (``turn_dent_onto``: EM drifts 20-40 degrees towards lining up how two
-   cameras sampled the clouds); where no dent is seen, from ``yaw_starts`` turns, the best kept.
+   cameras sampled the clouds); where no dent is seen, from ``yaw_starts`` turns, the best kept
+   (with ``fixture``, steps 1 and 2 are the identity: an object held in a fixture does not move).
    The taught force whose registration fits best is chosen: the smallest RMS difference between
    the rims (``rim_profile``) of the moved PC_teach and of the desired (a Chamfer distance is
-   dominated by how the two clouds were sampled, a few mm, against dents of one or two).
+   dominated by how the two clouds were sampled, a few mm, against dents of one or two); with
+   ``probe_band``, the outer edge of that band (EDGE_PERCENTILE: a top face's outline).
 3. Non-rigid CPD (002 eqs. 8-9) from the rigidly moved PC_teach onto the desired, started at the
-   rigid fit's variance, gives the displacement field v. The taught force is moved by
+   rigid fit's variance, gives the displacement field v. Each taught force is moved by
    T = v o (R, t): p_r = R p + t, d' = R d, h_r = R h + t; v(h_r) = T(h) - h_r moves the dent:
-   its part along d' deepens it, delta' = delta + v(h_r) . d'; with ``shift_point`` its part
+   its part along d' deepens it, delta' = delta + v(h_r) . d' (with ``depth_from`` "desired",
+   delta' is read on the desired cloud along the moved force's line instead, as the taught
+   depths were: a field smooth enough not to slide points along the surface follows a dent's
+   depth only in part, a flattened side's not at all, on dough-square-v0); with ``shift_point`` its part
    across d' moves the point, p' = p_r + v(h_r) - (v(h_r) . d') d' (002's F' = T(F) in full;
    off by default: on dough-indent-v0's seeds 0-9 that shift, 1-17 degrees, took the press 1-12
    degrees farther from the goal's dent than p_r on 8 seeds and 1 degree nearer on 2: where a
    camera missed the side, the field pulls the taught dent towards the nearest seen points);
-   f' = the taught curve at delta' (linear between taught depths, extrapolated by the end
-   segments, clipped to ``force_margin`` beyond the taught magnitudes).
+   f' = its press's taught curve at delta' (linear between taught depths, extrapolated by the
+   end segments, clipped to ``force_margin`` beyond the taught magnitudes).
 4. F' is taken to the test's frame by T0.
 
 The DeformationModel protocol's velocity inverse does not apply (``command`` raises NotFitted);
@@ -42,6 +51,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import farthest_point_subset
 from shapeservo.errors import BadInput, NotFitted
@@ -170,6 +180,15 @@ def deficit_peak(deficit: np.ndarray, threshold: float) -> float | None:
     return float((peak + shift + 0.5) * 2 * np.pi / sectors % (2 * np.pi) - np.pi)
 
 
+def nearest_variance(target: np.ndarray, source: np.ndarray) -> float:
+    """CPD's variance sigma^2 (m^2) of ``source`` (M, 3) where it lies on ``target`` (N, 3): the
+    mean squared distance from each source point to its nearest target point over the 3
+    dimensions (EM's fixed point when each point's correspondence is its nearest), at least
+    (0.1 mm)^2 (CPD needs a positive variance; identical clouds have none)."""
+    distances, _ = cKDTree(target).query(source)
+    return max(float(np.mean(distances ** 2) / 3), 1e-8)
+
+
 def turn_dent_onto(fit: Similarity, final: np.ndarray, initial: np.ndarray, wanted: float,
                    threshold: float) -> Similarity:
     """``fit`` (a rigid registration of the taught ``final`` cloud) turned about the vertical
@@ -198,10 +217,16 @@ class TeachLibraryConfig:
     w: CPD's outlier weight (002's mu). beta, lamb: the non-rigid kernel width and smoothness
     weight (in CPD's normalised units: the target's RMS radius is 1, so beta 0.3 is a few cm on
     a 10 cm dough, local enough to move a dent).
-    probe_radius (m): how near F's line the dent's points lie. register_initial: step 1 (off:
+    probe_radius (m): how near F's line the dent's points lie; probe_band: None, or the band of
+    heights (fractions of the cloud's height range) where a dent is read beside the line's
+    vertical plane instead (presses through a mould). fixture: the object lies in a fixture that
+    fixes its pose (dough-square-v0's mould), so every rigid registration (steps 1 and 2) is the
+    identity: a rigid fit between shapes flattened by different amounts only shifts the press
+    lines (by 1 mm there, which read as 1 mm of depth). register_initial: step 1 (off:
     the test's initial dough is taken to be the taught one, as 002). force_margin: how far (a
     fraction) beyond the taught magnitudes a transferred force may go. shift_point: move the
-    press point by the non-rigid field across the force too (step 3)."""
+    press point by the non-rigid field across the force too (step 3). depth_from: "field" (the
+    taught depth moved by the non-rigid field) or "desired" (read on the desired cloud; step 3)."""
 
     points: int = 400
     yaw_starts: int = 12
@@ -213,11 +238,16 @@ class TeachLibraryConfig:
     lamb: float = 1.0
     nonrigid_iterations: int = 60
     probe_radius: float = 0.004
+    probe_band: tuple[float, float] | None = None
+    fixture: bool = False
     register_initial: bool = True
     force_margin: float = 0.15
     shift_point: bool = False
+    depth_from: str = "field"
 
     def __post_init__(self) -> None:
+        if self.depth_from not in ("field", "desired"):
+            raise BadInput(f"model.depth_from must be 'field' or 'desired', got {self.depth_from!r}")
         for name in ("yaw_starts", "rigid_iterations", "nonrigid_iterations"):
             check_number(f"model.{name}", getattr(self, name), integer=True, at_least=1)
         check_number("model.points", self.points, integer=True, at_least=8)
@@ -225,18 +255,23 @@ class TeachLibraryConfig:
         for name in ("beta", "lamb", "probe_radius", "change_threshold", "edge_threshold"):
             check_number(f"model.{name}", getattr(self, name), above=0)
         check_number("model.force_margin", self.force_margin, at_least=0)
+        if self.probe_band is not None:
+            if len(self.probe_band) != 2:
+                raise BadInput(f"model.probe_band must be (low, high) fractions, got {self.probe_band!r}")
+            check_number("model.probe_band[0]", self.probe_band[0], at_least=0)
+            check_number("model.probe_band[1]", self.probe_band[1], above=self.probe_band[0], at_most=1)
 
 
 @dataclass(frozen=True)
 class Taught:
-    """One library entry: the sample, its registration subsets, its dent (head (3,), depth m) and
-    the azimuth where the press changed it (``changed_azimuth``; None when nothing changed)."""
+    """One library entry: the sample, its registration subsets, each press's dent (heads (P, 3),
+    depths (P,) m) and the azimuth where the presses changed it most (None when nothing changed)."""
 
     sample: TeachSample
     initial: np.ndarray
     final: np.ndarray
-    head: np.ndarray
-    depth: float
+    heads: np.ndarray
+    depths: np.ndarray
     changed: float | None
 
 
@@ -245,7 +280,8 @@ class Transfer:
     """What one ``plan`` found: the chosen entry, every entry's rigid-fit rim difference (m), the
     desired dent's azimuth (rad, None when none was seen), the desired cloud in the taught frame,
     the initial registration T0, the chosen entry's rigid registration and its non-rigid result
-    (the moved cloud), the transferred depth (m) and the Force planned (test frame)."""
+    (the moved cloud), the transferred depths (m) and the Forces planned (test frame), one per
+    taught press."""
 
     chosen: int
     scores: tuple[float, ...]
@@ -255,24 +291,35 @@ class Transfer:
     rigid: Similarity
     rigid_moved: np.ndarray
     nonrigid_moved: np.ndarray
-    depth: float
-    force: Force
+    depths: tuple[float, ...]
+    forces: tuple[Force, ...]
 
 
-def dent(final: np.ndarray, force: Force, radius: float) -> tuple[np.ndarray, float]:
+def dent(final: np.ndarray, force: Force, radius: float,
+         band: tuple[float, float] | None = None) -> tuple[np.ndarray, float]:
     """The dent's bottom (3,) and depth (m) on cloud ``final`` (N, 3) along the line of ``force``:
     the median advance along d of the points within ``radius`` of the line, between 5 mm behind
     the point and a quarter of the cloud's extent ahead of it (depth 0 and the point itself when
-    no point is that near)."""
+    no point is that near). With ``band`` (fractions of the cloud's height range): the points of
+    that band within ``radius`` of the line's vertical plane, by their horizontal advance, the
+    nearest (the 2nd percentile: the edge of the face a mould's plate flattened, seen from above
+    where the plate hides the side; inside the edge by 2 % of the window, alike on every cloud);
+    the bottom is then at the force's height."""
+    d = force.direction
     rel = final - force.point
-    along = rel @ force.direction
-    across = np.linalg.norm(rel - np.outer(along, force.direction), axis=1)
+    if band is not None:
+        z = final[:, 2]
+        lo, hi = z.min() + np.multiply(band, np.ptp(z))
+        d = np.array([d[0], d[1], 0.0]) / max(float(np.linalg.norm(d[:2])), 1e-12)
+        rel = np.column_stack([rel[:, :2], np.zeros(len(rel))])[(z >= lo) & (z <= hi)]
+    along = rel @ d
+    across = np.linalg.norm(rel - np.outer(along, d), axis=1)
     reach = 0.25 * float(np.max(np.ptp(final, axis=0)))
     near = (across < radius) & (along > -0.005) & (along < reach)
     if not near.any():
         return force.point.copy(), 0.0
-    depth = max(float(np.median(along[near])), 0.0)
-    return force.point + depth * force.direction, depth
+    depth = max(float(np.median(along[near]) if band is None else np.percentile(along[near], 2)), 0.0)
+    return force.point + depth * d, depth
 
 
 class TeachLibrary:
@@ -293,23 +340,25 @@ class TeachLibrary:
         return farthest_point_subset(points, self.cfg.points)
 
     def teach(self, samples: list[TeachSample]) -> None:
-        """Keep the taught samples (replacing any before) and read each one's dent."""
+        """Keep the taught samples (replacing any before) and read each press's dent."""
         if not samples:
             raise BadInput("teach-library: no taught samples")
         entries = []
         for sample in samples:
-            head, depth = dent(sample.final.points, sample.force, self.cfg.probe_radius)
+            dents = [dent(sample.final.points, f, self.cfg.probe_radius, self.cfg.probe_band) for f in sample.forces]
             initial, final = self._subset(sample.initial.points), self._subset(sample.final.points)
-            entries.append(Taught(sample, initial, final, head, depth,
+            entries.append(Taught(sample, initial, final, np.array([h for h, _ in dents]),
+                                  np.array([depth for _, depth in dents]),
                                   dent_azimuth(final, initial, self.cfg.change_threshold)))
         self.entries = entries
 
-    def force_for_depth(self, depth: float) -> float:
-        """The taught force-depth curve at ``depth`` (m): linear between the taught (depth,
-        magnitude) pairs, by the end segments beyond them, clipped to the taught magnitudes
-        widened by ``force_margin``."""
-        depths = np.array([e.depth for e in self.entries])
-        forces = np.array([e.sample.force.magnitude for e in self.entries])
+    def force_for_depth(self, depth: float, press: int = 0) -> float:
+        """Press ``press``'s taught force-depth curve at ``depth`` (m): linear between the (depth,
+        magnitude) pairs of the entries' presses of that index, by the end segments beyond them,
+        clipped to the taught magnitudes widened by ``force_margin``."""
+        taught = [e for e in self.entries if len(e.depths) > press]
+        depths = np.array([e.depths[press] for e in taught])
+        forces = np.array([e.sample.forces[press].magnitude for e in taught])
         order = np.argsort(depths)
         depths, forces = depths[order], forces[order]
         lo, hi = forces.min() * (1 - self.cfg.force_margin), forces.max() * (1 + self.cfg.force_margin)
@@ -325,47 +374,62 @@ class TeachLibrary:
         return float(np.clip(f, lo, hi))
 
     def plan(self, initial: np.ndarray, desired: np.ndarray) -> list[Force]:
-        """The force(s) to apply to the test's ``initial`` cloud (N, 3) for the ``desired`` one
-        (M, 3), world frame; NotFitted before ``teach``."""
+        """The forces to apply in order to the test's ``initial`` cloud (N, 3) for the ``desired``
+        one (M, 3), world frame; NotFitted before ``teach``."""
         if not self.entries:
             raise NotFitted("teach-library: nothing taught yet (the task has no teaching)")
         c = self.cfg
+        whole = as_array("teach-library desired cloud", desired, (None, 3), finite=True)
         initial, desired = self._subset(initial), self._subset(desired)
         spread = [2 * np.pi * k / c.yaw_starts for k in range(c.yaw_starts)]
         t0 = Similarity.identity()
         reference = self.entries[0].initial
-        if c.register_initial:
+        if c.register_initial and not c.fixture:
             t0, _ = rigid_multistart(initial, reference, spread, c.w, True, c.rigid_iterations)
         desired_ref = t0.inverse(desired)
         wanted = dent_azimuth(desired_ref, reference, c.change_threshold, c.edge_threshold)
         fits = []
         for e in self.entries:
-            if wanted is not None and e.changed is not None:
+            if c.fixture:
+                fits.append((Similarity.identity(), nearest_variance(desired_ref, e.final)))
+            elif wanted is not None and e.changed is not None:
                 fit, residual = rigid_multistart(desired_ref, e.final, [wanted - e.changed], c.w, False,
                                                  c.rigid_iterations)
                 fits.append((turn_dent_onto(fit, e.final, e.initial, wanted, c.change_threshold), residual))
             else:
                 fits.append(rigid_multistart(desired_ref, e.final, spread, c.w, False, c.rigid_iterations))
         centre = reference.mean(axis=0)
-        rim = rim_profile(desired_ref, centre, RIM_SECTORS, RIM_BAND)
-        scores = tuple(float(np.sqrt(np.nanmean((rim_profile(fit(e.final), centre, RIM_SECTORS, RIM_BAND) - rim)**2)))
+        band, percentile = (RIM_BAND, 50.0) if c.probe_band is None else (c.probe_band, EDGE_PERCENTILE)
+
+        def rim(cloud: np.ndarray) -> np.ndarray:
+            return rim_profile(cloud, centre, RIM_SECTORS, band, percentile)
+
+        wanted_rim = rim(desired_ref)
+        scores = tuple(float(np.sqrt(np.nanmean((rim(fit(e.final)) - wanted_rim) ** 2)))
                        for (fit, _), e in zip(fits, self.entries))
         k = int(np.argmin(scores))
         entry, (rigid, residual) = self.entries[k], fits[k]
         moved = rigid(entry.final)
-        # from the rigid fit's variance: started at CPD's default (the clouds' whole spread) the
-        # field slides points along the surface by centimetres even between identical clouds
+        # from the rigid fit's variance (a fixture's: ``nearest_variance``): started at CPD's
+        # default (the clouds' whole spread) the field slides points along the surface by
+        # centimetres even between identical clouds
         field = nonrigid_cpd(desired_ref, moved, beta=c.beta, lamb=c.lamb, w=c.w, max_iterations=c.nonrigid_iterations,
                              sigma2=residual)
-        taught = map_force(entry.sample.force, rigid)
-        head = rigid(entry.head[None])[0]
-        shift = field.warp(head[None])[0] - head
-        along = float(shift @ taught.direction)
-        depth = entry.depth + along
-        point = taught.point + shift - along * taught.direction if c.shift_point else taught.point
-        planned = map_force(Force(point, taught.direction, self.force_for_depth(depth)), t0)
-        self.last = Transfer(k, scores, wanted, desired_ref, t0, rigid, moved, field.moved, depth, planned)
-        return [planned]
+        heads = rigid(entry.heads)
+        shifts = field.warp(heads) - heads
+        depths, planned = [], []
+        for press, (force, shift) in enumerate(zip(entry.sample.forces, shifts)):
+            taught = map_force(force, rigid)
+            along = float(shift @ taught.direction)
+            if c.depth_from == "desired":
+                depths.append(dent(t0.inverse(whole), taught, c.probe_radius, c.probe_band)[1])
+            else:
+                depths.append(float(entry.depths[press] + along))
+            point = taught.point + shift - along * taught.direction if c.shift_point else taught.point
+            planned.append(map_force(Force(point, taught.direction, self.force_for_depth(depths[-1], press)), t0))
+        self.last = Transfer(k, scores, wanted, desired_ref, t0, rigid, moved, field.moved, tuple(depths),
+                             tuple(planned))
+        return planned
 
     # --- the DeformationModel protocol ---------------------------------------------------------
     def fit(self, batch: ExplorationBatch) -> None:

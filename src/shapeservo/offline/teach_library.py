@@ -4,8 +4,8 @@ after it, as HDF5.
 Layout: attributes ``format`` ("shapeservo-teach-library"), ``format_version``, ``task``,
 ``key`` (what the library was taught on: a digest of the object, hand, press, cameras and taught
 forces, so a library of another dough is never used by mistake), ``config`` (JSON) and
-``shapeservo_version``; one group ``record_<k>`` per taught force with ``force_point`` (3,),
-``force_direction`` (3,), attribute ``force_magnitude`` (N), and groups ``initial`` / ``final``,
+``shapeservo_version``; one group ``record_<k>`` per taught press sequence of P forces with ``force_point`` (P, 3),
+``force_direction`` (P, 3), ``force_magnitude`` (P,) N, and groups ``initial`` / ``final``,
 each a frame: one group ``view_<j>`` per camera with ``depth`` (H, W), ``segmentation`` and
 ``rgb`` where the frame has them,
 ``T_world_cam`` (4, 4), attribute ``intrinsics`` (JSON) and ``stamp``.
@@ -28,7 +28,7 @@ from shapeservo.offline.files import atomic_path, attr_text
 from shapeservo.types import CameraIntrinsics, Force, Frame, TeachRecord
 
 FORMAT = "shapeservo-teach-library"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a record holds a sequence of forces
 
 
 def _write_frame(group: h5py.Group, frame: Frame) -> None:
@@ -63,9 +63,9 @@ def save_library(path: str | Path, records: list[TeachRecord], task: str, key: s
                         "config": json.dumps(config), "shapeservo_version": shapeservo.__version__})
         for k, record in enumerate(records):
             g = f.create_group(f"record_{k}")
-            g.create_dataset("force_point", data=record.force.point)
-            g.create_dataset("force_direction", data=record.force.direction)
-            g.attrs["force_magnitude"] = record.force.magnitude
+            g.create_dataset("force_point", data=[f.point for f in record.forces])
+            g.create_dataset("force_direction", data=[f.direction for f in record.forces])
+            g.create_dataset("force_magnitude", data=[f.magnitude for f in record.forces])
             _write_frame(g.create_group("initial"), record.initial)
             _write_frame(g.create_group("final"), record.final)
     return Path(path)
@@ -91,8 +91,9 @@ def load_library(path: str | Path, key: str | None = None) -> list[TeachRecord]:
             records = []
             for k in range(len([name for name in f if name.startswith("record_")])):
                 g = f[f"record_{k}"]
-                force = Force(g["force_point"][()], g["force_direction"][()], float(g.attrs["force_magnitude"]))
-                records.append(TeachRecord(force, _read_frame(g["initial"]), _read_frame(g["final"])))
+                columns = (g["force_point"][()], g["force_direction"][()], g["force_magnitude"][()])
+                forces = tuple(Force(p, d, float(f)) for p, d, f in zip(*columns, strict=True))
+                records.append(TeachRecord(forces, _read_frame(g["initial"]), _read_frame(g["final"])))
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput and JSON errors are ValueErrors
@@ -103,8 +104,10 @@ def load_library(path: str | Path, key: str | None = None) -> list[TeachRecord]:
 
 
 def library_key(config: dict[str, Any]) -> str:
-    """A digest of ``config`` (JSON-able): what a library was taught on."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """A digest of ``config`` (JSON-able): what a library was taught on (and the format it is
+    written in, so a cached library of an older format is taught again, not misread)."""
+    keyed = {**config, "format_version": FORMAT_VERSION}
+    return hashlib.sha256(json.dumps(keyed, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def default_library_path(task: str, key: str) -> Path:

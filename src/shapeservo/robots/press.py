@@ -8,7 +8,9 @@ descends to p's height and closes every finger to a small contact force (fingers
 support force, finger 3 twice it, so the object is not pushed); then finger 3's setpoint rises
 to f while fingers 1 and 2 hold the support force under their force loop, and is held there
 until it has settled; the fingers open and the hand lifts, after the last press to its park
-height, out of the cameras' view. The teach scenario, a task's goal
+height, out of the cameras' view. A next press from the same side at the same height (its yaw
+and height within ``position_tolerance``: presses along one side of a mould) skips the lift: the
+open fingers slide there at the press height. The teach scenario, a task's goal
 and the teach-and-transfer controller run the same executor.
 """
 
@@ -169,5 +171,7 @@ class PressExecutor:
             self._setpoint = np.zeros(3)
             if elapsed >= c.open_s:
                 self._index += 1
-                self._enter("lift")
+                along = self._index < len(self._poses) and np.all(
+                    np.abs((self._poses[self._index] - pose)[2:]) < c.position_tolerance)
+                self._enter("descend" if along else "lift")
         return np.concatenate([arm, self._setpoint])

@@ -48,9 +48,10 @@ DEFAULT_002_METHOD = {"model": "teach-library", "feature": "cloud", "controller"
 DEFAULT_002_OVERRIDES = ("loop.explore_samples=0", "loop.stop_on_success=false", "loop.max_feature_jump_m=null",
                          "perception.voxel=0.002")
 PRESS_TICK_S = 0.1  # the task's own presses (teaching, the goal) run at the loop's default rate
-PRESS_LIMIT_S = 120.0  # a press sequence that has not finished by then is a failed task build
+PRESS_LIMIT_S = 60.0  # per press: a sequence that has not finished by then is a failed task build
 CRUSHED_FRACTION = 0.5  # a press moving a vertex farther than this fraction of the radius tore the dough
 CONTACT_N = 1.0  # finger 3 pushing with more than this is in a press (contact: 2 x 0.1 N asked, 0.65 N at impact)
+MERGE_S = 1.0  # stretches of pushing closer than this are one press (a mould's plate springs after the opening finger)
 
 
 @dataclass(frozen=True)
@@ -170,14 +171,23 @@ class DoughTaskConfig(WorldConfig):
             raise BadInput(f"teach.magnitudes and goal.magnitude must stay within hand.force_limit {limit} N")
         reach = self.hand.open_reach - self.hand.tip_radius
         for name, pose in (("pose", self.pose), ("teach.pose", self.teach.pose)):
-            if pose.scale * self.dough.radius >= reach - 0.005:
-                raise BadInput(f"{name}.scale {pose.scale}: a dough of radius {pose.scale * self.dough.radius:.3f} m "
+            pressed = pose.scale * self.pressed_radius()
+            if pressed >= reach - 0.005:
+                raise BadInput(f"{name}.scale {pose.scale}: what the fingers press, {pressed:.3f} m from the axis, "
                                f"does not fit between the open fingertips (hand.open_reach less a tip: {reach:.3f} m)")
         if self.dough.contact_solref < 2 * self.timestep:
             raise BadInput(f"dough.contact_solref {self.dough.contact_solref} s must be at least two physics steps "
                            f"({2 * self.timestep} s)")
         check_number("start_settle_s", self.start_settle_s, at_least=0)
         check_number("success_fraction", self.success_fraction, above=0, at_most=1)
+
+    def pressed_radius(self) -> float:
+        """How far from the dough's axis (m, at scale 1) the fingers meet what they press: the rim."""
+        return self.dough.radius
+
+    def fixtures_xml(self, pose: DoughPose) -> str:
+        """MJCF bodies around a dough at ``pose`` (none here; a mould for dough-square-v0)."""
+        return ""
 
 
 @dataclass
@@ -195,15 +205,23 @@ class DoughWorld:
 
 def applied_presses(log: list[tuple[float, np.ndarray, np.ndarray]]) -> list[tuple[Force, np.ndarray]]:
     """The presses in a hand's contact log: each stretch of steps where finger 3 pushes with more
-    than CONTACT_N, as the Force at its peak (finger 3's contact point, direction and magnitude)
-    and fingers 1 and 2's contact points (2, 3) at that step."""
+    than CONTACT_N (stretches less than MERGE_S apart are one), as the Force at its peak (finger
+    3's contact point, direction and magnitude) and fingers 1 and 2's contact points (2, 3) at
+    that step."""
     if not log:
         return []
     magnitude = np.array([np.linalg.norm(v[2]) for _, v, _ in log])
+    times = np.array([t for t, _, _ in log])
     pressing = magnitude > CONTACT_N
     edges = np.flatnonzero(np.diff(np.concatenate([[0], pressing.astype(int), [0]])))
-    presses = []
+    stretches: list[list[int]] = []
     for start, end in zip(edges[::2], edges[1::2]):
+        if stretches and times[start] - times[stretches[-1][1] - 1] < MERGE_S:
+            stretches[-1][1] = end
+        else:
+            stretches.append([start, end])
+    presses = []
+    for start, end in stretches:
         k = start + int(np.argmax(magnitude[start:end]))
         _, vectors, points = log[k]
         presses.append((Force(points[2], vectors[2], magnitude[k]), points[:2].copy()))
@@ -227,7 +245,7 @@ def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
     top = pose.scale * cfg.dough.height
     bodies, actuators = hand_xml(cfg.hand, (*pose.position, top + cfg.press.park))
     xml = world_xml(name, cfg, dough_xml(OBJECT, cfg.dough, points, tets),
-                    (bodies, "", actuators), props=camera_xml(cfg.camera2, name="rgbd2"))
+                    (bodies, "", actuators), props=camera_xml(cfg.camera2, name="rgbd2") + cfg.fixtures_xml(pose))
     world = compile_world(xml, OBJECT, drag=0.0)
     robot_bodies = (PALM, *FINGERS)
     cameras = [SimCamera(world, cfg.camera, "rgbd", robot_bodies)]
@@ -244,19 +262,20 @@ def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
 
 def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
     """Press ``forces`` in order on ``built``'s dough with the press executor, through Safety;
-    SimulationDiverged when the sequence does not finish within PRESS_LIMIT_S, or when a press
+    SimulationDiverged when the sequence does not finish within PRESS_LIMIT_S a press, or when a press
     moved a vertex farther than CRUSHED_FRACTION of the dough's radius (a force past what
     this dough holds)."""
     safe = Safety(built.hand)
     executor = PressExecutor(press)
     vertices = built.world.flex_vertices(0)
     executor.start(forces, vertices.mean(axis=0), float(vertices[:, 2].max()))
-    for _ in range(int(PRESS_LIMIT_S / PRESS_TICK_S)):
+    limit_s = PRESS_LIMIT_S * len(forces)
+    for _ in range(int(limit_s / PRESS_TICK_S)):
         if executor.done:
             break
         safe.apply(executor(safe.state().q, PRESS_TICK_S), PRESS_TICK_S)
     else:
-        raise SimulationDiverged(f"a press sequence did not finish within {PRESS_LIMIT_S} s")
+        raise SimulationDiverged(f"a sequence of {len(forces)} presses did not finish within {limit_s:g} s")
     moved = float(np.max(np.linalg.norm(built.world.flex_vertices(0) - vertices, axis=1)))
     limit = CRUSHED_FRACTION * 0.5 * float(np.ptp(vertices[:, 0]))
     if moved > limit:
@@ -264,13 +283,15 @@ def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
                                  f"{limit * 1e3:.1f}, {CRUSHED_FRACTION:g} of its radius): the dough tore")
 
 
-class DoughIndentTask:
-    """dough-indent-v0: see the module docstring."""
+class DoughTask:
+    """002's dough tasks: teaching, a seeded goal pressed on the task's own dough, the Task
+    protocol and the metrics; a task names its taught press sequences (``taught_sequences``) and
+    its goal's (``seeded_goal``)."""
 
-    config_class = DoughTaskConfig
+    config_class: type[DoughTaskConfig] = DoughTaskConfig
     default_method = DEFAULT_002_METHOD
-    default_overrides = DEFAULT_002_OVERRIDES
-    name = "dough-indent-v0"
+    default_overrides: tuple[str, ...] = DEFAULT_002_OVERRIDES
+    name = ""
 
     def __init__(self, config: DoughTaskConfig | None = None, seed: int = 0) -> None:
         self.config = config or DoughTaskConfig()
@@ -284,10 +305,9 @@ class DoughIndentTask:
         try:
             self.rest_vertices = self.ground_truth()
             self.teaching = tuple(self.taught())
-            spec = self.goal_spec(np.random.default_rng(seed))
-            self.goal_force = spec.force(self.config.dough, self.config.pose)
+            self.goal_forces = self.seeded_goal(np.random.default_rng(seed))
             self.hand.contact_log = []
-            execute(built, [self.goal_force], self.config.press)
+            execute(built, self.goal_forces, self.config.press)
             self.goal_presses = applied_presses(self.hand.contact_log)
             self.goal = Goal(frame=self.camera.capture(), vertices=self.ground_truth())
             untouched = mean_vertex_error(self.rest_vertices, self.goal.vertices)
@@ -301,8 +321,10 @@ class DoughIndentTask:
     def teach_key(self) -> str:
         """What the teaching depends on, digested (the teach library's key)."""
         c = self.config
+        taught = [[(f.point.tolist(), f.direction.tolist(), f.magnitude) for f in forces]
+                  for forces in self.taught_sequences()]
         return library_key({"task": self.name, "dough": asdict(c.dough), "hand": asdict(c.hand),
-                            "press": asdict(c.press), "teach": [asdict(s) for s in c.teach.specs()],
+                            "press": asdict(c.press), "taught": taught, "fixtures": c.fixtures_xml(c.teach.pose),
                             "teach_pose": asdict(c.teach.pose), "cameras": [asdict(c.camera), asdict(c.camera2)],
                             "timestep": c.timestep, "solver": c.solver})
 
@@ -318,32 +340,28 @@ class DoughIndentTask:
         return records
 
     def teach(self) -> list[TeachRecord]:
-        """002 III's teach scenario: every taught force on a fresh dough at the teach pose."""
+        """002 III's teach scenario: every taught press sequence on a fresh dough at the teach pose."""
         cfg = self.config
         built = build_world(cfg, cfg.teach.pose, self.name)
         try:
             records = []
-            for spec in cfg.teach.specs():
+            for forces in self.taught_sequences():
                 built.world.set_state(built.start)
                 built.hand.open_fingers()
                 initial = built.camera.capture()
-                force = spec.force(cfg.dough, cfg.teach.pose)
-                execute(built, [force], cfg.press)
-                records.append(TeachRecord(force, initial, built.camera.capture()))
+                execute(built, forces, cfg.press)
+                records.append(TeachRecord(tuple(forces), initial, built.camera.capture()))
             return records
         finally:
             built.close()
 
-    def goal_spec(self, rng: np.random.Generator) -> PressSpec:
-        """The seeded goal press, apart from every taught one (``DoughGoalConfig``)."""
-        g, t = self.config.goal, self.config.teach
-        for _ in range(1000):
-            spec = PressSpec(rng.uniform(*g.azimuth_deg), rng.uniform(*g.height), rng.uniform(*g.magnitude))
-            gaps = [abs((spec.azimuth_deg - a + 180.0) % 360.0 - 180.0) for a in t.azimuths_deg]
-            if min(gaps) >= g.min_azimuth_gap_deg and \
-                    min(abs(spec.magnitude - m) for m in t.magnitudes) >= g.min_magnitude_gap:
-                return spec
-        raise BadInput(f"{self.name}: no goal press keeps the gaps from the taught ones; widen the goal's ranges")
+    def taught_sequences(self) -> list[list[Force]]:
+        """The taught press sequences, in the teach pose's world frame."""
+        raise NotImplementedError
+
+    def seeded_goal(self, rng: np.random.Generator) -> list[Force]:
+        """The seeded goal's presses on the task's dough, in order."""
+        raise NotImplementedError
 
     # --- the Task protocol ------------------------------------------------------------------
     def ground_truth(self) -> np.ndarray:
@@ -387,3 +405,29 @@ class DoughIndentTask:
 
     def close(self) -> None:
         self.camera.close()
+
+
+class DoughIndentTask(DoughTask):
+    """dough-indent-v0: see the module docstring."""
+
+    name = "dough-indent-v0"
+
+    def taught_sequences(self) -> list[list[Force]]:
+        """One press per taught force (``TeachConfig.specs``)."""
+        c = self.config
+        return [[spec.force(c.dough, c.teach.pose)] for spec in c.teach.specs()]
+
+    def seeded_goal(self, rng: np.random.Generator) -> list[Force]:
+        """The one press of ``goal_spec``, on the dough at ``pose``."""
+        return [self.goal_spec(rng).force(self.config.dough, self.config.pose)]
+
+    def goal_spec(self, rng: np.random.Generator) -> PressSpec:
+        """The seeded goal press, apart from every taught one (``DoughGoalConfig``)."""
+        g, t = self.config.goal, self.config.teach
+        for _ in range(1000):
+            spec = PressSpec(rng.uniform(*g.azimuth_deg), rng.uniform(*g.height), rng.uniform(*g.magnitude))
+            gaps = [abs((spec.azimuth_deg - a + 180.0) % 360.0 - 180.0) for a in t.azimuths_deg]
+            if min(gaps) >= g.min_azimuth_gap_deg and \
+                    min(abs(spec.magnitude - m) for m in t.magnitudes) >= g.min_magnitude_gap:
+                return spec
+        raise BadInput(f"{self.name}: no goal press keeps the gaps from the taught ones; widen the goal's ranges")

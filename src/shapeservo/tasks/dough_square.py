@@ -1,0 +1,132 @@
+"""dough-square-v0 (002 IV-B): the dough disc inside a flexible mould (``sim/mould.py``: four
+plates, one per side of a square), pressed through the mould's plates, four presses along each
+side, into a square-like shape with flat sides.
+
+Teaching (002 III): each taught sequence presses every side in ``teach.azimuths_deg`` (multiples
+of 90 degrees: the mould's sides) at every offset of ``offsets`` along it, at ``teach.heights``,
+all with one magnitude of ``teach.magnitudes``; one sequence per magnitude. The goal: the same
+presses with a seeded magnitude per side (``goal``: uniform in its range, apart from every taught
+magnitude), so each side is flattened by its own amount; the planned sequence must find each
+side's magnitude from the desired shape (``teach-library``'s per-press transfer). The plates
+hide the dough's side from the cameras: what they see is its top face, whose outline is the
+shape. Metrics and success as dough-indent-v0 (``tasks/dough.py``), the force error averaged
+over the sequence's presses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shapeservo.errors import BadInput
+from shapeservo.robots.press import PressConfig
+from shapeservo.sim.hand import HandConfig
+from shapeservo.sim.mould import MouldConfig, mould_xml
+from shapeservo.tasks.dough import DEFAULT_002_OVERRIDES, DoughPose, DoughTask, DoughTaskConfig, TeachConfig
+from shapeservo.types import Force, check_number
+
+# sixteen presses: finger 3 ramps faster and settles sooner than on dough-indent-v0 (the task's
+# presses and the controller's run alike)
+SQUARE_PRESS = PressConfig(force_rate=10.0, settle_s=0.5, open_s=0.6)
+# the plates hide the side: a dent is read from the top face beside the force's line, on the
+# desired cloud too (a flattened side is too broad for the non-rigid field to carry); the mould
+# holds the dough, so no registration moves it (``fixture``); the taught heights are kept (the cloud shows
+# only the top face, so clipping a press into its height range would put it on the plates' edge)
+SQUARE_OVERRIDES = (*DEFAULT_002_OVERRIDES, "model.probe_band=[0.0,1.0]", "model.fixture=true",
+                    "model.depth_from=desired", "controller.clip_height=false",
+                    *(f"controller.press.{k}={getattr(SQUARE_PRESS, k)!r}"
+                      for k in ("force_rate", "settle_s", "open_s")))
+
+
+@dataclass(frozen=True)
+class SquareGoalConfig:
+    """The goal's magnitude per side, uniform in ``magnitude`` (N), redrawn until it is
+    ``min_magnitude_gap`` N from every taught magnitude."""
+
+    magnitude: tuple[float, float] = (4.5, 7.5)
+    min_magnitude_gap: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_number("goal.magnitude[0]", self.magnitude[0], above=0)
+        check_number("goal.magnitude[1]", self.magnitude[1], at_least=self.magnitude[0])
+        check_number("goal.min_magnitude_gap", self.min_magnitude_gap, at_least=0)
+
+
+@dataclass(frozen=True)
+class DoughSquareConfig(DoughTaskConfig):
+    """dough-indent-v0's world with the ``mould`` around the dough, ``offsets`` (m, along each
+    side from its centre) where the presses meet each plate, a hand whose fingertips fit around
+    the mould, and the per-side goal (``SquareGoalConfig``)."""
+
+    mould: MouldConfig = field(default_factory=MouldConfig)
+    offsets: tuple[float, ...] = (-0.015, -0.005, 0.005, 0.015)
+    hand: HandConfig = field(default_factory=lambda: HandConfig(open_reach=0.085, finger_spread=0.012))
+    press: PressConfig = SQUARE_PRESS
+    teach: TeachConfig = field(default_factory=lambda: TeachConfig(
+        azimuths_deg=(0.0, 90.0, 180.0, 270.0), heights=(0.5,), magnitudes=(4.0, 6.0, 8.0)))
+    goal: SquareGoalConfig = field(default_factory=SquareGoalConfig)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.offsets:
+            raise BadInput("offsets: at least one press per side")
+        if len(self.teach.heights) != 1:
+            raise BadInput(f"teach.heights {self.teach.heights}: every press meets the plates at one height")
+        for a in self.teach.azimuths_deg:
+            if not np.isclose(a % 90.0, 0.0) and not np.isclose(a % 90.0, 90.0):
+                raise BadInput(f"teach.azimuths_deg {a}: the mould's sides lie at multiples of 90 degrees")
+        for o in self.offsets:
+            check_number("offsets[]", o)
+            if abs(o) + self.hand.tip_radius / 2 > self.mould.half_length:
+                raise BadInput(f"offsets[] {o} m: a press must meet its plate (half length {self.mould.half_length} m)")
+
+    def pressed_radius(self) -> float:
+        """The fingers meet the plates' outer faces."""
+        return self.mould.outer(self.dough.radius)
+
+    def fixtures_xml(self, pose: DoughPose) -> str:
+        """The mould around the dough at ``pose`` (turned and scaled with it)."""
+        return mould_xml(self.mould, pose.position, pose.scale * self.dough.radius, np.deg2rad(pose.yaw_deg))
+
+
+class DoughSquareTask(DoughTask):
+    """dough-square-v0: see the module docstring."""
+
+    config_class = DoughSquareConfig
+    default_overrides = SQUARE_OVERRIDES
+    name = "dough-square-v0"
+    config: DoughSquareConfig
+
+    def side_presses(self, pose: DoughPose, magnitudes: list[float]) -> list[Force]:
+        """Every side's presses, side by side (``teach.azimuths_deg``, each side at every offset),
+        the k-th side's all of ``magnitudes[k]``, on the mould around a dough at ``pose``."""
+        c = self.config
+        outer = pose.scale * c.pressed_radius()
+        base = np.array([*pose.position, pose.scale * c.teach.heights[0] * c.dough.height])
+        forces = []
+        for azimuth, magnitude in zip(c.teach.azimuths_deg, magnitudes, strict=True):
+            a = np.deg2rad(azimuth + pose.yaw_deg)
+            normal, along = np.array([np.cos(a), np.sin(a), 0.0]), np.array([-np.sin(a), np.cos(a), 0.0])
+            forces += [Force(base + outer * normal + pose.scale * o * along, -normal, magnitude) for o in c.offsets]
+        return forces
+
+    def taught_sequences(self) -> list[list[Force]]:
+        """One sequence per taught magnitude, every side pressed with it."""
+        c = self.config
+        return [self.side_presses(c.teach.pose, [m] * len(c.teach.azimuths_deg)) for m in c.teach.magnitudes]
+
+    def seeded_goal(self, rng: np.random.Generator) -> list[Force]:
+        """Every side pressed with its own seeded magnitude (``SquareGoalConfig``)."""
+        g, taught = self.config.goal, self.config.teach.magnitudes
+        magnitudes = []
+        for _ in self.config.teach.azimuths_deg:
+            for _ in range(1000):
+                m = float(rng.uniform(*g.magnitude))
+                if min(abs(m - t) for t in taught) >= g.min_magnitude_gap:
+                    magnitudes.append(m)
+                    break
+            else:
+                raise BadInput(f"{self.name}: no goal magnitude keeps the gap from the taught ones; "
+                               "widen goal.magnitude")
+        return self.side_presses(self.config.pose, magnitudes)
