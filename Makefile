@@ -98,8 +98,9 @@ bench-001-learned: $(STAMP)
 	$(BIN)/python benchmarks/keypoint_speed.py --data $(KP)/sponge-shape-v0-test \
 		--weights $(KP)/sponge-shape-v0-wfa/keypoints.pt --out results/bench/keypoint_speed.json
 
-# paper 002 on dough-indent-v0 (about 30 min on 2 cores; the teach library is taught once into results/cache):
-# seeds 0-9 and 100-109, then a moved and turned initial dough, each with its per-seed table, then the dents
+# paper 002 (about 60 min on 2 cores; each teach library is taught once into results/cache): dough-indent-v0
+# on seeds 0-9 and 100-109, then a moved and turned initial dough, each with its per-seed table, the dents,
+# then dough-square-v0 on seeds 0-9 (its library taught by a first episode alone, so two workers do not both teach)
 bench-002: $(STAMP)
 	SHAPESERVO_CACHE=results/cache $(BIN)/shapeservo bench --task dough-indent-v0 --seeds 0-9 --workers 2 \
 		--out results/bench/002
@@ -111,6 +112,11 @@ bench-002: $(STAMP)
 	$(BIN)/python benchmarks/dough_table.py results/bench/002-moved
 	$(BIN)/python benchmarks/dough_table.py results/bench/002-unseen
 	$(BIN)/python benchmarks/dough_dents.py --out results/bench/dough_dents.json
+	SHAPESERVO_CACHE=results/cache $(BIN)/shapeservo bench --task dough-square-v0 --seeds 0 --workers 1 \
+		--out results/bench/002-square-teach
+	SHAPESERVO_CACHE=results/cache $(BIN)/shapeservo bench --task dough-square-v0 --seeds 0-9 --workers 2 \
+		--out results/bench/002-square
+	$(BIN)/python benchmarks/dough_table.py results/bench/002-square
 
 # paper 003 on ply-comanip-v0: the dataset (13-18 min with 2 workers), the ensemble tuned and trained (45 min),
 # the reference net beside one member (20 min idle), the per-tick latency, the step responses and manual guidance

@@ -57,21 +57,31 @@ def test_an_indentation_persists_after_release_and_an_untouched_dough_does_not_d
     assert not np.any(world.data.plastic)
 
 
-@pytest.mark.sim
-def test_the_papers_method_presses_once_within_the_force_limit(tmp_path, monkeypatch):
+def run_papers_method(tmp_path, monkeypatch, task: str, seed: int, overrides: tuple[str, ...], presses: int,
+                      imprint: bool = True) -> dict:
+    """One episode of 002's method on ``task`` (its teaching cached under tmp_path): every press executed within
+    the hand's force limit, every 002 measure reported (the supporting fingers' imprint where they touch the
+    dough), the teach library cached and the transfer figure drawn."""
     monkeypatch.setenv("SHAPESERVO_CACHE", str(tmp_path / "cache"))
-    run = resolve("dough-indent-v0", Method(), 3, SMALL_RUN)
+    run = resolve(task, Method(), seed, overrides)
     assert run.method == Method("teach-library", "cloud", "teach-transfer")
     m = run_one(run, tmp_path)
     assert m["failure_reason"] in (None, "timeout"), m["failure_reason"]
-    assert m["presses_executed"] == m["presses_desired"] == 1
+    assert m["presses_executed"] == m["presses_desired"] == presses
     assert m["limits"]["within_limits"] and m["limits"]["max_force_excess_n"] == 0.0
-    for key in ("chamfer_m", "hausdorff_m", "force_error_n", "chamfer_untouched_m", "support_imprint_m"):
+    for key in ("chamfer_m", "hausdorff_m", "force_error_n", "chamfer_untouched_m"):
         assert np.isfinite(m[key]), key
+    assert np.isfinite(m["support_imprint_m"]) if imprint else m["support_imprint_m"] is None
     assert m["feature_error"] == "feature_chamfer_m"
-    assert list((tmp_path / "cache" / "teach").glob("dough-indent-v0-*.h5"))  # the teaching was cached
-    folder = tmp_path / "dough-indent-v0" / "teach-library+cloud+teach-transfer" / "seed3"
+    assert list((tmp_path / "cache" / "teach").glob(f"{task}-*.h5"))  # the teaching was cached
+    folder = tmp_path / task / "teach-library+cloud+teach-transfer" / f"seed{seed}"
     assert (folder / "transfer.png").stat().st_size > 0  # 002's figures of the plan
+    return m
+
+
+@pytest.mark.sim
+def test_the_papers_method_presses_once_within_the_force_limit(tmp_path, monkeypatch):
+    run_papers_method(tmp_path, monkeypatch, "dough-indent-v0", 3, SMALL_RUN, presses=1)
 
 
 # --- dough-square-v0: the mould ---------------------------------------------------------------------------------
@@ -102,16 +112,7 @@ def test_a_press_through_the_mould_flattens_its_side_and_the_plate_springs_back_
 
 @pytest.mark.sim
 def test_dough_square_plans_a_press_per_side_with_each_sides_own_force(tmp_path, monkeypatch):
-    monkeypatch.setenv("SHAPESERVO_CACHE", str(tmp_path / "cache"))
-    run = resolve("dough-square-v0", Method(), 5, (*SQUARE_SMALL, "success.max_time_s=40.0"))
-    assert run.method == Method("teach-library", "cloud", "teach-transfer")
-    m = run_one(run, tmp_path)
-    assert m["failure_reason"] in (None, "timeout"), m["failure_reason"]
-    assert m["presses_executed"] == m["presses_desired"] == 2
-    assert m["limits"]["within_limits"] and m["limits"]["max_force_excess_n"] == 0.0
-    for key in ("chamfer_m", "hausdorff_m", "force_error_n", "chamfer_untouched_m", "support_imprint_m"):
-        assert np.isfinite(m[key]), key
+    m = run_papers_method(tmp_path, monkeypatch, "dough-square-v0", 5, (*SQUARE_SMALL, "success.max_time_s=40.0"),
+                          presses=2, imprint=False)
     assert m["chamfer_m"] < m["chamfer_untouched_m"]  # the presses came nearer the desired shape than none
-    assert m["force_error_n"] < 1.5  # per press, the goal's sides 4.5-7.5 N
-    folder = tmp_path / "dough-square-v0" / "teach-library+cloud+teach-transfer" / "seed5"
-    assert (folder / "transfer.png").stat().st_size > 0
+    assert m["force_error_n"] < 1.5  # per press, against the goal's 4.5-7.5 N a side

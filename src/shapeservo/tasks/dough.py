@@ -292,6 +292,7 @@ class DoughTask:
     default_method = DEFAULT_002_METHOD
     default_overrides: tuple[str, ...] = DEFAULT_002_OVERRIDES
     name = ""
+    supports_on_dough = True  # fingers 1 and 2 touch the dough (not a fixture around it)
 
     def __init__(self, config: DoughTaskConfig | None = None, seed: int = 0) -> None:
         self.config = config or DoughTaskConfig()
@@ -377,7 +378,8 @@ class DoughTask:
         """The achieved shape against the desired (surface vertices, m), the untouched start's
         distances for reference, the force error (N: the executed presses' peak contact forces
         against the goal's, a missing press counted as no force) and the supporting fingers'
-        imprint (m: how far the surface vertex nearest each of their contacts moved)."""
+        imprint (m: how far the surface vertex nearest each of their contacts moved; None where
+        they touch something else, ``supports_on_dough`` False)."""
         s = self.surface
         achieved, desired, rest = self.ground_truth()[s], self.goal.vertices[s], self.rest_vertices[s]
         done = applied_presses(self.hand.contact_log or [])
@@ -398,7 +400,7 @@ class DoughTask:
             "hausdorff_untouched_m": hausdorff_distance(rest, desired),
             "force_error_n": float(np.mean(errors)) if errors else None,
             "force_point_error_m": float(np.mean(points)) if points else None,
-            "support_imprint_m": imprint if done else None,
+            "support_imprint_m": imprint if done and self.supports_on_dough else None,
             "presses_executed": len(done),
             "presses_desired": len(self.goal_presses),
         }

@@ -10,7 +10,7 @@ magnitude), so each side is flattened by its own amount; the planned sequence mu
 side's magnitude from the desired shape (``teach-library``'s per-press transfer). The plates
 hide the dough's side from the cameras: what they see is its top face, whose outline is the
 shape. Metrics and success as dough-indent-v0 (``tasks/dough.py``), the force error averaged
-over the sequence's presses.
+over the sequence's presses; no supporting fingers' imprint (they hold the far plate).
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.robots.press import PressConfig
+from shapeservo.sim.dough import DoughConfig
 from shapeservo.sim.hand import HandConfig
 from shapeservo.sim.mould import MouldConfig, mould_xml
+from shapeservo.tasks import SuccessConfig
 from shapeservo.tasks.dough import DEFAULT_002_OVERRIDES, DoughPose, DoughTask, DoughTaskConfig, TeachConfig
 from shapeservo.types import Force, check_number
 
@@ -57,8 +59,12 @@ class SquareGoalConfig:
 class DoughSquareConfig(DoughTaskConfig):
     """dough-indent-v0's world with the ``mould`` around the dough, ``offsets`` (m, along each
     side from its centre) where the presses meet each plate, a hand whose fingertips fit around
-    the mould, and the per-side goal (``SquareGoalConfig``)."""
+    the mould, and the per-side goal (``SquareGoalConfig``). The dough's grid is coarser than
+    dough-indent-v0's (8 x 8 x 4 cells: sixteen presses at 1.2x real time, against 0.42x with
+    12 x 12 x 5); the mould's sides face the grid's axes, where a coarse grid is not stiffer.
+    A sequence of sixteen presses takes about 145 s of simulated time."""
 
+    dough: DoughConfig = field(default_factory=lambda: DoughConfig(cells=(8, 8, 4)))
     mould: MouldConfig = field(default_factory=MouldConfig)
     offsets: tuple[float, ...] = (-0.015, -0.005, 0.005, 0.015)
     hand: HandConfig = field(default_factory=lambda: HandConfig(open_reach=0.085, finger_spread=0.012))
@@ -66,6 +72,7 @@ class DoughSquareConfig(DoughTaskConfig):
     teach: TeachConfig = field(default_factory=lambda: TeachConfig(
         azimuths_deg=(0.0, 90.0, 180.0, 270.0), heights=(0.5,), magnitudes=(4.0, 6.0, 8.0)))
     goal: SquareGoalConfig = field(default_factory=SquareGoalConfig)  # type: ignore[assignment]
+    success: SuccessConfig = field(default_factory=lambda: SuccessConfig(hold_s=1.0, max_time_s=200.0))
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -97,6 +104,9 @@ class DoughSquareTask(DoughTask):
     default_overrides = SQUARE_OVERRIDES
     name = "dough-square-v0"
     config: DoughSquareConfig
+    # fingers 1 and 2 hold the far plate: the vertex nearest their contact is that side's, which
+    # its own presses flatten (7.6-8.5 mm on seeds 0-9), not an imprint
+    supports_on_dough = False
 
     def side_presses(self, pose: DoughPose, magnitudes: list[float]) -> list[Force]:
         """Every side's presses, side by side (``teach.azimuths_deg``, each side at every offset),

@@ -17,23 +17,28 @@ from shapeservo.types import Force
 ARROW_MM_PER_N = 5.0  # a force's arrow: this many mm per newton
 
 
-def _cloud(ax: Axes, points: np.ndarray, colour: str, label: str) -> None:
-    ax.scatter(points[:, 0] * 1e3, points[:, 1] * 1e3, s=2, c=colour, label=label, alpha=0.6, linewidths=0)
+def _cloud(ax: Axes, points: np.ndarray, colour: str, label: str) -> np.ndarray:
+    """The cloud's points (N, 3) from above; their (N, 2) positions in mm."""
+    xy = np.asarray(points)[:, :2] * 1e3
+    ax.scatter(xy[:, 0], xy[:, 1], s=2, c=colour, label=label, alpha=0.6, linewidths=0)
+    return xy
 
 
-def _forces(ax: Axes, forces: tuple[Force, ...], colour: str, label: str) -> None:
-    """Each force an arrow ending at its point, ARROW_MM_PER_N long per newton; one legend entry."""
+def _forces(ax: Axes, forces: tuple[Force, ...], colour: str, label: str) -> np.ndarray:
+    """Each force an arrow ending at its point, ARROW_MM_PER_N long per newton; one legend entry;
+    the arrows' tails and heads (2 F, 2) in mm."""
+    ends = []
     for force in forces:
-        tail = force.point[:2] * 1e3 - force.direction[:2] * force.magnitude * ARROW_MM_PER_N
-        step = force.direction[:2] * force.magnitude * ARROW_MM_PER_N
-        ax.annotate("", xy=force.point[:2] * 1e3, xytext=tail,
+        head = force.point[:2] * 1e3
+        tail = head - force.direction[:2] * force.magnitude * ARROW_MM_PER_N
+        ax.annotate("", xy=head, xytext=tail,
                     arrowprops={"arrowstyle": "->", "color": colour, "lw": 2 if len(forces) == 1 else 1})
-        ax.set_xlim(min(ax.get_xlim()[0], tail[0] - 5), max(ax.get_xlim()[1], tail[0] + step[0] + 5))
-        ax.set_ylim(min(ax.get_ylim()[0], tail[1] - 5), max(ax.get_ylim()[1], tail[1] + step[1] + 5))
+        ends += [head, tail]
     magnitudes = [f.magnitude for f in forces]
     what = f"{magnitudes[0]:.2f} N" if len(forces) == 1 else \
         f"x{len(forces)}, {min(magnitudes):.2f}-{max(magnitudes):.2f} N"
     ax.plot([], [], color=colour, lw=2, label=f"{label} {what}")
+    return np.array(ends)
 
 
 def plot_transfer(transfer: Any, entries: list[Any], achieved: np.ndarray, path: Path, title: str = "") -> Path:
@@ -42,25 +47,29 @@ def plot_transfer(transfer: Any, entries: list[Any], achieved: np.ndarray, path:
     desired shape (all in the taught frame), and the desired against the ``achieved`` cloud (N, 3,
     world) with the planned forces."""
     entry = entries[transfer.chosen]
-    fig = Figure(figsize=(17, 3.8))
+    fig = Figure(figsize=(17, 4.2))
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 5)
-    _cloud(axes[0], entry.initial, "tab:gray", "taught initial")
+    drawn = [_cloud(axes[0], entry.initial, "tab:gray", "taught initial")]
     axes[0].set_title("initial shape (teach)")
-    _cloud(axes[1], entry.final, "tab:blue", "taught shape")
-    _forces(axes[1], entry.sample.forces, "tab:red", "taught force")
+    drawn += [_cloud(axes[1], entry.final, "tab:blue", "taught shape"),
+              _forces(axes[1], entry.sample.forces, "tab:red", "taught force")]
     axes[1].set_title(f"taught shape and force (entry {transfer.chosen})")
     for ax, moved, name in ((axes[2], transfer.rigid_moved, "rigid"), (axes[3], transfer.nonrigid_moved, "non-rigid")):
-        _cloud(ax, transfer.desired, "tab:green", "desired")
-        _cloud(ax, moved, "tab:blue", f"taught, {name}ly registered")
+        drawn += [_cloud(ax, transfer.desired, "tab:green", "desired"),
+                  _cloud(ax, moved, "tab:blue", f"taught, {name}ly registered")]
         ax.set_title(f"{name} registration")
     desired_world = transfer.initial_registration(transfer.desired)
-    _cloud(axes[4], desired_world, "tab:green", "desired")
-    _cloud(axes[4], achieved, "tab:orange", "achieved")
-    _forces(axes[4], transfer.forces, "tab:red", "planned force")
+    drawn += [_cloud(axes[4], desired_world, "tab:green", "desired"),
+              _cloud(axes[4], achieved, "tab:orange", "achieved"),
+              _forces(axes[4], transfer.forces, "tab:red", "planned force")]
     axes[4].set_title("desired against achieved")
+    every = np.concatenate(drawn)  # one square view for every panel, arrows included
+    centre, half = (every.max(axis=0) + every.min(axis=0)) / 2, float(np.ptp(every, axis=0).max()) / 2 + 5.0
     for ax in axes:
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x [mm]")
         ax.legend(fontsize=7, loc="lower left", markerscale=4)
     axes[0].set_ylabel("y [mm]")
