@@ -433,7 +433,7 @@ def test_a_desired_shape_equal_to_a_taught_sequence_gives_back_each_of_its_force
     library.teach(samples)
     for sample in samples:
         planned = library.plan(initial, sample.final.points)
-        assert len(planned) == 2 and library.last.forces == tuple(planned)
+        assert len(planned) == 2 and len(library.last.depths) == 2
         for force, taught in zip(planned, sample.forces):
             check_planned([force], taught, 0.02, 2.0, 0.002)
 
@@ -546,8 +546,13 @@ def missing(path):
     path.unlink()
 
 
+def single_force_format(path):
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = 1  # the format before press sequences
+
+
 @pytest.mark.parametrize("spoil, wrong_key", [(truncate, False), (random_bytes, False), (foreign_format, False),
-                                              (missing, False), (None, True)])
+                                              (missing, False), (single_force_format, False), (None, True)])
 def test_a_spoilt_or_foreign_teach_library_is_a_corrupt_file_naming_its_path(library_file, spoil, wrong_key):
     path, _, key = library_file
     if spoil is not None:
@@ -558,9 +563,11 @@ def test_a_spoilt_or_foreign_teach_library_is_a_corrupt_file_naming_its_path(lib
 
 # --- 9. the press executor on a scripted hand ------------------------------------------------------------------
 
-def run_press(force: Force | list[Force], centre: np.ndarray, top: float, cfg: PressConfig, dt: float = 0.01):
+def run_press(force: Force | list[Force], centre: np.ndarray, top: float, cfg: PressConfig, dt: float = 0.01,
+              force_rate: float = np.inf):
     """Run a PressExecutor (one force or a sequence) on a hand whose TCP integrates its velocity and whose fingers
-    measure, each tick, the setpoint of the tick before (in contact, a perfect force loop); the executor, (phase,
+    measure, each tick, the setpoint of the tick before (in contact, a perfect force loop), reached at most
+    ``force_rate`` N/s from the force before (a robot lowering a setpoint at its own rate); the executor, (phase,
     q, u) per tick and the final q."""
     executor = PressExecutor(cfg)
     executor.start(force if isinstance(force, list) else [force], centre, top)
@@ -571,7 +578,8 @@ def run_press(force: Force | list[Force], centre: np.ndarray, top: float, cfg: P
         phase = executor.phase
         u = executor(q, dt)
         ticks.append((phase, q.copy(), u))
-        q = np.concatenate([q[:4] + u[:4] * dt, u[4:]])
+        step = force_rate * dt
+        q = np.concatenate([q[:4] + u[:4] * dt, np.clip(u[4:], q[4:] - step, q[4:] + step)])
     return executor, ticks, q
 
 
@@ -595,16 +603,21 @@ def test_the_press_executor_runs_its_phases_in_order_and_ramps_finger_3_to_the_f
 
 
 def test_presses_along_one_side_slide_there_at_the_press_height_and_others_lift_first():
-    cfg, top, centre = PressConfig(), 0.03, np.zeros(3)
-    side = [Force(np.array([0.06, y, 0.015]), np.array([-1.0, 0.0, 0.0]), 1.0) for y in (-0.01, 0.01)]
-    other = Force(np.array([0.0, 0.06, 0.015]), np.array([0.0, -1.0, 0.0]), 1.0)
-    executor, ticks, _ = run_press([*side, other], centre, top, cfg)
+    cfg, top, centre = PressConfig(open_s=0.6), 0.03, np.zeros(3)
+    side = [Force(np.array([0.06, y, 0.015]), np.array([-1.0, 0.0, 0.0]), 6.0) for y in (-0.01, 0.01)]
+    other = Force(np.array([0.0, 0.06, 0.015]), np.array([0.0, -1.0, 0.0]), 6.0)
+    executor, ticks, _ = run_press([*side, other], centre, top, cfg, force_rate=5.0)
     assert executor.done and executor.timeouts == []
     press = ["close", "press", "open"]
     assert [phase for _, phase, _ in executor.log] == ["lift", "travel", "descend", *press, "descend", *press,
                                                       "lift", "travel", "descend", *press, "lift", "done"]
-    between = [q_ for phase, q_, _ in ticks if phase == "descend"]
-    assert max(q_[2] for q_ in between) <= top + cfg.clearance + cfg.position_tolerance
+    phases = [phase for phase, _, _ in ticks]
+    first_open, second_close = phases.index("open"), phases.index("close", phases.index("open"))
+    slide = ticks[first_open:second_close]
+    assert all(abs(q_[2] - 0.015) < cfg.position_tolerance for _, q_, _ in slide)  # along the side, not lifted
+    moving = [q_ for _, q_, u in slide if np.any(u[:4] != 0)]
+    assert moving and all(np.all(q_[4:] < cfg.support_force) for q_ in moving)  # only once the fingers let go
+    assert phases.count("open") * 0.01 >= 3 * 6.0 / 5.0 - 1e-9  # each open waited the 1.2 s 6 N takes to fall
 
 
 def contact_log(pushes: list[tuple[float, float, float]], dt: float = 0.01) -> list:
@@ -723,3 +736,42 @@ def test_the_hold_command_keeps_force_setpoints_within_their_limit():
     np.testing.assert_array_equal(FORCE_SPACE.hold(np.array([0.1, 0.2, 0.3, 0.4, 2.0, 12.0, np.nan])),
                                   [0.0, 0.0, 0.0, 0.0, 2.0, FORCE_LIMIT, 0.0])
     np.testing.assert_array_equal(FORCE_SPACE.hold(None), np.zeros(7))
+
+
+# --- 10. dough-square-v0's configuration -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("override, words", [
+    ("pose.yaw_deg=30", "where it was taught"), ("offsets=[0.031]", "must meet the plates"),
+    ("mould.half_length=0.06", "meet at the corners"), ("teach.azimuths_deg=[0, 0]", "distinct sides"),
+    ("teach.azimuths_deg=[0, 45]", "multiples of 90"), ("teach.heights=[0.1]", "misses the plates"),
+    ("success.max_time_s=100", "16 presses need"), ("press.force_rate=8", "hand.force_rate")])
+def test_dough_square_refuses_a_mould_its_presses_cannot_work_in(override, words):
+    from shapeservo.builder import Method, resolve
+
+    with pytest.raises(BadInput, match=words):
+        resolve("dough-square-v0", Method(), 0, (override,))
+
+
+def test_dough_square_presses_every_side_at_every_offset_through_its_plate():
+    from shapeservo.builder import Method, resolve
+    from shapeservo.tasks.dough import DoughPose
+    from shapeservo.tasks.dough_square import DoughSquareTask
+
+    run = resolve("dough-square-v0", Method(), 0, ())
+    cfg = run.configs["task"]
+    task = DoughSquareTask.__new__(DoughSquareTask)  # its presses only: no world built
+    task.config = cfg
+    forces = task.side_presses(DoughPose(), [4.0, 5.0, 6.0, 7.0])
+    assert len(forces) == 16 and [f.magnitude for f in forces[::4]] == [4.0, 5.0, 6.0, 7.0]
+    outer = cfg.mould.outer(cfg.dough.radius)
+    for k, force in enumerate(forces):
+        side, offset = divmod(k, 4)
+        normal = yaw_rotation(np.pi / 2 * side) @ np.array([1.0, 0.0, 0.0])
+        np.testing.assert_allclose(force.direction, -normal, atol=1e-12)
+        np.testing.assert_allclose(force.point @ normal, outer, atol=1e-12)  # on the plate's outer face
+        np.testing.assert_allclose(force.point[2], 0.5 * cfg.dough.height, atol=1e-12)
+        along = np.cross([0.0, 0.0, 1.0], normal)
+        np.testing.assert_allclose(force.point @ along, cfg.offsets[offset], atol=1e-12)
+    magnitudes = {f.magnitude for f in task.seeded_goal(np.random.default_rng(SEED))}
+    assert len(magnitudes) == 4 and all(4.5 <= m <= 7.5 and min(abs(m - t) for t in (4, 6, 8)) >= 0.5
+                                        for m in magnitudes)

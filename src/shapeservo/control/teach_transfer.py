@@ -18,8 +18,9 @@ class TeachTransferConfig:
     """press: how each planned force is executed (``robots/press.py``). lowest: the lowest press
     height above the start cloud's bottom (m): the fingertips (18 mm spheres on the default
     hand) must close above the table, not on it (a transfer 5 mm low once ground finger 3 into
-    the table at 18 N). clip_height: keep each press within the start cloud's heights (off
-    where a fixture hides the side, so the cloud shows only the top: dough-square-v0's mould)."""
+    the table at 18 N). clip_height: keep each press within the start cloud's heights and
+    ``lowest`` above its bottom (off where a fixture hides the side, so the cloud shows only the
+    top and its bottom is not the table's: dough-square-v0's mould; the taught heights stand)."""
 
     press: PressConfig = field(default_factory=PressConfig)
     lowest: float = 0.02

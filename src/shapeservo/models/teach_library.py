@@ -219,7 +219,8 @@ class TeachLibraryConfig:
     a 10 cm dough, local enough to move a dent).
     probe_radius (m): how near F's line the dent's points lie; probe_band: None, or the band of
     heights (fractions of the cloud's height range) where a dent is read beside the line's
-    vertical plane instead (presses through a mould). fixture: the object lies in a fixture that
+    vertical plane instead (presses through a mould), and whose outer edge (EDGE_PERCENTILE)
+    the entries' fits are then scored on. fixture: the object lies in a fixture that
     fixes its pose (dough-square-v0's mould), so every rigid registration (steps 1 and 2) is the
     identity: a rigid fit between shapes flattened by different amounts only shifts the press
     lines (by 1 mm there, which read as 1 mm of depth). register_initial: step 1 (off:
@@ -357,6 +358,8 @@ class TeachLibrary:
         magnitude) pairs of the entries' presses of that index, by the end segments beyond them,
         clipped to the taught magnitudes widened by ``force_margin``."""
         taught = [e for e in self.entries if len(e.depths) > press]
+        if press < 0 or not taught:
+            raise BadInput(f"teach-library: no taught entry has a press {press}")
         depths = np.array([e.depths[press] for e in taught])
         forces = np.array([e.sample.forces[press].magnitude for e in taught])
         order = np.argsort(depths)

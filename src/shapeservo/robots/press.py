@@ -7,8 +7,8 @@ through p along d, at the point of it nearest c (so fingers 1 and 2 meet the far
 descends to p's height and closes every finger to a small contact force (fingers 1 and 2 the
 support force, finger 3 twice it, so the object is not pushed); then finger 3's setpoint rises
 to f while fingers 1 and 2 hold the support force under their force loop, and is held there
-until it has settled; the fingers open and the hand lifts, after the last press to its park
-height, out of the cameras' view. A next press from the same side at the same height (its yaw
+until it has settled; the fingers open (until none pushes any more) and the hand lifts, after
+the last press to its park height, out of the cameras' view. A next press from the same side at the same height (its yaw
 and height within ``position_tolerance``: presses along one side of a mould) skips the lift: the
 open fingers slide there at the press height. The teach scenario, a task's goal
 and the teach-and-transfer controller run the same executor.
@@ -38,8 +38,10 @@ class PressConfig:
     for ``settle_s`` s. gain: the position loop's 1/s; position_tolerance (m, rad for yaw).
     Timeouts (s) end a phase that cannot finish: ``move_timeout_s`` (lift, travel, descend: a
     target the workspace refuses), ``contact_timeout_s`` (no contact),
-    ``press_timeout_s`` (the force never settles). open_s: how long the fingers open before the
-    hand lifts."""
+    ``press_timeout_s`` (the force never settles). open_s: how long the fingers open at least
+    before the hand moves on; it waits longer until every finger pushes with less than the
+    support force (the robot lowers a setpoint at its own rate, 5 N/s on the simulated hand: a
+    9 N press takes 1.8 s to let go), at most ``contact_timeout_s``."""
 
     clearance: float = 0.04
     park: float = 0.12
@@ -169,7 +171,10 @@ class PressExecutor:
                 self._enter("open")
         elif self._phase == "open":
             self._setpoint = np.zeros(3)
-            if elapsed >= c.open_s:
+            released = bool(np.all(held < c.support_force))  # a setpoint falls at the robot's rate, not at once
+            if elapsed >= c.open_s and (released or elapsed > c.contact_timeout_s):
+                if not released:
+                    self.timeouts.append((self._index, "open"))
                 self._index += 1
                 along = self._index < len(self._poses) and np.all(
                     np.abs((self._poses[self._index] - pose)[2:]) < c.position_tolerance)

@@ -48,7 +48,7 @@ DEFAULT_002_METHOD = {"model": "teach-library", "feature": "cloud", "controller"
 DEFAULT_002_OVERRIDES = ("loop.explore_samples=0", "loop.stop_on_success=false", "loop.max_feature_jump_m=null",
                          "perception.voxel=0.002")
 PRESS_TICK_S = 0.1  # the task's own presses (teaching, the goal) run at the loop's default rate
-PRESS_LIMIT_S = 60.0  # per press: a sequence that has not finished by then is a failed task build
+PRESS_LIMIT_S = 120.0  # per press: a sequence that has not finished by then is a failed task build
 CRUSHED_FRACTION = 0.5  # a press moving a vertex farther than this fraction of the radius tore the dough
 CONTACT_N = 1.0  # finger 3 pushing with more than this is in a press (contact: 2 x 0.1 N asked, 0.65 N at impact)
 MERGE_S = 1.0  # stretches of pushing closer than this are one press (a mould's plate springs after the opening finger)
@@ -167,6 +167,9 @@ class DoughTaskConfig(WorldConfig):
         if (self.camera2.width, self.camera2.height) != (self.camera.width, self.camera.height):
             raise BadInput("camera2 must render the same image size as camera")
         limit = self.hand.force_limit
+        if self.press.force_rate > self.hand.force_rate:
+            raise BadInput(f"press.force_rate {self.press.force_rate} N/s: the hand changes a setpoint at most at "
+                           f"hand.force_rate {self.hand.force_rate} N/s")
         if max(*self.teach.magnitudes, self.goal.magnitude[1]) > limit:
             raise BadInput(f"teach.magnitudes and goal.magnitude must stay within hand.force_limit {limit} N")
         reach = self.hand.open_reach - self.hand.tip_radius
@@ -269,6 +272,8 @@ def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
     executor = PressExecutor(press)
     vertices = built.world.flex_vertices(0)
     executor.start(forces, vertices.mean(axis=0), float(vertices[:, 2].max()))
+    if not forces:
+        return
     limit_s = PRESS_LIMIT_S * len(forces)
     for _ in range(int(limit_s / PRESS_TICK_S)):
         if executor.done:
@@ -295,7 +300,7 @@ class DoughTask:
     supports_on_dough = True  # fingers 1 and 2 touch the dough (not a fixture around it)
 
     def __init__(self, config: DoughTaskConfig | None = None, seed: int = 0) -> None:
-        self.config = config or DoughTaskConfig()
+        self.config = config or self.config_class()
         self.seed = seed
         self.success = self.config.success
         self.object_info = ObjectInfo(kind="dough", label=OBJECT_LABEL)

@@ -28,17 +28,19 @@ from shapeservo.tasks import SuccessConfig
 from shapeservo.tasks.dough import DEFAULT_002_OVERRIDES, DoughPose, DoughTask, DoughTaskConfig, TeachConfig
 from shapeservo.types import Force, check_number
 
-# sixteen presses: finger 3 ramps faster and settles sooner than on dough-indent-v0 (the task's
-# presses and the controller's run alike)
-SQUARE_PRESS = PressConfig(force_rate=10.0, settle_s=0.5, open_s=0.6)
-# the plates hide the side: a dent is read from the top face beside the force's line, on the
+# sixteen presses: finger 3 ramps at the hand's own rate (5 N/s) and settles sooner than on
+# dough-indent-v0 (the task's presses and the controller's run alike)
+SQUARE_PRESS = PressConfig(force_rate=5.0, settle_s=0.5, open_s=0.6)
+# teach-library and teach-transfer on this task (``stage_overrides``): the plates hide the side:
+# a dent is read from the top face beside the force's line, on the
 # desired cloud too (a flattened side is too broad for the non-rigid field to carry); the mould
 # holds the dough, so no registration moves it (``fixture``); the taught heights are kept (the cloud shows
 # only the top face, so clipping a press into its height range would put it on the plates' edge)
-SQUARE_OVERRIDES = (*DEFAULT_002_OVERRIDES, "model.probe_band=[0.0,1.0]", "model.fixture=true",
-                    "model.depth_from=desired", "controller.clip_height=false",
-                    *(f"controller.press.{k}={getattr(SQUARE_PRESS, k)!r}"
-                      for k in ("force_rate", "settle_s", "open_s")))
+SQUARE_MODEL = ("model.probe_band=[0.0,1.0]", "model.fixture=true", "model.depth_from=desired")
+SQUARE_CONTROLLER = ("controller.clip_height=false",
+                     *(f"controller.press.{k}={getattr(SQUARE_PRESS, k)!r}"
+                       for k in ("force_rate", "settle_s", "open_s")))
+SECONDS_PER_PRESS = 10.0  # simulated time a press of the sequence takes at most (about 9 s)
 
 
 @dataclass(frozen=True)
@@ -76,24 +78,41 @@ class DoughSquareConfig(DoughTaskConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        m = self.mould
         if not self.offsets:
             raise BadInput("offsets: at least one press per side")
+        if self.pose != self.teach.pose or self.pose.scale != 1.0:
+            raise BadInput("pose: the mould holds the dough where it was taught (pose = teach.pose, scale 1); "
+                           "dough-indent-v0 takes a moved, turned or larger dough")
         if len(self.teach.heights) != 1:
             raise BadInput(f"teach.heights {self.teach.heights}: every press meets the plates at one height")
-        for a in self.teach.azimuths_deg:
-            if not np.isclose(a % 90.0, 0.0) and not np.isclose(a % 90.0, 90.0):
-                raise BadInput(f"teach.azimuths_deg {a}: the mould's sides lie at multiples of 90 degrees")
+        z = self.teach.heights[0] * self.dough.height
+        if not m.bottom < z < m.bottom + m.height:  # a fingertip meets a vertical face at its centre's height
+            raise BadInput(f"teach.heights {self.teach.heights}: a press at {z:.3f} m misses the plates "
+                           f"({m.bottom:.3f} to {m.bottom + m.height:.3f} m)")
+        sides = np.round(np.asarray(self.teach.azimuths_deg, float) % 360.0, 6)
+        if np.any(~np.isclose(sides % 90.0, 0.0) & ~np.isclose(sides % 90.0, 90.0)) or len(set(sides)) < len(sides):
+            raise BadInput(f"teach.azimuths_deg {self.teach.azimuths_deg}: distinct sides of the mould, at "
+                           "multiples of 90 degrees")
         for o in self.offsets:
             check_number("offsets[]", o)
-            if abs(o) + self.hand.tip_radius / 2 > self.mould.half_length:
-                raise BadInput(f"offsets[] {o} m: a press must meet its plate (half length {self.mould.half_length} m)")
+            if abs(o) + max(self.hand.tip_radius / 2, self.hand.finger_spread) > m.half_length:
+                raise BadInput(f"offsets[] {o} m: the fingers (spread {self.hand.finger_spread} m) must meet the "
+                               f"plates (half length {m.half_length} m)")
+        if m.half_length >= self.dough.radius + m.gap - m.travel:
+            raise BadInput(f"mould.half_length {m.half_length} m: plates gone in by mould.travel would meet at "
+                           f"the corners (at most {self.dough.radius + m.gap - m.travel:.3f} m)")
+        presses = len(sides) * len(self.offsets)
+        if self.success.max_time_s < SECONDS_PER_PRESS * presses:
+            raise BadInput(f"success.max_time_s {self.success.max_time_s} s: {presses} presses need about "
+                           f"{SECONDS_PER_PRESS * presses:g} s")
 
     def pressed_radius(self) -> float:
         """The fingers meet the plates' outer faces."""
         return self.mould.outer(self.dough.radius)
 
     def fixtures_xml(self, pose: DoughPose) -> str:
-        """The mould around the dough at ``pose`` (turned and scaled with it)."""
+        """The mould around the dough at ``pose`` (placed and turned with it)."""
         return mould_xml(self.mould, pose.position, pose.scale * self.dough.radius, np.deg2rad(pose.yaw_deg))
 
 
@@ -101,7 +120,8 @@ class DoughSquareTask(DoughTask):
     """dough-square-v0: see the module docstring."""
 
     config_class = DoughSquareConfig
-    default_overrides = SQUARE_OVERRIDES
+    default_overrides = DEFAULT_002_OVERRIDES
+    stage_overrides = {"teach-library": SQUARE_MODEL, "teach-transfer": SQUARE_CONTROLLER}
     name = "dough-square-v0"
     config: DoughSquareConfig
     # fingers 1 and 2 hold the far plate: the vertex nearest their contact is that side's, which

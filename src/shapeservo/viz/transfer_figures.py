@@ -64,9 +64,11 @@ def plot_transfer(transfer: Any, entries: list[Any], achieved: np.ndarray, path:
               _cloud(axes[4], achieved, "tab:orange", "achieved"),
               _forces(axes[4], transfer.forces, "tab:red", "planned force")]
     axes[4].set_title("desired against achieved")
-    every = np.concatenate(drawn)  # one square view for every panel, arrows included
-    centre, half = (every.max(axis=0) + every.min(axis=0)) / 2, float(np.ptp(every, axis=0).max()) / 2 + 5.0
-    for ax in axes:
+    taught_frame, world_frame = np.concatenate(drawn[:-3]), np.concatenate(drawn[-3:])
+    half = max(float(np.ptp(xy, axis=0).max()) for xy in (taught_frame, world_frame)) / 2 + 5.0
+    for ax in axes:  # one square view, arrows included, of the same size in either frame
+        xy = world_frame if ax is axes[4] else taught_frame
+        centre = (xy.max(axis=0) + xy.min(axis=0)) / 2
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_aspect("equal", adjustable="box")
