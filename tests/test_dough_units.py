@@ -754,14 +754,10 @@ def test_dough_square_refuses_a_mould_its_presses_cannot_work_in(override, words
 
 def test_dough_square_presses_every_side_at_every_offset_through_its_plate():
     from shapeservo.builder import Method, resolve
-    from shapeservo.tasks.dough import DoughPose
-    from shapeservo.tasks.dough_square import DoughSquareTask
+    from shapeservo.tasks.dough_square import goal_magnitudes, side_presses
 
-    run = resolve("dough-square-v0", Method(), 0, ())
-    cfg = run.configs["task"]
-    task = DoughSquareTask.__new__(DoughSquareTask)  # its presses only: no world built
-    task.config = cfg
-    forces = task.side_presses(DoughPose(), [4.0, 5.0, 6.0, 7.0])
+    cfg = resolve("dough-square-v0", Method(), 0, ()).configs["task"]
+    forces = side_presses(cfg, [4.0, 5.0, 6.0, 7.0])
     assert len(forces) == 16 and [f.magnitude for f in forces[::4]] == [4.0, 5.0, 6.0, 7.0]
     outer = cfg.mould.outer(cfg.dough.radius)
     for k, force in enumerate(forces):
@@ -772,6 +768,6 @@ def test_dough_square_presses_every_side_at_every_offset_through_its_plate():
         np.testing.assert_allclose(force.point[2], 0.5 * cfg.dough.height, atol=1e-12)
         along = np.cross([0.0, 0.0, 1.0], normal)
         np.testing.assert_allclose(force.point @ along, cfg.offsets[offset], atol=1e-12)
-    magnitudes = {f.magnitude for f in task.seeded_goal(np.random.default_rng(SEED))}
+    magnitudes = set(goal_magnitudes(cfg, np.random.default_rng(SEED)))
     assert len(magnitudes) == 4 and all(4.5 <= m <= 7.5 and min(abs(m - t) for t in (4, 6, 8)) >= 0.5
                                         for m in magnitudes)

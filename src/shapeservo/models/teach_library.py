@@ -420,12 +420,13 @@ class TeachLibrary:
                              sigma2=residual)
         heads = rigid(entry.heads)
         shifts = field.warp(heads) - heads
+        whole_ref = t0.inverse(whole) if c.depth_from == "desired" else None
         depths, planned = [], []
         for press, (force, shift) in enumerate(zip(entry.sample.forces, shifts)):
             taught = map_force(force, rigid)
             along = float(shift @ taught.direction)
-            if c.depth_from == "desired":
-                depths.append(dent(t0.inverse(whole), taught, c.probe_radius, c.probe_band)[1])
+            if whole_ref is not None:
+                depths.append(dent(whole_ref, taught, c.probe_radius, c.probe_band)[1])
             else:
                 depths.append(float(entry.depths[press] + along))
             point = taught.point + shift - along * taught.direction if c.shift_point else taught.point

@@ -8,10 +8,10 @@ descends to p's height and closes every finger to a small contact force (fingers
 support force, finger 3 twice it, so the object is not pushed); then finger 3's setpoint rises
 to f while fingers 1 and 2 hold the support force under their force loop, and is held there
 until it has settled; the fingers open (until none pushes any more) and the hand lifts, after
-the last press to its park height, out of the cameras' view. A next press from the same side at the same height (its yaw
-and height within ``position_tolerance``: presses along one side of a mould) skips the lift: the
-open fingers slide there at the press height. The teach scenario, a task's goal
-and the teach-and-transfer controller run the same executor.
+the last press to its park height, out of the cameras' view. A next press from the same side at
+the same height (its yaw and height within ``position_tolerance``: presses along one side of a
+mould) skips the lift: the open fingers slide there at the press height. The teach scenario, a
+task's goal and the teach-and-transfer controller run the same executor.
 """
 
 from __future__ import annotations

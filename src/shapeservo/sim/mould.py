@@ -23,8 +23,6 @@ import numpy as np
 from shapeservo.errors import BadInput
 from shapeservo.types import check_number
 
-PLATES = 4
-
 
 @dataclass(frozen=True)
 class MouldConfig:
@@ -66,22 +64,15 @@ class MouldConfig:
         return radius + self.gap + self.thickness
 
 
-def plate_normals() -> np.ndarray:
-    """(PLATES, 3) each plate's outward normal in the mould's frame (plate k at azimuth k * 90 degrees)."""
-    angle = np.arange(PLATES) * np.pi / 2
-    return np.stack([np.cos(angle), np.sin(angle), np.zeros(PLATES)], axis=1)
-
-
 def mould_xml(cfg: MouldConfig, centre: tuple[float, float], radius: float, yaw: float = 0.0) -> str:
     """The four plates' bodies around a dough of ``radius`` m whose axis is at ``centre`` (x, y),
     the mould turned ``yaw`` rad about it (its slide joints ``plate<k>_slide``: positive inwards)."""
     bodies = []
     distance = radius + cfg.gap + cfg.thickness / 2
-    for k, normal in enumerate(plate_normals()):
-        c, s = np.cos(yaw), np.sin(yaw)
-        n = np.array([c * normal[0] - s * normal[1], s * normal[0] + c * normal[1]])
-        x, y = np.asarray(centre, float) + distance * n
-        degrees = np.rad2deg(yaw + k * np.pi / 2)  # MJCF's euler is in degrees
+    for k in range(4):
+        angle = yaw + k * np.pi / 2
+        x, y = np.asarray(centre, float) + distance * np.array([np.cos(angle), np.sin(angle)])
+        degrees = np.rad2deg(angle)  # MJCF's euler is in degrees
         bodies.append(
             f'<body name="plate{k}" pos="{x:.6f} {y:.6f} {cfg.bottom + cfg.height / 2:.6f}" euler="0 0 {degrees:.4f}">'
             f'<joint name="plate{k}_slide" type="slide" axis="-1 0 0" range="0 {cfg.travel:g}" limited="true" '

@@ -51,7 +51,8 @@ PRESS_TICK_S = 0.1  # the task's own presses (teaching, the goal) run at the loo
 PRESS_LIMIT_S = 120.0  # per press: a sequence that has not finished by then is a failed task build
 CRUSHED_FRACTION = 0.5  # a press moving a vertex farther than this fraction of the radius tore the dough
 CONTACT_N = 1.0  # finger 3 pushing with more than this is in a press (contact: 2 x 0.1 N asked, 0.65 N at impact)
-MERGE_S = 1.0  # stretches of pushing closer than this are one press (a mould's plate springs after the opening finger)
+MERGE_S = 1.0  # pushes closer than this are one press (finger 3's force, falling as it opens on a sprung plate,
+# crossed CONTACT_N four times in one press)
 
 
 @dataclass(frozen=True)
@@ -268,12 +269,12 @@ def execute(built: DoughWorld, forces: list[Force], press: PressConfig) -> None:
     SimulationDiverged when the sequence does not finish within PRESS_LIMIT_S a press, or when a press
     moved a vertex farther than CRUSHED_FRACTION of the dough's radius (a force past what
     this dough holds)."""
+    if not forces:
+        return
     safe = Safety(built.hand)
     executor = PressExecutor(press)
     vertices = built.world.flex_vertices(0)
     executor.start(forces, vertices.mean(axis=0), float(vertices[:, 2].max()))
-    if not forces:
-        return
     limit_s = PRESS_LIMIT_S * len(forces)
     for _ in range(int(limit_s / PRESS_TICK_S)):
         if executor.done:

@@ -31,11 +31,11 @@ from shapeservo.types import Force, check_number
 # sixteen presses: finger 3 ramps at the hand's own rate (5 N/s) and settles sooner than on
 # dough-indent-v0 (the task's presses and the controller's run alike)
 SQUARE_PRESS = PressConfig(force_rate=5.0, settle_s=0.5, open_s=0.6)
-# teach-library and teach-transfer on this task (``stage_overrides``): the plates hide the side:
-# a dent is read from the top face beside the force's line, on the
-# desired cloud too (a flattened side is too broad for the non-rigid field to carry); the mould
-# holds the dough, so no registration moves it (``fixture``); the taught heights are kept (the cloud shows
-# only the top face, so clipping a press into its height range would put it on the plates' edge)
+# teach-library and teach-transfer on this task (``stage_overrides``): the plates hide the side,
+# so a dent is read from the top face beside the force's line, on the desired cloud too (a
+# flattened side is too broad for the non-rigid field to carry); the mould holds the dough, so
+# no registration moves it (``fixture``); the taught heights are kept (the cloud shows only the
+# top face, so clipping a press into its height range would put it on the plates' edge)
 SQUARE_MODEL = ("model.probe_band=[0.0,1.0]", "model.fixture=true", "model.depth_from=desired")
 SQUARE_CONTROLLER = ("controller.clip_height=false",
                      *(f"controller.press.{k}={getattr(SQUARE_PRESS, k)!r}"
@@ -112,8 +112,38 @@ class DoughSquareConfig(DoughTaskConfig):
         return self.mould.outer(self.dough.radius)
 
     def fixtures_xml(self, pose: DoughPose) -> str:
-        """The mould around the dough at ``pose`` (placed and turned with it)."""
-        return mould_xml(self.mould, pose.position, pose.scale * self.dough.radius, np.deg2rad(pose.yaw_deg))
+        """The mould around the dough at ``pose`` (placed and turned with it; scale 1, refused otherwise)."""
+        return mould_xml(self.mould, pose.position, self.dough.radius, np.deg2rad(pose.yaw_deg))
+
+
+def side_presses(cfg: DoughSquareConfig, magnitudes: list[float]) -> list[Force]:
+    """Every side's presses, side by side (``teach.azimuths_deg``, each side at every offset),
+    the k-th side's all of ``magnitudes[k]``, on the plates' outer faces around the dough at
+    ``pose`` (which is the teach pose)."""
+    pose = cfg.pose
+    base = np.array([*pose.position, cfg.teach.heights[0] * cfg.dough.height])
+    forces = []
+    for azimuth, magnitude in zip(cfg.teach.azimuths_deg, magnitudes, strict=True):
+        a = np.deg2rad(azimuth + pose.yaw_deg)
+        normal, along = np.array([np.cos(a), np.sin(a), 0.0]), np.array([-np.sin(a), np.cos(a), 0.0])
+        forces += [Force(base + cfg.pressed_radius() * normal + o * along, -normal, magnitude) for o in cfg.offsets]
+    return forces
+
+
+def goal_magnitudes(cfg: DoughSquareConfig, rng: np.random.Generator) -> list[float]:
+    """One seeded magnitude per side (``SquareGoalConfig``), each apart from every taught one."""
+    g, taught = cfg.goal, cfg.teach.magnitudes
+    magnitudes = []
+    for _ in cfg.teach.azimuths_deg:
+        for _ in range(1000):
+            m = float(rng.uniform(*g.magnitude))
+            if min(abs(m - t) for t in taught) >= g.min_magnitude_gap:
+                magnitudes.append(m)
+                break
+        else:
+            raise BadInput("dough-square-v0: no goal magnitude keeps the gap from the taught ones; "
+                           "widen goal.magnitude")
+    return magnitudes
 
 
 class DoughSquareTask(DoughTask):
@@ -128,35 +158,11 @@ class DoughSquareTask(DoughTask):
     # its own presses flatten (7.6-8.5 mm on seeds 0-9), not an imprint
     supports_on_dough = False
 
-    def side_presses(self, pose: DoughPose, magnitudes: list[float]) -> list[Force]:
-        """Every side's presses, side by side (``teach.azimuths_deg``, each side at every offset),
-        the k-th side's all of ``magnitudes[k]``, on the mould around a dough at ``pose``."""
-        c = self.config
-        outer = pose.scale * c.pressed_radius()
-        base = np.array([*pose.position, pose.scale * c.teach.heights[0] * c.dough.height])
-        forces = []
-        for azimuth, magnitude in zip(c.teach.azimuths_deg, magnitudes, strict=True):
-            a = np.deg2rad(azimuth + pose.yaw_deg)
-            normal, along = np.array([np.cos(a), np.sin(a), 0.0]), np.array([-np.sin(a), np.cos(a), 0.0])
-            forces += [Force(base + outer * normal + pose.scale * o * along, -normal, magnitude) for o in c.offsets]
-        return forces
-
     def taught_sequences(self) -> list[list[Force]]:
         """One sequence per taught magnitude, every side pressed with it."""
         c = self.config
-        return [self.side_presses(c.teach.pose, [m] * len(c.teach.azimuths_deg)) for m in c.teach.magnitudes]
+        return [side_presses(c, [m] * len(c.teach.azimuths_deg)) for m in c.teach.magnitudes]
 
     def seeded_goal(self, rng: np.random.Generator) -> list[Force]:
-        """Every side pressed with its own seeded magnitude (``SquareGoalConfig``)."""
-        g, taught = self.config.goal, self.config.teach.magnitudes
-        magnitudes = []
-        for _ in self.config.teach.azimuths_deg:
-            for _ in range(1000):
-                m = float(rng.uniform(*g.magnitude))
-                if min(abs(m - t) for t in taught) >= g.min_magnitude_gap:
-                    magnitudes.append(m)
-                    break
-            else:
-                raise BadInput(f"{self.name}: no goal magnitude keeps the gap from the taught ones; "
-                               "widen goal.magnitude")
-        return self.side_presses(self.config.pose, magnitudes)
+        """Every side pressed with its own seeded magnitude (``goal_magnitudes``)."""
+        return side_presses(self.config, goal_magnitudes(self.config, rng))
