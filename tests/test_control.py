@@ -65,8 +65,32 @@ def test_controller_bad_input():
         GainServoConfig(gain=-1.0)
 
 
+def test_dither_adds_a_seeded_bounded_excitation_that_every_reset_restarts(rng):
+    J = rng.normal(size=(24, 6))
+    model = plant_model(J)
+    q_goal = rng.uniform(-0.01, 0.01, size=6)
+    plain = GainServo(GainServoConfig(gain=1.0, max_speed=1.0))
+    dithered = GainServo(GainServoConfig(gain=1.0, max_speed=1.0, dither=0.01, seed=3))
+
+    def commands(ctrl):
+        ctrl.reset(np.zeros(24), J @ q_goal, 0.0)
+        return np.array([ctrl(np.zeros(24), np.zeros(6), 0.1 * k, model) for k in range(200)])
+
+    base, first = commands(plain), commands(dithered)
+    np.testing.assert_allclose(base, np.broadcast_to(q_goal, base.shape), atol=1e-6)  # no dither: u = J^+ e
+    offset = first - base
+    assert np.max(np.abs(offset)) <= 0.01
+    assert np.max(np.abs(offset)) > 0.009 and np.all(np.abs(offset.mean(axis=0)) < 0.002)  # spans its width, centred
+    assert np.linalg.matrix_rank(offset) == 6  # every axis excited
+    np.testing.assert_array_equal(commands(dithered), first)  # a reset restarts the same stream
+    other = GainServo(GainServoConfig(gain=1.0, max_speed=1.0, dither=0.01, seed=4))
+    assert not np.allclose(commands(other), first)
+    capped = GainServo(GainServoConfig(gain=1.0, max_speed=0.012, dither=0.01))
+    assert np.max(np.abs(commands(capped))) <= 0.012 + 1e-15  # the saturation still bounds the sum
+
+
 @pytest.mark.parametrize("bad", [{"gain": float("inf")}, {"gain": 0.0}, {"max_speed": float("nan")},
-                                 {"max_speed": "fast"}])
+                                 {"max_speed": "fast"}, {"dither": -0.01}, {"seed": -1}])
 def test_config_checks_its_fields(bad):
     with pytest.raises(BadInput, match=next(iter(bad))):
         GainServoConfig(**bad)
