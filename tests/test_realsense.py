@@ -278,11 +278,9 @@ class LatePipeline:
     def __init__(self, pipeline, delay_s: float) -> None:
         self._pipeline, self._delay_s = pipeline, delay_s
         self.waits = 0
-        self.timeouts: list[int] = []
 
     def try_wait_for_frames(self, timeout_ms: int):
         self.waits += 1
-        self.timeouts.append(timeout_ms)
         time.sleep(min(timeout_ms / 1e3, self._delay_s))
         if timeout_ms / 1e3 <= self._delay_s:
             return False, None
@@ -293,11 +291,8 @@ class LatePipeline:
 
 
 def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, recording):
-    """The end of a recording is declared after the frame's own wait and then end_wait_ms more,
-    both empty, with the playback stopped."""
     pose = tuple(map(tuple, rendered[0].T_world_cam))
-    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=2000,
-                                             end_wait_ms=700))
+    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), T_world_cam=pose, timeout_ms=2000))
     camera._pipeline = late = LatePipeline(camera._pipeline, delay_s=0.3)
     try:
         for truth in rendered:
@@ -305,7 +300,6 @@ def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, re
         with pytest.raises(FrameDropped, match=r"scene.db3: end of the recording after 4 frames"):
             camera.capture()
         waits = late.waits
-        assert late.timeouts[-1] == 700 and late.timeouts[-2] > 1000  # the frame's wait, then end_wait_ms
         with pytest.raises(FrameDropped, match="end of the recording after 4 frames"):
             camera.capture()
         assert late.waits == waits  # once the end is known, a capture does not wait again
@@ -325,7 +319,6 @@ def test_capture_after_close_is_bad_input(recording):
     ({"serial": "123", "recording": "a.db3"}, "not both"),
     ({"colour": False}, "align_to_colour needs the colour stream"),
     ({"width": 0}, "realsense.width"),
-    ({"end_wait_ms": 0}, "realsense.end_wait_ms"),
     ({"T_world_cam": np.eye(3)}, r"expected shape \(4, 4\)"),
     ({"T_world_cam": 2 * np.eye(4)}, "rigid transform"),
     ({"T_world_cam": np.eye(4), "hand_eye": np.eye(4)}, "not both"),

@@ -62,9 +62,7 @@ class RealSenseConfig:
     (librealsense post-processing, in this order): spatial, temporal, hole filling. Pose: T_world_cam
     (4, 4) of a fixed camera (eye-to-hand), or hand_eye (4, 4) tool -> camera for a camera on the
     robot (eye-in-hand: the camera then needs ``tool_pose``); neither: the camera frame is the world.
-    timeout_ms: the longest wait for a frame. end_wait_ms: once a recording's playback has stopped,
-    how long a wait that found no frame waits on for frames still on their way through the
-    pipeline's threads before it declares the end (a loaded machine delays them past timeout_ms)."""
+    timeout_ms: the longest wait for a frame."""
 
     serial: str | None = None
     recording: str | None = None
@@ -79,7 +77,6 @@ class RealSenseConfig:
     T_world_cam: Matrix4 | None = None
     hand_eye: Matrix4 | None = None
     timeout_ms: int = 1000
-    end_wait_ms: int = 5000
 
     def __post_init__(self) -> None:
         if self.serial is not None and not (isinstance(self.serial, str) and self.serial):
@@ -90,7 +87,7 @@ class RealSenseConfig:
             if self.serial is not None:
                 raise BadInput("realsense: give either a serial (live camera) or a recording, not both")
             object.__setattr__(self, "recording", str(self.recording))
-        for name in ("width", "height", "fps", "timeout_ms", "end_wait_ms"):
+        for name in ("width", "height", "fps", "timeout_ms"):
             check_number(f"realsense.{name}", getattr(self, name), integer=True, at_least=1)
         for name in ("colour", "align_to_colour", "spatial_filter", "temporal_filter", "hole_filling"):
             if not isinstance(getattr(self, name), bool):
@@ -214,21 +211,17 @@ class RealSenseCamera:
         ``deadline`` (time.monotonic()), naming the end of a recording whose playback has stopped.
 
         A stopped playback may still have frames on their way through the pipeline's threads (it
-        reads ahead), so the end of a recording is only declared once the whole wait and then
-        ``end_wait_ms`` more have passed empty; after that, later waits on it fail at once."""
+        reads ahead), so the end of a recording is only declared once the whole wait has passed
+        empty; after that, later waits on it fail at once."""
         if not self._ended:
             wait_ms = max(1, int((deadline - time.monotonic()) * 1e3))
             ok, frames = self._pipeline.try_wait_for_frames(wait_ms)
             if ok:
                 return frames
-            stopped = self._playback is not None and \
+            self._ended = self._playback is not None and \
                 self._playback.current_status() == self._rs.playback_status.stopped
-            if not stopped:
+            if not self._ended:
                 raise FrameDropped(f"{self.source}: no new frames within {self.cfg.timeout_ms} ms")
-            ok, frames = self._pipeline.try_wait_for_frames(self.cfg.end_wait_ms)
-            if ok:
-                return frames
-            self._ended = True
         raise FrameDropped(f"{self.source}: end of the recording after {self._delivered} frames")
 
     def _new_stamps(self, frames: Any) -> dict[str, float] | None:
