@@ -60,6 +60,9 @@ bench-000: $(STAMP)
 		--out results/bench/000-dnn3 --set "model.layers=[16]"
 	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
 		--dnn3 results/bench/000-dnn3 --out results/bench/000-figures
+	$(BIN)/shapeservo bench --task sheet-bend-v0,sponge-v0 --seeds 100-119 --workers 2 \
+		--set controller.dither=0.01 --out results/bench/000-dither
+	$(BIN)/python benchmarks/dnn_speed.py
 	for t in $(subst $(comma), ,$(TASKS_000)); do $(BIN)/shapeservo dataset collect $$t --frames 1000 --seed 0 \
 		--out results/bench/000-offline/$$t.h5; done
 	$(BIN)/shapeservo eval-models results/bench/000-offline/*.h5 --out results/bench/000-offline/eval
