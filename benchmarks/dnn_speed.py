@@ -7,7 +7,8 @@ Both models are fitted on the same 100 exploration samples of a random linear pl
 one new pair (a motion of 1-5 mm per axis, so each passes ``min_motion``) and asks for a command,
 alternating the models tick by tick. Prints ms p50 / p95 of observe + command per model (the
 first 10 % of ticks dropped as warm-up) and the ratio dnn / lm. The loop's own figure for the same
-calls is ``shapeservo perf`` (its "model" and "control" stages).
+calls is ``shapeservo perf`` (its "model" and "control" stages), where only the ticks whose motion
+passed ``min_motion`` update (a skipped update is the loop's p50 of 0.06 ms).
 """
 
 from __future__ import annotations
@@ -37,10 +38,10 @@ def main() -> None:
         model.fit(batch)
     times: dict[str, list[float]] = {name: [] for name in models}
     s, qk = batch.s[-1], batch.q[-1]
+    wanted = batch.s[0] - s
     for _ in range(args.ticks):
         du = rng.uniform(0.001, 0.005, size=6) * rng.choice([-1.0, 1.0], size=6)
         ds = J @ du
-        wanted = -(s - batch.s[0])
         for name, model in models.items():
             t0 = time.perf_counter()
             model.observe(s, qk, ds, du)

@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from shapeservo.config import from_dict
-from shapeservo.loop import EXPLORE_STREAM, Episode, FrameGate, LoopConfig, Recorder, observe
+from shapeservo.loop import LoopConfig, fit_on_exploration, observe
 from shapeservo.registry import FEATURES, PERCEPTIONS, TASKS
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
@@ -62,10 +62,7 @@ class Probe:
         self.perception.reset(self.task.object_info)
         self.feature.reset(self.task.object_info)
         if self.feature.learned:  # the loop's exploration, from the episode's own seed
-            episode = Episode(self.task, self.perception, self.feature, None, None, loop, self.robot,  # type: ignore[arg-type]
-                              FrameGate(loop.max_frame_age_s), Recorder(1, self.robot.command_space.dim))
-            rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,)))
-            self.feature.fit(episode.explore(rng)[0])
+            fit_on_exploration(self.task, self.perception, self.feature, loop, self.robot, seed)
             self.task.reset()
         goal = self.task.goal
         self.goal_s = self.feature(Percept(goal.frame, self.perception(goal.frame), goal.vertices))
@@ -107,6 +104,7 @@ def probe(folder: Path, step: float, cap: float, iterations: int) -> dict[str, A
             "episode": str(folder), "last_q": q.tolist(), "goal_q": p.goal_q.tolist(),
             "at_stall": {"feature_error": float(np.linalg.norm(e)), "gt_mm": gt * 1e3,
                          "episode_feature_error": float(np.linalg.norm(trajectory["s"][-1] - trajectory["s_goal"]))},
+            "goal_feature_difference": float(np.abs(p.goal_s - trajectory["s_goal"]).max()),  # 0: the same fit
             "jacobian_singular_values": np.linalg.svd(J, compute_uv=False).tolist(),
             "first_order_test": float(np.linalg.norm(J.T @ e) / (np.linalg.norm(J, 2) * np.linalg.norm(e))),
             "gauss_newton": {"step_m": dq.tolist(), "predicted_feature_error": float(np.linalg.norm(e + J @ dq)),
@@ -122,12 +120,15 @@ def probe(folder: Path, step: float, cap: float, iterations: int) -> dict[str, A
             e_f, gt_f = p.at(q + fraction * (p.goal_q - q))
             out["line_to_goal"].append({"fraction": float(fraction), "feature_error": float(np.linalg.norm(e_f)),
                                         "gt_mm": gt_f * 1e3})
-        for _ in range(iterations):
-            q = q + capped(-np.linalg.lstsq(p.jacobian(q, step), e, rcond=None)[0], cap)
+        if iterations:
+            e, _ = p.at(q)  # the line's moves left the grippers at the goal: start again from the stall
+        for i in range(iterations):
+            q = q + capped(-np.linalg.lstsq(J if i == 0 else p.jacobian(q, step), e, rcond=None)[0], cap)
             e, gt = p.at(q)
             out["iterations"].append({"feature_error": float(np.linalg.norm(e)), "gt_mm": gt * 1e3})
         return out
     finally:
+        p.robot.close()
         p.task.close()
 
 

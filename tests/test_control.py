@@ -78,6 +78,7 @@ def test_dither_adds_a_seeded_bounded_excitation_that_every_reset_restarts(rng):
 
     base, first = commands(plain), commands(dithered)
     np.testing.assert_allclose(base, np.broadcast_to(q_goal, base.shape), atol=1e-6)  # no dither: u = J^+ e
+    np.testing.assert_array_equal(commands(GainServo(GainServoConfig(gain=1.0, max_speed=1.0, seed=5))), base)
     offset = first - base
     assert np.max(np.abs(offset)) <= 0.01
     assert np.max(np.abs(offset)) > 0.009 and np.all(np.abs(offset.mean(axis=0)) < 0.002)  # spans its width, centred

@@ -170,26 +170,30 @@ def assert_same_cloud(frame: Frame, truth: Frame, exact: bool = False) -> None:
                                    DepthPerception(PERCEPTION)(quantised).points, rtol=0, atol=1e-8)
 
 
-def delivered(played: list[Frame], rendered: list[Frame]) -> list[tuple[Frame, Frame]]:
-    """(played frame, the rendered frame of its stamp) for every frame a playback delivered, in
-    order. librealsense's pipeline may drop framesets while a loaded machine starves its threads
-    (seen in full parallel test runs: 1 of 4 frames, in order, the rest never delivered), so the
-    playback tests check each frame that arrives, and at least one must."""
-    by_stamp = {round(ms, 3): truth for ms, truth in zip(STAMPS_MS, rendered)}
-    stamps = [round(frame.stamp * 1e3, 3) for frame in played]
-    assert 1 <= len(played) <= N_FRAMES and stamps == sorted(set(stamps)) and set(stamps) <= set(by_stamp)
-    return [(frame, by_stamp[stamp]) for frame, stamp in zip(played, stamps)]
+def play_complete(cfg: RealSenseConfig, tries: int = 3) -> list[Frame]:
+    """The first of up to ``tries`` playbacks of a recording that delivers all N_FRAMES frames (the
+    longest one otherwise, for the caller's count to fail on). librealsense's pipeline may drop
+    framesets while a loaded machine starves its threads (seen in two full parallel test runs: 1 of
+    4 frames, then the end of the recording); a replay does not repeat such a drop."""
+    longest: list[Frame] = []
+    for _ in range(tries):
+        played = play_all(cfg)
+        if len(played) == N_FRAMES:
+            return played
+        longest = max(longest, played, key=len)
+    return longest
 
 
 def test_a_recording_of_rendered_frames_plays_back_the_same_depth_colour_and_cloud(rendered, recording):
     T = rendered[0].T_world_cam
-    played = play_all(RealSenseConfig(recording=str(recording), align_to_colour=False,
-                                      T_world_cam=tuple(map(tuple, T))))
+    played = play_complete(RealSenseConfig(recording=str(recording), align_to_colour=False,
+                                           T_world_cam=tuple(map(tuple, T))))
+    assert len(played) == N_FRAMES
     k, k0 = played[0].intrinsics, rendered[0].intrinsics
     assert (k.width, k.height) == (k0.width, k0.height)
     assert [k.fx, k.fy, k.cx, k.cy] == pytest.approx([k0.fx, k0.fy, k0.cx, k0.cy], rel=1e-6)  # float32 in rs
-    for frame, truth in delivered(played, rendered):
-        assert frame.segmentation is None
+    for frame, truth, stamp in zip(played, rendered, STAMPS_MS):
+        assert frame.stamp == pytest.approx(stamp / 1e3) and frame.segmentation is None
         np.testing.assert_array_equal(frame.rgb, truth.rgb)
         np.testing.assert_array_equal(frame.depth > 0, truth.depth > 0)
         assert np.max(np.abs(frame.depth - truth.depth)) <= UNITS / 2 + 1e-6
@@ -200,8 +204,10 @@ def test_a_recording_of_rendered_frames_plays_back_the_same_depth_colour_and_clo
 def test_depth_aligned_to_an_identical_colour_camera_gives_the_same_cloud(rendered, recording):
     """rs.align splats every depth pixel's footprint into the colour image: with identical cameras
     it leaves a few holes and swaps depth at silhouettes (about 3% of the pixels here), no more."""
-    played = play_all(RealSenseConfig(recording=str(recording), T_world_cam=tuple(map(tuple, rendered[0].T_world_cam))))
-    for frame, truth in delivered(played, rendered):
+    played = play_complete(RealSenseConfig(recording=str(recording),
+                                           T_world_cam=tuple(map(tuple, rendered[0].T_world_cam))))
+    assert len(played) == N_FRAMES
+    for frame, truth in zip(played, rendered):
         assert np.mean(np.abs(frame.depth - truth.depth) <= UNITS / 2 + 1e-6) > 0.95
         assert_same_cloud(frame, truth)
 
@@ -231,7 +237,7 @@ def test_eye_in_hand_pose_is_the_tool_pose_times_the_hand_eye_transform(recordin
 
 def test_a_depth_only_recording_plays_without_colour(rendered, tmp_path):
     path = record(tmp_path / "depth_only.db3", rendered, colour=None)
-    frames = play_all(RealSenseConfig(recording=str(path), colour=False, align_to_colour=False))
+    frames = play_complete(RealSenseConfig(recording=str(path), colour=False, align_to_colour=False))
     assert len(frames) == N_FRAMES and all(f.rgb is None for f in frames)
 
 

@@ -559,6 +559,18 @@ class Episode:
         return u
 
 
+def fit_on_exploration(task: Task, perception: Perception, feature: Feature, cfg: LoopConfig, robot: Safety,
+                       seed: int) -> None:
+    """Fit a learned ``feature`` on the loop's exploration of ``seed`` (its EXPLORE_STREAM: the
+    same offsets an episode of that seed explores), without a model or controller; the robot is
+    left where the exploration ends (back at its start) for the caller to reset the task. What the
+    Gymnasium env and the benchmarks that rebuild an episode share."""
+    episode = Episode(task, perception, feature, None, None, cfg, robot,  # type: ignore[arg-type]
+                      FrameGate(cfg.max_frame_age_s), Recorder(1, robot.command_space.dim))
+    percepts, _ = episode.explore(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,))))
+    feature.fit(percepts)
+
+
 class BadFrames(ShapeServoError):
     """Too many consecutive bad frames."""
 

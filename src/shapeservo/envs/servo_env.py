@@ -35,7 +35,7 @@ import numpy as np
 
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput
-from shapeservo.loop import EXPLORE_STREAM, Episode, FrameGate, Recorder, SuccessTracker, observe, point_rms
+from shapeservo.loop import SuccessTracker, fit_on_exploration, observe, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
@@ -94,10 +94,7 @@ class ShapeServoEnv(gym.Env):
         """The loop's exploration (settled random offsets around the start; it needs no model or
         controller) and the feature's fit on its percepts; the task is reset after it."""
         robot = Safety(self._task.robot)
-        episode = Episode(self._task, self._perception, self._feature, None, None, loop, robot,  # type: ignore[arg-type]
-                          FrameGate(loop.max_frame_age_s), Recorder(1, robot.command_space.dim))
-        percepts, _ = episode.explore(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,))))
-        self._feature.fit(percepts)
+        fit_on_exploration(self._task, self._perception, self._feature, loop, robot, seed)
         robot.close()
         self._task.reset()
 
