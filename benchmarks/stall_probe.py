@@ -92,7 +92,13 @@ def capped(dq: np.ndarray, cap: float) -> np.ndarray:
     return dq if largest <= cap else dq * (cap / largest)
 
 
+def reading(e: np.ndarray, gt: float, **extra: float) -> dict[str, float]:
+    """One measurement for the JSON: |e| and the ground-truth error in mm (and ``extra``)."""
+    return {**extra, "feature_error": float(np.linalg.norm(e)), "gt_mm": gt * 1e3}
+
+
 def probe(folder: Path, step: float, cap: float, iterations: int) -> dict[str, Any]:
+    """Every measurement of the module docstring on the episode in ``folder``, as a JSON-able dict."""
     trajectory = np.load(folder / "trajectory.npz")
     p = Probe(folder)
     try:
@@ -102,8 +108,8 @@ def probe(folder: Path, step: float, cap: float, iterations: int) -> dict[str, A
         dq = capped(-np.linalg.lstsq(J, e, rcond=None)[0], cap)
         out: dict[str, Any] = {
             "episode": str(folder), "last_q": q.tolist(), "goal_q": p.goal_q.tolist(),
-            "at_stall": {"feature_error": float(np.linalg.norm(e)), "gt_mm": gt * 1e3,
-                         "episode_feature_error": float(np.linalg.norm(trajectory["s"][-1] - trajectory["s_goal"]))},
+            "at_stall": reading(e, gt, episode_feature_error=float(np.linalg.norm(trajectory["s"][-1]
+                                                                                 - trajectory["s_goal"]))),
             "goal_feature_difference": float(np.abs(p.goal_s - trajectory["s_goal"]).max()),  # 0: the same fit
             "jacobian_singular_values": np.linalg.svd(J, compute_uv=False).tolist(),
             "first_order_test": float(np.linalg.norm(J.T @ e) / (np.linalg.norm(J, 2) * np.linalg.norm(e))),
@@ -113,19 +119,15 @@ def probe(folder: Path, step: float, cap: float, iterations: int) -> dict[str, A
             "iterations": [],
         }
         for fraction in (0.25, 0.5, 1.0):
-            e_f, gt_f = p.at(q + fraction * dq)
-            out["gauss_newton"]["measured"].append({"fraction": fraction, "feature_error": float(np.linalg.norm(e_f)),
-                                                    "gt_mm": gt_f * 1e3})
+            out["gauss_newton"]["measured"].append(reading(*p.at(q + fraction * dq), fraction=fraction))
         for fraction in np.linspace(0.0, 1.0, 6):
-            e_f, gt_f = p.at(q + fraction * (p.goal_q - q))
-            out["line_to_goal"].append({"fraction": float(fraction), "feature_error": float(np.linalg.norm(e_f)),
-                                        "gt_mm": gt_f * 1e3})
+            out["line_to_goal"].append(reading(*p.at(q + fraction * (p.goal_q - q)), fraction=float(fraction)))
         if iterations:
             e, _ = p.at(q)  # the line's moves left the grippers at the goal: start again from the stall
         for i in range(iterations):
             q = q + capped(-np.linalg.lstsq(J if i == 0 else p.jacobian(q, step), e, rcond=None)[0], cap)
             e, gt = p.at(q)
-            out["iterations"].append({"feature_error": float(np.linalg.norm(e)), "gt_mm": gt * 1e3})
+            out["iterations"].append(reading(e, gt))
         return out
     finally:
         p.robot.close()

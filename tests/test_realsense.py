@@ -174,7 +174,7 @@ def play_complete(cfg: RealSenseConfig, tries: int = 3) -> list[Frame]:
     """The first of up to ``tries`` playbacks of a recording that delivers all N_FRAMES frames (the
     longest one otherwise, for the caller's count to fail on). librealsense's pipeline may drop
     framesets while a loaded machine starves its threads (seen in two full parallel test runs: 1 of
-    4 frames, then the end of the recording); a replay does not repeat such a drop."""
+    4 frames, then the end of the recording); each replay starts a new pipeline."""
     longest: list[Frame] = []
     for _ in range(tries):
         played = play_all(cfg)
