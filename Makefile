@@ -76,12 +76,14 @@ bench-001: $(STAMP)
 	$(BIN)/python benchmarks/paper001_figures.py results/bench/001-oracle --out results/bench/001-figures
 	$(BIN)/python benchmarks/paper001_tracked_table.py results/bench/001-tracked
 
-# 001 IV-A's learned keypoints: per task 600 training clouds (seeds 100-109) and 300 held-out ones
-# (1000-1004), the network trained and scored, then the servo on seeds 0-9; the sponge's ablations
+# 001 IV-A's learned keypoints: per task 600 training clouds (10 goals, seeds 100-109; the sponge's
+# spread over 30 goals, 100-129) and 300 held-out ones (1000-1004), the network trained and scored,
+# then the servo on seeds 0-9 (the sponge's also on 10-19); the sponge's ablations
 KP := results/kp
 bench-001-learned: $(STAMP)
 	for t in $(subst $(comma), ,$(TASKS_001)); do \
-		$(BIN)/shapeservo dataset keypoints $$t --out $(KP)/$$t-train --seed 100 && \
+		goals=10; [ $$t = sponge-shape-v0 ] && goals=30; \
+		$(BIN)/shapeservo dataset keypoints $$t --out $(KP)/$$t-train --seed 100 --sequences $$goals && \
 		$(BIN)/shapeservo dataset keypoints $$t --out $(KP)/$$t-test --seed 1000 --clouds 300 --sequences 5 && \
 		$(BIN)/shapeservo train keypoints --data $(KP)/$$t-train --out $(KP)/$$t-wfa && \
 		$(BIN)/shapeservo eval-keypoints --weights $(KP)/$$t-wfa/keypoints.pt --data $(KP)/$$t-test \
@@ -90,6 +92,9 @@ bench-001-learned: $(STAMP)
 			--set feature.weights=$(KP)/$$t-wfa/keypoints.pt --seeds 0-9 --workers 2 \
 			--out results/bench/001-learned-$$t || exit 1; \
 	done
+	$(BIN)/shapeservo bench --task sponge-shape-v0 --models fuzzy --controller ppc --feature keypoints-learned \
+		--set feature.weights=$(KP)/sponge-shape-v0-wfa/keypoints.pt --seeds 10-19 --workers 2 \
+		--out results/bench/001-learned-sponge-shape-v0-10-19
 	$(BIN)/shapeservo train keypoints --data $(KP)/sponge-shape-v0-train --out $(KP)/sponge-shape-v0-max \
 		--set net.aggregation=max
 	$(BIN)/shapeservo train keypoints --data $(KP)/sponge-shape-v0-train --out $(KP)/sponge-shape-v0-nogeo \

@@ -201,6 +201,10 @@ def test_recording_resumes_without_recomputing_a_finished_sequence(tmp_path: Pat
     data = kd.record("sponge-shape-v0", tmp_path, cfg, seed=4, progress=False)
     assert data.num_clouds == 6 and [int(s.static.sum()) for s in data.sequences] == [1, 1]
     assert data.sequences[0].points.shape == (3, 2048, 3) and data.roi is not None
+    # resampled as 001 V-C, though the sponge's loop samples by stride: its few hundred points
+    # filled up to 2048 by duplicates moved by noise, none repeated exactly
+    cloud = data.sequences[0].points[0]
+    assert len(np.unique(cloud, axis=0)) == len(cloud)
     first, second = kd.sequence_path(tmp_path, 0), kd.sequence_path(tmp_path, 1)
     stamp, original = first.stat().st_mtime_ns, kd._read_sequence(second)
     second.unlink()

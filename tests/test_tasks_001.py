@@ -12,6 +12,7 @@ from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, build, resolve
 from shapeservo.envs import ENV_TASKS
 from shapeservo.sim.arm import ARM_NAME
+from shapeservo.sim.camera import ROBOT_LABEL
 from shapeservo.sim.grippers import pad_equalities
 from tests.conftest import SMALL_SIM
 
@@ -45,6 +46,39 @@ def test_the_bar_is_pinned_at_the_clamp_held_at_the_tool_and_its_goal_is_reachab
     assert max(task.object_info.keypoints) < len(rest)
     frame = task.camera.capture()
     assert np.count_nonzero(frame.segmentation == task.object_info.label) > 1000
+
+
+def hidden_by_the_arm(frame, points: np.ndarray) -> np.ndarray:
+    """(N,) whether the arm lies in front of each world point (N, 3) where it projects in ``frame``."""
+    T = frame.T_world_cam
+    p = (points - T[:3, 3]) @ T[:3, :3]  # camera frame (OpenCV axes)
+    k = frame.intrinsics
+    u = np.round(p[:, 0] / p[:, 2] * k.fx + k.cx).astype(int)
+    v = np.round(p[:, 1] / p[:, 2] * k.fy + k.cy).astype(int)
+    assert np.all((u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)), "the bar leaves the image"
+    return (frame.segmentation[v, u] == ROBOT_LABEL) & (frame.depth[v, u] < p[:, 2] - 3e-3)
+
+
+@pytest.mark.sim
+def test_the_arm_hides_no_part_of_the_clamped_half_from_the_camera():
+    """001 Remark 2: camera and arm are placed so the arm does not occlude the object; only the tool
+    may hide the held end. The clamped half's front and top vertices at the start and the goals of
+    seeds 0-7 (the first camera, 0.85 m up across the forearm, hid 2-7 of them on four goals)."""
+    tool_hid_the_held_end = False
+    for seed in range(8):
+        task = build(resolve("sponge-shape-v0", Method(), seed, SMALL), "task")
+        try:
+            nx, ny, nz = task.config.object.count
+            seen = sorted({task._grid(ix, iy, iz) for ix in range(nx // 2) for iy in range(ny) for iz in range(nz)
+                           if iy == 0 or iz == nz - 1})  # the front (-y, towards the camera) and top faces
+            for frame, vertices in ((task.camera.capture(), task.ground_truth()),
+                                    (task.goal.frame, task.goal.vertices)):
+                assert not hidden_by_the_arm(frame, vertices[seen]).any(), f"seed {seed}"
+            held_top = [task._grid(nx - 1, iy, nz - 1) for iy in range(ny)]
+            tool_hid_the_held_end |= bool(hidden_by_the_arm(task.goal.frame, task.goal.vertices[held_top]).any())
+        finally:
+            task.close()
+    assert tool_hid_the_held_end  # the check can fail: the tool hides part of the held end's top
 
 
 @pytest.mark.sim

@@ -5,7 +5,10 @@ desired shapes and 200 static at the desired ones. ``record`` does the same in s
 sequence j builds the task with seed ``seed + j`` (its own goal), moves the robot through Safety
 from the start to the goal's coordinates in equal joint steps at the goal's speed, reading one
 cloud after each step, then holds still and reads the static clouds. Clouds come from the task's
-rendered depth through its method's perception (2048 points, 0.5 mm jitter on duplicates, as 001).
+rendered depth through its method's perception, resampled as 001 V-C does whatever the task's loop
+uses (``TRAINING_SAMPLING``: random points, duplicates moved by 0.5 mm of noise; a stride
+resampling of a cloud with fewer points than 2048 repeats points exactly, and the geodesic
+loss on such clouds grew a hundredfold); an override given to ``record`` still wins.
 Each cloud's geodesic distances are computed once here (``offline.geodesic.anchor_geodesics``):
 the geodesic loss (001 eqs. 11-12) reads them at training time.
 
@@ -112,6 +115,9 @@ class KeypointDataset:
         return sum(len(s.points) for s in self.sequences)
 
 
+TRAINING_SAMPLING = "perception.sampling=random"
+
+
 def sequence_path(out: Path, index: int) -> Path:
     return out / f"seq_{index:04d}.h5"
 
@@ -141,7 +147,7 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
 def _record_sequence(task_name: str, out: Path, cfg: KeypointDatasetConfig, index: int, seed: int,
                      overrides: tuple[str, ...], tick: Callable[[int], Any]) -> list[list[float]] | None:
     """Record sequence ``index`` with task seed ``seed`` into its file; returns the object's ROI."""
-    run = resolve(task_name, Method(), seed, overrides)
+    run = resolve(task_name, Method(), seed, (TRAINING_SAMPLING, *overrides))
     perception = build(run, "perception")
     task = call_stage("task", build, run, "task")
     try:

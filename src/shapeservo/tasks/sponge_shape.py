@@ -8,6 +8,19 @@ centre line's vertices at 1, 3, 5 and 7 spacings from the clamp. The goal: seede
 that move the tool 2-6 cm while the held face stays 0.8-1.15 bar lengths from the clamp.
 Success: mean vertex distance to the goal below ``success.tolerance`` (5 mm) for ``success.hold_s``
 (2 s), on ground truth.
+
+The camera looks at the bar's front from 0.45 m, 8 cm above the bar: below the forearm, which
+passes over the bar at about 0.74 m, so only the tool hides the held end (001 Remark 2: camera and
+arm are arranged so the arm does not occlude the object). The first camera looked down from
+0.85 m across the forearm, which hid up to 26 % of the clamped half's camera-facing surface in some
+poses (3 % on average over seeds 0-5's starts and goals; now at most 2 %, and none of its front and
+top vertices on seeds 0-19's goals); a learned keypoint at the clamped end then moved 3 cm between
+two clouds of the same shape (2.4 mm apart on ground truth).
+
+Perception resamples by stride (``perception.sampling=stride``: the same cloud gives the same 2048
+points): random resampling moved a still bar's learned keypoints 0.75 mm per tick (median), more
+than the servo moves the bar in a tick near the goal (0.1-0.3 mm), and the fuzzy Jacobian adapted
+to that noise. The keypoint dataset is recorded through the same perception.
 """
 
 from __future__ import annotations
@@ -18,7 +31,7 @@ import numpy as np
 
 from shapeservo.sim.camera import CameraConfig
 from shapeservo.sim.objects import BlockConfig, block_xml
-from shapeservo.tasks.arm_task import ArmTask, ArmTaskConfig
+from shapeservo.tasks.arm_task import DEFAULT_001_OVERRIDES, ArmTask, ArmTaskConfig
 from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
@@ -35,7 +48,7 @@ class SpongeShapeConfig(ArmTaskConfig):
     center: tuple[float, float, float] = (0.0, 0.0, 0.6)
     stretch_min: float = 0.8
     stretch_max: float = 1.15
-    camera: CameraConfig = field(default_factory=lambda: CameraConfig(position=(0.05, -0.4, 0.85),
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(position=(0.0, -0.45, 0.68),
                                                                       lookat=(0.0, 0.0, 0.6)))
 
     def __post_init__(self) -> None:
@@ -46,6 +59,7 @@ class SpongeShapeConfig(ArmTaskConfig):
 
 class SpongeShapeTask(ArmTask):
     config_class = SpongeShapeConfig
+    default_overrides = (*DEFAULT_001_OVERRIDES, "perception.sampling=stride")
     name = "sponge-shape-v0"  # ppc's defaults are 001 V-D task 1's funnels
 
     def _grid(self, ix: int, iy: int, iz: int) -> int:
