@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNetConfig
 from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
@@ -193,6 +194,15 @@ def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_pat
         kd.load(tmp_path / "nothing")
 
 
+def test_the_recorder_resamples_as_001_whatever_the_loop_uses() -> None:
+    """sponge-shape-v0's loop resamples by stride; its dataset is recorded with random resampling
+    unless an override asks otherwise."""
+    assert resolve("sponge-shape-v0", Method(), 0).configs["perception"].sampling == "stride"
+    assert kd.recording_run("sponge-shape-v0", 0, ()).configs["perception"].sampling == "random"
+    stride = kd.recording_run("sponge-shape-v0", 0, ("perception.sampling=stride",))
+    assert stride.configs["perception"].sampling == "stride"
+
+
 @pytest.mark.sim
 def test_recording_resumes_without_recomputing_a_finished_sequence(tmp_path: Path) -> None:
     """sponge-shape-v0, 2 sequences of 3 clouds: a killed run (its last sequence missing) resumes
@@ -202,7 +212,8 @@ def test_recording_resumes_without_recomputing_a_finished_sequence(tmp_path: Pat
     assert data.num_clouds == 6 and [int(s.static.sum()) for s in data.sequences] == [1, 1]
     assert data.sequences[0].points.shape == (3, 2048, 3) and data.roi is not None
     # resampled as 001 V-C, though the sponge's loop samples by stride: its few hundred points
-    # filled up to 2048 by duplicates moved by noise, none repeated exactly
+    # filled up to 2048 by duplicates moved by noise, none repeated exactly (a stride resampling
+    # of a cloud this small repeats points; of one with 2048 points or more it would not)
     cloud = data.sequences[0].points[0]
     assert len(np.unique(cloud, axis=0)) == len(cloud)
     first, second = kd.sequence_path(tmp_path, 0), kd.sequence_path(tmp_path, 1)
@@ -214,3 +225,9 @@ def test_recording_resumes_without_recomputing_a_finished_sequence(tmp_path: Pat
     assert not np.allclose(again.sequences[1].vertices[-1], again.sequences[0].vertices[-1])  # two goals
     with pytest.raises(BadInput, match="another keypoint dataset"):
         kd.record("sponge-shape-v0", tmp_path, replace(cfg, clouds=8), seed=4, progress=False)
+    # a dataset recorded before the task's camera moved is another dataset, though the arguments match
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["setup"]["task"]["camera"]["position"] = [0.05, -0.4, 0.85]
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BadInput, match="another keypoint dataset"):
+        kd.record("sponge-shape-v0", tmp_path, cfg, seed=4, progress=False)

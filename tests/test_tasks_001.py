@@ -59,26 +59,31 @@ def hidden_by_the_arm(frame, points: np.ndarray) -> np.ndarray:
     return (frame.segmentation[v, u] == ROBOT_LABEL) & (frame.depth[v, u] < p[:, 2] - 3e-3)
 
 
+def clamped_half_hidden(seed: int, overrides: tuple[str, ...] = ()) -> tuple[int, bool]:
+    """(how many of the clamped half's front and top vertices the arm hides at the start and the
+    goal of ``seed``, whether the arm hides any top vertex of the held end at the goal)."""
+    task = build(resolve("sponge-shape-v0", Method(), seed, (*SMALL, *overrides)), "task")
+    try:
+        nx, ny, nz = task.config.object.count
+        seen = sorted({task._grid(ix, iy, iz) for ix in range(nx // 2) for iy in range(ny) for iz in range(nz)
+                       if iy == 0 or iz == nz - 1})  # the front (-y, towards the camera) and top faces
+        hidden = sum(int(hidden_by_the_arm(frame, vertices[seen]).sum()) for frame, vertices in
+                     ((task.camera.capture(), task.ground_truth()), (task.goal.frame, task.goal.vertices)))
+        held_top = [task._grid(nx - 1, iy, nz - 1) for iy in range(ny)]
+        return hidden, bool(hidden_by_the_arm(task.goal.frame, task.goal.vertices[held_top]).any())
+    finally:
+        task.close()
+
+
 @pytest.mark.sim
 def test_the_arm_hides_no_part_of_the_clamped_half_from_the_camera():
     """001 Remark 2: camera and arm are placed so the arm does not occlude the object; only the tool
-    may hide the held end. The clamped half's front and top vertices at the start and the goals of
-    seeds 0-7 (the first camera, 0.85 m up across the forearm, hid 2-7 of them on four goals)."""
-    tool_hid_the_held_end = False
-    for seed in range(8):
-        task = build(resolve("sponge-shape-v0", Method(), seed, SMALL), "task")
-        try:
-            nx, ny, nz = task.config.object.count
-            seen = sorted({task._grid(ix, iy, iz) for ix in range(nx // 2) for iy in range(ny) for iz in range(nz)
-                           if iy == 0 or iz == nz - 1})  # the front (-y, towards the camera) and top faces
-            for frame, vertices in ((task.camera.capture(), task.ground_truth()),
-                                    (task.goal.frame, task.goal.vertices)):
-                assert not hidden_by_the_arm(frame, vertices[seen]).any(), f"seed {seed}"
-            held_top = [task._grid(nx - 1, iy, nz - 1) for iy in range(ny)]
-            tool_hid_the_held_end |= bool(hidden_by_the_arm(task.goal.frame, task.goal.vertices[held_top]).any())
-        finally:
-            task.close()
-    assert tool_hid_the_held_end  # the check can fail: the tool hides part of the held end's top
+    may hide the held end. Seeds 0, 1, 5 and 7, whose goals the first camera (0.85 m up, across the
+    forearm) saw with 2-7 of the clamped half's front and top vertices hidden."""
+    found = [clamped_half_hidden(seed) for seed in (0, 1, 5, 7)]
+    assert [hidden for hidden, _ in found] == [0, 0, 0, 0]
+    assert any(tool for _, tool in found)  # the check sees the tool where it hides the held end
+    assert clamped_half_hidden(1, ("camera.position=[0.05, -0.4, 0.85]",))[0] > 0  # and the first camera's forearm
 
 
 @pytest.mark.sim

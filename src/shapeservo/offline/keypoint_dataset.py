@@ -13,7 +13,8 @@ Each cloud's geodesic distances are computed once here (``offline.geodesic.ancho
 the geodesic loss (001 eqs. 11-12) reads them at training time.
 
 Layout of ``DIR``: ``manifest.json`` (format, version, task, seed, the split of clouds into
-sequences, the geodesic settings, the object's region of interest) and one HDF5 file per
+sequences, the geodesic settings, the overrides and the task and perception settings they resolve
+to, the object's region of interest) and one HDF5 file per
 sequence, ``seq_<j>.h5``: ``points`` (F, N, 3) float32 world frame (m), ``static`` (F,) bool,
 ``q`` (F, n), ``geodesic/anchors`` (F, M), ``geodesic/assignment`` (F, N), ``geodesic/distances``
 (F, M, M) float16 (m); and, for evaluation only (training never reads them), the simulator's
@@ -34,7 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 import shapeservo
-from shapeservo.builder import Method, build, resolve
+from shapeservo.builder import Method, ResolvedRun, build, resolve
+from shapeservo.config import to_dict
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.loop import call_stage
 from shapeservo.offline.files import MANIFEST, atomic_path, attr_text, claim, read_manifest, write_manifest
@@ -122,17 +124,27 @@ def sequence_path(out: Path, index: int) -> Path:
     return out / f"seq_{index:04d}.h5"
 
 
+def recording_run(task_name: str, seed: int, overrides: tuple[str, ...]) -> ResolvedRun:
+    """The run a sequence is recorded with: the task's defaults, then ``TRAINING_SAMPLING``, then
+    ``overrides`` (which win)."""
+    return resolve(task_name, Method(), seed, (TRAINING_SAMPLING, *overrides))
+
+
 def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = None, seed: int = 0,
            overrides: tuple[str, ...] = (), progress: bool = True) -> KeypointDataset:
     """Record the dataset of ``task_name`` into folder ``out`` (see the module's docstring); the
     sequences already there (a killed run's) are kept and not recorded again. BadInput when ``out``
-    holds another dataset (task, seed or split)."""
+    holds another dataset (task, seed, split, overrides, or the task and perception settings they
+    resolve to: a task whose camera changed since records into a new folder)."""
     cfg = cfg or KeypointDatasetConfig()
     out = Path(out)
+    run = recording_run(task_name, seed, overrides)
+    setup = {part: to_dict(run.configs[part]) for part in ("task", "perception")}
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "task": task_name, "seed": seed,
-                "config": asdict(cfg), "overrides": list(overrides), "shapeservo_version": shapeservo.__version__}
-    manifest.update({k: v for k, v in claim(out, manifest, ("task", "seed", "config", "overrides"), WHAT).items()
-                     if k == "roi"})
+                "config": asdict(cfg), "overrides": list(overrides), "setup": setup,
+                "shapeservo_version": shapeservo.__version__}
+    same = ("task", "seed", "config", "overrides", "setup")
+    manifest.update({k: v for k, v in claim(out, manifest, same, WHAT).items() if k == "roi"})
     missing = [j for j in range(cfg.sequences) if not _readable(sequence_path(out, j))]
     total = sum(sum(cfg.split(j)) for j in missing)
     with tqdm(total=total, desc=f"keypoint clouds {task_name}", unit="cloud", disable=not progress) as bar:
@@ -147,7 +159,7 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
 def _record_sequence(task_name: str, out: Path, cfg: KeypointDatasetConfig, index: int, seed: int,
                      overrides: tuple[str, ...], tick: Callable[[int], Any]) -> list[list[float]] | None:
     """Record sequence ``index`` with task seed ``seed`` into its file; returns the object's ROI."""
-    run = resolve(task_name, Method(), seed, (TRAINING_SAMPLING, *overrides))
+    run = recording_run(task_name, seed, overrides)
     perception = build(run, "perception")
     task = call_stage("task", build, run, "task")
     try:

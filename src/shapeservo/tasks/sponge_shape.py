@@ -9,7 +9,7 @@ that move the tool 2-6 cm while the held face stays 0.8-1.15 bar lengths from th
 Success: mean vertex distance to the goal below ``success.tolerance`` (5 mm) for ``success.hold_s``
 (2 s), on ground truth.
 
-The camera looks at the bar's front from 0.45 m, 8 cm above the bar: below the forearm, which
+The camera looks at the bar's front from 0.45 m, 8 cm above its centre line: below the forearm, which
 passes over the bar at about 0.74 m, so only the tool hides the held end (001 Remark 2: camera and
 arm are arranged so the arm does not occlude the object). The first camera looked down from
 0.85 m across the forearm, which hid up to 26 % of the clamped half's camera-facing surface in some
@@ -17,10 +17,11 @@ poses (3 % on average over seeds 0-5's starts and goals; now at most 2 %, and no
 top vertices on seeds 0-19's goals); a learned keypoint at the clamped end then moved 3 cm between
 two clouds of the same shape (2.4 mm apart on ground truth).
 
-Perception resamples by stride (``perception.sampling=stride``: the same cloud gives the same 2048
-points): random resampling moved a still bar's learned keypoints 0.75 mm per tick (median), more
-than the servo moves the bar in a tick near the goal (0.1-0.3 mm), and the fuzzy Jacobian adapted
-to that noise. The keypoint dataset is recorded through the same perception.
+The loop's perception resamples by stride (``perception.sampling=stride``: the same cloud gives the
+same points), for every feature that reads the cloud: random resampling of the bar's few hundred
+visible points moved a still bar's learned keypoints 0.75 mm per tick (median), more than the servo
+moves the bar in a tick near the goal (0.1-0.3 mm), and the fuzzy Jacobian adapted to that noise.
+Keypoint datasets keep 001 V-C's random resampling (``offline.keypoint_dataset.TRAINING_SAMPLING``).
 """
 
 from __future__ import annotations
