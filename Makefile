@@ -78,7 +78,8 @@ bench-001: $(STAMP)
 
 # 001 IV-A's learned keypoints: per task 600 training clouds (10 goals, seeds 100-109; the sponge's
 # spread over 30 goals, 100-129) and 300 held-out ones (1000-1004), the network trained and scored,
-# then the servo on seeds 0-9 (the sponge's also on 10-19); the sponge's ablations
+# then the servo on seeds 0-9 (the sponge's also on 10-19; one torch thread per worker, since two
+# workers' OpenMP threads on 2 cores wait on each other); the sponge's ablations
 KP := results/kp
 bench-001-learned: $(STAMP)
 	for t in $(subst $(comma), ,$(TASKS_001)); do \
@@ -88,11 +89,11 @@ bench-001-learned: $(STAMP)
 		$(BIN)/shapeservo train keypoints --data $(KP)/$$t-train --out $(KP)/$$t-wfa && \
 		$(BIN)/shapeservo eval-keypoints --weights $(KP)/$$t-wfa/keypoints.pt --data $(KP)/$$t-test \
 			--out $(KP)/$$t-wfa-eval && \
-		$(BIN)/shapeservo bench --task $$t --models fuzzy --controller ppc --feature keypoints-learned \
+		OMP_NUM_THREADS=1 $(BIN)/shapeservo bench --task $$t --models fuzzy --controller ppc --feature keypoints-learned \
 			--set feature.weights=$(KP)/$$t-wfa/keypoints.pt --seeds 0-9 --workers 2 \
 			--out results/bench/001-learned-$$t || exit 1; \
 	done
-	$(BIN)/shapeservo bench --task sponge-shape-v0 --models fuzzy --controller ppc --feature keypoints-learned \
+	OMP_NUM_THREADS=1 $(BIN)/shapeservo bench --task sponge-shape-v0 --models fuzzy --controller ppc --feature keypoints-learned \
 		--set feature.weights=$(KP)/sponge-shape-v0-wfa/keypoints.pt --seeds 10-19 --workers 2 \
 		--out results/bench/001-learned-sponge-shape-v0-10-19
 	$(BIN)/shapeservo train keypoints --data $(KP)/sponge-shape-v0-train --out $(KP)/sponge-shape-v0-max \

@@ -15,7 +15,7 @@ arm are arranged so the arm does not occlude the object). The first camera looke
 0.85 m across the forearm, which hid up to 26 % of the clamped half's camera-facing surface in some
 poses (3 % on average over seeds 0-5's starts and goals; now at most 2 %, and none of its front and
 top vertices on seeds 0-19's goals); a learned keypoint at the clamped end then moved 3 cm between
-two clouds of the same shape (2.4 mm apart on ground truth).
+two clouds of the same shape (2.5 mm apart on ground truth).
 
 The loop's perception resamples by stride (``perception.sampling=stride``: the same cloud gives the
 same points), for every feature that reads the cloud: random resampling of the bar's few hundred
