@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from shapeservo.builder import Method, build, resolve  # noqa: E402
+from shapeservo.perception.backproject import project  # noqa: E402
 from shapeservo.robots.safety import Safety  # noqa: E402
 from shapeservo.tracking.cpd_tracker import CPDTracker  # noqa: E402
 from shapeservo.tracking.graph_tsdf import GraphTSDFTracker  # noqa: E402
@@ -60,10 +61,8 @@ def surface_samples(vertices: np.ndarray, triangles: np.ndarray, radius: float, 
 
 def hidden(points: np.ndarray, occluder: Any, camera: Any, t: float) -> np.ndarray:
     """(N,) whether the occluder hides where each of ``points`` (N, 3) projects at time ``t``."""
-    pose = camera.pose()
-    cam = (points - pose[:3, 3]) @ pose[:3, :3]
-    k, band = camera.intrinsics, occluder.band
-    u, v = k.fx * cam[:, 0] / cam[:, 2] + k.cx, k.fy * cam[:, 1] / cam[:, 2] + k.cy
+    u, v, _ = project(points, camera.intrinsics, camera.pose())
+    band = occluder.band
     return (np.abs(u - occluder.centre(t)) <= band.width / 2) & (v >= band.v_low - 2) & (v <= band.v_high + 2)
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from shapeservo.cloud_ops import remove_statistical_outliers, voxel_downsample
 from shapeservo.errors import BadInput
-from shapeservo.perception.backproject import backproject
+from shapeservo.perception.backproject import backproject, project
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.perception.masks import hsv_channels, hsv_depth_mask, in_colour_range, rgb_to_hsv
 from shapeservo.perception.resample import resample
@@ -25,14 +25,13 @@ def test_backprojection_inverts_projection_under_a_known_transform(rng):
     T[:3, 3] = [0.1, -0.2, 1.5]
     depth = rng.uniform(0.5, 2.0, size=(60, 80))
     pts = backproject(depth, K, T, np.ones((60, 80), bool))
-    # project back: camera coordinates, then pixels
-    p_cam = (pts - T[:3, 3]) @ T[:3, :3]
-    u = K.fx * p_cam[:, 0] / p_cam[:, 2] + K.cx
-    v = K.fy * p_cam[:, 1] / p_cam[:, 2] + K.cy
+    u, v, z = project(pts, K, T)  # back to the pixel each point came from, at its depth
     vv, uu = np.mgrid[0:60, 0:80]
     np.testing.assert_allclose(u, uu.ravel(), atol=1e-9)
     np.testing.assert_allclose(v, vv.ravel(), atol=1e-9)
-    np.testing.assert_allclose(p_cam[:, 2], depth.ravel(), atol=1e-12)
+    np.testing.assert_allclose(z, depth.ravel(), atol=1e-12)
+    with pytest.raises(BadInput, match="project"):
+        project(pts[:, :2], K, T)
 
 
 def test_backprojection_skips_invalid_depth():

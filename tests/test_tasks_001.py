@@ -11,6 +11,7 @@ import shapeservo.envs  # noqa: F401  (registers the ids)
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, build, resolve
 from shapeservo.envs import ENV_TASKS
+from shapeservo.perception.backproject import project
 from shapeservo.sim.arm import ARM_NAME
 from shapeservo.sim.camera import ROBOT_LABEL
 from shapeservo.sim.grippers import pad_equalities
@@ -50,13 +51,10 @@ def test_the_bar_is_pinned_at_the_clamp_held_at_the_tool_and_its_goal_is_reachab
 
 def hidden_by_the_arm(frame, points: np.ndarray) -> np.ndarray:
     """(N,) whether the arm lies in front of each world point (N, 3) where it projects in ``frame``."""
-    T = frame.T_world_cam
-    p = (points - T[:3, 3]) @ T[:3, :3]  # camera frame (OpenCV axes)
-    k = frame.intrinsics
-    u = np.round(p[:, 0] / p[:, 2] * k.fx + k.cx).astype(int)
-    v = np.round(p[:, 1] / p[:, 2] * k.fy + k.cy).astype(int)
-    assert np.all((u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)), "the bar leaves the image"
-    return (frame.segmentation[v, u] == ROBOT_LABEL) & (frame.depth[v, u] < p[:, 2] - 3e-3)
+    uf, vf, z = project(points, frame.intrinsics, frame.T_world_cam)
+    u, v, k = np.rint(uf).astype(int), np.rint(vf).astype(int), frame.intrinsics
+    assert np.all((z > 0) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)), "the bar leaves the image"
+    return (frame.segmentation[v, u] == ROBOT_LABEL) & (frame.depth[v, u] < z - 3e-3)
 
 
 def clamped_half_hidden(seed: int, overrides: tuple[str, ...] = ()) -> tuple[int, bool]:

@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from shapeservo.errors import BadInput
+from shapeservo.perception.backproject import project
 from shapeservo.sim.camera import BACKGROUND_LABEL, SimCamera
 from shapeservo.sim.world import SimWorld
 from shapeservo.types import Frame, check_number
@@ -80,16 +81,13 @@ class Occluder:
     def __init__(self, world: SimWorld, camera: SimCamera, cfg: OccluderConfig, points: np.ndarray) -> None:
         self.world, self.camera, self.cfg = world, camera, cfg
         self.intrinsics = camera.intrinsics
-        pose = camera.pose()
-        cam = (np.asarray(points, float) - pose[:3, 3]) @ pose[:3, :3]  # object in camera axes (OpenCV)
-        if not np.all(cam[:, 2] > 0):
+        u, v, z = project(points, self.intrinsics, camera.pose())
+        if not np.all(z > 0):
             raise BadInput("occluder: the object is not entirely in front of the camera")
-        k = self.intrinsics
-        u, v = k.fx * cam[:, 0] / cam[:, 2] + k.cx, k.fy * cam[:, 1] / cam[:, 2] + k.cy
         width = cfg.coverage * (u.max() - u.min())
         self.band = Band(u_mid=(u.max() + u.min()) / 2, u_amplitude=(u.max() - u.min() - width) / 2, width=width,
                          v_low=v.min(), v_high=v.max())
-        self._depth = cfg.depth_fraction * float(np.median(cam[:, 2]))  # the body's distance along the axis
+        self._depth = cfg.depth_fraction * float(np.median(z))  # the body's distance along the axis
         self.active = True
         if cfg.kind == "body":
             self._size_body()
