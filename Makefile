@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test fuzz bench bench-000 bench-001 bench-001-learned bench-002 bench-003 lint clean
+.PHONY: demo test fuzz bench bench-occlusion bench-000 bench-001 bench-001-learned bench-002 bench-003 lint clean
 comma := ,
 TASKS_000 := towel-bend-v0,fabric-peg-v0,sheet-bend-v0,towel-fold-v0,sponge-v0
 TASKS_001 := sponge-shape-v0,rope-docking-v0,scarf-dressing-v0
@@ -50,6 +50,15 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/fpfh_noise.py --out results/bench/fpfh_noise.json
 	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder mask --out results/bench/occlusion
 	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder body --out results/bench/occlusion
+
+# issue 9's servo: cloth-occluded-v0 clear, occluded, and occluded with graph-tsdf; the tracker on a
+# still cloth (about 40 min on 2 cores)
+bench-occlusion: $(STAMP)
+	$(BIN)/shapeservo bench --task cloth-occluded-v0 --seeds 100-109 --workers 2 --set occluder.kind=none \
+		--out results/bench/occlusion-servo-clear
+	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker none,graph-tsdf --seeds 100-109 --workers 2 \
+		--out results/bench/occlusion-servo
+	$(BIN)/python benchmarks/still_drift.py --out results/bench/occlusion/still_drift.json
 
 # paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
 bench-000: $(STAMP)

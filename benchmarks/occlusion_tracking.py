@@ -3,7 +3,9 @@ and the graph-tsdf-completed clouds against the ground-truth surface, on the vis
 parts, frame by frame, and each tracker's time per frame.
 
 cloth-occluded-v0's cloth (``--occluder mask``: 000 Fig. 8's synthetic mask; ``body``: the box) is
-swung by its grippers along a smooth seeded path (10 Hz frames, 2048-point clouds). The occluder
+swung by its grippers along a smooth seeded path (10 Hz frames, 2048-point clouds), from a start
+with its top edge slack (``START``: each gripper 2 cm in from its corner, so the path bends it as
+well; the task's own start holds the edge nearly taut for its carried goals). The occluder
 stays away for the first ``--clear`` frames (the trackers see the whole cloth once, as the loop's
 exploration does), then hides 30 % of the cloth's width, sweeping across it. Errors are distances
 (mm) from each cloud point to the cloth's rendered surface (the flex mid-surface moved by its
@@ -41,6 +43,7 @@ from shapeservo.tracking.cpd_tracker import CPDTracker  # noqa: E402
 from shapeservo.tracking.graph_tsdf import GraphTSDFTracker  # noqa: E402
 
 COVERED_M = 0.005
+START = "start_inward=0.02"  # the slack start every table in docs/benchmarks.md was measured from
 CLOUDS = ("raw", "cpd", "graph-tsdf")
 
 
@@ -77,7 +80,7 @@ def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
 
 
 def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict[str, Any]:
-    overrides = (f"occluder.kind={occluder}",)
+    overrides = (f"occluder.kind={occluder}", START)
     resolved = resolve("cloth-occluded-v0", Method(), seed, overrides)
     task = build(resolved, "task")
     perception = build(resolved, "perception")

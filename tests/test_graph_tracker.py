@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
-from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphFit, GraphTracker, _moved
+from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphFit, GraphTracker, _moved, _rim
 
 AXIS = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
 
@@ -181,6 +181,44 @@ def test_an_occluded_region_follows_the_regulariser():
     assert error[~shown].mean() < 2.5e-3 and error[~shown].max() < 4e-3, (error[~shown].mean(), error[~shown].max())
     assert fit.visible[shown].all() and not fit.visible[~shown].any()
     assert np.linalg.norm(truth - points, axis=1)[~shown].min() > 0.015  # while the hidden flap moved 1.9-3.0 cm
+
+
+def test_rim_points_are_those_on_the_edge_of_the_seen_surface():
+    x, y = grid(20)
+    points, _ = flat(x, y)
+    rim = _rim(points, cKDTree(points), 0.3)
+    column, row = np.meshgrid(np.arange(20), np.arange(20))
+    edge = np.minimum.reduce([column, row, 19 - column, 19 - row]).ravel()
+    assert rim[edge == 0].all()  # the outer ring
+    assert not rim[edge >= 2].any()  # 16 neighbours of a point two rows in reach no farther than 2 rows
+    gap = (x > -0.02) & (x < 0.02)  # a hidden band down the middle: its two sides become rims too
+    seen = points[~gap]
+    rim = _rim(seen, cKDTree(seen), 0.3)
+    beside = np.abs(np.abs(seen[:, 0]) - np.abs(x[~gap]).min()) < 1e-9
+    assert rim[beside].all()
+
+
+def test_rejecting_rim_correspondences_keeps_a_still_sheet_still_beside_a_hidden_band():
+    """A still sheet with a band hidden down its middle, correspondences within 2 cm: the hidden
+    points near the band's sides pair with its rims and slide the sheet toward them frame after
+    frame; with the pairs of inner reference points and live rims rejected, the sheet stays. The
+    band's ends lie on the sheet's outline, a rim of the reference too, and keep their pairs."""
+    x, y = grid()
+    points, normals = flat(x, y)
+    shown = np.abs(x) > 0.03
+    drift = {}
+    for rim in (0.0, 0.3):
+        tracker = GraphTracker(GraphConfig(max_distance=0.02, lambda_reg=1.0, lambda_point=1.0, rim=rim))
+        tracker.reset(points)
+        for _ in range(5):
+            fit = tracker.fit(points[shown], normals[shown])
+        drift[rim] = np.linalg.norm(fit.warped - points, axis=1)
+    # measured: without rejection the hidden band's points moved 4.9 mm on average (at most 11 mm);
+    # with it 0.5 mm (at most 1.8 mm, at the band's ends on the outline)
+    assert drift[0.0][~shown].mean() > 3e-3, drift[0.0][~shown].mean()
+    assert drift[0.3][~shown].mean() < 1e-3 and drift[0.3].max() < 2.5e-3, (drift[0.3][~shown].mean(), drift[0.3].max())
+    inner = np.abs(y) < 0.09  # away from the outline
+    assert drift[0.3][inner].max() < drift[0.0][inner].max() / 5
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -358,7 +396,7 @@ def test_a_lost_object_raises_and_keeps_the_state():
     ("nodes", 3), ("nodes", 4.5), ("k", 0), ("sigma", 0.0), ("sigma", float("nan")), ("neighbours", 0),
     ("lambda_data", -1.0), ("lambda_reg", -0.1), ("lambda_point", float("inf")), ("max_distance", 0.0),
     ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9), ("robust", 0.0),
-    ("predict", -0.1), ("predict", 1.5),
+    ("predict", -0.1), ("predict", 1.5), ("rim", -0.1), ("rim", float("nan")),
 ])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):

@@ -6,7 +6,10 @@ import pytest
 
 from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput
+from shapeservo.robots.motion import hold, move_to
+from shapeservo.robots.safety import Safety
 from shapeservo.sim.occluder import OccludedCamera, OccluderConfig
+from shapeservo.tasks import mean_vertex_error
 from shapeservo.types import OBJECT_LABEL
 
 SMALL = ("camera.width=320", "camera.height=240", "start_settle_s=1.0", "goal.settle_s=1.0")
@@ -94,5 +97,35 @@ def test_cloth_occluded_builds_occluded_with_a_clean_goal():
         goal = (task.goal.frame.segmentation == OBJECT_LABEL).sum()
         assert live < 0.85 * goal
         assert resolve("cloth-occluded-v0", Method(), 0).method.name == "broyden+fpfh-pca+gain-servo"
+    finally:
+        task.close()
+
+
+@pytest.mark.sim
+def test_cloth_occluded_goals_carry_the_held_edge_rigidly_and_are_reached_by_any_path():
+    """The goal moves the pair of grippers as one rigid body (their distance kept, the midpoint
+    shifted 2-5 cm per axis, yaw and roll of 0.1-0.3 rad), so the cloth's top edge stays taut and
+    its shape is a function of the grippers' positions: a detour reaches the same shape."""
+    clear = (*SMALL[:3], "occluder.kind=none")  # the goal settles its full 3 s
+    task = build(resolve("cloth-occluded-v0", Method(), 3, clear), "task")
+    try:
+        left, right = task.start_q[:3], task.start_q[3:]
+        half = (right - left) / 2
+        assert abs(half[1]) < 1e-9 and abs(half[2]) < 1e-9  # the start holds the top edge level, along x
+        for seed in range(20):
+            target = task.goal_target(np.random.default_rng(seed))
+            turned = (target[3:] - target[:3]) / 2
+            assert np.linalg.norm(turned) == pytest.approx(np.linalg.norm(half), abs=1e-12)
+            shift = np.abs((target[:3] + target[3:]) / 2 - (left + right) / 2)
+            assert np.all((shift >= 0.02 - 1e-12) & (shift <= 0.05 + 1e-12))
+            yaw = np.arctan2(turned[1], turned[0]) - np.arctan2(half[1], half[0])
+            roll = np.arcsin(-turned[2] / np.linalg.norm(turned))
+            for angle in (yaw, roll):
+                assert 0.1 - 1e-9 <= abs(angle) <= 0.3 + 1e-9
+        robot = Safety(task.robot)
+        move_to(robot, task.goal.q + np.array([0.02, -0.02, 0.015, 0.01, 0.02, -0.015]), 0.03)
+        move_to(robot, task.goal.q, 0.03)
+        hold(robot, 3.0)
+        assert mean_vertex_error(task.ground_truth(), task.goal.vertices) < 0.005
     finally:
         task.close()

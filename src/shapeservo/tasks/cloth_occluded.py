@@ -1,24 +1,37 @@
 """cloth-occluded-v0 (issue 9, 000 VI): a cloth hangs from two grippers that hold its top corners
-and is bent to a recorded, reachable shape while a box sweeps between the camera and the cloth,
-hiding about 30 % of it at every instant.
+and is carried to a recorded pose, which also shears and twists it, while a box sweeps between
+the camera and the cloth, hiding about 30 % of it at every instant.
 
 sheet-bend-v0's scene with a cloth in place of the plastic sheet (28 x 21 cm, 9 x 7 vertices,
 Young 5e5 Pa: a hundred times softer) and ``occluder.kind=body`` by default (``sim/occluder.py``:
 a band of 30 % of the cloth's width, one sweep there and back in 10 s). The goal's frame is a
-clean recording (``occluder.goal``); every frame of the episode is occluded. The method: broyden +
-fpfh-pca + gain-servo, with or without a tracker (``--tracker``). Success: mean vertex distance to
-the goal below ``success.tolerance`` (1 cm) for ``success.hold_s`` (2 s), on ground truth.
+clean recording (``occluder.goal``); every frame of the episode is occluded.
+
+The goal (:class:`CarryGoalConfig`) moves the two grippers as one rigid pair, 2-5 cm per axis and
+turned 0.1-0.3 rad in yaw and in roll about its midpoint, with the top edge held nearly taut
+(each gripper 2 mm in from its corner). Bending goals as sheet-bend's (each gripper displaced on
+its own, the top edge slack by up to 10 cm) are not a function of the grippers' positions for a
+cloth this soft: it bulges to either side, and straight to the goal's grippers from where a
+servo stopped it settled 14 mm from the goal shape; even the simulator's vertices as the feature
+reached no such goal (broyden, 0/4). Hanging from a taut edge, the cloth has one shape per pose.
+
+The method: broyden + fpfh-pca + gain-servo, with or without a tracker (``--tracker``). Success:
+mean vertex distance to the goal below ``success.tolerance`` (1 cm) for ``success.hold_s`` (2 s),
+on ground truth.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from shapeservo.errors import BadInput
 from shapeservo.sim.objects import SheetConfig
 from shapeservo.sim.occluder import OccluderConfig
-from shapeservo.tasks.dual_gripper import DEFAULT_000_OVERRIDES
+from shapeservo.tasks.dual_gripper import DEFAULT_000_OVERRIDES, GoalConfig
 from shapeservo.tasks.sheet_bend import SheetBendConfig, SheetBendTask
-from shapeservo.types import OBJECT_LABEL, ObjectInfo
+from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
 def _cloth() -> SheetConfig:
@@ -27,8 +40,28 @@ def _cloth() -> SheetConfig:
 
 
 @dataclass(frozen=True)
+class CarryGoalConfig(GoalConfig):
+    """The goal carries the held edge rigidly: the pair of grippers translated by the per-axis
+    displacements (displacement_min to displacement_max m, random signs) and turned about its
+    midpoint by a yaw (about z) and a roll (about y) of turn_min to turn_max rad each (random
+    signs), so the grippers stay as far apart as at the start."""
+
+    displacement_min: float = 0.02
+    displacement_max: float = 0.05
+    turn_min: float = 0.1
+    turn_max: float = 0.3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number("goal.turn_min", self.turn_min, at_least=0)
+        check_number("goal.turn_max", self.turn_max, at_least=self.turn_min, at_most=np.pi / 2)
+
+
+@dataclass(frozen=True)
 class ClothOccludedConfig(SheetBendConfig):
     object: SheetConfig = field(default_factory=_cloth)
+    start_inward: float = 0.002
+    goal: CarryGoalConfig = field(default_factory=CarryGoalConfig)
     occluder: OccluderConfig = field(default_factory=lambda: OccluderConfig(kind="body", coverage=0.3))
 
 
@@ -40,3 +73,21 @@ class ClothOccludedTask(SheetBendTask):
 
     def make_object_info(self) -> ObjectInfo:
         return ObjectInfo(kind="cloth", label=OBJECT_LABEL)
+
+    def goal_target(self, rng: np.random.Generator) -> np.ndarray:
+        """(6,) the start's grippers carried as one rigid pair (CarryGoalConfig)."""
+        g = self.config.goal
+        space = self.robot.command_space
+        lo, hi = space.position_lower + g.workspace_margin, space.position_upper - g.workspace_margin
+        left, right = self.start_q[:3], self.start_q[3:]
+        middle, half = (left + right) / 2, (right - left) / 2
+        for _ in range(1000):
+            shift = rng.uniform(g.displacement_min, g.displacement_max, size=3) * rng.choice([-1.0, 1.0], size=3)
+            yaw, roll = rng.uniform(g.turn_min, g.turn_max, size=2) * rng.choice([-1.0, 1.0], size=2)
+            cz, sz, cy, sy = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll)
+            turn = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+            centre = middle + shift
+            target = np.concatenate([centre - turn @ half, centre + turn @ half])
+            if np.all((target >= lo) & (target <= hi)) and self.feasible(target):
+                return target
+        raise BadInput(f"{self.name}: no carried goal fits the workspace")

@@ -78,6 +78,8 @@ from shapeservo.types import check_number
 MIN_POINTS = 4
 # a fit in which fewer than this share of the reference points finds a correspondence has lost track
 MIN_VISIBLE_SHARE = 0.1
+# the neighbourhood that decides whether a live point lies on the rim of the seen surface
+RIM_NEIGHBOURS = 16
 # points with the same nodes are summed into the normal equations this many at a time
 _CHUNK = 8
 
@@ -93,7 +95,13 @@ class GraphConfig:
     Gauss-Newton iterations per fit; damping: added to the normal equations' diagonal; tolerance:
     a fit stops once the largest translation (m) or rotation (rad) increment is below it; predict:
     how much of each node's motion over the last fit a fit starts from, beyond that fit's state
-    (0: from the last state, as 000; 1: constant velocity, its rotation and translation repeated)."""
+    (0: from the last state, as 000; 1: constant velocity, its rotation and translation repeated);
+    rim: a reference point inside the reference surface whose correspondence lies on the rim of the
+    live cloud (an edge the reference does not have: where an occluder cuts the surface) is
+    treated as unseen; a point is on its cloud's rim when the centroid of its RIM_NEIGHBOURS nearest
+    points lies farther from it than ``rim`` times their mean distance (0: every correspondence
+    kept, as 000). A hidden part's points would otherwise pair with that rim and slide the surface
+    along itself toward the seen part; the object's own outline, a rim of both, keeps its pairs."""
 
     nodes: int = 64
     k: int = 4
@@ -108,6 +116,7 @@ class GraphConfig:
     damping: float = 1e-6
     tolerance: float = 1e-6
     predict: float = 0.0
+    rim: float = 0.0
 
     def __post_init__(self) -> None:
         check_number("graph.nodes", self.nodes, integer=True, at_least=MIN_POINTS)
@@ -127,6 +136,7 @@ class GraphConfig:
         check_number("graph.damping", self.damping, above=0)
         check_number("graph.tolerance", self.tolerance, at_least=0)
         check_number("graph.predict", self.predict, at_least=0, at_most=1)
+        check_number("graph.rim", self.rim, at_least=0)
 
 
 def _transforms(rotations: np.ndarray, translations: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -264,6 +274,16 @@ def _summation(targets: np.ndarray, keep: np.ndarray, size: int) -> sp.csr_matri
     return out
 
 
+def _rim(points: np.ndarray, tree: cKDTree, ratio: float) -> np.ndarray:
+    """(N,) whether each of ``points`` (N, 3) lies on the rim of its cloud: the centroid of its
+    RIM_NEIGHBOURS nearest other points lies farther from it than ``ratio`` times their mean
+    distance (inside a surface the neighbours surround the point and their centroid is near it)."""
+    k = min(RIM_NEIGHBOURS, len(points) - 1)
+    distance, idx = tree.query(points, k=k + 1)
+    offset = np.linalg.norm(points[idx[:, 1:]].mean(axis=1) - points, axis=1)
+    return offset > ratio * distance[:, 1:].mean(axis=1)
+
+
 def _pairs(columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The (row, column) unknowns, each (P * c * c,), of the (c, c) blocks over the unknowns columns (P, c)."""
     P, c = columns.shape
@@ -299,6 +319,7 @@ class GraphTracker:
         self.cfg = cfg or GraphConfig()
         self._graph: DeformationGraph | None = None
         self._reference: np.ndarray | None = None
+        self._outline: np.ndarray | None = None  # (M,) the reference points on its own rim (cfg.rim > 0)
 
     def _need(self) -> DeformationGraph:
         if self._graph is None:
@@ -397,6 +418,7 @@ class GraphTracker:
         self._columns, self._edge_columns = columns, edge_columns
         self._band_columns, self._band_edge_columns = self._renumber[columns], self._renumber[edge_columns]
         self._graph, self._reference = graph, ref
+        self._outline = None if self.cfg.rim == 0 else _rim(ref, cKDTree(ref), self.cfg.rim)
         self._idx, self._weights, self._anchor, self._local = idx, w, anchor, ref[:, None, :] - anchor
 
     def warp(self, points: np.ndarray) -> np.ndarray:
@@ -429,11 +451,14 @@ class GraphTracker:
         M = len(self._reference)
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
         R, t = self._predicted()
+        live_rim = None if self._outline is None else _rim(live, tree, c.rim)
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
             distance, nearest = tree.query(warped, distance_upper_bound=c.max_distance)
             visible = np.isfinite(distance)
+            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
+                visible &= ~(live_rim[np.where(visible, nearest, 0)] & ~self._outline)
             if int(visible.sum()) < needed:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")

@@ -122,6 +122,11 @@ class GraphTSDFTracker:
         self._worker: ThreadPoolExecutor | None = None  # fuses the last cloud while the next one is tracked
         self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None
 
+    @property
+    def graph(self) -> GraphTracker:
+        """The deformation-graph tracker: its reference, its state and its warp, to inspect."""
+        return self._graph
+
     def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
         if not isinstance(cloud, PointCloud):
             raise BadInput(f"graph-tsdf tracker: expected a PointCloud, got {type(cloud).__name__}")

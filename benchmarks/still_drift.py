@@ -1,0 +1,84 @@
+"""graph-tsdf on a cloth that does not move while the box sweeps in front of it (issue 9): how far
+the tracked reference slides, and how far the completed cloud's centroid moves, against the raw
+cloud's.
+
+    python benchmarks/still_drift.py [--seconds 6] [--rim 0,0.3] [--seed 0] [--out FILE]
+
+cloth-occluded-v0 at its start, held still; the tracker starts on a clean frame of the whole cloth,
+then the box (``occluder.kind=body``) hides 30 % of it, sweeping. Every correct answer is the
+start itself, so any motion of the tracked reference (``reference_moved_mm``: the warped reference
+points' distance from where they started, median and max) is drift, and the completed cloud's
+centroid offset from the clean frame's (``centroid_mm``, the largest over the run, per axis) is
+what a whole-cloud feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset is
+beside it. ``--rim`` lists graph.rim values to compare (0: every correspondence kept, the
+tracker's default). Results as JSON (stdout or ``--out``). Ground truth is not read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from shapeservo.builder import Method, build, resolve
+from shapeservo.robots.safety import Safety
+from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
+
+
+def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
+    resolved = resolve("cloth-occluded-v0", Method(), seed, ("occluder.kind=body",))
+    task, perception = build(resolved, "task"), build(resolved, "perception")
+    base = GraphTSDFConfig()
+    tracker = GraphTSDFTracker(dataclasses.replace(base, graph=dataclasses.replace(base.graph, rim=rim)))
+    dt = 1.0 / resolved.configs["loop"].rate_hz
+    moved, tracked, raw = [], [], []
+    try:
+        task.reset()
+        perception.reset(task.object_info)
+        robot, occluder = Safety(task.robot), task.camera.occluder
+        occluder.active = False
+        clean = perception(task.camera.capture())
+        tracker.reset(clean)
+        centre = clean.points.mean(axis=0)
+        occluder.active = True
+        for _ in tqdm(range(round(seconds / dt)), desc=f"rim {rim:g}", unit="frame"):
+            robot.apply(np.zeros(6), dt)
+            cloud = perception(task.camera.capture())
+            completed = tracker(cloud)
+            reference = tracker.graph.reference
+            moved.append(np.linalg.norm(tracker.graph.warp(reference) - reference, axis=1))
+            tracked.append(completed.points.mean(axis=0) - centre)
+            raw.append(cloud.points.mean(axis=0) - centre)
+    finally:
+        tracker.flush()
+        task.close()
+    last = moved[-1]
+    return {"rim": rim, "seconds": seconds,
+            "reference_moved_mm": {"median_at_end": float(np.median(last) * 1e3), "max_at_end": float(last.max() * 1e3),
+                                   "median_per_frame": [round(float(np.median(m) * 1e3), 2) for m in moved]},
+            "centroid_mm": {"completed_max_abs": (np.abs(tracked).max(axis=0) * 1e3).round(1).tolist(),
+                            "raw_max_abs": (np.abs(raw).max(axis=0) * 1e3).round(1).tolist()}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=6.0)
+    parser.add_argument("--rim", default="0,0.3", help="comma-separated graph.rim values")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    results = [run(args.seconds, float(r), args.seed) for r in args.rim.split(",")]
+    text = json.dumps(results, indent=2)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
