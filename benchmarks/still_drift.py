@@ -5,13 +5,14 @@ cloud's.
     python benchmarks/still_drift.py [--seconds 6] [--rim 0,0.3] [--seed 0] [--out FILE]
 
 cloth-occluded-v0 at its start, held still; the tracker starts on a clean frame of the whole cloth,
-then the box (``occluder.kind=body``) hides 30 % of it, sweeping. Every correct answer is the
-start itself, so any motion of the tracked reference (``reference_moved_mm``: the warped reference
+then the box (``occluder.kind=body``) hides 30 % of it, sweeping. Every correct answer is the start
+itself, so any motion of the tracked reference (``reference_moved_mm``: the warped reference
 points' distance from where they started, median and max) is drift, and the completed cloud's
 centroid offset from the clean frame's (``centroid_mm``, the largest over the run, per axis) is
 what a whole-cloud feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset is
-beside it. ``--rim`` lists graph.rim values to compare (0: every correspondence kept, the
-tracker's default). Results as JSON (stdout or ``--out``). Ground truth is not read.
+beside it; ``lost_frames`` counts the clouds on which the tracker lost track. ``--rim`` lists
+graph.rim values to compare (0: every correspondence kept, the tracker's default). Results as JSON
+(stdout or ``--out``). Ground truth is not read.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from shapeservo.builder import Method, build, resolve
+from shapeservo.errors import TrackLost
 from shapeservo.robots.safety import Safety
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
 
@@ -37,6 +39,7 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
     tracker = GraphTSDFTracker(dataclasses.replace(base, graph=dataclasses.replace(base.graph, rim=rim)))
     dt = 1.0 / resolved.configs["loop"].rate_hz
     moved, tracked, raw = [], [], []
+    lost = 0  # frames whose fit lost track (the last state stands)
     try:
         task.reset()
         perception.reset(task.object_info)
@@ -49,16 +52,22 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
         for _ in tqdm(range(round(seconds / dt)), desc=f"rim {rim:g}", unit="frame"):
             robot.apply(np.zeros(6), dt)
             cloud = perception(task.camera.capture())
-            completed = tracker(cloud)
-            reference = tracker.graph.reference
-            moved.append(np.linalg.norm(tracker.graph.warp(reference) - reference, axis=1))
+            try:
+                completed = tracker(cloud)
+            except TrackLost:
+                lost += 1
+                continue
+            reference = tracker.graph_tracker.reference
+            moved.append(np.linalg.norm(tracker.graph_tracker.warp(reference) - reference, axis=1))
             tracked.append(completed.points.mean(axis=0) - centre)
             raw.append(cloud.points.mean(axis=0) - centre)
     finally:
         tracker.flush()
         task.close()
     last = moved[-1]
-    return {"rim": rim, "seconds": seconds,
+    if not moved:
+        return {"rim": rim, "seconds": seconds, "lost_frames": lost}
+    return {"rim": rim, "seconds": seconds, "lost_frames": lost,
             "reference_moved_mm": {"median_at_end": float(np.median(last) * 1e3), "max_at_end": float(last.max() * 1e3),
                                    "median_per_frame": [round(float(np.median(m) * 1e3), 2) for m in moved]},
             "centroid_mm": {"completed_max_abs": (np.abs(tracked).max(axis=0) * 1e3).round(1).tolist(),

@@ -396,7 +396,7 @@ def test_a_lost_object_raises_and_keeps_the_state():
     ("nodes", 3), ("nodes", 4.5), ("k", 0), ("sigma", 0.0), ("sigma", float("nan")), ("neighbours", 0),
     ("lambda_data", -1.0), ("lambda_reg", -0.1), ("lambda_point", float("inf")), ("max_distance", 0.0),
     ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9), ("robust", 0.0),
-    ("predict", -0.1), ("predict", 1.5), ("rim", -0.1), ("rim", float("nan")),
+    ("predict", -0.1), ("predict", 1.5), ("rim", -0.1), ("rim", float("nan")), ("rim", 1.0),
 ])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):

@@ -10,6 +10,7 @@ from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.occluder import OccludedCamera, OccluderConfig
 from shapeservo.tasks import mean_vertex_error
+from shapeservo.tasks.cloth_occluded import CarryGoalConfig
 from shapeservo.types import OBJECT_LABEL
 
 SMALL = ("camera.width=320", "camera.height=240", "start_settle_s=1.0", "goal.settle_s=1.0")
@@ -17,6 +18,13 @@ SMALL = ("camera.width=320", "camera.height=240", "start_settle_s=1.0", "goal.se
 
 def object_columns(frame):
     return np.flatnonzero((frame.segmentation == OBJECT_LABEL).any(axis=0))
+
+
+def test_carried_goals_refuse_nonsense():
+    for bad in ({"turn_min": -0.1}, {"turn_min": 0.4, "turn_max": 0.3}, {"turn_max": 2.0},
+                {"turn_max": float("nan")}, {"axis_scale": (1.0, 1.0, 0.0, 1.0, 1.0, 1.0)}):
+        with pytest.raises(BadInput, match="goal"):
+            CarryGoalConfig(**bad)
 
 
 def test_occluder_config_rejects_nonsense():
@@ -123,7 +131,9 @@ def test_cloth_occluded_goals_carry_the_held_edge_rigidly_and_are_reached_by_any
             for angle in (yaw, roll):
                 assert 0.1 - 1e-9 <= abs(angle) <= 0.3 + 1e-9
         robot = Safety(task.robot)
-        move_to(robot, task.goal.q + np.array([0.02, -0.02, 0.015, 0.01, 0.02, -0.015]), 0.03)
+        squeeze = np.concatenate([half, -half]) * 0.04 / np.linalg.norm(half)  # each gripper 2 cm inwards
+        detour = task.goal.q + np.tile([0.02, -0.02, 0.015], 2) + squeeze
+        move_to(robot, task.reachable_target(detour), 0.03)
         move_to(robot, task.goal.q, 0.03)
         hold(robot, 3.0)
         assert mean_vertex_error(task.ground_truth(), task.goal.vertices) < 0.005

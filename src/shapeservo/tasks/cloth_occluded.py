@@ -1,5 +1,5 @@
 """cloth-occluded-v0 (issue 9, 000 VI): a cloth hangs from two grippers that hold its top corners
-and is carried to a recorded pose, which also shears and twists it, while a box sweeps between
+and is carried to a recorded pose, tilted in its plane so that it shears, while a box sweeps between
 the camera and the cloth, hiding about 30 % of it at every instant.
 
 sheet-bend-v0's scene with a cloth in place of the plastic sheet (28 x 21 cm, 9 x 7 vertices,
@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
 from shapeservo.sim.objects import SheetConfig
@@ -41,10 +42,12 @@ def _cloth() -> SheetConfig:
 
 @dataclass(frozen=True)
 class CarryGoalConfig(GoalConfig):
-    """The goal carries the held edge rigidly: the pair of grippers translated by the per-axis
-    displacements (displacement_min to displacement_max m, random signs) and turned about its
-    midpoint by a yaw (about z) and a roll (about y) of turn_min to turn_max rad each (random
-    signs), so the grippers stay as far apart as at the start."""
+    """The goal carries the held edge rigidly: the pair of grippers turned about its midpoint by a
+    roll (about y, in the cloth's plane) and a yaw (about z) of turn_min to turn_max rad each, and
+    its midpoint shifted by displacement_min to displacement_max m per axis (random signs), so the
+    grippers stay as far apart as at the start. A yaw turns the hanging cloth about the vertical
+    almost rigidly; a roll tilts its top edge, and the cloth, hanging from it, shears. No
+    ``axis_scale``: the pair moves as one."""
 
     displacement_min: float = 0.02
     displacement_max: float = 0.05
@@ -53,7 +56,10 @@ class CarryGoalConfig(GoalConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if tuple(self.axis_scale) != (1.0,) * 6:
+            raise BadInput(f"goal.axis_scale: a carried goal moves the grippers as one pair, got {self.axis_scale!r}")
         check_number("goal.turn_min", self.turn_min, at_least=0)
+        # beyond a quarter turn the roll would hang the cloth from one gripper above the other
         check_number("goal.turn_max", self.turn_max, at_least=self.turn_min, at_most=np.pi / 2)
 
 
@@ -75,19 +81,17 @@ class ClothOccludedTask(SheetBendTask):
         return ObjectInfo(kind="cloth", label=OBJECT_LABEL)
 
     def goal_target(self, rng: np.random.Generator) -> np.ndarray:
-        """(6,) the start's grippers carried as one rigid pair (CarryGoalConfig)."""
+        """(6,) the start's grippers carried as one rigid pair (CarryGoalConfig): turned by the roll
+        about the world's y axis, then the yaw about its z axis, about their midpoint, which moves by
+        the shift."""
         g = self.config.goal
-        space = self.robot.command_space
-        lo, hi = space.position_lower + g.workspace_margin, space.position_upper - g.workspace_margin
         left, right = self.start_q[:3], self.start_q[3:]
         middle, half = (left + right) / 2, (right - left) / 2
-        for _ in range(1000):
+
+        def draw() -> np.ndarray:
             shift = rng.uniform(g.displacement_min, g.displacement_max, size=3) * rng.choice([-1.0, 1.0], size=3)
             yaw, roll = rng.uniform(g.turn_min, g.turn_max, size=2) * rng.choice([-1.0, 1.0], size=2)
-            cz, sz, cy, sy = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll)
-            turn = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-            centre = middle + shift
-            target = np.concatenate([centre - turn @ half, centre + turn @ half])
-            if np.all((target >= lo) & (target <= hi)) and self.feasible(target):
-                return target
-        raise BadInput(f"{self.name}: no carried goal fits the workspace")
+            turned = Rotation.from_euler("yz", [roll, yaw]).apply(half)
+            return np.concatenate([middle + shift - turned, middle + shift + turned])
+
+        return self.first_fitting(draw)

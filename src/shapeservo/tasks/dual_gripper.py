@@ -7,6 +7,7 @@ pad points), its facts, and optionally its start and its goal displacement.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -111,13 +112,21 @@ class DualGripperTask(SimTask):
     def goal_target(self, rng: np.random.Generator) -> np.ndarray:
         """(6,) the start plus a seeded displacement that fits the workspace and ``feasible``."""
         g = self.config.goal
-        space = self.robot.command_space
-        lo = space.position_lower + g.workspace_margin
-        hi = space.position_upper - g.workspace_margin
         scale = np.asarray(g.axis_scale, float)
-        for _ in range(1000):
+
+        def draw() -> np.ndarray:
             magnitude = rng.uniform(g.displacement_min, g.displacement_max, size=6)
-            target = self.start_q + scale * magnitude * rng.choice([-1.0, 1.0], size=6)
+            return self.start_q + scale * magnitude * rng.choice([-1.0, 1.0], size=6)
+
+        return self.first_fitting(draw)
+
+    def first_fitting(self, draw: Callable[[], np.ndarray], tries: int = 1000) -> np.ndarray:
+        """The first of up to ``tries`` targets (6,) from ``draw()`` inside the workspace (less the
+        goal's margin) that passes ``feasible``; BadInput when none does."""
+        g, space = self.config.goal, self.robot.command_space
+        lo, hi = space.position_lower + g.workspace_margin, space.position_upper - g.workspace_margin
+        for _ in range(tries):
+            target = draw()
             if np.all((target >= lo) & (target <= hi)) and self.feasible(target):
                 return target
         raise BadInput(f"{self.name}: no goal displacement fits the workspace and the object")

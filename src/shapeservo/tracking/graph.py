@@ -96,12 +96,19 @@ class GraphConfig:
     a fit stops once the largest translation (m) or rotation (rad) increment is below it; predict:
     how much of each node's motion over the last fit a fit starts from, beyond that fit's state
     (0: from the last state, as 000; 1: constant velocity, its rotation and translation repeated);
-    rim: a reference point inside the reference surface whose correspondence lies on the rim of the
-    live cloud (an edge the reference does not have: where an occluder cuts the surface) is
-    treated as unseen; a point is on its cloud's rim when the centroid of its RIM_NEIGHBOURS nearest
-    points lies farther from it than ``rim`` times their mean distance (0: every correspondence
-    kept, as 000). A hidden part's points would otherwise pair with that rim and slide the surface
-    along itself toward the seen part; the object's own outline, a rim of both, keeps its pairs."""
+    rim: in [0, 1); a reference point inside the reference surface whose correspondence lies on
+    the rim of the live cloud (an edge the reference does not have: where an occluder cuts the
+    surface) is treated as unseen; a point is on its cloud's rim when the centroid of its
+    RIM_NEIGHBOURS nearest points lies farther from it than ``rim`` times their mean distance (0:
+    every correspondence kept, as 000; at 1 or more no point qualifies). A hidden part's points
+    would otherwise pair with that rim and slide the surface along itself toward the seen part; the
+    object's own outline, a rim of both, keeps its pairs. The test assumes evenly spread points (a
+    regular grid or a stride-sampled depth image: none flagged inside a grid at 0.3; uniformly
+    random points: a third of them), and where the reference and the live cloud are sampled apart
+    a few inner points lose their pairs too. Off by default: on a still cloth beside a sweeping box
+    it cut the reference's drift from 44 to 3.4 mm in 6 s, but on the moving cloth of
+    benchmarks/occlusion_tracking.py (mask, seed 0) the occluded error rose from 5.8 to 12.6 mm.
+    The share a fit needs to stay on track (MIN_VISIBLE_SHARE) counts pairs before the rejection."""
 
     nodes: int = 64
     k: int = 4
@@ -137,6 +144,9 @@ class GraphConfig:
         check_number("graph.tolerance", self.tolerance, at_least=0)
         check_number("graph.predict", self.predict, at_least=0, at_most=1)
         check_number("graph.rim", self.rim, at_least=0)
+        if self.rim >= 1:
+            raise BadInput(f"graph.rim must be below 1 (a neighbourhood's centroid is never farther than its "
+                           f"mean distance, so no point would be a rim point), got {self.rim:g}")
 
 
 def _transforms(rotations: np.ndarray, translations: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -451,17 +461,17 @@ class GraphTracker:
         M = len(self._reference)
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
         R, t = self._predicted()
-        live_rim = None if self._outline is None else _rim(live, tree, c.rim)
+        live_rim = _rim(live, tree, c.rim) if c.rim > 0 and self._outline is not None else None
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
             distance, nearest = tree.query(warped, distance_upper_bound=c.max_distance)
             visible = np.isfinite(distance)
-            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
-                visible &= ~(live_rim[np.where(visible, nearest, 0)] & ~self._outline)
             if int(visible.sum()) < needed:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
+            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
+                visible &= ~(live_rim[np.where(visible, nearest, 0)] & ~self._outline)
             found = np.where(visible, nearest, 0)
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
             target = np.where(visible[:, None], live[found], warped)

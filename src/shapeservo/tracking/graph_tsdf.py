@@ -123,8 +123,9 @@ class GraphTSDFTracker:
         self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None
 
     @property
-    def graph(self) -> GraphTracker:
-        """The deformation-graph tracker: its reference, its state and its warp, to inspect."""
+    def graph_tracker(self) -> GraphTracker:
+        """The deformation-graph tracker, to inspect (its reference, state and warp); calling its
+        reset, rebase or fit would put it out of step with the volume."""
         return self._graph
 
     def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
