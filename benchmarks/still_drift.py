@@ -64,9 +64,9 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
     finally:
         tracker.flush()
         task.close()
-    last = moved[-1]
     if not moved:
         return {"rim": rim, "seconds": seconds, "lost_frames": lost}
+    last = moved[-1]
     return {"rim": rim, "seconds": seconds, "lost_frames": lost,
             "reference_moved_mm": {"median_at_end": float(np.median(last) * 1e3), "max_at_end": float(last.max() * 1e3),
                                    "median_per_frame": [round(float(np.median(m) * 1e3), 2) for m in moved]},

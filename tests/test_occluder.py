@@ -131,7 +131,8 @@ def test_cloth_occluded_goals_carry_the_held_edge_rigidly_and_are_reached_by_any
             for angle in (yaw, roll):
                 assert 0.1 - 1e-9 <= abs(angle) <= 0.3 + 1e-9
         robot = Safety(task.robot)
-        squeeze = np.concatenate([half, -half]) * 0.04 / np.linalg.norm(half)  # each gripper 2 cm inwards
+        edge = (task.goal.q[3:] - task.goal.q[:3]) / np.linalg.norm(task.goal.q[3:] - task.goal.q[:3])
+        squeeze = np.concatenate([edge, -edge]) * 0.02  # each gripper 2 cm inwards along the goal's edge
         detour = task.goal.q + np.tile([0.02, -0.02, 0.015], 2) + squeeze
         move_to(robot, task.reachable_target(detour), 0.03)
         move_to(robot, task.goal.q, 0.03)

@@ -10,7 +10,7 @@ clean recording (``occluder.goal``); every frame of the episode is occluded.
 The goal (:class:`CarryGoalConfig`) moves the two grippers as one rigid pair, 2-5 cm per axis and
 turned 0.1-0.3 rad in yaw and in roll about its midpoint, with the top edge held nearly taut
 (each gripper 2 mm in from its corner). Bending goals as sheet-bend's (each gripper displaced on
-its own, the top edge slack by up to 10 cm) are not a function of the grippers' positions for a
+its own, the top edge slack by 2 cm or more) are not a function of the grippers' positions for a
 cloth this soft: it bulges to either side, and straight to the goal's grippers from where a
 servo stopped it settled 14 mm from the goal shape; even the simulator's vertices as the feature
 reached no such goal (broyden, 0/4). Hanging from a taut edge, the cloth has one shape per pose.

@@ -470,9 +470,9 @@ class GraphTracker:
             if int(visible.sum()) < needed:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
-            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
-                visible &= ~(live_rim[np.where(visible, nearest, 0)] & ~self._outline)
             found = np.where(visible, nearest, 0)
+            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
+                visible &= ~(live_rim[found] & ~self._outline)
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
             target = np.where(visible[:, None], live[found], warped)
             final = done == c.iterations or step < c.tolerance
