@@ -2,7 +2,7 @@
 the tracked reference slides, and how far the completed cloud's centroid moves, against the raw
 cloud's.
 
-    python benchmarks/still_drift.py [--seconds 6] [--rim 0,0.3] [--seed 0] [--out FILE]
+    python benchmarks/still_drift.py [--seconds 6] [--seed 0] [--out FILE]
 
 cloth-occluded-v0 at its start, held still; the tracker starts on a clean frame of the whole cloth,
 then the box (``occluder.kind=body``) hides 30 % of it, sweeping. Every correct answer is the start
@@ -10,15 +10,15 @@ itself, so any motion of the tracked reference (``reference_moved_mm``: the warp
 points' distance from where they started, median and max) is drift, and the completed cloud's
 centroid offset from the clean frame's (``centroid_mm``, the largest over the run, per axis) is
 what a whole-cloud feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset is
-beside it; ``lost_frames`` counts the clouds on which the tracker lost track. ``--rim`` lists
-graph.rim values to compare (0: every correspondence kept, the tracker's default). Results as JSON
-(stdout or ``--out``). Ground truth is not read.
+beside it; ``lost_frames`` counts the clouds on which the tracker lost track. Both ways of pairing
+are run: ``nearest`` (nearest neighbours alone, the tracker's default) and ``projective``
+(``graph-tsdf.projective=true``: the fit is given the cloud's depth image and a reference point it
+does not show is unseen). Results as JSON (stdout or ``--out``). Ground truth is not read.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -32,11 +32,11 @@ from shapeservo.robots.safety import Safety
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
 
 
-def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
+def run(seconds: float, projective: bool, seed: int) -> dict[str, Any]:
     resolved = resolve("cloth-occluded-v0", Method(), seed, ("occluder.kind=body",))
     task, perception = build(resolved, "task"), build(resolved, "perception")
-    base = GraphTSDFConfig()
-    tracker = GraphTSDFTracker(dataclasses.replace(base, graph=dataclasses.replace(base.graph, rim=rim)))
+    tracker = GraphTSDFTracker(GraphTSDFConfig(projective=projective))
+    pairing = "projective" if projective else "nearest"
     dt = 1.0 / resolved.configs["loop"].rate_hz
     moved, tracked, raw = [], [], []
     lost = 0  # frames whose fit lost track (the last state stands)
@@ -49,7 +49,7 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
         tracker.reset(clean)
         centre = clean.points.mean(axis=0)
         occluder.active = True
-        for _ in tqdm(range(round(seconds / dt)), desc=f"rim {rim:g}", unit="frame"):
+        for _ in tqdm(range(round(seconds / dt)), desc=pairing, unit="frame"):
             robot.apply(np.zeros(6), dt)
             cloud = perception(task.camera.capture())
             try:
@@ -65,9 +65,9 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
         tracker.flush()
         task.close()
     if not moved:
-        return {"rim": rim, "seconds": seconds, "lost_frames": lost}
+        return {"pairing": pairing, "seconds": seconds, "lost_frames": lost}
     last = moved[-1]
-    return {"rim": rim, "seconds": seconds, "lost_frames": lost,
+    return {"pairing": pairing, "seconds": seconds, "lost_frames": lost,
             "reference_moved_mm": {"median_at_end": float(np.median(last) * 1e3), "max_at_end": float(last.max() * 1e3),
                                    "median_per_frame": [round(float(np.median(m) * 1e3), 2) for m in moved]},
             "centroid_mm": {"completed_max_abs": (np.abs(tracked).max(axis=0) * 1e3).round(1).tolist(),
@@ -77,11 +77,10 @@ def run(seconds: float, rim: float, seed: int) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=6.0)
-    parser.add_argument("--rim", default="0,0.3", help="comma-separated graph.rim values")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
-    results = [run(args.seconds, float(r), args.seed) for r in args.rim.split(",")]
+    results = [run(args.seconds, projective, args.seed) for projective in (False, True)]
     text = json.dumps(results, indent=2)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shapeservo.errors import BadInput
-from shapeservo.tracking.fusion import TSDFConfig, TSDFVolume, look_at_camera, zbuffer
+from shapeservo.tracking.fusion import DepthView, TSDFConfig, TSDFVolume, look_at_camera, zbuffer
 from shapeservo.types import CameraIntrinsics
 
 VOXEL = 0.005
@@ -304,6 +304,26 @@ def test_zbuffer_of_a_sparse_cloth_is_hole_free():
     assert not np.any(hit & np.any(np.abs(ground[..., :2]) > 0.152 + 2 * 0.005, axis=-1))
     # without splatting the same cloud leaves holes
     assert not np.all(zbuffer(pts, K, T, radius_px=0)[inner] > 0)
+
+
+def test_a_depth_view_shows_what_lies_on_its_seen_pixels_and_not_behind_them():
+    """A plane z = 0 seen from 0.5 m straight above, its half x > 0 cut away: a point on the seen
+    half is shown, one over the cut-away half is not, nor one 3 cm below the seen surface (hidden
+    by it), nor one behind the camera; one 3 cm above it (in front: nothing hides it) is."""
+    x, y = np.meshgrid(np.linspace(-0.1, 0.0, 26), np.linspace(-0.1, 0.1, 51))
+    plane = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    view = DepthView.of(plane, np.array([-0.05, 0.0, 0.5]), 0.004)
+    probes = np.array([[-0.05, 0.02, 0.0], [0.05, 0.02, 0.0], [-0.05, 0.02, -0.03], [-0.05, 0.02, -0.01],
+                       [-0.05, 0.02, 0.03], [-0.05, 0.02, 0.7]])
+    np.testing.assert_array_equal(view.shows(probes, behind=0.02), [True, False, False, True, True, False])
+    # widened by 3 pixels (12 mm at the plane), the seen region reaches 1 cm over the cut, not 2 cm
+    wide = view.widened(3)
+    np.testing.assert_array_equal(wide.shows(np.array([[0.01, 0.0, 0.0], [0.02, 0.0, 0.0]]), 0.02), [True, False])
+    assert view.widened(0) is view
+    with pytest.raises(BadInput, match="depth"):
+        DepthView(np.zeros((3, 3)), view.intrinsics, view.T_world_cam)
+    with pytest.raises(BadInput, match="pixels"):
+        view.widened(-1)
 
 
 def test_zbuffer_depth_is_the_nearest_point():

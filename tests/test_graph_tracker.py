@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
-from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphFit, GraphTracker, _moved, _rim
+from shapeservo.tracking.fusion import DepthView
+from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphFit, GraphTracker, _moved, _on_outline
 
 AXIS = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
 
@@ -183,42 +184,51 @@ def test_an_occluded_region_follows_the_regulariser():
     assert np.linalg.norm(truth - points, axis=1)[~shown].min() > 0.015  # while the hidden flap moved 1.9-3.0 cm
 
 
-def test_rim_points_are_those_on_the_edge_of_the_seen_surface():
+def test_outline_points_are_those_on_the_edge_of_the_surface():
     x, y = grid(20)
     points, _ = flat(x, y)
-    rim = _rim(points, cKDTree(points), 0.3)
+    outline = _on_outline(points, cKDTree(points), 0.3)
     column, row = np.meshgrid(np.arange(20), np.arange(20))
     edge = np.minimum.reduce([column, row, 19 - column, 19 - row]).ravel()
-    assert rim[edge == 0].all()  # the outer ring
-    assert not rim[edge >= 2].any()  # 16 neighbours of a point two rows in reach no farther than 2 rows
-    gap = (x > -0.02) & (x < 0.02)  # a hidden band down the middle: its two sides become rims too
-    seen = points[~gap]
-    rim = _rim(seen, cKDTree(seen), 0.3)
-    beside = np.abs(np.abs(seen[:, 0]) - np.abs(x[~gap]).min()) < 1e-9
-    assert rim[beside].all()
+    assert outline[edge == 0].all()  # the outer ring
+    assert not outline[edge >= 2].any()  # 16 neighbours of a point two rows in reach no farther than 2 rows
 
 
-def test_rejecting_rim_correspondences_keeps_a_still_sheet_still_beside_a_hidden_band():
-    """A still sheet with a band hidden down its middle, correspondences within 2 cm: the hidden
-    points near the band's sides pair with its rims and slide the sheet toward them frame after
-    frame; with the pairs of inner reference points and live rims rejected, the sheet stays. The
-    band's ends lie on the sheet's outline, a rim of the reference too, and keep their pairs."""
+def test_the_cameras_view_keeps_a_still_sheet_still_beside_a_hidden_band():
+    """A still sheet with a 6 cm band hidden down its middle, correspondences within 2 cm: the
+    hidden points near the band's sides pair with the cut and slide the sheet toward it frame
+    after frame; given the camera's view, the hidden points it does not show stay unseen and the
+    sheet stays. The band's ends lie on the sheet's outline, whose points within 4 pixels of the
+    seen part keep their pairs."""
     x, y = grid()
     points, normals = flat(x, y)
     shown = np.abs(x) > 0.03
+    view = DepthView.of(points[shown], np.array([0.0, 0.0, 0.5]), 0.004)
     drift = {}
-    for rim in (0.0, 0.3):
-        tracker = GraphTracker(GraphConfig(max_distance=0.02, lambda_reg=1.0, lambda_point=1.0, rim=rim))
+    for name, given in (("nearest", None), ("view", view)):
+        tracker = GraphTracker(GraphConfig(max_distance=0.02, lambda_reg=1.0, lambda_point=1.0))
         tracker.reset(points)
         for _ in range(5):
-            fit = tracker.fit(points[shown], normals[shown])
-        drift[rim] = np.linalg.norm(fit.warped - points, axis=1)
-    # measured: without rejection the hidden band's points moved 4.9 mm on average (at most 11 mm);
-    # with it 0.5 mm (at most 1.8 mm, at the band's ends on the outline)
-    assert drift[0.0][~shown].mean() > 3e-3, drift[0.0][~shown].mean()
-    assert drift[0.3][~shown].mean() < 1e-3 and drift[0.3].max() < 2.5e-3, (drift[0.3][~shown].mean(), drift[0.3].max())
-    inner = np.abs(y) < 0.09  # away from the outline
-    assert drift[0.3][inner].max() < drift[0.0][inner].max() / 5
+            fit = tracker.fit(points[shown], normals[shown], view=given)
+        drift[name] = np.linalg.norm(fit.warped - points, axis=1)
+        assert fit.visible[shown].all()
+    # seen with the view: the hidden columns next to the cut (its pixels splat one pixel wide) and
+    # the band's ends on the outline, 92 of its 480 points
+    assert fit.visible[~shown].sum() < 0.25 * (~shown).sum()
+    # measured: by nearest neighbours alone the hidden band's points moved 4.9 mm on average (at
+    # most 11 mm); with the view 0.7 mm (at most 1.5 mm)
+    assert drift["nearest"][~shown].mean() > 3e-3, drift["nearest"][~shown].mean()
+    assert drift["view"][~shown].mean() < 1e-3 and drift["view"].max() < 2.5e-3, (drift["view"][~shown].mean(),
+                                                                                  drift["view"].max())
+
+
+def test_a_view_must_be_a_depth_view():
+    x, y = grid(10)
+    points, normals = flat(x, y)
+    tracker = GraphTracker()
+    tracker.reset(points)
+    with pytest.raises(BadInput, match="DepthView"):
+        tracker.fit(points, normals, view=np.zeros((4, 4)))
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -396,7 +406,8 @@ def test_a_lost_object_raises_and_keeps_the_state():
     ("nodes", 3), ("nodes", 4.5), ("k", 0), ("sigma", 0.0), ("sigma", float("nan")), ("neighbours", 0),
     ("lambda_data", -1.0), ("lambda_reg", -0.1), ("lambda_point", float("inf")), ("max_distance", 0.0),
     ("iterations", 0), ("iterations", True), ("damping", 0.0), ("tolerance", -1e-9), ("robust", 0.0),
-    ("predict", -0.1), ("predict", 1.5), ("rim", -0.1), ("rim", float("nan")), ("rim", 1.0),
+    ("predict", -0.1), ("predict", 1.5), ("outline", 0.0), ("outline", float("nan")), ("outline", 1.0),
+    ("outline_reach_px", -1), ("outline_reach_px", 1.5),
 ])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):

@@ -10,6 +10,8 @@ from scipy.spatial import cKDTree
 
 from shapeservo.errors import BadInput
 from shapeservo.registry import TRACKERS
+from shapeservo.tracking.fusion import DepthView
+from shapeservo.tracking.graph import GraphTracker
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
 from shapeservo.types import PointCloud
 
@@ -47,6 +49,27 @@ def test_it_is_registered_and_its_config_checks_its_fields():
     for bad in ({"pixel_m": 0.0}, {"splat_px": -1}, {"rebase_every": 0}, {"band": -0.01}, {"normal_neighbours": 2}):
         with pytest.raises(BadInput):
             GraphTSDFConfig(**bad)
+
+
+def test_projective_hands_the_fit_the_clouds_depth_image(monkeypatch):
+    views = []
+    real = GraphTracker.fit
+
+    def spy(self, live, normals, tree=None, view=None):
+        views.append(view)
+        return real(self, live, normals, tree, view)
+
+    monkeypatch.setattr(GraphTracker, "fit", spy)
+    points = sheet(0.02)
+    for projective in (False, True):
+        tracker = GraphTSDFTracker(GraphTSDFConfig(projective=projective))
+        tracker.reset(cloud(points, 0.0))
+        tracker(cloud(points, 0.1))
+        tracker.flush()
+    assert views[0] is None and isinstance(views[1], DepthView)
+    # the image is the cloud's, seen from its viewpoint: its points are shown (within 3 mm of the
+    # averaged depth of their pixels)
+    assert views[1].shows(points, 0.003).mean() > 0.99
 
 
 def test_a_still_scene_stays_put_on_the_surface():

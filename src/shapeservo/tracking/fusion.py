@@ -22,7 +22,9 @@ been observed (Omega > 0), so unobserved space yields no surface.
 :func:`zbuffer` turns a cloud into a depth image (each point splatted on a small pixel square so
 that a cloud sampled about once per pixel leaves no holes; a pixel keeps the nearest surface, the
 splats on it within a slope of the nearest depth, averaged by their distance in the image), and
-:func:`look_at_camera` makes a pinhole camera at the cloud's viewpoint just large enough to see it.
+:func:`look_at_camera` makes a pinhole camera at the cloud's viewpoint just large enough to see it;
+a :class:`DepthView` (such an image with its camera) says which points the camera saw, the
+projective visibility test of DynamicFusion's data association.
 """
 
 from __future__ import annotations
@@ -33,8 +35,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
 from shapeservo.errors import BadInput
+from shapeservo.perception.backproject import project
 from shapeservo.types import CameraIntrinsics, as_array, check_number
 
 # a voxel closer to the optical centre than this (m) along the optical axis is not projected
@@ -393,6 +397,53 @@ def zbuffer(
     depth = np.bincount(pix, weights=wgt * zs, minlength=h * w).astype(np.float64)
     np.divide(depth, total, out=depth, where=total > 0)
     return depth.reshape(h, w)
+
+
+@dataclass(frozen=True)
+class DepthView:
+    """A depth image ``depth`` (H, W) (m along the optical axis, 0 where nothing was seen, as
+    :func:`zbuffer` makes) taken by the camera ``intrinsics`` at ``T_world_cam`` (4, 4, OpenCV axes)."""
+
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    T_world_cam: np.ndarray
+
+    def __post_init__(self) -> None:
+        intr = _check_intrinsics("DepthView intrinsics", self.intrinsics)
+        object.__setattr__(self, "T_world_cam", _rigid("DepthView T_world_cam", self.T_world_cam))
+        object.__setattr__(self, "depth", as_array("DepthView depth", self.depth, (intr.height, intr.width)))
+
+    @classmethod
+    def of(cls, points: np.ndarray, viewpoint: np.ndarray, pixel_m: float, radius_px: int = 1) -> DepthView:
+        """The view of the cloud ``points`` (N, 3) from ``viewpoint`` (3,): :func:`look_at_camera`
+        at its centroid, pixels ``pixel_m`` wide there, and its :func:`zbuffer` with ``radius_px`` splats."""
+        intrinsics, pose = look_at_camera(viewpoint, np.mean(points, axis=0), points, pixel_m)
+        return cls(zbuffer(points, intrinsics, pose, radius_px), intrinsics, pose)
+
+    def widened(self, pixels: int) -> DepthView:
+        """The view with every pixel holding the largest depth within ``pixels`` of it (a grey
+        dilation over a (2 pixels + 1)^2 square): the seen region grown by that many pixels."""
+        check_number("DepthView.widened pixels", pixels, integer=True, at_least=0)
+        if pixels == 0:
+            return self
+        depth = ndimage.grey_dilation(np.nan_to_num(self.depth), size=2 * pixels + 1)
+        return DepthView(depth, self.intrinsics, self.T_world_cam)
+
+    def shows(self, points: np.ndarray, behind: float) -> np.ndarray:
+        """(P,) whether each of ``points`` (P, 3, world) lies where the image saw a surface that
+        does not hide it: in front of the camera, on a pixel with depth (the nearest to its image),
+        and at most ``behind`` m behind that depth. A point on an empty pixel (an occluder or
+        nothing there) or farther behind the seen surface is not shown."""
+        u, v, z = project(as_array("DepthView points", points, (None, 3), finite=True), self.intrinsics,
+                          self.T_world_cam)
+        h, w = self.depth.shape
+        front = z > _MIN_DEPTH
+        col = np.rint(np.where(front, u, -1.0)).astype(np.intp)
+        row = np.rint(np.where(front, v, -1.0)).astype(np.intp)
+        inside = front & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        seen = np.zeros(len(z))
+        seen[inside] = self.depth[row[inside], col[inside]]
+        return inside & (seen > 0) & (z - seen <= behind)
 
 
 def look_at_camera(

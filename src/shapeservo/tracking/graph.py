@@ -35,10 +35,11 @@ slide, the plane term alone leaves an almost flat sheet free to drift in its pla
 damping barely holds (a bent sheet seen in part drifted 14 cm off the cloud with lambda_point = 0).
 Other choices the paper leaves open: one skinning width sigma for all nodes (the paper's sigma_k
 are "predefined"), by default the mean distance from a node to its nearest other node; nearest-
-neighbour correspondences (the paper follows DynamicFusion's projective ones, for which there is
-no camera here). A nearest neighbour pairs a hidden point within ``max_distance`` of the visible
-rim with the rim, and the point-to-point term then drags the sheet towards the hidden side: keep
-``max_distance`` near the largest motion between frames.
+neighbour correspondences, gated when the caller gives the live camera's depth image by
+DynamicFusion's projective test (the paper follows DynamicFusion's projective correspondences):
+a point the image does not show is unseen. Without that image, a nearest neighbour pairs a hidden
+point within ``max_distance`` of where an occluder cuts the surface with that cut, and the
+point-to-point term then drags the sheet towards the seen side (GraphConfig.outline).
 
 Solving: J's sparsity is fixed by the skinning (each reference point's rows touch the 6k unknowns
 of its k nodes, an unseen point's rows are zero), so J^T J is the sum of per-point (6k, 6k) blocks
@@ -72,14 +73,15 @@ from scipy.spatial.transform import Rotation
 from shapeservo.cloud_ops import checked_points, farthest_point_indices
 from shapeservo.errors import BadInput, TrackLost
 from shapeservo.tracking.cpd import one_blas_thread
+from shapeservo.tracking.fusion import DepthView
 from shapeservo.types import check_number
 
 # the fewest reference / live points a graph or a fit accepts
 MIN_POINTS = 4
 # a fit in which fewer than this share of the reference points finds a correspondence has lost track
 MIN_VISIBLE_SHARE = 0.1
-# the neighbourhood that decides whether a live point lies on the rim of the seen surface
-RIM_NEIGHBOURS = 16
+# the neighbourhood that decides whether a reference point lies on its outline
+OUTLINE_NEIGHBOURS = 16
 # points with the same nodes are summed into the normal equations this many at a time
 _CHUNK = 8
 
@@ -96,19 +98,18 @@ class GraphConfig:
     a fit stops once the largest translation (m) or rotation (rad) increment is below it; predict:
     how much of each node's motion over the last fit a fit starts from, beyond that fit's state
     (0: from the last state, as 000; 1: constant velocity, its rotation and translation repeated);
-    rim: in [0, 1); a reference point inside the reference surface whose correspondence lies on
-    the rim of the live cloud (an edge the reference does not have: where an occluder cuts the
-    surface) is treated as unseen; a point is on its cloud's rim when the centroid of its
-    RIM_NEIGHBOURS nearest points lies farther from it than ``rim`` times their mean distance (0:
-    every correspondence kept, as 000; at 1 or more no point qualifies). A hidden part's points
-    would otherwise pair with that rim and slide the surface along itself toward the seen part; the
-    object's own outline, a rim of both, keeps its pairs. The test assumes evenly spread points (a
-    regular grid or a stride-sampled depth image: none flagged inside a grid at 0.3; uniformly
-    random points: a third of them), and where the reference and the live cloud are sampled apart
-    a few inner points lose their pairs too. Off by default: on a still cloth beside a sweeping box
-    it cut the reference's drift from 44 to 3.4 mm in 6 s, but on the moving cloth of
-    benchmarks/occlusion_tracking.py (mask, seed 0) the occluded error rose from 5.8 to 12.6 mm.
-    The share a fit needs to stay on track (MIN_VISIBLE_SHARE) counts pairs before the rejection."""
+    outline, outline_reach_px: how a fit given the live camera's view (``fit(view=...)``) treats
+    the reference's own outline. An inner reference point the view does not show (an occluder's
+    pixels, or nothing there) is unseen, whatever live point lies near it: a nearest neighbour
+    would pair the hidden part's points within ``max_distance`` of where the occluder cuts the
+    surface with that cut, and slide the surface along itself toward the seen part frame after
+    frame (a still cloth beside a sweeping box: 44 mm in 6 s). A point on the outline (its
+    OUTLINE_NEIGHBOURS nearest reference points' centroid lies farther from it than ``outline`` times
+    their mean distance) is unseen only beyond ``outline_reach_px`` pixels of every seen pixel: an
+    outline that lags a moving cloth steps off the seen pixels at once, and without its pairs
+    nothing would draw it back. The outline test assumes evenly spread points (a regular grid or
+    a surface thinned to a voxel grid: none flagged inside a grid at 0.3). The share a fit needs
+    to stay on track (MIN_VISIBLE_SHARE) counts pairs before the view's test."""
 
     nodes: int = 64
     k: int = 4
@@ -123,7 +124,8 @@ class GraphConfig:
     damping: float = 1e-6
     tolerance: float = 1e-6
     predict: float = 0.0
-    rim: float = 0.0
+    outline: float = 0.3
+    outline_reach_px: int = 4
 
     def __post_init__(self) -> None:
         check_number("graph.nodes", self.nodes, integer=True, at_least=MIN_POINTS)
@@ -143,10 +145,11 @@ class GraphConfig:
         check_number("graph.damping", self.damping, above=0)
         check_number("graph.tolerance", self.tolerance, at_least=0)
         check_number("graph.predict", self.predict, at_least=0, at_most=1)
-        check_number("graph.rim", self.rim, at_least=0)
-        if self.rim >= 1:
-            raise BadInput(f"graph.rim must be below 1 (a neighbourhood's centroid is never farther than its "
-                           f"mean distance, so no point would be a rim point), got {self.rim:g}")
+        check_number("graph.outline", self.outline, above=0)
+        if self.outline >= 1:
+            raise BadInput(f"graph.outline must be below 1 (a neighbourhood's centroid is never farther than its "
+                           f"mean distance, so no point would be on the outline), got {self.outline:g}")
+        check_number("graph.outline_reach_px", self.outline_reach_px, integer=True, at_least=0)
 
 
 def _transforms(rotations: np.ndarray, translations: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -284,11 +287,11 @@ def _summation(targets: np.ndarray, keep: np.ndarray, size: int) -> sp.csr_matri
     return out
 
 
-def _rim(points: np.ndarray, tree: cKDTree, ratio: float) -> np.ndarray:
-    """(N,) whether each of ``points`` (N, 3) lies on the rim of its cloud: the centroid of its
-    RIM_NEIGHBOURS nearest other points lies farther from it than ``ratio`` times their mean
+def _on_outline(points: np.ndarray, tree: cKDTree, ratio: float) -> np.ndarray:
+    """(N,) whether each of ``points`` (N, 3) lies on the outline of its cloud: the centroid of its
+    OUTLINE_NEIGHBOURS nearest other points lies farther from it than ``ratio`` times their mean
     distance (inside a surface the neighbours surround the point and their centroid is near it)."""
-    k = min(RIM_NEIGHBOURS, len(points) - 1)
+    k = min(OUTLINE_NEIGHBOURS, len(points) - 1)
     distance, idx = tree.query(points, k=k + 1)
     offset = np.linalg.norm(points[idx[:, 1:]].mean(axis=1) - points, axis=1)
     return offset > ratio * distance[:, 1:].mean(axis=1)
@@ -329,7 +332,7 @@ class GraphTracker:
         self.cfg = cfg or GraphConfig()
         self._graph: DeformationGraph | None = None
         self._reference: np.ndarray | None = None
-        self._outline: np.ndarray | None = None  # (M,) the reference points on its own rim (cfg.rim > 0)
+        self._outline = np.zeros(0, dtype=bool)  # (M,) the reference points on its own outline
 
     def _need(self) -> DeformationGraph:
         if self._graph is None:
@@ -428,7 +431,7 @@ class GraphTracker:
         self._columns, self._edge_columns = columns, edge_columns
         self._band_columns, self._band_edge_columns = self._renumber[columns], self._renumber[edge_columns]
         self._graph, self._reference = graph, ref
-        self._outline = None if self.cfg.rim == 0 else _rim(ref, cKDTree(ref), self.cfg.rim)
+        self._outline = _on_outline(ref, cKDTree(ref), self.cfg.outline)
         self._idx, self._weights, self._anchor, self._local = idx, w, anchor, ref[:, None, :] - anchor
 
     def warp(self, points: np.ndarray) -> np.ndarray:
@@ -436,10 +439,14 @@ class GraphTracker:
         graph = self._need()
         return graph.warp(points, self._rotations, self._translations)
 
-    def fit(self, live: np.ndarray, live_normals: np.ndarray, tree: cKDTree | None = None) -> GraphFit:
+    def fit(self, live: np.ndarray, live_normals: np.ndarray, tree: cKDTree | None = None,
+            view: DepthView | None = None) -> GraphFit:
         """Register the reference onto ``live`` (N, 3) with unit normals ``live_normals`` (N, 3):
         Gauss-Newton on eq. (7) (plus the point-to-point term) from the last fit's transforms;
-        ``tree``: a cKDTree of ``live`` the caller built (and queries too), else one is built.
+        ``tree``: a cKDTree of ``live`` the caller built (and queries too), else one is built;
+        ``view``: the live camera's depth image of ``live``; a warped reference point it does not
+        show (:meth:`DepthView.shows`: an empty pixel, or hidden behind the seen surface by more
+        than ``max_distance``) is unseen, whatever its nearest live point.
         BadInput on bad clouds, TrackLost when fewer than 10% of the reference points find a
         correspondence; the previous state then stands."""
         self._need()
@@ -453,15 +460,17 @@ class GraphTracker:
             raise BadInput("graph tracker: live normals contain zero vectors")
         if tree is not None and tree.n != len(live):
             raise BadInput(f"graph tracker: the tree holds {tree.n} points, the live cloud {len(live)}")
-        return self._fit(live, normals / length[:, None], cKDTree(live) if tree is None else tree)
+        if view is not None and not isinstance(view, DepthView):
+            raise BadInput(f"graph tracker: view must be a DepthView, got {type(view).__name__}")
+        return self._fit(live, normals / length[:, None], cKDTree(live) if tree is None else tree, view)
 
     @one_blas_thread
-    def _fit(self, live: np.ndarray, normals: np.ndarray, tree: cKDTree) -> GraphFit:
+    def _fit(self, live: np.ndarray, normals: np.ndarray, tree: cKDTree, view: DepthView | None) -> GraphFit:
         c = self.cfg
         M = len(self._reference)
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
         R, t = self._predicted()
-        live_rim = _rim(live, tree, c.rim) if c.rim > 0 and self._outline is not None else None
+        wide = None if view is None else view.widened(c.outline_reach_px)  # what the outline may pair within
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
@@ -471,8 +480,10 @@ class GraphTracker:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
             found = np.where(visible, nearest, 0)
-            if live_rim is not None:  # an inner reference point paired with a rim of the live cloud only
-                visible &= ~(live_rim[found] & ~self._outline)
+            if view is not None and wide is not None:
+                shown = view.shows(warped, c.max_distance)
+                shown[self._outline] = wide.shows(warped[self._outline], c.max_distance)
+                visible &= shown
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
             target = np.where(visible[:, None], live[found], warped)
             final = done == c.iterations or step < c.tolerance

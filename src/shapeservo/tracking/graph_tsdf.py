@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import estimate_normals, voxel_downsample
 from shapeservo.errors import BadInput
-from shapeservo.tracking.fusion import TSDFConfig, TSDFVolume, look_at_camera, zbuffer
+from shapeservo.tracking.fusion import DepthView, TSDFConfig, TSDFVolume
 from shapeservo.tracking.graph import GraphConfig, GraphTracker
 from shapeservo.types import PointCloud, check_number
 
@@ -82,9 +82,14 @@ class GraphTSDFConfig:
     rebase_every: the fused surface's new parts join the reference every that many clouds (a
     rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
     farther than this from every live point; band m: fusion updates the voxels within this of the
-    surface (the surface grows by up to that much a frame); graph, tsdf: the tracking and fusion
-    settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the
-    volume 5 cm beyond the first cloud)."""
+    surface (the surface grows by up to that much a frame); projective (off by default): the
+    graph's fit is given the virtual camera's depth image of the live cloud, and a reference point
+    it does not show is unseen (``GraphConfig.outline``). Nearest neighbours alone slide a still
+    cloth toward the box sweeping beside it (44 mm in 6 s, benchmarks/still_drift.py; projective:
+    3.7 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
+    nearer (mask seed 0: 5.8 against 9.1 mm on the occluded part); graph, tsdf: the tracking and fusion settings (``_graph``:
+    correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the volume 5 cm
+    beyond the first cloud)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -94,6 +99,7 @@ class GraphTSDFConfig:
     rebase_every: int = 5
     gap: float = 0.006
     band: float = 0.02
+    projective: bool = False
     graph: GraphConfig = field(default_factory=_graph)
     tsdf: TSDFConfig = field(default_factory=_tsdf)
 
@@ -137,14 +143,16 @@ class GraphTSDFTracker:
             raise BadInput(f"graph-tsdf tracker: {len(cloud)} points, need at least {MIN_SURFACE}")
         return cloud.points, cloud.viewpoint
 
-    def _integrate(self, points: np.ndarray, viewpoint: np.ndarray, warped: np.ndarray | None = None,
+    def _view(self, points: np.ndarray, viewpoint: np.ndarray) -> DepthView:
+        """The virtual camera's depth image of ``points`` (N, 3) seen from ``viewpoint``."""
+        return DepthView.of(points, viewpoint, self.cfg.pixel_m, self.cfg.splat_px)
+
+    def _integrate(self, view: DepthView, warped: np.ndarray | None = None,
                    voxels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse ``points`` seen from ``viewpoint`` into ``voxels`` (all when None) through their
-        ``warped`` centres (None: identity); the new canonical surface (P, 3) and its normals (P, 3)."""
+        """Fuse the depth image ``view`` into ``voxels`` (all when None) through their ``warped``
+        centres (None: identity); the new canonical surface (P, 3) and its normals (P, 3)."""
         assert self._volume is not None
-        intrinsics, pose = look_at_camera(viewpoint, points.mean(axis=0), points, self.cfg.pixel_m)
-        depth = zbuffer(points, intrinsics, pose, self.cfg.splat_px)
-        self._volume.integrate(depth, intrinsics, pose, warped, voxels=voxels)
+        self._volume.integrate(view.depth, view.intrinsics, view.T_world_cam, warped, voxels=voxels)
         surface, normals = self._volume.surface()
         if len(surface) < MIN_SURFACE:
             raise BadInput(f"graph-tsdf tracker: the fused surface has {len(surface)} vertices, need {MIN_SURFACE}")
@@ -199,7 +207,7 @@ class GraphTSDFTracker:
             self._pending = None
         self._volume = TSDFVolume.around(points, self.cfg.tsdf)
         try:
-            surface, normals = self._integrate(points, viewpoint, None)
+            surface, normals = self._integrate(self._view(points, viewpoint))
         except BadInput:
             self._volume = None
             raise
@@ -220,16 +228,16 @@ class GraphTSDFTracker:
         reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
         return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
 
-    def _fuse(self, points: np.ndarray, viewpoint: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+    def _fuse(self, view: DepthView, rotations: np.ndarray, translations: np.ndarray,
               rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
-        """Fusion of one tracked cloud (steps 2-3): its points (N, 3) integrated through the node
-        transforms, the surface extracted, and (``rebase``) the grown reference, or None."""
+        """Fusion of one tracked cloud (steps 2-3): its depth image ``view`` integrated through the
+        node transforms, the surface extracted, and (``rebase``) the grown reference, or None."""
         assert self._volume is not None and self._skin is not None
         voxels = self._band()
         idx, weights = self._skin
         warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
                                         skin=(idx[voxels], weights[voxels]))
-        self.surface, normals = self._integrate(points, viewpoint, warped, voxels)
+        self.surface, normals = self._integrate(view, warped, voxels)
         return self._grown(self.surface, normals) if rebase else None
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
@@ -242,13 +250,14 @@ class GraphTSDFTracker:
         c = self.cfg
         normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
         tree = cKDTree(points)
-        fit = self._graph.fit(points, normals, tree)  # while the last cloud is fused
+        view = self._view(points, viewpoint)
+        fit = self._graph.fit(points, normals, tree, view if c.projective else None)  # while the last cloud is fused
         self.flush()
         self._clouds += 1
         rebase = self._clouds % c.rebase_every == 0
         if self._worker is None:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="graph-tsdf fusion")
-        self._pending = self._worker.submit(self._fuse, points, viewpoint, fit.rotations, fit.translations, rebase)
+        self._pending = self._worker.submit(self._fuse, view, fit.rotations, fit.translations, rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
         unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
