@@ -27,6 +27,7 @@ class RecordingTracker:
 
     def __init__(self, lost=lambda i: False, bad=lambda i: False):
         self.resets, self.calls, self.lost, self.bad = [], [], lost, bad
+        self.received = {}  # id of each answer -> (the answer, the mean x of the cloud it answered)
 
     def reset(self, cloud):
         self.resets.append((len(self.calls), cloud.stamp))
@@ -34,22 +35,27 @@ class RecordingTracker:
     def __call__(self, cloud):
         i = len(self.calls)
         self.calls.append(cloud.stamp)
+        answer = PointCloud(cloud.points + [MARK, 0.0, 0.0], frame=cloud.frame, stamp=cloud.stamp)
+        self.received[id(answer)] = (answer, float(cloud.points[:, 0].mean()))
         if self.lost(i):
             raise TrackLost("recording tracker: lost track")
         if self.bad(i):
             raise BadInput("recording tracker: a bad cloud")
-        return PointCloud(cloud.points + [MARK, 0.0, 0.0], frame=cloud.frame, stamp=cloud.stamp)
+        return answer
 
 
 class CloudCheckingFeature(VertexFeature):
-    """The vertex oracle, which also records the mean x of every cloud it is handed."""
+    """The vertex oracle, which also records, for every cloud it is handed, its mean x less that of
+    the cloud ``tracker`` answered with it."""
 
-    def __init__(self):
+    def __init__(self, tracker):
         super().__init__()
-        self.cloud_x = []
+        self.tracker, self.offsets = tracker, []
 
     def __call__(self, percept):
-        self.cloud_x.append(float(percept.cloud.points[:, 0].mean()))
+        answer, received_x = self.tracker.received[id(percept.cloud)]
+        assert answer is percept.cloud
+        self.offsets.append(float(percept.cloud.points[:, 0].mean()) - received_x)
         return super().__call__(percept)
 
 
@@ -75,12 +81,41 @@ def test_the_goal_is_a_sequence_of_its_own_then_the_episode_starts_a_new_one():
     assert len(live) >= EXPLORE + 1 + len(log.t) - 1 and np.all(np.diff(live) > 0)
 
 
+def servo_start_call():
+    """The index of the tracker's call on the servo's first cloud (the goal's call is 0)."""
+    tracker = RecordingTracker()
+    log, _ = run(tracker)
+    return len(tracker.calls) - len(log.t)
+
+
+def test_the_tracker_follows_every_tick_from_the_exploration_on():
+    tracker = RecordingTracker()
+    log, _ = run(tracker)
+    assert log.failure_reason is None
+    # the exploration's moves and holds are tracked too, each instant once: the tracker never meets
+    # the object an exploration offset away
+    np.testing.assert_allclose(np.diff(tracker.calls[1:]), 0.1, atol=1e-9)
+    assert not any("followed between readings" in text for _, text in log.events)
+    # the feature still reads only the exploration's settled samples and the servo's ticks
+    feature = VertexFeature()
+    untracked, _ = run(None, feature=feature)
+    assert len(log.t) == len(untracked.t)
+
+
+def test_the_exploration_counts_the_frames_the_tracker_missed():
+    # calls 2 and 3 follow the first offset (a move of more than one tick, then a hold of one)
+    tracker = RecordingTracker(bad=lambda i: i in (2, 3))
+    log, _ = run(tracker)
+    assert any("2 frames followed between readings were bad" in text for _, text in log.events)
+    assert log.failure_reason is None
+
+
 def test_the_feature_reads_the_trackers_cloud_and_the_tracker_is_timed():
-    feature = CloudCheckingFeature()
-    log, _ = run(RecordingTracker(), feature=feature)
-    untracked = CloudCheckingFeature()
-    run(None, feature=untracked)
-    np.testing.assert_allclose(np.array(feature.cloud_x) - np.array(untracked.cloud_x), MARK, atol=1e-9)
+    tracker = RecordingTracker()
+    feature = CloudCheckingFeature(tracker)
+    log, _ = run(tracker, feature=feature)
+    assert len(feature.offsets) >= EXPLORE + 1 + len(log.t)  # the exploration's samples and every servo tick
+    np.testing.assert_allclose(feature.offsets, MARK, atol=1e-9)
     assert "tracker" in log.latency_ms and np.all(np.isfinite(log.latency_ms["tracker"]))
     table = latency_table(dict(log.latency_ms))
     per_tick = sum(log.latency_ms[k] for k in ("perception", "tracker", "feature", "model", "control"))
@@ -89,7 +124,7 @@ def test_the_feature_reads_the_trackers_cloud_and_the_tracker_is_timed():
 
 
 def test_a_lost_track_gives_zero_commands_and_an_event_never_a_jump():
-    start = 2 + EXPLORE + 10  # the goal's call, the exploration's, the servo start's, then 9 servo ticks
+    start = servo_start_call() + 9  # 9 servo ticks in
     tracker = RecordingTracker(lost=lambda i: start <= i < start + 5)
     log, plant = run(tracker)
     lost = np.isnan(log.s).any(axis=1)
@@ -106,9 +141,11 @@ def test_a_lost_track_gives_zero_commands_and_an_event_never_a_jump():
 
 
 def test_a_tracker_that_never_finds_the_object_ends_the_episode_as_bad_frames():
-    tracker = RecordingTracker(lost=lambda i: i > 1 + EXPLORE + 1)
+    start = servo_start_call()
+    tracker = RecordingTracker(lost=lambda i: i >= start)  # from the servo's first cloud on
     log, plant = run(tracker, max_bad_frames=4)
-    assert log.failure_reason == "bad_frames"
+    assert log.failure_reason == "bad_frames" and len(log.t) == 0
+    assert any("servo start" in text for _, text in log.events)
     assert plant.stops >= 1
 
 
@@ -144,7 +181,7 @@ def test_a_bench_plan_runs_the_same_method_with_and_without_a_tracker():
 
 
 def test_a_bad_cloud_is_a_bad_frame_but_keeps_the_tracker_going():
-    start = 2 + EXPLORE + 10
+    start = servo_start_call() + 9
     tracker = RecordingTracker(bad=lambda i: start <= i < start + 3)
     log, _ = run(tracker)
     assert np.isnan(log.s).any(axis=1).sum() == 3

@@ -127,6 +127,16 @@ def _session_with(path: Path, rec: Path, change) -> None:
     read_session(path)
 
 
+def test_a_tracked_session_holds_the_frames_the_tracker_followed_and_replays_exactly(tmp_path):
+    run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo", tracker="cpd"), 5, SETTINGS)
+    run_one(run, tmp_path / "out", record=tmp_path / "rec")
+    roles = [f.role for f in read_session(tmp_path / "rec" / SESSION).frames]
+    assert roles.count("explore") == EXPLORE + 1 and roles.count("follow") > EXPLORE
+    assert "follow" not in roles[roles.index("servo start"):]
+    result = replay(tmp_path / "rec" / SESSION)  # the followed frames tracked again: the same features
+    assert len(result.s) > 20 and max_abs_difference(result, tmp_path / "rec" / "trajectory.npz") == 0.0
+
+
 def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path):
     """A frozen camera (the loop's frame gate refuses its repeats) recorded and replayed alike."""
     run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo"), 3,

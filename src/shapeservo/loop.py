@@ -14,6 +14,7 @@ the stage and the message, with the traceback kept in the events.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -59,6 +60,7 @@ from shapeservo.types import (
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")  # timed on every tick
 SERVO_START = "servo start"  # the phase (and a recorded frame's role) of the servo's first reading
+FOLLOW = "follow"  # a recorded frame's role: one the tracker followed between the exploration's readings
 TRACKER_STAGE = "tracker"  # timed too when the episode has a tracker
 MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # a control tick between 0.1 ms and 10 s
 EXPLORE_STREAM = 1  # the exploration's random stream: SeedSequence(seed, spawn_key=(1,)), apart from the others
@@ -142,10 +144,11 @@ class FaultHooks(Protocol):
 
 
 def call_stage(stage: str, fn: Callable[..., R], *args: Any, tolerate: tuple[type[BaseException], ...] = ()) -> R:
-    """``fn(*args)``; any exception but the ``tolerate``d ones comes out as StageFailed(stage, exc)."""
+    """``fn(*args)``; any exception but the ``tolerate``d ones comes out as StageFailed(stage, exc)
+    (a StageFailed from a stage that ``fn`` called, as it came: it names that stage)."""
     try:
         return fn(*args)
-    except tolerate:
+    except (StageFailed, *tolerate):
         raise
     except Exception as exc:
         raise StageFailed(stage, exc) from exc
@@ -461,6 +464,7 @@ class Episode:
     t0: float = 0.0  # robot clock at the episode's start, then at the servo's start
     last_stamp: float = float("nan")  # the robot clock at the last state read
     last_target: np.ndarray | None = None  # the robot's q_target at this tick (a hand's force setpoints)
+    captured_at: float = -math.inf  # the robot clock at the last capture
 
     @property
     def dt(self) -> float:
@@ -494,6 +498,7 @@ class Episode:
         """One feature reading s (m,) from a fresh frame (BadInput on a bad or stale one) and that
         frame's stamp (robot clock, s); ``state``: the robot's, when the caller has just read it."""
         state = self.state() if state is None else state
+        self.captured_at = state.stamp
         s, percept = observe(self.task, self.perception, self.feature, self.timer, self.gate, state.stamp,
                              self.tracker, self.seen(role, state.q, state.stamp))
         return s, percept.frame.stamp
@@ -513,15 +518,43 @@ class Episode:
     def read_settled(self, phase: str) -> tuple[np.ndarray, float]:
         return self.settled(phase, lambda: self.read(role=phase))
 
+    def following(self) -> tuple[Callable[[], None] | None, list[int]]:
+        """With a tracker, ``each`` for the exploration's motions: every tick's frame (role
+        FOLLOW) is tracked and dropped, so the tracker follows the object through each offset
+        instead of meeting it an offset (up to two amplitudes per axis) away. A tick at the robot
+        clock of the last capture (a reading just taken) and a frame the gate finds stale are
+        skipped; frames that are bad or lose track are counted in the list's one entry. (None,
+        [0]) without a tracker. On a real robot each exploration tick then carries a capture and
+        the tracker, as a servo tick does."""
+        missed = [0]
+        if self.tracker is None:
+            return None, missed
+
+        def follow() -> None:
+            state = self.state()
+            if state.stamp <= self.captured_at:
+                return
+            self.captured_at = state.stamp
+            try:
+                perceive(self.task, self.perception, {}, self.gate, state.stamp, self.tracker,
+                         self.seen(FOLLOW, state.q, state.stamp))
+            except StaleFrame:
+                return
+            except BadInput:
+                missed[0] += 1
+        return follow, missed
+
     def explore(self, rng: np.random.Generator) -> tuple[list[Percept], list[np.ndarray]]:
         """Settled random offsets around the current q: the percept and q (n,) at the start and
-        after each offset, then back to the start. Features are read after the feature's fit."""
+        after each offset, then back to the start (a tracker follows every tick in between,
+        ``following``). Features are read after the feature's fit."""
         cfg, robot = self.cfg, self.robot
         q0 = self.state().q
+        follow, missed = self.following()
 
         def perceived(q: np.ndarray) -> Callable[[], Percept]:
             def capture() -> Percept:
-                now = self.state().stamp
+                now = self.captured_at = self.state().stamp
                 return perceive(self.task, self.perception, self.timer, self.gate, now, self.tracker,
                                 self.seen("explore", q, now))
             return capture
@@ -529,14 +562,19 @@ class Episode:
         qs, percepts = [q0], [self.settled("explore", perceived(q0))]
         for _ in range(cfg.explore_samples):
             target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
-            call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "target")
-            call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt)
+            call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "target",
+                       follow)
+            call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt, follow)
             state = self.state()
             check_state(state)
             qs.append(state.q)
             percepts.append(self.settled("explore", perceived(state.q)))
-        call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt)
-        call_stage("robot", hold, robot, cfg.return_settle_s, self.dt)
+        call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "measured",
+                   follow)
+        call_stage("robot", hold, robot, cfg.return_settle_s, self.dt, follow)
+        if missed[0]:
+            self.events.append((self.clock(), f"exploration: {missed[0]} frames followed between readings were bad "
+                                              "or lost track"))
         return percepts, qs
 
     def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,

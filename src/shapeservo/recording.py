@@ -7,7 +7,8 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
   (rgb8), labels (32SC1, simulated frames), CameraInfo and camera pose;
 - ``/shapeservo/goal/camera/...``: the goal's frame, the same way (a goal given as a feature has none);
 - ``/shapeservo/frames`` (std_msgs/String, JSON): one entry per capture, in order: its stamp,
-  its role in the loop ("explore", "servo start", "servo"), the robot coordinate q the loop
+  its role in the loop ("explore"; "follow", a frame a tracker followed between the exploration's
+  readings; "servo start", "servo"), the robot coordinate q the loop
   paired it with, the robot's clock when the loop asked for it (a servo frame's is its tick's),
   its stamp and camera pose exactly (the bag's stamps are nanoseconds, its poses quaternions),
   ``refused``: why the loop's frame gate refused it (null: accepted), and ``repeat`` when the
@@ -55,7 +56,7 @@ COMMAND_TOPIC = "/shapeservo/command"
 GOAL_PREFIX = "/shapeservo/goal"
 SESSION = "session"  # the bag's folder in a --record folder
 FORMAT = 1  # the layout above; read_session refuses another
-ROLES = ("explore", "servo start", "servo")
+ROLES = ("explore", "follow", "servo start", "servo")
 
 
 class SessionRecorder:

@@ -2,7 +2,8 @@
 
 The frames go through the stages in the order the loop captured them, each to the use the loop
 made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own),
-then the exploration's frames, on which a learned feature fits and from which the model fits, then
+then the exploration's frames, on which a learned feature fits and from which the model fits (the
+frames a tracker followed between them go through perception and the tracker alone), then
 the servo's start and its ticks; a frame the loop's frame gate refused is a bad frame here too. So
 a session replayed with the stages it ran with reads the live run's features exactly; other
 stages read what they would have seen on the same frames. The model learns online from the
@@ -26,6 +27,7 @@ from tqdm import tqdm
 from shapeservo.builder import Method, ResolvedRun, build, recorded
 from shapeservo.errors import BadInput, CorruptFile, NotFitted, SingularJacobian
 from shapeservo.loop import (
+    FOLLOW,
     SERVO_START,
     TRACKER_STAGE,
     TrackerStage,
@@ -133,6 +135,13 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading
     s_goal: np.ndarray | None = None
     for entry, frame in tqdm(_frames(session), desc="replay", unit="frame", disable=not progress):
+        if entry.role == FOLLOW:  # tracked and dropped, as the loop does (a refused one: never perceived)
+            if entry.refused is None:
+                try:
+                    stages.percept(frame)
+                except BadInput:
+                    pass
+            continue
         if entry.role != "explore" and s_goal is None:
             s_goal = _fit(stages, goal, explore, events, session.goal.get("s"))
         if entry.refused is not None:  # the live loop's frame gate refused it: a bad frame, never perceived
