@@ -12,7 +12,7 @@ centroid offset from the clean frame's (``centroid_mm``, the largest over the ru
 what a whole-cloud feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset is
 beside it; ``lost_frames`` counts the clouds on which the tracker lost track. Both ways of pairing
 are run: ``nearest`` (nearest neighbours alone, the tracker's default) and ``projective``
-(``graph-tsdf.projective=true``: the fit is given the cloud's depth image and a reference point it
+(``--set tracker.projective=true`` in a run: the fit is given the cloud's depth image and a reference point it
 does not show is unseen). Results as JSON (stdout or ``--out``). Ground truth is not read.
 """
 

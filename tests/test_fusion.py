@@ -316,10 +316,16 @@ def test_a_depth_view_shows_what_lies_on_its_seen_pixels_and_not_behind_them():
     probes = np.array([[-0.05, 0.02, 0.0], [0.05, 0.02, 0.0], [-0.05, 0.02, -0.03], [-0.05, 0.02, -0.01],
                        [-0.05, 0.02, 0.03], [-0.05, 0.02, 0.7]])
     np.testing.assert_array_equal(view.shows(probes, behind=0.02), [True, False, False, True, True, False])
-    # widened by 3 pixels (12 mm at the plane), the seen region reaches 1 cm over the cut, not 2 cm
-    wide = view.widened(3)
-    np.testing.assert_array_equal(wide.shows(np.array([[0.01, 0.0, 0.0], [0.02, 0.0, 0.0]]), 0.02), [True, False])
+    # widened by 3 pixels (12 mm at the plane, beyond the 1-pixel splat), the seen region reaches
+    # 1 cm over the cut, not 2 cm; by 10 pixels (the image padded to hold them) 3.5 cm, not 6 cm
+    over = np.array([[0.01, 0.0, 0.0], [0.02, 0.0, 0.0], [0.035, 0.0, 0.0], [0.06, 0.0, 0.0]])
+    np.testing.assert_array_equal(view.widened(3).shows(over, 0.02), [True, False, False, False])
+    np.testing.assert_array_equal(view.widened(10).shows(over, 0.02), [True, True, True, False])
     assert view.widened(0) is view
+    # no return where the depth is not a positive number
+    holes = view.depth.copy()
+    holes[holes > 0] = np.nan
+    assert not DepthView(holes, view.intrinsics, view.T_world_cam).shows(probes, 0.02).any()
     with pytest.raises(BadInput, match="depth"):
         DepthView(np.zeros((3, 3)), view.intrinsics, view.T_world_cam)
     with pytest.raises(BadInput, match="pixels"):

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, TrackLost
 from shapeservo.tracking.fusion import DepthView
 from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphFit, GraphTracker, _moved, _on_outline
 
@@ -222,13 +222,19 @@ def test_the_cameras_view_keeps_a_still_sheet_still_beside_a_hidden_band():
                                                                                   drift["view"].max())
 
 
-def test_a_view_must_be_a_depth_view():
+def test_a_view_must_be_a_depth_view_and_one_that_shows_nothing_loses_track():
     x, y = grid(10)
     points, normals = flat(x, y)
     tracker = GraphTracker()
     tracker.reset(points)
     with pytest.raises(BadInput, match="DepthView"):
         tracker.fit(points, normals, view=np.zeros((4, 4)))
+    # the camera sees a surface 20 cm in front of the sheet: every reference point is hidden behind it
+    front = DepthView.of(points + [0.0, 0.0, 0.2], np.array([0.0, 0.0, 0.5]), 0.004)
+    before = tracker.state
+    with pytest.raises(TrackLost, match="the view shows none"):
+        tracker.fit(points, normals, view=front)
+    np.testing.assert_array_equal(tracker.state[1], before[1])
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -411,7 +411,11 @@ class DepthView:
     def __post_init__(self) -> None:
         intr = _check_intrinsics("DepthView intrinsics", self.intrinsics)
         object.__setattr__(self, "T_world_cam", _rigid("DepthView T_world_cam", self.T_world_cam))
-        object.__setattr__(self, "depth", as_array("DepthView depth", self.depth, (intr.height, intr.width)))
+        depth = as_array("DepthView depth", self.depth, (intr.height, intr.width))
+        # no return where the depth is not a positive number (NaN, inf, 0), as integrate reads it
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
+        depth.setflags(write=False)
+        object.__setattr__(self, "depth", depth)
 
     @classmethod
     def of(cls, points: np.ndarray, viewpoint: np.ndarray, pixel_m: float, radius_px: int = 1) -> DepthView:
@@ -421,19 +425,26 @@ class DepthView:
         return cls(zbuffer(points, intrinsics, pose, radius_px), intrinsics, pose)
 
     def widened(self, pixels: int) -> DepthView:
-        """The view with every pixel holding the largest depth within ``pixels`` of it (a grey
-        dilation over a (2 pixels + 1)^2 square): the seen region grown by that many pixels."""
+        """The view with its seen region grown by ``pixels``: the image padded by that many pixels
+        on every side (the camera's principal point moved with it), and each unseen pixel given the
+        largest depth within ``pixels`` of it (a grey dilation over a (2 pixels + 1)^2 square); a
+        seen pixel keeps its own depth."""
         check_number("DepthView.widened pixels", pixels, integer=True, at_least=0)
         if pixels == 0:
             return self
-        depth = ndimage.grey_dilation(np.nan_to_num(self.depth), size=2 * pixels + 1)
-        return DepthView(depth, self.intrinsics, self.T_world_cam)
+        p = int(pixels)
+        depth = np.pad(self.depth, p)
+        grown = ndimage.grey_dilation(depth, size=2 * p + 1)
+        intr = self.intrinsics
+        wider = CameraIntrinsics(intr.width + 2 * p, intr.height + 2 * p, intr.fx, intr.fy, intr.cx + p, intr.cy + p)
+        return DepthView(np.where(depth > 0, depth, grown), wider, self.T_world_cam)
 
     def shows(self, points: np.ndarray, behind: float) -> np.ndarray:
         """(P,) whether each of ``points`` (P, 3, world) lies where the image saw a surface that
         does not hide it: in front of the camera, on a pixel with depth (the nearest to its image),
         and at most ``behind`` m behind that depth. A point on an empty pixel (an occluder or
         nothing there) or farther behind the seen surface is not shown."""
+        check_number("DepthView.shows behind", behind, at_least=0)
         u, v, z = project(as_array("DepthView points", points, (None, 3), finite=True), self.intrinsics,
                           self.T_world_cam)
         h, w = self.depth.shape

@@ -39,7 +39,7 @@ neighbour correspondences, gated when the caller gives the live camera's depth i
 DynamicFusion's projective test (the paper follows DynamicFusion's projective correspondences):
 a point the image does not show is unseen. Without that image, a nearest neighbour pairs a hidden
 point within ``max_distance`` of where an occluder cuts the surface with that cut, and the
-point-to-point term then drags the sheet towards the seen side (GraphConfig.outline).
+point-to-point term then drags the sheet towards the seen side.
 
 Solving: J's sparsity is fixed by the skinning (each reference point's rows touch the 6k unknowns
 of its k nodes, an unseen point's rows are zero), so J^T J is the sum of per-point (6k, 6k) blocks
@@ -332,7 +332,7 @@ class GraphTracker:
         self.cfg = cfg or GraphConfig()
         self._graph: DeformationGraph | None = None
         self._reference: np.ndarray | None = None
-        self._outline = np.zeros(0, dtype=bool)  # (M,) the reference points on its own outline
+        self._outline: np.ndarray | None = None  # (M,) the reference points on its own outline
 
     def _need(self) -> DeformationGraph:
         if self._graph is None:
@@ -431,7 +431,7 @@ class GraphTracker:
         self._columns, self._edge_columns = columns, edge_columns
         self._band_columns, self._band_edge_columns = self._renumber[columns], self._renumber[edge_columns]
         self._graph, self._reference = graph, ref
-        self._outline = _on_outline(ref, cKDTree(ref), self.cfg.outline)
+        self._outline = None  # found by the first fit given a view
         self._idx, self._weights, self._anchor, self._local = idx, w, anchor, ref[:, None, :] - anchor
 
     def warp(self, points: np.ndarray) -> np.ndarray:
@@ -448,7 +448,8 @@ class GraphTracker:
         show (:meth:`DepthView.shows`: an empty pixel, or hidden behind the seen surface by more
         than ``max_distance``) is unseen, whatever its nearest live point.
         BadInput on bad clouds, TrackLost when fewer than 10% of the reference points find a
-        correspondence; the previous state then stands."""
+        correspondence (counted before the view's test), or when the view shows none of them; the
+        previous state then stands."""
         self._need()
         live = checked_points(live, "graph tracker: live", MIN_POINTS)
         normals = checked_points(live_normals, "graph tracker: live normals", 0)
@@ -471,6 +472,9 @@ class GraphTracker:
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
         R, t = self._predicted()
         wide = None if view is None else view.widened(c.outline_reach_px)  # what the outline may pair within
+        if view is not None and self._outline is None:
+            self._outline = _on_outline(self._reference, cKDTree(self._reference), c.outline)
+        outline = self._outline
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
@@ -480,10 +484,13 @@ class GraphTracker:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
             found = np.where(visible, nearest, 0)
-            if view is not None and wide is not None:
+            if view is not None and wide is not None and outline is not None:
                 shown = view.shows(warped, c.max_distance)
-                shown[self._outline] = wide.shows(warped[self._outline], c.max_distance)
+                shown[outline] = wide.shows(warped[outline], c.max_distance)
                 visible &= shown
+                if not visible.any():
+                    raise TrackLost(f"graph tracker: lost track, the view shows none of the {M} reference points "
+                                   "near a live point; the previous state stands")
             # an unseen point: correspondence at itself, so its residual is zero; its rows get zero weight
             target = np.where(visible[:, None], live[found], warped)
             final = done == c.iterations or step < c.tolerance

@@ -86,10 +86,10 @@ class GraphTSDFConfig:
     graph's fit is given the virtual camera's depth image of the live cloud, and a reference point
     it does not show is unseen (``GraphConfig.outline``). Nearest neighbours alone slide a still
     cloth toward the box sweeping beside it (44 mm in 6 s, benchmarks/still_drift.py; projective:
-    3.7 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
-    nearer (mask seed 0: 5.8 against 9.1 mm on the occluded part); graph, tsdf: the tracking and fusion settings (``_graph``:
-    correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the volume 5 cm
-    beyond the first cloud)."""
+    8.6 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
+    nearer (mask seed 0: 5.8 against 8.9 mm on the occluded part); graph, tsdf: the tracking and
+    fusion settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton
+    iterations; the volume 5 cm beyond the first cloud)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -228,16 +228,17 @@ class GraphTSDFTracker:
         reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
         return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
 
-    def _fuse(self, view: DepthView, rotations: np.ndarray, translations: np.ndarray,
-              rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
-        """Fusion of one tracked cloud (steps 2-3): its depth image ``view`` integrated through the
-        node transforms, the surface extracted, and (``rebase``) the grown reference, or None."""
+    def _fuse(self, points: np.ndarray, viewpoint: np.ndarray, view: DepthView | None, rotations: np.ndarray,
+              translations: np.ndarray, rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """Fusion of one tracked cloud (steps 2-3): its depth image (``view``, made here from its
+        points seen from ``viewpoint`` when None) integrated through the node transforms, the
+        surface extracted, and (``rebase``) the grown reference, or None."""
         assert self._volume is not None and self._skin is not None
         voxels = self._band()
         idx, weights = self._skin
         warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
                                         skin=(idx[voxels], weights[voxels]))
-        self.surface, normals = self._integrate(view, warped, voxels)
+        self.surface, normals = self._integrate(view or self._view(points, viewpoint), warped, voxels)
         return self._grown(self.surface, normals) if rebase else None
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
@@ -250,14 +251,15 @@ class GraphTSDFTracker:
         c = self.cfg
         normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
         tree = cKDTree(points)
-        view = self._view(points, viewpoint)
-        fit = self._graph.fit(points, normals, tree, view if c.projective else None)  # while the last cloud is fused
+        view = self._view(points, viewpoint) if c.projective else None
+        fit = self._graph.fit(points, normals, tree, view)  # while the last cloud is fused
         self.flush()
         self._clouds += 1
         rebase = self._clouds % c.rebase_every == 0
         if self._worker is None:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="graph-tsdf fusion")
-        self._pending = self._worker.submit(self._fuse, view, fit.rotations, fit.translations, rebase)
+        self._pending = self._worker.submit(self._fuse, points, viewpoint, view, fit.rotations, fit.translations,
+                                            rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
         unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
