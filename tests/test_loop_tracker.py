@@ -110,6 +110,24 @@ def test_the_exploration_counts_the_frames_the_tracker_missed():
     assert log.failure_reason is None
 
 
+def test_a_camera_that_breaks_while_the_tracker_follows_fails_the_episode_naming_the_camera():
+    task, plant = make_task()
+    capture = task.camera.capture
+
+    def breaking():
+        if task.camera.calls == 1:  # after the exploration's start, a followed tick (the move's or the hold's)
+            task.camera.calls += 1
+            raise RuntimeError("camera unplugged")
+        return capture()
+
+    task.camera.capture = breaking
+    cfg = LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1, return_settle_s=0.1)
+    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), VertexFeature(),
+                      BroydenJacobian(), GainServo(), cfg, tracker=RecordingTracker())
+    assert log.failure_reason.startswith("explore/camera: RuntimeError: camera unplugged"), log.failure_reason
+    assert plant.stops >= 1
+
+
 def test_the_feature_reads_the_trackers_cloud_and_the_tracker_is_timed():
     tracker = RecordingTracker()
     feature = CloudCheckingFeature(tracker)
