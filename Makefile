@@ -58,6 +58,8 @@ bench-occlusion: $(STAMP)
 		--out results/bench/occlusion-servo-clear
 	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker none,graph-tsdf --seeds 100-109 --workers 2 \
 		--out results/bench/occlusion-servo
+	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker graph-tsdf --seeds 100-109 --workers 2 \
+		--set tracker.projective=true --out results/bench/occlusion-servo-projective
 	$(BIN)/python benchmarks/still_drift.py --out results/bench/occlusion/still_drift.json
 
 # paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
