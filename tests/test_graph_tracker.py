@@ -222,6 +222,22 @@ def test_the_cameras_view_keeps_a_still_sheet_still_beside_a_hidden_band():
                                                                                   drift["view"].max())
 
 
+def test_the_outline_pairs_within_its_allowance_beyond_the_seen_pixels():
+    """The sheet's last two columns gone from the live cloud: the outline column 10 mm beyond the
+    live edge (beyond the 4 mm splat) lands on empty pixels. With no allowance it is unseen; with
+    4 pixels (16 mm) it pairs with the live edge, as a lagging outline must to be drawn back."""
+    x, y = grid()
+    points, normals = flat(x, y)
+    live = x < 0.09
+    view = DepthView.of(points[live], np.array([0.0, 0.0, 0.5]), 0.004)
+    outer = np.isclose(x, x.max())
+    for reach, seen in ((0, False), (4, True)):
+        tracker = GraphTracker(GraphConfig(max_distance=0.02, outline_reach_px=reach))
+        tracker.reset(points)
+        fit = tracker.fit(points[live], normals[live], view=view)
+        assert fit.visible[live].all() and np.all(fit.visible[outer] == seen), (reach, fit.visible[outer].mean())
+
+
 def test_a_view_must_be_a_depth_view_and_one_that_shows_nothing_loses_track():
     x, y = grid(10)
     points, normals = flat(x, y)
