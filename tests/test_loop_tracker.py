@@ -110,6 +110,13 @@ def test_the_exploration_counts_the_frames_the_tracker_missed():
     assert log.failure_reason is None
 
 
+def test_an_exploration_that_fails_still_counts_the_frames_the_tracker_missed():
+    tracker = RecordingTracker(bad=lambda i: i >= 2)  # every cloud after the exploration's first
+    log, _ = run(tracker, max_bad_frames=4)
+    assert log.failure_reason == "bad_frames"
+    assert any("frames followed between readings were bad" in text for _, text in log.events)
+
+
 def test_a_camera_that_breaks_while_the_tracker_follows_fails_the_episode_naming_the_camera():
     task, plant = make_task()
     capture = task.camera.capture

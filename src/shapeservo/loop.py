@@ -560,21 +560,23 @@ class Episode:
             return capture
 
         qs, percepts = [q0], [self.settled("explore", perceived(q0))]
-        for _ in range(cfg.explore_samples):
-            target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
-            call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "target",
+        try:
+            for _ in range(cfg.explore_samples):
+                target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
+                call_stage("robot", move_to, robot, target, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S,
+                           "target", follow)
+                call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt, follow)
+                state = self.state()
+                check_state(state)
+                qs.append(state.q)
+                percepts.append(self.settled("explore", perceived(state.q)))
+            call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "measured",
                        follow)
-            call_stage("robot", hold, robot, cfg.explore_settle_s, self.dt, follow)
-            state = self.state()
-            check_state(state)
-            qs.append(state.q)
-            percepts.append(self.settled("explore", perceived(state.q)))
-        call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "measured",
-                   follow)
-        call_stage("robot", hold, robot, cfg.return_settle_s, self.dt, follow)
-        if missed[0]:
-            self.events.append((self.clock(), f"exploration: {missed[0]} frames followed between readings were bad "
-                                              "or lost track"))
+            call_stage("robot", hold, robot, cfg.return_settle_s, self.dt, follow)
+        finally:  # also when the exploration fails: the misses may say why
+            if missed[0]:
+                self.events.append((self.clock(), f"exploration: {missed[0]} frames followed between readings were "
+                                                  "bad or lost track"))
         return percepts, qs
 
     def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,

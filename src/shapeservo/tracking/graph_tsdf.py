@@ -238,7 +238,8 @@ class GraphTSDFTracker:
         idx, weights = self._skin
         warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
                                         skin=(idx[voxels], weights[voxels]))
-        self.surface, normals = self._integrate(view or self._view(points, viewpoint), warped, voxels)
+        depth = view if view is not None else self._view(points, viewpoint)
+        self.surface, normals = self._integrate(depth, warped, voxels)
         return self._grown(self.surface, normals) if rebase else None
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
