@@ -61,6 +61,7 @@ neighbours, 0.4 ms of warping, 0.8 ms of Jacobian rows and 1.9 ms of normal equa
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -471,10 +472,7 @@ class GraphTracker:
         M = len(self._reference)
         needed = max(1, math.ceil(MIN_VISIBLE_SHARE * M))
         R, t = self._predicted()
-        wide = None if view is None else view.widened(c.outline_reach_px)  # what the outline may pair within
-        if view is not None and self._outline is None:
-            self._outline = _on_outline(self._reference, cKDTree(self._reference), c.outline)
-        outline = self._outline
+        shown = None if view is None else self._shown_by(view)
         done, step = 0, math.inf
         while True:
             warped, a = _moved(self._local, self._anchor, self._weights, self._idx, R, t)
@@ -484,10 +482,8 @@ class GraphTracker:
                 raise TrackLost(f"graph tracker: lost track, {int(visible.sum())} of {M} reference points have a "
                                f"live point within {c.max_distance} m (need {needed}); the previous state stands")
             found = np.where(visible, nearest, 0)
-            if view is not None and wide is not None and outline is not None:
-                shown = view.shows(warped, c.max_distance)
-                shown[outline] = wide.shows(warped[outline], c.max_distance)
-                visible &= shown
+            if shown is not None:
+                visible &= shown(warped)
                 if not visible.any():
                     raise TrackLost(f"graph tracker: lost track, the view shows none of the {M} reference points "
                                    "near a live point; the previous state stands")
@@ -510,6 +506,21 @@ class GraphTracker:
         for arr in (out.rotations, out.translations, out.warped, out.visible):
             arr.setflags(write=False)
         return out
+
+    def _shown_by(self, view: DepthView) -> Callable[[np.ndarray], np.ndarray]:
+        """The projective test of a fit given ``view``: warped reference points (M, 3) -> (M,)
+        whether the view shows each, the outline's points within ``outline_reach_px`` of its seen
+        pixels (the outline found on the first fit given a view since the reference was set)."""
+        c = self.cfg
+        if self._outline is None:
+            self._outline = _on_outline(self._reference, cKDTree(self._reference), c.outline)
+        outline, wide = self._outline, view.widened(c.outline_reach_px)
+
+        def shown(warped: np.ndarray) -> np.ndarray:
+            out = view.shows(warped, c.max_distance)
+            out[outline] = wide.shows(warped[outline], c.max_distance)
+            return out
+        return shown
 
     def _terms(self, visible: np.ndarray, diff: np.ndarray, n: np.ndarray, a: np.ndarray, R: np.ndarray,
                t: np.ndarray, jacobian: bool = True) -> _Terms:
