@@ -6,7 +6,7 @@ import pytest
 from shapeservo.builder import Method, resolve
 from shapeservo.config import apply_overrides, to_dict
 from shapeservo.errors import BadInput, ConfigError, DuplicateName, UnknownName
-from shapeservo.metrics import episode_metrics, settling_time, tail_mean
+from shapeservo.metrics import episode_metrics, latency_table, settling_time, tail_mean
 from shapeservo.registry import MODELS, Registry
 from shapeservo.tasks.rope_reshape import RopeReshapeConfig
 from shapeservo.types import CommandSpace, EpisodeLog, PointCloud
@@ -72,6 +72,18 @@ def test_episode_metrics_have_the_required_keys():
         assert key in m
     assert m["success"] and m["latency_ms"]["pipeline"]["p95"] == pytest.approx(4.0)
     assert m["sim_time_s"] == pytest.approx(3.0)
+
+
+def test_model_and_control_latency_is_summed_per_tick():
+    """The update + command figure adds the two stages tick by tick: a slow update (3 ms at tick 0)
+    and a slow command (2 ms at tick 1) never coincide, so the largest tick is 3.5 ms, not 5."""
+    n = 20
+    model, control = np.ones(n), np.full(n, 0.5)
+    model[0], control[1] = 3.0, 2.0
+    table = latency_table({"model": model, "control": control})
+    assert table["model+control"]["p50"] == pytest.approx(1.5)
+    assert table["model+control"]["p95"] == pytest.approx(3.0 + 0.05 * 0.5)  # between the two slow ticks
+    assert "pipeline" not in table  # perception and feature were not timed
 
 
 def test_rerun_recording_is_written(tmp_path):

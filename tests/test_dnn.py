@@ -36,7 +36,7 @@ def fitted(J, rng, cfg=None):
 
 
 def weights(model):
-    return torch.nn.utils.parameters_to_vector(model._nn.params).detach().clone()
+    return model._nn.w.clone()
 
 
 def inverse_error(model, ds, du):
@@ -95,6 +95,36 @@ def test_online_updates_reduce_the_error_on_a_nonlinear_plant(J, rng, activation
     assert after < 0.5 * before
 
 
+@pytest.mark.parametrize("activation", ["linear", "relu"])
+def test_written_out_steps_are_autograd_and_torch_rmsprop_bit_for_bit(rng, activation):
+    """The network's forward, backward and RMSProp update without autograd: eight steps on random
+    minibatches give exactly (torch.equal) the weights that torch.nn.Linear layers under the same
+    seed, mse_loss, backward() and torch.optim.RMSprop give, and the same outputs."""
+    from shapeservo.models.dnn import _Network
+
+    cfg = DnnConfig(activation=activation, seed=7)
+    net = _Network(cfg, M_FEAT, N_ROBOT, 1.0, np.ones(N_ROBOT))
+    torch.manual_seed(7)
+    sizes = (M_FEAT, *cfg.layers, N_ROBOT)
+    modules = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        modules.append(torch.nn.Linear(a, b))
+        if activation == "relu" and i < len(sizes) - 2:
+            modules.append(torch.nn.ReLU())
+    reference = torch.nn.Sequential(*modules)
+    optim = torch.optim.RMSprop(reference.parameters(), lr=cfg.lr)
+    for _ in range(8):
+        x = torch.from_numpy(rng.normal(size=(cfg.batch_size, M_FEAT)).astype(np.float32))
+        y = torch.from_numpy(rng.normal(size=(cfg.batch_size, N_ROBOT)).astype(np.float32))
+        optim.zero_grad()
+        torch.nn.functional.mse_loss(reference(x), y).backward()
+        optim.step()
+        net.step(x, y)
+        assert torch.equal(net.w, torch.nn.utils.parameters_to_vector(reference.parameters()).detach())
+    with torch.no_grad():
+        assert torch.equal(net.forward(x), reference(x))
+
+
 def test_relu_network_gives_finite_commands(J, rng):
     model = fitted(J, rng, DnnConfig(activation="relu", layers=(16,)))
     out = model.command(None, None, J @ motions(rng, 1)[0])
@@ -120,9 +150,10 @@ def test_divergent_update_raises_and_restores_the_weights(J, rng):
     model = fitted(J, rng, DnnConfig(fit_epochs=5))
     probe = J @ motions(rng, 1)[0]
     before_w, before_c, before_n = weights(model), model.command(None, None, probe), model._nn.count
+    before_rms = model._nn.square_avg.clone()
     with pytest.raises(BadInput, match="restored"):
         model.observe(None, None, np.full(M_FEAT, 1e30), np.full(N_ROBOT, 0.01))
-    assert torch.equal(weights(model), before_w)
+    assert torch.equal(weights(model), before_w) and torch.equal(model._nn.square_avg, before_rms)
     assert model._nn.count == before_n
     np.testing.assert_array_equal(model.command(None, None, probe), before_c)
     d = motions(rng, 1)[0]

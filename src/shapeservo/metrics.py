@@ -72,10 +72,13 @@ def tail_mean(t: np.ndarray, values: np.ndarray, window_s: float) -> float | Non
 
 
 def latency_table(latency_ms: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
-    """stage -> {p50, p95} in ms, plus "pipeline" = perception (+ tracker, when there is one) +
-    feature + model + control per tick."""
+    """stage -> {p50, p95} in ms, plus per tick "model+control" = the model's update + the
+    controller's command (which asks the model) and "pipeline" = perception (+ tracker, when there
+    is one) + feature + model + control."""
     table = {}
     stages = dict(latency_ms)
+    if "model" in stages and "control" in stages:
+        stages["model+control"] = np.asarray(stages["model"]) + np.asarray(stages["control"])
     if all(k in stages for k in PIPELINE_STAGES):
         stages["pipeline"] = sum(stages[k] for k in (*PIPELINE_STAGES, *OPTIONAL_PIPELINE_STAGES) if k in stages)
     for name, v in stages.items():

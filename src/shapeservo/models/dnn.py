@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from shapeservo.errors import BadInput, NotFitted
-from shapeservo.models.torch_online import OnlineNet, seeded
+from shapeservo.models.torch_online import seeded
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 ACTIVATIONS = ("linear", "relu")
@@ -61,20 +61,34 @@ class DnnConfig:
         check_number("dnn.seed", self.seed, integer=True, at_least=0, at_most=2**63 - 1)
 
 
-class _Network(OnlineNet):
-    """The network, its optimiser and the data scales of one fit; replaced whole by every fit."""
+class _Network:
+    """The network, its RMSProp state and the data scales of one fit; replaced whole by every fit.
+
+    The weights live in one flat float32 vector ``w`` (P,) (per layer W (out, in), then b (out,), in
+    ``parameters_to_vector``'s order), initialised as ``torch.nn.Linear`` does under ``seed``. A step's
+    forward, backward and update are written out as torch operations without autograd, the same
+    ones autograd and ``torch.optim.RMSprop`` (alpha 0.99, eps 1e-8) run, so the weights are theirs
+    bit for bit (tests/test_dnn.py) for a tenth of the dispatches: a control tick's update and
+    command stay inside the loop's budget also when rendering has flushed the caches."""
+
+    ALPHA, EPS = 0.99, 1e-8
 
     def __init__(self, cfg: DnnConfig, m: int, n: int, ds_scale: float, du_scale: np.ndarray) -> None:
         sizes = (m, *cfg.layers, n)
-        modules: list[torch.nn.Module] = []
         with seeded(cfg.seed):
-            for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-                modules.append(torch.nn.Linear(a, b))
-                if cfg.activation == "relu" and i < len(sizes) - 2:
-                    modules.append(torch.nn.ReLU())
-        self.net = torch.nn.Sequential(*modules)
-        self.params = list(self.net.parameters())
-        self.optim = torch.optim.RMSprop(self.params, lr=cfg.lr)
+            layers = [torch.nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
+        self.w = torch.cat([t.detach().reshape(-1) for layer in layers for t in (layer.weight, layer.bias)])
+        self.grad = torch.zeros_like(self.w)
+        self.square_avg = torch.zeros_like(self.w)  # RMSProp's running mean of grad^2
+        self.layers: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        start = 0
+        for a, b in zip(sizes[:-1], sizes[1:]):  # (W, b, dW, db) views of w and grad
+            views = [v[start:start + b * a].view(b, a) for v in (self.w, self.grad)]
+            biases = [v[start + b * a:start + b * a + b] for v in (self.w, self.grad)]
+            self.layers.append((views[0], biases[0], views[1], biases[1]))
+            start += b * a + b
+        self.relu = cfg.activation == "relu"
+        self.lr = cfg.lr
         self.m, self.n = m, n
         self.ds_scale = ds_scale
         self.du_scale = du_scale
@@ -102,13 +116,53 @@ class _Network(OnlineNet):
             self.head = (self.head + 1) % size
             self.count = min(self.count + 1, size)
 
+    def activations(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The inputs of every layer and the output, [x (B, m), ..., H(x) (B, n)]: z = x W^T + b,
+        ReLU on the hidden layers when ``relu``."""
+        out = [x]
+        for i, (weight, bias, _, _) in enumerate(self.layers):
+            z = torch.addmm(bias, out[-1], weight.t())
+            out.append(z.relu_() if self.relu and i < len(self.layers) - 1 else z)
+        return out
+
     def step(self, x: torch.Tensor, y: torch.Tensor) -> float:
-        """One RMSProp step on the MSE of H(x) against y; returns the loss before the step."""
-        self.optim.zero_grad(set_to_none=True)
-        loss = torch.nn.functional.mse_loss(self.net(x), y)
-        loss.backward()
-        self.optim.step()
-        return float(loss.detach())
+        """One RMSProp step on the MSE of H(x) against y; returns the loss before the step.
+
+        Backward of the mean of (H - y)^2 over its B n entries: g = 2 (H - y) / (B n) at the output,
+        then per layer from the last dW = g^T a, db = sum_rows g, g <- (g W) masked where ReLU cut.
+        RMSProp: v <- alpha v + (1 - alpha) grad^2, w <- w - lr grad / (sqrt(v) + eps)."""
+        acts = self.activations(x)
+        diff = acts[-1] - y
+        loss = float(diff.square().mean())
+        g = diff.mul_(2.0 / diff.numel())
+        for i in range(len(self.layers) - 1, -1, -1):
+            weight, _, d_weight, d_bias = self.layers[i]
+            torch.mm(g.t(), acts[i], out=d_weight)
+            torch.sum(g, 0, out=d_bias)
+            if i:
+                g = g.mm(weight)
+                if self.relu:
+                    g.masked_fill_(acts[i] <= 0, 0.0)
+        self.square_avg.mul_(self.ALPHA).addcmul_(self.grad, self.grad, value=1.0 - self.ALPHA)
+        self.w.addcdiv_(self.grad, self.square_avg.sqrt().add_(self.EPS), value=-self.lr)
+        return loss
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """H(x) (B, n) for x (B, m)."""
+        return self.activations(x)[-1]
+
+    def snapshot(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Copies of the weights and the RMSProp state, for ``restore``."""
+        return self.w.clone(), self.square_avg.clone()
+
+    def restore(self, saved: tuple[torch.Tensor, torch.Tensor]) -> None:
+        """Put back a ``snapshot``."""
+        self.w.copy_(saved[0])
+        self.square_avg.copy_(saved[1])
+
+    def finite(self) -> bool:
+        """Whether every weight is finite."""
+        return bool(torch.isfinite(self.w).all())
 
 
 class DnnInverseModel:
@@ -189,8 +243,7 @@ class DnnInverseModel:
         net = self._fitted()
         ds_wanted = as_array("ds_wanted", ds_wanted, (net.m,), finite=True)
         x, _ = net.scaled(ds_wanted[None], np.zeros((1, net.n)))
-        with torch.no_grad():
-            out = net.net(x)[0].numpy().astype(np.float64)
+        out = net.forward(x)[0].numpy().astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
             du = out * net.du_scale
         if not np.all(np.isfinite(du)):

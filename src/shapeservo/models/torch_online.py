@@ -1,5 +1,6 @@
-"""What the online-trained torch models (dnn, enn) share: seeded initial weights and the snapshot
-of weights and optimiser state that undoes an update which diverged."""
+"""What the online-trained torch models share: seeded initial weights (dnn, enn) and, for a network
+trained by a torch optimiser (enn; dnn writes its steps out and keeps its own), the snapshot of
+weights and optimiser state that undoes an update which diverged."""
 
 from __future__ import annotations
 
