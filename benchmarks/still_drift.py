@@ -32,11 +32,18 @@ from shapeservo.robots.safety import Safety
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
 
 
-def run(seconds: float, projective: bool, seed: int) -> dict[str, Any]:
+# the tracker's settings run: name -> GraphTSDFConfig fields
+VARIANTS: dict[str, dict[str, Any]] = {
+    "nearest": {},
+    "projective": {"projective": True},
+    "nearest, answer unthinned": {"answer_voxel": None},
+}
+
+
+def run(seconds: float, pairing: str, seed: int) -> dict[str, Any]:
     resolved = resolve("cloth-occluded-v0", Method(), seed, ("occluder.kind=body",))
     task, perception = build(resolved, "task"), build(resolved, "perception")
-    tracker = GraphTSDFTracker(GraphTSDFConfig(projective=projective))
-    pairing = "projective" if projective else "nearest"
+    tracker = GraphTSDFTracker(GraphTSDFConfig(**VARIANTS[pairing]))
     dt = 1.0 / resolved.configs["loop"].rate_hz
     moved, tracked, raw = [], [], []
     lost = 0  # frames whose fit lost track (the last state stands)
@@ -48,6 +55,7 @@ def run(seconds: float, projective: bool, seed: int) -> dict[str, Any]:
         clean = perception(task.camera.capture())
         tracker.reset(clean)
         centre = clean.points.mean(axis=0)
+        answered = tracker(clean).points.mean(axis=0)  # the clean frame processed as the loop does the goal's
         occluder.active = True
         for _ in tqdm(range(round(seconds / dt)), desc=pairing, unit="frame"):
             robot.apply(np.zeros(6), dt)
@@ -59,7 +67,7 @@ def run(seconds: float, projective: bool, seed: int) -> dict[str, Any]:
                 continue
             reference = tracker.graph_tracker.reference
             moved.append(np.linalg.norm(tracker.graph_tracker.warp(reference) - reference, axis=1))
-            tracked.append(completed.points.mean(axis=0) - centre)
+            tracked.append(completed.points.mean(axis=0) - answered)
             raw.append(cloud.points.mean(axis=0) - centre)
     finally:
         tracker.flush()
@@ -80,7 +88,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
-    results = [run(args.seconds, projective, args.seed) for projective in (False, True)]
+    results = [run(args.seconds, pairing, args.seed) for pairing in VARIANTS]
     text = json.dumps(results, indent=2)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

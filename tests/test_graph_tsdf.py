@@ -46,7 +46,8 @@ def distance_to(surface, points):
 
 def test_it_is_registered_and_its_config_checks_its_fields():
     assert isinstance(TRACKERS.factory("graph-tsdf")(), GraphTSDFTracker)
-    for bad in ({"pixel_m": 0.0}, {"splat_px": -1}, {"rebase_every": 0}, {"band": -0.01}, {"normal_neighbours": 2}):
+    for bad in ({"pixel_m": 0.0}, {"splat_px": -1}, {"rebase_every": 0}, {"band": -0.01}, {"normal_neighbours": 2},
+                {"answer_voxel": 0.0}):
         with pytest.raises(BadInput):
             GraphTSDFConfig(**bad)
 
@@ -121,6 +122,30 @@ def test_a_band_hidden_after_it_was_seen_is_completed_while_the_sheet_bends():
     assert hidden_error.mean() < 0.004, hidden_error.mean()
     assert distance_to(surface, out.points[~inside]).mean() < 0.0015
     assert distance_to(out.points, surface[band(surface)]).max() < 0.008  # the band is covered
+
+
+def test_the_answer_weighs_seen_and_filled_in_parts_alike():
+    """A still sheet, 30 % of it hidden (x in [0, 6] cm) from the second cloud on, every cloud 2048
+    points as the perception resamples, so the seen part's points lie 1.4 times denser than when
+    whole and 3.5 times denser than the filled-in reference (6 mm apart). Thinned to one point per
+    6 mm cell, the answer's centroid stays within 1.5 mm of the whole sheet's answer in x (measured
+    0.7 mm); as the points come, the hidden part holds 9 % of them instead of 30 % and the centroid
+    moves 6 mm toward the seen side."""
+    def hidden(p):
+        return np.abs(p[:, 0] - 0.03) < 0.03
+
+    shifts = {}
+    for voxel in (0.006, None):
+        tracker = GraphTSDFTracker(GraphTSDFConfig(answer_voxel=voxel))
+        whole = cloud(sheet(0.02, seed=0), 0.0)
+        tracker.reset(whole)
+        start = tracker(whole).points[:, 0].mean()
+        for k in range(1, 5):
+            points = sheet(0.02, n=4000, seed=k)
+            out = tracker(cloud(points[~hidden(points)][:2048], 0.1 * k))
+        shifts[voxel] = out.points[:, 0].mean() - start
+    assert abs(shifts[0.006]) < 0.0015, shifts
+    assert shifts[None] < -0.004, shifts
 
 
 def test_bad_clouds_are_typed_errors_and_a_lost_track_keeps_the_state():

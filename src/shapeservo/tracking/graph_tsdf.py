@@ -15,8 +15,14 @@ three steps:
    (the graph keeps its nodes and transforms; the reference's own points never move).
 
 The answer is the completed cloud: the live points (what the camera sees, as it sees it) and the
-reference as tracked onto this cloud where no live point lies within ``gap`` (the previously seen
-but now occluded parts).
+reference as tracked onto this cloud where the camera does not see it (the previously seen but
+now occluded parts: the cells of an ``answer_voxel`` grid that hold no live point), one point per
+cell. The perception
+resamples every frame to a fixed count, so the fewer pixels the object shows the denser its live
+points lie, while the filled-in reference keeps ``track_voxel``'s spacing: unthinned, a box hiding
+30 % of a cloth leaves that part a fifth of the points instead of 30 %, and a feature that counts
+points (fpfh-pca's histogram, its pose block's centroid) sees the cloth shifted toward its seen
+side. The goal's cloud, tracked as a sequence of its own, is thinned alike.
 
 Steps 2-3 of a cloud give the next cloud's tracking nothing but, every ``rebase_every`` clouds,
 the grown reference, so they run on a worker thread while the next cloud is tracked (the second
@@ -80,8 +86,7 @@ class GraphTSDFConfig:
     radius in pixels; normal_radius m, normal_neighbours: the live normals' neighbourhood (Open3D);
     track_voxel m: the reference is the surface thinned to one point per cell of this size;
     rebase_every: the fused surface's new parts join the reference every that many clouds (a
-    rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
-    farther than this from every live point; band m: fusion updates the voxels within this of the
+    rebase costs about as much as a fit); gap m: see answer_voxel; band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); projective (off by default): the
     graph's fit is given the virtual camera's depth image of the live cloud, and a reference point
     it does not show is unseen (``GraphConfig.outline``). Nearest neighbours alone slide a still
@@ -89,7 +94,10 @@ class GraphTSDFConfig:
     8.6 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
     nearer (mask seed 0: 5.8 against 8.9 mm on the occluded part); graph, tsdf: the tracking and
     fusion settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton
-    iterations; the volume 5 cm beyond the first cloud)."""
+    iterations; the volume 5 cm beyond the first cloud); answer_voxel m: the answer is one point
+    per occupied cell of this size, the centroid of its live points, else of its tracked reference
+    points (:func:`completed_on_grid`; ``gap`` is then unused); None: the live points as the
+    perception gives them and the reference's points farther than ``gap`` from all of them."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -100,15 +108,39 @@ class GraphTSDFConfig:
     gap: float = 0.006
     band: float = 0.02
     projective: bool = False
+    answer_voxel: float | None = 0.006
     graph: GraphConfig = field(default_factory=_graph)
     tsdf: TSDFConfig = field(default_factory=_tsdf)
 
     def __post_init__(self) -> None:
         for name in ("pixel_m", "normal_radius", "track_voxel", "gap", "band"):
             check_number(f"graph-tsdf.{name}", getattr(self, name), above=0)
+        if self.answer_voxel is not None:
+            check_number("graph-tsdf.answer_voxel", self.answer_voxel, above=0)
         check_number("graph-tsdf.splat_px", self.splat_px, integer=True, at_least=0)
         check_number("graph-tsdf.rebase_every", self.rebase_every, integer=True, at_least=1)
         check_number("graph-tsdf.normal_neighbours", self.normal_neighbours, integer=True, at_least=3)
+
+
+def completed_on_grid(live: np.ndarray, warped: np.ndarray, voxel: float) -> np.ndarray:
+    """The answer thinned: live (N, 3) and the warped reference (M, 3) on one grid of ``voxel`` m
+    cells -> (C, 3), one point per occupied cell: the centroid of its live points where it has any
+    (the camera sees that part), else of its reference points (what the camera does not see now).
+    The cells decide what is seen, so no strip along an occluder's edge is left to neither (a
+    distance test leaves one as wide as its distance). Written out in NumPy: Open3D's
+    voxel_down_sample averages whatever lies in a cell, and its grid starts at the cloud it is
+    given, which is what this choice decides."""
+    both = np.concatenate([live, warped])
+    cells = np.floor((both - both.min(axis=0)) / voxel).astype(np.int64)
+    span = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    keep = np.ones(len(both), dtype=bool)
+    keep[len(live):] = ~np.isin(keys[len(live):], keys[:len(live)])
+    occupied, cell = np.unique(keys[keep], return_inverse=True)
+    counts = np.bincount(cell, minlength=len(occupied))
+    kept = both[keep]
+    return np.stack([np.bincount(cell, weights=kept[:, a], minlength=len(occupied)) for a in range(3)],
+                    axis=1) / counts[:, None]
 
 
 class GraphTSDFTracker:
@@ -263,7 +295,10 @@ class GraphTSDFTracker:
                                             rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
-        unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
-        completed = np.concatenate([points, fit.warped[unseen]])
+        if c.answer_voxel is None:
+            unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
+            completed = np.concatenate([points, fit.warped[unseen]])
+        else:
+            completed = completed_on_grid(points, fit.warped, c.answer_voxel)
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
 
