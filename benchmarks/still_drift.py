@@ -8,12 +8,16 @@ cloth-occluded-v0 at its start, held still; the tracker starts on a clean frame 
 then the box (``occluder.kind=body``) hides 30 % of it, sweeping. Every correct answer is the start
 itself, so any motion of the tracked reference (``reference_moved_mm``: the warped reference
 points' distance from where they started, median and max) is drift, and the completed cloud's
-centroid offset from the clean frame's (``centroid_mm``, the largest over the run, per axis) is
-what a whole-cloud feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset is
-beside it; ``lost_frames`` counts the clouds on which the tracker lost track. Both ways of pairing
-are run: ``nearest`` (nearest neighbours alone, the tracker's default) and ``projective``
-(``--set tracker.projective=true`` in a run: the fit is given the cloud's depth image and a reference point it
-does not show is unseen). Results as JSON (stdout or ``--out``). Ground truth is not read.
+centroid offset from the answer to the clean frame (``centroid_mm``, the largest over the run, per
+axis; the clean frame goes through the tracker as the loop's goal does) is what a whole-cloud
+feature (fpfh-pca's pose block) sees of it; the raw cloud's centroid offset from the clean frame's
+is beside it; ``lost_frames`` counts the clouds on which the tracker lost track. The tracker runs
+in each of ``VARIANTS``: ``nearest`` (nearest neighbours alone, the tracker's default),
+``projective`` (``--set tracker.projective=true`` in a run: the fit is given the cloud's depth
+image and a reference point it does not show is unseen), and both with the answer unthinned
+(``tracker.answer_voxel=null``: the live points as the perception gives them, 2048 on the seen
+part, and the reference where no live point is within ``gap``). Results as JSON (stdout or
+``--out``). Ground truth is not read.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "nearest": {},
     "projective": {"projective": True},
     "nearest, answer unthinned": {"answer_voxel": None},
+    "projective, answer unthinned": {"projective": True, "answer_voxel": None},
 }
 
 

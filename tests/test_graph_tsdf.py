@@ -12,7 +12,7 @@ from shapeservo.errors import BadInput
 from shapeservo.registry import TRACKERS
 from shapeservo.tracking.fusion import DepthView
 from shapeservo.tracking.graph import GraphTracker
-from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
+from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker, completed_on_grid
 from shapeservo.types import PointCloud
 
 VIEWPOINT = np.array([0.0, -0.6, 0.8])
@@ -85,8 +85,9 @@ def test_a_still_scene_stays_put_on_the_surface():
     d = distance_to(truth(0.02), out.points)
     assert d.mean() < 0.001 and np.percentile(d, 95) < 0.003 and d.max() < 0.01  # the worst: splats past the edges
     assert out.viewpoint is not None and out.stamp == pytest.approx(0.6)
-    # the answer covers the sheet: every point of the truth has an answer within 8 mm (its spacing is 6 mm)
-    assert distance_to(out.points, truth(0.02)).max() < 0.008
+    # the answer covers the sheet: every point of the truth has an answer within 9 mm (one point per
+    # 6 mm cell, each its live points' centroid: a corner of the sheet lies 8.5 mm from its cell's)
+    assert distance_to(out.points, truth(0.02)).max() < 0.009
 
 
 def test_a_rigid_motion_is_followed():
@@ -124,13 +125,30 @@ def test_a_band_hidden_after_it_was_seen_is_completed_while_the_sheet_bends():
     assert distance_to(out.points, surface[band(surface)]).max() < 0.008  # the band is covered
 
 
+def test_the_thinned_answer_keeps_live_points_first_one_per_world_cell():
+    """On a 1 cm grid fixed in the world: a cell with live and reference points answers its live
+    points' centroid, a cell with reference points alone theirs, and a point added far away leaves
+    every other cell's answer as it was (the grid does not start at the cloud)."""
+    live = np.array([[0.012, 0.013, 0.011], [0.018, 0.017, 0.019], [0.031, 0.001, 0.001]])
+    unseen = np.array([[0.011, 0.019, 0.012],  # in the first live cell: dropped
+                       [0.051, 0.052, 0.053], [0.059, 0.058, 0.057]])  # a cell of its own
+    out = completed_on_grid(live, unseen, 0.01)
+    expected = np.array([[0.015, 0.015, 0.015], [0.031, 0.001, 0.001], [0.055, 0.055, 0.055]])
+    np.testing.assert_allclose(out[np.lexsort(out.T[::-1])], expected, atol=1e-12)
+    far = completed_on_grid(np.vstack([live, [[-0.996, 0.004, 0.004]]]), unseen, 0.01)
+    assert len(far) == 4
+    np.testing.assert_allclose(far[np.lexsort(far.T[::-1])][1:], expected, atol=1e-12)
+    assert len(completed_on_grid(live, np.zeros((0, 3)), 0.01)) == 2
+
+
 def test_the_answer_weighs_seen_and_filled_in_parts_alike():
     """A still sheet, 30 % of it hidden (x in [0, 6] cm) from the second cloud on, every cloud 2048
     points as the perception resamples, so the seen part's points lie 1.4 times denser than when
     whole and 3.5 times denser than the filled-in reference (6 mm apart). Thinned to one point per
-    6 mm cell, the answer's centroid stays within 1.5 mm of the whole sheet's answer in x (measured
-    0.7 mm); as the points come, the hidden part holds 9 % of them instead of 30 % and the centroid
-    moves 6 mm toward the seen side."""
+    6 mm cell, the answer's centroid stays within 3 mm of the whole sheet's answer in x (measured
+    2.2 mm: the strips within ``gap`` of the band's edges have neither live nor filled-in points);
+    as the points come, the hidden part holds 9 % of them instead of 30 % and the centroid moves
+    6.3 mm toward the seen side."""
     def hidden(p):
         return np.abs(p[:, 0] - 0.03) < 0.03
 
@@ -144,8 +162,8 @@ def test_the_answer_weighs_seen_and_filled_in_parts_alike():
             points = sheet(0.02, n=4000, seed=k)
             out = tracker(cloud(points[~hidden(points)][:2048], 0.1 * k))
         shifts[voxel] = out.points[:, 0].mean() - start
-    assert abs(shifts[0.006]) < 0.0015, shifts
-    assert shifts[None] < -0.004, shifts
+    assert abs(shifts[0.006]) < 0.003, shifts
+    assert shifts[None] < -0.005, shifts
 
 
 def test_bad_clouds_are_typed_errors_and_a_lost_track_keeps_the_state():

@@ -68,8 +68,10 @@ class _Network:
     ``parameters_to_vector``'s order), initialised as ``torch.nn.Linear`` does under ``seed``. A step's
     forward, backward and update are written out as torch operations without autograd, the same
     ones autograd and ``torch.optim.RMSprop`` (alpha 0.99, eps 1e-8) run, so the weights are theirs
-    bit for bit (tests/test_dnn.py) for a tenth of the dispatches: a control tick's update and
-    command stay inside the loop's budget also when rendering has flushed the caches."""
+    bit for bit (tests/test_dnn.py; not for a hidden layer one unit wide fed a batch of one, whose
+    (1, 1) input autograd multiplies in another order: 1e-8 apart) for a tenth of the dispatches:
+    a control tick's update and command stay inside the loop's budget also when rendering has
+    flushed the caches."""
 
     ALPHA, EPS = 0.99, 1e-8
 

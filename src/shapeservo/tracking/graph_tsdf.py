@@ -14,15 +14,14 @@ three steps:
    parts of it that extend the reference sideways (surface first seen now) join the reference
    (the graph keeps its nodes and transforms; the reference's own points never move).
 
-The answer is the completed cloud: the live points (what the camera sees, as it sees it) and the
-reference as tracked onto this cloud where the camera does not see it (the previously seen but
-now occluded parts: the cells of an ``answer_voxel`` grid that hold no live point), one point per
-cell. The perception
-resamples every frame to a fixed count, so the fewer pixels the object shows the denser its live
-points lie, while the filled-in reference keeps ``track_voxel``'s spacing: unthinned, a box hiding
-30 % of a cloth leaves that part a fifth of the points instead of 30 %, and a feature that counts
-points (fpfh-pca's histogram, its pose block's centroid) sees the cloth shifted toward its seen
-side. The goal's cloud, tracked as a sequence of its own, is thinned alike.
+The answer is the completed cloud: the live points (what the camera sees) and the reference as
+tracked onto this cloud where no live point lies within ``gap`` (the previously seen but now
+occluded parts), thinned together to one point per ``answer_voxel`` cell, live points first. The
+perception resamples every frame to a fixed count, so the fewer pixels the object shows the denser
+its live points lie, while the filled-in reference keeps ``track_voxel``'s spacing: unthinned, a
+band hiding 30 % of a sheet held 9 % of the answer's points and a feature that counts points
+(fpfh-pca's histogram, its pose block's centroid) saw the sheet 6 mm toward its seen side
+(tests/test_graph_tsdf.py). The goal's cloud, tracked as a sequence of its own, is thinned alike.
 
 Steps 2-3 of a cloud give the next cloud's tracking nothing but, every ``rebase_every`` clouds,
 the grown reference, so they run on a worker thread while the next cloud is tracked (the second
@@ -34,7 +33,8 @@ answers are those of running the steps one after the other, whatever the threads
 Departures: the paper fuses the sensor's depth image; the loop hands trackers a segmented cloud
 (only the object's points), so the depth image is rendered from that cloud (which also keeps the
 background out of the volume). The paper's answer is the warped model alone; ours keeps the
-camera's own points where it has them (the model's visible part lags the cloth by millimetres).
+camera's own points (thinned) where it has them (the model's visible part lags the cloth by
+millimetres).
 Point i is not the same material point from one answer to the next, so this tracker suits features
 of the whole cloud (fpfh-pca), and the cpd tracker the point-wise ones.
 """
@@ -86,7 +86,8 @@ class GraphTSDFConfig:
     radius in pixels; normal_radius m, normal_neighbours: the live normals' neighbourhood (Open3D);
     track_voxel m: the reference is the surface thinned to one point per cell of this size;
     rebase_every: the fused surface's new parts join the reference every that many clouds (a
-    rebase costs about as much as a fit); gap m: see answer_voxel; band m: fusion updates the voxels within this of the
+    rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
+    farther than this from every live point (the parts the camera does not see); band m: fusion updates the voxels within this of the
     surface (the surface grows by up to that much a frame); projective (off by default): the
     graph's fit is given the virtual camera's depth image of the live cloud, and a reference point
     it does not show is unseen (``GraphConfig.outline``). Nearest neighbours alone slide a still
@@ -94,10 +95,10 @@ class GraphTSDFConfig:
     8.6 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
     nearer (mask seed 0: 5.8 against 8.9 mm on the occluded part); graph, tsdf: the tracking and
     fusion settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton
-    iterations; the volume 5 cm beyond the first cloud); answer_voxel m: the answer is one point
-    per occupied cell of this size, the centroid of its live points, else of its tracked reference
-    points (:func:`completed_on_grid`; ``gap`` is then unused); None: the live points as the
-    perception gives them and the reference's points farther than ``gap`` from all of them."""
+    iterations; the volume 5 cm beyond the first cloud); answer_voxel m: the answer is thinned to
+    one point per occupied cell of this size, the centroid of its live points, else of its added
+    reference points (:func:`completed_on_grid`; None: the live points as the perception gives
+    them and the added reference points as they are)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -122,16 +123,15 @@ class GraphTSDFConfig:
         check_number("graph-tsdf.normal_neighbours", self.normal_neighbours, integer=True, at_least=3)
 
 
-def completed_on_grid(live: np.ndarray, warped: np.ndarray, voxel: float) -> np.ndarray:
-    """The answer thinned: live (N, 3) and the warped reference (M, 3) on one grid of ``voxel`` m
-    cells -> (C, 3), one point per occupied cell: the centroid of its live points where it has any
-    (the camera sees that part), else of its reference points (what the camera does not see now).
-    The cells decide what is seen, so no strip along an occluder's edge is left to neither (a
-    distance test leaves one as wide as its distance). Written out in NumPy: Open3D's
-    voxel_down_sample averages whatever lies in a cell, and its grid starts at the cloud it is
-    given, which is what this choice decides."""
-    both = np.concatenate([live, warped])
-    cells = np.floor((both - both.min(axis=0)) / voxel).astype(np.int64)
+def completed_on_grid(live: np.ndarray, unseen: np.ndarray, voxel: float) -> np.ndarray:
+    """The answer thinned: live (N, 3) and the tracked reference's unseen points (M, 3) on one grid
+    of ``voxel`` m cells fixed in the world (cell floor(p / voxel)) -> (C, 3), one point per
+    occupied cell: the centroid of its live points where it has any, else of its reference points.
+    Written out in NumPy: Open3D's voxel_down_sample averages whatever lies in a cell, and its grid
+    starts at the cloud it is given."""
+    both = np.concatenate([live, unseen])
+    cells = np.floor(both / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
     span = cells.max(axis=0) + 1
     keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
     keep = np.ones(len(both), dtype=bool)
@@ -276,7 +276,7 @@ class GraphTSDFTracker:
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """Track, fuse, extract (module docstring); the completed cloud: the live points and the
-        tracked reference where they leave a gap. BadInput on a bad cloud; TrackLost when the graph
+        tracked reference where they leave a gap, thinned (``answer_voxel``). BadInput on a bad cloud; TrackLost when the graph
         has lost the object (its state then stands)."""
         if self._volume is None or self._skin is None:
             raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
@@ -295,10 +295,8 @@ class GraphTSDFTracker:
                                             rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
-        if c.answer_voxel is None:
-            unseen = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
-            completed = np.concatenate([points, fit.warped[unseen]])
-        else:
-            completed = completed_on_grid(points, fit.warped, c.answer_voxel)
+        unseen = fit.warped[tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap]
+        completed = (np.concatenate([points, unseen]) if c.answer_voxel is None
+                     else completed_on_grid(points, unseen, c.answer_voxel))
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
 
