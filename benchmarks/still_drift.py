@@ -35,7 +35,6 @@ from shapeservo.errors import TrackLost
 from shapeservo.robots.safety import Safety
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker
 
-
 # the tracker's settings run: name -> GraphTSDFConfig fields
 VARIANTS: dict[str, dict[str, Any]] = {
     "nearest": {},

@@ -87,18 +87,19 @@ class GraphTSDFConfig:
     track_voxel m: the reference is the surface thinned to one point per cell of this size;
     rebase_every: the fused surface's new parts join the reference every that many clouds (a
     rebase costs about as much as a fit); gap m: the answer adds the tracked reference's points
-    farther than this from every live point (the parts the camera does not see); band m: fusion updates the voxels within this of the
-    surface (the surface grows by up to that much a frame); projective (off by default): the
-    graph's fit is given the virtual camera's depth image of the live cloud, and a reference point
-    it does not show is unseen (``GraphConfig.outline``). Nearest neighbours alone slide a still
-    cloth toward the box sweeping beside it (44 mm in 6 s, benchmarks/still_drift.py; projective:
-    8.6 mm), but on the moving cloth of benchmarks/occlusion_tracking.py they keep the hidden part
-    nearer (mask seed 0: 5.8 against 8.9 mm on the occluded part); graph, tsdf: the tracking and
-    fusion settings (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton
-    iterations; the volume 5 cm beyond the first cloud); answer_voxel m: the answer is thinned to
-    one point per occupied cell of this size, the centroid of its live points, else of its added
-    reference points (:func:`completed_on_grid`; None: the live points as the perception gives
-    them and the added reference points as they are)."""
+    farther than this from every live point (the parts the camera does not see); band m: fusion
+    updates the voxels within this of the surface (the surface grows by up to that much a frame);
+    projective (off by default): the graph's fit is given the virtual camera's depth image of the
+    live cloud, and a reference point it does not show is unseen (``GraphConfig.outline``).
+    Nearest neighbours alone slide a still cloth toward the box sweeping beside it (44 mm in 6 s,
+    benchmarks/still_drift.py; projective: 3.7 mm), but on the moving cloth of
+    benchmarks/occlusion_tracking.py they keep the hidden part nearer (mask seed 0: 5.8 against
+    8.9 mm on the occluded part, unthinned); graph, tsdf: the tracking and fusion settings
+    (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the
+    volume 5 cm beyond the first cloud); answer_voxel m: the answer is thinned to one point per
+    occupied cell of this size, the centroid of its live points, else of its added reference
+    points (:func:`completed_on_grid`; None: the live points as the perception gives them and the
+    added reference points as they are)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -276,8 +277,8 @@ class GraphTSDFTracker:
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """Track, fuse, extract (module docstring); the completed cloud: the live points and the
-        tracked reference where they leave a gap, thinned (``answer_voxel``). BadInput on a bad cloud; TrackLost when the graph
-        has lost the object (its state then stands)."""
+        tracked reference where they leave a gap, thinned (``answer_voxel``). BadInput on a bad
+        cloud; TrackLost when the graph has lost the object (its state then stands)."""
         if self._volume is None or self._skin is None:
             raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
         points, viewpoint = self._checked(cloud)
