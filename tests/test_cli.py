@@ -4,6 +4,7 @@ import csv
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -136,3 +137,60 @@ def test_bench_writes_csv_and_summary(tmp_path):
     assert set(m["latency_ms"]) >= {"perception", "feature", "model", "control"} and "tracker" not in m["latency_ms"]
     assert m["limits"]["within_limits"] and m["limits"]["commands"] > 0
     assert "events" in json.loads((metrics.parent / "events.json").read_text())
+
+
+def _stat(pid):
+    """(state, parent PID) of ``pid`` from /proc, or None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return fields[0], int(fields[1])
+
+
+def _running(pid):
+    """Whether ``pid`` still runs (a zombie, dead but not yet reaped, does not)."""
+    stat = _stat(pid)
+    return stat is not None and stat[0] not in "ZX"
+
+
+def _pool_workers(pid):
+    """The PIDs of the multiprocessing spawn workers whose parent is ``pid``."""
+    out = []
+    for entry in Path("/proc").glob("[0-9]*"):
+        stat = _stat(entry.name)
+        try:
+            spawned = stat is not None and stat[1] == pid and "spawn_main" in (entry / "cmdline").read_text()
+        except OSError:
+            spawned = False
+        if spawned:
+            out.append(int(entry.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_a_killed_sweep_leaves_no_worker_running():
+    """SIGKILL the process running a sweep of two 60 s episodes: its pool's workers end within
+    5 s instead of running their episodes on."""
+    import signal
+    import time
+
+    script = "import time; from shapeservo.bench.sweep import run_jobs; run_jobs([60, 60], 2, episode=time.sleep)"
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 60
+        workers = []
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            workers = _pool_workers(proc.pid)
+        assert len(workers) == 2, "the sweep's two workers never started"
+        time.sleep(1.0)  # into their episodes
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 5
+        while any(_running(p) for p in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_running(p) for p in workers)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -11,6 +11,8 @@ import itertools
 import multiprocessing
 import os
 import re
+import threading
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -126,17 +128,31 @@ def threads_per_worker(workers: int) -> Iterator[None]:
                 os.environ[key] = value
 
 
+def exit_with(parent: int, poll_s: float = 0.5) -> None:
+    """A pool worker's initializer: a daemon thread ends this process once its parent is no longer
+    ``parent`` (the sweep was killed: SIGTERM or SIGKILL leave a process pool's workers running,
+    each through its episode and on to write its results, on the cores of whatever runs next)."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit with the sweep", daemon=True).start()
+
+
 def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[str, Any]] = run_job,
              desc: str = "bench") -> list[dict[str, Any]]:
     """``episode(job)`` for every job on a spawn process pool, results in job order.
 
     An episode that raises is a failed result (``run_job`` already turns its exceptions into
     one). A worker that dies breaks the pool for every job in flight; those jobs run again one at
-    a time, each in a pool of its own, so only the job that kills its worker is blamed."""
+    a time, each in a pool of its own, so only the job that kills its worker is blamed. Workers
+    end with the sweep (``exit_with``)."""
     ctx = multiprocessing.get_context("spawn")  # EGL contexts and MuJoCo do not survive fork
     results: dict[int, dict[str, Any]] = {}
     again: list[int] = []
-    with threads_per_worker(workers), ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+    watch = {"initializer": exit_with, "initargs": (os.getpid(),)}
+    with threads_per_worker(workers), ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, **watch) as pool:
         futures = {pool.submit(episode, job): i for i, job in enumerate(jobs)}
         for f in tqdm(as_completed(futures), total=len(futures), desc=desc, unit="episode"):
             i = futures[f]
@@ -147,7 +163,7 @@ def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[st
             except Exception as exc:
                 results[i] = failed_metrics(jobs[i], exc)
     for i in sorted(again):
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx, **watch) as pool:
             try:
                 results[i] = pool.submit(episode, jobs[i]).result()
             except Exception as exc:  # BrokenProcessPool again: this job kills its worker
