@@ -137,11 +137,9 @@ def completed_on_grid(live: np.ndarray, unseen: np.ndarray, voxel: float) -> np.
     keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
     keep = np.ones(len(both), dtype=bool)
     keep[len(live):] = ~np.isin(keys[len(live):], keys[:len(live)])
-    occupied, cell = np.unique(keys[keep], return_inverse=True)
-    counts = np.bincount(cell, minlength=len(occupied))
+    _, cell, counts = np.unique(keys[keep], return_inverse=True, return_counts=True)
     kept = both[keep]
-    return np.stack([np.bincount(cell, weights=kept[:, a], minlength=len(occupied)) for a in range(3)],
-                    axis=1) / counts[:, None]
+    return np.stack([np.bincount(cell, weights=kept[:, a]) for a in range(3)], axis=1) / counts[:, None]
 
 
 class GraphTSDFTracker:
