@@ -104,7 +104,10 @@ def test_cloth_occluded_builds_occluded_with_a_clean_goal():
         live = (task.camera.capture().segmentation == OBJECT_LABEL).sum()
         goal = (task.goal.frame.segmentation == OBJECT_LABEL).sum()
         assert live < 0.85 * goal
-        assert resolve("cloth-occluded-v0", Method(), 0).method.name == "broyden+fpfh-pca+gain-servo"
+        default = resolve("cloth-occluded-v0", Method(), 0)
+        assert default.method.name == "broyden+fpfh-pca+gain-servo"
+        assert default.configs["feature"].components == 10  # the task's setting of fpfh-pca (stage_overrides)
+        assert resolve("sheet-bend-v0", Method(), 0).configs["feature"].components == 30
     finally:
         task.close()
 

@@ -15,7 +15,8 @@ cloth this soft: it bulges to either side, and straight to the goal's grippers f
 servo stopped it settled 14 mm from the goal shape; even the simulator's vertices as the feature
 reached no such goal (broyden, 0/4). Hanging from a taut edge, the cloth has one shape per pose.
 
-The method: broyden + fpfh-pca + gain-servo, with or without a tracker (``--tracker``). Success:
+The method: broyden + fpfh-pca + gain-servo, with or without a tracker (``--tracker``), fpfh-pca
+with 10 principal components on this task (``stage_overrides``; 30 elsewhere). Success:
 mean vertex distance to the goal below ``success.tolerance`` (1 cm) for ``success.hold_s`` (2 s),
 on ground truth.
 """
@@ -75,6 +76,9 @@ class ClothOccludedTask(SheetBendTask):
     config_class = ClothOccludedConfig
     default_method = {"model": "broyden", "feature": "fpfh-pca", "controller": "gain-servo"}
     default_overrides = DEFAULT_000_OVERRIDES
+    # fpfh-pca with 10 principal components instead of 30, chosen unoccluded on development seeds
+    # 0-9 (broyden: 8/10 against 6/10); on seeds 100-109, 5/10 against 2/10 (docs/benchmarks.md)
+    stage_overrides = {"fpfh-pca": ("feature.components=10",)}
     name = "cloth-occluded-v0"
 
     def make_object_info(self) -> ObjectInfo:
