@@ -296,6 +296,9 @@ def test_warp_of_the_identity_and_of_one_rigid_motion(rng):
         graph.warp(query, rotations[:-1], translations)
     with pytest.raises(BadInput, match="skin"):
         graph.warp(query, rotations, translations, skin=(skin[0][:-1], skin[1][:-1]))
+    for bad in (skin[0] + K, skin[0] - K, skin[0].astype(float)):  # past the last node, negative, not integers
+        with pytest.raises(BadInput, match="node indices"):
+            graph.warp(query, rotations, translations, skin=(bad, skin[1]))
 
 
 def test_the_regulariser_vanishes_for_a_rigid_state_only(rng):

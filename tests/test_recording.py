@@ -88,6 +88,19 @@ def test_another_stage_on_the_same_frames_and_a_recorded_stage_keeps_its_config(
     assert np.abs(result.s - replay(rec / SESSION).s).max() < 1e-12  # the features do not depend on the model
 
 
+def test_a_stage_named_anew_in_a_replay_takes_the_tasks_settings_of_it():
+    """A replay's new stage is configured as ``resolve`` would configure it on the recorded task:
+    its defaults, then the task's ``stage_overrides`` of it (cloth-occluded-v0's fpfh-pca: 10
+    components), then the replay's overrides."""
+    run = resolve("cloth-occluded-v0", Method(feature="oracle-vertices"), 0).as_dict()
+    fresh = recorded(run, Method(feature="fpfh-pca"))
+    assert fresh.configs["feature"].components == 10
+    assert resolve("cloth-occluded-v0", Method(), 0).configs["feature"].components == 10
+    assert recorded(run, Method(feature="fpfh-pca"), ("feature.components=20",)).configs["feature"].components == 20
+    assert recorded(resolve("sheet-bend-v0", Method(feature="oracle-vertices"), 0).as_dict(),
+                    Method(feature="fpfh-pca")).configs["feature"].components == 30
+
+
 def _copy(rec: Path, tmp_path: Path) -> tuple[Path, Path]:
     bag = tmp_path / SESSION
     shutil.copytree(rec / SESSION, bag)

@@ -101,9 +101,10 @@ def _override(configs: dict[str, Any], overrides: list[str] | tuple[str, ...]) -
 def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
     """The ResolvedRun of a recorded run's dict (``ResolvedRun.as_dict()``) with the stages of
     ``method`` (None: the recorded one): a stage named as recorded keeps its recorded config, a
-    stage named anew starts from its defaults (tracker "none": without one); then the
-    ``key=value`` overrides of the stages a replay runs (perception, tracker, feature, model).
-    The task is not rebuilt (a replay needs none)."""
+    stage named anew starts from its defaults and the task's ``stage_overrides`` of it, as
+    ``resolve`` gives it (tracker "none": without one); then the ``key=value`` overrides of the
+    stages a replay runs (perception, tracker, feature, model). The task is not rebuilt (a replay
+    needs none)."""
     try:
         names = {part: run[part] for part in ("model", "feature", "controller", "perception", "tracker")}
         seed, task, saved = int(run["seed"]), str(run["task"]), dict(run["config"])
@@ -113,17 +114,21 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     if chosen.tracker == "none":
         chosen = dataclasses.replace(chosen, tracker=None)
     replayed = ("perception", "tracker", "feature", "model")
+    staged = getattr(TASKS.factory(task), "stage_overrides", {})
     configs: dict[str, Any] = {}
+    fresh: list[str] = []  # the task's settings of the stages named anew
     for part, (registry, name) in _parts(task, chosen).items():
         if part in replayed:
             cls = registry.factory(name).config_class
             same = names[part] == getattr(chosen, part) and part in saved
             configs[part] = from_dict(cls, saved[part], path=part) if same else cls()
+            if not same:
+                fresh.extend(o for o in staged.get(name, ()) if o.split(".", 1)[0] == part)
     for key in parse_overrides(overrides):
         if key not in replayed:
             raise ConfigError(f"override {key}...: a replay runs only the {', '.join(replayed)} stages, "
                               "so only their settings apply")
-    _override(configs, overrides)
+    _override(configs, (*fresh, *overrides))
     return ResolvedRun(task, chosen, seed, configs)
 
 

@@ -236,9 +236,11 @@ class DeformationGraph:
         translations (K, 3); ``skin``: a precomputed ``skinning(points)``. Returns (P, 3)."""
         pts = checked_points(points, "graph warp: points", 0)
         R, t = _transforms(rotations, translations, len(self.nodes))
-        idx, w = self.skinning(pts) if skin is None else skin
+        idx, w = self.skinning(pts) if skin is None else (np.asarray(skin[0]), np.asarray(skin[1], dtype=float))
         if idx.shape != (len(pts), self.k) or w.shape != idx.shape:
             raise BadInput(f"graph warp: skin must be two ({len(pts)}, {self.k}) arrays, got {idx.shape}, {w.shape}")
+        if len(pts) and (idx.dtype.kind not in "iu" or idx.min() < 0 or idx.max() >= len(self.nodes)):
+            raise BadInput(f"graph warp: skin's node indices must be integers in [0, {len(self.nodes)})")
         # sum_k w_k (R_k (p - g_k) + g_k + t_k) = (sum_k w_k R_k) p + sum_k w_k c_k, c_k = g_k + t_k - R_k g_k:
         # the blended (R | c) per point is the sparse (P, K) skinning matrix times the nodes' (K, 12),
         # then three column products (46k voxels in about 3 ms, where a loop over the k slots took 14)
