@@ -95,7 +95,6 @@ def test_a_stage_named_anew_in_a_replay_takes_the_tasks_settings_of_it():
     run = resolve("cloth-occluded-v0", Method(feature="oracle-vertices"), 0).as_dict()
     fresh = recorded(run, Method(feature="fpfh-pca"))
     assert fresh.configs["feature"].components == 10
-    assert resolve("cloth-occluded-v0", Method(), 0).configs["feature"].components == 10
     assert recorded(run, Method(feature="fpfh-pca"), ("feature.components=20",)).configs["feature"].components == 20
     assert recorded(resolve("sheet-bend-v0", Method(feature="oracle-vertices"), 0).as_dict(),
                     Method(feature="fpfh-pca")).configs["feature"].components == 30

@@ -9,6 +9,7 @@ the task or a stage from it.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,11 +79,15 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["metrics"] = MetricsConfig()
     configs["faults"] = FaultConfig(seed=seed)
     task_class = TASKS.factory(task)
-    staged = getattr(task_class, "stage_overrides", {})
-    named = [o for name in (method.model, method.feature, method.controller, method.tracker) if name
-             for o in staged.get(name, ())]
+    named = _stage_settings(task, (method.model, method.feature, method.controller, method.tracker))
     _override(configs, (*getattr(task_class, "default_overrides", ()), *named, *overrides))
     return ResolvedRun(task, method, seed, configs)
+
+
+def _stage_settings(task: str, stages: Sequence[str | None]) -> list[str]:
+    """The task's ``stage_overrides`` (``key=value``) of the named ``stages``, in their order."""
+    staged = getattr(TASKS.factory(task), "stage_overrides", {})
+    return [o for name in stages if name for o in staged.get(name, ())]
 
 
 def _override(configs: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> None:
@@ -114,16 +119,16 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     if chosen.tracker == "none":
         chosen = dataclasses.replace(chosen, tracker=None)
     replayed = ("perception", "tracker", "feature", "model")
-    staged = getattr(TASKS.factory(task), "stage_overrides", {})
     configs: dict[str, Any] = {}
-    fresh: list[str] = []  # the task's settings of the stages named anew
+    anew: list[str] = []  # the stages named anew, which take the task's settings of them
     for part, (registry, name) in _parts(task, chosen).items():
         if part in replayed:
             cls = registry.factory(name).config_class
             same = names[part] == getattr(chosen, part) and part in saved
             configs[part] = from_dict(cls, saved[part], path=part) if same else cls()
             if not same:
-                fresh.extend(o for o in staged.get(name, ()) if o.split(".", 1)[0] == part)
+                anew.append(name)
+    fresh = [o for o in _stage_settings(task, anew) if o.split(".", 1)[0] in configs]
     for key in parse_overrides(overrides):
         if key not in replayed:
             raise ConfigError(f"override {key}...: a replay runs only the {', '.join(replayed)} stages, "
