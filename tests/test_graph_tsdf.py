@@ -12,7 +12,8 @@ from shapeservo.errors import BadInput
 from shapeservo.registry import TRACKERS
 from shapeservo.tracking.fusion import DepthView
 from shapeservo.tracking.graph import GraphTracker
-from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker, completed_on_grid
+from shapeservo.tracking.graph_tsdf import Fusion, GraphTSDFConfig, GraphTSDFTracker, completed_on_grid
+from shapeservo.tracking.remote import RemoteDied
 from shapeservo.types import PointCloud
 
 VIEWPOINT = np.array([0.0, -0.6, 0.8])
@@ -216,31 +217,56 @@ def test_a_part_hidden_from_the_start_joins_the_model_once_seen_and_stays_when_h
 
 
 def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
-    tracker = GraphTSDFTracker()
-    tracker.reset(cloud(sheet(), 0.0))
-    reference = tracker._graph.reference
+    fusion = Fusion(GraphTSDFConfig())
+    reference, _ = fusion.start(sheet(), VIEWPOINT)
     layer = reference + [0.0, 0.012, 0.0]  # 12 mm off the sheet along its normal (y)
     normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
-    tracker._grow(np.concatenate([reference, layer]), np.concatenate([normals, normals]))
-    assert len(tracker._graph.reference) == len(reference)
+    assert fusion._grown(np.concatenate([reference, layer]), np.concatenate([normals, normals])) is None
+    beside = reference[:50] + [0.25, 0.0, 0.0]  # the same plane, past the sheet's side edge
+    grown, _ = fusion._grown(np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1)))
+    assert len(grown) > len(reference)
 
 
-def test_the_answers_do_not_depend_on_how_long_fusion_takes(monkeypatch):
-    """Fusion runs on a worker thread while the next cloud is tracked: a slow worker changes nothing."""
+def test_the_answers_do_not_depend_on_where_fusion_runs_or_how_long_it_takes(monkeypatch):
+    """Fusion runs in a worker process (or on a thread) while the next cloud is tracked: a slow
+    fusion on a thread answers what the worker process answers."""
     # 11 clouds: two rebases (every 5th), whose grown reference takes effect a call later
     clouds = [cloud(sheet(0.01 + 0.002 * k, seed=k), 0.1 * k) for k in range(11)]
 
-    def answers() -> list[np.ndarray]:
-        tracker = GraphTSDFTracker()
+    def answers(process: bool) -> tuple[list[np.ndarray], np.ndarray]:
+        tracker = GraphTSDFTracker(GraphTSDFConfig(fusion_process=process))
+        assert tracker.surface.shape == (0, 3)  # before a reset
         tracker.reset(clouds[0])
-        return [tracker(c).points for c in clouds]
+        out = [tracker(c).points for c in clouds]
+        surface = tracker.surface
+        tracker.close()
+        return out, surface
 
-    fast = answers()
-    fuse = GraphTSDFTracker._fuse
+    in_process, surface = answers(process=True)
+    fuse = Fusion.fuse
 
     def slow(self, *args):
         time.sleep(0.05)  # longer than a fit of these clouds
         return fuse(self, *args)
 
-    monkeypatch.setattr(GraphTSDFTracker, "_fuse", slow)
-    assert all(np.array_equal(a, b) for a, b in zip(fast, answers(), strict=True))
+    monkeypatch.setattr(Fusion, "fuse", slow)
+    on_thread, thread_surface = answers(process=False)
+    assert all(np.array_equal(a, b) for a, b in zip(in_process, on_thread, strict=True))
+    assert np.array_equal(surface, thread_surface) and len(surface) > 100
+
+
+def test_a_closed_or_dead_worker_is_replaced_by_the_next_reset():
+    tracker = GraphTSDFTracker()
+    tracker.reset(cloud(sheet(), 0.0))
+    first = tracker(cloud(sheet(seed=1), 0.1)).points
+    tracker.close()
+    with pytest.raises(BadInput, match="no reference yet"):
+        tracker(cloud(sheet(seed=1), 0.1))
+    tracker.reset(cloud(sheet(), 0.0))
+    tracker._fusion._process.kill()  # the worker dies (killed, out of memory)
+    tracker._fusion._process.wait()
+    with pytest.raises(RemoteDied):
+        tracker(cloud(sheet(seed=1), 0.1))
+    tracker.reset(cloud(sheet(), 0.0))  # a new worker, the same answers
+    assert np.array_equal(tracker(cloud(sheet(seed=1), 0.1)).points, first)
+    tracker.close()

@@ -24,11 +24,12 @@ band hiding 30 % of a sheet held 9 % of the answer's points and a feature that c
 (tests/test_graph_tsdf.py). The goal's cloud, tracked as a sequence of its own, is thinned alike.
 
 Steps 2-3 of a cloud give the next cloud's tracking nothing but, every ``rebase_every`` clouds,
-the grown reference, so they run on a worker thread while the next cloud is tracked (the second
-core): a cloud is answered once it is tracked and its fusion is joined during the next call, after
-that call's tracking; a cloud whose fusion grows the reference waits for it before answering. The
-answers are those of running the steps one after the other, whatever the threads' timing.
-``flush()`` waits for the last fusion (to read ``surface``).
+the grown reference, so they run in a worker process (:class:`Fusion`, which holds the volume,
+through ``tracking/remote.py``) while the next cloud is tracked (the second core): a cloud is
+answered once it is tracked and its fusion is joined during the next call, after that call's
+tracking; a cloud whose fusion grows the reference waits for it before answering. The answers are
+those of running the steps one after the other, whatever the processes' timing. ``flush()`` waits
+for the last fusion (``surface`` does too).
 
 Departures: the paper fuses the sensor's depth image; the loop hands trackers a segmented cloud
 (only the object's points), so the depth image is rendered from that cloud (which also keeps the
@@ -41,7 +42,7 @@ of the whole cloud (fpfh-pca), and the cpd tracker the point-wise ones.
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,7 +52,8 @@ from scipy.spatial import cKDTree
 from shapeservo.cloud_ops import estimate_normals, voxel_downsample
 from shapeservo.errors import BadInput
 from shapeservo.tracking.fusion import DepthView, TSDFConfig, TSDFVolume
-from shapeservo.tracking.graph import GraphConfig, GraphTracker
+from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphTracker
+from shapeservo.tracking.remote import InThread, Remote
 from shapeservo.types import PointCloud, check_number
 
 MIN_SURFACE = 16  # vertices a surface needs to serve as the reference
@@ -61,8 +63,12 @@ def _graph() -> GraphConfig:
     """000's lambda_reg = 30 balances a data term over a dense depth image (some 10^4 to 10^5 points
     on the object); ours sums over about 10^3 (the surface thinned to 6 mm), so the same balance is
     lambda_reg = 1 (on cloth-occluded-v0's swinging cloth, 30 lets the visible part lag by 7-9 mm
-    within 25 frames, 1 by 2 mm). The point-to-point weight 1 and 10 iterations a frame keep up with
-    motions along the surface (at 0.1 and 5 the answer slid 3 mm behind a 3.7 mm-per-frame shift).
+    within 25 frames, 1 by 2 mm). The point-to-point weight 1 keeps up with motions along the
+    surface (at 0.1 with 5 iterations the answer slid 3 mm behind a 3.7 mm-per-frame shift). Five
+    Gauss-Newton iterations a frame: on mask seeds 10-13 and body seeds 10-11 of
+    benchmarks/occlusion_tracking.py (seeds its tables do not use) the occluded part's error
+    averaged 6.23 mm with 5, 6.44 with 6, 6.24 with 7 and 6.68 with 10, and 7.30 with 4 (body seed
+    11 at 12.3 mm), for about half the time a frame of 10.
     Correspondences within 2 cm under a Huber weight beyond 3 mm: within 1 cm and unweighted the
     swinging cloth's motion outran them, within 2 cm unweighted a hidden part next to the visible
     one was drawn onto its rim. Damping 0.1: with the regulariser this weak, a cluster of nodes
@@ -72,7 +78,7 @@ def _graph() -> GraphConfig:
     small beside a seen node's data, holds them. Half the last motion repeated (predict 0.5) starts
     each fit nearer the swinging cloth: over six 150-frame runs of cloth-occluded-v0 the occluded
     part's error went from 5.62 to 5.21 mm with the damping, and to 5.07 with both (at 1 it rose)."""
-    return GraphConfig(max_distance=0.02, robust=0.003, iterations=10, lambda_reg=1.0, lambda_point=1.0,
+    return GraphConfig(max_distance=0.02, robust=0.003, iterations=5, lambda_reg=1.0, lambda_point=1.0,
                        damping=0.1, predict=0.5)
 
 
@@ -95,11 +101,13 @@ class GraphTSDFConfig:
     benchmarks/still_drift.py; projective: 3.7 mm), but on the moving cloth of
     benchmarks/occlusion_tracking.py they keep the hidden part nearer (mask seed 0: 5.8 against
     8.9 mm on the occluded part, unthinned); graph, tsdf: the tracking and fusion settings
-    (``_graph``: correspondences within 2 cm, Huber-weighted, 10 Gauss-Newton iterations; the
+    (``_graph``: correspondences within 2 cm, Huber-weighted, 5 Gauss-Newton iterations; the
     volume 5 cm beyond the first cloud); answer_voxel m: the answer is thinned to one point per
     occupied cell of this size, the centroid of its live points, else of its added reference
     points (:func:`completed_on_grid`; None: the live points as the perception gives them and the
-    added reference points as they are)."""
+    added reference points as they are); fusion_process: fusion runs in a worker process (False: on
+    a thread of this one, where it holds Python's global interpreter lock against the tracking for
+    much of its time: mask seed 0 of benchmarks/occlusion_tracking.py took TODO ms a frame, against TODO)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
@@ -111,6 +119,7 @@ class GraphTSDFConfig:
     band: float = 0.02
     projective: bool = False
     answer_voxel: float | None = 0.006
+    fusion_process: bool = True
     graph: GraphConfig = field(default_factory=_graph)
     tsdf: TSDFConfig = field(default_factory=_tsdf)
 
@@ -142,49 +151,49 @@ def completed_on_grid(live: np.ndarray, unseen: np.ndarray, voxel: float) -> np.
     return np.stack([np.bincount(cell, weights=kept[:, a]) for a in range(3)], axis=1) / counts[:, None]
 
 
-class GraphTSDFTracker:
-    """``reset(cloud)`` starts the volume and the graph on ``cloud``; ``__call__(cloud)`` -> the
-    completed surface in the live frame. Clouds need their ``viewpoint``. Deterministic."""
+def _view(points: np.ndarray, viewpoint: np.ndarray, cfg: GraphTSDFConfig) -> DepthView:
+    """The virtual camera's depth image of ``points`` (N, 3) seen from ``viewpoint``."""
+    return DepthView.of(points, viewpoint, cfg.pixel_m, cfg.splat_px)
 
-    config_class = GraphTSDFConfig
 
-    def __init__(self, cfg: GraphTSDFConfig | None = None) -> None:
-        self.cfg = cfg or GraphTSDFConfig()
-        self._graph = GraphTracker(self.cfg.graph)
+class Fusion:
+    """Steps 2-3 of the tracker (module docstring) and what they keep: the canonical TSDF volume,
+    its surface, the reference that surface grows and the skinning of the voxel centres on the
+    graph's nodes. It lives in the tracker's worker process (``GraphTSDFConfig.fusion_process``)."""
+
+    def __init__(self, cfg: GraphTSDFConfig) -> None:
+        self.cfg = cfg
         self._volume: TSDFVolume | None = None
+        self._graph: DeformationGraph | None = None
         self._skin: tuple[np.ndarray, np.ndarray] | None = None  # the voxel centres' skinning (fixed nodes)
-        self.surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
-        self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical, set by reset
-        self._clouds = 0  # answered since the reset
-        self._worker: ThreadPoolExecutor | None = None  # fuses the last cloud while the next one is tracked
-        self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None
+        self._surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
+        self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical
 
-    @property
-    def graph_tracker(self) -> GraphTracker:
-        """The deformation-graph tracker, to inspect (its reference, state and warp); calling its
-        reset, rebase or fit would put it out of step with the volume."""
-        return self._graph
+    def surface(self) -> np.ndarray:
+        """(P, 3) the canonical surface after the last cloud fused."""
+        return self._surface
 
-    def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
-        if not isinstance(cloud, PointCloud):
-            raise BadInput(f"graph-tsdf tracker: expected a PointCloud, got {type(cloud).__name__}")
-        if cloud.viewpoint is None:
-            raise BadInput("graph-tsdf tracker: the cloud has no viewpoint (the camera's optical centre)")
-        if len(cloud) < MIN_SURFACE:
-            raise BadInput(f"graph-tsdf tracker: {len(cloud)} points, need at least {MIN_SURFACE}")
-        return cloud.points, cloud.viewpoint
+    def start(self, points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A volume around ``points`` (N, 3) holding them alone; the reference (M, 3) and its normals
+        (M, 3): the surface thinned. BadInput (and the last state kept) when the surface is too small."""
+        volume = TSDFVolume.around(points, self.cfg.tsdf)
+        surface, normals = self._integrate(volume, _view(points, viewpoint, self.cfg))
+        self._volume, self._surface, self._graph, self._skin = volume, surface, None, None
+        self._reference, self._reference_normals = self._thinned(surface, normals)
+        return self._reference, self._reference_normals
 
-    def _view(self, points: np.ndarray, viewpoint: np.ndarray) -> DepthView:
-        """The virtual camera's depth image of ``points`` (N, 3) seen from ``viewpoint``."""
-        return DepthView.of(points, viewpoint, self.cfg.pixel_m, self.cfg.splat_px)
+    def follow(self, graph: DeformationGraph) -> None:
+        """Take the graph built on the reference (its nodes fixed until the next ``start``) and
+        skin the voxel centres on it."""
+        assert self._volume is not None
+        self._graph, self._skin = graph, graph.skinning(self._volume.centres())
 
-    def _integrate(self, view: DepthView, warped: np.ndarray | None = None,
+    def _integrate(self, volume: TSDFVolume, view: DepthView, warped: np.ndarray | None = None,
                    voxels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Fuse the depth image ``view`` into ``voxels`` (all when None) through their ``warped``
         centres (None: identity); the new canonical surface (P, 3) and its normals (P, 3)."""
-        assert self._volume is not None
-        self._volume.integrate(view.depth, view.intrinsics, view.T_world_cam, warped, voxels=voxels)
-        surface, normals = self._volume.surface()
+        volume.integrate(view.depth, view.intrinsics, view.T_world_cam, warped, voxels=voxels)
+        surface, normals = volume.surface()
         if len(surface) < MIN_SURFACE:
             raise BadInput(f"graph-tsdf tracker: the fused surface has {len(surface)} vertices, need {MIN_SURFACE}")
         return surface, normals
@@ -193,16 +202,6 @@ class GraphTSDFTracker:
         """The surface thinned to ``track_voxel``, each point with the normal of its nearest vertex."""
         points = voxel_downsample(surface, self.cfg.track_voxel)
         return points, normals[cKDTree(surface).query(points)[1]]
-
-    def _grow(self, surface: np.ndarray, normals: np.ndarray) -> None:
-        """Add to the reference (and rebase the graph on) what ``_grown`` finds new in the fused surface."""
-        grown = self._grown(surface, normals)
-        if grown is not None:
-            self._rebase(*grown)
-
-    def _rebase(self, reference: np.ndarray, normals: np.ndarray) -> None:
-        self._reference, self._reference_normals = reference, normals
-        self._graph.rebase(reference)
 
     def _grown(self, surface: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The reference (M', 3) and its normals with the fused surface's points that extend it
@@ -221,6 +220,74 @@ class GraphTSDFTracker:
         return (np.concatenate([self._reference, points[new]]),
                 np.concatenate([self._reference_normals, point_normals[new]]))
 
+    def _band(self) -> np.ndarray:
+        """Flat indices of the voxels within ``band`` of the canonical surface (a cube around each)."""
+        assert self._volume is not None
+        volume = self._volume
+        shape = np.array(volume.shape)
+        cells = np.clip(((self._surface - volume.lower) / volume.voxel).astype(int), 0, shape - 1)
+        near = np.zeros(volume.shape, dtype=bool)
+        near[tuple(cells.T)] = True
+        reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
+        return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
+
+    def fuse(self, points: np.ndarray, viewpoint: np.ndarray, view: DepthView | None, rotations: np.ndarray,
+             translations: np.ndarray, rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """Fusion of one tracked cloud (steps 2-3): its depth image (``view``, made here from its
+        points seen from ``viewpoint`` when None) integrated through the node transforms, the
+        surface extracted, and (``rebase``) the grown reference, taken as the reference here too, or None."""
+        assert self._volume is not None and self._graph is not None and self._skin is not None
+        voxels = self._band()
+        idx, weights = self._skin
+        warped = self._graph.warp(self._volume.centres()[voxels], rotations, translations,
+                                  skin=(idx[voxels], weights[voxels]))
+        depth = view if view is not None else _view(points, viewpoint, self.cfg)
+        self._surface, normals = self._integrate(self._volume, depth, warped, voxels)
+        grown = self._grown(self._surface, normals) if rebase else None
+        if grown is not None:
+            self._reference, self._reference_normals = grown
+        return grown
+
+
+class GraphTSDFTracker:
+    """``reset(cloud)`` starts the volume and the graph on ``cloud``; ``__call__(cloud)`` -> the
+    completed surface in the live frame. Clouds need their ``viewpoint``. Deterministic.
+    The first ``reset`` starts the fusion's worker process (about a second), which ``close()``
+    ends, or the tracker's collection; a later ``reset`` starts a new one if it has died."""
+
+    config_class = GraphTSDFConfig
+
+    def __init__(self, cfg: GraphTSDFConfig | None = None) -> None:
+        self.cfg = cfg or GraphTSDFConfig()
+        self._graph = GraphTracker(self.cfg.graph)
+        self._fusion: Remote | InThread | None = None  # holds the Fusion, started by the first reset
+        self._started = False  # a reset has succeeded
+        self._clouds = 0  # answered since the reset
+        self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None  # the last call to the fusion
+
+    @property
+    def graph_tracker(self) -> GraphTracker:
+        """The deformation-graph tracker, to inspect (its reference, state and warp); calling its
+        reset, rebase or fit would put it out of step with the volume."""
+        return self._graph
+
+    @property
+    def surface(self) -> np.ndarray:
+        """(P, 3) the canonical surface after the last cloud's fusion (waited for); (0, 3) before a reset."""
+        self.flush()
+        if not self._started or self._fusion is None:
+            return np.zeros((0, 3))
+        return self._fusion.call("surface").result()
+
+    def _checked(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+        if not isinstance(cloud, PointCloud):
+            raise BadInput(f"graph-tsdf tracker: expected a PointCloud, got {type(cloud).__name__}")
+        if cloud.viewpoint is None:
+            raise BadInput("graph-tsdf tracker: the cloud has no viewpoint (the camera's optical centre)")
+        if len(cloud) < MIN_SURFACE:
+            raise BadInput(f"graph-tsdf tracker: {len(cloud)} points, need at least {MIN_SURFACE}")
+        return cloud.points, cloud.viewpoint
+
     def flush(self) -> None:
         """Wait for the last cloud's fusion and let what it added to the reference take effect;
         its BadInput (a fused surface too small to go on with) comes out here."""
@@ -228,7 +295,7 @@ class GraphTSDFTracker:
         if pending is not None:
             grown = pending.result()
             if grown is not None:
-                self._rebase(*grown)
+                self._graph.rebase(grown[0])
 
     def reset(self, cloud: PointCloud) -> None:
         """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
@@ -236,66 +303,41 @@ class GraphTSDFTracker:
         if self._pending is not None:  # the last sequence's fusion: let it end, keep nothing of it
             self._pending.exception()
             self._pending = None
-        self._volume = TSDFVolume.around(points, self.cfg.tsdf)
-        try:
-            surface, normals = self._integrate(self._view(points, viewpoint))
-        except BadInput:
-            self._volume = None
-            raise
-        self._reference, self._reference_normals = self._thinned(surface, normals)
-        self._graph.reset(self._reference)
-        self._skin = self._graph.graph.skinning(self._volume.centres())
-        self.surface = surface
+        if self._fusion is None or not self._fusion.alive:
+            self._fusion = (Remote if self.cfg.fusion_process else InThread)(Fusion, self.cfg)
+        self._started = False
+        reference, _ = self._fusion.call("start", points, viewpoint).result()
+        self._graph.reset(reference)
+        self._pending = self._fusion.call("follow", self._graph.graph)  # done before the next fusion
+        self._started = True
         self._clouds = 0
 
-    def _band(self) -> np.ndarray:
-        """Flat indices of the voxels within ``band`` of the canonical surface (a cube around each)."""
-        assert self._volume is not None
-        volume = self._volume
-        shape = np.array(volume.shape)
-        cells = np.clip(((self.surface - volume.lower) / volume.voxel).astype(int), 0, shape - 1)
-        near = np.zeros(volume.shape, dtype=bool)
-        near[tuple(cells.T)] = True
-        reach = 2 * int(np.ceil(self.cfg.band / volume.voxel)) + 1
-        return np.flatnonzero(ndimage.maximum_filter(near, size=reach))
-
-    def _fuse(self, points: np.ndarray, viewpoint: np.ndarray, view: DepthView | None, rotations: np.ndarray,
-              translations: np.ndarray, rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
-        """Fusion of one tracked cloud (steps 2-3): its depth image (``view``, made here from its
-        points seen from ``viewpoint`` when None) integrated through the node transforms, the
-        surface extracted, and (``rebase``) the grown reference, or None."""
-        assert self._volume is not None and self._skin is not None
-        voxels = self._band()
-        idx, weights = self._skin
-        warped = self._graph.graph.warp(self._volume.centres()[voxels], rotations, translations,
-                                        skin=(idx[voxels], weights[voxels]))
-        depth = view if view is not None else self._view(points, viewpoint)
-        self.surface, normals = self._integrate(depth, warped, voxels)
-        return self._grown(self.surface, normals) if rebase else None
+    def close(self) -> None:
+        """End the fusion's worker (a later ``reset`` starts a new one)."""
+        self._pending, self._started = None, False
+        if self._fusion is not None:
+            self._fusion.close()
+            self._fusion = None
 
     def __call__(self, cloud: PointCloud) -> PointCloud:
         """Track, fuse, extract (module docstring); the completed cloud: the live points and the
         tracked reference where they leave a gap, thinned (``answer_voxel``). BadInput on a bad
         cloud; TrackLost when the graph has lost the object (its state then stands)."""
-        if self._volume is None or self._skin is None:
+        if not self._started or self._fusion is None:
             raise BadInput("graph-tsdf tracker: no reference yet; call reset(cloud) first")
         points, viewpoint = self._checked(cloud)
         c = self.cfg
         normals = estimate_normals(points, c.normal_radius, c.normal_neighbours, viewpoint)
         tree = cKDTree(points)
-        view = self._view(points, viewpoint) if c.projective else None
+        view = _view(points, viewpoint, c) if c.projective else None
         fit = self._graph.fit(points, normals, tree, view)  # while the last cloud is fused
         self.flush()
         self._clouds += 1
         rebase = self._clouds % c.rebase_every == 0
-        if self._worker is None:
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="graph-tsdf fusion")
-        self._pending = self._worker.submit(self._fuse, points, viewpoint, view, fit.rotations, fit.translations,
-                                            rebase)
+        self._pending = self._fusion.call("fuse", points, viewpoint, view, fit.rotations, fit.translations, rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
         unseen = fit.warped[tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap]
         completed = (np.concatenate([points, unseen]) if c.answer_voxel is None
                      else completed_on_grid(points, unseen, c.answer_voxel))
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
-
