@@ -63,12 +63,15 @@ def _graph() -> GraphConfig:
     """000's lambda_reg = 30 balances a data term over a dense depth image (some 10^4 to 10^5 points
     on the object); ours sums over about 10^3 (the surface thinned to 6 mm), so the same balance is
     lambda_reg = 1 (on cloth-occluded-v0's swinging cloth, 30 lets the visible part lag by 7-9 mm
-    within 25 frames, 1 by 2 mm). The point-to-point weight 1 keeps up with motions along the
-    surface (at 0.1 with 5 iterations the answer slid 3 mm behind a 3.7 mm-per-frame shift). Five
-    Gauss-Newton iterations a frame: on mask seeds 10-13 and body seeds 10-11 of
+    within 25 frames, 1 by 2 mm). The point-to-point weight 1: at 0.1 (5 iterations) the fit lost
+    the swinging cloth of mask seed 11 and left mask seed 10's visible part at 5.5 mm against 2.4.
+    Neither holds a slide along the surface, which nearest neighbours see only at its edges: the
+    tests' sheet shifted in its own plane by 3.7 mm a frame left the model 24 mm behind after 12
+    frames with 5 iterations and 18 with 10 (13 and 7 at 0.1; the answer's live points cover the
+    seen part). Five Gauss-Newton iterations a frame: on mask seeds 10-13 and body seeds 10-11 of
     benchmarks/occlusion_tracking.py (seeds its tables do not use) the occluded part's error
-    averaged 6.23 mm with 5, 6.44 with 6, 6.24 with 7 and 6.68 with 10, and 7.30 with 4 (body seed
-    11 at 12.3 mm), for about half the time a frame of 10.
+    averaged 6.23 mm with 5, 6.44 with 6, 6.24 with 7 and 6.68 with 10 (5 to 7 are level within
+    the runs' noise), and 7.30 with 4 (body seed 11 at 12.3 mm), at about half a frame's time of 10.
     Correspondences within 2 cm under a Huber weight beyond 3 mm: within 1 cm and unweighted the
     swinging cloth's motion outran them, within 2 cm unweighted a hidden part next to the visible
     one was drawn onto its rim. Damping 0.1: with the regulariser this weak, a cluster of nodes
@@ -235,7 +238,7 @@ class Fusion:
              translations: np.ndarray, rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
         """Fusion of one tracked cloud (steps 2-3): its depth image (``view``, made here from its
         points seen from ``viewpoint`` when None) integrated through the node transforms, the
-        surface extracted, and (``rebase``) the grown reference, taken as the reference here too, or None."""
+        surface extracted, and (``rebase``) the grown reference, or None (``adopt`` takes it)."""
         assert self._volume is not None and self._graph is not None and self._skin is not None
         voxels = self._band()
         idx, weights = self._skin
@@ -243,10 +246,11 @@ class Fusion:
                                   skin=(idx[voxels], weights[voxels]))
         depth = view if view is not None else _view(points, viewpoint, self.cfg)
         self._surface, normals = self._integrate(self._volume, depth, warped, voxels)
-        grown = self._grown(self._surface, normals) if rebase else None
-        if grown is not None:
-            self._reference, self._reference_normals = grown
-        return grown
+        return self._grown(self._surface, normals) if rebase else None
+
+    def adopt(self, reference: np.ndarray, normals: np.ndarray) -> None:
+        """Take ``reference`` (M, 3) and its ``normals`` (a grown reference the tracker rebased its graph on)."""
+        self._reference, self._reference_normals = reference, normals
 
 
 class GraphTSDFTracker:
@@ -273,7 +277,8 @@ class GraphTSDFTracker:
 
     @property
     def surface(self) -> np.ndarray:
-        """(P, 3) the canonical surface after the last cloud's fusion (waited for); (0, 3) before a reset."""
+        """(P, 3) the canonical surface after the last cloud's fusion (waited for, so the fusion's
+        BadInput or RemoteDied can come out here, as from ``flush``); (0, 3) before a reset."""
         self.flush()
         if not self._started or self._fusion is None:
             return np.zeros((0, 3))
@@ -296,6 +301,7 @@ class GraphTSDFTracker:
             grown = pending.result()
             if grown is not None:
                 self._graph.rebase(grown[0])
+                self._fusion.call("adopt", *grown)  # before the next fusion, which grows it further
 
     def reset(self, cloud: PointCloud) -> None:
         """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
@@ -308,7 +314,7 @@ class GraphTSDFTracker:
         self._started = False
         reference, _ = self._fusion.call("start", points, viewpoint).result()
         self._graph.reset(reference)
-        self._pending = self._fusion.call("follow", self._graph.graph)  # done before the next fusion
+        self._fusion.call("follow", self._graph.graph).result()
         self._started = True
         self._clouds = 0
 

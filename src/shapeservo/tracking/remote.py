@@ -2,18 +2,21 @@
 
 ``Remote(factory, *args)`` starts ``python -m shapeservo.tracking.remote`` (a subprocess, not
 multiprocessing: it starts the same from a script, a notebook, stdin or a daemonic pool worker, and
-imports nothing of the caller's ``__main__``), builds ``factory(*args)`` there and answers
-``call(name, *args)`` with a :class:`concurrent.futures.Future` of ``obj.name(*args)``. Calls run in
-the order they were made, one at a time; arguments, results and exceptions cross as pickles over
-two pipes (``factory`` too: by reference, a module-level class or function the worker can import,
-with this process's ``sys.path``). A thread of this process waits for the answers, blocked in a
-read that holds no lock, so the worker's computing contends with nothing here: the reason to use
-it over a thread, whose pure-Python and NumPy-indexing steps hold Python's global interpreter lock
-against this process's own (graph-tsdf's fusion on a thread slowed its tracking by a third).
+imports nothing of the caller's ``__main__``) with this process's ``sys.path``, builds
+``factory(*args)`` there and answers ``call(name, *args)`` with a
+:class:`concurrent.futures.Future` of ``obj.name(*args)``. Calls run in the order they were made
+(from any thread), one at a time; arguments, results and exceptions cross as pickles over two pipes
+(``factory`` too: by reference, a module-level class or function the worker can import). An
+exception raised there is raised here by ``Future.result`` with the worker's traceback as a note;
+one that cannot cross comes as RemoteCallFailed. A thread of this process waits for the answers,
+blocked in a read that holds no lock, so the worker's computing contends with nothing here: the
+reason to use it over a thread, whose pure-Python and NumPy-indexing steps hold Python's global
+interpreter lock against this process's own (docs/methods.md, graph-tsdf's fusion).
 
-The worker runs its BLAS on one thread (it is meant to take one core) and ends when ``close()`` is
-called, when this object is collected, or when this process exits or dies (its pipe closes).
-A worker that dies mid-call fails every pending future with :class:`RemoteDied`.
+The worker runs its BLAS on one thread (it is meant to take one core), ignores Ctrl-C (the caller
+decides), and ends when ``close()`` is called, when this object is collected, or when this
+process exits or dies (its pipe closes; a process forked from this one closes its copy at once and
+cannot use the object). A worker that dies mid-call fails every pending future with RemoteDied.
 """
 
 from __future__ import annotations
@@ -21,10 +24,12 @@ from __future__ import annotations
 import collections
 import os
 import pickle
+import signal
 import struct
 import subprocess
 import sys
 import threading
+import traceback
 import weakref
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -34,17 +39,16 @@ from shapeservo.errors import ShapeServoError
 
 # the worker's BLAS and OpenMP pools: one thread
 _ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+_LENGTH = struct.Struct("<Q")  # each message: its pickle's length, then the pickle
+_CLOSE_WAIT_S = 10.0  # how long close() waits for the worker to finish its calls before killing it
 
 
 class RemoteDied(ShapeServoError, RuntimeError):
-    """The worker process ended before it answered a call."""
+    """The worker process ended before it answered a call (or this process cannot reach it)."""
 
 
-_LENGTH = struct.Struct("<Q")  # each message: its pickle's length, then the pickle
-
-
-def _send(pipe: BinaryIO, message: object) -> None:
-    _write(pipe, pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+class RemoteCallFailed(ShapeServoError, RuntimeError):
+    """A call's answer could not cross between the processes (it does not pickle or unpickle)."""
 
 
 def _write(pipe: BinaryIO, data: bytes) -> None:
@@ -74,7 +78,7 @@ def _answer(pipe: BinaryIO, pending: collections.deque[Future[Any]], process: su
                 try:
                     ok, value = pickle.loads(data)
                 except Exception as exc:  # noqa: BLE001 - e.g. an exception class that does not unpickle
-                    ok, value = False, RemoteDied(f"the worker's answer could not be read: {exc!r}")
+                    ok, value = False, RemoteCallFailed(f"the worker's answer could not be read here: {exc!r}")
                 if ok:
                     future.set_result(value)
                 else:
@@ -87,26 +91,43 @@ def _answer(pipe: BinaryIO, pending: collections.deque[Future[Any]], process: su
 
 
 def _stop(pipe: BinaryIO, process: subprocess.Popen[bytes]) -> None:
-    """Close the worker's input (it then exits) and wait for it, killing it after 10 s."""
+    """Close the worker's input (it exits once its calls are done) and wait for it; kill it after _CLOSE_WAIT_S."""
     try:
         pipe.close()
     except OSError:
         pass
     try:
-        process.wait(timeout=10)
+        process.wait(timeout=_CLOSE_WAIT_S)
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
 
 
+_LIVE: weakref.WeakSet[Remote] = weakref.WeakSet()  # this process's remotes, for a fork to let go of
+
+
+def _after_fork() -> None:
+    """In a forked child: close the copies of every remote's input, so that the parent's close still ends its worker."""
+    for live in list(_LIVE):
+        live._stop.detach()
+        try:
+            live._pipe.close()
+        except OSError:
+            pass
+
+
+os.register_at_fork(after_in_child=_after_fork)
+
+
 class Remote:
     """``factory(*args)`` built in a worker process; ``call(name, *args)`` -> Future of its method's
-    result (or the exception it raised, re-raised here by ``Future.result``)."""
+    result (or the exception it raised, re-raised here by ``Future.result``; a factory's exception
+    comes out of every call)."""
 
     def __init__(self, factory: Callable[..., Any], *args: Any) -> None:
         worker_in, to_worker = os.pipe()  # (read end, write end)
         from_worker, worker_out = os.pipe()
-        env = {**os.environ, **_ONE_THREAD}
+        env = {**os.environ, **_ONE_THREAD, "PYTHONPATH": os.pathsep.join(sys.path)}
         try:
             self._process = subprocess.Popen(
                 [sys.executable, "-m", __name__, str(worker_in), str(worker_out)],
@@ -115,26 +136,29 @@ class Remote:
             os.close(worker_in)
             os.close(worker_out)
         self._pipe = os.fdopen(to_worker, "wb")
+        self._lock = threading.Lock()  # a call queues its future and sends its message as one step
         self._pending: collections.deque[Future[Any]] = collections.deque()
         reader = os.fdopen(from_worker, "rb")
         threading.Thread(target=_answer, args=(reader, self._pending, self._process), daemon=True,
                          name="shapeservo remote reader").start()
         self._stop = weakref.finalize(self, _stop, self._pipe, self._process)
-        _send(self._pipe, list(sys.path))
-        self.call("__init__", factory, args)  # its failure comes out of the first result asked for
+        _LIVE.add(self)
+        self.call("__init__", factory, args)
 
     def call(self, name: str, *args: Any) -> Future[Any]:
-        """Future of ``obj.name(*args)``, run after every earlier call; RemoteDied once the worker has ended."""
-        if not self.alive:
-            raise RemoteDied(f"the worker process has ended (exit code {self._process.poll()})")
-        data = pickle.dumps((name, args), protocol=pickle.HIGHEST_PROTOCOL)  # before anything is sent
+        """Future of ``obj.name(*args)``, run after every earlier call; RemoteDied once the worker
+        has ended. An argument that does not pickle raises here, and nothing is sent."""
+        data = pickle.dumps((name, args), protocol=pickle.HIGHEST_PROTOCOL)
         future: Future[Any] = Future()
-        self._pending.append(future)
-        try:
-            _write(self._pipe, data)
-        except (OSError, ValueError) as exc:  # the pipe closed under us: the worker is gone
-            self._pending.remove(future)
-            raise RemoteDied(f"the worker process has ended ({exc})") from exc
+        future.set_running_or_notify_cancel()  # it cannot be cancelled: the worker answers every call
+        with self._lock:
+            if not self.alive:
+                raise RemoteDied(f"the worker process has ended (exit code {self._process.poll()}) or was closed")
+            self._pending.append(future)
+            try:
+                _write(self._pipe, data)
+            except (OSError, ValueError) as exc:  # the pipe closed under us: the worker is gone
+                raise RemoteDied(f"the worker process has ended ({exc!r})") from exc
         return future
 
     @property
@@ -143,7 +167,7 @@ class Remote:
         return self._stop.alive and self._process.poll() is None
 
     def close(self) -> None:
-        """End the worker (after the calls made so far); later calls raise RemoteDied."""
+        """End the worker once it has answered the calls made so far (killed if that takes over 10 s)."""
         self._stop()
 
 
@@ -167,18 +191,15 @@ class InThread:
         return self._open
 
     def close(self) -> None:
-        """End the thread after the calls made so far."""
+        """End the thread once it has run the calls made so far."""
         self._open = False
-        self._pool.shutdown(wait=False)
+        self._pool.shutdown(wait=True)
 
 
 def _serve(source: BinaryIO, sink: BinaryIO) -> None:
     """The worker: build the object, then answer calls until the input closes."""
-    try:
-        sys.path[:] = pickle.loads(_receive(source))
-    except EOFError:
-        return
     obj: Any = None
+    failed: Exception | None = None  # the factory's exception, raised again by every call
     while True:
         try:
             data = _receive(source)
@@ -190,20 +211,32 @@ def _serve(source: BinaryIO, sink: BinaryIO) -> None:
             if name == "__init__":
                 factory, factory_args = args
                 obj, value = factory(*factory_args), None
+            elif failed is not None:
+                raise failed
             else:
                 value = getattr(obj, name)(*args)
             answer: tuple[bool, Any] = (True, value)
         except Exception as exc:  # noqa: BLE001 - every failure goes back to the caller
+            if name == "__init__":
+                failed = exc
+            if not any("in the worker process" in note for note in getattr(exc, "__notes__", ())):
+                exc.add_note("in the worker process:\n" + traceback.format_exc())
             answer = (False, exc)
         try:
-            _send(sink, answer)
-        except Exception as exc:  # noqa: BLE001 - a result or exception that does not pickle
-            _send(sink, (False, RemoteDied(f"the worker's answer to {name} could not be pickled: {exc!r}")))
+            try:
+                data = pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as exc:  # noqa: BLE001 - a result or exception that does not pickle
+                data = pickle.dumps((False, RemoteCallFailed(f"the worker's answer to {name} could not be "
+                                                             f"pickled: {exc!r}")))
+            _write(sink, data)
+        except OSError:  # the caller has gone
+            return
 
 
 if __name__ == "__main__":
     # the module under its own name, so that what the worker pickles (RemoteDied) unpickles in the caller
     from shapeservo.tracking import remote
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with os.fdopen(int(sys.argv[1]), "rb") as source, os.fdopen(int(sys.argv[2]), "wb") as sink:
         remote._serve(source, sink)
