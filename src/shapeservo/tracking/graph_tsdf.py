@@ -110,7 +110,8 @@ class GraphTSDFConfig:
     points (:func:`completed_on_grid`; None: the live points as the perception gives them and the
     added reference points as they are); fusion_process: fusion runs in a worker process (False: on
     a thread of this one, where it holds Python's global interpreter lock against the tracking for
-    much of its time: mask seed 0 of benchmarks/occlusion_tracking.py took TODO ms a frame, against TODO)."""
+    much of its time: on the clouds of mask seed 0 of benchmarks/occlusion_tracking.py, run after
+    one another, a frame took 56 and 65 ms p50 in a process against 71 and 76 on a thread)."""
 
     pixel_m: float = 0.004
     splat_px: int = 1
