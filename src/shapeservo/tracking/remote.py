@@ -13,8 +13,9 @@ blocked in a read that holds no lock, so the worker's computing contends with no
 reason to use it over a thread, whose pure-Python and NumPy-indexing steps hold Python's global
 interpreter lock against this process's own (docs/methods.md, graph-tsdf's fusion).
 
-The worker runs its BLAS on one thread (it is meant to take one core), ignores Ctrl-C (the caller
-decides), and ends when ``close()`` is called, when this object is collected, or when this
+The worker runs its BLAS on one thread (it is meant to take one core), in a process group of its
+own and ignoring SIGINT (a Ctrl-C is the caller's to handle), and ends when ``close()`` is called,
+when this object is collected, or when this
 process exits or dies (its pipe closes; a process forked from this one closes its copy at once and
 cannot use the object). A worker that dies mid-call fails every pending future with RemoteDied.
 """
@@ -69,12 +70,13 @@ def _receive(pipe: BinaryIO) -> bytes:
 
 
 def _answer(pipe: BinaryIO, pending: collections.deque[Future[Any]], process: subprocess.Popen[bytes]) -> None:
-    """The reader thread: each answer resolves the oldest pending future; at the pipe's end the rest fail."""
+    """The reader thread: each answer resolves the oldest pending future; once no more can come
+    (the pipe's end, or anything going wrong here) the worker is ended and the rest fail."""
     try:
         with pipe:
             while True:
                 data = _receive(pipe)
-                future = pending.popleft()
+                future = pending[0]  # left queued until resolved, so that a failure here fails it too
                 try:
                     ok, value = pickle.loads(data)
                 except Exception as exc:  # noqa: BLE001 - e.g. an exception class that does not unpickle
@@ -83,8 +85,11 @@ def _answer(pipe: BinaryIO, pending: collections.deque[Future[Any]], process: su
                     future.set_result(value)
                 else:
                     future.set_exception(value)
-    except (EOFError, OSError):
+                pending.popleft()
+    except (EOFError, OSError):  # the worker has ended or is ending
         pass
+    except BaseException:  # noqa: BLE001 - a MemoryError, an unpickling SystemExit: no answer can follow
+        process.kill()
     code = process.wait()
     while pending:
         pending.popleft().set_exception(RemoteDied(f"the worker process ended (exit code {code}) before it answered"))
@@ -107,13 +112,17 @@ _LIVE: weakref.WeakSet[Remote] = weakref.WeakSet()  # this process's remotes, fo
 
 
 def _after_fork() -> None:
-    """In a forked child: close the copies of every remote's input, so that the parent's close still ends its worker."""
-    for live in list(_LIVE):
-        live._stop.detach()
-        try:
-            live._pipe.close()
-        except OSError:
-            pass
+    """In a forked child: let go of every remote's pipes (their descriptors pointed at /dev/null, as
+    one atomic step that takes no lock a thread of the parent may have held) and make it unusable."""
+    null = os.open(os.devnull, os.O_RDWR)
+    try:
+        for live in list(_LIVE):
+            live._stop.detach()
+            live._lock = threading.Lock()
+            for fd in live._fds:
+                os.dup2(null, fd)
+    finally:
+        os.close(null)
 
 
 os.register_at_fork(after_in_child=_after_fork)
@@ -129,12 +138,18 @@ class Remote:
         from_worker, worker_out = os.pipe()
         env = {**os.environ, **_ONE_THREAD, "PYTHONPATH": os.pathsep.join(sys.path)}
         try:
+            # its own process group: a Ctrl-C at the terminal reaches this process, not the worker
             self._process = subprocess.Popen(
                 [sys.executable, "-m", __name__, str(worker_in), str(worker_out)],
-                pass_fds=(worker_in, worker_out), env=env, stdin=subprocess.DEVNULL)
+                pass_fds=(worker_in, worker_out), env=env, stdin=subprocess.DEVNULL, process_group=0)
+        except BaseException:
+            os.close(to_worker)
+            os.close(from_worker)
+            raise
         finally:
             os.close(worker_in)
             os.close(worker_out)
+        self._fds = (to_worker, from_worker)
         self._pipe = os.fdopen(to_worker, "wb")
         self._lock = threading.Lock()  # a call queues its future and sends its message as one step
         self._pending: collections.deque[Future[Any]] = collections.deque()
@@ -157,8 +172,13 @@ class Remote:
             self._pending.append(future)
             try:
                 _write(self._pipe, data)
-            except (OSError, ValueError) as exc:  # the pipe closed under us: the worker is gone
-                raise RemoteDied(f"the worker process has ended ({exc!r})") from exc
+            except BaseException as exc:
+                # a message cut short (a closed pipe, an interrupt) leaves the stream out of step:
+                # the worker is ended, and the reader fails this call and any before it
+                self._process.kill()
+                if isinstance(exc, (OSError, ValueError)):
+                    raise RemoteDied(f"the worker process has ended ({exc!r})") from exc
+                raise
         return future
 
     @property
@@ -220,7 +240,10 @@ def _serve(source: BinaryIO, sink: BinaryIO) -> None:
             if name == "__init__":
                 failed = exc
             if not any("in the worker process" in note for note in getattr(exc, "__notes__", ())):
-                exc.add_note("in the worker process:\n" + traceback.format_exc())
+                try:
+                    exc.add_note("in the worker process:\n" + traceback.format_exc())
+                except Exception:  # noqa: BLE001, S110 - an exception that takes no notes goes back without
+                    pass
             answer = (False, exc)
         try:
             try:
