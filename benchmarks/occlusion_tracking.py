@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from shapeservo.builder import Method, build, resolve  # noqa: E402
+from shapeservo.errors import TrackLost  # noqa: E402
 from shapeservo.perception.backproject import project  # noqa: E402
 from shapeservo.robots.safety import Safety  # noqa: E402
 from shapeservo.tracking.cpd_tracker import CPDTracker  # noqa: E402
@@ -87,6 +88,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
     trackers = {"cpd": CPDTracker(), "graph-tsdf": GraphTSDFTracker()}
     rows: list[dict[str, Any]] = []
     seen = []  # the raw clouds, for the trackers' timing alone
+    previous: dict[str, Any] = {}  # the last frame's clouds, by name: a tracker missing there lost track
     try:
         task.reset()
         perception.reset(task.object_info)
@@ -101,16 +103,22 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             clouds, ms = {"raw": cloud.points}, {}
             for name, tracker in trackers.items():
                 t0 = time.perf_counter()
-                if k == 0:
-                    tracker.reset(cloud)
-                clouds[name] = tracker(cloud).points
+                answer = answered(tracker, cloud, restart=k == 0 or name not in previous)
                 ms[name] = (time.perf_counter() - t0) * 1e3
+                if answer is not None:
+                    clouds[name] = answer.points
+            previous = clouds
             truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
             truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
             tree = cKDTree(truth)
             row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
                                    "points": {n: len(c) for n, c in clouds.items()}}
-            for name, points in clouds.items():
+            for name in CLOUDS:
+                if name not in clouds:  # the tracker lost the cloth on this frame: no cloud, no error
+                    row[name] = {"visible_mm": None, "occluded_mm": None, "all_mm": None, "occluded_coverage": None,
+                                 "lost": True}
+                    continue
+                points = clouds[name]
                 d = tree.query(points)[0]
                 part = hidden(points, occ, camera, frame.stamp) if occ.active else np.zeros(len(points), bool)
                 reach = cKDTree(points).query(truth[truth_hidden])[0] if truth_hidden.any() else np.zeros(0)
@@ -127,21 +135,33 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             "perception_points": resolved.configs["perception"].num_points}
 
 
+def answered(tracker: Any, cloud: Any, restart: bool) -> Any:
+    """``tracker``'s answer to ``cloud``, after a reset on it when ``restart`` (the first frame, or
+    the one after a lost track: the loop starts a tracker over so); None when it loses track."""
+    try:
+        if restart:
+            tracker.reset(cloud)
+        return tracker(cloud)
+    except TrackLost:
+        return None
+
+
 def alone_ms(tracker_class: type, clouds: list[Any]) -> list[float]:
-    """ms of each call but the first of a fresh ``tracker_class()`` answering ``clouds`` back to back."""
+    """ms of each call but the first of a fresh ``tracker_class()`` answering ``clouds`` back to back
+    (started over after a lost track, as in the run)."""
     tracker = tracker_class()
-    tracker.reset(clouds[0])
-    out = []
+    out, restart = [], True
     for cloud in clouds:
         t0 = time.perf_counter()
-        tracker(cloud)
+        restart = answered(tracker, cloud, restart) is None
         out.append((time.perf_counter() - t0) * 1e3)
     return out[1:]
 
 
 def summary(result: dict[str, Any]) -> dict[str, Any]:
     """Per cloud: the mean over the occluded frames of each error and coverage; per tracker its
-    median and p95 time per frame in the run and alone, and the frames per second of its median alone."""
+    median and p95 time per frame in the run and alone, the frames per second of its median alone,
+    and the frames on which it lost track (no cloud; it starts over on the next)."""
     rows = [r for r in result["frames"] if r["occluded"]]
     out: dict[str, Any] = {"occluded_frames": len(rows)}
     for name in CLOUDS:
@@ -155,7 +175,8 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         alone = np.array(result["alone_ms"][name])
         out[name].update(ms_p50=float(np.median(ms)), ms_p95=float(np.percentile(ms, 95)),
                          alone_ms_p50=float(np.median(alone)), alone_ms_p95=float(np.percentile(alone, 95)),
-                         fps_p50=float(1e3 / np.median(alone)))
+                         fps_p50=float(1e3 / np.median(alone)),
+                         lost_frames=sum(bool(r[name].get("lost")) for r in result["frames"]))
     return out
 
 

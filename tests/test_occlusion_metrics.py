@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from shapeservo.errors import TrackLost
 from shapeservo.sim.occluder import Band
 from shapeservo.types import CameraIntrinsics
 
@@ -16,7 +17,7 @@ _SPEC = importlib.util.spec_from_file_location(
     "occlusion_tracking", Path(__file__).parents[1] / "benchmarks" / "occlusion_tracking.py")
 occlusion_tracking = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(occlusion_tracking)
-hidden, summary = occlusion_tracking.hidden, occlusion_tracking.summary
+hidden, summary, answered = occlusion_tracking.hidden, occlusion_tracking.summary, occlusion_tracking.answered
 surface_samples = occlusion_tracking.surface_samples
 
 
@@ -64,3 +65,30 @@ def test_the_summary_averages_over_occluded_frames_only():
     # frames per second from the tracker's time alone (back to back), its median
     assert s["graph-tsdf"]["alone_ms_p50"] == 40.0 and s["graph-tsdf"]["fps_p50"] == pytest.approx(25.0)
     assert s["cpd"]["alone_ms_p50"] == 25.0
+
+
+def test_a_lost_track_gives_no_cloud_is_counted_and_the_tracker_starts_over_on_the_next_frame():
+    class Flaky:
+        def __init__(self):
+            self.resets, self.calls = [], 0
+
+        def reset(self, cloud):
+            self.resets.append(cloud)
+
+        def __call__(self, cloud):
+            self.calls += 1
+            if self.calls == 2:
+                raise TrackLost("lost")
+            return cloud
+
+    tracker = Flaky()
+    assert answered(tracker, "a", restart=True) == "a"
+    assert answered(tracker, "b", restart=False) is None
+    assert answered(tracker, "c", restart=True) == "c" and tracker.resets == ["a", "c"]
+    gone = {"visible_mm": None, "occluded_mm": None, "occluded_coverage": None, "lost": True}
+    seen = {"visible_mm": 1.0, "occluded_mm": 2.0, "occluded_coverage": 0.5}
+    frames = [{"occluded": True, "ms": {"cpd": 1.0, "graph-tsdf": 1.0}, "raw": seen, "cpd": c, "graph-tsdf": seen}
+              for c in (seen, gone, gone, seen)]
+    s = summary({"frames": frames, "alone_ms": {"cpd": [1.0], "graph-tsdf": [1.0]}})
+    assert s["cpd"]["lost_frames"] == 2 and s["graph-tsdf"]["lost_frames"] == 0
+    assert s["cpd"]["occluded_mm"] == 2.0  # the lost frames add no error
