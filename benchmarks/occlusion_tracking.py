@@ -88,7 +88,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
     trackers = {"cpd": CPDTracker(), "graph-tsdf": GraphTSDFTracker()}
     rows: list[dict[str, Any]] = []
     seen = []  # the raw clouds, for the trackers' timing alone
-    previous: dict[str, Any] = {}  # the last frame's clouds, by name: a tracker missing there lost track
+    previous: dict[str, Any] = {}  # the last frame's clouds by name: a tracker missing there lost track (or none yet)
     try:
         task.reset()
         perception.reset(task.object_info)
@@ -103,7 +103,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             clouds, ms = {"raw": cloud.points}, {}
             for name, tracker in trackers.items():
                 t0 = time.perf_counter()
-                answer = answered(tracker, cloud, restart=k == 0 or name not in previous)
+                answer = answered(tracker, cloud, restart=name not in previous)  # first frame too
                 ms[name] = (time.perf_counter() - t0) * 1e3
                 if answer is not None:
                     clouds[name] = answer.points

@@ -172,6 +172,7 @@ class Fusion:
         self._skin: tuple[np.ndarray, np.ndarray] | None = None  # the voxel centres' skinning (fixed nodes)
         self._surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
         self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical
+        self._grown_last: tuple[np.ndarray, np.ndarray] | None = None  # what the last fuse grew, until adopted
 
     def surface(self) -> np.ndarray:
         """(P, 3) the canonical surface after the last cloud fused."""
@@ -182,7 +183,7 @@ class Fusion:
         (M, 3): the surface thinned. BadInput (and the last state kept) when the surface is too small."""
         volume = TSDFVolume.around(points, self.cfg.tsdf)
         surface, normals = self._integrate(volume, _view(points, viewpoint, self.cfg))
-        self._volume, self._surface, self._graph, self._skin = volume, surface, None, None
+        self._volume, self._surface, self._graph, self._skin, self._grown_last = volume, surface, None, None, None
         self._reference, self._reference_normals = self._thinned(surface, normals)
         return self._reference, self._reference_normals
 
@@ -239,7 +240,7 @@ class Fusion:
              translations: np.ndarray, rebase: bool) -> tuple[np.ndarray, np.ndarray] | None:
         """Fusion of one tracked cloud (steps 2-3): its depth image (``view``, made here from its
         points seen from ``viewpoint`` when None) integrated through the node transforms, the
-        surface extracted, and (``rebase``) the grown reference, or None (``adopt`` takes it)."""
+        surface extracted, and (``rebase``) the grown reference, or None (kept until ``adopt`` takes it)."""
         assert self._volume is not None and self._graph is not None and self._skin is not None
         voxels = self._band()
         idx, weights = self._skin
@@ -247,11 +248,14 @@ class Fusion:
                                   skin=(idx[voxels], weights[voxels]))
         depth = view if view is not None else _view(points, viewpoint, self.cfg)
         self._surface, normals = self._integrate(self._volume, depth, warped, voxels)
-        return self._grown(self._surface, normals) if rebase else None
+        self._grown_last = self._grown(self._surface, normals) if rebase else None
+        return self._grown_last
 
-    def adopt(self, reference: np.ndarray, normals: np.ndarray) -> None:
-        """Take ``reference`` (M, 3) and its ``normals`` (a grown reference the tracker rebased its graph on)."""
-        self._reference, self._reference_normals = reference, normals
+    def adopt(self) -> None:
+        """Take the last fusion's grown reference as the reference (the tracker has rebased its graph on it)."""
+        assert self._grown_last is not None
+        self._reference, self._reference_normals = self._grown_last
+        self._grown_last = None
 
 
 class GraphTSDFTracker:
@@ -302,7 +306,7 @@ class GraphTSDFTracker:
             grown = pending.result()
             if grown is not None:
                 self._graph.rebase(grown[0])
-                self._fusion.call("adopt", *grown)  # before the next fusion, which grows it further
+                self._fusion.call("adopt")  # before the next fusion, which grows it further
 
     def reset(self, cloud: PointCloud) -> None:
         """A volume around ``cloud`` holding it alone, and a graph on its surface at the identity."""
