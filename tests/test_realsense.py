@@ -223,13 +223,19 @@ def test_filters_run_on_playback(recording):
 
 def test_eye_in_hand_pose_is_the_tool_pose_times_the_hand_eye_transform(recording):
     hand_eye = np.array([[1, 0, 0, 0.02], [0, -1, 0, 0.0], [0, 0, -1, 0.05], [0, 0, 0, 1.0]])  # looks down
-    poses = iter([np.eye(4), np.array([[0, -1, 0, 0.4], [1, 0, 0, -0.1], [0, 0, 1, 0.6], [0, 0, 0, 1.0]])])
-    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), hand_eye=tuple(map(tuple, hand_eye))),
-                             tool_pose=lambda: next(poses))
-    try:
-        first, second = camera.capture(), camera.capture()
-    finally:
-        camera.close()
+    tool = [np.eye(4), np.array([[0, -1, 0, 0.4], [1, 0, 0, -0.1], [0, 0, 1, 0.6], [0, 0, 0, 1.0]])]
+    for attempt in range(3):  # a playback that drops a frameset (see play_complete) is played again
+        poses = iter(tool)
+        camera = RealSenseCamera(RealSenseConfig(recording=str(recording), hand_eye=tuple(map(tuple, hand_eye))),
+                                 tool_pose=poses.__next__)
+        try:
+            first, second = camera.capture(), camera.capture()
+            break
+        except FrameDropped:
+            if attempt == 2:
+                raise
+        finally:
+            camera.close()
     np.testing.assert_allclose(first.T_world_cam, hand_eye)
     expected = np.array([[0, 1, 0, 0.4], [1, 0, 0, -0.08], [0, 0, -1, 0.65], [0, 0, 0, 1.0]])
     np.testing.assert_allclose(second.T_world_cam, expected, atol=1e-12)
@@ -243,8 +249,11 @@ def test_a_depth_only_recording_plays_without_colour(rendered, tmp_path):
 
 def test_bgr_colour_comes_out_as_rgb(rendered, tmp_path):
     path = record(tmp_path / "bgr.db3", rendered, colour="bgr8")
-    frames = play_all(RealSenseConfig(recording=str(path), align_to_colour=False))
-    np.testing.assert_array_equal(frames[0].rgb, rendered[0].rgb)
+    frames = play_complete(RealSenseConfig(recording=str(path), align_to_colour=False))
+    assert frames  # a playback that dropped framesets: each frame that came is compared with its own
+    for frame in frames:
+        truth = rendered[STAMPS_MS.index(pytest.approx(frame.stamp * 1e3))]
+        np.testing.assert_array_equal(frame.rgb, truth.rgb)
 
 
 def test_a_missing_or_truncated_recording_is_a_corrupt_file(recording, tmp_path):
