@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from shapeservo.errors import BadInput
 from shapeservo.registry import TRACKERS
 from shapeservo.tracking.fusion import DepthView
-from shapeservo.tracking.graph import GraphTracker
+from shapeservo.tracking.graph import DeformationGraph, GraphConfig, GraphTracker
 from shapeservo.tracking.graph_tsdf import Fusion, GraphTSDFConfig, GraphTSDFTracker, completed_on_grid
 from shapeservo.tracking.remote import RemoteDied
 from shapeservo.types import PointCloud
@@ -219,12 +219,61 @@ def test_a_part_hidden_from_the_start_joins_the_model_once_seen_and_stays_when_h
 def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
     fusion = Fusion(GraphTSDFConfig())
     reference, _ = fusion.start(sheet(), VIEWPOINT)
+    graph = DeformationGraph.from_points(reference, GraphConfig())
+    fusion.follow(graph)
+    still = np.tile(np.eye(3), (len(graph.nodes), 1, 1)), np.zeros((len(graph.nodes), 3))
     layer = reference + [0.0, 0.012, 0.0]  # 12 mm off the sheet along its normal (y)
     normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
-    assert fusion._grown(np.concatenate([reference, layer]), np.concatenate([normals, normals])) is None
+    both = np.concatenate([reference, layer])
+    assert fusion._grown(both, np.concatenate([normals, normals]), both, *still) is None
     beside = reference[:50] + [0.25, 0.0, 0.0]  # the same plane, past the sheet's side edge
-    grown, _ = fusion._grown(np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1)))
+    surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
+    grown, _ = fusion._grown(surface, normals, surface, *still)
     assert len(grown) > len(reference)
+
+
+def test_only_surface_the_cloud_shows_joins_the_reference():
+    """New surface joins where the fused cloud has points at its warped place: surface that only
+    misplaced warps of earlier clouds smeared into the volume does not."""
+    fusion = Fusion(GraphTSDFConfig())
+    reference, _ = fusion.start(sheet(), VIEWPOINT)
+    graph = DeformationGraph.from_points(reference, GraphConfig())
+    fusion.follow(graph)
+    K = len(graph.nodes)
+    rotations, out = np.tile(np.eye(3), (K, 1, 1)), np.tile([0.0, 0.05, 0.0], (K, 1))  # 5 cm along its normal
+    beside = reference[:50] + [0.25, 0.0, 0.0]
+    surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
+    grown, _ = fusion._grown(surface, normals, surface + [0.0, 0.05, 0.0], rotations, out)
+    assert len(grown) > len(reference)  # seen where the warp puts it
+    assert fusion._grown(surface, normals, reference + [0.0, 0.05, 0.0], rotations, out) is None  # not in this cloud
+    assert fusion._grown(surface, normals, surface, rotations, out) is None  # seen, but 5 cm from its warped place
+
+
+def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen_again():
+    def band(p):
+        return np.abs(p[:, 0] - 0.03) < 0.03
+
+    def answer(k, hidden):
+        points = sheet(seed=k)
+        return tracker(cloud(points[~band(points)] if hidden else points, 0.1 * k)).points
+
+    tracker = GraphTSDFTracker(GraphTSDFConfig(forget_after=3))
+    tracker.reset(cloud(sheet(), 0.0))  # the band seen on the reset's cloud, counted 0
+    def inside(p):  # 1 cm in from the band's edges: no live point within the answer's gap
+        return np.abs(p[:, 0] - 0.03) < 0.02
+
+    filled = [inside(answer(k, hidden=True)).sum() for k in range(1, 7)]
+    assert min(filled[:3]) > 30 and max(filled[3:]) == 0, filled  # clouds 1-3 fill it in, 4-6 do not
+    answer(7, hidden=False)
+    assert inside(answer(8, hidden=True)).sum() > 30  # seen again: remembered again
+    unlimited = GraphTSDFTracker(GraphTSDFConfig(forget_after=None))
+    unlimited.reset(cloud(sheet(), 0.0))
+    for k in range(1, 7):
+        points = sheet(seed=k)
+        out = unlimited(cloud(points[~band(points)], 0.1 * k))
+    assert inside(out.points).sum() > 30
+    for t in (tracker, unlimited):
+        t.close()
 
 
 def test_the_answers_do_not_depend_on_where_fusion_runs_or_how_long_it_takes(monkeypatch):

@@ -108,7 +108,14 @@ class GraphTSDFConfig:
     volume 5 cm beyond the first cloud); answer_voxel m: the answer is thinned to one point per
     occupied cell of this size, the centroid of its live points, else of its added reference
     points (:func:`completed_on_grid`; None: the live points as the perception gives them and the
-    added reference points as they are); fusion_process: fusion runs in a worker process (False: on
+    added reference points as they are); forget_after: a reference point that no live point has
+    come within ``gap`` of for more than this many clouds leaves the answer until one does again
+    (None: it stays). A part hidden by an occluder is seen again once the occluder has passed;
+    reference that the fit's in-plane slide (``_graph``) carried past the cloth's edge never is,
+    and with None the answer kept it as a fringe of cloth that is not there. On mask seeds 10-13
+    and body seeds 10-11 of benchmarks/occlusion_tracking.py the occluded part's error averaged
+    5.65 mm with 30, 5.87 with 60 and 6.01 with None, the visible part's 2.19, 2.55 and 2.69 mm;
+    fusion_process: fusion runs in a worker process (False: on
     a thread of this one, where it holds Python's global interpreter lock against the tracking for
     much of its time: on the clouds of mask seed 0 of benchmarks/occlusion_tracking.py, run after
     one another, a frame took 56 and 65 ms p50 in a process against 71 and 76 on a thread)."""
@@ -123,6 +130,7 @@ class GraphTSDFConfig:
     band: float = 0.02
     projective: bool = False
     answer_voxel: float | None = 0.006
+    forget_after: int | None = 30
     fusion_process: bool = True
     graph: GraphConfig = field(default_factory=_graph)
     tsdf: TSDFConfig = field(default_factory=_tsdf)
@@ -134,6 +142,8 @@ class GraphTSDFConfig:
             check_number("graph-tsdf.answer_voxel", self.answer_voxel, above=0)
         check_number("graph-tsdf.splat_px", self.splat_px, integer=True, at_least=0)
         check_number("graph-tsdf.rebase_every", self.rebase_every, integer=True, at_least=1)
+        if self.forget_after is not None:
+            check_number("graph-tsdf.forget_after", self.forget_after, integer=True, at_least=0)
         check_number("graph-tsdf.normal_neighbours", self.normal_neighbours, integer=True, at_least=3)
 
 
@@ -208,18 +218,30 @@ class Fusion:
         points = voxel_downsample(surface, self.cfg.track_voxel)
         return points, normals[cKDTree(surface).query(points)[1]]
 
-    def _grown(self, surface: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _grown(self, surface: np.ndarray, normals: np.ndarray, live: np.ndarray, rotations: np.ndarray,
+               translations: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The reference (M', 3) and its normals with the fused surface's points that extend it
         sideways (None: nothing new): farther than one ``track_voxel`` from every reference point,
-        but within half of one of its tangent plane there. A point off that plane is a second layer
-        that a misplaced warp fused beside the surface, not new surface: the reference's own points
-        never move, so the warp's errors do not feed back into it (with the whole fused surface as
-        the reference they did: over four 150-frame runs of cloth-occluded-v0 the occluded part's
-        error averaged 8.3 mm against 7.0)."""
+        but within half of one of its tangent plane there, and seen now: warped by the node
+        transforms (``rotations``, ``translations``), within ``gap`` of a point of the cloud just
+        fused, ``live`` (N, 3). A point off that plane is a second layer that a misplaced warp
+        fused beside the surface, not new surface: the reference's own points never move, so the
+        warp's errors do not feed back into it (with the whole fused surface as the reference they
+        did: over four 150-frame runs of cloth-occluded-v0 the occluded part's error averaged 8.3 mm
+        against 7.0). A point no live point is near is surface that earlier misplaced warps smeared
+        into the volume, not surface first seen now: without this test, on mask seeds 10-13 and
+        body seeds 10-11 of benchmarks/occlusion_tracking.py the occluded part's error averaged
+        6.23 mm against 6.01 and the visible part's 3.44 against 2.69. (It does not stop the
+        reference from growing where the fit slides in-plane: on a servo episode of
+        cloth-occluded-v0 it still grew to about three times the cloth; see ``forget_after``.)"""
         points, point_normals = self._thinned(surface, normals)
         distance, nearest = cKDTree(self._reference).query(points)
         offset = np.abs(np.einsum("ij,ij->i", points - self._reference[nearest], self._reference_normals[nearest]))
         new = (distance > self.cfg.track_voxel) & (offset < self.cfg.track_voxel / 2)
+        if new.any():
+            assert self._graph is not None
+            warped = self._graph.warp(points[new], rotations, translations)
+            new[new] = cKDTree(live).query(warped, distance_upper_bound=self.cfg.gap)[0] <= self.cfg.gap
         if not new.any():
             return None
         return (np.concatenate([self._reference, points[new]]),
@@ -248,7 +270,7 @@ class Fusion:
                                   skin=(idx[voxels], weights[voxels]))
         depth = view if view is not None else _view(points, viewpoint, self.cfg)
         self._surface, normals = self._integrate(self._volume, depth, warped, voxels)
-        self._grown_last = self._grown(self._surface, normals) if rebase else None
+        self._grown_last = self._grown(self._surface, normals, points, rotations, translations) if rebase else None
         return self._grown_last
 
     def adopt(self) -> None:
@@ -272,6 +294,7 @@ class GraphTSDFTracker:
         self._fusion: Remote | InThread | None = None  # holds the Fusion, started by the first reset
         self._started = False  # a reset has succeeded
         self._clouds = 0  # answered since the reset
+        self._seen = np.zeros(0, dtype=np.int64)  # (M,) the last cloud (count) each reference point was seen on
         self._pending: Future[tuple[np.ndarray, np.ndarray] | None] | None = None  # the last call to the fusion
 
     @property
@@ -306,6 +329,8 @@ class GraphTSDFTracker:
             grown = pending.result()
             if grown is not None:
                 self._graph.rebase(grown[0])
+                # the new points are seen on the cloud whose fusion grew them (the last one counted)
+                self._seen = np.concatenate([self._seen, np.full(len(grown[0]) - len(self._seen), self._clouds)])
                 self._fusion.call("adopt")  # before the next fusion, which grows it further
 
     def reset(self, cloud: PointCloud) -> None:
@@ -322,6 +347,7 @@ class GraphTSDFTracker:
         self._fusion.call("follow", self._graph.graph).result()
         self._started = True
         self._clouds = 0
+        self._seen = np.zeros(len(reference), dtype=np.int64)
 
     def close(self) -> None:
         """End the fusion's worker (a later ``reset`` starts a new one)."""
@@ -348,7 +374,12 @@ class GraphTSDFTracker:
         self._pending = self._fusion.call("fuse", points, viewpoint, view, fit.rotations, fit.translations, rebase)
         if rebase:  # the next cloud is tracked on the grown reference
             self.flush()
-        unseen = fit.warped[tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap]
+        far = tree.query(fit.warped, distance_upper_bound=c.gap)[0] > c.gap
+        seen = self._seen[:len(far)]  # the reference the fit saw (a rebase above appends to it)
+        seen[~far] = self._clouds
+        if c.forget_after is not None:
+            far &= self._clouds - seen <= c.forget_after
+        unseen = fit.warped[far]
         completed = (np.concatenate([points, unseen]) if c.answer_voxel is None
                      else completed_on_grid(points, unseen, c.answer_voxel))
         return PointCloud(completed, frame=cloud.frame, stamp=cloud.stamp, viewpoint=viewpoint)
