@@ -48,7 +48,7 @@ def distance_to(surface, points):
 def test_it_is_registered_and_its_config_checks_its_fields():
     assert isinstance(TRACKERS.factory("graph-tsdf")(), GraphTSDFTracker)
     for bad in ({"pixel_m": 0.0}, {"splat_px": -1}, {"rebase_every": 0}, {"band": -0.01}, {"normal_neighbours": 2},
-                {"answer_voxel": 0.0}):
+                {"answer_voxel": 0.0}, {"forget_after": -1}, {"forget_after": True}, {"forget_after": 1.5}):
         with pytest.raises(BadInput):
             GraphTSDFConfig(**bad)
 
@@ -225,16 +225,18 @@ def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
     layer = reference + [0.0, 0.012, 0.0]  # 12 mm off the sheet along its normal (y)
     normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
     both = np.concatenate([reference, layer])
-    assert fusion._grown(both, np.concatenate([normals, normals]), both, *still) is None
+    fusion._since_rebase = [(both, *still)]  # a cloud that shows the layer
+    assert fusion._grown(both, np.concatenate([normals, normals])) is None
     beside = reference[:50] + [0.25, 0.0, 0.0]  # the same plane, past the sheet's side edge
     surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
-    grown, _ = fusion._grown(surface, normals, surface, *still)
+    fusion._since_rebase = [(surface, *still)]
+    grown, _ = fusion._grown(surface, normals)
     assert len(grown) > len(reference)
 
 
-def test_only_surface_the_cloud_shows_joins_the_reference():
-    """New surface joins where the fused cloud has points at its warped place: surface that only
-    misplaced warps of earlier clouds smeared into the volume does not."""
+def test_only_surface_a_cloud_since_the_last_rebase_shows_joins_the_reference():
+    """New surface joins where a cloud fused since the last rebase has points at its place warped
+    by that cloud's transforms: surface that only misplaced warps smeared into the volume does not."""
     fusion = Fusion(GraphTSDFConfig())
     reference, _ = fusion.start(sheet(), VIEWPOINT)
     graph = DeformationGraph.from_points(reference, GraphConfig())
@@ -243,10 +245,14 @@ def test_only_surface_the_cloud_shows_joins_the_reference():
     rotations, out = np.tile(np.eye(3), (K, 1, 1)), np.tile([0.0, 0.05, 0.0], (K, 1))  # 5 cm along its normal
     beside = reference[:50] + [0.25, 0.0, 0.0]
     surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
-    grown, _ = fusion._grown(surface, normals, surface + [0.0, 0.05, 0.0], rotations, out)
-    assert len(grown) > len(reference)  # seen where the warp puts it
-    assert fusion._grown(surface, normals, reference + [0.0, 0.05, 0.0], rotations, out) is None  # not in this cloud
-    assert fusion._grown(surface, normals, surface, rotations, out) is None  # seen, but 5 cm from its warped place
+    still = np.zeros((K, 3))
+    seen_out, unseen_out = (surface + [0.0, 0.05, 0.0], rotations, out), (reference + [0.0, 0.05, 0.0], rotations, out)
+    for clouds, grows in (([seen_out], True), ([unseen_out, seen_out], True), ([seen_out, unseen_out], True),
+                          ([unseen_out], False), ([(surface, rotations, out)], False),  # 5 cm from its warped place
+                          ([(surface, rotations, still), unseen_out], True)):  # the first cloud shows it unmoved
+        fusion._since_rebase = clouds
+        grown = fusion._grown(surface, normals)
+        assert (grown is not None and len(grown[0]) > len(reference)) if grows else grown is None
 
 
 def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen_again():
@@ -257,11 +263,11 @@ def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen
         points = sheet(seed=k)
         return tracker(cloud(points[~band(points)] if hidden else points, 0.1 * k)).points
 
-    tracker = GraphTSDFTracker(GraphTSDFConfig(forget_after=3))
-    tracker.reset(cloud(sheet(), 0.0))  # the band seen on the reset's cloud, counted 0
     def inside(p):  # 1 cm in from the band's edges: no live point within the answer's gap
         return np.abs(p[:, 0] - 0.03) < 0.02
 
+    tracker = GraphTSDFTracker(GraphTSDFConfig(forget_after=3))
+    tracker.reset(cloud(sheet(), 0.0))  # the band seen on the reset's cloud, counted 0
     filled = [inside(answer(k, hidden=True)).sum() for k in range(1, 7)]
     assert min(filled[:3]) > 30 and max(filled[3:]) == 0, filled  # clouds 1-3 fill it in, 4-6 do not
     answer(7, hidden=False)
@@ -276,14 +282,36 @@ def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen
         t.close()
 
 
+def test_a_part_seen_between_rebases_joins_and_is_remembered_from_the_rebase_on():
+    def band(p):
+        return np.abs(p[:, 0] + 0.04) < 0.03
+
+    def inside(p):
+        return np.abs(p[:, 0] + 0.04) < 0.02
+
+    tracker = GraphTSDFTracker(GraphTSDFConfig(forget_after=3))  # a rebase every 5 clouds
+    start = sheet(0.01, seed=0)
+    tracker.reset(cloud(start[~band(start)], 0.0))
+    reference, filled = len(tracker._graph.reference), []
+    for k in range(1, 11):  # the band in view on clouds 1-4, hidden from the rebase's cloud 5 on
+        points = sheet(0.01, seed=k)
+        filled.append(inside(tracker(cloud(points if k < 5 else points[~band(points)], 0.1 * k)).points).sum())
+    tracker.close()
+    assert len(tracker._graph.reference) > reference  # grown at cloud 5 from what clouds 1-4 showed
+    # counted as seen on cloud 5: filled in from cloud 6 (the grown reference's first fit) to 8
+    assert filled[4] == 0 and min(filled[5:8]) > 30 and max(filled[8:]) == 0, filled
+
+
 def test_the_answers_do_not_depend_on_where_fusion_runs_or_how_long_it_takes(monkeypatch):
     """Fusion runs in a worker process (or on a thread) while the next cloud is tracked: a slow
     fusion on a thread answers what the worker process answers."""
-    # 11 clouds: two rebases (every 5th), whose grown reference takes effect a call later
-    clouds = [cloud(sheet(0.01 + 0.002 * k, seed=k), 0.1 * k) for k in range(11)]
+    # 11 clouds: two rebases (every 5th), whose grown reference takes effect a call later; a band
+    # hidden from the sixth on, which the answers fill in for two clouds and then forget
+    sheets = [sheet(0.01 + 0.002 * k, seed=k) for k in range(11)]
+    clouds = [cloud(p if k < 6 else p[np.abs(p[:, 0] - 0.03) >= 0.03], 0.1 * k) for k, p in enumerate(sheets)]
 
     def answers(process: bool) -> tuple[list[np.ndarray], np.ndarray]:
-        tracker = GraphTSDFTracker(GraphTSDFConfig(fusion_process=process))
+        tracker = GraphTSDFTracker(GraphTSDFConfig(fusion_process=process, forget_after=2))
         assert tracker.surface.shape == (0, 3)  # before a reset
         tracker.reset(clouds[0])
         out = [tracker(c).points for c in clouds]
@@ -302,6 +330,8 @@ def test_the_answers_do_not_depend_on_where_fusion_runs_or_how_long_it_takes(mon
     on_thread, thread_surface = answers(process=False)
     assert all(np.array_equal(a, b) for a, b in zip(in_process, on_thread, strict=True))
     assert np.array_equal(surface, thread_surface) and len(surface) > 100
+    filled = [np.sum(np.abs(a[:, 0] - 0.03) < 0.02) for a in in_process[6:]]
+    assert min(filled[:2]) > 30 and max(filled[2:]) <= 2, filled  # (a point the bending brings near a live one is seen)
 
 
 def test_a_closed_or_dead_worker_is_replaced_by_the_next_reset():
