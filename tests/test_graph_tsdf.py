@@ -225,18 +225,16 @@ def test_a_second_layer_beside_the_surface_does_not_join_the_reference():
     layer = reference + [0.0, 0.012, 0.0]  # 12 mm off the sheet along its normal (y)
     normals = np.tile([0.0, -1.0, 0.0], (len(layer), 1))
     both = np.concatenate([reference, layer])
-    fusion._since_rebase = [(both, *still)]  # a cloud that shows the layer
-    assert fusion._grown(both, np.concatenate([normals, normals])) is None
+    assert fusion._grown(both, np.concatenate([normals, normals]), both, *still) is None  # shown, but off the plane
     beside = reference[:50] + [0.25, 0.0, 0.0]  # the same plane, past the sheet's side edge
     surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
-    fusion._since_rebase = [(surface, *still)]
-    grown, _ = fusion._grown(surface, normals)
+    grown, _ = fusion._grown(surface, normals, surface, *still)
     assert len(grown) > len(reference)
 
 
-def test_only_surface_a_cloud_since_the_last_rebase_shows_joins_the_reference():
-    """New surface joins where a cloud fused since the last rebase has points at its place warped
-    by that cloud's transforms: surface that only misplaced warps smeared into the volume does not."""
+def test_only_surface_the_cloud_shows_joins_the_reference():
+    """New surface joins where the fused cloud has points at its place warped by the cloud's
+    transforms: surface that only misplaced warps of earlier clouds smeared into the volume does not."""
     fusion = Fusion(GraphTSDFConfig())
     reference, _ = fusion.start(sheet(), VIEWPOINT)
     graph = DeformationGraph.from_points(reference, GraphConfig())
@@ -245,14 +243,10 @@ def test_only_surface_a_cloud_since_the_last_rebase_shows_joins_the_reference():
     rotations, out = np.tile(np.eye(3), (K, 1, 1)), np.tile([0.0, 0.05, 0.0], (K, 1))  # 5 cm along its normal
     beside = reference[:50] + [0.25, 0.0, 0.0]
     surface, normals = np.concatenate([reference, beside]), np.tile([0.0, -1.0, 0.0], (len(reference) + 50, 1))
-    still = np.zeros((K, 3))
-    seen_out, unseen_out = (surface + [0.0, 0.05, 0.0], rotations, out), (reference + [0.0, 0.05, 0.0], rotations, out)
-    for clouds, grows in (([seen_out], True), ([unseen_out, seen_out], True), ([seen_out, unseen_out], True),
-                          ([unseen_out], False), ([(surface, rotations, out)], False),  # 5 cm from its warped place
-                          ([(surface, rotations, still), unseen_out], True)):  # the first cloud shows it unmoved
-        fusion._since_rebase = clouds
-        grown = fusion._grown(surface, normals)
-        assert (grown is not None and len(grown[0]) > len(reference)) if grows else grown is None
+    grown, _ = fusion._grown(surface, normals, surface + [0.0, 0.05, 0.0], rotations, out)
+    assert len(grown) > len(reference)  # seen where the warp puts it
+    assert fusion._grown(surface, normals, reference + [0.0, 0.05, 0.0], rotations, out) is None  # not in this cloud
+    assert fusion._grown(surface, normals, surface, rotations, out) is None  # seen, but 5 cm from its warped place
 
 
 def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen_again():
@@ -282,7 +276,7 @@ def test_a_part_unseen_for_longer_than_forget_after_leaves_the_answer_until_seen
         t.close()
 
 
-def test_a_part_seen_between_rebases_joins_and_is_remembered_from_the_rebase_on():
+def test_a_part_that_joins_the_reference_is_remembered_from_the_cloud_that_grew_it():
     def band(p):
         return np.abs(p[:, 0] + 0.04) < 0.03
 
@@ -293,13 +287,13 @@ def test_a_part_seen_between_rebases_joins_and_is_remembered_from_the_rebase_on(
     start = sheet(0.01, seed=0)
     tracker.reset(cloud(start[~band(start)], 0.0))
     reference, filled = len(tracker._graph.reference), []
-    for k in range(1, 11):  # the band in view on clouds 1-4, hidden from the rebase's cloud 5 on
+    for k in range(1, 11):  # the band in view on clouds 1-5 (5: the first rebase), hidden from 6 on
         points = sheet(0.01, seed=k)
-        filled.append(inside(tracker(cloud(points if k < 5 else points[~band(points)], 0.1 * k)).points).sum())
+        filled.append(inside(tracker(cloud(points if k <= 5 else points[~band(points)], 0.1 * k)).points).sum())
     tracker.close()
-    assert len(tracker._graph.reference) > reference  # grown at cloud 5 from what clouds 1-4 showed
-    # counted as seen on cloud 5: filled in from cloud 6 (the grown reference's first fit) to 8
-    assert filled[4] == 0 and min(filled[5:8]) > 30 and max(filled[8:]) == 0, filled
+    assert len(tracker._graph.reference) > reference  # grown at cloud 5
+    # seen live on clouds 1-5, then filled in by the grown reference, last seen (counted) on 5, to cloud 8
+    assert min(filled[:8]) > 30 and max(filled[8:]) == 0, filled
 
 
 def test_the_answers_do_not_depend_on_where_fusion_runs_or_how_long_it_takes(monkeypatch):

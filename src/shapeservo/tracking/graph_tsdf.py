@@ -184,7 +184,6 @@ class Fusion:
         self._surface = np.zeros((0, 3))  # (P, 3) the canonical surface after the last cloud
         self._reference = self._reference_normals = np.zeros((0, 3))  # (M, 3) canonical
         self._grown_last: tuple[np.ndarray, np.ndarray] | None = None  # what the last fuse grew, until adopted
-        self._since_rebase: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # the clouds fused since (live, R, t)
 
     def surface(self) -> np.ndarray:
         """(P, 3) the canonical surface after the last cloud fused."""
@@ -196,7 +195,6 @@ class Fusion:
         volume = TSDFVolume.around(points, self.cfg.tsdf)
         surface, normals = self._integrate(volume, _view(points, viewpoint, self.cfg))
         self._volume, self._surface, self._graph, self._skin, self._grown_last = volume, surface, None, None, None
-        self._since_rebase = []
         self._reference, self._reference_normals = self._thinned(surface, normals)
         return self._reference, self._reference_normals
 
@@ -221,31 +219,33 @@ class Fusion:
         points = voxel_downsample(surface, self.cfg.track_voxel)
         return points, normals[cKDTree(surface).query(points)[1]]
 
-    def _grown(self, surface: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _grown(self, surface: np.ndarray, normals: np.ndarray, live: np.ndarray, rotations: np.ndarray,
+               translations: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The reference (M', 3) and its normals with the fused surface's points that extend it
         sideways (None: nothing new): farther than one ``track_voxel`` from every reference point,
-        but within half of one of its tangent plane there, and seen since the last rebase: warped
-        by the node transforms of one of the clouds fused since then, within ``gap`` of one of that
-        cloud's points. A point off that plane is a second layer that a misplaced warp
+        but within half of one of its tangent plane there, and seen now: warped by the node
+        transforms (``rotations``, ``translations``), within ``gap`` of a point of the cloud just
+        fused, ``live`` (N, 3). A point off that plane is a second layer that a misplaced warp
         fused beside the surface, not new surface: the reference's own points never move, so the
         warp's errors do not feed back into it (with the whole fused surface as the reference they
         did: over four 150-frame runs of cloth-occluded-v0 the occluded part's error averaged 8.3 mm
-        against 7.0). A point none of those clouds showed is surface that earlier misplaced warps
-        smeared into the volume, not surface first seen now: without this test, on mask seeds 10-13
-        and body seeds 10-11 of benchmarks/occlusion_tracking.py the occluded part's error averaged
-        6.23 mm against 6.01 and the visible part's 3.44 against 2.69. (It does not stop the
-        reference from growing where the fit slides in-plane: on a servo episode of
-        cloth-occluded-v0 it still grew to about three times the cloth; see ``forget_after``.)"""
+        against 7.0). A point this cloud does not show is surface that earlier misplaced warps
+        smeared into the volume, or surface seen since the last rebase and hidden now, which joins
+        at a later rebase whose cloud shows it: without this test, on mask seeds 10-13 and body
+        seeds 10-11 of benchmarks/occlusion_tracking.py the occluded part's error averaged 6.23 mm
+        against 6.01 and the visible part's 3.44 against 2.69; with any cloud fused since the last
+        rebase showing it instead, body seed 11's occluded error was 12.5 mm against 6.4
+        (forget_after 30). (It does not stop the reference from growing where the fit slides
+        in-plane: on a servo episode of cloth-occluded-v0 it still grew to 2.4-3 times the points of
+        the cloth; see ``forget_after``.)"""
         points, point_normals = self._thinned(surface, normals)
         distance, nearest = cKDTree(self._reference).query(points)
         offset = np.abs(np.einsum("ij,ij->i", points - self._reference[nearest], self._reference_normals[nearest]))
         new = (distance > self.cfg.track_voxel) & (offset < self.cfg.track_voxel / 2)
         if new.any():
-            candidates, seen = points[new], np.zeros(int(new.sum()), dtype=bool)
-            for live, rotations, translations in self._since_rebase:
-                warped = self._graph.warp(candidates, rotations, translations)
-                seen |= cKDTree(live).query(warped, distance_upper_bound=self.cfg.gap)[0] <= self.cfg.gap
-            new[new] = seen
+            assert self._graph is not None
+            warped = self._graph.warp(points[new], rotations, translations)
+            new[new] = cKDTree(live).query(warped, distance_upper_bound=self.cfg.gap)[0] <= self.cfg.gap
         if not new.any():
             return None
         return (np.concatenate([self._reference, points[new]]),
@@ -274,10 +274,7 @@ class Fusion:
                                   skin=(idx[voxels], weights[voxels]))
         depth = view if view is not None else _view(points, viewpoint, self.cfg)
         self._surface, normals = self._integrate(self._volume, depth, warped, voxels)
-        self._since_rebase.append((points, rotations, translations))
-        self._grown_last = self._grown(self._surface, normals) if rebase else None
-        if rebase:
-            self._since_rebase = []
+        self._grown_last = self._grown(self._surface, normals, points, rotations, translations) if rebase else None
         return self._grown_last
 
     def adopt(self) -> None:
@@ -336,8 +333,7 @@ class GraphTSDFTracker:
             grown = pending.result()
             if grown is not None:
                 self._graph.rebase(grown[0])
-                # the new points count as seen on the cloud whose fusion grew them (the last one
-                # counted), up to rebase_every - 1 clouds after they were last seen
+                # the new points are seen on the cloud whose fusion grew them (the last one counted)
                 self._seen = np.concatenate([self._seen, np.full(len(grown[0]) - len(self._seen), self._clouds)])
                 self._fusion.call("adopt")  # before the next fusion, which grows it further
 
