@@ -22,7 +22,11 @@ from shapeservo.sim.world import SimWorld
 from shapeservo.types import Frame
 
 rs = pytest.importorskip("pyrealsense2")
-pytestmark = pytest.mark.sim
+# librealsense's native playback threads have crashed a test worker under a loaded clean-clone run
+# (once, in test_frames_out_of_order_are_stale_naming_file_and_stream) and drop framesets under
+# load: a test that fails or crashes is run again, twice at most (pytest-rerunfailures, which also
+# reschedules a test whose xdist worker died); one that fails three times is a failure
+pytestmark = [pytest.mark.sim, pytest.mark.flaky(reruns=2)]
 
 UNITS = 0.001  # m per z16 step, as a D4xx records by default
 N_FRAMES = 4
