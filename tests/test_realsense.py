@@ -227,19 +227,13 @@ def test_filters_run_on_playback(recording):
 
 def test_eye_in_hand_pose_is_the_tool_pose_times_the_hand_eye_transform(recording):
     hand_eye = np.array([[1, 0, 0, 0.02], [0, -1, 0, 0.0], [0, 0, -1, 0.05], [0, 0, 0, 1.0]])  # looks down
-    tool = [np.eye(4), np.array([[0, -1, 0, 0.4], [1, 0, 0, -0.1], [0, 0, 1, 0.6], [0, 0, 0, 1.0]])]
-    for attempt in range(3):  # a playback that drops a frameset (see play_complete) is played again
-        poses = iter(tool)
-        camera = RealSenseCamera(RealSenseConfig(recording=str(recording), hand_eye=tuple(map(tuple, hand_eye))),
-                                 tool_pose=poses.__next__)
-        try:
-            first, second = camera.capture(), camera.capture()
-            break
-        except FrameDropped:
-            if attempt == 2:
-                raise
-        finally:
-            camera.close()
+    poses = iter([np.eye(4), np.array([[0, -1, 0, 0.4], [1, 0, 0, -0.1], [0, 0, 1, 0.6], [0, 0, 0, 1.0]])])
+    camera = RealSenseCamera(RealSenseConfig(recording=str(recording), hand_eye=tuple(map(tuple, hand_eye))),
+                             tool_pose=lambda: next(poses))
+    try:  # a playback that drops a frameset fails here and the module's flaky marker runs it again
+        first, second = camera.capture(), camera.capture()
+    finally:
+        camera.close()
     np.testing.assert_allclose(first.T_world_cam, hand_eye)
     expected = np.array([[0, 1, 0, 0.4], [1, 0, 0, -0.08], [0, 0, -1, 0.65], [0, 0, 0, 1.0]])
     np.testing.assert_allclose(second.T_world_cam, expected, atol=1e-12)
