@@ -11,7 +11,11 @@ exploration does), then hides 30 % of the cloth's width, sweeping across it. Err
 (mm) from each cloud point to the cloth's rendered surface (the flex mid-surface moved by its
 radius toward the camera, sampled densely); a point is on the occluded part when the occluder hides
 where it projects. Coverage: the share of the occluded ground-truth surface with a cloud point
-within 5 mm (a cloud that leaves the part out gets no error there, and no coverage). Time per
+within 5 mm (a cloud that leaves the part out gets no error there, and no coverage). The occluded
+part's error is also given by how long the surface under each point has stayed hidden: a point's
+nearest ground-truth sample (a material point: the samples lie on a fixed barycentric grid of the
+flex's triangles) has been hidden that many frames in a row (``HIDDEN_BINS``; 0: the point lies in
+the occluder's shadow but nearest a surface the camera sees, at the rim). Time per
 frame: each tracker's calls in the run (the simulation and the other tracker between them), and
 then again on the run's clouds back to back, a fresh tracker alone ("alone": the rate it sustains;
 graph-tsdf fuses a cloud on a second thread while it tracks the next).
@@ -44,6 +48,8 @@ from shapeservo.tracking.cpd_tracker import CPDTracker  # noqa: E402
 from shapeservo.tracking.graph_tsdf import GraphTSDFTracker  # noqa: E402
 
 COVERED_M = 0.005
+# frames in a row the surface under an occluded point has been hidden, as inclusive ranges (None: no end)
+HIDDEN_BINS = ((0, 0), (1, 2), (3, 5), (6, 10), (11, 20), (21, None))
 START = "start_inward=0.02"  # the slack start every table in docs/benchmarks.md was measured from
 CLOUDS = ("raw", "cpd", "graph-tsdf")
 
@@ -68,6 +74,22 @@ def hidden(points: np.ndarray, occluder: Any, camera: Any, t: float) -> np.ndarr
     u, v, _ = project(points, camera.intrinsics, camera.pose())
     band = occluder.band
     return (np.abs(u - occluder.centre(t)) <= band.width / 2) & (v >= band.v_low - 2) & (v <= band.v_high + 2)
+
+
+def bin_label(low: int, high: int | None) -> str:
+    """The name of a ``HIDDEN_BINS`` range: "0", "1-2", ..., "21+"."""
+    return f"{low}+" if high is None else (f"{low}" if low == high else f"{low}-{high}")
+
+
+def by_time_hidden(distance: np.ndarray, frames_hidden: np.ndarray) -> dict[str, list[float]]:
+    """The occluded points' distances (P,) in m to the ground truth and the frames (P,) the surface
+    nearest each has been hidden in a row -> {bin label: [sum of the distances in mm, count]} over
+    ``HIDDEN_BINS`` (sums, so that frames add up point by point)."""
+    out = {}
+    for low, high in HIDDEN_BINS:
+        inside = (frames_hidden >= low) & (frames_hidden <= (np.inf if high is None else high))
+        out[bin_label(low, high)] = [float(distance[inside].sum() * 1e3), int(inside.sum())]
+    return out
 
 
 def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
@@ -95,6 +117,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
         robot, camera, occ = Safety(task.robot), task.camera, task.camera.occluder
         triangles, radius = task.world.flex_triangles(0), task.config.object.radius
         dt = 1.0 / resolved.configs["loop"].rate_hz
+        frames_hidden = None  # (S,) frames in a row each ground-truth sample has been hidden
         for k, u in enumerate(tqdm(path(frames, dt, speed, seed), desc="frames", unit="frame")):
             occ.active = k >= clear
             frame = camera.capture()
@@ -110,6 +133,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             previous = clouds
             truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
             truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
+            frames_hidden = np.where(truth_hidden, (0 if frames_hidden is None else frames_hidden) + 1, 0)
             tree = cKDTree(truth)
             row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
                                    "points": {n: len(c) for n, c in clouds.items()}}
@@ -119,13 +143,14 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
                                  "lost": True}
                     continue
                 points = clouds[name]
-                d = tree.query(points)[0]
+                d, nearest = tree.query(points)
                 part = hidden(points, occ, camera, frame.stamp) if occ.active else np.zeros(len(points), bool)
                 reach = cKDTree(points).query(truth[truth_hidden])[0] if truth_hidden.any() else np.zeros(0)
                 row[name] = {"visible_mm": float(d[~part].mean() * 1e3) if (~part).any() else None,
                              "occluded_mm": float(d[part].mean() * 1e3) if part.any() else None,
                              "all_mm": float(d.mean() * 1e3),
-                             "occluded_coverage": float((reach < COVERED_M).mean()) if len(reach) else None}
+                             "occluded_coverage": float((reach < COVERED_M).mean()) if len(reach) else None,
+                             "occluded_by_frames_hidden": by_time_hidden(d[part], frames_hidden[nearest[part]])}
             rows.append(row)
             robot.apply(u, dt)
     finally:
@@ -161,7 +186,9 @@ def alone_ms(tracker_class: type, clouds: list[Any]) -> list[float]:
 def summary(result: dict[str, Any]) -> dict[str, Any]:
     """Per cloud: the mean over the occluded frames of each error and coverage; per tracker its
     median and p95 time per frame in the run and alone, the frames per second of its median alone,
-    and the frames on which it lost track (no cloud; it starts over on the next)."""
+    and the frames on which it lost track (no cloud; it starts over on the next); per cloud the
+    occluded error by frames hidden (``by_time_hidden``), the mean over every occluded point of every
+    frame in each bin (points, not frames, weigh alike) and the bin's share of those points."""
     rows = [r for r in result["frames"] if r["occluded"]]
     out: dict[str, Any] = {"occluded_frames": len(rows)}
     for name in CLOUDS:
@@ -170,6 +197,14 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         out[name] = {key: (float(np.mean(v)) if v else None) for key, v in values.items()}
         out[name]["occluded_mm_p95_over_frames"] = (float(np.percentile(values["occluded_mm"], 95))
                                                     if values["occluded_mm"] else None)
+        per_frame = [[r[name]["occluded_by_frames_hidden"][bin_label(*b)] for b in HIDDEN_BINS]
+                     for r in rows if "occluded_by_frames_hidden" in r[name]]
+        totals = np.sum(np.reshape(per_frame, (-1, len(HIDDEN_BINS), 2)), axis=0)
+        points = totals[:, 1].sum()
+        out[name]["occluded_mm_by_frames_hidden"] = {
+            bin_label(*b): (float(mm / n) if n else None) for b, (mm, n) in zip(HIDDEN_BINS, totals)}
+        out[name]["occluded_share_by_frames_hidden"] = {
+            bin_label(*b): (float(n / points) if points else None) for b, (_, n) in zip(HIDDEN_BINS, totals)}
     for name in ("cpd", "graph-tsdf"):
         ms = np.array([r["ms"][name] for r in result["frames"][1:]])
         alone = np.array(result["alone_ms"][name])
@@ -181,10 +216,18 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def figure(result: dict[str, Any], path: Path) -> None:
-    """000 Fig. 8's bottom row: each cloud's error against the frame, on the visible and occluded parts."""
+    """000 Fig. 8's bottom row: each cloud's error against the frame, on the visible and occluded
+    parts; then the occluded part's error by how long its surface has been hidden (the summary's)."""
     rows = result["frames"]
     frame = [r["frame"] for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8), sharey=True)
+    labels = [bin_label(*b) for b in HIDDEN_BINS]
+    for i, name in enumerate(CLOUDS):
+        means = result["summary"][name]["occluded_mm_by_frames_hidden"]
+        axes[2].bar(np.arange(len(labels)) + (i - 1) * 0.27, [np.nan if means[b] is None else means[b] for b in labels],
+                    width=0.27, label=name)
+    axes[2].set(title="occluded part, by frames hidden", xticks=np.arange(len(labels)), xticklabels=labels,
+                xlabel="frames the surface has been hidden in a row")
     for ax, key, title in zip(axes, ("visible_mm", "occluded_mm"), ("visible part", "occluded part")):
         for name in CLOUDS:
             ax.plot(frame, [np.nan if r[name][key] is None else r[name][key] for r in rows], label=name)

@@ -19,6 +19,7 @@ occlusion_tracking = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(occlusion_tracking)
 hidden, summary, answered = occlusion_tracking.hidden, occlusion_tracking.summary, occlusion_tracking.answered
 surface_samples = occlusion_tracking.surface_samples
+by_time_hidden = occlusion_tracking.by_time_hidden
 
 
 def test_surface_samples_cover_each_triangle_moved_by_the_radius_toward_the_viewpoint():
@@ -65,6 +66,36 @@ def test_the_summary_averages_over_occluded_frames_only():
     # frames per second from the tracker's time alone (back to back), its median
     assert s["graph-tsdf"]["alone_ms_p50"] == 40.0 and s["graph-tsdf"]["fps_p50"] == pytest.approx(25.0)
     assert s["cpd"]["alone_ms_p50"] == 25.0
+
+
+def test_the_occluded_error_by_frames_hidden_sums_each_bin_in_mm():
+    distance = np.array([0.001, 0.003, 0.002, 0.010, 0.004, 0.020])
+    frames_hidden = np.array([0, 1, 2, 5, 11, 40])
+    bins = by_time_hidden(distance, frames_hidden)
+    assert list(bins) == ["0", "1-2", "3-5", "6-10", "11-20", "21+"]
+    assert bins["0"] == pytest.approx([1.0, 1]) and bins["1-2"] == pytest.approx([5.0, 2])
+    assert bins["3-5"] == pytest.approx([10.0, 1]) and bins["6-10"] == [0.0, 0]
+    assert bins["11-20"] == pytest.approx([4.0, 1]) and bins["21+"] == pytest.approx([20.0, 1])
+
+
+def test_the_summary_weighs_every_occluded_point_alike_by_frames_hidden():
+    empty = {label: [0.0, 0] for label in ("0", "1-2", "3-5", "6-10", "11-20", "21+")}
+
+    def cloud(one_two, twenty_one):
+        return {"visible_mm": 1.0, "occluded_mm": 1.0, "occluded_coverage": 1.0,
+                "occluded_by_frames_hidden": {**empty, "1-2": one_two, "21+": twenty_one}}
+
+    frames = [{"occluded": True, "ms": {"cpd": 1.0, "graph-tsdf": 1.0}, "raw": cloud([0.0, 0], [0.0, 0]),
+               "cpd": cloud(*pair), "graph-tsdf": cloud(*pair)}
+              for pair in (([2.0, 1], [0.0, 0]), ([12.0, 2], [30.0, 1]))]
+    s = summary({"frames": frames, "alone_ms": {"cpd": [1.0], "graph-tsdf": [1.0]}})
+    # (2 + 12) mm over 1 + 2 points, not the mean of the frames' means (2 and 6)
+    assert s["cpd"]["occluded_mm_by_frames_hidden"]["1-2"] == pytest.approx(14.0 / 3)
+    assert s["cpd"]["occluded_mm_by_frames_hidden"]["21+"] == pytest.approx(30.0)
+    assert s["cpd"]["occluded_mm_by_frames_hidden"]["3-5"] is None
+    assert s["cpd"]["occluded_share_by_frames_hidden"]["1-2"] == pytest.approx(0.75)
+    assert s["raw"]["occluded_mm_by_frames_hidden"]["1-2"] is None
+    assert s["raw"]["occluded_share_by_frames_hidden"]["1-2"] is None
 
 
 def test_a_lost_track_gives_no_cloud_is_counted_and_the_tracker_starts_over_on_the_next_frame():
