@@ -15,10 +15,10 @@ within 5 mm (a cloud that leaves the part out gets no error there, and no covera
 part's error is also given by how long the surface under each point has stayed hidden: a point's
 nearest ground-truth sample (a material point: the samples lie on a fixed barycentric grid of the
 flex's triangles) has been hidden that many frames in a row (``HIDDEN_BINS``; 0: the point lies in
-the occluder's shadow but nearest a surface the camera sees, at the rim). Time per
+the occluder's shadow but nearest a sample outside it: on the band's rim, or far off the surface). Time per
 frame: each tracker's calls in the run (the simulation and the other tracker between them), and
 then again on the run's clouds back to back, a fresh tracker alone ("alone": the rate it sustains;
-graph-tsdf fuses a cloud on a second thread while it tracks the next).
+graph-tsdf fuses a cloud in a worker process while it tracks the next).
 
     python benchmarks/occlusion_tracking.py [--frames 150] [--seed 0] [--occluder mask] \
         [--out results/bench/occlusion]
@@ -85,11 +85,18 @@ def by_time_hidden(distance: np.ndarray, frames_hidden: np.ndarray) -> dict[str,
     """The occluded points' distances (P,) in m to the ground truth and the frames (P,) the surface
     nearest each has been hidden in a row -> {bin label: [sum of the distances in mm, count]} over
     ``HIDDEN_BINS`` (sums, so that frames add up point by point)."""
-    out = {}
+    out: dict[str, list[float]] = {}
     for low, high in HIDDEN_BINS:
         inside = (frames_hidden >= low) & (frames_hidden <= (np.inf if high is None else high))
         out[bin_label(low, high)] = [float(distance[inside].sum() * 1e3), int(inside.sum())]
     return out
+
+
+def count_hidden(previous: np.ndarray | None, hidden_now: np.ndarray) -> np.ndarray:
+    """(S,) frames in a row each ground-truth sample has been hidden, this frame counted: the last
+    frame's counts ``previous`` (S,) (None before the first frame) plus one where ``hidden_now`` (S,),
+    0 where the sample is seen."""
+    return np.where(hidden_now, (0 if previous is None else previous) + 1, 0)
 
 
 def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
@@ -117,7 +124,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
         robot, camera, occ = Safety(task.robot), task.camera, task.camera.occluder
         triangles, radius = task.world.flex_triangles(0), task.config.object.radius
         dt = 1.0 / resolved.configs["loop"].rate_hz
-        frames_hidden = None  # (S,) frames in a row each ground-truth sample has been hidden
+        frames_hidden = None  # (S,) count_hidden's, per ground-truth sample
         for k, u in enumerate(tqdm(path(frames, dt, speed, seed), desc="frames", unit="frame")):
             occ.active = k >= clear
             frame = camera.capture()
@@ -133,7 +140,7 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
             previous = clouds
             truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
             truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
-            frames_hidden = np.where(truth_hidden, (0 if frames_hidden is None else frames_hidden) + 1, 0)
+            frames_hidden = count_hidden(frames_hidden, truth_hidden)
             tree = cKDTree(truth)
             row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
                                    "points": {n: len(c) for n, c in clouds.items()}}
@@ -222,10 +229,10 @@ def figure(result: dict[str, Any], path: Path) -> None:
     frame = [r["frame"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8), sharey=True)
     labels = [bin_label(*b) for b in HIDDEN_BINS]
-    for i, name in enumerate(CLOUDS):
+    for i, name in enumerate(CLOUDS[1:], start=1):  # the raw cloud has no occluded part (a stray point or two)
         means = result["summary"][name]["occluded_mm_by_frames_hidden"]
-        axes[2].bar(np.arange(len(labels)) + (i - 1) * 0.27, [np.nan if means[b] is None else means[b] for b in labels],
-                    width=0.27, label=name)
+        heights = [np.nan if means[b] is None else means[b] for b in labels]
+        axes[2].bar(np.arange(len(labels)) + (i - 1.5) * 0.4, heights, width=0.4, color=f"C{i}", label=name)
     axes[2].set(title="occluded part, by frames hidden", xticks=np.arange(len(labels)), xticklabels=labels,
                 xlabel="frames the surface has been hidden in a row")
     for ax, key, title in zip(axes, ("visible_mm", "occluded_mm"), ("visible part", "occluded part")):

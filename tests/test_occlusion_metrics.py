@@ -20,6 +20,7 @@ _SPEC.loader.exec_module(occlusion_tracking)
 hidden, summary, answered = occlusion_tracking.hidden, occlusion_tracking.summary, occlusion_tracking.answered
 surface_samples = occlusion_tracking.surface_samples
 by_time_hidden = occlusion_tracking.by_time_hidden
+count_hidden = occlusion_tracking.count_hidden
 
 
 def test_surface_samples_cover_each_triangle_moved_by_the_radius_toward_the_viewpoint():
@@ -68,26 +69,44 @@ def test_the_summary_averages_over_occluded_frames_only():
     assert s["cpd"]["alone_ms_p50"] == 25.0
 
 
+def test_frames_hidden_count_up_while_hidden_and_restart_when_seen():
+    first = count_hidden(None, np.array([True, False, True]))
+    np.testing.assert_array_equal(first, [1, 0, 1])
+    second = count_hidden(first, np.array([True, True, False]))
+    np.testing.assert_array_equal(second, [2, 1, 0])
+    third = count_hidden(second, np.array([True, True, True]))
+    np.testing.assert_array_equal(third, [3, 2, 1])
+    np.testing.assert_array_equal(count_hidden(third, np.zeros(3, bool)), [0, 0, 0])  # the occluder gone
+
+
 def test_the_occluded_error_by_frames_hidden_sums_each_bin_in_mm():
-    distance = np.array([0.001, 0.003, 0.002, 0.010, 0.004, 0.020])
-    frames_hidden = np.array([0, 1, 2, 5, 11, 40])
+    frames_hidden = np.array([0, 1, 2, 3, 5, 6, 10, 11, 20, 21, 40])
+    distance = np.arange(1, 12) * 1e-3  # 1 ... 11 mm
     bins = by_time_hidden(distance, frames_hidden)
     assert list(bins) == ["0", "1-2", "3-5", "6-10", "11-20", "21+"]
     assert bins["0"] == pytest.approx([1.0, 1]) and bins["1-2"] == pytest.approx([5.0, 2])
-    assert bins["3-5"] == pytest.approx([10.0, 1]) and bins["6-10"] == [0.0, 0]
-    assert bins["11-20"] == pytest.approx([4.0, 1]) and bins["21+"] == pytest.approx([20.0, 1])
+    assert bins["3-5"] == pytest.approx([9.0, 2]) and bins["6-10"] == pytest.approx([13.0, 2])
+    assert bins["11-20"] == pytest.approx([17.0, 2]) and bins["21+"] == pytest.approx([21.0, 2])
+    assert by_time_hidden(np.zeros(0), np.zeros(0, int))["3-5"] == [0.0, 0]
 
 
 def test_the_summary_weighs_every_occluded_point_alike_by_frames_hidden():
-    empty = {label: [0.0, 0] for label in ("0", "1-2", "3-5", "6-10", "11-20", "21+")}
+    labels = ("0", "1-2", "3-5", "6-10", "11-20", "21+")
 
     def cloud(one_two, twenty_one):
         return {"visible_mm": 1.0, "occluded_mm": 1.0, "occluded_coverage": 1.0,
-                "occluded_by_frames_hidden": {**empty, "1-2": one_two, "21+": twenty_one}}
+                "occluded_by_frames_hidden": {**{b: [0.0, 0] for b in labels}, "1-2": one_two, "21+": twenty_one}}
 
-    frames = [{"occluded": True, "ms": {"cpd": 1.0, "graph-tsdf": 1.0}, "raw": cloud([0.0, 0], [0.0, 0]),
-               "cpd": cloud(*pair), "graph-tsdf": cloud(*pair)}
-              for pair in (([2.0, 1], [0.0, 0]), ([12.0, 2], [30.0, 1]))]
+    def frame(occluded, pair, graph=None):
+        return {"occluded": occluded, "ms": {"cpd": 1.0, "graph-tsdf": 1.0}, "raw": cloud([0.0, 0], [0.0, 0]),
+                "cpd": cloud(*pair), "graph-tsdf": graph or cloud(*pair)}
+
+    lost = {"visible_mm": None, "occluded_mm": None, "all_mm": None, "occluded_coverage": None, "lost": True}
+    older = {"visible_mm": 1.0, "occluded_mm": 1.0, "occluded_coverage": 1.0}  # a JSON from before the breakdown
+    frames = [frame(False, ([100.0, 1], [100.0, 1])),  # not occluded: left out
+              frame(True, ([2.0, 1], [0.0, 0]), graph=lost),
+              frame(True, ([12.0, 2], [30.0, 1]), graph=older),
+              frame(True, ([0.0, 0], [0.0, 0]))]
     s = summary({"frames": frames, "alone_ms": {"cpd": [1.0], "graph-tsdf": [1.0]}})
     # (2 + 12) mm over 1 + 2 points, not the mean of the frames' means (2 and 6)
     assert s["cpd"]["occluded_mm_by_frames_hidden"]["1-2"] == pytest.approx(14.0 / 3)
@@ -96,6 +115,9 @@ def test_the_summary_weighs_every_occluded_point_alike_by_frames_hidden():
     assert s["cpd"]["occluded_share_by_frames_hidden"]["1-2"] == pytest.approx(0.75)
     assert s["raw"]["occluded_mm_by_frames_hidden"]["1-2"] is None
     assert s["raw"]["occluded_share_by_frames_hidden"]["1-2"] is None
+    # the lost frame and the older row add nothing; the last frame's empty bins neither
+    assert s["graph-tsdf"]["occluded_mm_by_frames_hidden"]["1-2"] is None
+    assert s["graph-tsdf"]["lost_frames"] == 1
 
 
 def test_a_lost_track_gives_no_cloud_is_counted_and_the_tracker_starts_over_on_the_next_frame():
