@@ -195,6 +195,20 @@ def test_as_array_refuses_complex_ragged_and_overflowing_values():
         CameraIntrinsics.from_fovy(64, 48, 0.0)  # fx = inf
 
 
+def test_as_array_copies_unless_told_and_never_lets_the_caller_s_array_be_written_through_it():
+    from shapeservo.types import as_array
+
+    value = np.arange(6.0).reshape(2, 3)
+    copied, viewed = as_array("x", value, (None, 3)), as_array("x", value, (None, 3), copy=False)
+    value[0, 0] = 7.0
+    assert copied[0, 0] == 0.0 and viewed[0, 0] == 7.0  # the view sees the caller's array
+    assert not copied.flags.writeable and not viewed.flags.writeable and value.flags.writeable
+    assert as_array("x", [[1, 2, 3]], (1, 3), copy=False).dtype == np.float64  # converted when needed
+    for bad in ([1 + 2j], [[1, 2], [3]], "abc"):
+        with pytest.raises(BadInput):
+            as_array("x", bad, (None,), copy=False)
+
+
 def test_exploration_batch_differences_and_checks():
     from shapeservo.types import ExplorationBatch
 

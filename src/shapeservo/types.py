@@ -27,15 +27,18 @@ def as_array(
     shape: Sequence[int | None],
     dtype: Any = np.float64,
     finite: bool = False,
+    copy: bool = True,
 ) -> np.ndarray:
-    """Return ``value`` as a read-only array of ``dtype`` whose shape matches ``shape``.
+    """Return ``value`` as a read-only array of ``dtype`` whose shape matches ``shape``: a copy, or
+    with ``copy=False`` a read-only view of ``value`` where it already is such an array (for a
+    caller that only reads it at once, as a hot path that copies it elsewhere anyway).
 
     ``None`` in ``shape`` matches any length. Raises BadInput naming ``name`` otherwise.
     """
     try:
         if np.iscomplexobj(value) and np.dtype(dtype).kind != "c":
             raise TypeError("complex values")  # numpy would drop the imaginary part with a warning
-        arr = np.array(value, dtype=dtype, copy=True)
+        arr = np.array(value, dtype=dtype, copy=True) if copy else np.asarray(value, dtype=dtype).view()
     except (TypeError, ValueError, OverflowError) as exc:
         raise BadInput(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})") from exc
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
@@ -58,13 +61,13 @@ def check_number(
 ) -> None:
     """Raise BadInput naming ``name`` unless ``value`` is a finite real number (an integer when
     ``integer``; never a bool) with ``at_least <= value``, ``above < value`` and ``value <= at_most``."""
-    bounds = [f"{op} {b:g}" for op, b in ((">=", at_least), (">", above), ("<=", at_most)) if b is not None]
-    want = " and ".join(bounds)
-    want = ("an integer" if integer else "a finite number") + (f" {want}" if want else "")
     ok = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool)
     ok = ok and (isinstance(value, numbers.Integral) or math.isfinite(value))
     ok = ok and (at_least is None or value >= at_least) and (above is None or value > above)
     if not (ok and (at_most is None or value <= at_most)):
+        bounds = " and ".join(f"{op} {b:g}" for op, b in ((">=", at_least), (">", above), ("<=", at_most))
+                              if b is not None)
+        want = ("an integer" if integer else "a finite number") + (f" {bounds}" if bounds else "")
         raise BadInput(f"{name} must be {want}, got {value!r}")
 
 

@@ -8,6 +8,7 @@ point. PCA fitted on the exploration's histograms maps it to K scores, x = Phi^T
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -80,24 +81,34 @@ def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarr
     return features if valid is None else features[:, valid]
 
 
+@functools.cache
+def _bin_map(bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (3, 1) scale and offset of :func:`_histograms` for ``bins`` bins a part (read-only)."""
+    scale = np.array([[bins / (2.0 * np.pi)], [bins / 2.0], [bins / 2.0]])
+    offset = bins / 2.0 + 1.0 + (bins + 2.0) * np.arange(3.0)[:, None]
+    scale.setflags(write=False)
+    offset.setflags(write=False)
+    return scale, offset
+
+
 def _histograms(features: np.ndarray, bins: int, increment: float) -> np.ndarray:
     """(theta, alpha, phi) rows (3, M) -> [theta | alpha | phi] (3 bins,), ``increment`` per point in
     bin floor(bins (x - low) / (high - low)) clipped to [0, bins - 1], as PCL's VFH bins.
 
     low = -pi, -1, -1 is -(high - low) / 2, so the bin is floor(y) with y = x bins / (high - low)
-    + bins / 2. Every value is within rounding of its range, so -1 < y <= bins: truncation towards
-    zero is floor clipped at 0, and y = bins (x at its high end) lands in a spare bin per part that
-    is added to bin bins - 1. All three parts in one bincount. ``features`` is overwritten.
+    + bins / 2. Every value is within rounding of its range, so -1 < y <= bins. Each part has
+    bins + 2 slots in one bincount: a spare below its bins (y < 0, added to bin 0), its bins, and a
+    spare above (y = bins, x at its high end, added to bin bins - 1); part k's slot of y is
+    y + 1 + k (bins + 2), positive, so truncation is floor. ``features`` is overwritten.
     """
-    features[0] *= bins / (2.0 * np.pi)
-    features[1:] *= bins / 2.0
-    features += bins / 2.0
-    index = features.astype(np.intp)
-    index[1] += bins + 1  # each part gets a spare bin past its end for x = bins, folded back below
-    index[2] += 2 * (bins + 1)
-    counts = np.bincount(index.ravel(), minlength=3 * (bins + 1)).reshape(3, bins + 1)
-    counts[:, bins - 1] += counts[:, bins]
-    return (counts[:, :bins] * increment).ravel()
+    scale, offset = _bin_map(bins)
+    features *= scale
+    features += offset
+    slots = bins + 2
+    counts = np.bincount(features.astype(np.intp).ravel(), minlength=3 * slots).reshape(3, slots)
+    counts[:, 1] += counts[:, 0]
+    counts[:, bins] += counts[:, bins + 1]
+    return (counts[:, 1:bins + 1] * increment).ravel()
 
 
 def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np.ndarray:
@@ -121,8 +132,8 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
     mean cancels (n_c undefined).
     """
     check_number("extended_fpfh: bins", bins, integer=True, at_least=1)
-    pts = as_array("extended_fpfh: points", points, (None, 3))
-    nrm = as_array("extended_fpfh: normals", normals, (None, 3))
+    pts = as_array("extended_fpfh: points", points, (None, 3), copy=False)  # copied into work below
+    nrm = as_array("extended_fpfh: normals", normals, (None, 3), copy=False)
     if nrm.shape != pts.shape:
         raise BadInput(f"extended_fpfh: normals {nrm.shape} and points {pts.shape} differ in shape")
     count = len(pts)
@@ -146,14 +157,15 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
                        f"{np.sqrt(length2[bad]):g}")
     if not (shortest >= 1.0 - UNIT_ROUNDING and longest <= 1.0 + UNIT_ROUNDING):
         unit /= np.sqrt(length2)
-    means = (np.add.reduce(work[0:6], axis=1) / count).tolist()  # mean(n_i), c
-    mean_length = math.hypot(*means[0:3])
+    means = np.add.reduce(work[0:6], axis=1, keepdims=True)  # count mean(n_i), count c
+    means /= count
+    mean_normal = means[0:3, 0].tolist()
+    mean_length = math.hypot(*mean_normal)
     if not mean_length >= MIN_MEAN_NORMAL:
         raise BadInput(f"extended_fpfh: the normals cancel in their mean (length {mean_length:g}), "
                        "the centroid has no normal")
-    for row, centre in zip(dp, means[3:6]):
-        row -= centre
-    features = _pair_features(work, [m / mean_length for m in means[0:3]])
+    dp -= means[3:6]
+    features = _pair_features(work, [m / mean_length for m in mean_normal])
     return _histograms(features, bins, 100.0 / (count - 1))
 
 
