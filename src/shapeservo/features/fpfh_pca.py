@@ -205,6 +205,7 @@ def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.
 # the fit's clouds must move their centroid (m) and second moments (m^2) at least this much (RMS)
 # for the pose block to have a scale
 MIN_POSE_SPREAD = (1e-4, 1e-7)
+_UPPER = np.triu_indices(3)  # xx, xy, xz, yy, yz, zz
 
 
 def pose_moments(points: np.ndarray) -> np.ndarray:
@@ -213,7 +214,7 @@ def pose_moments(points: np.ndarray) -> np.ndarray:
     centre = points.mean(axis=0)
     d = points - centre
     cov = d.T @ d / len(points)
-    return np.concatenate([centre, cov[np.triu_indices(3)]])
+    return np.concatenate([centre, cov[_UPPER]])
 
 
 @dataclass(frozen=True)
