@@ -41,7 +41,7 @@ CAMERA = np.array([0.0, -0.6, 1.4])
 FAST_CALLS_PER_ROUND = 5
 # names of the timed functions, as they appear in the JSON
 NORMALS = "normals (open3d tensor api, radius 0.02 m, 30 nn, oriented to the camera)"
-LEGACY_NORMALS = "normals, open3d legacy api (geometry.PointCloud, the same search)"
+LEGACY_NORMALS = "normals, open3d legacy api (geometry.PointCloud, the same search, no input checks)"
 OURS = "extended_fpfh (ours)"
 LOOP = "per-point python loop"
 OPEN3D_FPFH = "open3d compute_fpfh_feature (per-point 33-bin, radius 0.1 m, 100 nn)"
@@ -177,7 +177,7 @@ def main() -> None:
     fast = FAST_CALLS_PER_ROUND
     times = interleaved_ms({
         NORMALS: (lambda: estimate_normals(points, cfg.normal_radius, cfg.normal_max_nn, CAMERA), fast),
-        LEGACY_NORMALS: (lambda: with_normals(points, cfg.normal_radius, cfg.normal_max_nn), fast),
+        LEGACY_NORMALS: (lambda: np.array(with_normals(points, cfg.normal_radius, cfg.normal_max_nn).normals), fast),
         OURS: (lambda: extended_fpfh(points, normals, cfg.bins), fast),
         LOOP: (lambda: loop_extended_fpfh(points, normals, cfg.bins), 1),
         OPEN3D_FPFH: (lambda: o3d.pipelines.registration.compute_fpfh_feature(cloud, fpfh_search), 1),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import math
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,15 @@ def test_values_at_or_just_past_the_ends_of_their_ranges_land_in_the_end_bins():
     expected = np.zeros((3, 45))
     expected[:, [0, 44]] = 2.0
     np.testing.assert_array_equal(h, expected)
+
+
+def test_a_value_one_ulp_under_a_bin_edge_stays_in_the_lower_bin_in_every_part():
+    """x = nextafter(edge, -inf) for edge -0.5 (bins 64: bin 16 starts there): bin 15 in alpha and
+    phi, as floor(bins (x + 1) / 2) gives (a part offset added before truncating rounded it up)."""
+    x = np.nextafter(-0.5, -2.0)
+    assert math.floor(64 * (x + 1.0) / 2.0) == 15
+    h = _histograms(np.array([[0.0, 0.0], [x, 0.0], [0.0, x]]), 64, 1.0).reshape(3, 64)
+    assert h[1, 15] == 1.0 and h[2, 15] == 1.0 and h[1, 16] == 0.0 and h[2, 16] == 0.0
 
 
 def test_each_part_sums_to_100_valid_points_over_n_minus_1(rng):

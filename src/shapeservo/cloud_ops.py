@@ -72,10 +72,13 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
     (the camera's optical centre), as a depth sensor sees the surface. A point with fewer than
     three neighbours gets Open3D's default (0, 0, 1), flipped likewise.
 
-    Open3D's tensor API (``o3d.t.geometry.PointCloud``), on the CPU in float64: the same normals as
-    its legacy ``geometry.PointCloud.estimate_normals`` with a hybrid search (within 1e-11, the same
-    defaults; tests/test_fpfh_pca.py) in about 0.6 of its time at 2048 points
-    (benchmarks/fpfh_speed.py runs both)."""
+    Open3D's tensor API (``o3d.t.geometry.PointCloud``), on the CPU in float64, in about 0.6 of the
+    time of its legacy ``geometry.PointCloud.estimate_normals`` with a hybrid search at 2048 points
+    (benchmarks/fpfh_speed.py runs both). The two agree (tests/test_fpfh_pca.py) within 1e-10 on
+    clouds within a metre or two of the origin, as the tasks' are; farther out the legacy API loses
+    accuracy (1e-8 at 100 m), the tensor API does not. They differ where the normal is arbitrary:
+    every neighbour at one position (here (0, 0, 1)) and ties among equidistant neighbours (exact
+    lattices), which depth images do not give."""
     check_number("normals: radius", radius, above=0)
     check_number("normals: max_nn", max_nn, integer=True, at_least=3)
     points = checked_points(points, "normals")

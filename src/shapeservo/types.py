@@ -31,7 +31,8 @@ def as_array(
 ) -> np.ndarray:
     """Return ``value`` as a read-only array of ``dtype`` whose shape matches ``shape``: a copy, or
     with ``copy=False`` a read-only view of ``value`` where it already is such an array (for a
-    caller that only reads it at once, as a hot path that copies it elsewhere anyway).
+    caller that only reads it at once, as a hot path that copies it elsewhere anyway; the view's
+    flag is all that keeps it from writing to the caller's array).
 
     ``None`` in ``shape`` matches any length. Raises BadInput naming ``name`` otherwise.
     """

@@ -83,9 +83,10 @@ def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarr
 
 @functools.cache
 def _bin_map(bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """The (3, 1) scale and offset of :func:`_histograms` for ``bins`` bins a part (read-only)."""
+    """:func:`_histograms`' (3, 1) scales bins / (high - low) and the integer offsets of the three
+    parts' slots, for ``bins`` bins a part (read-only)."""
     scale = np.array([[bins / (2.0 * np.pi)], [bins / 2.0], [bins / 2.0]])
-    offset = bins / 2.0 + 1.0 + (bins + 2.0) * np.arange(3.0)[:, None]
+    offset = (bins + 1) * np.arange(3, dtype=np.intp)[:, None]
     scale.setflags(write=False)
     offset.setflags(write=False)
     return scale, offset
@@ -96,19 +97,20 @@ def _histograms(features: np.ndarray, bins: int, increment: float) -> np.ndarray
     bin floor(bins (x - low) / (high - low)) clipped to [0, bins - 1], as PCL's VFH bins.
 
     low = -pi, -1, -1 is -(high - low) / 2, so the bin is floor(y) with y = x bins / (high - low)
-    + bins / 2. Every value is within rounding of its range, so -1 < y <= bins. Each part has
-    bins + 2 slots in one bincount: a spare below its bins (y < 0, added to bin 0), its bins, and a
-    spare above (y = bins, x at its high end, added to bin bins - 1); part k's slot of y is
-    y + 1 + k (bins + 2), positive, so truncation is floor. ``features`` is overwritten.
+    + bins / 2. Every value is within rounding of its range, so -1 < y <= bins: truncation towards
+    zero is floor clipped at 0, and y = bins (x at its high end) lands in a spare bin per part that
+    is added to bin bins - 1. The parts' offsets are added to the truncated integers (added to y
+    before truncation, a larger sum would round more values just under a bin edge up into the
+    next bin). All three parts in one bincount. ``features`` is overwritten.
     """
     scale, offset = _bin_map(bins)
     features *= scale
-    features += offset
-    slots = bins + 2
-    counts = np.bincount(features.astype(np.intp).ravel(), minlength=3 * slots).reshape(3, slots)
-    counts[:, 1] += counts[:, 0]
-    counts[:, bins] += counts[:, bins + 1]
-    return (counts[:, 1:bins + 1] * increment).ravel()
+    features += bins / 2.0
+    index = features.astype(np.intp)
+    index += offset  # each part gets a spare bin past its end for y = bins, folded back below
+    counts = np.bincount(index.ravel(), minlength=3 * (bins + 1)).reshape(3, bins + 1)
+    counts[:, bins - 1] += counts[:, bins]
+    return (counts[:, :bins] * increment).ravel()
 
 
 def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np.ndarray:
