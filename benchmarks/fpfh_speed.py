@@ -4,10 +4,7 @@ Python loop of the same definition (they must give the same count in every bin) 
 Open3D's ``compute_fpfh_feature`` on the same points and normals. Open3D computes a different
 thing (one 33-bin FPFH per point, from its neighbours) where ours is one global 135-bin histogram
 about the centroid; the ratio says what the global feature costs next to the usual local one. The
-normals (Open3D's tensor API, oriented to the camera, as ``cloud_ops.estimate_normals`` computes
-them), which both need, are timed apart, beside the same normals from Open3D's legacy API (the
-same values, which the feature used before; the open3d rows' own normals are still the legacy
-API's, as in their first runs), and so is the whole
+normals (Open3D, oriented to the camera), which both need, are timed apart, and so is the whole
 fpfh-pca feature (``FpfhPcaFeature()`` on a percept: normals, histogram, PCA projection, fitted on
 40 bent and twisted sheets).
 
@@ -40,8 +37,7 @@ from shapeservo.types import CameraIntrinsics, Frame, Percept, PointCloud
 CAMERA = np.array([0.0, -0.6, 1.4])
 FAST_CALLS_PER_ROUND = 5
 # names of the timed functions, as they appear in the JSON
-NORMALS = "normals (open3d tensor api, radius 0.02 m, 30 nn, oriented to the camera)"
-LEGACY_NORMALS = "normals, open3d legacy api (geometry.PointCloud, the same search, no input checks)"
+NORMALS = "normals (open3d, radius 0.02 m, 30 nn, oriented to the camera)"
 OURS = "extended_fpfh (ours)"
 LOOP = "per-point python loop"
 OPEN3D_FPFH = "open3d compute_fpfh_feature (per-point 33-bin, radius 0.1 m, 100 nn)"
@@ -177,7 +173,6 @@ def main() -> None:
     fast = FAST_CALLS_PER_ROUND
     times = interleaved_ms({
         NORMALS: (lambda: estimate_normals(points, cfg.normal_radius, cfg.normal_max_nn, CAMERA), fast),
-        LEGACY_NORMALS: (lambda: np.array(with_normals(points, cfg.normal_radius, cfg.normal_max_nn).normals), fast),
         OURS: (lambda: extended_fpfh(points, normals, cfg.bins), fast),
         LOOP: (lambda: loop_extended_fpfh(points, normals, cfg.bins), 1),
         OPEN3D_FPFH: (lambda: o3d.pipelines.registration.compute_fpfh_feature(cloud, fpfh_search), 1),
@@ -204,7 +199,6 @@ def main() -> None:
         "speedup vs open3d normals + fpfh, normals included (median)": (
             stats[OPEN3D_BOTH]["median_ms"] / stats[OURS_BOTH]["median_ms"]),
         "speedup vs open3d fpfh (median)": stats[OPEN3D_FPFH]["median_ms"] / stats[OURS]["median_ms"],
-        "normals: legacy api / tensor api (median)": stats[LEGACY_NORMALS]["median_ms"] / stats[NORMALS]["median_ms"],
         "fpfh-pca feature p95 <= 5 ms": stats[FEATURE]["p95_ms"] <= 5.0,
     }
     text = json.dumps(results, indent=2)

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 import pytest
 from hypothesis import HealthCheck, given, settings
 from scipy.spatial.transform import Rotation
@@ -228,28 +227,15 @@ def test_normals_are_oriented_towards_the_camera(rng):
         estimate_normals(plane, 0.02, 30, np.zeros(2))
 
 
-def _legacy_normals(points: np.ndarray, radius: float, max_nn: int, camera: np.ndarray) -> np.ndarray:
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    cloud.orient_normals_towards_camera_location(camera)
-    return np.asarray(cloud.normals)
-
-
-def test_normals_equal_open3d_s_legacy_hybrid_search_and_its_default_for_lonely_points(rng):
-    """The tensor API's normals are the legacy API's (the reference) on sheets, a noisy blob and
-    points with fewer than three neighbours ((0, 0, 1) flipped to the camera); a sphere's point
-    normals are radial (known answer)."""
-    camera = np.array([0.0, -0.6, 1.4])
-    clouds = [bent_sheet(bend, rng, (64, 32)) for bend in (-2.0, 3.0)]
-    clouds += [rng.normal(0.0, 0.02, (500, 3)), np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])]
-    for points in clouds:
-        np.testing.assert_allclose(estimate_normals(points, 0.02, 30, camera),
-                                   _legacy_normals(points, 0.02, 30, camera), atol=1e-10, rtol=0)
-    lonely = estimate_normals(clouds[-1], 0.02, 30, np.array([0.0, 0.0, -1.0]))
+def test_normals_of_lonely_points_are_the_default_and_a_sphere_s_are_radial(rng):
+    """Points with fewer than three neighbours get (0, 0, 1) flipped to the camera; seen from its
+    centre, a sphere's normals point inwards (known answers)."""
+    lonely = estimate_normals(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]), 0.02, 30,
+                              np.array([0.0, 0.0, -1.0]))
     np.testing.assert_array_equal(lonely, np.tile([0.0, 0.0, -1.0], (3, 1)))
     direction = rng.normal(size=(3000, 3))
     sphere = 0.1 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
-    normals = estimate_normals(sphere, 0.02, 30, np.zeros(3))  # from the centre: all point inwards
+    normals = estimate_normals(sphere, 0.02, 30, np.zeros(3))
     assert np.min(np.einsum("ij,ij->i", normals, -sphere / 0.1)) > 0.99
 
 

@@ -70,15 +70,7 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
     """(N, 3) unit normals of ``points`` (N, 3): Open3D's PCA of each point's neighbourhood (at most
     ``max_nn`` neighbours within ``radius`` m), each flipped to face the position ``towards`` (3,)
     (the camera's optical centre), as a depth sensor sees the surface. A point with fewer than
-    three neighbours gets Open3D's default (0, 0, 1), flipped likewise.
-
-    Open3D's tensor API (``o3d.t.geometry.PointCloud``), on the CPU in float64, in about 0.6 of the
-    time of its legacy ``geometry.PointCloud.estimate_normals`` with a hybrid search at 2048 points
-    (benchmarks/fpfh_speed.py runs both). The two agree (tests/test_fpfh_pca.py) within 1e-10 on
-    clouds within a metre or two of the origin, as the tasks' are; farther out the legacy API loses
-    accuracy (1e-8 at 100 m), the tensor API does not. They differ where the normal is arbitrary:
-    every neighbour at one position (here (0, 0, 1)) and ties among equidistant neighbours (exact
-    lattices), which depth images do not give."""
+    three neighbours gets Open3D's default (0, 0, 1), flipped likewise."""
     check_number("normals: radius", radius, above=0)
     check_number("normals: max_nn", max_nn, integer=True, at_least=3)
     points = checked_points(points, "normals")
@@ -87,10 +79,10 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
         raise BadInput(f"normals: towards must be one position (3,), got shape {np.shape(towards)}")
     if len(points) == 0:
         return np.zeros((0, 3))
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.require(points, np.float64, "C")))
-    cloud.estimate_normals(max_nn=int(max_nn), radius=float(radius))
-    cloud.orient_normals_towards_camera_location(o3d.core.Tensor(camera[0]))
-    return np.array(cloud.point.normals.numpy())
+    cloud = _o3d_cloud(points)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_nn)))
+    cloud.orient_normals_towards_camera_location(camera[0])
+    return np.asarray(cloud.normals)
 
 
 def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
