@@ -73,6 +73,7 @@ bench-000: $(STAMP)
 		--out results/bench/000-gp
 	$(BIN)/shapeservo bench --task towel-bend-v0,fabric-peg-v0 --models gp --seeds 100-119 --workers 2 \
 		--out results/bench/000-gp2
+	$(BIN)/shapeservo bench --task towel-fold-v0 --models lm --seeds 100-119 --workers 2 --out results/bench/000-fold-lm
 	$(BIN)/shapeservo bench --task sheet-bend-v0 --models dnn --seeds 100-104 --workers 2 \
 		--out results/bench/000-dnn3 --set "model.layers=[16]"
 	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
