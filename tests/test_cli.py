@@ -42,7 +42,7 @@ def test_parse_seeds():
     from shapeservo.errors import ConfigError
 
     assert parse_seeds("0-3,7") == [0, 1, 2, 3, 7]
-    for bad in ("0..9", "9-0", "", "a", "1,,2", "-3"):
+    for bad in ("0..9", "9-0", "", "a", "1,,2", "-3", "1,1", "0-3,2"):  # a seed twice: two episodes, one folder
         with pytest.raises(ConfigError):
             parse_seeds(bad)
 
@@ -50,6 +50,7 @@ def test_parse_seeds():
 def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
     for args in (["bench", "--task", "rope-reshape-v0", "--seeds", "0..9"],
                  ["bench", "--task", "rope-reshape-v0", "--seeds", "9-0"],
+                 ["bench", "--task", "rope-reshape-v0", "--seeds", "0", "--out", __file__],
                  ["run", "rope-reshape-v0", "--set", "feature.neighbours=0"],
                  ["run", "rope-reshape-v0", "--set", "feature.bin_length=0"],
                  ["run", "rope-reshape-v0", "--set", "perception.outlier_neighbours=0"],
@@ -59,6 +60,9 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
         proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", *args], capture_output=True, text=True)
         assert proc.returncode == 2 and proc.stderr.startswith("error:"), (args, proc.stderr[-500:])
         assert "Traceback" not in proc.stderr
+    workers = subprocess.run([sys.executable, "-m", "shapeservo.cli", "bench", "--task", "rope-reshape-v0",
+                              "--workers", "0"], capture_output=True, text=True)
+    assert workers.returncode == 2 and "--workers" in workers.stderr and "Traceback" not in workers.stderr
 
 
 def fake_episode(job):

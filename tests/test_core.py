@@ -109,6 +109,9 @@ def test_presets_become_overrides(tmp_path):
     preset.write_text("object: [unclosed\n")
     with pytest.raises(ConfigError):
         preset_overrides(preset)
+    preset.write_bytes(b"\x89HDF\r\n\x1a\n\xff\xfe")  # a binary file given as the preset
+    with pytest.raises(ConfigError, match="cannot read it as YAML"):
+        preset_overrides(preset)
 
 
 def test_shipped_presets_resolve():

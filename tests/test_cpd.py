@@ -163,6 +163,13 @@ def test_bad_nonrigid_parameters_are_typed_errors(kwargs):
         nonrigid_cpd(cloud(10, 0), cloud(10, 1), **kwargs)
 
 
+@pytest.mark.parametrize("normalize", [True, False])
+def test_a_source_of_one_repeated_point_is_a_typed_error_for_rigid_cpd(normalize):
+    """No rotation or scale moves a single point: s = tr(A R) / 0 without normalising."""
+    with pytest.raises(BadInput, match="all source points coincide"):
+        rigid_cpd(cloud(40, 0), np.zeros((40, 3)), normalize=normalize)
+
+
 def test_clouds_too_far_apart_for_sigma2_are_a_typed_error():
     with pytest.raises(BadInput, match="no target point is explained"):
         rigid_cpd(cloud(50, 0) + 100.0, cloud(50, 1), sigma2=1e-6, w=0.5)

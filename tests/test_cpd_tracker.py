@@ -4,7 +4,7 @@ and a lost object are typed errors that lose nothing."""
 import numpy as np
 import pytest
 
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, TrackLost
 from shapeservo.tracking.cpd_tracker import CPDTracker, CPDTrackerConfig
 from shapeservo.types import PointCloud
 from tests.test_keypoints import FRAMES, motion, moved, random_uv, sheet
@@ -40,13 +40,19 @@ def test_bad_clouds_and_a_lost_object_are_typed_errors_and_the_last_answer_stand
     first = tracker.track(moved(motion(1), sheet(random_uv(rng))), 0.1).points
     with pytest.raises(BadInput, match="lost track"):
         tracker.track(start + 1.0, 0.2)  # the object a metre away
+    with pytest.raises(TrackLost, match="most of the object is gone"):
+        tracker.track(np.eye(4, 3), 0.25)  # four points: any registration onto them would pass the distance test
+    with pytest.raises(TrackLost, match="most of the object is gone"):
+        tracker.track(moved(motion(2), sheet(random_uv(rng)))[:15] * 3.0 + 0.3, 0.25)
+    with pytest.raises(BadInput, match="stamp"):
+        tracker.track(moved(motion(2), sheet(random_uv(rng))), float("nan"))
     again = tracker.track(moved(motion(2), sheet(random_uv(rng))), 0.3).points
     assert np.mean(np.linalg.norm(again - moved(motion(2), tracker.reference), axis=1)) < 5e-3
     assert np.mean(np.linalg.norm(first - moved(motion(1), tracker.reference), axis=1)) < 5e-3
 
 
 @pytest.mark.parametrize("field, value", [("points", 3), ("voxel", 0.0), ("w", 1.0), ("rank", 0), ("iterations", 0),
-                                          ("step", -1.0)])
+                                          ("step", -1.0), ("min_share", 1.5)])
 def test_bad_configs_are_refused(field, value):
     with pytest.raises(BadInput, match=field):
         CPDTrackerConfig(**{field: value})

@@ -177,6 +177,8 @@ UP = np.tile([0.0, 0.0, 1.0], (30, 1))
     (GOOD_POINTS, UP[:29], "differ in shape"),
     (GOOD_POINTS[:, :2], UP[:, :2], r"expected shape \(\*, 3\)"),
     ("abc", UP, "cannot convert to float64"),
+    (np.zeros((30, 3)), UP, "no point of 30 has a defined pair feature"),  # every point at the centroid
+    (np.c_[np.zeros((30, 2)), np.linspace(-0.1, 0.1, 30)], UP, "no point of 30"),  # all on the normal's line
 ])
 def test_bad_clouds_raise_bad_input_naming_the_problem(points, normals, message):
     with pytest.raises(BadInput, match=message):
@@ -215,6 +217,14 @@ def test_the_feature_needs_a_fit_keeps_it_across_reset_and_returns_finite_scores
         feature(percept_of(bent_sheet(1.0, rng)[:10]))
     with pytest.raises(BadInput, match="frame"):
         feature(Percept(None, PointCloud(bent_sheet(1.0, rng))))
+    with pytest.raises(BadInput, match="reads a Percept, got NoneType"):
+        feature(None)
+    with pytest.raises(BadInput, match="reads a Percept, got int"):
+        feature.fit(list(range(4)))
+    with pytest.raises(BadInput, match="histogram"):
+        feature.project(np.zeros(5))
+    with pytest.raises(BadInput, match="finite"):
+        feature.project(np.full(135, np.nan))
 
 
 def test_normals_are_oriented_towards_the_camera(rng):
@@ -241,7 +251,7 @@ def test_normals_of_lonely_points_are_the_default_and_a_sphere_s_are_radial(rng)
 
 @pytest.mark.parametrize("field", [
     {"bins": 0}, {"components": 0}, {"components": 136}, {"normal_radius": 0.0}, {"normal_max_nn": 2},
-    {"min_points": 2}, {"seed": -1}, {"bins": 4.5},
+    {"min_points": 2}, {"seed": -1}, {"bins": 4.5}, {"bins": 10**8},
 ])
 def test_config_checks_its_fields_when_built(field):
     with pytest.raises(BadInput, match=next(iter(field))):

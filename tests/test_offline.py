@@ -3,6 +3,7 @@ on the rope task, the file's round trip and its typed errors, and the scores on 
 whose answers are known."""
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -14,7 +15,7 @@ from shapeservo.loop import LoopConfig
 from shapeservo.offline.commands import dataset as dataset_command
 from shapeservo.offline.commands import eval_models
 from shapeservo.offline.dataset import FORMAT_VERSION, OfflineDataset, collect, load, record, save
-from shapeservo.offline.evaluate import evaluate_models, plot_activation_mae, table_markdown
+from shapeservo.offline.evaluate import evaluate_models, plot_activation_mae, result_names, table_markdown
 from shapeservo.types import PointCloud
 from tests.conftest import SMALL_SIM, LinearPlant, PlaneCamera, PlantTask
 
@@ -164,6 +165,24 @@ def test_collect_refuses_bad_arguments(tmp_path):
     with pytest.raises(BadInput, match="frames"):
         collect("rope-reshape-v0", 1, tmp_path / "x.h5")
     assert not any(tmp_path.iterdir())
+    (tmp_path / "file").write_text("")
+    # an output it cannot write is refused before the task is even built (a bad task name passes)
+    with pytest.raises(BadInput, match="cannot write into"):
+        collect("no-such-task", 10, tmp_path / "file" / "x.h5")
+    with pytest.raises(BadInput, match="is a folder"):
+        collect("no-such-task", 10, tmp_path)
+
+
+def test_saved_files_get_the_umask_permissions(tmp_path):
+    """mkstemp's 0600 would keep a dataset from the group; a saved file gets 0666 less the umask."""
+    import os
+
+    mask = os.umask(0o027)
+    try:
+        save(linear_plant(np.random.default_rng(0), pairs=10), tmp_path / "d.h5")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "d.h5").stat().st_mode & 0o777 == 0o640
 
 
 def test_save_is_atomic(tmp_path, monkeypatch):
@@ -206,6 +225,9 @@ def test_load_refuses_what_is_not_a_dataset(tmp_path):
     (lambda f: f["t"].__setitem__(5, 0.0), "dataset.t"),
     (lambda f: f.attrs.__setitem__("command_labels", "[1, 2"), "JSONDecodeError"),
     (lambda f: f.attrs.__delitem__("rate_hz"), "KeyError"),
+    (lambda f: f.attrs.__setitem__("format_version", "1"), "format version '1'"),  # text, not the number 1
+    (lambda f: f.attrs.__setitem__("seed", 1.7), "dataset.seed must be an integer"),  # not truncated to 1
+    (lambda f: f.attrs.__setitem__("rate_hz", "10"), "dataset.rate_hz must be a finite number"),
 ])
 def test_load_refuses_a_damaged_dataset(tmp_path, edit, message):
     path = tmp_path / "d.h5"
@@ -305,3 +327,17 @@ def test_eval_models_command(tmp_path):
     assert (out / "table.md").read_text() == table_markdown(results) and "| sponge-v0-LM |" in result.output
     bad = CliRunner().invoke(eval_models, [files[0], str(tmp_path / "missing.h5"), "--out", str(out)])
     assert isinstance(bad.exception, CorruptFile)
+    twice = CliRunner().invoke(eval_models, [files[0], str(tmp_path / "." / "towel-bend-v0.h5"), "--out", str(out)])
+    assert isinstance(twice.exception, BadInput) and "more than once" in str(twice.exception)
+    blocked = CliRunner().invoke(eval_models, [files[0], "--out", str(tmp_path / "towel-bend-v0.h5" / "eval")])
+    assert isinstance(blocked.exception, BadInput) and "cannot write into" in str(blocked.exception)
+
+
+def test_result_names_are_unique():
+    """One task per file: its name; a task in two files: the file names; equal file names: the paths."""
+    assert result_names([Path("a.h5"), Path("b.h5")], ["t1", "t2"]) == ["t1", "t2"]
+    assert result_names([Path("a.h5"), Path("b.h5")], ["t", "t"]) == ["t (a.h5)", "t (b.h5)"]
+    names = result_names([Path("x/a.h5"), Path("y/a.h5"), Path("b.h5")], ["t", "t", "t"])
+    assert names[2] == "t (b.h5)" and names[0] == f"t ({Path('x/a.h5').resolve()})" and len(set(names)) == 3
+    with pytest.raises(BadInput, match="more than once"):
+        result_names([Path("a.h5"), Path("./a.h5")], ["t", "t"])

@@ -137,7 +137,7 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
               help=f"comma-separated tracker names, {NO_TRACKER} for none (e.g. {NO_TRACKER},graph-tsdf) "
                    "[default: none]")
 @click.option("--seeds", default="0-9", show_default=True, help="e.g. 0-9 or 1,3,5")
-@click.option("--workers", default=2, show_default=True, type=int,
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1),
               help="episodes at once: pool processes, or the CPUs of the local Ray instance")
 @click.option("--backend", default="process", show_default=True,
               help="process (a local process pool) or ray (Ray tasks; pip install 'shapeservo[ray]')")
@@ -246,6 +246,9 @@ def main() -> None:
     except ShapeServoError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
+    except OSError as exc:  # a file or folder the command could not read or write, said without a traceback
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

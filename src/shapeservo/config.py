@@ -130,7 +130,7 @@ PRESET_TASK = "task"  # a preset's top-level key naming the task it is for (a la
 def _preset_tree(path: str | Path) -> Mapping[str, Any]:
     try:
         tree = load_yaml(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as exc:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:  # a binary file: not text at all
         raise ConfigError(f"preset {path}: cannot read it as YAML ({exc})") from exc
     if not isinstance(tree, Mapping):
         raise ConfigError(f"preset {path}: expected a mapping of config fields at the top level")

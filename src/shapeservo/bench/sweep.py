@@ -27,6 +27,7 @@ from shapeservo.bench.report import method_name, row_of, write_report
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
+from shapeservo.offline.files import output_folder
 
 BACKENDS = ("process", "ray")
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -37,7 +38,7 @@ Plan = list[tuple[str, Method]]
 
 def parse_seeds(text: str) -> list[int]:
     """"0-9" -> [0..9]; "1,3,5" -> [1, 3, 5]; "0-2,7" -> [0, 1, 2, 7]. Anything else, an empty or
-    descending range included, raises ConfigError."""
+    descending range or a seed named twice included, raises ConfigError."""
     seeds: list[int] = []
     for part in text.split(","):
         match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
@@ -47,6 +48,10 @@ def parse_seeds(text: str) -> list[int]:
         if hi < lo:
             raise ConfigError(f"seeds {text!r}: range {part.strip()!r} runs backwards; did you mean {hi}-{lo}?")
         seeds.extend(range(lo, hi + 1))
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        raise ConfigError(f"seeds {text!r}: seed {', '.join(map(str, twice))} comes more than once (an episode "
+                          "per seed: its folder and its row would be written twice)")
     return seeds
 
 
@@ -187,7 +192,7 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
         raise ConfigError(f"bench: unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ConfigError(f"bench: --address {address!r} names a Ray cluster; it needs --backend ray")
-    out = Path(out).absolute()  # Ray workers do not start in this directory
+    out = output_folder(Path(out).absolute(), "bench")  # before the sweep; Ray workers start elsewhere
     jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for task, m in plan for s in seeds]
     desc = "bench " + ",".join(dict.fromkeys(task for task, _ in plan))
     if backend == "ray":
@@ -196,7 +201,6 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
         results = run_jobs_ray(jobs, workers, address=address, desc=desc)
     else:
         results = run_jobs(jobs, workers, desc=desc)
-    out.mkdir(parents=True, exist_ok=True)
     crashed = [m for m in results if "traceback" in m]
     failures = out / "failures.txt"
     if crashed:

@@ -28,6 +28,8 @@ UNIT_ROUNDING = 1e-14
 MIN_MEAN_NORMAL = 1e-6
 # A principal component whose variance is below this fraction of the first one's is not in the data.
 MIN_RELATIVE_VARIANCE = 1e-10
+# The most bins a part: 000 uses 45; beyond this the histogram is mostly empty bins (and memory).
+MAX_BINS = 10_000
 
 
 def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarray:
@@ -131,9 +133,9 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
 
     Raises BadInput: fewer than 3 points, shapes that differ, coordinates non-finite or beyond
     MAX_COORDINATE m, normals non-finite or not of unit length (NORMAL_TOLERANCE), normals whose
-    mean cancels (n_c undefined).
+    mean cancels (n_c undefined), no point with a defined pair feature, bins above MAX_BINS.
     """
-    check_number("extended_fpfh: bins", bins, integer=True, at_least=1)
+    check_number("extended_fpfh: bins", bins, integer=True, at_least=1, at_most=MAX_BINS)
     pts = as_array("extended_fpfh: points", points, (None, 3), copy=False)  # copied into work below
     nrm = as_array("extended_fpfh: normals", normals, (None, 3), copy=False)
     if nrm.shape != pts.shape:
@@ -168,6 +170,9 @@ def extended_fpfh(points: np.ndarray, normals: np.ndarray, bins: int = 45) -> np
                        "the centroid has no normal")
     dp -= means[3:6]
     features = _pair_features(work, [m / mean_length for m in mean_normal])
+    if not features.shape[1]:
+        raise BadInput(f"extended_fpfh: no point of {count} has a defined pair feature (every one at the centroid "
+                       "or on the line through it along its normal); the histogram would be empty")
     return _histograms(features, bins, 100.0 / (count - 1))
 
 
@@ -238,7 +243,7 @@ class FpfhPcaConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_number("fpfh-pca.bins", self.bins, integer=True, at_least=1)
+        check_number("fpfh-pca.bins", self.bins, integer=True, at_least=1, at_most=MAX_BINS)
         check_number("fpfh-pca.components", self.components, integer=True, at_least=1, at_most=3 * self.bins)
         check_number("fpfh-pca.normal_radius", self.normal_radius, above=0)
         check_number("fpfh-pca.normal_max_nn", self.normal_max_nn, integer=True, at_least=3)
@@ -274,6 +279,8 @@ class FpfhPcaFeature:
 
     def histogram(self, percept: Percept) -> np.ndarray:
         """The percept's cloud (N, 3) -> its extended FPFH h (3 bins,), normals facing the camera."""
+        if not isinstance(percept, Percept):
+            raise BadInput(f"fpfh-pca reads a Percept, got {type(percept).__name__}")
         if percept.cloud is None or percept.frame is None:
             raise BadInput("fpfh-pca needs a percept with a cloud and its frame (the camera orients the normals)")
         points = percept.cloud.points
@@ -313,9 +320,9 @@ class FpfhPcaFeature:
         return self._mean, self._basis
 
     def project(self, histogram: np.ndarray) -> np.ndarray:
-        """h (3 bins,) -> x = Phi^T (h - mu) (K,) (000 IV-B)."""
+        """h (3 bins,) -> x = Phi^T (h - mu) (K,) (000 IV-B); BadInput on another shape or non-finite values."""
         mean, basis = self._pca()
-        return basis @ (histogram - mean)
+        return basis @ (as_array("fpfh-pca: histogram", histogram, mean.shape, finite=True) - mean)
 
     def __call__(self, percept: Percept) -> np.ndarray:
         """(K,) PCA scores, then (pose) the scaled pose moments' offset (9,)."""

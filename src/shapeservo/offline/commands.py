@@ -60,16 +60,14 @@ def ply(out: Path, fraction: float, workers: int, seed: int, overrides: tuple[st
 def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed: int) -> None:
     """Train the DNN and the linear model on each dataset FILE and score them (000 Table I, Fig. 9)."""
     from shapeservo.offline.dataset import load
-    from shapeservo.offline.evaluate import evaluate_models, plot_activation_mae, table_markdown
+    from shapeservo.offline.evaluate import evaluate_models, plot_activation_mae, result_names, table_markdown
+    from shapeservo.offline.files import output_folder
 
     datasets = [(path, load(path)) for path in files]  # every file is checked before any training
-    tasks = [d.task for _, d in datasets]
-    results = {}
-    for path, data in datasets:
-        name = data.task if tasks.count(data.task) == 1 else f"{data.task} ({path.name})"
-        name = f"{data.task} ({path})" if name in results else name
-        results[name] = {"file": str(path), **evaluate_models(data, train_fraction, seed)}
-    out.mkdir(parents=True, exist_ok=True)
+    names = result_names([path for path, _ in datasets], [d.task for _, d in datasets])
+    output_folder(out, "eval-models")
+    results = {name: {"file": str(path), **evaluate_models(data, train_fraction, seed)}
+               for name, (path, data) in zip(names, datasets)}
     table = table_markdown(results)
     (out / "table.md").write_text(table)
     (out / "results.json").write_text(json.dumps(results, indent=2))

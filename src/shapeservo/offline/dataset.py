@@ -32,7 +32,7 @@ from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
-from shapeservo.offline.files import atomic_path, attr_text
+from shapeservo.offline.files import atomic_path, attr_text, output_folder
 from shapeservo.perception import Perception
 from shapeservo.robots.motion import move_to
 from shapeservo.robots.safety import Safety
@@ -156,6 +156,9 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
     """Record ``frames`` frames of random motion on ``task_name`` (its method's feature, or
     ``feature``) with ``key=value`` overrides, write them to ``out_path`` and return them."""
     check_number("frames", frames, integer=True, at_least=2)
+    if Path(out_path).is_dir():
+        raise BadInput(f"collect: {out_path} is a folder; name the dataset file to write")
+    output_folder(Path(out_path).parent, "collect")  # before the simulation, not after it
     run = resolve(task_name, Method(feature=feature), seed, tuple(overrides))
     perception: Perception = build(run, "perception")
     feat: Feature = build(run, "feature")
@@ -211,6 +214,12 @@ def save(dataset: OfflineDataset, path: str | Path) -> Path:
     return Path(path)
 
 
+def _number(value: Any) -> Any:
+    """An HDF5 numeric attribute (a NumPy scalar) as a Python number for ``check_number``; other
+    values (text, arrays) as they are, for it to refuse rather than convert."""
+    return value.item() if isinstance(value, np.integer | np.floating) else value
+
+
 def load(path: str | Path) -> OfflineDataset:
     """The dataset at ``path``; CorruptFile when it is missing, not HDF5, truncated, not one of
     ours, of another format version, or holds arrays of the wrong shape or non-finite values."""
@@ -224,15 +233,15 @@ def load(path: str | Path) -> OfflineDataset:
                 raise CorruptFile(f"{path}: not a shapeservo offline dataset (attribute format is "
                                   f"{attrs.get('format')!r}, expected {FORMAT!r})")
             version = attrs.get("format_version")
-            if version != FORMAT_VERSION:
-                raise CorruptFile(f"{path}: format version {version}, this shapeservo reads {FORMAT_VERSION}")
+            if not (isinstance(version, int | np.integer) and version == FORMAT_VERSION):
+                raise CorruptFile(f"{path}: format version {version!r}, this shapeservo reads {FORMAT_VERSION}")
             missing = [k for k in ARRAYS if not isinstance(f.get(k), h5py.Dataset)]
             if missing:
                 raise CorruptFile(f"{path}: no dataset {', '.join(missing)}")
             arrays = {k: f[k][()] for k in ARRAYS}
         return OfflineDataset(
-            task=attr_text(attrs["task"]), feature=attr_text(attrs["feature"]), seed=int(attrs["seed"]),
-            rate_hz=float(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
+            task=attr_text(attrs["task"]), feature=attr_text(attrs["feature"]), seed=_number(attrs["seed"]),
+            rate_hz=_number(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
             feature_unit=attr_text(attrs["feature_unit"]), version=attr_text(attrs["shapeservo_version"]),
             config=json.loads(attr_text(attrs["config"])), **arrays)
     except CorruptFile:

@@ -38,6 +38,17 @@ def velocity_columns(labels: tuple[str, ...], axes: tuple[str, ...] = AXES) -> n
     return np.array(columns)
 
 
+def result_names(paths: list[Path], tasks: list[str]) -> list[str]:
+    """One table row name per dataset file: its task, or "task (file name)" where several files hold
+    that task, or "task (path)" where their names clash too. BadInput when a file comes twice."""
+    resolved = [Path(p).resolve() for p in paths]
+    twice = sorted({str(p) for p in resolved if resolved.count(p) > 1})
+    if twice:
+        raise BadInput(f"eval-models: the same dataset given more than once: {', '.join(twice)}")
+    names = [task if tasks.count(task) == 1 else f"{task} ({Path(p).name})" for p, task in zip(paths, tasks)]
+    return [name if names.count(name) == 1 else f"{task} ({p})" for name, p, task in zip(names, resolved, tasks)]
+
+
 def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed: int = 0) -> dict[str, Any]:
     """Train DNN (linear activations, 000's choice), LM and a ReLU DNN on the first
     ``train_fraction`` of the pairs, score them on the rest; ``seed``: the networks' weights and

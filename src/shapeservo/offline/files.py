@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,14 +18,28 @@ from shapeservo.errors import BadInput, CorruptFile
 MANIFEST = "manifest.json"  # the file that describes a dataset folder
 
 
+def output_folder(folder: str | Path, what: str) -> Path:
+    """``folder`` created (with its parents) and checked writable before any work goes into it;
+    BadInput naming ``what`` it is for when it cannot be (a file in its way, no permission)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise BadInput(f"{what}: cannot write into {folder} ({exc.strerror or exc})") from exc
+    return folder
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` (its folder created) to write to; it replaces ``path`` when
-    the block ends without an error and is removed otherwise, so a reader never sees half a file."""
+    the block ends without an error and is removed otherwise, so a reader never sees half a file.
+    The file gets the permissions a plain ``open`` gives (0666 less the umask; mkstemp's are 0600)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    output_folder(path.parent, f"writing {path.name}")
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
+    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
     try:
         yield Path(tmp)
         os.replace(tmp, path)

@@ -275,6 +275,8 @@ def rigid_cpd(target: np.ndarray, source: np.ndarray, w: float = 0.0, scale: boo
     D + 1 points, or on parameters out of range."""
     x, y = _clouds(target, source)
     _check_em(w, max_iterations, tolerance, sigma2)
+    if not np.any(y != y[0]):  # no rotation or scale of a single point is defined
+        raise BadInput("rigid cpd: all source points coincide; no rotation to find")
     units = _Units.of(x, normalize)
     x, y = units.into(x), units.into(y)
     s2 = start = _start(x, y, None if sigma2 is None else sigma2 / units.unit**2)

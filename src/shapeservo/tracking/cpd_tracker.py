@@ -37,7 +37,8 @@ class CPDTrackerConfig:
     the last fit's variance plus step^2, capped at max_step^2); lost m: an answer whose median
     distance to the cloud exceeds this plus the cloud's own point spacing (the median distance
     from a point to its nearest neighbour: a sparse cloud lies farther from any point) has lost
-    the object; rank: the kernel eigenpairs the
+    the object; min_share: so has a cloud that fills fewer voxels than this share of the first
+    cloud's (most of the object gone: the registration of a few points says nothing); rank: the kernel eigenpairs the
     non-rigid step keeps (None: all); iterations, tolerance: each EM's limits. A restart's EM
     starts coarse and needs them tight: at tolerance 1e-3 it stops 5-10 mm short on a 20 cm sheet,
     so that a cloud reached by restart and the same cloud reached frame by frame disagree; at 1e-5
@@ -51,6 +52,7 @@ class CPDTrackerConfig:
     max_step: float = 0.02
     step: float = 0.005
     lost: float = 0.01
+    min_share: float = 0.25
     rank: int | None = 40
     iterations: int = 100
     tolerance: float = 1e-5
@@ -60,6 +62,7 @@ class CPDTrackerConfig:
         for name in ("voxel", "beta", "lamb", "max_step", "step", "lost"):
             check_number(f"cpd-tracker.{name}", getattr(self, name), above=0)
         check_number("cpd-tracker.w", self.w, at_least=0, at_most=0.99)
+        check_number("cpd-tracker.min_share", self.min_share, at_least=0, at_most=1)
         check_number("cpd-tracker.iterations", self.iterations, integer=True, at_least=1)
         if self.rank is not None:
             check_number("cpd-tracker.rank", self.rank, integer=True, at_least=1)
@@ -97,6 +100,7 @@ class CPDTracker:
         self.cfg = cfg or CPDTrackerConfig()
         self._reference: np.ndarray | None = None
         self._last: _Last | None = None
+        self._cells = 0  # the voxels the reference's cloud filled
 
     @property
     def reference(self) -> np.ndarray:
@@ -108,12 +112,13 @@ class CPDTracker:
     def reset(self, cloud: PointCloud | np.ndarray) -> None:
         """Take the reference from ``cloud`` and forget the last answer."""
         points = self._thinned(cloud)
+        cells = len(points)
         if len(points) > self.cfg.points:
             points = points[farthest_point_indices(points, self.cfg.points)]
         if len(points) < 4:
             raise BadInput(f"cpd tracker: the reference has {len(points)} distinct points after thinning to "
                            f"{self.cfg.voxel} m, need 4")
-        self._reference, self._last = points, None
+        self._reference, self._last, self._cells = points, None, cells
 
     def restart(self) -> None:
         """Forget the last answer: the next cloud is registered from scratch."""
@@ -133,9 +138,13 @@ class CPDTracker:
         then stands for the next cloud)."""
         c = self.cfg
         reference = self.reference
+        check_number("cpd tracker: stamp", stamp)
         target = self._thinned(points)
         if len(target) < 4:
             raise BadInput(f"cpd tracker: {len(target)} points after thinning to {c.voxel} m, need 4")
+        if len(target) < c.min_share * self._cells:
+            raise TrackLost(f"cpd tracker: lost track, the cloud fills {len(target)} voxels of {c.voxel} m against "
+                            f"the first cloud's {self._cells} (min_share {c.min_share:g}): most of the object is gone")
         follows = self._last is not None and stamp > self._last.stamp
         start = self._last.rigid if follows else np.eye(4)
         # a continuation starts from where the last fit ended, widened by a step of motion at most
