@@ -234,7 +234,8 @@ def load(path: str | Path) -> OfflineDataset:
                                   f"{attrs.get('format')!r}, expected {FORMAT!r})")
             version = attrs.get("format_version")
             if not (isinstance(version, int | np.integer) and version == FORMAT_VERSION):
-                raise CorruptFile(f"{path}: format version {version!r}, this shapeservo reads {FORMAT_VERSION}")
+                shown = int(version) if isinstance(version, int | np.integer) else repr(version)  # "1" is not 1
+                raise CorruptFile(f"{path}: format version {shown}, this shapeservo reads {FORMAT_VERSION}")
             missing = [k for k in ARRAYS if not isinstance(f.get(k), h5py.Dataset)]
             if missing:
                 raise CorruptFile(f"{path}: no dataset {', '.join(missing)}")
