@@ -65,6 +65,19 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
     assert workers.returncode == 2 and "--workers" in workers.stderr and "Traceback" not in workers.stderr
 
 
+def test_an_os_error_is_one_line_and_exit_code_2(monkeypatch, capsys):
+    import shapeservo.cli as cli_module
+
+    def refused(**kwargs):
+        raise PermissionError(13, "Permission denied", "/results/x.h5")
+
+    monkeypatch.setattr(cli_module, "cli", refused)
+    with pytest.raises(SystemExit) as stop:
+        cli_module.main()
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == "error: PermissionError: [Errno 13] Permission denied: '/results/x.h5'\n"
+
+
 def fake_episode(job):
     """A worker's episode for the sweep tests: seed 1 raises, seed 2 kills its worker process."""
     import os

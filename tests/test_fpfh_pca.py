@@ -164,6 +164,7 @@ def _cancelling_normals() -> np.ndarray:
 
 GOOD_POINTS = np.random.default_rng(3).uniform(-0.1, 0.1, (30, 3))
 UP = np.tile([0.0, 0.0, 1.0], (30, 1))
+TILT = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 
 
 @pytest.mark.parametrize(("points", "normals", "message"), [
@@ -179,6 +180,7 @@ UP = np.tile([0.0, 0.0, 1.0], (30, 1))
     ("abc", UP, "cannot convert to float64"),
     (np.zeros((30, 3)), UP, "no point of 30 has a defined pair feature"),  # every point at the centroid
     (np.c_[np.zeros((30, 2)), np.linspace(-0.1, 0.1, 30)], UP, "no point of 30"),  # all on the normal's line
+    (np.linspace(-0.1, 0.1, 30)[:, None] * TILT, np.tile(TILT, (30, 1)), "no point of 30"),  # rounding off the line
 ])
 def test_bad_clouds_raise_bad_input_naming_the_problem(points, normals, message):
     with pytest.raises(BadInput, match=message):

@@ -173,6 +173,13 @@ def test_collect_refuses_bad_arguments(tmp_path):
         collect("no-such-task", 10, tmp_path)
 
 
+def test_save_onto_a_folder_is_refused_before_writing(tmp_path):
+    (tmp_path / "d.h5").mkdir()
+    with pytest.raises(BadInput, match="is a folder"):
+        save(linear_plant(np.random.default_rng(0), pairs=10), tmp_path / "d.h5")
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"] and not any((tmp_path / "d.h5").iterdir())
+
+
 def test_saved_files_get_the_umask_permissions(tmp_path):
     """mkstemp's 0600 would keep a dataset from the group; a saved file gets 0666 less the umask."""
     import os

@@ -247,8 +247,8 @@ def main() -> None:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
     except OSError as exc:  # a file or folder the command could not read or write, said without a traceback
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(1)
+        click.echo(f"error: {type(exc).__name__}: {exc}", err=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

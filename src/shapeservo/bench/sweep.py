@@ -14,6 +14,7 @@ import re
 import threading
 import time
 import traceback
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -48,7 +49,7 @@ def parse_seeds(text: str) -> list[int]:
         if hi < lo:
             raise ConfigError(f"seeds {text!r}: range {part.strip()!r} runs backwards; did you mean {hi}-{lo}?")
         seeds.extend(range(lo, hi + 1))
-    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    twice = sorted(s for s, n in Counter(seeds).items() if n > 1)
     if twice:
         raise ConfigError(f"seeds {text!r}: seed {', '.join(map(str, twice))} comes more than once (an episode "
                           "per seed: its folder and its row would be written twice)")

@@ -28,6 +28,9 @@ UNIT_ROUNDING = 1e-14
 MIN_MEAN_NORMAL = 1e-6
 # A principal component whose variance is below this fraction of the first one's is not in the data.
 MIN_RELATIVE_VARIANCE = 1e-10
+# A point whose squared distance from the centroid's normal line, s^2 |dp|^2, is below this share of
+# the cloud's largest |dp|^2 lies on that line (its pair undefined): rounding leaves some 1e-16 there.
+ON_LINE = 1e-12
 # The most bins a part: 000 uses 45; beyond this the histogram is mostly empty bins (and memory).
 MAX_BINS = 10_000
 
@@ -49,7 +52,8 @@ def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarr
     Computed in closed form, which for unit vectors is the same: with (c, c') = (a, b) unswapped,
     (-b, -a) swapped (PCL's test |a| < |b|), s|dp| = |d x u| |dp| = sqrt(|dp|^2 - c^2):
     alpha = T / (s|dp|), phi = c / |dp|, theta = atan2(c' - c g, g s|dp|) (atan2's arguments scaled
-    by |dp| > 0). Defined: s|dp| > 0, which also excludes p_i at c. Equal to PCL's steps to rounding
+    by |dp| > 0). Defined: (s|dp|)^2 above ON_LINE times the largest |dp|^2 (exactly on the line,
+    rounding would leave a few ulps), which also excludes p_i at c. Equal to PCL's steps to rounding
     (the same bins but within rounding of a bin edge); at theta = +-pi exactly (w . t an exact zero
     with u . t < 0, which only constructed symmetric clouds give) the sign of that zero picks the
     end bin, and the two orders of operations may give it differently.
@@ -69,8 +73,9 @@ def _pair_features(work: np.ndarray, source_normal: Sequence[float]) -> np.ndarr
     np.subtract(dist2, roots[0], out=roots[0])
     roots[1] = dist2
     valid = None  # every pair defined, the common case
-    if not np.minimum.reduce(roots[0]) > 0:
-        valid = roots[0] > 0
+    floor = ON_LINE * np.maximum.reduce(dist2)
+    if not np.minimum.reduce(roots[0]) > floor:
+        valid = roots[0] > floor
         roots[:, ~valid] = 1.0  # any positive value: these points are dropped below
     np.sqrt(roots, out=roots)
     features = np.empty((3, count))

@@ -129,6 +129,7 @@ class TrackedKeypointsConfig:
     cpd_beta: float = 1.0
     cpd_lamb: float = 2.0
     cpd_w: float = 0.1
+    cpd_min_share: float = 0.1
 
     def __post_init__(self) -> None:
         check_number("keypoints-tracked.count", self.count, integer=True, at_least=1)
@@ -147,12 +148,14 @@ class TrackedKeypointsConfig:
         check_number("keypoints-tracked.cpd_beta", self.cpd_beta, above=0)
         check_number("keypoints-tracked.cpd_lamb", self.cpd_lamb, above=0)
         check_number("keypoints-tracked.cpd_w", self.cpd_w, at_least=0, at_most=0.99)
+        check_number("keypoints-tracked.cpd_min_share", self.cpd_min_share, at_least=0, at_most=1)
 
     def tracker_config(self) -> CPDTrackerConfig:
         """The CPD tracker's settings: the voxel grid, the step between clouds, and a median distance
         of half the window from the cloud as the mark of a lost track."""
         return CPDTrackerConfig(points=self.cpd_points, voxel=self.voxel, beta=self.cpd_beta, lamb=self.cpd_lamb,
-                                w=self.cpd_w, max_step=self.max_step, lost=self.window / 2)
+                                w=self.cpd_w, max_step=self.max_step, lost=self.window / 2,
+                                min_share=self.cpd_min_share)
 
 
 def rigid_step(points: np.ndarray, targets: np.ndarray, normals: np.ndarray, slide_weight: float,

@@ -234,7 +234,7 @@ def load(path: str | Path) -> OfflineDataset:
                                   f"{attrs.get('format')!r}, expected {FORMAT!r})")
             version = attrs.get("format_version")
             if not (isinstance(version, int | np.integer) and version == FORMAT_VERSION):
-                shown = int(version) if isinstance(version, int | np.integer) else repr(version)  # "1" is not 1
+                shown = repr(_number(version))  # 99, 1.0 or '1' (text): as written, not as NumPy's repr
                 raise CorruptFile(f"{path}: format version {shown}, this shapeservo reads {FORMAT_VERSION}")
             missing = [k for k in ARRAYS if not isinstance(f.get(k), h5py.Dataset)]
             if missing:

@@ -37,6 +37,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     the block ends without an error and is removed otherwise, so a reader never sees half a file.
     The file gets the permissions a plain ``open`` gives (0666 less the umask; mkstemp's are 0600)."""
     path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"{path} is a folder; a file cannot replace it")
     output_folder(path.parent, f"writing {path.name}")
     tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))

@@ -38,7 +38,9 @@ class CPDTrackerConfig:
     distance to the cloud exceeds this plus the cloud's own point spacing (the median distance
     from a point to its nearest neighbour: a sparse cloud lies farther from any point) has lost
     the object; min_share: so has a cloud that fills fewer voxels than this share of the first
-    cloud's (most of the object gone: the registration of a few points says nothing); rank: the kernel eigenpairs the
+    cloud's (most of the object gone: the registration of a few points says nothing; a strip of
+    a fifth of a sheet still tracks its keypoints within 1.2-3.4 mm, so the default leaves it
+    alone); rank: the kernel eigenpairs the
     non-rigid step keeps (None: all); iterations, tolerance: each EM's limits. A restart's EM
     starts coarse and needs them tight: at tolerance 1e-3 it stops 5-10 mm short on a 20 cm sheet,
     so that a cloud reached by restart and the same cloud reached frame by frame disagree; at 1e-5
@@ -52,7 +54,7 @@ class CPDTrackerConfig:
     max_step: float = 0.02
     step: float = 0.005
     lost: float = 0.01
-    min_share: float = 0.25
+    min_share: float = 0.1
     rank: int | None = 40
     iterations: int = 100
     tolerance: float = 1e-5
