@@ -61,6 +61,9 @@ bench-occlusion: $(STAMP)
 	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker graph-tsdf --seeds 100-109 --workers 2 \
 		--set tracker.projective=true --out results/bench/occlusion-servo-projective
 	$(BIN)/python benchmarks/still_drift.py --out results/bench/occlusion/still_drift.json
+	for run in "0 mask" "10 mask" "10 body"; do set -- $$run; \
+		$(BIN)/python benchmarks/graph_reference_probe.py --seed $$1 --occluder $$2 \
+			--out results/bench/graph-probe/$$2_seed$$1.json || exit 1; done
 
 # paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
 bench-000: $(STAMP)
