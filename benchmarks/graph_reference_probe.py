@@ -34,15 +34,12 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import occlusion_tracking as ot  # noqa: E402
 
-from shapeservo.builder import Method, build, resolve  # noqa: E402
 from shapeservo.cloud_ops import estimate_normals, voxel_downsample  # noqa: E402
 from shapeservo.errors import TrackLost  # noqa: E402
-from shapeservo.robots.safety import Safety  # noqa: E402
 from shapeservo.tracking.graph import GraphTracker  # noqa: E402
 from shapeservo.tracking.graph_tsdf import GraphTSDFConfig, GraphTSDFTracker  # noqa: E402
 
@@ -86,66 +83,53 @@ def tsdf_config(variant: str) -> GraphTSDFConfig:
 
 
 def run(seed: int, occluder: str, variants: list[str], frames: int, clear: int, speed: float) -> dict[str, Any]:
-    resolved = resolve("cloth-occluded-v0", Method(), seed, (f"occluder.kind={occluder}", ot.START))
-    task, perception = build(resolved, "task"), build(resolved, "perception")
-    graph_cfg = GraphTSDFConfig().graph
+    graph_cfg, tsdf = GraphTSDFConfig().graph, GraphTSDFConfig()
     graphs = {v: GraphTracker(graph_cfg) for v in variants if not v.startswith("graph-tsdf")}
     full = {v: GraphTSDFTracker(tsdf_config(v)) for v in variants if v.startswith("graph-tsdf")}
     errors: dict[str, dict[str, list[float]]] = {v: {"occluded": [], "material": []} for v in variants}
     ms: dict[str, list[float]] = {v: [] for v in full}
     lost = {v: 0 for v in variants}
-    try:
-        task.reset()
-        perception.reset(task.object_info)
-        robot, camera, occ = Safety(task.robot), task.camera, task.camera.occluder
-        triangles, radius = task.world.flex_triangles(0), task.config.object.radius
-        dt = 1.0 / resolved.configs["loop"].rate_hz
-        for k, u in enumerate(tqdm(ot.path(frames, dt, speed, seed), desc="frames", unit="frame")):
-            occ.active = k >= clear
-            frame = camera.capture()
-            cloud = perception(frame)
-            vertices, viewpoint = task.ground_truth(), frame.camera_position
-            material, normals = material_points(vertices, triangles, radius, viewpoint)
-            hidden = ot.hidden(material, occ, camera, frame.stamp) if occ.active else np.zeros(len(material), bool)
-            truth = cKDTree(ot.surface_samples(vertices, triangles, radius, viewpoint))
+    for scene, k, frame, cloud in ot.occluded_frames(frames, clear, seed, occluder, speed):
+        occ, camera, viewpoint = scene.occluder, scene.camera, frame.camera_position
+        vertices = scene.task.ground_truth()
+        material, normals = material_points(vertices, scene.triangles, scene.radius, viewpoint)
+        hidden = ot.hidden(material, occ, camera, frame.stamp) if occ.active else np.zeros(len(material), bool)
+        truth = cKDTree(ot.surface_samples(vertices, scene.triangles, scene.radius, viewpoint))
 
-            def record(name: str, points: np.ndarray, stamp: float = frame.stamp, truth: cKDTree = truth) -> None:
-                """The occluded error of ``points`` (P, 3), when the occluder is out and covers some."""
-                band = ot.hidden(points, occ, camera, stamp) if occ.active else np.zeros(len(points), bool)
-                if band.any():
-                    errors[name]["occluded"].append(float(truth.query(points[band])[0].mean() * 1e3))
+        def record(name: str, points: np.ndarray, stamp: float = frame.stamp, truth: cKDTree = truth,
+                   occ: Any = occ, camera: Any = camera) -> None:
+            """The occluded error of ``points`` (P, 3), when the occluder is out and covers some."""
+            band = ot.hidden(points, occ, camera, stamp) if occ.active else np.zeros(len(points), bool)
+            if band.any():
+                errors[name]["occluded"].append(float(truth.query(points[band])[0].mean() * 1e3))
 
-            for name, tracker in full.items():
-                if k == 0:
-                    tracker.reset(cloud)
-                t0 = time.perf_counter()
-                answer = tracker(cloud).points
-                ms[name].append((time.perf_counter() - t0) * 1e3)
-                record(name, answer)
-            cloud_normals = estimate_normals(cloud.points, GraphTSDFConfig().normal_radius,
-                                             GraphTSDFConfig().normal_neighbours, viewpoint)
-            for name, tracker in graphs.items():
-                if k == 0:
-                    voxel = float(name.partition("-")[2]) / 1e3 if name.startswith("cloud-") else None
-                    tracker.reset(material if voxel is None else
-                                  voxel_downsample(cloud.points, voxel) if voxel > 0 else cloud.points)
-                try:
-                    if name == "oracle":
-                        fit = tracker.fit(material, normals, tree=_Identity(~hidden))
-                    elif name == "nearest-truth":
-                        fit = tracker.fit(material[~hidden], normals[~hidden])
-                    else:
-                        fit = tracker.fit(cloud.points, cloud_normals)
-                except TrackLost:
-                    lost[name] += 1
-                    continue
-                record(name, fit.warped)
-                if not name.startswith("cloud-") and hidden.any():
-                    errors[name]["material"].append(
-                        float(np.linalg.norm(fit.warped[hidden] - material[hidden], axis=1).mean() * 1e3))
-            robot.apply(u, dt)
-    finally:
-        task.close()
+        for name, tracker in full.items():
+            if k == 0:
+                tracker.reset(cloud)
+            t0 = time.perf_counter()
+            answer = tracker(cloud).points
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+            record(name, answer)
+        cloud_normals = estimate_normals(cloud.points, tsdf.normal_radius, tsdf.normal_neighbours, viewpoint)
+        for name, tracker in graphs.items():
+            if k == 0:
+                voxel = float(name.partition("-")[2]) / 1e3 if name.startswith("cloud-") else None
+                tracker.reset(material if voxel is None else
+                              voxel_downsample(cloud.points, voxel) if voxel > 0 else cloud.points)
+            try:
+                if name == "oracle":
+                    fit = tracker.fit(material, normals, tree=_Identity(~hidden))
+                elif name == "nearest-truth":
+                    fit = tracker.fit(material[~hidden], normals[~hidden])
+                else:
+                    fit = tracker.fit(cloud.points, cloud_normals)
+            except TrackLost:
+                lost[name] += 1
+                continue
+            record(name, fit.warped)
+            if not name.startswith("cloud-") and hidden.any():
+                errors[name]["material"].append(
+                    float(np.linalg.norm(fit.warped[hidden] - material[hidden], axis=1).mean() * 1e3))
     out: dict[str, Any] = {"seed": seed, "occluder": occluder, "frames": frames}
     for name in variants:
         out[name] = {key: round(float(np.mean(v)), 2) for key, v in errors[name].items() if v}

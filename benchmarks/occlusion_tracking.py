@@ -29,6 +29,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -109,62 +111,83 @@ def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
     return speed * u / 1.5
 
 
-def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict[str, Any]:
-    overrides = (f"occluder.kind={occluder}", START)
-    resolved = resolve("cloth-occluded-v0", Method(), seed, overrides)
+@dataclass(frozen=True)
+class Scene:
+    """The run's built task (its ground truth), camera and occluder, the cloth's triangles (T, 3)
+    and radius m, and the resolved run."""
+
+    task: Any
+    camera: Any
+    occluder: Any
+    triangles: np.ndarray
+    radius: float
+    resolved: Any
+
+
+def occluded_frames(frames: int, clear: int, seed: int, occluder: str,
+                    speed: float) -> Iterator[tuple[Scene, int, Any, Any]]:
+    """cloth-occluded-v0 from the slack ``START`` moved along ``path``: per frame k (scene, k, the
+    camera's frame, the perception's cloud), the occluder out from frame ``clear`` on; the grippers
+    take the frame's step once the caller has read it. The task is closed on every exit."""
+    resolved = resolve("cloth-occluded-v0", Method(), seed, (f"occluder.kind={occluder}", START))
     task = build(resolved, "task")
     perception = build(resolved, "perception")
+    try:
+        task.reset()
+        perception.reset(task.object_info)
+        robot, camera = Safety(task.robot), task.camera
+        scene = Scene(task, camera, camera.occluder, task.world.flex_triangles(0), task.config.object.radius, resolved)
+        dt = 1.0 / resolved.configs["loop"].rate_hz
+        for k, u in enumerate(tqdm(path(frames, dt, speed, seed), desc="frames", unit="frame")):
+            scene.occluder.active = k >= clear
+            frame = camera.capture()
+            yield scene, k, frame, perception(frame)
+            robot.apply(u, dt)
+    finally:
+        task.close()
+
+
+def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict[str, Any]:
     trackers = {"cpd": CPDTracker(), "graph-tsdf": GraphTSDFTracker()}
     rows: list[dict[str, Any]] = []
     seen = []  # the raw clouds, for the trackers' timing alone
     previous: dict[str, Any] = {}  # the last frame's clouds by name: a tracker missing there lost track (or none yet)
-    try:
-        task.reset()
-        perception.reset(task.object_info)
-        robot, camera, occ = Safety(task.robot), task.camera, task.camera.occluder
-        triangles, radius = task.world.flex_triangles(0), task.config.object.radius
-        dt = 1.0 / resolved.configs["loop"].rate_hz
-        frames_hidden = None  # (S,) count_hidden's, per ground-truth sample
-        for k, u in enumerate(tqdm(path(frames, dt, speed, seed), desc="frames", unit="frame")):
-            occ.active = k >= clear
-            frame = camera.capture()
-            cloud = perception(frame)
-            seen.append(cloud)
-            clouds, ms = {"raw": cloud.points}, {}
-            for name, tracker in trackers.items():
-                t0 = time.perf_counter()
-                answer = answered(tracker, cloud, restart=name not in previous)  # first frame too
-                ms[name] = (time.perf_counter() - t0) * 1e3
-                if answer is not None:
-                    clouds[name] = answer.points
-            previous = clouds
-            truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
-            truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
-            frames_hidden = count_hidden(frames_hidden, truth_hidden)
-            tree = cKDTree(truth)
-            row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
-                                   "points": {n: len(c) for n, c in clouds.items()}}
-            for name in CLOUDS:
-                if name not in clouds:  # the tracker lost the cloth on this frame: no cloud, no error
-                    row[name] = {"visible_mm": None, "occluded_mm": None, "all_mm": None, "occluded_coverage": None,
-                                 "lost": True}
-                    continue
-                points = clouds[name]
-                d, nearest = tree.query(points)
-                part = hidden(points, occ, camera, frame.stamp) if occ.active else np.zeros(len(points), bool)
-                reach = cKDTree(points).query(truth[truth_hidden])[0] if truth_hidden.any() else np.zeros(0)
-                row[name] = {"visible_mm": float(d[~part].mean() * 1e3) if (~part).any() else None,
-                             "occluded_mm": float(d[part].mean() * 1e3) if part.any() else None,
-                             "all_mm": float(d.mean() * 1e3),
-                             "occluded_coverage": float((reach < COVERED_M).mean()) if len(reach) else None,
-                             "occluded_by_frames_hidden": by_time_hidden(d[part], frames_hidden[nearest[part]])}
-            rows.append(row)
-            robot.apply(u, dt)
-    finally:
-        task.close()
+    frames_hidden = None  # (S,) count_hidden's, per ground-truth sample
+    for scene, k, frame, cloud in occluded_frames(frames, clear, seed, occluder, speed):
+        task, camera, occ, triangles, radius = scene.task, scene.camera, scene.occluder, scene.triangles, scene.radius
+        seen.append(cloud)
+        clouds, ms = {"raw": cloud.points}, {}
+        for name, tracker in trackers.items():
+            t0 = time.perf_counter()
+            answer = answered(tracker, cloud, restart=name not in previous)  # first frame too
+            ms[name] = (time.perf_counter() - t0) * 1e3
+            if answer is not None:
+                clouds[name] = answer.points
+        previous = clouds
+        truth = surface_samples(task.ground_truth(), triangles, radius, frame.camera_position)
+        truth_hidden = hidden(truth, occ, camera, frame.stamp) if occ.active else np.zeros(len(truth), bool)
+        frames_hidden = count_hidden(frames_hidden, truth_hidden)
+        tree = cKDTree(truth)
+        row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
+                               "points": {n: len(c) for n, c in clouds.items()}}
+        for name in CLOUDS:
+            if name not in clouds:  # the tracker lost the cloth on this frame: no cloud, no error
+                row[name] = {"visible_mm": None, "occluded_mm": None, "all_mm": None, "occluded_coverage": None,
+                             "lost": True}
+                continue
+            points = clouds[name]
+            d, nearest = tree.query(points)
+            part = hidden(points, occ, camera, frame.stamp) if occ.active else np.zeros(len(points), bool)
+            reach = cKDTree(points).query(truth[truth_hidden])[0] if truth_hidden.any() else np.zeros(0)
+            row[name] = {"visible_mm": float(d[~part].mean() * 1e3) if (~part).any() else None,
+                         "occluded_mm": float(d[part].mean() * 1e3) if part.any() else None,
+                         "all_mm": float(d.mean() * 1e3),
+                         "occluded_coverage": float((reach < COVERED_M).mean()) if len(reach) else None,
+                         "occluded_by_frames_hidden": by_time_hidden(d[part], frames_hidden[nearest[part]])}
+        rows.append(row)
     alone = {name: alone_ms(type(tracker), seen) for name, tracker in trackers.items()}
     return {"frames": rows, "seed": seed, "occluder": occluder, "clear_frames": clear, "alone_ms": alone,
-            "perception_points": resolved.configs["perception"].num_points}
+            "perception_points": scene.resolved.configs["perception"].num_points}
 
 
 def answered(tracker: Any, cloud: Any, restart: bool) -> Any:
