@@ -30,9 +30,8 @@ import argparse
 import json
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import matplotlib
 
@@ -111,8 +110,7 @@ def path(frames: int, dt: float, speed: float, seed: int) -> np.ndarray:
     return speed * u / 1.5
 
 
-@dataclass(frozen=True)
-class Scene:
+class Scene(NamedTuple):  # not a dataclass: tests load this file by path, outside sys.modules
     """The run's built task (its ground truth), camera and occluder, the cloth's triangles (T, 3)
     and radius m, and the resolved run."""
 
