@@ -1,7 +1,9 @@
 """The shapeservo command: listings, typed errors, and a tiny bench end to end."""
 
+import contextlib
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -171,6 +173,12 @@ def _running(pid):
     return stat is not None and stat[0] not in "ZX"
 
 
+def _children(pid):
+    """The PIDs of the processes whose parent is ``pid``."""
+    return [int(entry.name) for entry in Path("/proc").glob("[0-9]*")
+            if (stat := _stat(entry.name)) is not None and stat[1] == pid]
+
+
 def _pool_workers(pid):
     """The PIDs of the multiprocessing spawn workers whose parent is ``pid``."""
     out = []
@@ -188,20 +196,24 @@ def _pool_workers(pid):
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
 def test_a_killed_sweep_leaves_no_worker_running():
     """SIGKILL the process running a sweep of two 60 s episodes: its pool's workers end within
-    5 s instead of running their episodes on."""
+    5 s instead of running their episodes on. Each episode runs ``sleep 60`` as a child process, so
+    the test sees when a worker is in its episode (its initializer done): on a loaded machine a
+    worker may take seconds to import before that."""
     import signal
     import time
 
-    script = "import time; from shapeservo.bench.sweep import run_jobs; run_jobs([60, 60], 2, episode=time.sleep)"
+    script = ("import subprocess; from shapeservo.bench.sweep import run_jobs; "
+              "run_jobs([['sleep', '60'], ['sleep', '60']], 2, episode=subprocess.run)")
     proc = subprocess.Popen([sys.executable, "-c", script])
+    episodes = []
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         workers = []
-        while len(workers) < 2 and time.monotonic() < deadline:
+        while len(episodes) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
             workers = _pool_workers(proc.pid)
-        assert len(workers) == 2, "the sweep's two workers never started"
-        time.sleep(1.0)  # into their episodes
+            episodes = [c for w in workers for c in _children(w)]
+        assert len(workers) == 2 and len(episodes) == 2, "the sweep's two workers never reached their episodes"
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         deadline = time.monotonic() + 5
@@ -211,3 +223,6 @@ def test_a_killed_sweep_leaves_no_worker_running():
     finally:
         if proc.poll() is None:
             proc.kill()
+        for pid in episodes:  # the orphaned sleeps
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
