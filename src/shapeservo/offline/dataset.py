@@ -32,7 +32,7 @@ from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
-from shapeservo.offline.files import atomic_path, attr_text, output_folder
+from shapeservo.offline.files import atomic_path, attr_text, output_file
 from shapeservo.perception import Perception
 from shapeservo.robots.motion import move_to
 from shapeservo.robots.safety import Safety
@@ -156,9 +156,7 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
     """Record ``frames`` frames of random motion on ``task_name`` (its method's feature, or
     ``feature``) with ``key=value`` overrides, write them to ``out_path`` and return them."""
     check_number("frames", frames, integer=True, at_least=2)
-    if Path(out_path).is_dir():
-        raise BadInput(f"collect: {out_path} is a folder; name the dataset file to write")
-    output_folder(Path(out_path).parent, "collect")  # before the simulation, not after it
+    output_file(out_path, "collect")  # before the simulation, not after it
     run = resolve(task_name, Method(feature=feature), seed, tuple(overrides))
     perception: Perception = build(run, "perception")
     feat: Feature = build(run, "feature")

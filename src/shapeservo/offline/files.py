@@ -31,15 +31,22 @@ def output_folder(folder: str | Path, what: str) -> Path:
     return folder
 
 
+def output_file(path: str | Path, what: str) -> Path:
+    """``path`` checked to be writable as a file before any work goes into it: not a folder, its
+    folder created and writable (:func:`output_folder`); BadInput naming ``what`` otherwise."""
+    path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"{what}: {path} is a folder; a file cannot replace it")
+    output_folder(path.parent, what)
+    return path
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` (its folder created) to write to; it replaces ``path`` when
     the block ends without an error and is removed otherwise, so a reader never sees half a file.
     The file gets the permissions a plain ``open`` gives (0666 less the umask; mkstemp's are 0600)."""
-    path = Path(path)
-    if path.is_dir():
-        raise BadInput(f"{path} is a folder; a file cannot replace it")
-    output_folder(path.parent, f"writing {path.name}")
+    path = output_file(path, f"writing {Path(path).name}")
     tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
     try:
