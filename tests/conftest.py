@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import os
 from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -12,6 +16,19 @@ import pytest
 
 from shapeservo.tasks import Goal, SuccessConfig
 from shapeservo.types import CameraIntrinsics, CommandSpace, Frame, ObjectInfo, RobotState
+
+
+@functools.cache
+def benchmark_module(name: str) -> ModuleType:
+    """benchmarks/<name>.py, loaded from its file (an installed package, a dependency's, also calls
+    itself ``benchmarks`` and would shadow the folder)."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
 
 # small, fast rope-reshape settings for closed-loop tests (results stay within the stated bounds)
 SMALL_SIM = (

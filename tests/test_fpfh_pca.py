@@ -4,9 +4,7 @@ step on a low-rank set, bad input, and the feature end to end on synthetic bent 
 from __future__ import annotations
 
 import functools
-import importlib.util
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,21 +16,15 @@ from shapeservo.cloud_ops import estimate_normals
 from shapeservo.errors import BadInput, NotFitted, ShapeServoError
 from shapeservo.features.fpfh_pca import FpfhPcaConfig, FpfhPcaFeature, _histograms, extended_fpfh, fit_pca
 from shapeservo.types import CameraIntrinsics, Frame, ObjectInfo, Percept, PointCloud
+from tests.conftest import benchmark_module
 from tests.fuzz_strategies import cloud_points, poses
 
 C30 = np.sqrt(0.75)  # cos 30 deg; sin 30 deg = 0.5 exactly
 
 
-@functools.cache
 def loop_extended_fpfh() -> Any:
-    """The plain per-point loop of the same definition that benchmarks/fpfh_speed.py times ours
-    against (loaded from its file: an installed package also calls itself ``benchmarks``)."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fpfh_speed.py"
-    spec = importlib.util.spec_from_file_location("fpfh_speed", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.loop_extended_fpfh
+    """The plain per-point loop of the same definition that benchmarks/fpfh_speed.py times ours against."""
+    return benchmark_module("fpfh_speed").loop_extended_fpfh
 
 
 def percept_of(points: np.ndarray, camera_position: Any = (0.0, 0.0, 0.0)) -> Percept:

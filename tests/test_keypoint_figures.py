@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 import json
 from pathlib import Path
 from types import ModuleType
@@ -23,6 +21,7 @@ from shapeservo.viz.keypoint_figures import (
     plot_keypoint_paths,
     plot_total_error_comparison,
 )
+from tests.conftest import benchmark_module
 
 PNG = b"\x89PNG\r\n\x1a\n"
 START = np.array([0.10, 0.00, 0.80, -0.10, 0.05, 0.82])  # 2 keypoints (m)
@@ -43,16 +42,9 @@ def assert_png(path: Path) -> None:
     assert path.read_bytes()[:8] == PNG and path.stat().st_size > 1000
 
 
-@functools.cache
 def figures_script() -> ModuleType:
-    """benchmarks/paper001_figures.py, loaded from its file (an installed package also calls
-    itself ``benchmarks``)."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "paper001_figures.py"
-    spec = importlib.util.spec_from_file_location("paper001_figures", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """benchmarks/paper001_figures.py."""
+    return benchmark_module("paper001_figures")
 
 
 def test_outside_funnel_marks_exactly_the_ticks_at_or_past_a_bound() -> None:

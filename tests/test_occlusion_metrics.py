@@ -1,8 +1,6 @@
 """The definitions behind benchmarks/occlusion_tracking.py's table, on constructed cases: the ground-
 truth surface samples, which points the occluder hides, and the summary over occluded frames."""
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -11,12 +9,9 @@ import pytest
 from shapeservo.errors import TrackLost
 from shapeservo.sim.occluder import Band
 from shapeservo.types import CameraIntrinsics
+from tests.conftest import benchmark_module
 
-# by path: an installed package named "benchmarks" (a dependency's) shadows the folder
-_SPEC = importlib.util.spec_from_file_location(
-    "occlusion_tracking", Path(__file__).parents[1] / "benchmarks" / "occlusion_tracking.py")
-occlusion_tracking = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(occlusion_tracking)
+occlusion_tracking = benchmark_module("occlusion_tracking")
 hidden, summary, answered = occlusion_tracking.hidden, occlusion_tracking.summary, occlusion_tracking.answered
 surface_samples = occlusion_tracking.surface_samples
 by_time_hidden = occlusion_tracking.by_time_hidden
