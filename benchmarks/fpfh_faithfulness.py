@@ -14,7 +14,8 @@ its goal; a line's points one after the other). Reported:
   sets (the extended FPFH cannot see a rigid motion, by design); ``pose``, the pose block alone
   against the mean vertex distance (absent with ``feature.pose=false``);
 - ``monotone_lines``: on how many lines the whole feature's error to the line's goal falls at
-  every step towards it (a rise is a barrier between a start and its goal).
+  every step towards it (a rise is a barrier between a start and its goal); ``_histogram`` and
+  ``_pose``: the same for the PCA scores and for the pose block alone.
 
 Ground truth is evaluation only. Results as JSON and one PNG of feature against shape distances.
 
@@ -135,18 +136,25 @@ def faithfulness(shapes: list[Shape], paths: list[list[Shape]], components: int)
             pose.append(float(np.linalg.norm(d[components:])))
             shape_m.append(mean_vertex_error(a.vertices, b.vertices))
             aligned_m.append(aligned_error(a.vertices, b.vertices))
-    monotone = 0
+    parts = {"": slice(None), "_histogram": slice(0, components), "_pose": slice(components, None)}
+    monotone = dict.fromkeys(parts, 0)
+    line_errors = []
     for path in paths:
-        errors = [np.linalg.norm(p.s - path[-1].s) for p in path]
-        monotone += int(all(later < earlier for earlier, later in zip(errors, errors[1:])))
+        for key, part_slice in parts.items():
+            errors = [float(np.linalg.norm((p.s - path[-1].s)[part_slice])) for p in path]
+            monotone[key] += int(all(later < earlier for earlier, later in zip(errors, errors[1:])))
+            if not key:
+                line_errors.append(errors)
     out = {"spearman_full": rank_correlation(full, shape_m),
            "spearman_histogram": rank_correlation(part, aligned_m),
-           "monotone_lines": monotone, "lines": len(paths), "pairs": len(full),
+           "monotone_lines": monotone[""], "monotone_lines_histogram": monotone["_histogram"],
+           "lines": len(paths), "pairs": len(full), "line_errors": line_errors,
            "shape_distance_mm": {"median": 1e3 * float(np.median(shape_m)), "max": 1e3 * float(np.max(shape_m))},
            "distances": {"feature": full, "histogram": part, "pose": pose, "shape_m": shape_m,
                          "aligned_m": aligned_m}}
     if len(shapes[0].s) > components:
         out["spearman_pose"] = rank_correlation(pose, shape_m)
+        out["monotone_lines_pose"] = monotone["_pose"]
     return out
 
 
@@ -181,7 +189,8 @@ def main() -> None:
         results[f"{task_name} seed {seed}"] = {**faithfulness(shapes, paths, components), "blocked_draws": skipped}
     args.out.mkdir(parents=True, exist_ok=True)
     figure(results, args.out / "fpfh_faithfulness.png")
-    summary = {name: {k: v for k, v in r.items() if k != "distances"} for name, r in results.items()}
+    bulky = ("distances", "line_errors")
+    summary = {name: {k: v for k, v in r.items() if k not in bulky} for name, r in results.items()}
     (args.out / "fpfh_faithfulness.json").write_text(json.dumps({"overrides": args.overrides, "shapes": args.shapes,
                                                                  "runs": results}, indent=1))
     print(json.dumps(summary, indent=1))

@@ -40,12 +40,15 @@ def test_a_feature_that_is_the_vertices_is_fully_faithful_and_its_lines_fall():
 
 def test_the_pose_block_is_scored_apart_and_a_barrier_on_the_line_is_seen():
     """The first K = 1 component is noise, the pose block the vertices: the pose block's
-    correlation is 1; a line whose feature error rises once before the goal is not monotone."""
+    correlation is 1; a line whose PCA part rises once before the goal (the whole feature's error
+    with it) is not monotone, where its falling pose block is."""
     rng = np.random.default_rng(5)
     bends = (0.0, 1.0, 3.0, 7.0, 15.0, 31.0)  # every pair a different |bend_i - bend_j|: no ties
     shapes = [Shape(np.concatenate([rng.normal(size=1), grid(b).ravel()]), grid(b)) for b in bends]
-    errors = [4.0, 3.0, 3.5, 1.0, 0.0]  # its feature's distance to the last point: a rise at the third
-    line = [Shape(np.array([e]), grid(0.0)) for e in errors]
+    histogram = [4.0, 3.0, 3.5, 1.0, 0.0]  # the PCA part's distance to the last point: a rise at the third
+    pose = [4.0, 3.0, 2.9, 1.0, 0.0]  # the pose block's: falling, but too little to hide the rise
+    line = [Shape(np.array([h, p]), grid(0.0)) for h, p in zip(histogram, pose)]
     out = faithfulness_script.faithfulness(shapes, [line], components=1)
     assert out["spearman_pose"] == pytest.approx(1.0)
-    assert out["monotone_lines"] == 0
+    assert (out["monotone_lines"], out["monotone_lines_histogram"], out["monotone_lines_pose"]) == (0, 0, 1)
+    np.testing.assert_allclose(out["line_errors"][0], np.hypot(histogram, pose))
