@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -23,9 +24,10 @@ def benchmark_module(name: str) -> ModuleType:
     """benchmarks/<name>.py, loaded from its file (an installed package, a dependency's, also calls
     itself ``benchmarks`` and would shadow the folder)."""
     path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # where dataclasses look up the module's string annotations
     spec.loader.exec_module(module)
     return module
 

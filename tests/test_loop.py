@@ -7,11 +7,10 @@ import pytest
 from shapeservo.control.gain_servo import GainServo
 from shapeservo.control.ppc import PpcConfig, PrescribedPerformance
 from shapeservo.errors import BadInput, SimulationDiverged
-from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, fit_on_exploration, run_episode
+from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, run_episode
 from shapeservo.metrics import episode_metrics
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
-from shapeservo.robots.safety import Safety
 from shapeservo.tasks import SuccessConfig
 from shapeservo.types import CommandSpace, ExplorationBatch, ObjectInfo
 from tests.conftest import LinearPlant, PlaneCamera, PlantTask, plane_frame
@@ -522,24 +521,3 @@ def test_a_singular_or_non_finite_jacobian_under_ppc_gives_zero_commands_and_eve
     assert log.failure_reason == "timeout" and np.all(log.u == 0) and np.all(np.isfinite(log.u))
     zero = [text for _, text in log.events if text.startswith("zero command")]
     assert len(zero) == len(log.t) and all("Jacobian" in text or "J" in text for text in zero)
-
-
-def test_fit_on_exploration_returns_the_percepts_it_fitted_on():
-    """The start and one settled percept per exploration sample, the same objects fit received,
-    and the robot back at its start."""
-
-    class Recording(VertexFeature):
-        learned = True
-
-        def fit(self, percepts):
-            self.fitted = list(percepts)
-
-    task, plant = make_task()
-    feature = Recording()
-    cfg = LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1, return_settle_s=0.1)
-    percepts = fit_on_exploration(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)),
-                                  feature, cfg, Safety(plant), seed=3)
-    assert len(percepts) == EXPLORE + 1
-    assert all(a is b for a, b in zip(percepts, feature.fitted, strict=True))
-    assert len({tuple(np.round(p.gt_vertices.ravel(), 9)) for p in percepts}) == EXPLORE + 1  # each a new shape
-    np.testing.assert_allclose(plant.q, task.q_start, atol=1e-3)

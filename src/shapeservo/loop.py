@@ -600,17 +600,15 @@ class Episode:
 
 
 def fit_on_exploration(task: Task, perception: Perception, feature: Feature, cfg: LoopConfig, robot: Safety,
-                       seed: int) -> list[Percept]:
+                       seed: int) -> None:
     """Fit a learned ``feature`` on the loop's exploration of ``seed`` (its EXPLORE_STREAM: the
-    same offsets an episode of that seed explores), without a model or controller, and return the
-    exploration's percepts (to fit other features on the same clouds); the robot is left where the
-    exploration ends (back at its start) for the caller to reset the task. What the Gymnasium env
-    and the benchmarks that rebuild an episode share."""
+    same offsets an episode of that seed explores), without a model or controller; the robot is
+    left where the exploration ends (back at its start) for the caller to reset the task. What the
+    Gymnasium env and the benchmarks that rebuild an episode share."""
     episode = Episode(task, perception, feature, None, None, cfg, robot,  # type: ignore[arg-type]
                       FrameGate(cfg.max_frame_age_s), Recorder(1, robot.command_space.dim))
     percepts, _ = episode.explore(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,))))
     feature.fit(percepts)
-    return percepts
 
 
 class BadFrames(ShapeServoError):
