@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(BIN)/shapeservo perf > results/bench/perf.json
 	$(BIN)/python benchmarks/faults.py --seeds 300-304 --out results/bench/faults
 	$(BIN)/python benchmarks/fpfh_noise.py --out results/bench/fpfh_noise.json
+	$(BIN)/python benchmarks/fpfh_faithfulness.py --seeds 100,101 --out results/bench/fpfh_faithfulness
 	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder mask --out results/bench/occlusion
 	$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --occluder body --out results/bench/occlusion
 
