@@ -53,6 +53,7 @@ TASKS_000 = ("towel-bend-v0", "fabric-peg-v0", "sheet-bend-v0", "towel-fold-v0",
 LINE_POINTS = 7
 SHAPE_STREAM = 1000  # the shapes' target draws: seed + this, apart from the task's own goal
 MAX_DRAWS = 3  # draws per wanted shape or line before giving up on more
+FIGURE_COLUMNS = 4  # panels a row; two seeds of a task side by side
 
 
 @dataclass(frozen=True)
@@ -207,15 +208,17 @@ def figure(results: dict[str, dict[str, Any]], path: Path) -> None:
     done = {name: r for name, r in results.items() if "distances" in r}
     if not done:
         return
-    fig = Figure(figsize=(3.2 * len(done), 3.0))
+    columns = min(len(done), FIGURE_COLUMNS)
+    rows = -(-len(done) // columns)
+    fig = Figure(figsize=(3.2 * columns, 3.0 * rows))
     FigureCanvasAgg(fig)
     for k, (name, r) in enumerate(done.items()):
-        ax = fig.add_subplot(1, len(done), k + 1)
+        ax = fig.add_subplot(rows, columns, k + 1)
         ax.scatter(1e3 * np.asarray(r["distances"]["shape_m"]), r["distances"]["feature"], s=4)
         rho = r["spearman_full"]
         ax.set_title(f"{name}\nSpearman {'n/a' if rho is None else f'{rho:.2f}'}", fontsize=8)
         ax.set_xlabel("mean vertex distance [mm]", fontsize=7)
-        if k == 0:
+        if k % columns == 0:
             ax.set_ylabel("fpfh-pca distance", fontsize=7)
         ax.tick_params(labelsize=6)
     fig.tight_layout()
