@@ -172,13 +172,13 @@ def faithfulness(shapes: list[Shape], paths: list[list[Shape]], components: int)
     parts = {"": slice(None), "_histogram": slice(0, components)}
     if pose:
         parts["_pose"] = slice(components, None)
-    distances: dict[str, list[float]] = {"feature": [], "histogram": [], "pose": [], "shape_m": [], "aligned_m": []}
+    names = {"": "feature", "_histogram": "histogram", "_pose": "pose"}
+    distances: dict[str, list[float]] = {names[key]: [] for key in parts} | {"shape_m": [], "aligned_m": []}
     for i, a in enumerate(shapes):
         for b in shapes[i + 1:]:
             d = a.s - b.s
-            distances["feature"].append(float(np.linalg.norm(d)))
-            distances["histogram"].append(float(np.linalg.norm(d[parts["_histogram"]])))
-            distances["pose"].append(float(np.linalg.norm(d[components:])))
+            for key, part in parts.items():
+                distances[names[key]].append(float(np.linalg.norm(d[part])))
             distances["shape_m"].append(mean_vertex_error(a.vertices, b.vertices))
             distances["aligned_m"].append(aligned_rms(a.vertices, b.vertices))
     monotone = dict.fromkeys(parts, 0)
@@ -188,8 +188,6 @@ def faithfulness(shapes: list[Shape], paths: list[list[Shape]], components: int)
             errors = [float(np.linalg.norm((p.s - path[-1].s)[part])) for p in path]
             monotone[key] += int(all(later < earlier for earlier, later in zip(errors, errors[1:])))
             line_errors[key].append(errors)
-    if not pose:
-        del distances["pose"]
     out: dict[str, Any] = {
         "spearman_full": rank_correlation(distances["feature"], distances["shape_m"]),
         "spearman_histogram": rank_correlation(distances["histogram"], distances["aligned_m"]),

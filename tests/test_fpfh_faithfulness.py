@@ -71,3 +71,16 @@ def test_the_pose_block_is_scored_apart_and_a_barrier_on_the_line_is_seen():
     assert (out["monotone_lines"], out["monotone_lines_histogram"], out["monotone_lines_pose"]) == (0, 0, 1)
     np.testing.assert_allclose(out["line_errors"][""][0], np.hypot(histogram, pose))
     np.testing.assert_allclose(out["line_errors"]["_histogram"][0], histogram)
+
+
+def test_the_figure_is_written_for_measured_runs_and_not_for_failed_ones_alone(tmp_path):
+    """A PNG beside a failed run (its reason only, which the figure passes over); no file when
+    every run failed."""
+    shapes = [Shape(grid(b).ravel(), grid(b)) for b in BENDS[:4]]
+    measured = faithfulness_script.faithfulness(shapes, [], components=105)
+    path = tmp_path / "faithfulness.png"
+    faithfulness_script.figure({"a": measured, "b": {"failure": "BadInput: no shapes"}}, path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    empty = tmp_path / "none.png"
+    faithfulness_script.figure({"b": {"failure": "BadInput: no shapes"}}, empty)
+    assert not empty.exists()
