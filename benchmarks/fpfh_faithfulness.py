@@ -17,7 +17,12 @@ start to such a target, 7 settled points each, one after the other. Reported:
   against the mean vertex distance (absent with ``feature.pose=false``);
 - ``monotone_lines``: on how many lines the whole feature's error to the line's end falls at
   every step towards it (a rise or a flat step is a barrier between a start and its goal);
-  ``_histogram`` and ``_pose``: the same for the PCA scores and for the pose block alone.
+  ``_histogram`` and ``_pose``: the same for the PCA scores and for the pose block alone;
+  ``_centroid_cloud`` / ``_centroid_vertices`` and ``_covariance_cloud`` / ``_covariance_vertices``:
+  the same for the unscaled pose moments (:func:`pose_moments`, centroid in m and covariance in
+  m^2) of the visible cloud and of all the ground-truth vertices. Where the cloud's moments rise
+  and the vertices' fall, the barrier is what the camera cannot see (a self-occlusion), not the
+  shape: a diagnosis, ground truth used to explain, never to servo.
 
 A run that fails (a diverging simulation, fewer than 3 shapes reached) is recorded with its
 reason and the sweep goes on; the JSON is written after every run. Ground truth is evaluation only.
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,6 +49,7 @@ from tqdm import tqdm
 
 from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, ShapeServoError
+from shapeservo.features.fpfh_pca import pose_moments
 from shapeservo.loop import fit_on_exploration
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
@@ -58,10 +65,12 @@ FIGURE_COLUMNS = 4  # panels a row; two seeds of a task side by side
 
 @dataclass(frozen=True)
 class Shape:
-    """One settled shape: the feature s (m,) and the ground-truth vertices (V, 3)."""
+    """One settled shape: the feature s (m,), the ground-truth vertices (V, 3) and the visible
+    cloud's unscaled pose moments (9,) (:func:`pose_moments`)."""
 
     s: np.ndarray
     vertices: np.ndarray
+    cloud_moments: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -90,7 +99,8 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
 
     def read() -> Shape:
         frame = task.camera.capture()
-        return Shape(feature(Percept(frame, perception(frame))), task.ground_truth())
+        percept = Percept(frame, perception(frame))
+        return Shape(feature(percept), task.ground_truth(), pose_moments(percept.cloud.points))
 
     def moved(q: np.ndarray) -> bool:
         """Move to ``q`` and settle; False when the move is blocked on its way."""
@@ -181,11 +191,16 @@ def faithfulness(shapes: list[Shape], paths: list[list[Shape]], components: int)
                 distances[names[key]].append(float(np.linalg.norm(d[part])))
             distances["shape_m"].append(mean_vertex_error(a.vertices, b.vertices))
             distances["aligned_m"].append(aligned_rms(a.vertices, b.vertices))
-    monotone = dict.fromkeys(parts, 0)
-    line_errors: dict[str, list[list[float]]] = {key: [] for key in parts}
+    along: dict[str, Callable[[Shape], np.ndarray]] = {
+        key: (lambda p, part=part: p.s[part]) for key, part in parts.items()}
+    for block, part in (("centroid", slice(0, 3)), ("covariance", slice(3, 9))):
+        along[f"_{block}_cloud"] = lambda p, part=part: p.cloud_moments[part]
+        along[f"_{block}_vertices"] = lambda p, part=part: pose_moments(p.vertices)[part]
+    monotone = dict.fromkeys(along, 0)
+    line_errors: dict[str, list[list[float]]] = {key: [] for key in along}
     for path in paths:
-        for key, part in parts.items():
-            errors = [float(np.linalg.norm((p.s - path[-1].s)[part])) for p in path]
+        for key, of in along.items():
+            errors = [float(np.linalg.norm(of(p) - of(path[-1]))) for p in path]
             monotone[key] += int(all(later < earlier for earlier, later in zip(errors, errors[1:])))
             line_errors[key].append(errors)
     out: dict[str, Any] = {
