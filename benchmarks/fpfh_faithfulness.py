@@ -27,8 +27,12 @@ start to such a target, 7 settled points each, one after the other. Reported:
 A run that fails (a diverging simulation, fewer than 3 shapes reached) is recorded with its
 reason and the sweep goes on; the JSON is written after every run. Ground truth is evaluation only.
 
+With ``--tracker graph-tsdf`` (000 VI's occlusion removal as the feature's front end) every cloud
+is the tracker's answer: the exploration's, as in an episode, and each shape's and line's, tracked
+as a sequence of its own from the start through every tick of its motion.
+
 Usage: python benchmarks/fpfh_faithfulness.py [--tasks sheet-bend-v0,...] [--seeds 0] [--shapes 20]
-       [--lines 4] [--set feature.key=value ...] [--out results/bench/fpfh_faithfulness]
+       [--lines 4] [--tracker graph-tsdf] [--set feature.key=value ...] [--out results/bench/fpfh_faithfulness]
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ from tqdm import tqdm
 from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput, ShapeServoError
 from shapeservo.features.fpfh_pca import pose_moments
-from shapeservo.loop import fit_on_exploration
+from shapeservo.loop import TrackerStage, fit_on_exploration
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import mean_vertex_error
@@ -76,7 +80,8 @@ class Shape:
 @dataclass(frozen=True)
 class Sampled:
     """A run's shapes, its lines (each LINE_POINTS shapes), the PCA's K, the resolved run (JSON),
-    and how many draws were refused by the task's goal check or blocked on their way."""
+    how many draws were refused by the task's goal check or blocked on their way, and how many
+    frames a tracker following the motions found bad or lost the object on (0 without one)."""
 
     shapes: list[Shape]
     lines: list[list[Shape]]
@@ -84,33 +89,60 @@ class Sampled:
     run: dict[str, Any]
     refused: int
     blocked: int
+    missed: int
 
 
-def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[str]) -> Sampled:
-    """The shapes and lines of ``task_name``'s run with ``seed`` (the module docstring)."""
-    run = resolve(task_name, Method(feature="fpfh-pca"), seed, overrides)
+def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[str],
+           tracker: str | None = None) -> Sampled:
+    """The shapes and lines of ``task_name``'s run with ``seed`` (the module docstring); with a
+    ``tracker`` (a registered name) every cloud is its answer, each shape's and each line's
+    clouds a sequence of their own from the start, every tick on the way followed."""
+    run = resolve(task_name, Method(feature="fpfh-pca", tracker=tracker), seed, overrides)
     task = build(run, "task")
     perception, feature = build(run, "perception"), build(run, "feature")
+    stage = None if tracker is None else TrackerStage(build(run, "tracker"))
     loop = run.configs["loop"]
     dt = 1.0 / loop.rate_hz
     speed, settle = task.config.goal.speed, task.config.goal.settle_s
     robot = Safety(task.robot)
     refused = blocked = 0
 
-    def read() -> Shape:
+    def percept() -> Percept:
         frame = task.camera.capture()
-        percept = Percept(frame, perception(frame))
-        return Shape(feature(percept), task.ground_truth(), pose_moments(percept.cloud.points))
+        cloud = perception(frame)
+        return Percept(frame, cloud if stage is None else stage(cloud))
+
+    def read() -> Shape:
+        seen = percept()
+        return Shape(feature(seen), task.ground_truth(), pose_moments(seen.cloud.points))
+
+    missed = 0
+
+    def follow() -> None:
+        """A tick's frame, tracked and dropped (a bad frame or a lost track counted, not raised:
+        it is not a blocked move)."""
+        nonlocal missed
+        try:
+            percept()
+        except BadInput:
+            missed += 1
+
+    def start() -> None:
+        """Back to the start; a tracker's next sequence begins there."""
+        task.reset()
+        if stage is not None:
+            stage.start()
 
     def moved(q: np.ndarray) -> bool:
-        """Move to ``q`` and settle; False when the move is blocked on its way."""
+        """Move to ``q`` and settle (a tracker following every tick); False when the move is
+        blocked on its way."""
         nonlocal blocked
         try:
-            move_to(robot, q, speed, dt)
+            move_to(robot, q, speed, dt, each=None if stage is None else follow)
         except BadInput:
             blocked += 1
             return False
-        hold(robot, settle, dt)
+        hold(robot, settle, dt, each=None if stage is None else follow)
         return True
 
     def target(rng: np.random.Generator) -> np.ndarray | None:
@@ -125,13 +157,13 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
     try:
         perception.reset(task.object_info)
         feature.reset(task.object_info)
-        fit_on_exploration(task, perception, feature, loop, robot, seed)
+        fit_on_exploration(task, perception, feature, loop, robot, seed, stage)
         rng = np.random.default_rng(seed + SHAPE_STREAM)
         drawn: list[Shape] = []
         for _ in range(MAX_DRAWS * shapes):
             if len(drawn) == shapes:
                 break
-            task.reset()  # as the task records its goal: from the start
+            start()  # as the task records its goal: from the start
             q = target(rng)
             if q is not None and moved(q):
                 drawn.append(read())
@@ -141,7 +173,7 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
         for _ in range(MAX_DRAWS * lines):
             if len(paths) == lines:
                 break
-            task.reset()
+            start()
             q0, q1 = task.start_q, target(rng)
             if q1 is None:
                 continue
@@ -152,7 +184,7 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
                 path.append(read())
             if len(path) == LINE_POINTS:
                 paths.append(path)
-        return Sampled(drawn, paths, run.configs["feature"].components, run.as_dict(), refused, blocked)
+        return Sampled(drawn, paths, run.configs["feature"].components, run.as_dict(), refused, blocked, missed)
     finally:
         robot.close()
         task.close()
@@ -254,6 +286,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0", help="comma-separated")
     parser.add_argument("--shapes", type=at_least(3), default=20)
     parser.add_argument("--lines", type=at_least(0), default=4)
+    parser.add_argument("--tracker", default=None, help="a registered tracker (graph-tsdf, cpd); default none")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="key=value, as shapeservo run's")
     parser.add_argument("--out", type=Path, default=Path("results/bench/fpfh_faithfulness"))
     args = parser.parse_args()
@@ -263,15 +296,15 @@ def main() -> None:
     for task_name, seed in tqdm(runs, desc="faithfulness", unit="run"):
         name = f"{task_name} seed {seed}"
         try:
-            got = sample(task_name, seed, args.shapes, args.lines, args.overrides)
+            got = sample(task_name, seed, args.shapes, args.lines, args.overrides, args.tracker)
         except ShapeServoError as exc:
             results[name] = {"failure": f"{type(exc).__name__}: {exc}"}
         else:
             results[name] = {**faithfulness(got.shapes, got.lines, got.components), "refused_draws": got.refused,
-                             "blocked_draws": got.blocked, "run": got.run}
+                             "blocked_draws": got.blocked, "missed_follow_frames": got.missed, "run": got.run}
         (args.out / "fpfh_faithfulness.json").write_text(json.dumps(
             {"tasks": args.tasks, "seeds": args.seeds, "shapes": args.shapes, "lines": args.lines,
-             "overrides": args.overrides, "runs": results}, indent=1))
+             "tracker": args.tracker, "overrides": args.overrides, "runs": results}, indent=1))
     figure(results, args.out / "fpfh_faithfulness.png")
     bulky = ("distances", "line_errors", "run")
     print(json.dumps({name: {k: v for k, v in r.items() if k not in bulky} for name, r in results.items()}, indent=1))

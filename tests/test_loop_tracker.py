@@ -2,6 +2,8 @@
 reaching the feature, its latency, a lost track as zero commands; and the names that select it
 (builder, bench plan, CLI)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,8 +15,10 @@ from shapeservo.loop import LoopConfig, run_episode
 from shapeservo.metrics import latency_table
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
+from shapeservo.tasks import Goal
 from shapeservo.tracking.cpd_tracker import CPDTracker
 from shapeservo.types import PointCloud
+from tests.conftest import plane_frame
 from tests.test_loop import EXPLORE, VertexFeature, make_task
 
 MARK = 0.125  # the recording tracker shifts every cloud by this in x: the feature must see it
@@ -61,12 +65,17 @@ class CloudCheckingFeature(VertexFeature):
 
 def run(tracker, feature=None, **loop):
     task, plant = make_task()
+    return run_on(task, tracker, feature, **loop)[0], plant
+
+
+def run_on(task, tracker, feature=None, **loop):
+    """An episode of ``task`` with ``tracker`` (None: without one); (its log, the task)."""
     cfg = LoopConfig(**{"explore_samples": EXPLORE, "explore_settle_s": 0.1, "return_settle_s": 0.1,
                         "min_time_s": 10.0, **loop})
     perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01))
     log = run_episode(task, perception, feature or VertexFeature(), BroydenJacobian(), GainServo(), cfg,
                       tracker=tracker)
-    return log, plant
+    return log, task
 
 
 def test_the_goal_is_a_sequence_of_its_own_then_the_episode_starts_a_new_one():
@@ -79,6 +88,33 @@ def test_the_goal_is_a_sequence_of_its_own_then_the_episode_starts_a_new_one():
     # every live cloud after the goal's is tracked, in time order
     live = tracker.calls[1:]
     assert len(live) >= EXPLORE + 1 + len(log.t) - 1 and np.all(np.diff(live) > 0)
+
+
+def test_a_goal_with_a_path_is_tracked_from_the_paths_first_frame_then_the_episode_starts_anew():
+    """Goal.path (the frames on the goal's way) begins the goal's sequence: the tracker is reset on
+    its first cloud and answers every one, a bad frame on the way passed over, then the goal's;
+    the exploration's first cloud starts a new sequence. Without a tracker the path is not read."""
+    task, _ = make_task()
+    path = (plane_frame(stamp=-0.3), plane_frame(np.nan, stamp=-0.2), plane_frame(stamp=-0.1))
+    task.goal = dataclasses.replace(task.goal, path=path)
+    tracker = RecordingTracker()
+    log, _ = run_on(task, tracker)
+    assert log.failure_reason is None
+    assert tracker.calls[:3] == [-0.3, -0.1, 0.0]  # the bad frame never reaches the tracker
+    assert tracker.resets[:2] == [(0, -0.3), (3, tracker.calls[3])] and len(tracker.resets) == 2
+    untracked, _ = run_on(task, None)
+    assert untracked.failure_reason is None  # the bad frame on the way, perceived, would have failed the goal
+
+
+def test_a_goal_path_must_lead_in_time_order_to_a_goal_frame():
+    frames = (plane_frame(stamp=0.1), plane_frame(stamp=0.2))
+    Goal(frame=plane_frame(stamp=0.3), vertices=None, path=frames)
+    with pytest.raises(BadInput, match="time order"):
+        Goal(frame=plane_frame(stamp=0.2), vertices=None, path=frames)
+    with pytest.raises(BadInput, match="time order"):
+        Goal(frame=plane_frame(stamp=0.3), vertices=None, path=frames[::-1])
+    with pytest.raises(BadInput, match="a goal given as its feature has none"):
+        Goal(frame=None, vertices=None, s=np.zeros(3), path=frames)
 
 
 def servo_start_call():

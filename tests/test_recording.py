@@ -140,13 +140,20 @@ def _session_with(path: Path, rec: Path, change) -> None:
 
 
 def test_a_tracked_session_holds_the_frames_the_tracker_followed_and_replays_exactly(tmp_path):
+    """With a tracker the task keeps its goal's path (goal.keep_path): the bag holds those frames
+    before the goal's, and the replay tracks them again into the live goal feature."""
     run = resolve("rope-reshape-v0", Method("broyden", "rope-curve", "gain-servo", tracker="cpd"), 5, SETTINGS)
+    assert run.configs["task"].goal.keep_path
     run_one(run, tmp_path / "out", record=tmp_path / "rec")
-    roles = [f.role for f in read_session(tmp_path / "rec" / SESSION).frames]
+    session = read_session(tmp_path / "rec" / SESSION)
+    roles = [f.role for f in session.frames]
     assert roles.count("explore") == EXPLORE + 1 and roles.count("follow") > EXPLORE
     assert "follow" not in roles[roles.index("servo start"):]
+    stamps = [f["stamp"] for f in session.goal["path"]] + [session.goal["stamp"]]
+    assert len(stamps) > 10 and np.all(np.diff(stamps) > 0)  # the goal's motion, tick by tick, then its frame
     result = replay(tmp_path / "rec" / SESSION)  # the followed frames tracked again: the same features
     assert len(result.s) > 20 and max_abs_difference(result, tmp_path / "rec" / "trajectory.npz") == 0.0
+    assert np.array_equal(result.s_goal, np.load(run_dir(tmp_path / "out", run) / "trajectory.npz")["s_goal"])
 
 
 def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path):

@@ -67,10 +67,11 @@ class ResolvedRun:
 
 
 def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
-    """Defaults of every stage, seeds set from ``seed``, then the task's ``default_overrides`` (the
-    settings its paper's method ran with) and its ``stage_overrides`` of the stages the method
-    names (a stage's settings on this task: 001 V-D's funnels for ppc), then the ``key=value``
-    overrides."""
+    """Defaults of every stage, seeds set from ``seed``, then, with a tracker, ``goal.keep_path``
+    on where the task has it (the tracker follows the goal's path as the episode's), the task's
+    ``default_overrides`` (the settings its paper's method ran with) and its ``stage_overrides`` of
+    the stages the method names (a stage's settings on this task: 001 V-D's funnels for ppc), then
+    the ``key=value`` overrides."""
     method = method.for_task(task)
     classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
@@ -80,8 +81,15 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     configs["faults"] = FaultConfig(seed=seed)
     task_class = TASKS.factory(task)
     named = _stage_settings(task, (method.model, method.feature, method.controller, method.tracker))
-    _override(configs, (*getattr(task_class, "default_overrides", ()), *named, *overrides))
+    follow = ("goal.keep_path=true",) if method.tracker is not None and _keeps_path(configs["task"]) else ()
+    _override(configs, (*follow, *getattr(task_class, "default_overrides", ()), *named, *overrides))
     return ResolvedRun(task, method, seed, configs)
+
+
+def _keeps_path(task_config: Any) -> bool:
+    """Whether a task's config can keep its goal's path (``goal.keep_path``)."""
+    goal = getattr(task_config, "goal", None)
+    return dataclasses.is_dataclass(goal) and any(f.name == "keep_path" for f in dataclasses.fields(goal))
 
 
 def _stage_settings(task: str, stages: Sequence[str | None]) -> list[str]:

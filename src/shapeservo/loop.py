@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
@@ -264,9 +264,17 @@ def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseEx
 
 
 def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | None,
-                  tracker: TrackerStage | None) -> Percept:
+                  tracker: TrackerStage | None, path: Sequence[Frame] = ()) -> Percept:
     """The goal's percept: its frame perceived and, with a tracker, tracked as a sequence of its
-    own (the goal was recorded apart from the episode); the tracker then starts over."""
+    own (the goal was recorded apart from the episode): from the first of the frames of its
+    ``path`` (``Goal.path``; a bad one, or one that loses the track, passed over as the loop passes
+    over a bad frame) to the goal's; the tracker then starts over."""
+    if tracker is not None:
+        for seen in path:
+            try:
+                tracker(call_stage("perception", perception, seen, tolerate=(BadInput,)))
+            except BadInput:
+                continue
     cloud = call_stage("perception", perception, frame)
     if tracker is not None:
         cloud = tracker(cloud)
@@ -600,13 +608,14 @@ class Episode:
 
 
 def fit_on_exploration(task: Task, perception: Perception, feature: Feature, cfg: LoopConfig, robot: Safety,
-                       seed: int) -> None:
+                       seed: int, tracker: TrackerStage | None = None) -> None:
     """Fit a learned ``feature`` on the loop's exploration of ``seed`` (its EXPLORE_STREAM: the
     same offsets an episode of that seed explores), without a model or controller; the robot is
-    left where the exploration ends (back at its start) for the caller to reset the task. What the
-    Gymnasium env and the benchmarks that rebuild an episode share."""
+    left where the exploration ends (back at its start) for the caller to reset the task. A
+    ``tracker`` answers every cloud and follows every tick, as in an episode. What the Gymnasium
+    env and the benchmarks that rebuild an episode share."""
     episode = Episode(task, perception, feature, None, None, cfg, robot,  # type: ignore[arg-type]
-                      FrameGate(cfg.max_frame_age_s), Recorder(1, robot.command_space.dim))
+                      FrameGate(cfg.max_frame_age_s), Recorder(1, robot.command_space.dim), tracker)
     percepts, _ = episode.explore(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(EXPLORE_STREAM,))))
     feature.fit(percepts)
 
@@ -642,9 +651,10 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     or the task's time limit. The robot is stopped on every exit path.
 
     A ``tracker`` answers every cloud before the feature reads it: the goal's cloud as a sequence
-    of its own (the goal was recorded apart from the episode), then the episode's clouds from the
-    exploration's first on, so goal and live clouds reach the feature processed alike. An
-    ``observer`` sees every captured frame and servo tick (``Observer``)."""
+    of its own (the goal was recorded apart from the episode; from its path's first frame when the
+    task kept them), then the episode's clouds from the exploration's first on, so goal and live
+    clouds reach the feature processed alike. An ``observer`` sees every captured frame and servo
+    tick (``Observer``)."""
     cfg = cfg or LoopConfig()
     info: dict[str, Any] = {"success_time_s": None}
     wall0 = time.perf_counter()
@@ -676,7 +686,8 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
-        goal_percept = None if goal.frame is None else perceive_goal(perception, goal.frame, goal.vertices, ep.tracker)
+        goal_percept = None if goal.frame is None else perceive_goal(perception, goal.frame, goal.vertices, ep.tracker,
+                                                                     goal.path)
         teaching = getattr(task, "teaching", None)
         if teaching and hasattr(model, "teach"):
             phase = "teach"

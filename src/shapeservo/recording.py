@@ -5,7 +5,8 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
 
 - ``/camera/...`` (``robots/rosbag.py``'s defaults): each captured frame's depth (64FC1), colour
   (rgb8), labels (32SC1, simulated frames), CameraInfo and camera pose;
-- ``/shapeservo/goal/camera/...``: the goal's frame, the same way (a goal given as a feature has none);
+- ``/shapeservo/goal/camera/...``: the goal's frame, the same way, after the frames of its path
+  when the task kept them (``Goal.path``; a goal given as a feature has none);
 - ``/shapeservo/frames`` (std_msgs/String, JSON): one entry per capture, in order: its stamp,
   its role in the loop ("explore"; "follow", a frame a tracker followed between the exploration's
   readings; "servo start", "servo"), the robot coordinate q the loop
@@ -17,7 +18,7 @@ Topics (a robotics user opens the bag in Foxglove, rosbags or ``ros2 bag``):
   and the command u Safety sent, named by the command space's labels;
 - ``/shapeservo/run`` (std_msgs/String, JSON): the run (task, stages, seed, every config), the
   object's facts the stages were reset with, the command labels, the goal frame's exact stamp and
-  pose (or the goal feature s).
+  pose and its path's (or the goal feature s).
 
 ``read_session`` reads it back for ``shapeservo replay``.
 """
@@ -73,12 +74,13 @@ class SessionRecorder:
         self._bag = BagWriter(self.path, storage="mcap", depth_encoding="64FC1", compress=True)
         self._last: Frame | None = None  # the last frame stored
         self._logged = -1.0  # the last entry's log time (s): entries must be logged in order
-        given = {"s": np.asarray(goal.s, dtype=float).tolist()} if goal.frame is None else _exact(goal.frame)
+        given = ({"s": np.asarray(goal.s, dtype=float).tolist()} if goal.frame is None else
+                 {**_exact(goal.frame), "path": [_exact(f) for f in goal.path]})
         header = {"format": FORMAT, "run": run, "object_info": dataclasses.asdict(info), "labels": list(self.labels),
                   "goal": given}
         self._write(lambda: self._bag.write_text(RUN_TOPIC, 0.0, json.dumps(header)))
-        if goal.frame is not None:
-            self._write(lambda: self._bag.write_frame(goal.frame, prefix=GOAL_PREFIX))
+        for frame in (*goal.path, goal.frame) if goal.frame is not None else ():
+            self._write(lambda frame=frame: self._bag.write_frame(frame, prefix=GOAL_PREFIX))
 
     def _write(self, write: Callable[[], object]) -> None:
         try:
@@ -139,9 +141,10 @@ class FrameEntry:
 class Session:
     """A recorded session: ``run`` (the resolved run's dict), ``object_info``, ``labels``, the
     goal's and the episode's camera streams (``RosbagCameraConfig``; no goal stream for a goal
-    given as its feature), ``goal`` the goal frame's exact stamp and pose, or its feature s,
-    ``frames`` the captures in
-    order, and the servo ticks: ``tick_t`` (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
+    given as its feature), ``goal`` the goal frame's exact stamp and pose and its ``path`` (the
+    same for each frame of ``Goal.path``, oldest first; empty in a bag recorded before paths were
+    kept), or its feature s, ``frames`` the captures in order, and the servo ticks: ``tick_t``
+    (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
 
     path: Path
     run: dict[str, Any]
@@ -193,6 +196,11 @@ def _entry(path: Path, item: dict[str, Any], n: int) -> FrameEntry:
     return entry
 
 
+def _stamped(given: dict[str, Any]) -> dict[str, Any]:
+    """A recorded frame's exact stamp (s) and pose (4, 4) from its JSON."""
+    return {"stamp": float(given["stamp"]), "pose": np.asarray(given["pose"], dtype=float).reshape(4, 4)}
+
+
 def read_session(path: str | Path) -> Session:
     """The session recorded at ``path`` by SessionRecorder; CorruptFile when it cannot be read or
     is not one, BadInput naming the topic when one is missing."""
@@ -209,7 +217,7 @@ def read_session(path: str | Path) -> Session:
         run = dict(header["run"])
         given = header["goal"]
         goal = ({"s": np.asarray(given["s"], dtype=float)} if "s" in given else
-                {"stamp": float(given["stamp"]), "pose": np.asarray(given["pose"], dtype=float).reshape(4, 4)})
+                {**_stamped(given), "path": [_stamped(f) for f in given.get("path", [])]})
     except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
     n = len(labels)

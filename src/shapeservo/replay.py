@@ -1,7 +1,8 @@
 """Perception, tracking, feature and model, open loop, over a recorded session (``shapeservo replay``).
 
 The frames go through the stages in the order the loop captured them, each to the use the loop
-made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own),
+made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own,
+from the first frame of the goal's path when the task kept one),
 then the exploration's frames, on which a learned feature fits and from which the model fits (the
 frames a tracker followed between them go through perception and the tracker alone), then
 the servo's start and its ticks; a frame the loop's frame gate refused is a bad frame here too. So
@@ -37,7 +38,7 @@ from shapeservo.loop import (
     perceive_goal,
     read_feature,
 )
-from shapeservo.recording import FrameEntry, Session, exactly, read_session
+from shapeservo.recording import RUN_TOPIC, FrameEntry, Session, exactly, read_session
 from shapeservo.robots.rosbag import RosbagCamera, to_ns
 from shapeservo.types import Frame, Percept
 
@@ -111,13 +112,21 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
     return out
 
 
-def _goal(session: Session) -> Frame:
+def _goal(session: Session) -> tuple[list[Frame], Frame]:
+    """The goal's path (its frames, oldest first) and its frame, each with its exact stamp and pose."""
     assert session.goal_camera is not None
     camera = RosbagCamera(session.goal_camera)
     try:
-        return exactly(camera.capture(), session.goal["stamp"], session.goal["pose"])
+        frames = []
+        for given in (*session.goal["path"], session.goal):
+            frame = camera.capture()
+            if abs(frame.stamp - given["stamp"]) > 1e-6:
+                raise CorruptFile(f"{session.path}: the goal frame stamped {frame.stamp:.9f} s is recorded as "
+                                  f"{given['stamp']:.9f} s in {RUN_TOPIC}: the goal's stream does not match")
+            frames.append(exactly(frame, given["stamp"], given["pose"]))
     finally:
         camera.close()
+    return frames[:-1], frames[-1]
 
 
 def replay(path: str | Path, method: Method | None = None, overrides: tuple[str, ...] = (),
@@ -128,8 +137,10 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     run = recorded(session.run, method or Method(), overrides)
     stages = _Stages(run, session)
     events: list[tuple[float, str]] = []
-    goal = None if session.goal_camera is None else perceive_goal(stages.perception, _goal(session), None,
-                                                                  stages.tracker)
+    goal = None
+    if session.goal_camera is not None:
+        path, frame = _goal(session)
+        goal = perceive_goal(stages.perception, frame, None, stages.tracker, path)
     explore: list[tuple[Percept, np.ndarray]] = []
     s0: np.ndarray | None = None
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading

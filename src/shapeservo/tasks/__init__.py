@@ -33,16 +33,25 @@ class SuccessConfig:
 class Goal:
     """What the servo must reach: the goal frame and, in simulation, the goal vertices (V, 3);
     or (a real task's feature file) the goal feature s (m,) itself, for the feature it was read
-    with, and no frame."""
+    with, and no frame. ``path``: the frames the camera saw while the goal was reached from the
+    start, oldest first, before ``frame`` (a task keeps them when ``goal.keep_path``): a tracker
+    follows them, so that what the goal hides at its end (a fold's under-layer) is completed as
+    in the episode's clouds; empty, the goal's frame is a sequence of its own."""
 
     frame: Frame | None
     vertices: np.ndarray | None
     q: np.ndarray | None = None
     s: np.ndarray | None = None
+    path: tuple[Frame, ...] = ()
 
     def __post_init__(self) -> None:
         if (self.frame is None) == (self.s is None):
             raise BadInput("Goal: give the goal's frame or its feature s, one of them")
+        if self.path and self.frame is None:
+            raise BadInput("Goal: a path of frames leads to a goal frame; a goal given as its feature has none")
+        stamps = [f.stamp for f in self.path] + ([self.frame.stamp] if self.path else [])
+        if any(not later > earlier for earlier, later in zip(stamps, stamps[1:])):
+            raise BadInput("Goal: the path's frames and then the goal's must be in time order (stamps rising)")
 
 
 class Task(Protocol):

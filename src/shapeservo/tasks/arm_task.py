@@ -34,7 +34,9 @@ DEFAULT_001_OVERRIDES = ("loop.explore_samples=100", "loop.explore_amplitude=0.0
 class JointGoalConfig:
     """Per-joint offsets uniform in +-``joint_offset`` rad (6,), redrawn until the tool centre moves
     ``tool_move_min`` to ``tool_move_max`` m and ``feasible`` holds; executed at ``speed`` rad/s and
-    left to settle ``settle_s`` s; the target keeps ``workspace_margin`` rad inside the joint limits."""
+    left to settle ``settle_s`` s; the target keeps ``workspace_margin`` rad inside the joint limits.
+    ``keep_path``: keep every tick's frame on the way (``Goal.path``, for a tracker; a run with one
+    sets it)."""
 
     joint_offset: tuple[float, float, float, float, float, float] = (0.08, 0.08, 0.08, 0.15, 0.15, 0.15)
     tool_move_min: float = 0.02
@@ -42,6 +44,7 @@ class JointGoalConfig:
     speed: float = 0.04
     settle_s: float = 3.0
     workspace_margin: float = 0.02
+    keep_path: bool = False
 
     def __post_init__(self) -> None:
         if len(self.joint_offset) != 6:

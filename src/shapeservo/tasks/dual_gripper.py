@@ -35,7 +35,8 @@ class GoalConfig:
     """Per-axis gripper displacement magnitudes in [displacement_min, displacement_max] m, random
     signs, scaled per command axis by ``axis_scale`` (6,) (0 keeps that axis); executed at
     ``speed`` m/s and left to settle ``settle_s`` s before the goal is recorded; the target keeps
-    ``workspace_margin`` m inside the workspace box."""
+    ``workspace_margin`` m inside the workspace box. ``keep_path``: keep every tick's frame on the
+    way (``Goal.path``, for a tracker; a run with one sets it)."""
 
     displacement_min: float = 0.05
     displacement_max: float = 0.10
@@ -43,6 +44,7 @@ class GoalConfig:
     speed: float = 0.05
     settle_s: float = 3.0
     workspace_margin: float = 0.02
+    keep_path: bool = False
 
     def __post_init__(self) -> None:
         check_number("goal.displacement_min", self.displacement_min, at_least=0)

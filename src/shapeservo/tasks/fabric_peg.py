@@ -110,11 +110,12 @@ class FabricPegTask(SheetTask):
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
         """Over the peg at the start's height, then down until the hole is ``depth`` below its top."""
         speed, settle = self.config.goal.speed, self.config.goal.settle_s
+        path = self.goal_path()
         hole = self.hole_centre()
         over = self.start_q - np.tile([hole[0], hole[1], 0.0], 2)
-        move_to(robot, self.reachable_target(over), speed)
-        hold(robot, settle)
+        move_to(robot, self.reachable_target(over), speed, each=path.watch)
+        hold(robot, settle, each=path.watch)
         drop = self.config.peg_height - self.config.goal.depth - self.hole_centre()[2]
-        move_to(robot, self.reachable_target(over + np.array([0, 0, drop, 0, 0, drop])), speed)
-        hold(robot, settle)
-        return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)
+        move_to(robot, self.reachable_target(over + np.array([0, 0, drop, 0, 0, drop])), speed, each=path.watch)
+        hold(robot, settle, each=path.watch)
+        return path.goal()

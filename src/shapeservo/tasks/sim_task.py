@@ -10,6 +10,8 @@ start is reachable by the servo.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,7 +25,27 @@ from shapeservo.sim.occluder import OccludedCamera, Occluder
 from shapeservo.sim.scene import kick
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal
-from shapeservo.types import ObjectInfo
+from shapeservo.types import Frame, ObjectInfo
+
+
+@dataclass
+class GoalPath:
+    """The frames of a goal's path as :meth:`SimTask.goal_path` records them (None: not kept)."""
+
+    task: SimTask
+    frames: list[Frame] | None
+
+    @property
+    def watch(self) -> Callable[[], None] | None:
+        """The motions' ``each``: capture this tick's frame (None when no path is kept)."""
+        frames = self.frames
+        return None if frames is None else lambda: frames.append(self.task.camera.capture())
+
+    def goal(self) -> Goal:
+        """The Goal here: this instant's frame, the vertices and q, and the frames on the way."""
+        task = self.task
+        return Goal(frame=task.camera.capture(), vertices=task.ground_truth(), q=task.robot.state().q,
+                    path=tuple(self.frames or ()))
 
 
 class SimTask:
@@ -31,7 +53,7 @@ class SimTask:
     through Safety, so the task's own moves keep the limits too.
 
     The config needs ``camera``, ``success``, ``start_settle_s`` and ``goal`` with ``speed``,
-    ``settle_s`` and ``workspace_margin`` (in the robot's coordinates)."""
+    ``settle_s``, ``workspace_margin`` (in the robot's coordinates) and ``keep_path``."""
 
     config_class: type
     default_method: dict[str, str]
@@ -108,9 +130,15 @@ class SimTask:
         return target
 
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
-        move_to(robot, self.reachable_target(self.goal_target(rng)), self.config.goal.speed)
-        hold(robot, self.config.goal.settle_s)
-        return Goal(frame=self.camera.capture(), vertices=self.ground_truth(), q=self.robot.state().q)
+        path = self.goal_path()
+        move_to(robot, self.reachable_target(self.goal_target(rng)), self.config.goal.speed, each=path.watch)
+        hold(robot, self.config.goal.settle_s, each=path.watch)
+        return path.goal()
+
+    def goal_path(self) -> GoalPath:
+        """A goal's recording: ``watch`` for every tick of the motions to it (None unless
+        ``goal.keep_path``), ``goal()`` for the Goal where they end."""
+        return GoalPath(self, [] if self.config.goal.keep_path else None)
 
     def ground_truth(self) -> np.ndarray:
         """(V, 3) the object's vertices, world frame."""
