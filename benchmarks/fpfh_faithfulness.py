@@ -20,9 +20,10 @@ start to such a target, 7 settled points each, one after the other. Reported:
   ``_histogram`` and ``_pose``: the same for the PCA scores and for the pose block alone;
   ``_centroid_cloud`` / ``_centroid_vertices`` and ``_covariance_cloud`` / ``_covariance_vertices``:
   the same for the unscaled pose moments (:func:`pose_moments`, centroid in m and covariance in
-  m^2) of the visible cloud and of all the ground-truth vertices. Where the cloud's moments rise
-  and the vertices' fall, the barrier is what the camera cannot see (a self-occlusion), not the
-  shape: a diagnosis, ground truth used to explain, never to servo.
+  m^2) of the feature's cloud (the visible one; with ``--tracker``, the tracker's completed one)
+  and of all the ground-truth vertices. Where the visible cloud's moments rise and the vertices'
+  fall, the barrier is what the camera cannot see (a self-occlusion), not the shape: a diagnosis,
+  ground truth used to explain, never to servo.
 
 A run that fails (a diverging simulation, fewer than 3 shapes reached) is recorded with its
 reason and the sweep goes on; the JSON is written after every run. Ground truth is evaluation only.
@@ -69,8 +70,8 @@ FIGURE_COLUMNS = 4  # panels a row; two seeds of a task side by side
 
 @dataclass(frozen=True)
 class Shape:
-    """One settled shape: the feature s (m,), the ground-truth vertices (V, 3) and the visible
-    cloud's unscaled pose moments (9,) (:func:`pose_moments`)."""
+    """One settled shape: the feature s (m,), the ground-truth vertices (V, 3) and the unscaled
+    pose moments (9,) (:func:`pose_moments`) of the cloud the feature read."""
 
     s: np.ndarray
     vertices: np.ndarray
@@ -81,7 +82,8 @@ class Shape:
 class Sampled:
     """A run's shapes, its lines (each LINE_POINTS shapes), the PCA's K, the resolved run (JSON),
     how many draws were refused by the task's goal check or blocked on their way, and how many
-    frames a tracker following the motions found bad or lost the object on (0 without one)."""
+    frames after the exploration were bad or lost the track (the exploration's own are not
+    counted; a bad shape's frame drops the shape or ends its line)."""
 
     shapes: list[Shape]
     lines: list[list[Shape]]
@@ -97,7 +99,8 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
     """The shapes and lines of ``task_name``'s run with ``seed`` (the module docstring); with a
     ``tracker`` (a registered name) every cloud is its answer, each shape's and each line's
     clouds a sequence of their own from the start, every tick on the way followed."""
-    run = resolve(task_name, Method(feature="fpfh-pca", tracker=tracker), seed, overrides)
+    follows = ["goal.keep_path=false"] if tracker is not None else []  # the task's own goal is not read here
+    run = resolve(task_name, Method(feature="fpfh-pca", tracker=tracker), seed, [*follows, *overrides])
     task = build(run, "task")
     perception, feature = build(run, "perception"), build(run, "feature")
     stage = None if tracker is None else TrackerStage(build(run, "tracker"))
@@ -112,20 +115,25 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
         cloud = perception(frame)
         return Percept(frame, cloud if stage is None else stage(cloud))
 
-    def read() -> Shape:
-        seen = percept()
-        return Shape(feature(seen), task.ground_truth(), pose_moments(seen.cloud.points))
-
     missed = 0
 
-    def follow() -> None:
-        """A tick's frame, tracked and dropped (a bad frame or a lost track counted, not raised:
-        it is not a blocked move)."""
+    def seen() -> Percept | None:
+        """This tick's percept; None, counted, on a bad frame or a lost track (not a blocked move)."""
         nonlocal missed
         try:
-            percept()
+            return percept()
         except BadInput:
             missed += 1
+            return None
+
+    def read() -> Shape | None:
+        """The settled shape here; None where its frame was bad or lost the track."""
+        now = seen()
+        return None if now is None else Shape(feature(now), task.ground_truth(), pose_moments(now.cloud.points))
+
+    def follow() -> None:
+        """A tick's frame, tracked and dropped."""
+        seen()
 
     def start() -> None:
         """Back to the start; a tracker's next sequence begins there."""
@@ -165,8 +173,8 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
                 break
             start()  # as the task records its goal: from the start
             q = target(rng)
-            if q is not None and moved(q):
-                drawn.append(read())
+            if q is not None and moved(q) and (shape := read()) is not None:
+                drawn.append(shape)
         if len(drawn) < 3:
             raise BadInput(f"{task_name}: {len(drawn)} shapes reached in {MAX_DRAWS * shapes} draws; need 3")
         paths: list[list[Shape]] = []
@@ -179,9 +187,9 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
                 continue
             path = []
             for f in np.linspace(0.0, 1.0, LINE_POINTS):
-                if not moved(q0 + f * (q1 - q0)):
+                if not moved(q0 + f * (q1 - q0)) or (shape := read()) is None:
                     break
-                path.append(read())
+                path.append(shape)
             if len(path) == LINE_POINTS:
                 paths.append(path)
         return Sampled(drawn, paths, run.configs["feature"].components, run.as_dict(), refused, blocked, missed)
@@ -286,7 +294,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0", help="comma-separated")
     parser.add_argument("--shapes", type=at_least(3), default=20)
     parser.add_argument("--lines", type=at_least(0), default=4)
-    parser.add_argument("--tracker", default=None, help="a registered tracker (graph-tsdf, cpd); default none")
+    parser.add_argument("--tracker", default="none", help="a registered tracker (graph-tsdf, cpd) or none")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="key=value, as shapeservo run's")
     parser.add_argument("--out", type=Path, default=Path("results/bench/fpfh_faithfulness"))
     args = parser.parse_args()
@@ -296,7 +304,8 @@ def main() -> None:
     for task_name, seed in tqdm(runs, desc="faithfulness", unit="run"):
         name = f"{task_name} seed {seed}"
         try:
-            got = sample(task_name, seed, args.shapes, args.lines, args.overrides, args.tracker)
+            got = sample(task_name, seed, args.shapes, args.lines, args.overrides,
+                         None if args.tracker == "none" else args.tracker)
         except ShapeServoError as exc:
             results[name] = {"failure": f"{type(exc).__name__}: {exc}"}
         else:

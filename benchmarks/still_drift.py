@@ -59,7 +59,7 @@ def run(seconds: float, pairing: str, seed: int) -> dict[str, Any]:
         clean = perception(task.camera.capture())
         tracker.reset(clean)
         centre = clean.points.mean(axis=0)
-        answered = tracker(clean).points.mean(axis=0)  # the clean frame processed as the loop does the goal's
+        answered = tracker(clean).points.mean(axis=0)  # the clean frame as a sequence of one (a goal without a path)
         occluder.active = True
         for _ in tqdm(range(round(seconds / dt)), desc=pairing, unit="frame"):
             robot.apply(np.zeros(6), dt)

@@ -106,6 +106,20 @@ def test_a_goal_with_a_path_is_tracked_from_the_paths_first_frame_then_the_episo
     assert untracked.failure_reason is None  # the bad frame on the way, perceived, would have failed the goal
 
 
+def test_a_track_lost_on_the_goals_path_is_passed_over_and_on_its_frame_starts_over_there():
+    """Lost on the path's second cloud: the next, the goal's, starts a new sequence; lost on the
+    goal's own cloud: the tracker starts over on it. Each episode says how many were passed over."""
+    for lost, resets, missed in ((1, [(0, -0.3), (2, 0.0)], 2), (2, [(0, -0.3), (3, 0.0)], 2)):
+        task, _ = make_task()
+        path = (plane_frame(stamp=-0.3), plane_frame(np.nan, stamp=-0.2), plane_frame(stamp=-0.1))
+        task.goal = dataclasses.replace(task.goal, path=path)
+        tracker = RecordingTracker(lost=lambda i, lost=lost: i == lost)
+        log, _ = run_on(task, tracker)
+        assert log.failure_reason is None
+        assert tracker.resets[:2] == resets
+        assert any(f"passed over {missed} of the goal's 4 frames" in text for _, text in log.events)
+
+
 def test_a_goal_path_must_lead_in_time_order_to_a_goal_frame():
     frames = (plane_frame(stamp=0.1), plane_frame(stamp=0.2))
     Goal(frame=plane_frame(stamp=0.3), vertices=None, path=frames)
@@ -233,6 +247,17 @@ def test_a_named_tracker_gets_its_config_its_folder_name_and_is_built():
     assert isinstance(build(tracked, "tracker"), CPDTracker)
     with pytest.raises(ConfigError, match="no tracker stage"):
         resolve("rope-reshape-v0", Method(), 0, ("tracker.points=120",))
+
+
+def test_a_run_with_a_tracker_keeps_the_goals_path_and_one_without_does_not():
+    """goal.keep_path (some 4 MB a frame) is on only with a tracker, where the task has it; the
+    user's override wins; a task without it (the dough's press) resolves as before."""
+    for task in ("rope-reshape-v0", "towel-fold-v0", "rope-docking-v0"):
+        assert not resolve(task, Method(), 0).configs["task"].goal.keep_path
+        assert resolve(task, Method(tracker="graph-tsdf"), 0).configs["task"].goal.keep_path
+    off = resolve("towel-fold-v0", Method(tracker="cpd"), 0, ("goal.keep_path=false",))
+    assert not off.configs["task"].goal.keep_path
+    assert not hasattr(resolve("dough-indent-v0", Method(tracker="cpd"), 0).configs["task"].goal, "keep_path")
 
 
 def test_a_bench_plan_runs_the_same_method_with_and_without_a_tracker():

@@ -2,6 +2,7 @@
 episode replayed with its own stages reads the same features; the bag holds what the loop saw, in
 order; bad recordings give typed errors naming the file and the topic."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -13,8 +14,8 @@ import pytest
 from shapeservo.bench.runner import run_dir, run_one
 from shapeservo.builder import Method, recorded, resolve
 from shapeservo.errors import BadInput, ConfigError, CorruptFile
-from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, read_session
-from shapeservo.replay import max_abs_difference, replay, summary, write
+from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, Session, read_session
+from shapeservo.replay import goal_frames, max_abs_difference, replay, summary, write
 from shapeservo.robots.rosbag import BagWriter, read_texts
 from tests.conftest import SMALL_SIM
 
@@ -128,15 +129,28 @@ def test_a_bag_without_the_sessions_topics_names_the_missing_one(session, tmp_pa
         _session_with(tmp_path / "short", session[0], lambda header: header)  # its one entry has q (1,)
 
 
-def _session_with(path: Path, rec: Path, change) -> None:
-    """A bag with the recorded session's run description changed, then read back."""
+def _session_with(path: Path, rec: Path, change, q=(0.0,)) -> Session:
+    """A bag with the recorded session's run description changed and one frames entry whose robot
+    coordinate is ``q``, read back."""
     header = json.loads(read_texts(rec / SESSION, RUN_TOPIC)[0])
     with BagWriter(path) as writer:
         writer.write_text(RUN_TOPIC, 0.0, json.dumps(change(header)))
         writer.write_text(FRAMES_TOPIC, 0.0, json.dumps({"stamp": 0.0, "pose": np.eye(4).tolist(), "role": "explore",
-                                                         "q": [0.0], "clock": 0.0, "refused": None,
+                                                         "q": list(q), "clock": 0.0, "refused": None,
                                                          "repeat": False}))
-    read_session(path)
+    return read_session(path)
+
+
+def test_a_format_1_bag_has_a_goal_without_a_path_and_format_2_lists_it(session, tmp_path):
+    """Bags recorded before goal paths were kept (format 1) read with an empty path; from format 2
+    on the path is listed (empty without a tracker, which keeps none)."""
+    def old(header):
+        goal = {k: v for k, v in header["goal"].items() if k != "path"}
+        return {**header, "format": 1, "goal": goal}
+    assert _session_with(tmp_path / "v1", session[0], old, q=[0.0] * 6).goal["path"] == []
+    assert read_session(session[0] / SESSION).goal["path"] == []
+    with pytest.raises(CorruptFile, match="incomplete run description"):
+        _session_with(tmp_path / "v2", session[0], lambda header: {**old(header), "format": 2}, q=[0.0] * 6)
 
 
 def test_a_tracked_session_holds_the_frames_the_tracker_followed_and_replays_exactly(tmp_path):
@@ -151,9 +165,18 @@ def test_a_tracked_session_holds_the_frames_the_tracker_followed_and_replays_exa
     assert "follow" not in roles[roles.index("servo start"):]
     stamps = [f["stamp"] for f in session.goal["path"]] + [session.goal["stamp"]]
     assert len(stamps) > 10 and np.all(np.diff(stamps) > 0)  # the goal's motion, tick by tick, then its frame
+    assert stamps[0] == session.frames[0].stamp  # from the start, where the exploration's first frame is taken
     result = replay(tmp_path / "rec" / SESSION)  # the followed frames tracked again: the same features
     assert len(result.s) > 20 and max_abs_difference(result, tmp_path / "rec" / "trajectory.npz") == 0.0
     assert np.array_equal(result.s_goal, np.load(run_dir(tmp_path / "out", run) / "trajectory.npz")["s_goal"])
+    # a goal's stream with fewer frames than its run description lists, or other ones, is a corrupt file
+    goal = session.goal
+    longer = dataclasses.replace(session, goal={**goal, "stamp": goal["stamp"] + 1.0, "path": [*goal["path"], goal]})
+    with pytest.raises(CorruptFile, match=f"the goal's stream ends after {len(stamps)} of the {len(stamps) + 1}"):
+        goal_frames(longer, keep_path=True)
+    shifted = dataclasses.replace(session, goal={**goal, "path": goal["path"][1:]})
+    with pytest.raises(CorruptFile, match="frame 0 of the goal's stream is stamped"):
+        goal_frames(shifted, keep_path=False)
 
 
 def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path):

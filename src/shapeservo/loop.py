@@ -264,22 +264,30 @@ def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseEx
 
 
 def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | None,
-                  tracker: TrackerStage | None, path: Sequence[Frame] = ()) -> Percept:
+                  tracker: TrackerStage | None, path: Sequence[Frame] = ()) -> tuple[Percept, int]:
     """The goal's percept: its frame perceived and, with a tracker, tracked as a sequence of its
     own (the goal was recorded apart from the episode): from the first of the frames of its
-    ``path`` (``Goal.path``; a bad one, or one that loses the track, passed over as the loop passes
-    over a bad frame) to the goal's; the tracker then starts over."""
+    ``path`` (``Goal.path``) to the goal's; the tracker then starts over. A frame of the path that
+    is bad or loses the track is passed over, as the loop passes over a bad frame; a track lost on
+    the goal's frame itself starts over on it (a sequence of one, as a goal without a path). Also
+    returns how many frames were passed over or lost (0 without a tracker)."""
+    missed = 0
     if tracker is not None:
         for seen in path:
             try:
                 tracker(call_stage("perception", perception, seen, tolerate=(BadInput,)))
             except BadInput:
-                continue
+                missed += 1
     cloud = call_stage("perception", perception, frame)
     if tracker is not None:
-        cloud = tracker(cloud)
+        try:
+            tracked = tracker(cloud)
+        except TrackLost:
+            missed += 1
+            tracked = tracker(cloud)
+        cloud = tracked
         tracker.start()  # the episode's first cloud is the next reference
-    return Percept(frame, cloud, vertices)
+    return Percept(frame, cloud, vertices), missed
 
 
 def perceive_teaching(perception: Perception, records: tuple[TeachRecord, ...]) -> list[TeachSample]:
@@ -686,8 +694,12 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         call_stage("feature", lambda: feature.reset(object_info))
         phase = "goal"
         goal = task.goal
-        goal_percept = None if goal.frame is None else perceive_goal(perception, goal.frame, goal.vertices, ep.tracker,
-                                                                     goal.path)
+        goal_percept = None
+        if goal.frame is not None:
+            goal_percept, missed = perceive_goal(perception, goal.frame, goal.vertices, ep.tracker, goal.path)
+            if missed:
+                ep.events.append((ep.clock(), f"goal: the tracker passed over {missed} of the goal's "
+                                              f"{len(goal.path) + 1} frames (bad, or the track lost)"))
         teaching = getattr(task, "teaching", None)
         if teaching and hasattr(model, "teach"):
             phase = "teach"

@@ -56,7 +56,8 @@ STATE_TOPIC = "/shapeservo/state"
 COMMAND_TOPIC = "/shapeservo/command"
 GOAL_PREFIX = "/shapeservo/goal"
 SESSION = "session"  # the bag's folder in a --record folder
-FORMAT = 1  # the layout above; read_session refuses another
+FORMAT = 2  # the layout above; read_session refuses another but 1 (no goal path: the goal's stream one frame)
+READS = (1, FORMAT)
 ROLES = ("explore", "follow", "servo start", "servo")
 
 
@@ -142,8 +143,8 @@ class Session:
     """A recorded session: ``run`` (the resolved run's dict), ``object_info``, ``labels``, the
     goal's and the episode's camera streams (``RosbagCameraConfig``; no goal stream for a goal
     given as its feature), ``goal`` the goal frame's exact stamp and pose and its ``path`` (the
-    same for each frame of ``Goal.path``, oldest first; empty in a bag recorded before paths were
-    kept), or its feature s, ``frames`` the captures in order, and the servo ticks: ``tick_t``
+    same for each frame of ``Goal.path``, oldest first; empty in a format-1 bag, recorded before
+    paths were kept), or its feature s, ``frames`` the captures in order, and the servo ticks: ``tick_t``
     (T,) robot clock, ``tick_q`` (T, n), ``tick_u`` (T, n)."""
 
     path: Path
@@ -209,15 +210,15 @@ def read_session(path: str | Path) -> Session:
     if len(runs) != 1:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: expected one run description, got {len(runs)}")
     header = _json(path, RUN_TOPIC, runs[0])
-    if header.get("format") != FORMAT:
-        raise CorruptFile(f"{path}: recording format {header.get('format')!r}, this version reads {FORMAT}")
+    if header.get("format") not in READS:
+        raise CorruptFile(f"{path}: recording format {header.get('format')!r}, this version reads {READS}")
     try:
         info = ObjectInfo(**header["object_info"])
         labels = tuple(str(label) for label in header["labels"])
         run = dict(header["run"])
         given = header["goal"]
         goal = ({"s": np.asarray(given["s"], dtype=float)} if "s" in given else
-                {**_stamped(given), "path": [_stamped(f) for f in given.get("path", [])]})
+                {**_stamped(given), "path": [_stamped(f) for f in given["path"]] if header["format"] > 1 else []})
     except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
     n = len(labels)

@@ -112,18 +112,26 @@ def _frames(session: Session) -> list[tuple[FrameEntry, Frame]]:
     return out
 
 
-def _goal(session: Session) -> tuple[list[Frame], Frame]:
-    """The goal's path (its frames, oldest first) and its frame, each with its exact stamp and pose."""
+def goal_frames(session: Session, keep_path: bool) -> tuple[list[Frame], Frame]:
+    """The goal's path (its frames, oldest first; read past and dropped unless ``keep_path``) and
+    its frame, each with its exact stamp and pose; CorruptFile when the goal's stream does not hold
+    the frames its run description lists."""
     assert session.goal_camera is not None
+    listed = (*session.goal["path"], session.goal)
     camera = RosbagCamera(session.goal_camera)
     try:
         frames = []
-        for given in (*session.goal["path"], session.goal):
-            frame = camera.capture()
+        for k, given in enumerate(listed):
+            try:
+                frame = camera.capture()
+            except BadInput as exc:
+                raise CorruptFile(f"{session.path}: the goal's stream ends after {k} of the {len(listed)} frames "
+                                  f"{RUN_TOPIC} lists ({exc})") from exc
             if abs(frame.stamp - given["stamp"]) > 1e-6:
-                raise CorruptFile(f"{session.path}: the goal frame stamped {frame.stamp:.9f} s is recorded as "
-                                  f"{given['stamp']:.9f} s in {RUN_TOPIC}: the goal's stream does not match")
-            frames.append(exactly(frame, given["stamp"], given["pose"]))
+                raise CorruptFile(f"{session.path}: frame {k} of the goal's stream is stamped {frame.stamp:.9f} s, "
+                                  f"listed as {given['stamp']:.9f} s in {RUN_TOPIC}: the streams do not match")
+            if keep_path or k == len(listed) - 1:
+                frames.append(exactly(frame, given["stamp"], given["pose"]))
     finally:
         camera.close()
     return frames[:-1], frames[-1]
@@ -139,8 +147,11 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     events: list[tuple[float, str]] = []
     goal = None
     if session.goal_camera is not None:
-        path, frame = _goal(session)
-        goal = perceive_goal(stages.perception, frame, None, stages.tracker, path)
+        path, frame = goal_frames(session, keep_path=stages.tracker is not None)
+        goal, missed = perceive_goal(stages.perception, frame, None, stages.tracker, path)
+        if missed:
+            events.append((session.goal["stamp"], f"goal: the tracker passed over {missed} of the goal's "
+                                                  f"{len(path) + 1} frames (bad, or the track lost)"))
     explore: list[tuple[Percept, np.ndarray]] = []
     s0: np.ndarray | None = None
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading

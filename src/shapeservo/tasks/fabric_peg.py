@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import CameraConfig
 from shapeservo.sim.grippers import GrippersConfig
@@ -109,13 +108,10 @@ class FabricPegTask(SheetTask):
 
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
         """Over the peg at the start's height, then down until the hole is ``depth`` below its top."""
-        speed, settle = self.config.goal.speed, self.config.goal.settle_s
         path = self.goal_path()
         hole = self.hole_centre()
         over = self.start_q - np.tile([hole[0], hole[1], 0.0], 2)
-        move_to(robot, self.reachable_target(over), speed, each=path.watch)
-        hold(robot, settle, each=path.watch)
+        path.reach(robot, self.reachable_target(over))
         drop = self.config.peg_height - self.config.goal.depth - self.hole_centre()[2]
-        move_to(robot, self.reachable_target(over + np.array([0, 0, drop, 0, 0, drop])), speed, each=path.watch)
-        hold(robot, settle, each=path.watch)
+        path.reach(robot, self.reachable_target(over + np.array([0, 0, drop, 0, 0, drop])))
         return path.goal()

@@ -10,7 +10,6 @@ start is reachable by the servo.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,16 +29,19 @@ from shapeservo.types import Frame, ObjectInfo
 
 @dataclass
 class GoalPath:
-    """The frames of a goal's path as :meth:`SimTask.goal_path` records them (None: not kept)."""
+    """A goal's recording (:meth:`SimTask.goal_path`): the motions to it and the frames of every
+    tick on the way (``frames`` None: not kept; each frame some 4 MB at 640 x 480)."""
 
     task: SimTask
     frames: list[Frame] | None
 
-    @property
-    def watch(self) -> Callable[[], None] | None:
-        """The motions' ``each``: capture this tick's frame (None when no path is kept)."""
-        frames = self.frames
-        return None if frames is None else lambda: frames.append(self.task.camera.capture())
+    def reach(self, robot: Safety, target: np.ndarray) -> None:
+        """Move to ``target`` (n,) at the goal's speed and settle its settle time, every tick's
+        frame kept when frames are."""
+        frames, camera, goal = self.frames, self.task.camera, self.task.config.goal
+        watch = None if frames is None else lambda: frames.append(camera.capture())
+        move_to(robot, target, goal.speed, each=watch)
+        hold(robot, goal.settle_s, each=watch)
 
     def goal(self) -> Goal:
         """The Goal here: this instant's frame, the vertices and q, and the frames on the way."""
@@ -131,13 +133,12 @@ class SimTask:
 
     def record_goal(self, robot: Safety, rng: np.random.Generator) -> Goal:
         path = self.goal_path()
-        move_to(robot, self.reachable_target(self.goal_target(rng)), self.config.goal.speed, each=path.watch)
-        hold(robot, self.config.goal.settle_s, each=path.watch)
+        path.reach(robot, self.reachable_target(self.goal_target(rng)))
         return path.goal()
 
     def goal_path(self) -> GoalPath:
-        """A goal's recording: ``watch`` for every tick of the motions to it (None unless
-        ``goal.keep_path``), ``goal()`` for the Goal where they end."""
+        """A goal's recording from here: ``reach`` for each motion to it (every tick's frame kept
+        when ``goal.keep_path``), ``goal()`` for the Goal where they end."""
         return GoalPath(self, [] if self.config.goal.keep_path else None)
 
     def ground_truth(self) -> np.ndarray:
