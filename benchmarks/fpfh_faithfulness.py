@@ -98,9 +98,9 @@ def sample(task_name: str, seed: int, shapes: int, lines: int, overrides: list[s
            tracker: str | None = None) -> Sampled:
     """The shapes and lines of ``task_name``'s run with ``seed`` (the module docstring); with a
     ``tracker`` (a registered name) every cloud is its answer, each shape's and each line's
-    clouds a sequence of their own from the start, every tick on the way followed."""
-    follows = ["goal.keep_path=false"] if tracker is not None else []  # the task's own goal is not read here
-    run = resolve(task_name, Method(feature="fpfh-pca", tracker=tracker), seed, [*follows, *overrides])
+    clouds a sequence of their own from the start, every tick on the way followed (a track lost on
+    the way starts over there; counted in ``missed``)."""
+    run = resolve(task_name, Method(feature="fpfh-pca", tracker=tracker), seed, overrides)
     task = build(run, "task")
     perception, feature = build(run, "perception"), build(run, "feature")
     stage = None if tracker is None else TrackerStage(build(run, "tracker"))
@@ -310,7 +310,7 @@ def main() -> None:
             results[name] = {"failure": f"{type(exc).__name__}: {exc}"}
         else:
             results[name] = {**faithfulness(got.shapes, got.lines, got.components), "refused_draws": got.refused,
-                             "blocked_draws": got.blocked, "missed_follow_frames": got.missed, "run": got.run}
+                             "blocked_draws": got.blocked, "missed_frames": got.missed, "run": got.run}
         (args.out / "fpfh_faithfulness.json").write_text(json.dumps(
             {"tasks": args.tasks, "seeds": args.seeds, "shapes": args.shapes, "lines": args.lines,
              "tracker": args.tracker, "overrides": args.overrides, "runs": results}, indent=1))

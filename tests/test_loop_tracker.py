@@ -106,18 +106,36 @@ def test_a_goal_with_a_path_is_tracked_from_the_paths_first_frame_then_the_episo
     assert untracked.failure_reason is None  # the bad frame on the way, perceived, would have failed the goal
 
 
+def goal_run(**tracker):
+    """An episode whose goal has a path of three frames (stamps -0.3, -0.2 bad, -0.1) before the
+    goal's (0.0), with a RecordingTracker(**tracker): (its log, the tracker)."""
+    task, _ = make_task()
+    path = (plane_frame(stamp=-0.3), plane_frame(np.nan, stamp=-0.2), plane_frame(stamp=-0.1))
+    task.goal = dataclasses.replace(task.goal, path=path)
+    recorder = RecordingTracker(**tracker)
+    return run_on(task, recorder)[0], recorder
+
+
 def test_a_track_lost_on_the_goals_path_is_passed_over_and_on_its_frame_starts_over_there():
-    """Lost on the path's second cloud: the next, the goal's, starts a new sequence; lost on the
-    goal's own cloud: the tracker starts over on it. Each episode says how many were passed over."""
-    for lost, resets, missed in ((1, [(0, -0.3), (2, 0.0)], 2), (2, [(0, -0.3), (3, 0.0)], 2)):
-        task, _ = make_task()
-        path = (plane_frame(stamp=-0.3), plane_frame(np.nan, stamp=-0.2), plane_frame(stamp=-0.1))
-        task.goal = dataclasses.replace(task.goal, path=path)
-        tracker = RecordingTracker(lost=lambda i, lost=lost: i == lost)
-        log, _ = run_on(task, tracker)
-        assert log.failure_reason is None
-        assert tracker.resets[:2] == resets
-        assert any(f"passed over {missed} of the goal's 4 frames" in text for _, text in log.events)
+    """Lost on the path's second cloud: the goal's starts a new sequence (the path's bad frame and
+    the lost one passed over, the episode says so); lost on the goal's own cloud after the path:
+    the tracker starts over on it, and says that; lost again there, or lost on a goal's cloud that
+    began a sequence already, the episode fails in its goal phase (a retry would repeat it)."""
+    log, tracker = goal_run(lost=lambda i: i == 1)
+    assert log.failure_reason is None and tracker.resets[:2] == [(0, -0.3), (2, 0.0)]
+    texts = [text for _, text in log.events]
+    assert "goal: the tracker passed over 2 of the 3 frames of the goal's path (bad, or the track lost)" in texts
+    assert not any("lost on the goal's frame" in text for text in texts)
+    log, tracker = goal_run(lost=lambda i: i == 2)
+    assert log.failure_reason is None and tracker.resets[:2] == [(0, -0.3), (3, 0.0)]
+    texts = [text for _, text in log.events]
+    assert "goal: the track was lost on the goal's frame; its cloud is a sequence of one frame" in texts
+    assert "goal: the tracker passed over 1 of the 3 frames of the goal's path (bad, or the track lost)" in texts
+    for lost in ((2, 3), (1, 2)):
+        log, tracker = goal_run(lost=lambda i, lost=lost: i in lost)
+        assert log.failure_reason.startswith("goal") and len(tracker.calls) == lost[1] + 1
+    log, _ = goal_run(bad=lambda i: i == 2)  # a bad answer (not a lost track) on the goal's cloud: no retry
+    assert log.failure_reason.startswith("goal")
 
 
 def test_a_goal_path_must_lead_in_time_order_to_a_goal_frame():

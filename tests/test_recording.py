@@ -148,6 +148,10 @@ def test_a_format_1_bag_has_a_goal_without_a_path_and_format_2_lists_it(session,
         goal = {k: v for k, v in header["goal"].items() if k != "path"}
         return {**header, "format": 1, "goal": goal}
     assert _session_with(tmp_path / "v1", session[0], old, q=[0.0] * 6).goal["path"] == []
+    listed = {"stamp": 0.5, "pose": np.eye(4).tolist()}  # the first bags with paths said format 1
+    with_path = _session_with(tmp_path / "v1p", session[0], lambda header: {
+        **old(header), "goal": {**header["goal"], "path": [listed]}}, q=[0.0] * 6)
+    assert [f["stamp"] for f in with_path.goal["path"]] == [0.5]
     assert read_session(session[0] / SESSION).goal["path"] == []
     with pytest.raises(CorruptFile, match="incomplete run description"):
         _session_with(tmp_path / "v2", session[0], lambda header: {**old(header), "format": 2}, q=[0.0] * 6)
@@ -177,6 +181,10 @@ def test_a_tracked_session_holds_the_frames_the_tracker_followed_and_replays_exa
     shifted = dataclasses.replace(session, goal={**goal, "path": goal["path"][1:]})
     with pytest.raises(CorruptFile, match="frame 0 of the goal's stream is stamped"):
         goal_frames(shifted, keep_path=False)
+    path, frame = goal_frames(session, keep_path=False)  # read past, not kept: a replay without a tracker
+    assert path == [] and frame.stamp == goal["stamp"]
+    path, frame = goal_frames(session, keep_path=True)
+    assert [f.stamp for f in path] == stamps[:-1] and frame.stamp == stamps[-1]
 
 
 def test_frames_the_loops_gate_refused_are_bad_frames_in_the_replay_too(tmp_path):

@@ -264,30 +264,39 @@ def read_feature(feature: Feature, percept: Percept, tolerate: tuple[type[BaseEx
 
 
 def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | None,
-                  tracker: TrackerStage | None, path: Sequence[Frame] = ()) -> tuple[Percept, int]:
+                  tracker: TrackerStage | None, path: Sequence[Frame] = ()) -> tuple[Percept, list[str]]:
     """The goal's percept: its frame perceived and, with a tracker, tracked as a sequence of its
     own (the goal was recorded apart from the episode): from the first of the frames of its
     ``path`` (``Goal.path``) to the goal's; the tracker then starts over. A frame of the path that
     is bad or loses the track is passed over, as the loop passes over a bad frame; a track lost on
-    the goal's frame itself starts over on it (a sequence of one, as a goal without a path). Also
-    returns how many frames were passed over or lost (0 without a tracker)."""
-    missed = 0
+    the goal's frame itself, after a path, starts over on it (a sequence of one, as a goal without
+    a path). Also returns what happened so (event texts; none without a tracker)."""
+    notes: list[str] = []
     if tracker is not None:
+        missed = 0
         for seen in path:
             try:
                 tracker(call_stage("perception", perception, seen, tolerate=(BadInput,)))
             except BadInput:
                 missed += 1
+        if missed:
+            notes.append(f"goal: the tracker passed over {missed} of the {len(path)} frames of the goal's path "
+                         "(bad, or the track lost)")
     cloud = call_stage("perception", perception, frame)
-    if tracker is not None:
+    if tracker is None:
+        return Percept(frame, cloud, vertices), notes
+    fresh = not tracker.started  # no path, or the track lost on its last frames: a sequence of one already
+    try:
         try:
             tracked = tracker(cloud)
         except TrackLost:
-            missed += 1
+            if fresh:
+                raise  # starting over would repeat the same call
+            notes.append("goal: the track was lost on the goal's frame; its cloud is a sequence of one frame")
             tracked = tracker(cloud)
-        cloud = tracked
+    finally:
         tracker.start()  # the episode's first cloud is the next reference
-    return Percept(frame, cloud, vertices), missed
+    return Percept(frame, tracked, vertices), notes
 
 
 def perceive_teaching(perception: Perception, records: tuple[TeachRecord, ...]) -> list[TeachSample]:
@@ -696,10 +705,8 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         goal = task.goal
         goal_percept = None
         if goal.frame is not None:
-            goal_percept, missed = perceive_goal(perception, goal.frame, goal.vertices, ep.tracker, goal.path)
-            if missed:
-                ep.events.append((ep.clock(), f"goal: the tracker passed over {missed} of the goal's "
-                                              f"{len(goal.path) + 1} frames (bad, or the track lost)"))
+            goal_percept, notes = perceive_goal(perception, goal.frame, goal.vertices, ep.tracker, goal.path)
+            ep.events.extend((ep.clock(), note) for note in notes)
         teaching = getattr(task, "teaching", None)
         if teaching and hasattr(model, "teach"):
             phase = "teach"

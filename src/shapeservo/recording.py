@@ -56,7 +56,7 @@ STATE_TOPIC = "/shapeservo/state"
 COMMAND_TOPIC = "/shapeservo/command"
 GOAL_PREFIX = "/shapeservo/goal"
 SESSION = "session"  # the bag's folder in a --record folder
-FORMAT = 2  # the layout above; read_session refuses another but 1 (no goal path: the goal's stream one frame)
+FORMAT = 2  # the layout above; read_session also reads 1 (a goal path listed or not: _listed_path)
 READS = (1, FORMAT)
 ROLES = ("explore", "follow", "servo start", "servo")
 
@@ -197,6 +197,12 @@ def _entry(path: Path, item: dict[str, Any], n: int) -> FrameEntry:
     return entry
 
 
+def _listed_path(given: dict[str, Any], version: int) -> list[dict[str, Any]]:
+    """The goal's path as the run description lists it: required from format 2 on; in format 1
+    absent (none kept) or, in bags written while paths were new, present."""
+    return given["path"] if version > 1 else given.get("path", [])
+
+
 def _stamped(given: dict[str, Any]) -> dict[str, Any]:
     """A recorded frame's exact stamp (s) and pose (4, 4) from its JSON."""
     return {"stamp": float(given["stamp"]), "pose": np.asarray(given["pose"], dtype=float).reshape(4, 4)}
@@ -210,7 +216,7 @@ def read_session(path: str | Path) -> Session:
     if len(runs) != 1:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: expected one run description, got {len(runs)}")
     header = _json(path, RUN_TOPIC, runs[0])
-    if header.get("format") not in READS:
+    if type(header.get("format")) is not int or header["format"] not in READS:
         raise CorruptFile(f"{path}: recording format {header.get('format')!r}, this version reads {READS}")
     try:
         info = ObjectInfo(**header["object_info"])
@@ -218,7 +224,7 @@ def read_session(path: str | Path) -> Session:
         run = dict(header["run"])
         given = header["goal"]
         goal = ({"s": np.asarray(given["s"], dtype=float)} if "s" in given else
-                {**_stamped(given), "path": [_stamped(f) for f in given["path"]] if header["format"] > 1 else []})
+                {**_stamped(given), "path": [_stamped(f) for f in _listed_path(given, header["format"])]})
     except (KeyError, TypeError, ValueError, BadInput) as exc:
         raise CorruptFile(f"{path}: topic {RUN_TOPIC}: an incomplete run description ({exc})") from exc
     n = len(labels)

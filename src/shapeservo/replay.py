@@ -148,10 +148,8 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     goal = None
     if session.goal_camera is not None:
         path, frame = goal_frames(session, keep_path=stages.tracker is not None)
-        goal, missed = perceive_goal(stages.perception, frame, None, stages.tracker, path)
-        if missed:
-            events.append((session.goal["stamp"], f"goal: the tracker passed over {missed} of the goal's "
-                                                  f"{len(path) + 1} frames (bad, or the track lost)"))
+        goal, notes = perceive_goal(stages.perception, frame, None, stages.tracker, path)
+        events.extend((session.goal["stamp"], note) for note in notes)
     explore: list[tuple[Percept, np.ndarray]] = []
     s0: np.ndarray | None = None
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading
