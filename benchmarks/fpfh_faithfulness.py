@@ -240,7 +240,8 @@ def faithfulness(shapes: list[Shape], paths: list[list[Shape]], components: int)
     line_errors: dict[str, list[list[float]]] = {key: [] for key in along}
     for path in paths:
         for key, of in along.items():
-            errors = [float(np.linalg.norm(of(p) - of(path[-1]))) for p in path]
+            end = of(path[-1])
+            errors = [float(np.linalg.norm(of(p) - end)) for p in path]
             monotone[key] += int(all(later < earlier for earlier, later in zip(errors, errors[1:])))
             line_errors[key].append(errors)
     out: dict[str, Any] = {

@@ -269,8 +269,9 @@ def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | N
     own (the goal was recorded apart from the episode): from the first of the frames of its
     ``path`` (``Goal.path``) to the goal's; the tracker then starts over. A frame of the path that
     is bad or loses the track is passed over, as the loop passes over a bad frame; a track lost on
-    the goal's frame itself, after a path, starts over on it (a sequence of one, as a goal without
-    a path). Also returns what happened so (event texts; none without a tracker)."""
+    the goal's frame itself, in a sequence the path began, starts over on it (a sequence of one, as
+    a goal without a path), and one lost on a sequence the goal's frame began is raised (a retry
+    would repeat it). Also returns what happened so (event texts; none without a tracker)."""
     notes: list[str] = []
     if tracker is not None:
         missed = 0
