@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+import yaml
 from click.testing import CliRunner
 
 from shapeservo import builder
@@ -185,14 +186,13 @@ def test_ray_blames_the_crashed_and_the_raising_episode_alone():
 
 
 TIMING_KEYS = ("wall_time_s", "latency_ms")
+SHORT = (*SMALL_SIM, "loop.min_time_s=2.0", "loop.explore_samples=8", "success.max_time_s=4.0", "success.hold_s=1.0")
 
 
 @pytest.mark.sim
 def test_the_paper_method_gives_the_same_metrics_on_the_process_pool_and_on_ray(tmp_path):
     pytest.importorskip("ray")
-    short = (*SMALL_SIM, "loop.min_time_s=2.0", "loop.explore_samples=8", "success.max_time_s=4.0",
-             "success.hold_s=1.0")
-    sets = [a for s in short for a in ("--set", s)]
+    sets = [a for s in SHORT for a in ("--set", s)]
     for backend in ("process", "ray"):
         result = CliRunner().invoke(cli, ["bench", "--task", ROPE, "--seeds", "0", "--workers", "1", "--backend",
                                           backend, "--out", str(tmp_path / backend), *sets])
@@ -218,3 +218,63 @@ def test_workers_share_out_the_cores_to_their_thread_pools_and_the_environment_i
     assert "OPENBLAS_NUM_THREADS" not in sweep.os.environ and sweep.os.environ["OMP_NUM_THREADS"] == "3"
     with sweep.threads_per_worker(16):
         assert sweep.os.environ["OPENBLAS_NUM_THREADS"] == "1"
+
+
+@pytest.mark.sim
+def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the_rest(tmp_path, monkeypatch):
+    """Two seeds run; seed 1's folder then loses its metrics.json (a sweep stopped while writing it).
+    --resume runs seed 1 alone and reports what the whole sweep did; half a metrics.json, or another
+    configuration, runs that seed again."""
+    ran: list[int] = []
+
+    def in_process(jobs, workers, desc):
+        ran.extend(job[2] for job in jobs)
+        return [sweep.run_job(job) for job in jobs]
+
+    monkeypatch.setattr(sweep, "run_jobs", in_process)
+    plan = [(ROPE, PAPER)]
+    first = sweep.run_bench(plan, [0, 1], tmp_path, SHORT, workers=1)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    seed1 = tmp_path / ROPE / PAPER.name / "seed1" / "metrics.json"
+    seed1.unlink()
+    ran.clear()
+    again = sweep.run_bench(plan, [0, 1], tmp_path, SHORT, workers=1, resume=True)
+    assert ran == [1]
+    timing = ("pipeline_p95_ms", "wall_time_s")
+    assert again[0] == first[0]  # read back: the same row, timings included
+    assert [{k: v for k, v in r.items() if k not in timing} for r in again] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in first]
+    resumed = json.loads((tmp_path / "summary.json").read_text())
+    for s in (summary, resumed):
+        for key in timing:
+            s["tasks"][ROPE]["methods"][0].pop(key, None)
+    assert resumed == summary and seed1.exists()
+    ran.clear()
+    (tmp_path / ROPE / PAPER.name / "seed0" / "metrics.json").write_text('{"task": ')  # half a file from other code
+    sweep.run_bench(plan, [0, 1], tmp_path, SHORT, workers=1, resume=True)
+    assert ran == [0]
+    ran.clear()
+    sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
+    assert ran == [1]  # the folder holds another configuration: it runs again
+
+def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_path, monkeypatch):
+    """A write that fails midway (here the error figure) leaves no metrics.json, old or new, so
+    --resume never takes the folder for a whole episode."""
+    from shapeservo.bench import runner
+    from shapeservo.viz import figures
+
+    run = builder.resolve(ROPE, PAPER, 0)
+    folder = runner.run_dir(tmp_path, run)
+    folder.mkdir(parents=True)
+    (folder / "metrics.json").write_text("{}")  # an earlier episode's
+    (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
+    assert runner.finished(tmp_path, run) == {}
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(figures, "plot_errors", broken)
+    log = runner.Recorder(3, 0).log(np.zeros(3), [], "timeout", {"success_time_s": None, "wall_time_s": 0.0})
+    with pytest.raises(OSError, match="disk full"):
+        runner.write_results(folder, run, log, {"success": False}, None, None, False, [])
+    assert not (folder / "metrics.json").exists() and runner.finished(tmp_path, run) is None

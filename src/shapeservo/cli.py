@@ -144,10 +144,12 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
 @click.option("--address", default=None,
               help="the Ray cluster of --backend ray [default: a local instance of --workers CPUs]")
 @click.option("--out", default="bench", show_default=True, type=click.Path(path_type=Path))
+@click.option("--resume", is_flag=True,
+              help="read back the episodes OUT already holds whole with the same configuration; run the rest")
 @_preset
 @_set
 def bench(tasks: str, models: str | None, features: str | None, controllers: str | None, trackers: str | None,
-          seeds: str, workers: int, backend: str, address: str | None, out: Path, preset: str | None,
+          seeds: str, workers: int, backend: str, address: str | None, out: Path, resume: bool, preset: str | None,
           overrides: tuple[str, ...]) -> None:
     """Episodes over tasks x models x features x controllers x seeds; an unnamed stage is each task's
     paper method. OUT gets results.csv, summary.md, summary.json and a figure per task."""
@@ -159,7 +161,7 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
                         trackers=[_tracker_name(t) for t in parse_names(trackers)])
     for task in parse_names(tasks):
         _simulated_only(task, "bench")
-    run_bench(plan, seed_list, out, overrides, workers, backend, address)
+    run_bench(plan, seed_list, out, overrides, workers, backend, address, resume)
     click.echo((out / "summary.md").read_text())
 
 

@@ -6,7 +6,8 @@ config.yaml (the resolved configuration), events.json (every event of the episod
 safety, zero commands, injected faults, tracebacks), errors.png, shape.png (start, goal and reached
 ground-truth shapes, when the task has them), funnel.png and keypoints.png (a funnel controller on
 keypoints: each error inside its funnel, each keypoint's path), trajectory.npz, and episode.rrd
-when rerun is asked for and installed.
+when rerun is asked for and installed. metrics.json is written last, atomically: a folder that
+has it holds a whole episode, which ``finished`` reads back for ``shapeservo bench --resume``.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from shapeservo.errors import SimulationDiverged, StageFailed
 from shapeservo.faults import FaultyTask, with_faults
 from shapeservo.loop import Recorder, call_stage, run_episode
 from shapeservo.metrics import episode_metrics
+from shapeservo.offline.files import atomic_path
 from shapeservo.recording import SESSION, SessionRecorder
 from shapeservo.robots.audit import LimitAudit
 from shapeservo.types import EpisodeLog
@@ -33,6 +35,23 @@ from shapeservo.types import EpisodeLog
 
 def run_dir(out: Path, run: ResolvedRun) -> Path:
     return Path(out) / run.task / run.method.name / f"seed{run.seed}"
+
+
+def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
+    """The metrics of ``run``'s episode that ``out`` already holds: its metrics.json, when its
+    config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included). None
+    when either file is missing or does not parse, or the folder holds another configuration. The
+    code that ran it is not compared: an episode of the same configuration run by other code is
+    read back as it is."""
+    folder = run_dir(out, run)
+    try:
+        config = yaml.safe_load((folder / "config.yaml").read_text())
+        metrics = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError, yaml.YAMLError):  # missing, unreadable, or half a file from other code
+        return None
+    if config != yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False)) or not isinstance(metrics, dict):
+        return None
+    return metrics
 
 
 def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: bool = False,
@@ -130,7 +149,7 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
     from shapeservo.viz.figures import plot_errors, plot_shapes
 
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (folder / "metrics.json").unlink(missing_ok=True)  # an earlier episode's: it would mark this folder whole
     events = {"events": [{"t": _finite(t), "text": text} for t, text in log.events],
               "faults_injected": [{"t": _finite(t), "text": text} for t, text in injected]}
     (folder / "events.json").write_text(json.dumps(events, indent=1) + "\n")
@@ -156,6 +175,8 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
         from shapeservo.viz.rerun_log import log_episode
 
         log_episode(log, folder / "episode.rrd", name=f"{run.task}/{run.method.name}/seed{run.seed}")
+    with atomic_path(folder / "metrics.json") as tmp:  # last: the folder is whole once it is there
+        tmp.write_text(json.dumps(metrics, indent=2) + "\n")
 
 
 def _finite(x: float) -> float | None:

@@ -25,7 +25,7 @@ from typing import Any
 from tqdm import tqdm
 
 from shapeservo.bench.report import method_name, row_of, write_report
-from shapeservo.bench.runner import run_one
+from shapeservo.bench.runner import finished, run_one
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
 from shapeservo.offline.files import output_folder
@@ -178,9 +178,13 @@ def run_jobs(jobs: Sequence[Job], workers: int, episode: Callable[[Job], dict[st
 
 
 def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Path, overrides: Sequence[str] = (),
-              workers: int = 2, backend: str = "process", address: str | None = None) -> list[dict[str, Any]]:
+              workers: int = 2, backend: str = "process", address: str | None = None,
+              resume: bool = False) -> list[dict[str, Any]]:
     """Every (task, method, seed) episode of ``plan`` on ``backend`` ("process": a local pool of
     ``workers``; "ray": Ray tasks on ``address``, or on a local instance of ``workers`` CPUs).
+    ``resume``: an episode whose folder in ``out`` is whole and of the same resolved configuration
+    (``runner.finished``) is read back instead of run, so a sweep that was stopped goes on where it
+    was; episodes that raised outside the loop (no metrics.json) run again.
 
     Rows come in plan order, then seed order. ``out`` receives the episode folders
     (``runner.run_dir``), results.csv, summary.md, summary.json, a figure per task and
@@ -195,13 +199,21 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
         raise ConfigError(f"bench: --address {address!r} names a Ray cluster; it needs --backend ray")
     out = output_folder(Path(out).absolute(), "bench")  # before the sweep; Ray workers start elsewhere
     jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for task, m in plan for s in seeds]
+    done = {i: m for i, job in enumerate(jobs) if resume and (m := _finished(job)) is not None}
+    todo = [job for i, job in enumerate(jobs) if i not in done]
     desc = "bench " + ",".join(dict.fromkeys(task for task, _ in plan))
-    if backend == "ray":
+    if done:
+        tqdm.write(f"{desc}: {len(done)} of {len(jobs)} episodes read back from {out} (--resume)")
+    if not todo:
+        ran = []
+    elif backend == "ray":
         from shapeservo.bench.ray_backend import run_jobs_ray
 
-        results = run_jobs_ray(jobs, workers, address=address, desc=desc)
+        ran = run_jobs_ray(todo, workers, address=address, desc=desc)
     else:
-        results = run_jobs(jobs, workers, desc=desc)
+        ran = run_jobs(todo, workers, desc=desc)
+    fresh = iter(ran)
+    results = [done[i] if i in done else next(fresh) for i in range(len(jobs))]
     crashed = [m for m in results if "traceback" in m]
     failures = out / "failures.txt"
     if crashed:
@@ -213,6 +225,12 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     rows = [row_of(m) for m in results]
     write_report(rows, out, overrides)
     return rows
+
+
+def _finished(job: Job) -> dict[str, Any] | None:
+    """``runner.finished`` of the job's episode."""
+    task, method, seed, overrides, out = job
+    return finished(Path(out), resolve(task, method, seed, overrides))
 
 
 def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
