@@ -150,3 +150,41 @@ def test_the_rope_task_hands_its_radius_and_label_to_the_stages():
     feature = RopeCurveFeature()
     feature.reset(task.object_info)
     assert feature.surface_offset == pytest.approx(np.pi / 4 * 0.009)
+
+
+def test_depth_noise_follows_the_seed_and_the_goals_path_does_not_shift_it():
+    """camera.depth_noise: the goal's frame and every episode's frames draw the same noise whether
+    the goal's path was kept, an episode's draws restart with every reset, and another seed draws
+    other noise (the noise being the frame less a noise-free render of the same instant)."""
+    from dataclasses import replace
+
+    from shapeservo.builder import build
+
+    def noise_of(task, frame):
+        clean = SimCamera(task.world, replace(task.config.camera, depth_noise=0.0))
+        try:
+            depth = clean.capture().depth
+        finally:
+            clean.close()
+        return frame.depth - depth
+
+    noisy = (*SMALL_SIM, "camera.width=64", "camera.height=48", "camera.depth_noise=0.002")
+    frames = {}
+    for seed, keep in ((0, False), (0, True), (1, False)):
+        keep_path = f"goal.keep_path={str(keep).lower()}"
+        task = build(resolve("rope-reshape-v0", Method(), seed, (*noisy, keep_path)), "task")
+        try:
+            assert (len(task.goal.path) > 10) if keep else not task.goal.path
+            first = task.camera.capture()
+            task.reset()
+            again = task.camera.capture()
+            assert np.array_equal(first.depth, again.depth)  # the reset restarts the episode's draws
+            frames[seed, keep] = task.goal.frame.depth, first.depth, noise_of(task, first)
+        finally:
+            task.close()
+    for a, b in zip(frames[0, False], frames[0, True]):
+        assert np.array_equal(a, b)
+    noise0, noise1 = frames[0, False][2], frames[1, False][2]
+    returned = (noise0 != 0) & (noise1 != 0)
+    assert returned.sum() > 100 and 0.0015 < noise0[returned].std() < 0.0025
+    assert np.corrcoef(noise0[returned], noise1[returned])[0, 1] < 0.2

@@ -17,6 +17,13 @@ from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame, check_number
 BACKGROUND_LABEL, ROBOT_LABEL = 0, 2
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
+NOISE_STREAM = 3  # the simulated cameras' depth noise: SeedSequence(seed, spawn_key=(3, ...)), apart from the others
+
+
+def noise_seed(seed: int, *key: int) -> np.random.SeedSequence:
+    """The seed of a simulated camera's depth-noise stream: the run's ``seed``, then ``key`` (which
+    camera, which phase of a task), so two cameras or two phases never draw the same noise."""
+    return np.random.SeedSequence(seed, spawn_key=(NOISE_STREAM, *key))
 
 
 @dataclass(frozen=True)
@@ -73,7 +80,7 @@ class SimCamera:
     """
 
     def __init__(self, world: SimWorld, cfg: CameraConfig, name: str = "rgbd",
-                 robot_bodies: tuple[str, ...] = (), seed: int = 0) -> None:
+                 robot_bodies: tuple[str, ...] = (), seed: int | np.random.SeedSequence = 0) -> None:
         self.world = world
         self.cfg = cfg
         self._noise = np.random.default_rng(seed)
@@ -90,7 +97,7 @@ class SimCamera:
         robot_ids = {m.body(b).id for b in robot_bodies}
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
 
-    def reseed(self, seed: int | list[int]) -> None:
+    def reseed(self, seed: int | list[int] | np.random.SeedSequence) -> None:
         """Restart the depth noise's stream from ``seed`` (a recording that must not depend on
         what the camera rendered before)."""
         self._noise = np.random.default_rng(seed)

@@ -34,7 +34,7 @@ from shapeservo.offline.teach_library import default_library_path, library_key, 
 from shapeservo.robots.motion import hold
 from shapeservo.robots.press import PressConfig, PressExecutor
 from shapeservo.robots.safety import Safety
-from shapeservo.sim.camera import CameraConfig, MultiViewCamera, SimCamera, camera_xml
+from shapeservo.sim.camera import CameraConfig, MultiViewCamera, SimCamera, camera_xml, noise_seed
 from shapeservo.sim.dough import DoughConfig, disc_mesh, dough_xml, place
 from shapeservo.sim.hand import FINGERS, PALM, HandConfig, SimHand, hand_xml
 from shapeservo.sim.scene import OBJECT, WorldConfig, compile_world, world_xml
@@ -51,6 +51,7 @@ PRESS_TICK_S = 0.1  # the task's own presses (teaching, the goal) run at the loo
 PRESS_LIMIT_S = 120.0  # per press: a sequence that has not finished by then is a failed task build
 CRUSHED_FRACTION = 0.5  # a press moving a vertex farther than this fraction of the radius tore the dough
 CONTACT_N = 1.0  # finger 3 pushing with more than this is in a press (contact: 2 x 0.1 N asked, 0.65 N at impact)
+TASK_WORLD, TEACH_WORLD = 0, 1  # the two worlds' camera-noise streams (build_world's noise)
 MERGE_S = 1.0  # pushes closer than this are one press (finger 3's force, falling as it opens on a sprung plate,
 # crossed CONTACT_N four times in one press)
 
@@ -241,9 +242,11 @@ def surface_vertices(tets: np.ndarray) -> np.ndarray:
     return np.unique(unique[counts == 1])
 
 
-def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
+def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str,
+                noise: tuple[int, int] = (0, TASK_WORLD)) -> DoughWorld:
     """A world with the dough at ``pose`` (its bottom layer stuck to the table), the hand parked
-    over it out of the cameras' view, both cameras; settled, its start state kept."""
+    over it out of the cameras' view, both cameras; settled, its start state kept. ``noise``:
+    (seed, world) of the cameras' depth-noise streams (``noise_seed``), one per camera."""
     rest, tets = disc_mesh(cfg.dough)
     points = place(rest, (*pose.position, 0.0), np.deg2rad(pose.yaw_deg), pose.scale)
     top = pose.scale * cfg.dough.height
@@ -252,9 +255,9 @@ def build_world(cfg: DoughTaskConfig, pose: DoughPose, name: str) -> DoughWorld:
                     (bodies, "", actuators), props=camera_xml(cfg.camera2, name="rgbd2") + cfg.fixtures_xml(pose))
     world = compile_world(xml, OBJECT, drag=0.0)
     robot_bodies = (PALM, *FINGERS)
-    cameras = [SimCamera(world, cfg.camera, "rgbd", robot_bodies)]
+    cameras = [SimCamera(world, cfg.camera, "rgbd", robot_bodies, seed=noise_seed(*noise, 0))]
     try:
-        cameras.append(SimCamera(world, cfg.camera2, "rgbd2", robot_bodies))
+        cameras.append(SimCamera(world, cfg.camera2, "rgbd2", robot_bodies, seed=noise_seed(*noise, 1)))
         hand = SimHand(world, cfg.hand)
         hold(Safety(hand), cfg.start_settle_s, PRESS_TICK_S)
     except BaseException:
@@ -306,7 +309,7 @@ class DoughTask:
         self.success = self.config.success
         self.object_info = ObjectInfo(kind="dough", label=OBJECT_LABEL)
         self.surface = surface_vertices(disc_mesh(self.config.dough)[1])
-        built = build_world(self.config, self.config.pose, self.name)
+        built = build_world(self.config, self.config.pose, self.name, (seed, TASK_WORLD))
         self.world, self.camera, self._start = built.world, built.camera, built.start
         self.robot = self.hand = built.hand  # a runner may wrap self.robot
         try:
@@ -349,7 +352,7 @@ class DoughTask:
     def teach(self) -> list[TeachRecord]:
         """002 III's teach scenario: every taught press sequence on a fresh dough at the teach pose."""
         cfg = self.config
-        built = build_world(cfg, cfg.teach.pose, self.name)
+        built = build_world(cfg, cfg.teach.pose, self.name, (0, TEACH_WORLD))  # the library serves every seed
         try:
             records = []
             for forces in self.taught_sequences():

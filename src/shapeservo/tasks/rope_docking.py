@@ -122,7 +122,7 @@ class RopeDockingTask(ArmTask):
         """ArmTask's seeded goal; the green rope is placed at its free end before the frame is taken."""
         goal = super().record_goal(robot, rng)
         self.place_dock()
-        return replace(goal, frame=self.camera.capture())
+        return replace(goal, frame=self.goal_frame())
 
     def feasible(self, target: np.ndarray) -> bool:
         """Held at one end, the rope cannot be stretched; the goal only keeps its free end off the

@@ -18,13 +18,17 @@ import numpy as np
 from shapeservo.errors import BadInput
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
-from shapeservo.sim.camera import SimCamera
+from shapeservo.sim.camera import SimCamera, noise_seed
 from shapeservo.sim.grippers import pad_equalities
 from shapeservo.sim.occluder import OccludedCamera, Occluder
 from shapeservo.sim.scene import kick
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal
 from shapeservo.types import Frame, ObjectInfo
+
+# the phases of a task's depth noise (camera.depth_noise), each its own stream of the task's seed, so
+# that what one renders (a goal's path kept or not) leaves the others' draws alone
+SETUP_NOISE, GOAL_NOISE, EPISODE_NOISE = 0, 1, 2
 
 
 @dataclass
@@ -44,9 +48,10 @@ class GoalPath:
         hold(robot, goal.settle_s, each=watch)
 
     def goal(self) -> Goal:
-        """The Goal here: this instant's frame, the vertices and q, and the frames on the way."""
+        """The Goal here: this instant's frame, the vertices and q, and the frames on the way.
+        The frame's depth noise comes from a stream of its own, the same whether the path was kept."""
         task = self.task
-        return Goal(frame=task.camera.capture(), vertices=task.ground_truth(), q=task.robot.state().q,
+        return Goal(frame=task.goal_frame(), vertices=task.ground_truth(), q=task.robot.state().q,
                     path=tuple(self.frames or ()))
 
 
@@ -75,7 +80,8 @@ class SimTask:
         self.robot = self.sim_robot = self.make_robot(self.world)  # a runner may wrap self.robot
         self._grasp_model = (self.world.model.eq_obj2id.copy(), self.world.model.eq_data.copy())
         self._space = self.robot.command_space
-        self.camera = SimCamera(self.world, self.config.camera, robot_bodies=self.robot_bodies)
+        self.camera = self._noisy = SimCamera(self.world, self.config.camera, robot_bodies=self.robot_bodies,
+                                              seed=noise_seed(seed, SETUP_NOISE))
         try:
             self._setup(np.random.default_rng(seed))
         except BaseException:  # a task that cannot be built leaves no GL context behind
@@ -145,8 +151,19 @@ class SimTask:
         """(V, 3) the object's vertices, world frame."""
         return self.world.flex_vertices(0)
 
+    def restart_noise(self, phase: int) -> None:
+        """Restart the camera's depth noise on the stream of ``phase`` (SETUP_NOISE, ...)."""
+        self._noisy.reseed(noise_seed(self.seed, phase))
+
+    def goal_frame(self) -> Frame:
+        """The goal's frame, now, its depth noise the goal's own stream."""
+        self.restart_noise(GOAL_NOISE)
+        return self.camera.capture()
+
     def reset(self) -> None:
-        """The start state: the robot at the start, every grasp on its vertices."""
+        """The start state: the robot at the start, every grasp on its vertices; the depth noise
+        restarts on the episode's stream, so every episode from here draws the same."""
+        self.restart_noise(EPISODE_NOISE)
         m = self.world.model
         m.eq_obj2id[:], m.eq_data[:] = self._grasp_model  # a slip fault retargets the grasps
         self.sim_robot.command_space = self._space
