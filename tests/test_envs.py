@@ -47,3 +47,50 @@ def test_rope_env_passes_the_checker_and_steps():
     assert info["bad_frame"] and r_bad == pytest.approx(r_good) and r_bad < -0.01
     base._task.camera.capture = capture
     env.close()
+
+
+
+OCCLUDED = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1",
+            "goal.settle_s=0.5")
+
+
+def test_the_occluded_cloth_env_passes_the_checker_with_a_tracker():
+    """The same seed gives the same observations with graph-tsdf between perception and feature,
+    and the cloud is the tracker's answer resampled to N points (the goal's path is not kept here,
+    for time: the next test tracks it); close() ends the tracker's worker."""
+    env = gym.make("shapeservo/ClothOccluded-v0", feature="oracle-vertices", tracker="graph-tsdf",
+                   overrides=(*OCCLUDED, "goal.keep_path=false"))
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=3)
+    assert obs["cloud"].shape == (512, 3) and info["events"] == []
+    tracker = env.unwrapped._tracker.tracker
+    env.close()
+    assert tracker._fusion is None and env.unwrapped._tracker is None
+
+
+def test_the_occluded_cloth_env_fits_its_feature_on_the_tracked_exploration_and_restarts_the_track_on_reset():
+    """fpfh-pca (10 components on this task) is fitted on the exploration the tracker followed; the
+    servo's first frames continue that sequence, and a reset without a seed starts a new one."""
+    env = gym.make("shapeservo/ClothOccluded-v0", tracker="graph-tsdf",
+                   overrides=(*OCCLUDED, "loop.explore_samples=11", "loop.explore_settle_s=0.2"))
+    base = env.unwrapped
+    obs, info = env.reset(seed=3)
+    assert obs["feature"].shape == (10 + 9,) and base._tracker.started and len(base._task.goal.path) > 10
+    tracker, calls = base._tracker.tracker, []
+
+    class Spy:
+        def reset(self, cloud):
+            calls.append("reset")
+            tracker.reset(cloud)
+
+        def __call__(self, cloud):
+            calls.append(len(cloud.points))
+            return tracker(cloud)
+
+    base._tracker.tracker = Spy()
+    obs, reward, *_ = env.step(np.zeros(6, np.float32))
+    assert calls == [512] and np.isfinite(reward)  # the perception's cloud, tracked: no new sequence
+    calls.clear()
+    env.reset()
+    assert calls == ["reset", 512]  # started over on the reset's first frame
+    env.close()

@@ -13,6 +13,7 @@ ENV_TASKS = {
     "shapeservo/SpongeShape-v0": "sponge-shape-v0",
     "shapeservo/RopeDocking-v0": "rope-docking-v0",
     "shapeservo/ScarfDressing-v0": "scarf-dressing-v0",
+    "shapeservo/ClothOccluded-v0": "cloth-occluded-v0",
 }
 
 

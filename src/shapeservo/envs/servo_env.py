@@ -1,13 +1,22 @@
 """Every simulated task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
 shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's),
-SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0 (paper 001's, the UR10e-like arm).
+SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0 (paper 001's, the UR10e-like arm), and
+ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between the camera and the cloth).
+
+## Tracker
+``tracker=`` ("cpd", "graph-tsdf"; default none) puts that Tracker between the perception and
+the feature, as ``shapeservo run --tracker`` does: the goal is tracked along its path (a sequence
+of its own), the exploration's every tick is followed, and each reset begins a new sequence at its
+first frame (so that the same seed gives the same observations). The observed
+``cloud`` is the tracker's answer, resampled to the perception's N points (seeded by the reset's
+seed): a completed cloud holds any number of points. A lost track is a bad frame.
 
 ## Observation
-Dict: ``cloud`` (N, 3) world points of the object from rendered depth, ``feature`` (m,) and
+Dict: ``cloud`` (N, 3) world points of the object from rendered depth (or the tracker's), ``feature`` (m,) and
 ``goal_feature`` (m,) (the task's paper feature by default, or ``feature=``), ``robot_state`` (6,)
 gripper positions or joint angles. float32. A learned feature (fpfh-pca) is fitted once per task seed, on the
 loop's exploration (``loop.explore_*``) run when that seed is first reset, before the goal
-feature is read.
+feature is read; a reset with the same seed, or none, keeps the task, its goal and the fit.
 
 ## Action
 (6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
@@ -33,25 +42,25 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shapeservo.builder import Method, resolve
+from shapeservo.builder import Method, build, resolve
 from shapeservo.errors import BadInput
-from shapeservo.loop import SuccessTracker, fit_on_exploration, observe, point_rms
+from shapeservo.loop import SuccessTracker, TrackerStage, fit_on_exploration, observe, perceive_goal, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import mean_vertex_error
-from shapeservo.types import Percept
 
 
 class ShapeServoEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, task: str = "rope-reshape-v0", feature: str | None = None, overrides: tuple[str, ...] = (),
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, tracker: str | None = None) -> None:
         self.render_mode = render_mode
         self._task_name = task
         self._overrides = tuple(overrides)
-        run = resolve(task, Method(feature=feature), 0, self._overrides)
+        run = resolve(task, Method(feature=feature, tracker=tracker), 0, self._overrides)
+        self._method = Method(feature=str(run.method.feature), tracker=tracker)
         self._feature_name = feature = str(run.method.feature)
         loop, task = run.configs["loop"], run.configs["task"]
         self._dt = 1.0 / loop.rate_hz
@@ -69,42 +78,49 @@ class ShapeServoEnv(gym.Env):
         self.action_space = gym.spaces.Box(-max_speed, max_speed, (6,), np.float32)
         self._task: Any = None
         self._task_seed: int | None = None
+        self._tracker: TrackerStage | None = None
 
     def _build(self, seed: int) -> None:
-        """A task (world and goal) for ``seed``, rebuilt only when the seed changes."""
-        run = resolve(self._task_name, Method(feature=self._feature_name), seed, self._overrides)
-        if self._task is None or seed != self._task_seed:
-            if self._task is not None:
-                self._task.close()
-            self._task = TASKS.factory(self._task_name)(run.configs["task"], seed=seed)
-            self._task_seed = seed
-        else:
-            self._task.reset()
+        """A task (world and goal) for ``seed`` and its stages: the goal's feature read (tracked
+        along its path, with a tracker) and a learned feature fitted on the exploration."""
+        run = resolve(self._task_name, self._method, seed, self._overrides)
+        self.close()
+        self._task = TASKS.factory(self._task_name)(run.configs["task"], seed=seed)
+        self._task_seed = seed
         self._perception = DepthPerception(run.configs["perception"])
         self._feature = FEATURES.factory(self._feature_name)(run.configs["feature"])
         self._point_dim = self._feature.point_dim
+        tracker = build(run, "tracker")
+        self._tracker = None if tracker is None else TrackerStage(tracker)
         self._perception.reset(self._task.object_info)
         self._feature.reset(self._task.object_info)
+        goal = self._task.goal
+        goal_percept, self._goal_events = perceive_goal(self._perception, goal.frame, goal.vertices, self._tracker,
+                                                        goal.path)  # before the exploration, as in an episode
         if self._feature.learned:
             self._fit_feature(run.configs["loop"], seed)
-        goal = self._task.goal
-        self._goal_s = self._feature(Percept(goal.frame, self._perception(goal.frame), goal.vertices))
+        self._goal_s = self._feature(goal_percept)
 
     def _fit_feature(self, loop: Any, seed: int) -> None:
         """The loop's exploration (settled random offsets around the start; it needs no model or
-        controller) and the feature's fit on its percepts; the task is reset after it."""
+        controller, a tracker follows it) and the feature's fit on its percepts; the task is reset
+        after it."""
         robot = Safety(self._task.robot)
-        fit_on_exploration(self._task, self._perception, self._feature, loop, robot, seed)
+        fit_on_exploration(self._task, self._perception, self._feature, loop, robot, seed, self._tracker)
         robot.close()
         self._task.reset()
 
     def _capture(self) -> bool:
         """Read a frame into the current feature and cloud; False (and both kept) on a bad frame."""
         try:
-            self._s, percept = observe(self._task, self._perception, self._feature, {})
+            self._s, percept = observe(self._task, self._perception, self._feature, {}, tracker=self._tracker)
         except BadInput:
             return False
-        self._cloud = np.asarray(percept.cloud.points)
+        points = np.asarray(percept.cloud.points)
+        n = self.observation_space["cloud"].shape[0]
+        if self._tracker is not None and len(points) != n:  # a tracker's answer: any number of points
+            points = points[self._resample.choice(len(points), n, replace=len(points) < n)]
+        self._cloud = points
         return True
 
     def _obs(self) -> dict[str, np.ndarray]:
@@ -117,10 +133,17 @@ class ShapeServoEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        if self._task is None or seed is not None:
-            self._build(seed if seed is not None else (self._task_seed or 0))
-        else:
+        events: list[str] = []
+        rebuild = self._task is None or (seed is not None and seed != self._task_seed)
+        if rebuild:
+            self._build(seed if seed is not None else 0)
+            events = list(self._goal_events)  # what the tracker met on the goal's path
+        else:  # the same task: its goal's feature and the feature's fit stay
             self._task.reset()
+        if rebuild or seed is not None:  # the resampling of a tracker's answer restarts with the seed
+            self._resample = np.random.default_rng(self._task_seed)
+        if self._tracker is not None:
+            self._tracker.start()  # a new sequence from the reset's first frame
         self._perception.reset(self._task.object_info)
         self._feature.reset(self._task.object_info)
         self._robot = Safety(self._task.robot)
@@ -134,7 +157,7 @@ class ShapeServoEnv(gym.Env):
             raise BadInput(f"{self._task_name} env reset: {self._max_bad_frames} bad frames in a row, no observation")
         self._bad_frame = False
         self._reward = self._reward_now()
-        return self._obs(), self._info()
+        return self._obs(), {**self._info(), "events": events}
 
     def _reward_now(self) -> float:
         return -point_rms(self._s - self._goal_s, self._point_dim)
@@ -162,6 +185,10 @@ class ShapeServoEnv(gym.Env):
         return self._task.camera.render_rgb()
 
     def close(self) -> None:
+        """The task's world and renderer, and the tracker's worker (graph-tsdf's fusion process)."""
         if self._task is not None:
             self._task.close()
             self._task = None
+        if self._tracker is not None and hasattr(self._tracker.tracker, "close"):
+            self._tracker.tracker.close()
+        self._tracker = None
