@@ -256,6 +256,13 @@ def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the
     ran.clear()
     sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
     assert ran == [1]  # the folder holds another configuration: it runs again
+    whole = json.loads(seed1.read_text())
+    for broken in ({}, {**whole, "latency_ms": []}, {**whole, "gt_shape_error_m": "abc"}, {**whole, "seed": 0},
+                   {**whole, "latency_ms": {"pipeline": 3}}):
+        seed1.write_text(json.dumps(broken))  # metrics no report could read, or another episode's
+        ran.clear()
+        sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
+        assert ran == [1] and json.loads(seed1.read_text())["seed"] == 1
 
 def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_path, monkeypatch):
     """A write that fails midway (here the error figure) leaves no metrics.json, old or new, so
@@ -266,9 +273,11 @@ def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_
     run = builder.resolve(ROPE, PAPER, 0)
     folder = runner.run_dir(tmp_path, run)
     folder.mkdir(parents=True)
-    (folder / "metrics.json").write_text("{}")  # an earlier episode's
+    earlier = {"task": ROPE, "model": "broyden", "feature": "rope-curve", "controller": "gain-servo",
+               "tracker": None, "seed": 0}
+    (folder / "metrics.json").write_text(json.dumps(earlier))  # an earlier episode's
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
-    assert runner.finished(tmp_path, run) == {}
+    assert runner.finished(tmp_path, run) == earlier
 
     def broken(*args, **kwargs):
         raise OSError("disk full")

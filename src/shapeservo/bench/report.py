@@ -54,6 +54,24 @@ def row_of(metrics: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+TEXT_COLUMNS = ("task", "model", "feature", "controller", "tracker", "failure_reason")
+
+
+def readable(metrics: Any) -> bool:
+    """Whether ``metrics`` (an episode's metrics.json, read back) gives a report row: a dict whose
+    latency is a dict of dicts, whose text columns are text (or None) and every other column a
+    number, a bool or None, as ``runner`` writes them."""
+    try:
+        row = row_of(metrics)
+        latency = metrics["latency_ms"]
+    except (KeyError, TypeError, AttributeError):
+        return False
+    if not (isinstance(latency, dict) and all(isinstance(v, dict) for v in latency.values())):
+        return False
+    text, number = (str, type(None)), (int, float, type(None))  # a bool is an int
+    return all(isinstance(v, text if k in TEXT_COLUMNS else number) for k, v in row.items())
+
+
 def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
     extra = sorted({k for r in rows for k in r} - set(COLUMNS))
     with open(path, "w", newline="") as fh:

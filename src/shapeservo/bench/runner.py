@@ -40,7 +40,8 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
 def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     """The metrics of ``run``'s episode that ``out`` already holds: its metrics.json, when its
     config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included). None
-    when either file is missing or does not parse, or the folder holds another configuration. The
+    when either file is missing or does not parse, or the folder holds another configuration or
+    another episode's metrics. The
     code that ran it is not compared: an episode of the same configuration run by other code is
     read back as it is."""
     folder = run_dir(out, run)
@@ -51,6 +52,10 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
         return None
     if config != yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False)) or not isinstance(metrics, dict):
         return None
+    method = run.method
+    named = (run.task, method.model, method.feature, method.controller, method.tracker, run.seed)
+    if tuple(metrics.get(k) for k in ("task", "model", "feature", "controller", "tracker", "seed")) != named:
+        return None  # another episode's metrics (a folder copied or edited by hand)
     return metrics
 
 

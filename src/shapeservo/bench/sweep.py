@@ -24,7 +24,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from shapeservo.bench.report import method_name, row_of, write_report
+from shapeservo.bench.report import method_name, readable, row_of, write_report
 from shapeservo.bench.runner import finished, run_one
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
@@ -228,9 +228,10 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
 
 
 def _finished(job: Job) -> dict[str, Any] | None:
-    """``runner.finished`` of the job's episode."""
+    """``runner.finished`` of the job's episode, when its metrics give a report row (``readable``)."""
     task, method, seed, overrides, out = job
-    return finished(Path(out), resolve(task, method, seed, overrides))
+    metrics = finished(Path(out), resolve(task, method, seed, overrides))
+    return metrics if metrics is not None and readable(metrics) else None
 
 
 def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
