@@ -58,7 +58,11 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
                  ["run", "rope-reshape-v0", "--set", "perception.outlier_neighbours=0"],
                  ["run", "rope-reshape-v0", "--set", "perception.outlier_std=0"],
                  ["run", "rope-reshape-v0", "--set", "camera.position=[0,1]"],
-                 ["run", "rope-reshape-v0", "--set", "loop.rate_hz=0"]):
+                 ["run", "rope-reshape-v0", "--set", "loop.rate_hz=0"],
+                 ["run", "rope-reshape-v0", "--set", "loop.seed=-5"],
+                 ["run", "rope-reshape-v0", "--set", "faults.seed=-5", "--set", "faults.drop_prob=0.1"],
+                 ["run", "rope-reshape-v0", "--set", "timestep=0"],
+                 ["run", "rope-reshape-v0", "--out", __file__]):  # before the episode, not after it
         proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", *args], capture_output=True, text=True)
         assert proc.returncode == 2 and proc.stderr.startswith("error:"), (args, proc.stderr[-500:])
         assert "Traceback" not in proc.stderr

@@ -77,11 +77,15 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     ``task:`` (a lab file: the loop on real devices, docs/hardware.md)."""
     from shapeservo.bench.runner import run_dir, run_one
     from shapeservo.builder import Method, resolve
+    from shapeservo.offline.files import output_folder
     from shapeservo.recording import SESSION
 
     task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed, overrides)
+    output_folder(run_dir(out, resolved), "run --out")  # before the episode, whose results it would lose
+    if record is not None:
+        output_folder(record, "run --record")
     real = _real(task)
     if real and not yes:
         robot = resolved.configs["task"].robot

@@ -19,7 +19,7 @@ import numpy as np
 from shapeservo.errors import BadInput, ConfigError, FrameDropped
 from shapeservo.robots import Camera, Robot
 from shapeservo.tasks import Task
-from shapeservo.types import CommandSpace, Frame, RobotState
+from shapeservo.types import CommandSpace, Frame, RobotState, check_number
 
 FAULT_STREAM = 2  # the faults' random stream: SeedSequence(seed, spawn_key=(2,)), apart from the others
 MAX_DELAY_FRAMES = 1000
@@ -67,6 +67,7 @@ class FaultConfig:
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value >= 0):
                 raise BadInput(f"faults.{name} must be a time >= 0 s or null, got {value}")
+        check_number("faults.seed", self.seed, integer=True, at_least=0)
 
     @property
     def any(self) -> bool:

@@ -56,6 +56,7 @@ from shapeservo.types import (
     TeachRecord,
     TeachSample,
     as_array,
+    check_number,
 )
 
 STAGES = ("render", "perception", "feature", "model", "control", "physics")  # timed on every tick
@@ -123,6 +124,7 @@ class LoopConfig:
             raise BadInput(f"loop.explore_samples must be 0 (no exploration) or at least 2, got {self.explore_samples}")
         if self.max_bad_frames < 1:
             raise BadInput(f"loop.max_bad_frames must be at least 1, got {self.max_bad_frames}")
+        check_number("loop.seed", self.seed, integer=True, at_least=0)
 
 
 class Observer(Protocol):

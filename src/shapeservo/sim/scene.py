@@ -17,6 +17,7 @@ from shapeservo.sim.camera import CameraConfig, camera_xml
 from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, grasp_names, gripper_xml
 from shapeservo.sim.occluder import OccluderConfig, occluder_xml
 from shapeservo.sim.world import SimWorld
+from shapeservo.types import check_number
 
 OBJECT = "object"  # the flex name of every non-rope task's object: vertex bodies object_<i>
 
@@ -35,6 +36,7 @@ class WorldConfig:
     def __post_init__(self) -> None:
         if self.solver not in ("Newton", "CG"):
             raise BadInput(f"solver must be 'Newton' or 'CG', got {self.solver!r}")
+        check_number("timestep", self.timestep, above=0)
 
 
 @dataclass(frozen=True)
