@@ -11,7 +11,7 @@ from shapeservo.bench.sweep import plan_methods
 from shapeservo.builder import Method, build, resolve
 from shapeservo.control.gain_servo import GainServo
 from shapeservo.errors import BadInput, ConfigError, TrackLost
-from shapeservo.loop import LoopConfig, run_episode
+from shapeservo.loop import LoopConfig, TrackerStage, perceive_goal, run_episode
 from shapeservo.metrics import latency_table
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
@@ -104,6 +104,29 @@ def test_a_goal_with_a_path_is_tracked_from_the_paths_first_frame_then_the_episo
     assert tracker.resets[:2] == [(0, -0.3), (3, tracker.calls[3])] and len(tracker.resets) == 2
     untracked, _ = run_on(task, None)
     assert untracked.failure_reason is None  # the bad frame on the way, perceived, would have failed the goal
+
+
+def test_the_goals_path_leaves_the_perceptions_random_draws_as_they_are_without_a_tracker():
+    """With random resampling, a tracker that answers every cloud unchanged and a goal with a path
+    see the goal's cloud and the first cloud after it drawn as they are without a tracker: the path
+    is perceived by a copy of the perception."""
+    class Unchanged:
+        def reset(self, cloud):
+            pass
+
+        def __call__(self, cloud):
+            return cloud
+
+    def clouds(tracker, path):
+        perception = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01, sampling="random"))
+        goal, _ = perceive_goal(perception, plane_frame(stamp=0.0), None, tracker, path)
+        return goal.cloud.points, perception(plane_frame(1.05, stamp=0.1)).points
+
+    path = (plane_frame(1.02, stamp=-0.2), plane_frame(1.01, stamp=-0.1))
+    alone, tracked = clouds(None, ()), clouds(TrackerStage(Unchanged()), path)
+    assert all(np.array_equal(a, b) for a, b in zip(alone, tracked))
+    again = DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01, sampling="random"))
+    assert not np.array_equal(again(plane_frame(1.05, stamp=0.1)).points, alone[1])  # the draws move on
 
 
 def goal_run(**tracker):

@@ -14,6 +14,7 @@ the stage and the message, with the traceback kept in the events.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections import defaultdict
@@ -273,13 +274,16 @@ def perceive_goal(perception: Perception, frame: Frame, vertices: np.ndarray | N
     is bad or loses the track is passed over, as the loop passes over a bad frame; a track lost on
     the goal's frame itself, in a sequence the path began, starts over on it (a sequence of one, as
     a goal without a path), and one lost on a sequence the goal's frame began is raised (a retry
-    would repeat it). Also returns what happened so (event texts; none without a tracker)."""
+    would repeat it). The path is perceived by a copy of ``perception``, so its random draws (a
+    random resampling) are the same with a tracker as without. Also returns what happened so
+    (event texts; none without a tracker)."""
     notes: list[str] = []
     if tracker is not None:
         missed = 0
+        on_path = copy.deepcopy(perception)  # the path's draws leave the goal's and the episode's alone
         for seen in path:
             try:
-                tracker(call_stage("perception", perception, seen, tolerate=(BadInput,)))
+                tracker(call_stage("perception", on_path, seen, tolerate=(BadInput,)))
             except BadInput:
                 missed += 1
         if missed:
