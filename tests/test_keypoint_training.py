@@ -11,12 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
 from shapeservo.builder import Method, resolve
 from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNetConfig
 from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
 from shapeservo.offline import keypoint_dataset as kd
+from shapeservo.offline.commands import train as train_command
 from shapeservo.offline.geodesic import anchor_geodesics
 from shapeservo.offline.keypoint_eval import collapsed, evaluate
 from shapeservo.offline.keypoint_training import (
@@ -124,6 +126,14 @@ def test_same_seed_same_weights_and_another_seed_others(dataset: kd.KeypointData
     assert runs[0]["loss"] == runs[1]["loss"] != runs[2]["loss"]
 
 
+def test_training_leaves_the_callers_torch_generator_as_it_was(dataset: kd.KeypointDataset,
+                                                               tmp_path: Path) -> None:
+    torch.manual_seed(1234)
+    before = torch.get_rng_state()
+    train(dataset, tmp_path, small(epochs=1, seed=3), progress=False)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
 def test_a_corrupt_or_foreign_checkpoint_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
     train(dataset, tmp_path, small(epochs=1), progress=False)
     good = tmp_path / DETECTOR
@@ -192,6 +202,27 @@ def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_pat
         kd.load(copy)
     with pytest.raises(CorruptFile):
         kd.load(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("edit, named", [
+    (lambda m: m["config"].update(sequences=0), "sequences must be an integer >= 1, got 0"),
+    (lambda m: m.pop("task"), "no task name"),
+    (lambda m: m.update(task=7), "no task name"),
+    (lambda m: m["config"].update(colour="red"), "colour"),
+], ids=["no-sequences", "no-task", "task-not-text", "unknown-setting"])
+def test_a_manifest_without_a_task_or_sequences_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path,
+                                                                 edit, named: str) -> None:
+    """A manifest of the right format and version whose task or recording settings are missing or
+    wrong is a CorruptFile naming them, also for ``shapeservo train keypoints``."""
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset.path, copy)
+    manifest = json.loads((copy / kd.MANIFEST).read_text())
+    edit(manifest)
+    (copy / kd.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(CorruptFile, match=named):
+        kd.load(copy)
+    result = CliRunner().invoke(train_command, ["keypoints", "--data", str(copy), "--out", str(tmp_path / "out")])
+    assert isinstance(result.exception, CorruptFile) and named in str(result.exception)
 
 
 def test_the_recorder_resamples_as_001_whatever_the_loop_uses() -> None:

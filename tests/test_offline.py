@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.loop import LoopConfig
+from shapeservo.offline import evaluate
 from shapeservo.offline.commands import dataset as dataset_command
 from shapeservo.offline.commands import eval_models
 from shapeservo.offline.dataset import FORMAT_VERSION, OfflineDataset, collect, load, record, save
@@ -338,6 +339,27 @@ def test_eval_models_command(tmp_path):
     assert isinstance(twice.exception, BadInput) and "more than once" in str(twice.exception)
     blocked = CliRunner().invoke(eval_models, [files[0], "--out", str(tmp_path / "towel-bend-v0.h5" / "eval")])
     assert isinstance(blocked.exception, BadInput) and "cannot write into" in str(blocked.exception)
+
+
+def test_eval_models_checks_every_file_before_any_training(tmp_path, monkeypatch):
+    """A second file too short to split, or without commands along x and z, is refused, naming it,
+    before the first one trains and before --out is made."""
+    def trained(*args, **kwargs):
+        raise AssertionError("a model was trained before every file was checked")
+
+    monkeypatch.setattr(evaluate, "evaluate_models", trained)
+    good = save(linear_plant(np.random.default_rng(0), pairs=80), tmp_path / "good.h5")
+    short = save(linear_plant(np.random.default_rng(1), pairs=1), tmp_path / "short.h5")
+    data = linear_plant(np.random.default_rng(2), pairs=8)
+    joints = save(OfflineDataset(task="t", feature="f", seed=0, rate_hz=RATE, s=data.s, q=data.q, t=data.t,
+                                 ds=data.ds, du=data.du, command_labels=tuple(f"joint{i}" for i in range(6))),
+                  tmp_path / "joints.h5")
+    out = tmp_path / "eval"
+    for bad, why in ((short, "0.75 of 1 pairs leaves 0 to train and 1 to test"), (joints, "along ('x', 'z')")):
+        result = CliRunner().invoke(eval_models, [str(good), str(bad), "--out", str(out)])
+        assert isinstance(result.exception, BadInput), result.output
+        assert str(result.exception).startswith(f"evaluate: {bad}: ") and why in str(result.exception)
+    assert not out.exists()
 
 
 def test_result_names_are_unique():

@@ -16,6 +16,8 @@ from click.testing import CliRunner
 
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features.ply_cnn import load_ensemble
+from shapeservo.offline import ply_training
+from shapeservo.offline.commands import train as train_command
 from shapeservo.offline.ply_data import PlySamples
 from shapeservo.offline.ply_training import (
     ENSEMBLE,
@@ -66,6 +68,17 @@ def synthetic_samples(seed: int = 0) -> PlySamples:
 @pytest.fixture(scope="module")
 def samples() -> PlySamples:
     return synthetic_samples()
+
+
+@pytest.fixture
+def data_folder(samples: PlySamples, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A folder ``train ply --data`` reads ``samples`` from (its loader replaced)."""
+    loader = types.ModuleType("shapeservo.offline.ply_dataset")
+    loader.load = lambda folder: samples  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "shapeservo.offline.ply_dataset", loader)
+    data = tmp_path / "data"
+    data.mkdir()
+    return data
 
 
 def quick(epochs: int = 3, **kw: object) -> PlyTrainConfig:
@@ -198,15 +211,33 @@ def test_a_killed_study_resumes_without_rerunning_its_trials(samples: PlySamples
     assert [t["params"] for t in whole] == [t["params"] for t in record["trials"]]  # as if never killed
 
 
-def test_the_cli_trains_tunes_and_writes_its_files(samples: PlySamples, tmp_path: Path,
-                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_training_and_tuning_leave_the_callers_torch_generator_as_it_was(samples: PlySamples,
+                                                                         tmp_path: Path) -> None:
+    torch.manual_seed(1234)
+    before = torch.get_rng_state()
+    train_ensemble(samples, tmp_path, quick(epochs=1), progress=False, members=("c",))
+    assert torch.equal(torch.get_rng_state(), before)
+    tune(samples, tmp_path, "c", trials=1, folds=2, epochs=1, subsample=80, cfg=quick(), progress=False)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_the_cli_refuses_an_unknown_member_before_tuning_any(data_folder: Path, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    def tuned(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a member was tuned before the members were checked")
+
+    monkeypatch.setattr(ply_training, "tune", tuned)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(train_command, ["ply", "--data", str(data_folder), "--out", str(out),
+                                                "--members", "a,zz"])
+    assert isinstance(result.exception, BadInput) and "['a', 'zz']" in str(result.exception)
+    assert not out.exists()
+
+
+def test_the_cli_trains_tunes_and_writes_its_files(samples: PlySamples, data_folder: Path, tmp_path: Path) -> None:
     from shapeservo.cli import cli
 
-    loader = types.ModuleType("shapeservo.offline.ply_dataset")
-    loader.load = lambda folder: samples  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "shapeservo.offline.ply_dataset", loader)
-    data, out = tmp_path / "data", tmp_path / "out"
-    data.mkdir()
+    data, out = data_folder, tmp_path / "out"
     result = CliRunner().invoke(cli, ["train", "ply", "--data", str(data), "--out", str(out), "--epochs", "2",
                                       "--trials", "1", "--set", "shift_px=1", "--set", "batch=32"])
     assert result.exit_code == 0, result.output

@@ -12,9 +12,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.errors import BadInput, ConfigError, CorruptFile
 from shapeservo.offline import ply_dataset
+from shapeservo.offline.commands import dataset as dataset_command
 from shapeservo.offline.ply_dataset import PlyDatasetConfig, PlyGrid, load, record, slice_path, slices
 from shapeservo.perception.masks import rgb_to_hsv
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, ply_mask
@@ -176,6 +178,20 @@ def test_dataset_cut_short_resumes_and_damage_is_a_clear_error(tmp_path: Path, m
     (out / "manifest.json").write_text("{")
     with pytest.raises(CorruptFile, match="manifest"):
         load(out)
+
+
+def test_a_bad_override_or_seed_is_refused_before_the_manifest_is_written(tmp_path: Path):
+    """A typo in --set or a negative --seed leaves nothing behind: the rerun with it fixed is not
+    told the folder holds another dataset."""
+    out = tmp_path / "ply"
+    with pytest.raises(ConfigError, match="bogus"):
+        record(out, overrides=("bogus=1",), progress=False)
+    with pytest.raises(BadInput, match="seed must be an integer >= 0, got -1"):
+        record(out, seed=-1, progress=False)
+    for args, error in ((["--set", "bogus=1"], ConfigError), (["--seed", "-1"], BadInput)):
+        result = CliRunner().invoke(dataset_command, ["ply", "--out", str(out), *args])
+        assert isinstance(result.exception, error), result.output
+    assert not out.exists()
 
 
 def test_a_fraction_keeps_every_tool_target_inside_the_workspace():

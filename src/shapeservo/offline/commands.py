@@ -60,10 +60,17 @@ def ply(out: Path, fraction: float, workers: int, seed: int, overrides: tuple[st
 def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed: int) -> None:
     """Train the DNN and the linear model on each dataset FILE and score them (000 Table I, Fig. 9)."""
     from shapeservo.offline.dataset import load
-    from shapeservo.offline.evaluate import evaluate_models, plot_activation_mae, result_names, table_markdown
+    from shapeservo.offline.evaluate import (
+        check_files,
+        evaluate_models,
+        plot_activation_mae,
+        result_names,
+        table_markdown,
+    )
     from shapeservo.offline.files import output_folder
 
-    datasets = [(path, load(path)) for path in files]  # every file is checked before any training
+    datasets = [(path, load(path)) for path in files]
+    check_files(datasets, train_fraction, seed)  # every file is checked before any training
     names = result_names([path for path, _ in datasets], [d.task for _, d in datasets])
     output_folder(out, "eval-models")
     results = {name: {"file": str(path), **evaluate_models(data, train_fraction, seed)}
@@ -155,13 +162,14 @@ def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets
     score it on held-out grid positions."""
     from shapeservo.config import from_dict, parse_overrides
     from shapeservo.offline.ply_dataset import load
-    from shapeservo.offline.ply_training import PAPER_BUDGET, PlyTrainConfig, train_ensemble, tune
+    from shapeservo.offline.ply_training import PAPER_BUDGET, PlyTrainConfig, check_members, train_ensemble, tune
 
     fields = parse_overrides(overrides) | {"seed": seed} | ({"epochs": epochs} if epochs else {})
     cfg = from_dict(PlyTrainConfig, fields, path="train")
+    names = tuple(m.strip() for m in members.split(",") if m.strip())
+    check_members(names)  # before any net is tuned
     samples = load(data)
     budget = (dict(PAPER_BUDGET) if paper_budget else {}) | ({"trials": trials} if trials else {})
-    names = tuple(m.strip() for m in members.split(",") if m.strip())
     params = {m: tune(samples, out, m, seed=seed, cfg=cfg, **budget) for m in names} if tune_nets else {}
     metrics = train_ensemble(samples, out, cfg, resume=resume, members=names, reference=reference, params=params)
     test = metrics["test"]

@@ -49,11 +49,11 @@ def result_names(paths: list[Path], tasks: list[str]) -> list[str]:
     return [name if names.count(name) == 1 else f"{task} ({p})" for name, p, task in zip(names, resolved, tasks)]
 
 
-def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed: int = 0) -> dict[str, Any]:
-    """Train DNN (linear activations, 000's choice), LM and a ReLU DNN on the first
-    ``train_fraction`` of the pairs, score them on the rest; ``seed``: the networks' weights and
-    minibatches. Returns a JSON-ready dict: task, feature, seed, train_fraction, split, n_train,
-    n_test, components, unit, models {"DNN", "LM"} -> {"mae", "std"}, activation_mae {"linear", "relu"}."""
+def check_split(dataset: OfflineDataset, train_fraction: float, seed: int) -> tuple[int, np.ndarray]:
+    """(n_train, columns): how many of ``dataset``'s first pairs train, and the command components
+    along x and z that are scored. BadInput when ``dataset`` is no OfflineDataset, ``train_fraction``
+    or ``seed`` is out of range, the split leaves no pair to train or to test, or no component is
+    along x or z."""
     if not isinstance(dataset, OfflineDataset):
         raise BadInput(f"evaluate: needs an OfflineDataset, got {type(dataset).__name__}")
     check_number("train_fraction", train_fraction, above=0, at_most=1)
@@ -63,7 +63,26 @@ def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed:
     if not 1 <= n_train < pairs:
         raise BadInput(f"evaluate: train_fraction {train_fraction} of {pairs} pairs leaves {n_train} to train and "
                        f"{pairs - n_train} to test; each needs at least one")
-    columns = velocity_columns(dataset.command_labels)
+    return n_train, velocity_columns(dataset.command_labels)
+
+
+def check_files(datasets: list[tuple[Path, OfflineDataset]], train_fraction: float, seed: int) -> None:
+    """``check_split`` of every (file, dataset) before any is trained on; BadInput naming the file."""
+    for path, dataset in datasets:
+        try:
+            check_split(dataset, train_fraction, seed)
+        except BadInput as exc:
+            raise BadInput(f"evaluate: {path}: {str(exc).removeprefix('evaluate: ')}") from exc
+
+
+def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed: int = 0) -> dict[str, Any]:
+    """Train DNN (linear activations, 000's choice), LM and a ReLU DNN on the first
+    ``train_fraction`` of the pairs, score them on the rest; ``seed``: the networks' weights and
+    minibatches. Returns a JSON-ready dict: task, feature, seed, train_fraction, split, n_train,
+    n_test, components, unit, models {"DNN", "LM"} -> {"mae", "std"}, activation_mae {"linear", "relu"}.
+    BadInput as ``check_split``."""
+    n_train, columns = check_split(dataset, train_fraction, seed)
+    pairs = len(dataset.du)
     train = ExplorationBatch.from_differences(dataset.ds[:n_train], dataset.du[:n_train])
     models: dict[str, DeformationModel] = {
         "DNN": DnnInverseModel(DnnConfig(activation="linear", seed=seed)),

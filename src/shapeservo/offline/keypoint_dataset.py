@@ -262,9 +262,21 @@ def load(out: str | Path) -> KeypointDataset:
     is missing, truncated, foreign or of another version."""
     out = Path(out)
     manifest = read_manifest(out, FORMAT, FORMAT_VERSION, WHAT)
-    try:
-        count = int(manifest["config"]["sequences"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CorruptFile(f"{out / MANIFEST}: no sequence count ({exc})") from exc
-    sequences = tuple(_read_sequence(sequence_path(out, j)) for j in range(count))
+    cfg = _manifest_config(out, manifest)
+    sequences = tuple(_read_sequence(sequence_path(out, j)) for j in range(cfg.sequences))
     return KeypointDataset(path=out, manifest=manifest, sequences=sequences)
+
+
+def _manifest_config(out: Path, manifest: dict[str, Any]) -> KeypointDatasetConfig:
+    """The recording settings of ``out``'s manifest; CorruptFile naming what is missing or wrong
+    when it has no task name or its ``config`` is no valid KeypointDatasetConfig."""
+    path = out / MANIFEST
+    task = manifest.get("task")
+    if not isinstance(task, str) or not task:
+        raise CorruptFile(f"{path}: no task name (\"task\": {task!r}); record the dataset again with "
+                          "`shapeservo dataset keypoints`")
+    try:
+        return KeypointDatasetConfig(**manifest["config"])
+    except (KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
+        raise CorruptFile(f"{path}: no valid recording settings (\"config\": {manifest.get('config')!r}: {exc}); "
+                          "record the dataset again with `shapeservo dataset keypoints`") from exc

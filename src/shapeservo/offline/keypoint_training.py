@@ -48,6 +48,7 @@ from shapeservo.features.keypoint_weights import (
 from shapeservo.features.point_hierarchy import Level, farthest_point_sample, hierarchy
 from shapeservo.offline.files import atomic_path, write_torch_file
 from shapeservo.offline.keypoint_dataset import KeypointDataset
+from shapeservo.offline.reproducible import reproducible
 from shapeservo.types import check_number
 
 CHECKPOINT = "checkpoint.pt"
@@ -164,13 +165,10 @@ def train(data: KeypointDataset, out: str | Path, cfg: KeypointTrainConfig | Non
 
     torch's deterministic algorithms are on meanwhile: the heatmap's gather of edge weights
     accumulates its gradient by an indexed sum whose order, on several threads, changes the last
-    bits from run to run otherwise (and the same seed must give the same weights)."""
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
-    try:
+    bits from run to run otherwise (and the same seed must give the same weights). The caller's
+    global torch generator is left as it was."""
+    with reproducible():
         return _train(data, Path(out), cfg or KeypointTrainConfig(), resume, progress, stop_after)
-    finally:
-        torch.use_deterministic_algorithms(previous)
 
 
 def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: bool, progress: bool,

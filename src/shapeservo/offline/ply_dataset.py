@@ -34,7 +34,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -49,6 +49,9 @@ from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreproc
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.types import check_number, check_numbers
+
+if TYPE_CHECKING:
+    from shapeservo.tasks.ply_comanip import PlyComanipConfig
 
 FORMAT = "shapeservo-ply-dataset"
 FORMAT_VERSION = 1
@@ -150,11 +153,14 @@ def record(out: str | Path, cfg: PlyDatasetConfig | None = None, seed: int = 0, 
            workers: int = 1, progress: bool = True) -> PlySamples:
     """Record the dataset into folder ``out`` (the module's docstring); slices already there are
     kept. ``overrides``: ``key=value`` settings of ply-comanip-v0's config. BadInput when ``out``
-    holds another dataset; CorruptFile when a slice file there is damaged or foreign."""
+    holds another dataset or ``seed`` is negative, ConfigError when an override does not fit (both
+    before anything is written); CorruptFile when a slice file there is damaged or foreign."""
     from shapeservo.tasks.ply_comanip import PLACEMENTS
 
     cfg = cfg or PlyDatasetConfig()
     check_number("workers", workers, integer=True, at_least=1)
+    check_number("seed", seed, integer=True, at_least=0)
+    task_config(cfg, overrides)
     out = Path(out)
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "seed": seed, "config": to_dict(cfg),
                 "overrides": list(overrides), "placements": [list(p) for p in PLACEMENTS],
@@ -212,15 +218,23 @@ def _record_in_worker(s: Slice, out: Path) -> None:
     _WORKER.record(s, out)
 
 
+def task_config(cfg: PlyDatasetConfig, overrides: tuple[str, ...]) -> PlyComanipConfig:
+    """ply-comanip-v0's config the dataset is recorded with: ``overrides`` applied, the tool
+    starting at the grid's first displacement; ConfigError when an override does not fit."""
+    from shapeservo.tasks.ply_comanip import PlyComanipConfig
+
+    task_cfg = apply_overrides(PlyComanipConfig(), list(overrides))
+    return replace(task_cfg, start=tuple(cfg.grid.displacements()[0]))
+
+
 class SliceRecorder:
     """One ply-comanip-v0 world that records slices into their files."""
 
     def __init__(self, cfg: PlyDatasetConfig, seed: int, overrides: tuple[str, ...]) -> None:
-        from shapeservo.tasks.ply_comanip import PlyComanipConfig, PlyComanipTask
+        from shapeservo.tasks.ply_comanip import PlyComanipTask
 
         self.cfg, self.seed = cfg, seed
-        task_cfg = apply_overrides(PlyComanipConfig(), list(overrides))
-        self.task = PlyComanipTask(replace(task_cfg, start=tuple(cfg.grid.displacements()[0])), seed=seed)
+        self.task = PlyComanipTask(task_config(cfg, overrides), seed=seed)
         self.preprocess = PlyPreprocessor(cfg.preprocess)
         self.grid = cfg.grid.displacements()
 

@@ -54,6 +54,7 @@ from shapeservo.features.ply_cnn import (
 )
 from shapeservo.offline.files import atomic_path, read_torch_file, write_torch_file
 from shapeservo.offline.ply_data import PlySamples
+from shapeservo.offline.reproducible import reproducible
 from shapeservo.types import check_number
 
 CHECKPOINT_FORMAT = "shapeservo-ply-checkpoint"
@@ -329,12 +330,20 @@ class _Run:
         return self.net.eval()
 
 
-def _members(cfg: PlyTrainConfig, names: Sequence[str], reference: bool,
-             params: Mapping[str, Mapping[str, Any]]) -> list[_Member]:
+def check_members(names: Sequence[str], params: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """BadInput unless ``names`` are one or more distinct names of ``VARIANTS`` and ``params`` (per
+    member, tuned values) names none other."""
+    params = params or {}
     unknown = [n for n in names if n not in VARIANTS] + [n for n in params if n not in VARIANTS]
     if unknown or not names or len(set(names)) != len(names):
-        raise BadInput(f"ply ensemble members must be distinct names among {sorted(VARIANTS)}, got {list(names)} "
-                       f"(params for {sorted(params)})")
+        tuned = f" (params for {sorted(params)})" if params else ""
+        raise BadInput(f"ply ensemble members must be distinct names among {sorted(VARIANTS)}, got {list(names)}"
+                       + tuned)
+
+
+def _members(cfg: PlyTrainConfig, names: Sequence[str], reference: bool,
+             params: Mapping[str, Mapping[str, Any]]) -> list[_Member]:
+    check_members(names, params)
     out = []
     for name in names:
         p = dict(params.get(name, {}))
@@ -380,14 +389,11 @@ def train_ensemble(samples: PlySamples, out: str | Path, cfg: PlyTrainConfig | N
     resume: go on from each net's checkpoint (a net without one starts afresh); a damaged or foreign
     checkpoint is a CorruptFile, one of other data or settings a BadInput. ``cfg.epochs`` and
     ``cfg.reference_epochs`` may grow between calls: the run goes on as an uninterrupted one would.
-    torch's deterministic algorithms are on meanwhile (same seed, same weights)."""
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
-    try:
+    torch's deterministic algorithms are on meanwhile (same seed, same weights); the caller's global
+    torch generator is left as it was."""
+    with reproducible():
         return _train_ensemble(samples, Path(out), cfg or PlyTrainConfig(), resume, progress,
                                _members(cfg or PlyTrainConfig(), members, reference, params or {}))
-    finally:
-        torch.use_deterministic_algorithms(previous)
 
 
 def _train_ensemble(samples: PlySamples, out: Path, cfg: PlyTrainConfig, resume: bool, progress: bool,
@@ -497,7 +503,8 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
     marked failed and run again). The k-th completed trial samples with TPESampler(seed=seed + k), so
     a resumed study draws what an uninterrupted one would (one sampler for all would redraw the first
     trials' values). A study of other data, another test split or another budget is a BadInput.
-    Every trial is written to ``<out>/optuna_<variant>.json``."""
+    Every trial is written to ``<out>/optuna_<variant>.json``. The caller's global torch generator
+    is left as it was."""
     import optuna
     from sklearn.model_selection import GroupKFold
 
@@ -539,19 +546,13 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
     study.set_user_attr("setup", setup)
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
-    try:
-        with tqdm(total=trials, desc=f"tune ply {variant}", unit="trial", disable=not progress) as bar:
-            while (done := len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))) \
-                    < trials:
-                bar.n = done
-                study.sampler = optuna.samplers.TPESampler(seed=seed + done)  # the k-th completed trial's
-                study.optimize(objective, n_trials=1)
+    with reproducible(), tqdm(total=trials, desc=f"tune ply {variant}", unit="trial", disable=not progress) as bar:
+        while (done := len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))) < trials:
             bar.n = done
-            bar.refresh()
-    finally:
-        torch.use_deterministic_algorithms(previous)
+            study.sampler = optuna.samplers.TPESampler(seed=seed + done)  # the k-th completed trial's
+            study.optimize(objective, n_trials=1)
+        bar.n = done
+        bar.refresh()
     best = study.best_trial
     record = {"study": study_name, "variant": variant, "seed": seed, "samples": len(rest),
               "budget": {"trials": trials, "folds": folds, "epochs": epochs, "subsample": subsample},
