@@ -256,6 +256,12 @@ def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the
     ran.clear()
     sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
     assert ran == [1]  # the folder holds another configuration: it runs again
+    trajectory = seed1.parent / "trajectory.npz"
+    saved = trajectory.read_bytes()
+    trajectory.write_bytes(saved[:1000])  # older code wrote metrics.json first: a sweep killed after it
+    ran.clear()
+    sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
+    assert ran == [1] and len(trajectory.read_bytes()) > 1000
     whole = json.loads(seed1.read_text())
     for broken in ({}, {**whole, "latency_ms": []}, {**whole, "gt_shape_error_m": "abc"}, {**whole, "seed": 0},
                    {**whole, "latency_ms": {"pipeline": 3}}):
@@ -277,6 +283,8 @@ def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_
                "tracker": None, "seed": 0}
     (folder / "metrics.json").write_text(json.dumps(earlier))  # an earlier episode's
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
+    (folder / "events.json").write_text('{"events": []}')
+    np.savez(folder / "trajectory.npz", t=np.zeros(2), gt_error=np.zeros(2))
     assert runner.finished(tmp_path, run) == earlier
 
     def broken(*args, **kwargs):

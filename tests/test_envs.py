@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import shapeservo.envs  # noqa: F401  (registers the ids)
+from shapeservo.errors import BadInput
 from tests.conftest import SMALL_SIM
 
 pytestmark = pytest.mark.sim
@@ -49,7 +50,6 @@ def test_rope_env_passes_the_checker_and_steps():
     env.close()
 
 
-
 OCCLUDED = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1",
             "goal.settle_s=0.5")
 
@@ -69,8 +69,8 @@ def test_the_occluded_cloth_env_passes_the_checker_with_a_tracker():
 
 
 def test_the_occluded_cloth_env_fits_its_feature_on_the_tracked_exploration_and_restarts_the_track_on_reset():
-    """fpfh-pca (10 components on this task) is fitted on the exploration the tracker followed; the
-    servo's first frames continue that sequence, and a reset without a seed starts a new one."""
+    """fpfh-pca (10 components on this task) is fitted on the exploration the tracker followed, and
+    every reset starts the tracker's sequence over on its first frame."""
     env = gym.make("shapeservo/ClothOccluded-v0", tracker="graph-tsdf",
                    overrides=(*OCCLUDED, "loop.explore_samples=11", "loop.explore_settle_s=0.2"))
     base = env.unwrapped
@@ -87,10 +87,44 @@ def test_the_occluded_cloth_env_fits_its_feature_on_the_tracked_exploration_and_
             calls.append(len(cloud.points))
             return tracker(cloud)
 
+        def close(self):
+            tracker.close()
+
     base._tracker.tracker = Spy()
     obs, reward, *_ = env.step(np.zeros(6, np.float32))
     assert calls == [512] and np.isfinite(reward)  # the perception's cloud, tracked: no new sequence
     calls.clear()
     env.reset()
     assert calls == ["reset", 512]  # started over on the reset's first frame
+    env.close()
+    assert tracker._fusion is None  # the worker ended with the env
+
+
+def test_a_seeded_reset_restarts_the_random_streams_keeps_the_task_and_a_failed_build_is_built_again(monkeypatch):
+    """With depth noise and random resampling: reset(seed=1) twice observes the same cloud on the
+    same task (no rebuild), reset() without a seed goes on with the streams (another cloud), and a
+    reset whose build failed half way builds that seed again instead of keeping the last goal."""
+    from shapeservo.envs import servo_env
+
+    overrides = (*SMALL_SIM, "perception.num_points=256", "camera.depth_noise=0.002")
+    env = gym.make("shapeservo/RopeReshape-v0", tracker="none", overrides=overrides)
+    base = env.unwrapped
+    first, _ = env.reset(seed=1)
+    task = base._task
+    second, _ = env.reset()
+    third, _ = env.reset(seed=1)
+    assert base._task is task and base._tracker is None
+    assert not np.array_equal(first["cloud"], second["cloud"])
+    assert np.array_equal(first["cloud"], third["cloud"]) and np.array_equal(first["feature"], third["feature"])
+
+    def unreadable(*args, **kwargs):
+        raise BadInput("a goal frame the perception refuses")
+
+    real = servo_env.perceive_goal
+    monkeypatch.setattr(servo_env, "perceive_goal", unreadable)
+    with pytest.raises(BadInput, match="refuses"):
+        env.reset(seed=2)
+    monkeypatch.setattr(servo_env, "perceive_goal", real)
+    again, _ = env.reset(seed=2)
+    assert base._task_seed == 2 and not np.array_equal(again["goal_feature"], first["goal_feature"])
     env.close()

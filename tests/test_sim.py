@@ -153,12 +153,14 @@ def test_the_rope_task_hands_its_radius_and_label_to_the_stages():
 
 
 def test_depth_noise_follows_the_seed_and_the_goals_path_does_not_shift_it():
-    """camera.depth_noise: the goal's frame and every episode's frames draw the same noise whether
-    the goal's path was kept, an episode's draws restart with every reset, and another seed draws
-    other noise (the noise being the frame less a noise-free render of the same instant)."""
+    """camera.depth_noise: the goal's frame and the first episode's frames draw the same noise
+    whether the goal's path was kept; the episodes' stream goes on through a reset and
+    restart_noise(EPISODE_NOISE) draws the first episode's again; another seed draws other noise
+    (the noise being the frame less a noise-free render of the same instant)."""
     from dataclasses import replace
 
     from shapeservo.builder import build
+    from shapeservo.tasks.sim_task import EPISODE_NOISE
 
     def noise_of(task, frame):
         clean = SimCamera(task.world, replace(task.config.camera, depth_noise=0.0))
@@ -177,8 +179,9 @@ def test_depth_noise_follows_the_seed_and_the_goals_path_does_not_shift_it():
             assert (len(task.goal.path) > 10) if keep else not task.goal.path
             first = task.camera.capture()
             task.reset()
-            again = task.camera.capture()
-            assert np.array_equal(first.depth, again.depth)  # the reset restarts the episode's draws
+            assert not np.array_equal(first.depth, task.camera.capture().depth)  # the stream goes on
+            task.restart_noise(EPISODE_NOISE)
+            assert np.array_equal(first.depth, task.camera.capture().depth)
             frames[seed, keep] = task.goal.frame.depth, first.depth, noise_of(task, first)
         finally:
             task.close()

@@ -22,6 +22,12 @@ from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TASK
 
 # --set keys starting with one of these go to that stage's config; every other key to the task's
 SECTIONS = ("perception", "tracker", "feature", "model", "controller", "loop", "metrics", "faults")
+NO_TRACKER = "none"  # the tracker name that asks for none (--tracker none; in a bench list: the methods without one)
+
+
+def tracker_name(name: str | None) -> str | None:
+    """A tracker's name as given (None or NO_TRACKER: no tracker) -> the Method's (None for none)."""
+    return None if name in (None, NO_TRACKER) else name
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from shapeservo.builder import NO_TRACKER, tracker_name
 from shapeservo.errors import ShapeServoError
 from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, train
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
@@ -21,11 +22,6 @@ _feature = click.option("--feature", default=None, help=f"feature name [default:
 _controller = click.option("--controller", default=None, help=f"controller name [default: {_DEFAULT}]")
 _tracker = click.option("--tracker", default=None,
                         help="tracker between perception and feature, e.g. cpd or graph-tsdf [default: none]")
-NO_TRACKER = "none"  # --tracker none (in a bench list: the same methods without a tracker)
-
-
-def _tracker_name(name: str | None) -> str | None:
-    return None if name in (None, NO_TRACKER) else name
 
 
 @click.group()
@@ -82,7 +78,7 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
 
     task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
-    resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed, overrides)
+    resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed, overrides)
     output_folder(run_dir(out, resolved), "run --out")  # before the episode, whose results it would lose
     if record is not None:
         output_folder(record, "run --record")
@@ -162,7 +158,7 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
     overrides = _with_preset(preset, overrides)
     seed_list = parse_seeds(seeds)
     plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides,  # fails fast
-                        trackers=[_tracker_name(t) for t in parse_names(trackers)])
+                        trackers=[tracker_name(t) for t in parse_names(trackers)])
     for task in parse_names(tasks):
         _simulated_only(task, "bench")
     run_bench(plan, seed_list, out, overrides, workers, backend, address, resume)
@@ -184,7 +180,7 @@ def perf(task: str, model: str, feature: str, controller: str, tracker: str | No
     from shapeservo.builder import Method, resolve
 
     _simulated_only(task, "perf")
-    resolved = resolve(task, Method(model, feature, controller, tracker=_tracker_name(tracker)), seed,
+    resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed,
                        ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],

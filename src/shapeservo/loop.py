@@ -556,11 +556,14 @@ class Episode:
         instead of meeting it an offset (up to two amplitudes per axis) away. A tick at the robot
         clock of the last capture (a reading just taken) and a frame the gate finds stale are
         skipped; frames that are bad or lose track are counted in the list's one entry. (None,
-        [0]) without a tracker. On a real robot each exploration tick then carries a capture and
-        the tracker, as a servo tick does."""
+        [0]) without a tracker. They are perceived by a copy of the perception, so a random
+        resampling draws for the readings what it draws without a tracker (a camera's own depth
+        noise, drawn at each capture, does go on through them). On a real robot each exploration
+        tick then carries a capture and the tracker, as a servo tick does."""
         missed = [0]
         if self.tracker is None:
             return None, missed
+        between = copy.deepcopy(self.perception)  # its draws leave the readings' alone, as without a tracker
 
         def follow() -> None:
             state = self.state()
@@ -568,7 +571,7 @@ class Episode:
                 return
             self.captured_at = state.stamp
             try:
-                perceive(self.task, self.perception, {}, self.gate, state.stamp, self.tracker,
+                perceive(self.task, between, {}, self.gate, state.stamp, self.tracker,
                          self.seen(FOLLOW, state.q, state.stamp))
             except StaleFrame:
                 return

@@ -16,6 +16,7 @@ import dataclasses
 import json
 import shutil
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +41,20 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
 def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     """The metrics of ``run``'s episode that ``out`` already holds: its metrics.json, when its
     config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included). None
-    when either file is missing or does not parse, or the folder holds another configuration or
-    another episode's metrics. The
+    when either file, events.json or trajectory.npz is missing or does not read, or the folder
+    holds another configuration or another episode's metrics. The
     code that ran it is not compared: an episode of the same configuration run by other code is
     read back as it is."""
     folder = run_dir(out, run)
     try:
         config = yaml.safe_load((folder / "config.yaml").read_text())
         metrics = json.loads((folder / "metrics.json").read_text())
-    except (OSError, ValueError, yaml.YAMLError):  # missing, unreadable, or half a file from other code
+        json.loads((folder / "events.json").read_text())
+        with np.load(folder / "trajectory.npz") as trajectory:  # older code wrote metrics.json first
+            curves = {"t", "gt_error"} <= set(trajectory.files) and len(trajectory["t"]) == len(trajectory["gt_error"])
+    except (OSError, ValueError, yaml.YAMLError, zipfile.BadZipFile):  # missing, or half a file
+        return None
+    if not curves:
         return None
     if config != yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False)) or not isinstance(metrics, dict):
         return None
@@ -106,13 +112,15 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
         if recorder is not None:
             recorder.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
-    metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
     transfer = getattr(model, "last", None)  # a teach-and-transfer plan: 002's figures of it
-    if out is not None and transfer is not None and len(log.t):
+    if out is not None and transfer is not None and len(log.t):  # before metrics.json marks the folder whole
         from shapeservo.viz.transfer_figures import plot_transfer
 
-        plot_transfer(transfer, model.entries, log.s[-1].reshape(-1, 3), run_dir(out, run) / "transfer.png",
+        folder = run_dir(out, run)
+        folder.mkdir(parents=True, exist_ok=True)
+        plot_transfer(transfer, model.entries, log.s[-1].reshape(-1, 3), folder / "transfer.png",
                       f"{run.task} {run.method.name} seed {run.seed}")
+    metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
     if record is not None:
         (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         if out is not None:  # the live features, which shapeservo replay compares its own with

@@ -4,7 +4,7 @@ SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0 (paper 001's, the UR10e-like
 ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between the camera and the cloth).
 
 ## Tracker
-``tracker=`` ("cpd", "graph-tsdf"; default none) puts that Tracker between the perception and
+``tracker=`` ("cpd", "graph-tsdf"; default None or "none": none) puts that Tracker between the perception and
 the feature, as ``shapeservo run --tracker`` does: the goal is tracked along its path (a sequence
 of its own), the exploration's every tick is followed, and each reset begins a new sequence at its
 first frame (so that the same seed gives the same observations). The observed
@@ -14,9 +14,13 @@ seed): a completed cloud holds any number of points. A lost track is a bad frame
 ## Observation
 Dict: ``cloud`` (N, 3) world points of the object from rendered depth (or the tracker's), ``feature`` (m,) and
 ``goal_feature`` (m,) (the task's paper feature by default, or ``feature=``), ``robot_state`` (6,)
-gripper positions or joint angles. float32. A learned feature (fpfh-pca) is fitted once per task seed, on the
-loop's exploration (``loop.explore_*``) run when that seed is first reset, before the goal
-feature is read; a reset with the same seed, or none, keeps the task, its goal and the fit.
+gripper positions or joint angles. float32. A learned feature (fpfh-pca) is fitted when the task is built (the
+first reset, and a reset with another seed than the task's), on the loop's exploration
+(``loop.explore_*``), before the goal feature is read; a reset with the task's seed, or none,
+keeps the task, its goal and the fit. A reset with a seed restarts the random streams (the
+perception's resampling, the camera's depth noise) and one without goes on with them.
+``reset``'s info also holds ``events``: what the tracker met on the goal's path when the task was
+built (empty otherwise).
 
 ## Action
 (6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
@@ -42,13 +46,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shapeservo.builder import Method, build, resolve
+from shapeservo.builder import Method, build, resolve, tracker_name
 from shapeservo.errors import BadInput
 from shapeservo.loop import SuccessTracker, TrackerStage, fit_on_exploration, observe, perceive_goal, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import mean_vertex_error
+from shapeservo.tasks.sim_task import EPISODE_NOISE
 
 
 class ShapeServoEnv(gym.Env):
@@ -59,6 +64,7 @@ class ShapeServoEnv(gym.Env):
         self.render_mode = render_mode
         self._task_name = task
         self._overrides = tuple(overrides)
+        tracker = tracker_name(tracker)
         run = resolve(task, Method(feature=feature, tracker=tracker), 0, self._overrides)
         self._method = Method(feature=str(run.method.feature), tracker=tracker)
         self._feature_name = feature = str(run.method.feature)
@@ -85,8 +91,16 @@ class ShapeServoEnv(gym.Env):
         along its path, with a tracker) and a learned feature fitted on the exploration."""
         run = resolve(self._task_name, self._method, seed, self._overrides)
         self.close()
-        self._task = TASKS.factory(self._task_name)(run.configs["task"], seed=seed)
+        self._task_seed = None  # set once the whole build has succeeded: a failed one is built again
+        try:
+            self._build_stages(run, seed)
+        except BaseException:
+            self.close()
+            raise
         self._task_seed = seed
+
+    def _build_stages(self, run: Any, seed: int) -> None:
+        self._task = TASKS.factory(self._task_name)(run.configs["task"], seed=seed)
         self._perception = DepthPerception(run.configs["perception"])
         self._feature = FEATURES.factory(self._feature_name)(run.configs["feature"])
         self._point_dim = self._feature.point_dim
@@ -136,15 +150,17 @@ class ShapeServoEnv(gym.Env):
         events: list[str] = []
         rebuild = self._task is None or (seed is not None and seed != self._task_seed)
         if rebuild:
-            self._build(seed if seed is not None else 0)
+            self._build(seed if seed is not None else (self._task_seed or 0))
             events = list(self._goal_events)  # what the tracker met on the goal's path
         else:  # the same task: its goal's feature and the feature's fit stay
             self._task.reset()
-        if rebuild or seed is not None:  # the resampling of a tracker's answer restarts with the seed
+        if rebuild or seed is not None:  # the random streams restart with a seed, and go on without one
+            self._perception.reset(self._task.object_info)
             self._resample = np.random.default_rng(self._task_seed)
+            if hasattr(self._task, "restart_noise"):
+                self._task.restart_noise(EPISODE_NOISE)
         if self._tracker is not None:
             self._tracker.start()  # a new sequence from the reset's first frame
-        self._perception.reset(self._task.object_info)
         self._feature.reset(self._task.object_info)
         self._robot = Safety(self._task.robot)
         self._t, self._steps = 0.0, 0

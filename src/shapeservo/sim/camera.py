@@ -98,8 +98,8 @@ class SimCamera:
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
 
     def reseed(self, seed: int | list[int] | np.random.SeedSequence) -> None:
-        """Restart the depth noise's stream from ``seed`` (a recording that must not depend on
-        what the camera rendered before)."""
+        """Restart the depth noise's stream from ``seed``, so what follows does not depend on what
+        the camera rendered before."""
         self._noise = np.random.default_rng(seed)
 
     def pose(self) -> np.ndarray:

@@ -27,7 +27,8 @@ from shapeservo.tasks import Goal
 from shapeservo.types import Frame, ObjectInfo
 
 # the phases of a task's depth noise (camera.depth_noise), each its own stream of the task's seed, so
-# that what one renders (a goal's path kept or not) leaves the others' draws alone
+# that what one renders (a goal's path kept or not) leaves the others' draws alone; the episodes'
+# stream starts once the task is built and goes on through its resets
 SETUP_NOISE, GOAL_NOISE, EPISODE_NOISE = 0, 1, 2
 
 
@@ -126,6 +127,7 @@ class SimTask:
         self.goal = self.record_goal(safe, rng)
         if isinstance(self.camera, OccludedCamera):
             self.camera.occluder.active = True
+        self.restart_noise(EPISODE_NOISE)  # what follows the goal draws alike whether its path was kept
         self.reset()
 
     def reachable_target(self, target: np.ndarray) -> np.ndarray:
@@ -161,9 +163,8 @@ class SimTask:
         return self.camera.capture()
 
     def reset(self) -> None:
-        """The start state: the robot at the start, every grasp on its vertices; the depth noise
-        restarts on the episode's stream, so every episode from here draws the same."""
-        self.restart_noise(EPISODE_NOISE)
+        """The start state: the robot at the start, every grasp on its vertices (the depth noise
+        goes on: ``restart_noise(EPISODE_NOISE)`` draws the first episode's again)."""
         m = self.world.model
         m.eq_obj2id[:], m.eq_data[:] = self._grasp_model  # a slip fault retargets the grasps
         self.sim_robot.command_space = self._space
