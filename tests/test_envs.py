@@ -51,15 +51,16 @@ def test_rope_env_passes_the_checker_and_steps():
 
 
 OCCLUDED = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1",
-            "goal.settle_s=0.5")
+            "goal.settle_s=0.5", "start_settle_s=1.0")
 
 
 def test_the_occluded_cloth_env_passes_the_checker_with_a_tracker():
     """The same seed gives the same observations with graph-tsdf between perception and feature,
-    and the cloud is the tracker's answer resampled to N points (the goal's path is not kept here,
-    for time: the next test tracks it); close() ends the tracker's worker."""
+    and the cloud is the tracker's answer resampled to N points (the goal's path is not kept and the
+    fusion runs on a thread here, for time: the next test tracks the path with the fusion's worker
+    process); close() ends the tracker's worker."""
     env = gym.make("shapeservo/ClothOccluded-v0", feature="oracle-vertices", tracker="graph-tsdf",
-                   overrides=(*OCCLUDED, "goal.keep_path=false"))
+                   overrides=(*OCCLUDED, "goal.keep_path=false", "tracker.fusion_process=false"))
     check_env(env.unwrapped)
     obs, info = env.reset(seed=3)
     assert obs["cloud"].shape == (512, 3) and info["events"] == []
