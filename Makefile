@@ -57,7 +57,7 @@ bench: $(STAMP)
 bench-occlusion: $(STAMP)
 	$(BIN)/shapeservo bench --task cloth-occluded-v0 --seeds 100-109 --workers 2 --set occluder.kind=none \
 		--out results/bench/occlusion-servo-clear
-	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker none,graph-tsdf --seeds 100-109 --workers 2 \
+	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker none,graph-tsdf --seeds 100-109 --workers 2 --resume \
 		--out results/bench/occlusion-servo
 	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker graph-tsdf --seeds 100-109 --workers 2 \
 		--set tracker.projective=true --out results/bench/occlusion-servo-projective
@@ -66,7 +66,8 @@ bench-occlusion: $(STAMP)
 		$(BIN)/python benchmarks/graph_reference_probe.py --seed $$1 --occluder $$2 \
 			--out results/bench/graph-probe/$$2_seed$$1.json || exit 1; done
 
-# paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores)
+# paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores, and some 6 h more for the fold
+# with the tracker, which goes on where it stopped when run again)
 bench-000: $(STAMP)
 	$(BIN)/shapeservo bench --task $(TASKS_000) --seeds 100-119 --workers 2 --out results/bench/000-dnn
 	$(BIN)/shapeservo bench --task towel-bend-v0,fabric-peg-v0,sheet-bend-v0,sponge-v0 --models lm,gp \
@@ -78,6 +79,8 @@ bench-000: $(STAMP)
 	$(BIN)/shapeservo bench --task towel-bend-v0,fabric-peg-v0 --models gp --seeds 100-119 --workers 2 \
 		--out results/bench/000-gp2
 	$(BIN)/shapeservo bench --task towel-fold-v0 --models lm --seeds 100-119 --workers 2 --out results/bench/000-fold-lm
+	$(BIN)/shapeservo bench --task towel-fold-v0 --tracker graph-tsdf --seeds 100-119 --workers 2 --resume \
+		--out results/bench/000-fold-tsdf  # 000 VI's tracker in front of the feature: 25-35 min an episode
 	$(BIN)/shapeservo bench --task sheet-bend-v0 --models dnn --seeds 100-104 --workers 2 \
 		--out results/bench/000-dnn3 --set "model.layers=[16]"
 	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
