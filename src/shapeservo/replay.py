@@ -4,7 +4,8 @@ The frames go through the stages in the order the loop captured them, each to th
 made of it (``recording.py``'s roles): the goal's frame first (a tracker's sequence of its own,
 from the first frame of the goal's path when the task kept one),
 then the exploration's frames, on which a learned feature fits and from which the model fits (the
-frames a tracker followed between them go through perception and the tracker alone), then
+frames a tracker followed between them go through perception, a copy of it as in the loop, and
+the tracker alone), then
 the servo's start and its ticks; a frame the loop's frame gate refused is a bad frame here too. So
 a session replayed with the stages it ran with reads the live run's features exactly; other
 stages read what they would have seen on the same frames. The model learns online from the
@@ -14,6 +15,7 @@ predicted each tick's feature change before seeing it.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from collections import defaultdict
@@ -38,6 +40,7 @@ from shapeservo.loop import (
     perceive_goal,
     read_feature,
 )
+from shapeservo.perception import Perception
 from shapeservo.recording import RUN_TOPIC, FrameEntry, Session, exactly, read_session
 from shapeservo.robots.rosbag import RosbagCamera, to_ns
 from shapeservo.types import Frame, Percept
@@ -82,9 +85,11 @@ class _Stages:
         finally:
             self.ms[stage].append((time.perf_counter() - t0) * 1e3)
 
-    def percept(self, frame: Frame) -> Percept:
-        """Perceive and track one frame; BadInput on a bad one, as in the loop."""
-        cloud = self.timed("perception", call_stage, "perception", self.perception, frame, tolerate=(BadInput,))
+    def percept(self, frame: Frame, perception: Perception | None = None) -> Percept:
+        """Perceive (by ``perception``, else the run's) and track one frame; BadInput on a bad one,
+        as in the loop."""
+        perception = perception or self.perception
+        cloud = self.timed("perception", call_stage, "perception", perception, frame, tolerate=(BadInput,))
         if self.tracker is not None:
             cloud = self.timed(TRACKER_STAGE, self.tracker, cloud)
         return Percept(frame=frame, cloud=cloud)
@@ -150,6 +155,7 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
         path, frame = goal_frames(session, keep_path=stages.tracker is not None)
         goal, notes = perceive_goal(stages.perception, frame, None, stages.tracker, path)
         events.extend((session.goal["stamp"], note) for note in notes)
+    between = copy.deepcopy(stages.perception)  # the loop's copy for the frames it follows (Episode.following)
     explore: list[tuple[Percept, np.ndarray]] = []
     s0: np.ndarray | None = None
     by_clock: dict[int, np.ndarray] = {}  # a servo tick's robot clock (ns, as the bag stamps it) -> its reading
@@ -158,7 +164,7 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
         if entry.role == FOLLOW:  # tracked and dropped, as the loop does (a refused one: never perceived)
             if entry.refused is None:
                 try:
-                    stages.percept(frame)
+                    stages.percept(frame, between)
                 except BadInput:
                     pass
             continue
