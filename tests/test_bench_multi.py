@@ -256,19 +256,22 @@ def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the
     ran.clear()
     sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
     assert ran == [1]  # the folder holds another configuration: it runs again
+    # folders no report could read, or another episode's: each is not finished (and would run again)
+    job = (ROPE, PAPER, 1, (*SHORT, "controller.gain=0.5"), str(tmp_path))
+    assert sweep._finished(job) is not None
     trajectory = seed1.parent / "trajectory.npz"
-    saved = trajectory.read_bytes()
+    saved, whole = trajectory.read_bytes(), seed1.read_text()
     trajectory.write_bytes(saved[:1000])  # older code wrote metrics.json first: a sweep killed after it
-    ran.clear()
-    sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
-    assert ran == [1] and len(trajectory.read_bytes()) > 1000
-    whole = json.loads(seed1.read_text())
-    for broken in ({}, {**whole, "latency_ms": []}, {**whole, "gt_shape_error_m": "abc"}, {**whole, "seed": 0},
-                   {**whole, "latency_ms": {"pipeline": 3}}):
-        seed1.write_text(json.dumps(broken))  # metrics no report could read, or another episode's
-        ran.clear()
-        sweep.run_bench(plan, [1], tmp_path, (*SHORT, "controller.gain=0.5"), workers=1, resume=True)
-        assert ran == [1] and json.loads(seed1.read_text())["seed"] == 1
+    assert sweep._finished(job) is None
+    trajectory.write_bytes(saved)
+    metrics = json.loads(whole)
+    for broken in ({}, {**metrics, "latency_ms": []}, {**metrics, "gt_shape_error_m": "abc"}, {**metrics, "seed": 0},
+                   {**metrics, "latency_ms": {"pipeline": 3}}):
+        seed1.write_text(json.dumps(broken))
+        assert sweep._finished(job) is None, broken
+    seed1.write_text(whole)
+    assert sweep._finished(job) == metrics
+
 
 def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_path, monkeypatch):
     """A write that fails midway (here the error figure) leaves no metrics.json, old or new, so
