@@ -42,9 +42,8 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     """The metrics of ``run``'s episode that ``out`` already holds: its metrics.json, when its
     config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included). None
     when either file, events.json or trajectory.npz is missing or does not read, or the folder
-    holds another configuration or another episode's metrics. The
-    code that ran it is not compared: an episode of the same configuration run by other code is
-    read back as it is."""
+    holds another configuration or another episode's metrics. The code that ran it is not
+    compared: an episode of the same configuration run by other code is read back as it is."""
     folder = run_dir(out, run)
     try:
         config = yaml.safe_load((folder / "config.yaml").read_text())
