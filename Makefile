@@ -62,6 +62,9 @@ bench-occlusion: $(STAMP)
 	$(BIN)/shapeservo bench --task cloth-occluded-v0 --tracker graph-tsdf --seeds 100-109 --workers 2 \
 		--set tracker.projective=true --out results/bench/occlusion-servo-projective
 	$(BIN)/python benchmarks/still_drift.py --out results/bench/occlusion/still_drift.json
+	$(BIN)/python benchmarks/goal_fidelity.py --seeds 0-9 --out results/bench/goal-fidelity/cloth-occluded-v0.jsonl
+	$(BIN)/python benchmarks/goal_fidelity.py --task towel-fold-v0 --seeds 0-2 \
+		--out results/bench/goal-fidelity/towel-fold-v0.jsonl
 	for run in "0 mask" "10 mask" "10 body"; do set -- $$run; \
 		$(BIN)/python benchmarks/graph_reference_probe.py --seed $$1 --occluder $$2 \
 			--out results/bench/graph-probe/$$2_seed$$1.json || exit 1; done

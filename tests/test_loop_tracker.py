@@ -292,7 +292,8 @@ def test_a_named_tracker_gets_its_config_its_folder_name_and_is_built():
 
 def test_a_run_with_a_tracker_keeps_the_goals_path_and_one_without_does_not():
     """goal.keep_path (some 4 MB a frame) is on only with a tracker, where the task has it and does
-    not turn it off (cloth-occluded-v0's clean goal); the user's override wins; a task without it (the dough's press) resolves as before."""
+    not turn it off (cloth-occluded-v0's clean goal); the user's override wins; a task without it
+    (the dough's press) resolves as before."""
     for task in ("rope-reshape-v0", "towel-fold-v0", "rope-docking-v0"):
         assert not resolve(task, Method(), 0).configs["task"].goal.keep_path
         assert resolve(task, Method(tracker="graph-tsdf"), 0).configs["task"].goal.keep_path

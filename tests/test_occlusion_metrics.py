@@ -140,3 +140,27 @@ def test_a_lost_track_gives_no_cloud_is_counted_and_the_tracker_starts_over_on_t
     s = summary({"frames": frames, "alone_ms": {"cpd": [1.0], "graph-tsdf": [1.0]}})
     assert s["cpd"]["lost_frames"] == 2 and s["graph-tsdf"]["lost_frames"] == 0
     assert s["cpd"]["occluded_mm"] == 2.0  # the lost frames add no error
+
+
+def test_goal_fidelity_measures_distance_phantom_share_coverage_and_centroid_on_a_plane():
+    """benchmarks/goal_fidelity.py's cloud_errors. The truth: a 1 mm grid of the plane z = 0 over
+    10 x 10 cm; the cloud: the grid's 41 x 41 points of the middle 4 x 4 cm lifted 2 mm, and 19
+    points 3 cm above the origin (phantom surface); the seen centre at the origin."""
+    cloud_errors = benchmark_module("goal_fidelity").cloud_errors
+    mm = np.arange(-50, 51)
+    x, y = np.meshgrid(mm, mm)
+    truth = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)] * 1e-3
+    middle = (np.abs(x) <= 20) & (np.abs(y) <= 20)
+    near = np.c_[x[middle], y[middle], np.full(middle.sum(), 2.0)] * 1e-3
+    far = np.tile([0.0, 0.0, 0.03], (19, 1))
+    cloud = np.r_[near, far]
+    row = cloud_errors(cloud, truth, np.zeros(3))
+    assert row["points"] == 1700
+    assert row["mean_mm"] == pytest.approx((1681 * 2.0 + 19 * 30.0) / 1700, abs=0.01)
+    assert row["p90_mm"] == pytest.approx(2.0)
+    assert row["beyond_1cm"] == pytest.approx(19 / 1700, abs=1e-4)
+    # covered: a cloud point within 5 mm, so (mm, in the plane) dx^2 + dy^2 < 5^2 - 2^2 from the
+    # middle square; the far points, 3 cm up, cover nothing
+    dx, dy = np.maximum(np.abs(x) - 20, 0), np.maximum(np.abs(y) - 20, 0)
+    assert row["coverage"] == pytest.approx((dx ** 2 + dy ** 2 < 21).mean(), abs=5e-4)
+    assert row["centroid_mm"] == pytest.approx((1681 * 2.0 + 19 * 30.0) / 1700, abs=0.01)
