@@ -5,8 +5,8 @@ ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between the camera and the c
 
 ## Tracker
 ``tracker=`` ("cpd", "graph-tsdf"; default None or "none": none) puts that Tracker between the perception and
-the feature, as ``shapeservo run --tracker`` does: the goal is tracked along its path (a sequence
-of its own), the exploration's every tick is followed, and each reset begins a new sequence at its
+the feature, as ``shapeservo run --tracker`` does: the goal is tracked as a sequence of its own
+(along its path where the task keeps it, ``goal.keep_path``), the exploration's every tick is followed, and each reset begins a new sequence at its
 first frame (so that the same seed gives the same observations). The observed
 ``cloud`` is the tracker's answer, resampled to the perception's N points (seeded by the reset's
 seed): a completed cloud holds any number of points. A lost track is a bad frame.
@@ -88,7 +88,7 @@ class ShapeServoEnv(gym.Env):
 
     def _build(self, seed: int) -> None:
         """A task (world and goal) for ``seed`` and its stages: the goal's feature read (tracked
-        along its path, with a tracker) and a learned feature fitted on the exploration."""
+        by the tracker, where there is one) and a learned feature fitted on the exploration."""
         run = resolve(self._task_name, self._method, seed, self._overrides)
         self.close()
         self._task_seed = None  # set once the whole build has succeeded: a failed one is built again
