@@ -12,7 +12,8 @@ the goal's ground-truth surface (the flex's triangles moved by its radius toward
 ``centroid_mm``, the cloud's centroid from the centroid of the true surface the raw cloud covers
 (what fpfh-pca's pose block reads).
 The goal is recorded once per seed with its path kept; the three clouds are perceived by copies of
-the same perception, as ``loop.perceive_goal`` does. Ground truth is read for evaluation only.
+the same perception, as ``loop.perceive_goal`` does (``events``: what the tracker met, frames of the
+path passed over or a lost track). Ground truth is read for evaluation only.
 Results as JSON lines (stdout, and ``--out``).
 """
 
@@ -56,6 +57,11 @@ def close(tracker: Any) -> None:
         tracker.close()
 
 
+def covered_centre(truth: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """(3,) the centroid of the ``truth`` (S, 3) samples with a ``cloud`` (N, 3) point within COVERED_M."""
+    return truth[cKDTree(cloud).query(truth)[0] < COVERED_M].mean(axis=0)
+
+
 def run(task_name: str, tracker_name: str, seed: int) -> dict[str, Any]:
     resolved = resolve(task_name, Method(tracker=tracker_name), seed, ("goal.keep_path=true",))
     task, perception, tracker = (build(resolved, part) for part in ("task", "perception", "tracker"))
@@ -66,17 +72,17 @@ def run(task_name: str, tracker_name: str, seed: int) -> dict[str, Any]:
         radius = float(getattr(task.config.object, "radius", 0.0))
         truth = ot.surface_samples(goal.vertices, task.world.flex_triangles(0), radius, goal.frame.camera_position)
         raw = copy.deepcopy(perception)(goal.frame).points
-        clouds = {"raw": raw}
+        clouds, notes = {"raw": raw}, {}
         for name, path in (("alone", ()), ("along_path", goal.path)):
             stage = TrackerStage(copy.deepcopy(tracker))
             try:
-                percept, _ = perceive_goal(copy.deepcopy(perception), goal.frame, goal.vertices, stage, path)
+                percept, notes[name] = perceive_goal(copy.deepcopy(perception), goal.frame, goal.vertices, stage, path)
                 clouds[name] = percept.cloud.points
             finally:
                 close(stage.tracker)
-        seen_centre = truth[cKDTree(raw).query(truth)[0] < COVERED_M].mean(axis=0)
+        seen_centre = covered_centre(truth, raw)
         return {"task": task_name, "tracker": tracker_name, "seed": seed, "path_frames": len(goal.path),
-                **{name: cloud_errors(points, truth, seen_centre) for name, points in clouds.items()}}
+                "events": notes, **{name: cloud_errors(points, truth, seen_centre) for name, points in clouds.items()}}
     finally:
         close(tracker)
         task.close()

@@ -56,11 +56,11 @@ OCCLUDED = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "
 
 def test_the_occluded_cloth_env_passes_the_checker_with_a_tracker():
     """The same seed gives the same observations with graph-tsdf between perception and feature,
-    and the cloud is the tracker's answer resampled to N points (the goal's path is not kept and the
-    fusion runs on a thread here, for time: the next test tracks the path with the fusion's worker
-    process); close() ends the tracker's worker."""
+    and the cloud is the tracker's answer resampled to N points (the goal's path is not kept, this
+    task's default, and the fusion runs on a thread here, for time: the next test tracks the path
+    with the fusion's worker process); close() ends the tracker's worker."""
     env = gym.make("shapeservo/ClothOccluded-v0", feature="oracle-vertices", tracker="graph-tsdf",
-                   overrides=(*OCCLUDED, "goal.keep_path=false", "tracker.fusion_process=false"))
+                   overrides=(*OCCLUDED, "tracker.fusion_process=false"))
     check_env(env.unwrapped)
     obs, info = env.reset(seed=3)
     assert obs["cloud"].shape == (512, 3) and info["events"] == []
@@ -71,9 +71,11 @@ def test_the_occluded_cloth_env_passes_the_checker_with_a_tracker():
 
 def test_the_occluded_cloth_env_fits_its_feature_on_the_tracked_exploration_and_restarts_the_track_on_reset():
     """fpfh-pca (10 components on this task) is fitted on the exploration the tracker followed, and
-    every reset starts the tracker's sequence over on its first frame."""
+    every reset starts the tracker's sequence over on its first frame; the user's goal.keep_path=true
+    wins over the task's default (off), and the goal is tracked along its path."""
     env = gym.make("shapeservo/ClothOccluded-v0", tracker="graph-tsdf",
-                   overrides=(*OCCLUDED, "loop.explore_samples=11", "loop.explore_settle_s=0.2"))
+                   overrides=(*OCCLUDED, "loop.explore_samples=11", "loop.explore_settle_s=0.2",
+                              "goal.keep_path=true"))
     base = env.unwrapped
     obs, info = env.reset(seed=3)
     assert obs["feature"].shape == (10 + 9,) and base._tracker.started and len(base._task.goal.path) > 10

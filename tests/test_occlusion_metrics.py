@@ -143,24 +143,33 @@ def test_a_lost_track_gives_no_cloud_is_counted_and_the_tracker_starts_over_on_t
 
 
 def test_goal_fidelity_measures_distance_phantom_share_coverage_and_centroid_on_a_plane():
-    """benchmarks/goal_fidelity.py's cloud_errors. The truth: a 1 mm grid of the plane z = 0 over
-    10 x 10 cm; the cloud: the grid's 41 x 41 points of the middle 4 x 4 cm lifted 2 mm, and 19
-    points 3 cm above the origin (phantom surface); the seen centre at the origin."""
-    cloud_errors = benchmark_module("goal_fidelity").cloud_errors
+    """benchmarks/goal_fidelity.py's definitions. The truth: a 1 mm grid of the plane z = 0 over
+    10 x 10 cm. A cloud of the grid's 41 x 41 points of the middle 4 x 4 cm, lifted 1-3 mm row by
+    row, and 10 points 8 mm and 19 points 12 mm above (30, 10) mm: distances, the phantom share
+    (beyond 1 cm) and the centroid from a seen centre off the origin. Coverage and the covered
+    truth's centre on the middle square's right half, lifted 2 mm."""
+    goal_fidelity = benchmark_module("goal_fidelity")
     mm = np.arange(-50, 51)
     x, y = np.meshgrid(mm, mm)
     truth = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)] * 1e-3
     middle = (np.abs(x) <= 20) & (np.abs(y) <= 20)
-    near = np.c_[x[middle], y[middle], np.full(middle.sum(), 2.0)] * 1e-3
-    far = np.tile([0.0, 0.0, 0.03], (19, 1))
-    cloud = np.r_[near, far]
-    row = cloud_errors(cloud, truth, np.zeros(3))
-    assert row["points"] == 1700
-    assert row["mean_mm"] == pytest.approx((1681 * 2.0 + 19 * 30.0) / 1700, abs=0.01)
-    assert row["p90_mm"] == pytest.approx(2.0)
-    assert row["beyond_1cm"] == pytest.approx(19 / 1700, abs=1e-4)
+    lift = 1.0 + (y[middle] + 20) / 20.0  # mm, 1 to 3 by row: straight above a truth sample
+    phantom = np.r_[np.tile([30.0, 10.0, 8.0], (10, 1)), np.tile([30.0, 10.0, 12.0], (19, 1))]
+    cloud = np.r_[np.c_[x[middle], y[middle], lift], phantom] * 1e-3
+    seen = np.array([0.01, -0.005, 0.0])
+    row = goal_fidelity.cloud_errors(cloud, truth, seen)
+    d = np.r_[lift, np.full(10, 8.0), np.full(19, 12.0)]
+    assert row["points"] == 1710
+    assert row["mean_mm"] == pytest.approx(d.mean(), abs=0.005)
+    assert row["p90_mm"] == pytest.approx(np.percentile(d, 90), abs=0.005)  # 2.85 mm: p50 2.0, p95 2.95
+    assert row["beyond_1cm"] == pytest.approx(19 / 1710, abs=1e-4)
+    assert row["centroid_mm"] == pytest.approx(np.linalg.norm(cloud.mean(axis=0) - seen) * 1e3, abs=0.005)
     # covered: a cloud point within 5 mm, so (mm, in the plane) dx^2 + dy^2 < 5^2 - 2^2 from the
-    # middle square; the far points, 3 cm up, cover nothing
-    dx, dy = np.maximum(np.abs(x) - 20, 0), np.maximum(np.abs(y) - 20, 0)
-    assert row["coverage"] == pytest.approx((dx ** 2 + dy ** 2 < 21).mean(), abs=5e-4)
-    assert row["centroid_mm"] == pytest.approx((1681 * 2.0 + 19 * 30.0) / 1700, abs=0.01)
+    # right half (x >= 0) of the middle square
+    half = middle & (x >= 0)
+    flat = np.c_[x[half], y[half], np.full(half.sum(), 2.0)] * 1e-3
+    dx, dy = np.maximum(np.maximum(-x, x - 20), 0), np.maximum(np.abs(y) - 20, 0)
+    covered = dx ** 2 + dy ** 2 < 21
+    assert goal_fidelity.cloud_errors(flat, truth, seen)["coverage"] == pytest.approx(covered.mean(), abs=5e-4)
+    np.testing.assert_allclose(goal_fidelity.covered_centre(truth, flat), truth[covered.ravel()].mean(axis=0),
+                               atol=1e-12)

@@ -6,8 +6,9 @@ ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between the camera and the c
 ## Tracker
 ``tracker=`` ("cpd", "graph-tsdf"; default None or "none": none) puts that Tracker between the perception and
 the feature, as ``shapeservo run --tracker`` does: the goal is tracked as a sequence of its own
-(along its path where the task keeps it, ``goal.keep_path``), the exploration's every tick is followed, and each reset begins a new sequence at its
-first frame (so that the same seed gives the same observations). The observed
+(along its path where the task keeps it, ``goal.keep_path``), the exploration's every tick is
+followed, and each reset begins a new sequence at its first frame (so that the same seed gives
+the same observations). The observed
 ``cloud`` is the tracker's answer, resampled to the perception's N points (seeded by the reset's
 seed): a completed cloud holds any number of points. A lost track is a bad frame.
 

@@ -36,7 +36,7 @@ class JointGoalConfig:
     ``tool_move_min`` to ``tool_move_max`` m and ``feasible`` holds; executed at ``speed`` rad/s and
     left to settle ``settle_s`` s; the target keeps ``workspace_margin`` rad inside the joint limits.
     ``keep_path``: keep every tick's frame on the way (``Goal.path``, for a tracker; a run with one
-    sets it)."""
+    sets it unless the task's ``default_overrides`` turn it off)."""
 
     joint_offset: tuple[float, float, float, float, float, float] = (0.08, 0.08, 0.08, 0.15, 0.15, 0.15)
     tool_move_min: float = 0.02

@@ -7,7 +7,7 @@ Young 5e5 Pa: a hundred times softer) and ``occluder.kind=body`` by default (``s
 a band of 30 % of the cloth's width, one sweep there and back in 10 s). The goal's frame is a
 clean recording (``occluder.goal``); every frame of the episode is occluded. A tracker answers the
 goal's frame alone, not its path (``goal.keep_path=false`` by default here): there is nothing hidden
-in it to complete.
+in it to complete (with ``occluder.goal=true``, an occluded goal, set ``goal.keep_path=true`` too).
 
 The goal (:class:`CarryGoalConfig`) moves the two grippers as one rigid pair, 2-5 cm per axis and
 turned 0.1-0.3 rad in yaw and in roll about its midpoint, with the top edge held nearly taut
@@ -78,8 +78,9 @@ class ClothOccludedTask(SheetBendTask):
     config_class = ClothOccludedConfig
     default_method = {"model": "broyden", "feature": "fpfh-pca", "controller": "gain-servo"}
     # the goal is recorded with the box away (occluder.goal false), so its cloud has nothing hidden for
-    # a tracker to complete: tracked along its path it only picks up the tracker's drift (0.98-2.11 mm
-    # from the goal's surface against 0.86-1.10 alone, development seeds 0-9: benchmarks/goal_fidelity.py)
+    # a tracker to complete; tracked along its path it lay farther from the goal's surface on every
+    # development seed 0-9 (0.98-2.11 mm against 0.86-1.10 alone, up to 4 % of its points beyond 1 cm;
+    # benchmarks/goal_fidelity.py). With --set occluder.goal=true, add goal.keep_path=true
     default_overrides = (*DEFAULT_000_OVERRIDES, "goal.keep_path=false")
     # fpfh-pca with 10 principal components instead of 30, chosen unoccluded on development seeds
     # 0-9 (broyden: 8/10 against 6/10); on seeds 100-109, 5/10 against 2/10 (docs/benchmarks.md)

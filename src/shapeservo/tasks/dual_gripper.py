@@ -36,7 +36,8 @@ class GoalConfig:
     signs, scaled per command axis by ``axis_scale`` (6,) (0 keeps that axis); executed at
     ``speed`` m/s and left to settle ``settle_s`` s before the goal is recorded; the target keeps
     ``workspace_margin`` m inside the workspace box. ``keep_path``: keep every tick's frame on the
-    way (``Goal.path``, for a tracker; a run with one sets it)."""
+    way (``Goal.path``, for a tracker; a run with one sets it unless the task's ``default_overrides``
+    turn it off)."""
 
     displacement_min: float = 0.05
     displacement_max: float = 0.10
