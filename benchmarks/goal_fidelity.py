@@ -36,7 +36,7 @@ from shapeservo.bench.sweep import parse_seeds  # noqa: E402
 from shapeservo.builder import Method, build, resolve  # noqa: E402
 from shapeservo.loop import TrackerStage, perceive_goal  # noqa: E402
 
-COVERED_M = 0.005  # a true surface point with a cloud point this near is covered
+COVERED_M = ot.COVERED_M  # a true surface point with a cloud point this near is covered (as there)
 PHANTOM_M = 0.01  # a cloud point this far from the true surface is not on it
 
 
@@ -69,8 +69,8 @@ def run(task_name: str, tracker_name: str, seed: int) -> dict[str, Any]:
         task.reset()
         perception.reset(task.object_info)
         goal = task.goal
-        radius = float(getattr(task.config.object, "radius", 0.0))
-        truth = ot.surface_samples(goal.vertices, task.world.flex_triangles(0), radius, goal.frame.camera_position)
+        truth = ot.surface_samples(goal.vertices, task.world.flex_triangles(0), task.config.object.radius,
+                                   goal.frame.camera_position)
         raw = copy.deepcopy(perception)(goal.frame).points
         clouds, notes = {"raw": raw}, {}
         for name, path in (("alone", ()), ("along_path", goal.path)):

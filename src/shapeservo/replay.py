@@ -88,7 +88,7 @@ class _Stages:
     def percept(self, frame: Frame, perception: Perception | None = None) -> Percept:
         """Perceive (by ``perception``, else the run's) and track one frame; BadInput on a bad one,
         as in the loop."""
-        perception = perception or self.perception
+        perception = self.perception if perception is None else perception
         cloud = self.timed("perception", call_stage, "perception", perception, frame, tolerate=(BadInput,))
         if self.tracker is not None:
             cloud = self.timed(TRACKER_STAGE, self.tracker, cloud)
