@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shapeservo.builder import Method, resolve
-from shapeservo.config import apply_overrides, to_dict
+from shapeservo.config import apply_overrides, from_saved, to_dict
 from shapeservo.errors import BadInput, ConfigError, DuplicateName, UnknownName
 from shapeservo.metrics import episode_metrics, latency_table, settling_time, tail_mean
 from shapeservo.registry import MODELS, Registry
@@ -32,6 +32,20 @@ def test_overrides_are_typed_and_nested():
         apply_overrides(RopeReshapeConfig(), ["object.stiffness_scale=soft"])
     with pytest.raises(BadInput):
         apply_overrides(RopeReshapeConfig(), ["object.stiffness_scale=-1"])
+
+
+def test_a_saved_config_round_trips_and_must_hold_every_field():
+    """from_saved rebuilds what to_dict wrote; a field missing at any depth is named, not defaulted."""
+    cfg = apply_overrides(RopeReshapeConfig(), ["object.stiffness_scale=0.5", "camera.width=320"])
+    saved = to_dict(cfg)
+    assert from_saved(RopeReshapeConfig, saved) == cfg
+    del saved["camera"]["width"], saved["height"]
+    with pytest.raises(ConfigError, match=r"missing field\(s\) \['camera.width', 'height'\]"):
+        from_saved(RopeReshapeConfig, saved)
+    with pytest.raises(ConfigError, match="unknown field.*'colour'"):
+        from_saved(RopeReshapeConfig, {**to_dict(cfg), "colour": "red"})
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        from_saved(RopeReshapeConfig, [("seed", 1)])
 
 
 def test_resolve_routes_overrides_to_their_stage():

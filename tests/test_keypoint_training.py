@@ -4,6 +4,7 @@ sequences (a bending strip of known shape) and one tiny simulated recording."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -145,7 +146,12 @@ def test_a_corrupt_or_foreign_checkpoint_is_a_clear_error(dataset: kd.KeypointDa
     state = torch.load(good, weights_only=True)
     state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
     torch.save(state, wrong)
+    unsized = tmp_path / "unsized.pt"  # its network config lacks a field: no default stands in for it
+    state = torch.load(good, weights_only=True)
+    del state["net"]["grid"]
+    torch.save(state, unsized)
     for path, why in ((truncated, "cannot read"), (foreign, "not a shapeservo"), (wrong, "do not fit"),
+                      (unsized, r"no valid network config.*missing field\(s\) \['net.grid'\]"),
                       (tmp_path / "missing.pt", "no such file")):
         with pytest.raises(CorruptFile, match=why):
             Detector(path)
@@ -209,7 +215,8 @@ def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_pat
     (lambda m: m.pop("task"), "no task name"),
     (lambda m: m.update(task=7), "no task name"),
     (lambda m: m["config"].update(colour="red"), "colour"),
-], ids=["no-sequences", "no-task", "task-not-text", "unknown-setting"])
+    (lambda m: m["config"].pop("geodesic_k"), "missing field(s) ['config.geodesic_k']"),
+], ids=["no-sequences", "no-task", "task-not-text", "unknown-setting", "setting-missing"])
 def test_a_manifest_without_a_task_or_sequences_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path,
                                                                  edit, named: str) -> None:
     """A manifest of the right format and version whose task or recording settings are missing or
@@ -219,7 +226,7 @@ def test_a_manifest_without_a_task_or_sequences_is_a_clear_error(dataset: kd.Key
     manifest = json.loads((copy / kd.MANIFEST).read_text())
     edit(manifest)
     (copy / kd.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(CorruptFile, match=named):
+    with pytest.raises(CorruptFile, match=re.escape(named)):
         kd.load(copy)
     result = CliRunner().invoke(train_command, ["keypoints", "--data", str(copy), "--out", str(tmp_path / "out")])
     assert isinstance(result.exception, CorruptFile) and named in str(result.exception)

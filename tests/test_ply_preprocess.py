@@ -205,16 +205,20 @@ def test_config_round_trips_through_json(cfg):
     data = json.loads(json.dumps(cfg.to_dict()))
     assert data == cfg.to_dict()
     assert PlyPreprocessConfig.from_dict(data) == cfg
-    assert PlyPreprocessConfig.from_dict({}) == PlyPreprocessConfig()
 
 
-def test_config_from_dict_refuses_unknown_keys_and_wrong_types():
+def test_config_from_dict_refuses_unknown_missing_and_wrong_keys():
+    full = PlyPreprocessConfig().to_dict()
+    with pytest.raises(BadInput, match=r"missing field\(s\) \['ply_preprocess.size'\]"):
+        PlyPreprocessConfig.from_dict({k: v for k, v in full.items() if k != "size"})
+    with pytest.raises(BadInput, match="missing"):
+        PlyPreprocessConfig.from_dict({})
     with pytest.raises(BadInput, match="unknown field.*'depth_mx'"):
         PlyPreprocessConfig.from_dict({"depth_mx": 1.0})
     with pytest.raises(BadInput, match="size"):
-        PlyPreprocessConfig.from_dict({"size": 12.5})
+        PlyPreprocessConfig.from_dict({**full, "size": 12.5})
     with pytest.raises(BadInput, match="crop"):
-        PlyPreprocessConfig.from_dict({"crop": [0, 1, 0]})
+        PlyPreprocessConfig.from_dict({**full, "crop": [0, 1, 0]})
     with pytest.raises(BadInput, match="mapping"):
         PlyPreprocessConfig.from_dict([("size", 64)])
 
@@ -251,7 +255,7 @@ FIELDS = ("depth_max", "hue_range", "min_saturation", "min_value", "crop", "size
 @given(st.dictionaries(st.sampled_from(FIELDS), GARBAGE, max_size=4))
 def test_garbage_configs_raise_bad_input_or_are_valid(data):
     try:
-        cfg = PlyPreprocessConfig.from_dict(data)
+        cfg = PlyPreprocessConfig.from_dict({**PlyPreprocessConfig().to_dict(), **data})
     except BadInput:
         return
     assert cfg.depth_max > 0 and 0 <= cfg.min_saturation <= 1 and 0 <= cfg.min_value <= 1

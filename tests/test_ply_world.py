@@ -175,6 +175,11 @@ def test_dataset_cut_short_resumes_and_damage_is_a_clear_error(tmp_path: Path, m
         load(out)
     with pytest.raises(CorruptFile, match="not a slice"):
         record(out, cfg, seed=5, overrides=QUICK, progress=False)  # never overwritten blindly
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["config"]["preprocess"]["size"]  # a nested setting missing: no default stands in for it
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CorruptFile, match=r"missing field\(s\) \['config.preprocess.size'\]"):
+        load(out)
     (out / "manifest.json").write_text("{")
     with pytest.raises(CorruptFile, match="manifest"):
         load(out)

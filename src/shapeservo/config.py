@@ -89,19 +89,54 @@ def _coerce(path: str, value: Any, hint: Any, current: Any) -> Any:
     return value
 
 
-def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path: str = "") -> C:
-    """Build ``cls`` from ``data``, starting from ``base`` (or the defaults); unknown keys raise."""
-    hints = typing.get_type_hints(cls)
+def _check_known(cls: type, data: Mapping[str, Any], path: str) -> None:
+    """ConfigError naming the keys of ``data`` that are no field of ``cls``."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        where = path or cls.__name__
-        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+        raise ConfigError(f"{path or cls.__name__}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+
+
+def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path: str = "") -> C:
+    """Build ``cls`` from ``data``, starting from ``base`` (or the defaults); unknown keys raise."""
+    _check_known(cls, data, path)
+    hints = typing.get_type_hints(cls)
     start = base if base is not None else cls()
     changes = {
         k: _coerce(f"{path}.{k}" if path else k, v, hints[k], getattr(start, k)) for k, v in data.items()
     }
     return dataclasses.replace(start, **changes)
+
+
+def _missing_fields(cls: type, data: Mapping[str, Any], path: str) -> list[str]:
+    """The fields of ``cls`` (and of its nested config dataclasses) that ``data`` leaves out."""
+    hints = typing.get_type_hints(cls)
+    missing = []
+    for f in dataclasses.fields(cls):
+        where = f"{path}.{f.name}" if path else f.name
+        if f.name not in data:
+            missing.append(where)
+            continue
+        hint = hints[f.name]
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):
+            hint = next(a for a in typing.get_args(hint) if a is not type(None))
+        if dataclasses.is_dataclass(hint) and isinstance(data[f.name], Mapping):
+            missing += _missing_fields(hint, data[f.name], where)
+    return missing
+
+
+def from_saved(cls: type[C], data: Mapping[str, Any], path: str = "") -> C:
+    """Rebuild ``cls`` from what :func:`to_dict` wrote into a file (a dataset's manifest, a
+    checkpoint): :func:`from_dict` with every field required, nested configs' too. A file that
+    lacks one was written by another version, and a default in its place would silently describe
+    another recording; ConfigError names the missing fields."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path or cls.__name__}: expected a mapping of {cls.__name__}'s fields, got {data!r}")
+    _check_known(cls, data, path)
+    missing = _missing_fields(cls, data, path)
+    if missing:
+        raise ConfigError(f"{path or cls.__name__}: missing field(s) {missing}; a saved config holds all of them")
+    return from_dict(cls, data, path=path)
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:

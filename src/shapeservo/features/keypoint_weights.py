@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from shapeservo.errors import CorruptFile
+from shapeservo.config import from_saved
+from shapeservo.errors import ConfigError, CorruptFile
 from shapeservo.features.keypoint_net import KeypointNet, KeypointNetConfig
 from shapeservo.offline.files import read_torch_file
 
@@ -49,8 +50,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def net_config(state: dict[str, Any], path: Path) -> KeypointNetConfig:
     try:
-        return KeypointNetConfig(**dict(state["net"]))
-    except (KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
+        return from_saved(KeypointNetConfig, state["net"], path="net")
+    except (KeyError, ConfigError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: no valid network config ({type(exc).__name__}: {exc})") from exc
 
 

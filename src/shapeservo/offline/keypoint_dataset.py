@@ -36,8 +36,8 @@ from tqdm import tqdm
 
 import shapeservo
 from shapeservo.builder import Method, ResolvedRun, build, resolve
-from shapeservo.config import to_dict
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.config import from_saved, to_dict
+from shapeservo.errors import BadInput, ConfigError, CorruptFile
 from shapeservo.loop import call_stage
 from shapeservo.offline.files import MANIFEST, atomic_path, attr_text, claim, read_manifest, write_manifest
 from shapeservo.offline.geodesic import AnchorGeodesics, anchor_geodesics
@@ -276,7 +276,7 @@ def _manifest_config(out: Path, manifest: dict[str, Any]) -> KeypointDatasetConf
         raise CorruptFile(f"{path}: no task name (\"task\": {task!r}); record the dataset again with "
                           "`shapeservo dataset keypoints`")
     try:
-        return KeypointDatasetConfig(**manifest["config"])
-    except (KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
+        return from_saved(KeypointDatasetConfig, manifest["config"], path="config")
+    except (KeyError, ConfigError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: no valid recording settings (\"config\": {manifest.get('config')!r}: {exc}); "
                           "record the dataset again with `shapeservo dataset keypoints`") from exc

@@ -41,8 +41,8 @@ import numpy as np
 from tqdm import tqdm
 
 import shapeservo
-from shapeservo.config import apply_overrides, to_dict
-from shapeservo.errors import BadInput, CorruptFile, ShapeServoError
+from shapeservo.config import apply_overrides, from_saved, to_dict
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, ShapeServoError
 from shapeservo.offline.files import atomic_path, attr_text, claim, read_manifest, write_manifest
 from shapeservo.offline.ply_data import PlySamples
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
@@ -341,9 +341,9 @@ def load(out: str | Path) -> PlySamples:
     out = Path(out)
     manifest = read_manifest(out, FORMAT, FORMAT_VERSION, WHAT)
     try:
-        cfg = dataset_config(manifest["config"])
+        cfg = from_saved(PlyDatasetConfig, manifest["config"], path="config")
         seed = int(manifest["seed"])
-    except (KeyError, TypeError, ValueError, BadInput) as exc:
+    except (KeyError, TypeError, ValueError, ConfigError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{out}: the manifest does not describe a ply dataset ({exc})") from exc
     parts = []
     for s in slices(cfg, len(PLACEMENTS), seed):
@@ -360,11 +360,3 @@ def load(out: str | Path) -> PlySamples:
                           position=arrays["position"][order], shot=arrays["shot"][order], meta=manifest)
     except BadInput as exc:
         raise CorruptFile(f"{out}: {exc}") from exc
-
-
-def dataset_config(plain: dict[str, Any]) -> PlyDatasetConfig:
-    """The PlyDatasetConfig a manifest's ``config`` (plain JSON) describes."""
-    plain = dict(plain)
-    grid = PlyGrid(**{k: tuple(v) if isinstance(v, list) else v for k, v in plain.pop("grid").items()})
-    preprocess = PlyPreprocessConfig.from_dict(plain.pop("preprocess"))
-    return PlyDatasetConfig(grid=grid, preprocess=preprocess, **plain)

@@ -69,11 +69,12 @@ class PlyPreprocessConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PlyPreprocessConfig:
-        """The config ``to_dict`` wrote; missing keys take their defaults, unknown keys raise BadInput."""
+        """The config ``to_dict`` wrote, every key there (:func:`~shapeservo.config.from_saved`);
+        BadInput for a missing, unknown or ill-typed key."""
         if not isinstance(data, Mapping) or not all(isinstance(k, str) for k in data):
             raise BadInput(f"ply_preprocess config must be a mapping with str keys, got {data!r}")
         try:
-            return config.from_dict(cls, data, path="ply_preprocess")
+            return config.from_saved(cls, data, path="ply_preprocess")
         except ConfigError as exc:
             raise BadInput(str(exc)) from exc
 
