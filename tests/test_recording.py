@@ -99,6 +99,9 @@ def test_a_stage_named_anew_in_a_replay_takes_the_tasks_settings_of_it():
     assert recorded(run, Method(feature="fpfh-pca"), ("feature.components=20",)).configs["feature"].components == 20
     assert recorded(resolve("sheet-bend-v0", Method(feature="oracle-vertices"), 0).as_dict(),
                     Method(feature="fpfh-pca")).configs["feature"].components == 30
+    del run["config"]["perception"]["seed"]  # a recording that lacks a stage's setting replays no default for it
+    with pytest.raises(ConfigError, match=r"missing field\(s\) \['perception.seed'\]"):
+        recorded(run, Method())
 
 
 def _copy(rec: Path, tmp_path: Path) -> tuple[Path, Path]:

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from shapeservo.config import from_dict, parse_overrides, to_dict
+from shapeservo.config import from_dict, from_saved, parse_overrides, to_dict
 from shapeservo.errors import ConfigError
 from shapeservo.faults import FaultConfig
 from shapeservo.loop import LoopConfig
@@ -119,7 +119,8 @@ def _override(configs: dict[str, Any], overrides: list[str] | tuple[str, ...]) -
 
 def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
     """The ResolvedRun of a recorded run's dict (``ResolvedRun.as_dict()``) with the stages of
-    ``method`` (None: the recorded one): a stage named as recorded keeps its recorded config, a
+    ``method`` (None: the recorded one): a stage named as recorded keeps its recorded config
+    (every field of it: ConfigError names one the recording lacks, no default stands in), a
     stage named anew starts from its defaults and the task's ``stage_overrides`` of it, as
     ``resolve`` gives it (tracker "none": without one); then the ``key=value`` overrides of the
     stages a replay runs (perception, tracker, feature, model). The task is not rebuilt (a replay
@@ -139,7 +140,7 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
         if part in replayed:
             cls = registry.factory(name).config_class
             same = names[part] == getattr(chosen, part) and part in saved
-            configs[part] = from_dict(cls, saved[part], path=part) if same else cls()
+            configs[part] = from_saved(cls, saved[part], path=part) if same else cls()
             if not same:
                 anew.append(name)
     fresh = [o for o in _stage_settings(task, anew) if o.split(".", 1)[0] in configs]
