@@ -7,7 +7,7 @@ import pytest
 from shapeservo.control.gain_servo import GainServo
 from shapeservo.control.ppc import PpcConfig, PrescribedPerformance
 from shapeservo.errors import BadInput, SimulationDiverged
-from shapeservo.loop import FrameGate, LoopConfig, SuccessTracker, run_episode
+from shapeservo.loop import FrameGate, LoopConfig, MotionSum, SuccessTracker, run_episode
 from shapeservo.metrics import episode_metrics
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
@@ -521,3 +521,57 @@ def test_a_singular_or_non_finite_jacobian_under_ppc_gives_zero_commands_and_eve
     assert log.failure_reason == "timeout" and np.all(log.u == 0) and np.all(np.isfinite(log.u))
     zero = [text for _, text in log.events if text.startswith("zero command")]
     assert len(zero) == len(log.t) and all("Jacobian" in text or "J" in text for text in zero)
+
+
+def test_a_motion_sum_hands_over_the_secant_once_it_is_long_enough():
+    """0.4 mm steps against a 1 mm threshold: a pair every third step, its ds and du the sums."""
+    learning = MotionSum(1e-3)
+    q = [np.array([4e-4 * k, 0.0]) for k in range(8)]
+    s = [np.array([10.0 * k]) for k in range(8)]
+    pairs = [learning.motion(sk, qk) for sk, qk in zip(s, q)]
+    assert [k for k, p in enumerate(pairs) if p is not None] == [3, 6]  # |du| 1.2 mm at 3, from 3 at 6
+    np.testing.assert_allclose(pairs[3][0], [30.0])
+    np.testing.assert_allclose(pairs[3][1], [1.2e-3, 0.0])
+    np.testing.assert_allclose(pairs[6][1], q[6] - q[3])
+    learning.restart()  # a bad frame: the next call only starts
+    assert learning.motion(s[7], q[7]) is None and learning.motion(s[0], q[0]) is not None
+    every = MotionSum(0.0)
+    assert every.motion(s[0], q[0]) is None and np.allclose(every.motion(s[0], q[0])[1], 0.0)
+
+
+class PairLog(BroydenJacobian):
+    """Broyden that keeps every (ds, du) the loop gives it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def observe(self, s, q, ds, du):
+        self.pairs.append((ds.copy(), du.copy()))
+        super().observe(s, q, ds, du)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.004])
+def test_the_model_learns_each_tick_or_the_summed_motion_of_slow_ticks(threshold):
+    """learn_min_motion 0: one pair per pair of ticks (000 V-B). 4 mm: the pairs are secants
+    between the ticks where the sum reached 4 mm, each at least that long, and they chain."""
+    task, _ = make_task()
+    model = PairLog()
+    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), VertexFeature(),
+                      model, GainServo(), LoopConfig(explore_samples=EXPLORE, explore_settle_s=0.1,
+                                                     return_settle_s=0.1, min_time_s=10.0,
+                                                     learn_min_motion=threshold))
+    assert log.failure_reason is None and log.gt_error[-1] < 1e-3
+    du = np.array([p[1] for p in model.pairs])
+    if threshold == 0.0:
+        assert len(du) == len(log.t) - 1
+        np.testing.assert_allclose(du, np.diff(log.q, axis=0), atol=1e-15)
+        return
+    assert 3 <= len(du) < (len(log.t) - 1) / 2 and np.all(np.linalg.norm(du, axis=1) >= threshold)
+    ticks = [0]  # the ticks where a pair was handed over chain: each starts where the last ended
+    for d in du:
+        ends = [k for k in range(ticks[-1] + 1, len(log.t)) if np.allclose(log.q[k] - log.q[ticks[-1]], d, atol=1e-15)]
+        assert ends, "a pair that is no secant between logged ticks"
+        ticks.append(ends[0])
+    np.testing.assert_allclose(np.array([p[0] for p in model.pairs]),
+                               np.array([log.s[b] - log.s[a] for a, b in zip(ticks, ticks[1:])]), atol=1e-12)

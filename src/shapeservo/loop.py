@@ -87,6 +87,12 @@ class LoopConfig:
     clock); None disables it. max_estimate_age_periods: the servo's stale-estimate limit in control
     periods (003 III-D: 1.5); Safety stops the robot when the estimate behind a command is older
     (robot clock minus the stamp of the frame it was computed from); None disables it.
+    learn_min_motion: the model learns from the motion since the last pair it was given once that
+    motion |du| reaches this (in q's units); 0 (the default, 000 V-B) gives it every tick's. A slow
+    servo's ticks each move less than a model's own ``min_motion`` (skipped: feature noise would
+    swamp them), so without it a model that maps the error to small motions never learns again;
+    with it, slow ticks add up to one longer secant (ds, du) whose feature change stands above the
+    noise. A bad frame or a feature jump restarts the sum (the jump left out).
     """
 
     rate_hz: float = 10.0
@@ -102,6 +108,7 @@ class LoopConfig:
     min_time_s: float = 10.0
     watchdog_s: float | None = 5.0
     max_estimate_age_periods: float | None = None
+    learn_min_motion: float = 0.0
     seed: int = 0
     progress: bool = False
 
@@ -111,7 +118,7 @@ class LoopConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise BadInput(f"loop.{name} must be a positive number, got {value}")
-        for name in ("explore_settle_s", "return_settle_s", "min_time_s"):
+        for name in ("explore_settle_s", "return_settle_s", "min_time_s", "learn_min_motion"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise BadInput(f"loop.{name} must be a number >= 0, got {value}")
@@ -368,6 +375,31 @@ def unexplained_motion(model: DeformationModel, s: np.ndarray, q: np.ndarray, s_
     return point_rms(residual, point_dim) if np.all(np.isfinite(residual)) else point_rms(ds, point_dim)
 
 
+class MotionSum:
+    """The motion a model has not yet learnt from (LoopConfig.learn_min_motion): from the (s, q)
+    where it began to the latest, handed over once |du| reaches ``min_motion`` (0: every step)."""
+
+    def __init__(self, min_motion: float) -> None:
+        self.min_motion = min_motion
+        self._start: tuple[np.ndarray, np.ndarray] | None = None
+
+    def restart(self, s: np.ndarray | None = None, q: np.ndarray | None = None) -> None:
+        """Begin the next motion at (s, q), or (None) at the next call of :meth:`motion`."""
+        self._start = None if s is None or q is None else (s, q)
+
+    def motion(self, s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(ds (m,), du (n,)) from the start to (s, q) when |du| >= ``min_motion``, (s, q) then
+        starting the next; None while it is shorter, or when there was no start (then (s, q) is)."""
+        if self._start is None:
+            self._start = (s, q)
+            return None
+        s0, q0 = self._start
+        if float(np.linalg.norm(q - q0)) < self.min_motion:
+            return None
+        self._start = (s, q)
+        return s - s0, q - q0
+
+
 def point_rms(delta: np.ndarray, point_dim: int) -> float:
     """RMS over points of the norm of ``delta`` (m,) split into points of ``point_dim`` components."""
     return float(np.sqrt(np.mean(np.sum(delta.reshape(-1, point_dim) ** 2, axis=1))))
@@ -614,16 +646,17 @@ class Episode:
                                                   "bad or lost track"))
         return percepts, qs
 
-    def command(self, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None, q_prev: np.ndarray | None,
+    def command(self, s: np.ndarray, q: np.ndarray, motion: tuple[np.ndarray, np.ndarray] | None,
                 t: float) -> np.ndarray:
-        """Update the model with the last motion, then ask the controller at servo time ``t``; a
-        zero command (and an event) when the model cannot be inverted or rejects its input."""
+        """Update the model with ``motion`` (ds (m,), du (n,)) ending at (s, q) (None: no update), then
+        ask the controller at servo time ``t``; a zero command (and an event) when the model cannot
+        be inverted or rejects its input."""
         tm = tc = time.perf_counter()
         u = self.robot.command_space.hold(self.last_target)
         tolerated = (SingularJacobian, NotFitted, BadInput)
         try:
-            if s_prev is not None and q_prev is not None:
-                call_stage("model", self.model.observe, s, q, s - s_prev, q - q_prev, tolerate=tolerated)
+            if motion is not None:
+                call_stage("model", self.model.observe, s, q, *motion, tolerate=tolerated)
             tc = time.perf_counter()
             u = as_output("control", call_stage("control", self.controller, s, q, t, self.model, tolerate=tolerated),
                           q.shape)
@@ -780,7 +813,8 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
     point_dim = ep.recorder.point_dim
     # a set of points (a cloud) has no per-point motion to check
     jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" and ep.recorder.ordered else None
-    s_prev = q_prev = None
+    s_prev = q_prev = None  # the last good frame's
+    learning = MotionSum(cfg.learn_min_motion)
     pending: tuple[np.ndarray, float] | None = first
     bad_run = 0
     n_ticks = int(np.ceil(task.success.max_time_s * cfg.rate_hz - 1e-9))
@@ -802,6 +836,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
             bad_run = 0
         except BadInput as exc:
             s, s_prev = np.full(len(s_goal), np.nan), None
+            learning.restart()
             bad_run += 1
             ep.events.append((state.stamp, f"bad frame: {exc}"))
             if bad_run >= cfg.max_bad_frames:
@@ -812,8 +847,9 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
                 ep.events.append((state.stamp, f"feature jump: {jump:.4g} m per point in one tick that the robot's "
                                                f"motion does not explain (limit {jump_limit} m); holding, model "
                                                "not updated"))
+                learning.restart(s, q)  # the next motion is learnt from here, the jump left out
             else:
-                u = ep.command(s, q, s_prev, q_prev, t)
+                u = ep.command(s, q, learning.motion(s, q), t)
             s_prev, q_prev = s, q
         tp = time.perf_counter()
         sent = call_stage("robot", robot.apply, u, ep.dt, stamp)

@@ -33,6 +33,7 @@ from shapeservo.loop import (
     FOLLOW,
     SERVO_START,
     TRACKER_STAGE,
+    MotionSum,
     TrackerStage,
     call_stage,
     exploration_batch,
@@ -192,7 +193,8 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(to_ns(clock), missing)
                         for k, clock in enumerate(session.tick_t)]).reshape(ticks, m)
     t = np.round(session.tick_t - (session.tick_t[0] if ticks else 0.0), 9)
-    model_error = _online(stages, session.tick_t, s_ticks, session.tick_q, events)
+    model_error = _online(stages, session.tick_t, s_ticks, session.tick_q, events,
+                          MotionSum(run.configs["loop"].learn_min_motion))
     return Replay(run, t, s_ticks, s_goal, session.tick_q, session.tick_u, model_error, stages.ms, events)
 
 
@@ -212,21 +214,25 @@ def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.
 
 
 def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
-            events: list[tuple[float, str]]) -> np.ndarray:
-    """The model's observe of every pair of readable consecutive ticks (at the robot's ``clock``
-    (T,)), and before it the error |J(s_prev, q_prev) dq - ds| of its prediction (NaN where it
-    cannot predict)."""
+            events: list[tuple[float, str]], learning: MotionSum) -> np.ndarray:
+    """The model's observe of the readable ticks' motions (at the robot's ``clock`` (T,)), summed
+    by ``learning`` as the loop sums them (a bad tick restarts the sum), and before it the error
+    |J(s_prev, q_prev) dq - ds| of its prediction of each tick's motion from the one before (NaN
+    where it cannot predict)."""
     model = stages.model
     error = np.full(len(s), np.nan)
     tolerated = (SingularJacobian, NotFitted, BadInput)
-    for k in range(1, len(s)):
-        if not (np.all(np.isfinite(s[k])) and np.all(np.isfinite(s[k - 1]))):
+    for k in range(len(s)):
+        if not np.all(np.isfinite(s[k])):
+            learning.restart()
             continue
-        ds, dq = s[k] - s[k - 1], q[k] - q[k - 1]
+        motion = learning.motion(s[k], q[k])
         try:
-            if hasattr(model, "jacobian"):
-                error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ dq - ds))
-            stages.timed("model", call_stage, "model", model.observe, s[k], q[k], ds, dq, tolerate=tolerated)
+            if k and np.all(np.isfinite(s[k - 1])) and hasattr(model, "jacobian"):
+                error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ (q[k] - q[k - 1])
+                                                - (s[k] - s[k - 1])))
+            if motion is not None:
+                stages.timed("model", call_stage, "model", model.observe, s[k], q[k], *motion, tolerate=tolerated)
         except tolerated as exc:
             events.append((float(clock[k]), f"model: {exc}"))
     return error
