@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from shapeservo.config import from_dict
+from shapeservo.config import from_dict, from_saved
 from shapeservo.loop import LoopConfig, fit_on_exploration, observe
 from shapeservo.registry import FEATURES, PERCEPTIONS, TASKS
 from shapeservo.robots.motion import hold, move_to
@@ -51,13 +51,13 @@ class Probe:
         run = yaml.safe_load((folder / "config.yaml").read_text())
         saved, seed = run["config"], int(run["seed"])
         task_class = TASKS.factory(run["task"])
-        self.task = task_class(from_dict(task_class.config_class, saved["task"], path="task"), seed=seed)
+        self.task = task_class(from_saved(task_class.config_class, saved["task"], path="task"), seed=seed)
         perception_class = PERCEPTIONS.factory(run["perception"])
-        self.perception = perception_class(from_dict(perception_class.config_class, saved["perception"],
-                                                     path="perception"))
+        self.perception = perception_class(from_saved(perception_class.config_class, saved["perception"],
+                                                      path="perception"))
         feature_class = FEATURES.factory(run["feature"])
-        self.feature = feature_class(from_dict(feature_class.config_class, saved["feature"], path="feature"))
-        loop = from_dict(LoopConfig, saved["loop"], path="loop")
+        self.feature = feature_class(from_saved(feature_class.config_class, saved["feature"], path="feature"))
+        loop = from_dict(LoopConfig, saved["loop"], path="loop")  # a run before learn_min_motion: 0, as it ran
         self.robot = Safety(self.task.robot)
         self.perception.reset(self.task.object_info)
         self.feature.reset(self.task.object_info)

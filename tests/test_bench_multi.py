@@ -273,6 +273,32 @@ def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the
     assert sweep._finished(job) == metrics
 
 
+def test_resume_reads_back_a_folder_written_before_a_field_existed_while_the_run_holds_its_default(tmp_path):
+    """A config.yaml without a field added since (here loop.learn_min_motion) is the same run while
+    the field is at its default, which keeps the old behaviour; set otherwise, it is another run."""
+    from shapeservo.bench import runner
+
+    run = builder.resolve(ROPE, PAPER, 0)
+    folder = runner.run_dir(tmp_path, run)
+    folder.mkdir(parents=True)
+    metrics = {"task": ROPE, "model": "broyden", "feature": "rope-curve", "controller": "gain-servo",
+               "tracker": None, "seed": 0}
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    (folder / "events.json").write_text('{"events": []}')
+    np.savez(folder / "trajectory.npz", t=np.zeros(2), gt_error=np.zeros(2))
+    older = run.as_dict()
+    del older["config"]["loop"]["learn_min_motion"]
+    (folder / "config.yaml").write_text(yaml.safe_dump(older, sort_keys=False))
+    assert runner.finished(tmp_path, run) == metrics
+    assert runner.finished(tmp_path, builder.resolve(ROPE, PAPER, 0, ["loop.learn_min_motion=0.001"])) is None
+    del older["config"]["loop"]["rate_hz"]  # rope-reshape-v0 runs at its default rate: the same rule
+    (folder / "config.yaml").write_text(yaml.safe_dump(older, sort_keys=False))
+    assert runner.finished(tmp_path, run) == metrics
+    older["config"]["loop"]["surplus"] = 1  # a field the run does not have: another run
+    (folder / "config.yaml").write_text(yaml.safe_dump(older, sort_keys=False))
+    assert runner.finished(tmp_path, run) is None
+
+
 def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_path, monkeypatch):
     """A write that fails midway (here the error figure) leaves no metrics.json, old or new, so
     --resume never takes the folder for a whole episode."""

@@ -1,5 +1,7 @@
 """Registry, config overrides, types validation and metrics with known answers."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -46,6 +48,27 @@ def test_a_saved_config_round_trips_and_must_hold_every_field():
         from_saved(RopeReshapeConfig, {**to_dict(cfg), "colour": "red"})
     with pytest.raises(ConfigError, match="expected a mapping"):
         from_saved(RopeReshapeConfig, [("seed", 1)])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Item:
+    a: int = 1
+    b: float = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Holder:
+    items: tuple[_Item, ...] = (_Item(),)
+    maybe: _Item | None = None
+
+
+def test_a_saved_config_must_hold_every_field_inside_optional_and_tuple_configs_too():
+    saved = to_dict(_Holder(items=(_Item(3), _Item(4, 5.0)), maybe=_Item()))
+    assert from_saved(_Holder, saved) == _Holder(items=(_Item(3), _Item(4, 5.0)), maybe=_Item())
+    assert from_saved(_Holder, to_dict(_Holder())) == _Holder()  # a None stays None
+    del saved["items"][1]["b"], saved["maybe"]["a"]
+    with pytest.raises(ConfigError, match=r"missing field\(s\) \['items\[1\].b', 'maybe.a'\]"):
+        from_saved(_Holder, saved)
 
 
 def test_resolve_routes_overrides_to_their_stage():

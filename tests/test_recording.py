@@ -218,3 +218,39 @@ def test_the_cli_replays_the_record_folder_or_the_bags_file_alike(session, tmp_p
         result = CliRunner().invoke(cli, ["replay", str(target), "--out", str(tmp_path / target.name)])
         assert result.exit_code == 0, result.output
         assert '"max_abs_diff_to_live_s": 0.0' in result.output  # the live trajectory beside the bag found
+
+
+class _PairStages:
+    """The replay's stages, as far as ``_online`` reads them: a model keeping its pairs."""
+
+    def __init__(self) -> None:
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        self.model = self
+
+    def observe(self, s, q, ds, du) -> None:
+        self.pairs.append((ds, du))
+
+    def timed(self, name, fn, *args, **kwargs):
+        return fn(*args, **kwargs)
+
+
+def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_recording():
+    """3 mm ticks, a bad third tick: with learn_min_motion 5 mm the replayed model gets the secants
+    from tick 3 to 5 and 5 to 7; with 0 one pair per readable consecutive pair (ticks 1, 4-7)."""
+    from types import SimpleNamespace
+
+    from shapeservo.loop import MotionSum
+    from shapeservo.replay import _learn_min_motion, _online
+
+    q = np.array([[0.003 * k, 0.0] for k in range(8)])
+    s = q[:, :1] * 10.0
+    s[2] = np.nan
+    for threshold, pairs in ((0.005, [(3, 5), (5, 7)]), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)])):
+        stages = _PairStages()
+        _online(stages, np.arange(8.0), s, q, [], MotionSum(threshold))
+        np.testing.assert_allclose([du for _, du in stages.pairs], [q[b] - q[a] for a, b in pairs])
+        np.testing.assert_allclose([ds for ds, _ in stages.pairs], [s[b] - s[a] for a, b in pairs])
+    assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": 0.002}}})) == 0.002
+    assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {}}})) == 0.0  # recorded before it existed
+    with pytest.raises(CorruptFile, match="learn_min_motion"):
+        _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": -1}}}))

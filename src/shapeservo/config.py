@@ -94,7 +94,8 @@ def _check_known(cls: type, data: Mapping[str, Any], path: str) -> None:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ConfigError(f"{path or cls.__name__}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+        raise ConfigError(f"{path or cls.__name__}: unknown field(s) {sorted(map(str, unknown))}; "
+                          f"known: {sorted(names)}")
 
 
 def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path: str = "") -> C:
@@ -109,7 +110,8 @@ def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path
 
 
 def _missing_fields(cls: type, data: Mapping[str, Any], path: str) -> list[str]:
-    """The fields of ``cls`` (and of its nested config dataclasses) that ``data`` leaves out."""
+    """The fields of ``cls`` (and of its nested config dataclasses, tuples of them included) that
+    ``data`` leaves out."""
     hints = typing.get_type_hints(cls)
     missing = []
     for f in dataclasses.fields(cls):
@@ -117,11 +119,16 @@ def _missing_fields(cls: type, data: Mapping[str, Any], path: str) -> list[str]:
         if f.name not in data:
             missing.append(where)
             continue
-        hint = hints[f.name]
+        hint, value = hints[f.name], data[f.name]
         if typing.get_origin(hint) in (typing.Union, types.UnionType):
             hint = next(a for a in typing.get_args(hint) if a is not type(None))
-        if dataclasses.is_dataclass(hint) and isinstance(data[f.name], Mapping):
-            missing += _missing_fields(hint, data[f.name], where)
+        items: list[tuple[str, Any]] = [(where, value)]
+        if typing.get_origin(hint) is tuple and isinstance(value, list | tuple):
+            args = typing.get_args(hint)
+            hint = args[0] if len(args) == 2 and args[1] is Ellipsis else None
+            items = [(f"{where}[{i}]", v) for i, v in enumerate(value)]
+        if dataclasses.is_dataclass(hint):
+            missing += [m for at, v in items if isinstance(v, Mapping) for m in _missing_fields(hint, v, at)]
     return missing
 
 

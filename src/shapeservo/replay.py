@@ -193,8 +193,8 @@ def replay(path: str | Path, method: Method | None = None, overrides: tuple[str,
     s_ticks = np.array([(s0 if s0 is not None else missing) if k == 0 else by_clock.get(to_ns(clock), missing)
                         for k, clock in enumerate(session.tick_t)]).reshape(ticks, m)
     t = np.round(session.tick_t - (session.tick_t[0] if ticks else 0.0), 9)
-    model_error = _online(stages, session.tick_t, s_ticks, session.tick_q, events,
-                          MotionSum(run.configs["loop"].learn_min_motion))
+    learning = MotionSum(_learn_min_motion(session))
+    model_error = _online(stages, session.tick_t, s_ticks, session.tick_q, events, learning)
     return Replay(run, t, s_ticks, s_goal, session.tick_q, session.tick_u, model_error, stages.ms, events)
 
 
@@ -213,12 +213,23 @@ def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.
     return s_goal
 
 
+def _learn_min_motion(session: Session) -> float:
+    """The recorded loop's ``learn_min_motion``; 0, what the loop did then, in a recording made
+    before the setting existed. CorruptFile when it is no number >= 0."""
+    loop = session.run.get("config", {}).get("loop", {})
+    value = loop.get("learn_min_motion", 0.0) if isinstance(loop, dict) else None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise CorruptFile(f"the recording's loop.learn_min_motion is {value!r}, not a number >= 0")
+    return float(value)
+
+
 def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
             events: list[tuple[float, str]], learning: MotionSum) -> np.ndarray:
     """The model's observe of the readable ticks' motions (at the robot's ``clock`` (T,)), summed
-    by ``learning`` as the loop sums them (a bad tick restarts the sum), and before it the error
-    |J(s_prev, q_prev) dq - ds| of its prediction of each tick's motion from the one before (NaN
-    where it cannot predict)."""
+    by ``learning`` as the loop sums them, a bad tick restarting the sum (the loop also leaves out
+    a tick its feature-jump check held; the replay, open loop, learns from it), and before it the
+    error |J(s_prev, q_prev) dq - ds| of its prediction of each tick's motion from the one before
+    (NaN where it cannot predict)."""
     model = stages.model
     error = np.full(len(s), np.nan)
     tolerated = (SingularJacobian, NotFitted, BadInput)

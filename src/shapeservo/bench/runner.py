@@ -24,6 +24,7 @@ import numpy as np
 import yaml
 
 from shapeservo.builder import ResolvedRun, build
+from shapeservo.config import to_dict
 from shapeservo.errors import SimulationDiverged, StageFailed
 from shapeservo.faults import FaultyTask, with_faults
 from shapeservo.loop import Recorder, call_stage, run_episode
@@ -38,12 +39,25 @@ def run_dir(out: Path, run: ResolvedRun) -> Path:
     return Path(out) / run.task / run.method.name / f"seed{run.seed}"
 
 
+def _as_recorded(current: Any, saved: Any, default: Any) -> Any:
+    """``current`` (plain data of a resolved config) without the keys that ``saved`` lacks where
+    they hold their ``default``: fields added since ``saved`` was written, whose defaults keep what
+    the code before them did (the convention for adding one)."""
+    if not (isinstance(current, dict) and isinstance(saved, dict)):
+        return current
+    default = default if isinstance(default, dict) else {}
+    return {k: _as_recorded(v, saved.get(k), default.get(k)) for k, v in current.items()
+            if k in saved or k not in default or default[k] != v}
+
+
 def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     """The metrics of ``run``'s episode that ``out`` already holds: its metrics.json, when its
-    config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included). None
-    when either file, events.json or trajectory.npz is missing or does not read, or the folder
-    holds another configuration or another episode's metrics. The code that ran it is not
-    compared: an episode of the same configuration run by other code is read back as it is."""
+    config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included; a
+    field the file lacks matches while ``run`` holds its default: one added since, see
+    :func:`_as_recorded`). None when either file, events.json or trajectory.npz is missing or does
+    not read, or the folder holds another configuration or another episode's metrics. The code
+    that ran it is not compared: an episode of the same configuration run by other code is read
+    back as it is."""
     folder = run_dir(out, run)
     try:
         config = yaml.safe_load((folder / "config.yaml").read_text())
@@ -55,7 +69,11 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
         return None
     if not curves:
         return None
-    if config != yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False)) or not isinstance(metrics, dict):
+    current = yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False))
+    defaults = yaml.safe_load(yaml.safe_dump({k: to_dict(type(v)()) for k, v in run.configs.items()}))
+    if isinstance(config, dict):
+        current["config"] = _as_recorded(current["config"], config.get("config"), defaults)
+    if config != current or not isinstance(metrics, dict):
         return None
     method = run.method
     named = (run.task, method.model, method.feature, method.controller, method.tracker, run.seed)

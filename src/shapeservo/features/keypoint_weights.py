@@ -51,7 +51,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 def net_config(state: dict[str, Any], path: Path) -> KeypointNetConfig:
     try:
         return from_saved(KeypointNetConfig, state["net"], path="net")
-    except (KeyError, ConfigError, ValueError) as exc:  # BadInput is a ValueError
+    except (KeyError, TypeError, ConfigError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: no valid network config ({type(exc).__name__}: {exc})") from exc
 
 
