@@ -68,6 +68,9 @@ bench-occlusion: $(STAMP)
 	for run in "0 mask" "10 mask" "10 body"; do set -- $$run; \
 		$(BIN)/python benchmarks/graph_reference_probe.py --seed $$1 --occluder $$2 \
 			--out results/bench/graph-probe/$$2_seed$$1.json || exit 1; done
+	for run in "20 mask" "21 mask" "22 mask" "23 mask" "20 body" "21 body"; do set -- $$run; \
+		$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --seed $$1 --occluder $$2 \
+			--out results/bench/occlusion-fresh || exit 1; done
 
 # paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores, and some 6 h more for the fold
 # with the tracker, which goes on where it stopped when run again)
