@@ -297,6 +297,14 @@ def test_resume_reads_back_a_folder_written_before_a_field_existed_while_the_run
     older["config"]["loop"]["surplus"] = 1  # a field the run does not have: another run
     (folder / "config.yaml").write_text(yaml.safe_dump(older, sort_keys=False))
     assert runner.finished(tmp_path, run) is None
+    whole = run.as_dict()
+    for part in ("loop", "model"):  # a stage's whole section missing, though at its defaults: another run
+        partial = {**whole, "config": {k: v for k, v in whole["config"].items() if k != part}}
+        (folder / "config.yaml").write_text(yaml.safe_dump(partial, sort_keys=False))
+        assert runner.finished(tmp_path, run) is None, part
+    for config in ({}, [1, 2], "config"):
+        (folder / "config.yaml").write_text(yaml.safe_dump({**whole, "config": config}, sort_keys=False))
+        assert runner.finished(tmp_path, run) is None, config
 
 
 def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_path, monkeypatch):

@@ -572,6 +572,9 @@ def test_the_model_learns_each_tick_or_the_summed_motion_of_slow_ticks(threshold
     for d in du:
         ends = [k for k in range(ticks[-1] + 1, len(log.t)) if np.allclose(log.q[k] - log.q[ticks[-1]], d, atol=1e-15)]
         assert ends, "a pair that is no secant between logged ticks"
+        short = np.linalg.norm(log.q[ticks[-1] + 1:ends[0]] - log.q[ticks[-1]], axis=1)
+        assert np.all(short < threshold), "handed over later than the first tick that reached the threshold"
         ticks.append(ends[0])
+    assert np.all(np.linalg.norm(log.q[ticks[-1] + 1:] - log.q[ticks[-1]], axis=1) < threshold)  # none left over
     np.testing.assert_allclose(np.array([p[0] for p in model.pairs]),
                                np.array([log.s[b] - log.s[a] for a, b in zip(ticks, ticks[1:])]), atol=1e-12)

@@ -13,7 +13,7 @@ import pytest
 
 from shapeservo.bench.runner import run_dir, run_one
 from shapeservo.builder import Method, recorded, resolve
-from shapeservo.errors import BadInput, ConfigError, CorruptFile
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, SingularJacobian
 from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, Session, read_session
 from shapeservo.replay import goal_frames, max_abs_difference, replay, summary, write
 from shapeservo.robots.rosbag import BagWriter, read_texts
@@ -221,7 +221,8 @@ def test_the_cli_replays_the_record_folder_or_the_bags_file_alike(session, tmp_p
 
 
 class _PairStages:
-    """The replay's stages, as far as ``_online`` reads them: a model keeping its pairs."""
+    """The replay's stages, as far as ``_online`` reads them: a model keeping its pairs, whose
+    Jacobian (ds = 10 du along the first axis) is singular at tick 6's state."""
 
     def __init__(self) -> None:
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
@@ -229,6 +230,11 @@ class _PairStages:
 
     def observe(self, s, q, ds, du) -> None:
         self.pairs.append((ds, du))
+
+    def jacobian(self, s, q):
+        if np.isclose(q[0], 0.018):
+            raise SingularJacobian("at tick 6")
+        return np.array([[10.0, 0.0]])
 
     def timed(self, name, fn, *args, **kwargs):
         return fn(*args, **kwargs)
@@ -245,12 +251,20 @@ def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_r
     q = np.array([[0.003 * k, 0.0] for k in range(8)])
     s = q[:, :1] * 10.0
     s[2] = np.nan
+    s[4, 0] += 0.01  # tick 4 off the model's prediction by 1 cm, tick 5 back on it
     for threshold, pairs in ((0.005, [(3, 5), (5, 7)]), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)])):
-        stages = _PairStages()
-        _online(stages, np.arange(8.0), s, q, [], MotionSum(threshold))
+        stages, events = _PairStages(), []
+        error = _online(stages, np.arange(8.0), s, q, events, MotionSum(threshold))
         np.testing.assert_allclose([du for _, du in stages.pairs], [q[b] - q[a] for a, b in pairs])
         np.testing.assert_allclose([ds for ds, _ in stages.pairs], [s[b] - s[a] for a, b in pairs])
+        # predicted where tick and tick before are readable and J exists (not at 7, from tick 6's state)
+        np.testing.assert_allclose(error, [np.nan, 0, np.nan, np.nan, 0.01, 0.01, 0, np.nan], atol=1e-12)
+        assert events == [(7.0, "model: at tick 6")]
     assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": 0.002}}})) == 0.002
     assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {}}})) == 0.0  # recorded before it existed
-    with pytest.raises(CorruptFile, match="learn_min_motion"):
-        _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": -1}}}))
+    for bad in (-1, float("inf"), "1"):
+        with pytest.raises(CorruptFile, match="learn_min_motion"):
+            _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": bad}}}))
+    for config in ({}, [("loop", {})], {"loop": None}):
+        with pytest.raises(CorruptFile, match="no loop settings"):
+            _learn_min_motion(SimpleNamespace(run={"config": config}))

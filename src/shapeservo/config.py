@@ -109,26 +109,28 @@ def from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None, path
     return dataclasses.replace(start, **changes)
 
 
+def _missing_in(hint: Any, value: Any, where: str) -> list[str]:
+    """The fields that ``value``, saved for a field annotated ``hint``, leaves out of the config
+    dataclasses it holds (the field's own, an Optional one's, a tuple's items')."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    if dataclasses.is_dataclass(hint):
+        return _missing_fields(hint, value, where) if isinstance(value, Mapping) else []
+    if typing.get_origin(hint) is tuple and isinstance(value, list | tuple):
+        args = typing.get_args(hint)
+        items = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else args
+        return [m for i, (h, v) in enumerate(zip(items, value)) for m in _missing_in(h, v, f"{where}[{i}]")]
+    return []
+
+
 def _missing_fields(cls: type, data: Mapping[str, Any], path: str) -> list[str]:
-    """The fields of ``cls`` (and of its nested config dataclasses, tuples of them included) that
-    ``data`` leaves out."""
+    """The fields of ``cls`` (and of the config dataclasses in its fields, Optional ones and
+    tuples of them included) that ``data`` leaves out."""
     hints = typing.get_type_hints(cls)
     missing = []
     for f in dataclasses.fields(cls):
         where = f"{path}.{f.name}" if path else f.name
-        if f.name not in data:
-            missing.append(where)
-            continue
-        hint, value = hints[f.name], data[f.name]
-        if typing.get_origin(hint) in (typing.Union, types.UnionType):
-            hint = next(a for a in typing.get_args(hint) if a is not type(None))
-        items: list[tuple[str, Any]] = [(where, value)]
-        if typing.get_origin(hint) is tuple and isinstance(value, list | tuple):
-            args = typing.get_args(hint)
-            hint = args[0] if len(args) == 2 and args[1] is Ellipsis else None
-            items = [(f"{where}[{i}]", v) for i, v in enumerate(value)]
-        if dataclasses.is_dataclass(hint):
-            missing += [m for at, v in items if isinstance(v, Mapping) for m in _missing_fields(hint, v, at)]
+        missing += _missing_in(hints[f.name], data[f.name], where) if f.name in data else [where]
     return missing
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -215,11 +216,15 @@ def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.
 
 def _learn_min_motion(session: Session) -> float:
     """The recorded loop's ``learn_min_motion``; 0, what the loop did then, in a recording made
-    before the setting existed. CorruptFile when it is no number >= 0."""
-    loop = session.run.get("config", {}).get("loop", {})
-    value = loop.get("learn_min_motion", 0.0) if isinstance(loop, dict) else None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
-        raise CorruptFile(f"the recording's loop.learn_min_motion is {value!r}, not a number >= 0")
+    before the setting existed. CorruptFile when the recording has no loop settings or the value
+    is no finite number >= 0."""
+    config = session.run.get("config")
+    loop = config.get("loop") if isinstance(config, dict) else None
+    if not isinstance(loop, dict):
+        raise CorruptFile(f"the recording's run holds no loop settings (config.loop: {loop!r})")
+    value = loop.get("learn_min_motion", 0.0)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
+        raise CorruptFile(f"the recording's loop.learn_min_motion is {value!r}, not a finite number >= 0")
     return float(value)
 
 
@@ -237,13 +242,17 @@ def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
         if not np.all(np.isfinite(s[k])):
             learning.restart()
             continue
-        motion = learning.motion(s[k], q[k])
-        try:
+        try:  # a model that cannot predict still learns, as the loop's jump check lets it
             if k and np.all(np.isfinite(s[k - 1])) and hasattr(model, "jacobian"):
                 error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ (q[k] - q[k - 1])
                                                 - (s[k] - s[k - 1])))
-            if motion is not None:
-                stages.timed("model", call_stage, "model", model.observe, s[k], q[k], *motion, tolerate=tolerated)
+        except tolerated as exc:
+            events.append((float(clock[k]), f"model: {exc}"))
+        motion = learning.motion(s[k], q[k])
+        if motion is None:
+            continue
+        try:
+            stages.timed("model", call_stage, "model", model.observe, s[k], q[k], *motion, tolerate=tolerated)
         except tolerated as exc:
             events.append((float(clock[k]), f"model: {exc}"))
     return error

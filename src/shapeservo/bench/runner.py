@@ -71,8 +71,10 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
         return None
     current = yaml.safe_load(yaml.safe_dump(run.as_dict(), sort_keys=False))
     defaults = yaml.safe_load(yaml.safe_dump({k: to_dict(type(v)()) for k, v in run.configs.items()}))
-    if isinstance(config, dict):
-        current["config"] = _as_recorded(current["config"], config.get("config"), defaults)
+    saved = config.get("config") if isinstance(config, dict) else None
+    if isinstance(saved, dict):  # inside each stage's section only: a section missing is another run
+        current["config"] = {part: _as_recorded(section, saved.get(part), defaults[part])
+                             for part, section in current["config"].items()}
     if config != current or not isinstance(metrics, dict):
         return None
     method = run.method
