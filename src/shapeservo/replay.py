@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -29,11 +28,13 @@ import numpy as np
 from tqdm import tqdm
 
 from shapeservo.builder import Method, ResolvedRun, build, recorded
-from shapeservo.errors import BadInput, CorruptFile, NotFitted, SingularJacobian
+from shapeservo.config import from_dict
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted, SingularJacobian
 from shapeservo.loop import (
     FOLLOW,
     SERVO_START,
     TRACKER_STAGE,
+    LoopConfig,
     MotionSum,
     TrackerStage,
     call_stage,
@@ -215,17 +216,17 @@ def _fit(stages: _Stages, goal: Percept | None, explore: list[tuple[Percept, np.
 
 
 def _learn_min_motion(session: Session) -> float:
-    """The recorded loop's ``learn_min_motion``; 0, what the loop did then, in a recording made
-    before the setting existed. CorruptFile when the recording has no loop settings or the value
-    is no finite number >= 0."""
+    """The recorded loop's ``learn_min_motion``, checked as LoopConfig checks it; its default 0,
+    what the loop did then, in a recording made before the setting existed. CorruptFile when the
+    recording has no loop settings or they are not valid."""
     config = session.run.get("config")
     loop = config.get("loop") if isinstance(config, dict) else None
     if not isinstance(loop, dict):
         raise CorruptFile(f"the recording's run holds no loop settings (config.loop: {loop!r})")
-    value = loop.get("learn_min_motion", 0.0)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
-        raise CorruptFile(f"the recording's loop.learn_min_motion is {value!r}, not a finite number >= 0")
-    return float(value)
+    try:
+        return from_dict(LoopConfig, loop, path="loop").learn_min_motion
+    except (ConfigError, BadInput) as exc:
+        raise CorruptFile(f"the recording's loop settings are not valid: {exc}") from exc
 
 
 def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
