@@ -13,7 +13,7 @@ import pytest
 
 from shapeservo.bench.runner import run_dir, run_one
 from shapeservo.builder import Method, recorded, resolve
-from shapeservo.errors import BadInput, ConfigError, CorruptFile, SingularJacobian
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, PlanFailed, SingularJacobian
 from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, Session, read_session
 from shapeservo.replay import goal_frames, max_abs_difference, replay, summary, write
 from shapeservo.robots.rosbag import BagWriter, read_texts
@@ -222,18 +222,19 @@ def test_the_cli_replays_the_record_folder_or_the_bags_file_alike(session, tmp_p
 
 class _PairStages:
     """The replay's stages, as far as ``_online`` reads them: a model keeping its pairs, whose
-    Jacobian (ds = 10 du along the first axis) is singular at tick 6's state."""
+    Jacobian (ds = 10 du along the first axis) raises ``refusal`` at tick 6's state."""
 
-    def __init__(self) -> None:
+    def __init__(self, refusal: type[Exception] = SingularJacobian) -> None:
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
         self.model = self
+        self.refusal = refusal
 
     def observe(self, s, q, ds, du) -> None:
         self.pairs.append((ds, du))
 
     def jacobian(self, s, q):
         if np.isclose(q[0], 0.018):
-            raise SingularJacobian("at tick 6")
+            raise self.refusal("at tick 6")
         return np.array([[10.0, 0.0]])
 
     def timed(self, name, fn, *args, **kwargs):
@@ -242,7 +243,8 @@ class _PairStages:
 
 def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_recording():
     """3 mm ticks, a bad third tick: with learn_min_motion 5 mm the replayed model gets the secants
-    from tick 3 to 5 and 5 to 7; with 0 one pair per readable consecutive pair (ticks 1, 4-7)."""
+    from tick 3 to 5 and 5 to 7; with 0 one pair per readable consecutive pair (ticks 1, 4-7). A
+    Jacobian refused with any typed error leaves that tick's prediction out, as in the loop."""
     from types import SimpleNamespace
 
     from shapeservo.loop import MotionSum
@@ -252,8 +254,9 @@ def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_r
     s = q[:, :1] * 10.0
     s[2] = np.nan
     s[4, 0] += 0.01  # tick 4 off the model's prediction by 1 cm, tick 5 back on it
-    for threshold, pairs in ((0.005, [(3, 5), (5, 7)]), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)])):
-        stages, events = _PairStages(), []
+    cases = ((0.005, [(3, 5), (5, 7)], SingularJacobian), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)], PlanFailed))
+    for threshold, pairs, refusal in cases:
+        stages, events = _PairStages(refusal), []
         error = _online(stages, np.arange(8.0), s, q, events, MotionSum(threshold))
         np.testing.assert_allclose([du for _, du in stages.pairs], [q[b] - q[a] for a, b in pairs])
         np.testing.assert_allclose([ds for ds, _ in stages.pairs], [s[b] - s[a] for a, b in pairs])

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from shapeservo.builder import Method, ResolvedRun, build, recorded
 from shapeservo.config import from_dict
-from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted, SingularJacobian
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted, ShapeServoError, SingularJacobian
 from shapeservo.loop import (
     FOLLOW,
     SERVO_START,
@@ -247,7 +247,7 @@ def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
             if k and np.all(np.isfinite(s[k - 1])) and hasattr(model, "jacobian"):
                 error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ (q[k] - q[k - 1])
                                                 - (s[k] - s[k - 1])))
-        except tolerated as exc:
+        except ShapeServoError as exc:  # as the loop's unexplained_motion: any typed refusal
             events.append((float(clock[k]), f"model: {exc}"))
         motion = learning.motion(s[k], q[k])
         if motion is None:
