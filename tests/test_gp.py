@@ -105,6 +105,43 @@ def test_per_iteration_time(J_true):
           f"{1e3 * np.median(times):.2f} ms, max {1e3 * max(times):.1f} ms, last refit {1e3 * model.last_fit_s:.1f} ms")
 
 
+def noisy_feature_plant(noise):
+    """A 39-D feature, 6-D command, as fpfh-pca with its pose block: ds = J du plus Gaussian noise of
+    ``noise`` times the clean ds's standard deviation; 100 random motions of up to 1 cm per axis."""
+    J = np.random.default_rng(3).normal(size=(39, 6))
+    du = np.random.default_rng(0).uniform(-0.01, 0.01, size=(100, 6))
+    ds = du @ J.T
+    ds += np.random.default_rng(5).normal(scale=noise * ds.std(), size=ds.shape)
+    return J, ExplorationBatch.from_differences(ds, du)
+
+
+def median_relative_error(model, J):
+    """The median over 20 wanted changes J du* (du* inside half the explored box) of
+    |command - du*| / |du*|."""
+    rng = np.random.default_rng(1)
+    errors = []
+    for _ in range(20):
+        du_star = rng.uniform(-0.005, 0.005, size=6)
+        errors.append(np.linalg.norm(model.command(None, None, J @ du_star) - du_star) / np.linalg.norm(du_star))
+    return float(np.median(errors))
+
+
+def test_the_length_scale_starts_at_the_datas_spacing():
+    """Regression (towel-bend's gp commanded its window's mean du, 0.09 mm/s, on every tick): the
+    initial RBF length scale was one standard deviation of the standardised inputs, where every
+    kernel value between 39-D samples is about exp(-39); the optimizer found no gradient and kept
+    it, and the mean was the prior's everywhere. Started at the median distance between samples
+    (length_scale 1) it finds the plant's inverse through noise as large as the signal; started at
+    a tenth of it, as before, it does not."""
+    J, batch = noisy_feature_plant(noise=1.0)
+    model = GaussianProcessInverse()
+    model.fit(batch)
+    assert median_relative_error(model, J) < 0.35
+    stuck = GaussianProcessInverse(GpConfig(length_scale=0.1))
+    stuck.fit(batch)
+    assert median_relative_error(stuck, J) > 0.9  # the prior's mean: no motion
+
+
 def test_not_fitted():
     model = GaussianProcessInverse()
     with pytest.raises(NotFitted):

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.distance import pdist
 
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.types import ExplorationBatch, as_array, check_number
@@ -22,14 +23,16 @@ from shapeservo.types import ExplorationBatch, as_array, check_number
 class GpConfig:
     """The last ``window`` (ds, du) pairs; motions shorter than ``min_motion`` m are skipped.
 
-    Kernel ConstantKernel(``constant``) * RBF(``length_scale``) + WhiteKernel(``noise_level``):
-    the inputs ds are standardised per component over the window (so ``length_scale`` is in
-    standard deviations), the outputs du by ``normalize_y`` (so ``noise_level`` is a fraction of
-    their variance). These are the optimizer's initial values; it runs ``n_restarts_optimizer``
-    extra restarts from random starts drawn with ``seed``. ``observe`` re-fits every
-    ``refit_every`` accepted samples; every ``optimize_every``-th refit re-optimises the
-    hyperparameters, the others reuse the fitted kernel (no optimizer) for speed. ``fit`` always
-    optimises.
+    Kernel ConstantKernel(``constant``) * RBF(``length_scale`` d) + WhiteKernel(``noise_level``):
+    the inputs ds are standardised per component over the window and d is the median distance
+    between two of them (so ``length_scale`` is in units of the data's own spacing: a length of one
+    standard deviation, say, makes every kernel value between m-D samples about exp(-m) and leaves
+    the optimizer no gradient to leave it by), the outputs du by ``normalize_y`` (so
+    ``noise_level`` is a fraction of their variance). These are the optimizer's initial values; it
+    runs ``n_restarts_optimizer`` extra restarts from random starts drawn with ``seed``.
+    ``observe`` re-fits every ``refit_every`` accepted samples; every ``optimize_every``-th refit
+    re-optimises the hyperparameters, the others reuse the fitted kernel (no optimizer) for speed.
+    ``fit`` always optimises.
     """
 
     window: int = 100
@@ -165,14 +168,20 @@ class GaussianProcessInverse:
             raise BadInput(f"gp: needs at least 2 samples to fit, got {len(ds)}")
         t0 = time.perf_counter()
         Regressor, ConstantKernel, RBF, WhiteKernel, ConvergenceWarning = _sklearn_gp()
+        with np.errstate(all="ignore"):  # samples so large that their statistics overflow are refused below
+            x_mean = ds.mean(axis=0)
+            x_scale = ds.std(axis=0)
+            x_scale = np.where(x_scale > 1e-12 * max(1.0, float(np.abs(ds).max())), x_scale, 1.0)
+            z = (ds - x_mean) / x_scale
+            spacing = float(np.median(pdist(z))) or 1.0  # 0 only when every sample is the same
+        if not (np.all(np.isfinite(z)) and np.isfinite(spacing)):
+            raise BadInput(f"gp: {len(ds)} samples too large to standardise (up to {np.abs(ds).max():.3g})")
         if optimize or self._gp is None:
-            kernel = ConstantKernel(self.cfg.constant) * RBF(self.cfg.length_scale) + WhiteKernel(self.cfg.noise_level)
+            kernel = (ConstantKernel(self.cfg.constant) * RBF(self.cfg.length_scale * spacing)
+                      + WhiteKernel(self.cfg.noise_level))
             optimizer: str | None = "fmin_l_bfgs_b"
         else:
             kernel, optimizer = self._gp.kernel_, None
-        x_mean = ds.mean(axis=0)
-        x_scale = ds.std(axis=0)
-        x_scale = np.where(x_scale > 1e-12 * max(1.0, float(np.abs(ds).max())), x_scale, 1.0)
         gp = Regressor(kernel=kernel, optimizer=optimizer, normalize_y=True,
                        n_restarts_optimizer=self.cfg.n_restarts_optimizer if optimizer else 0,
                        random_state=self.cfg.seed)
@@ -180,7 +189,7 @@ class GaussianProcessInverse:
             with warnings.catch_warnings(), np.errstate(all="ignore"):
                 # a hyperparameter at its bound is a fit worth using, not a failure
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                gp.fit((ds - x_mean) / x_scale, du)
+                gp.fit(z, du)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise BadInput(f"gp: cannot fit {len(ds)} samples ({exc})") from exc
         self._gp, self._x_mean, self._x_scale = gp, x_mean, x_scale
