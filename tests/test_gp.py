@@ -170,6 +170,10 @@ def test_bad_input(J_true, monkeypatch):
         model.fit(ExplorationBatch.from_differences(np.ones((1, M)), np.ones((1, N))))  # 1 sample
     with pytest.raises(BadInput):
         model.fit((np.ones((5, M)), np.ones((5, N))))  # not a batch
+    huge = np.random.default_rng(6).normal(size=(20, M)) * 1e160  # finite, but their variance is not
+    with pytest.raises(BadInput, match="too large to standardise"):
+        model.fit(ExplorationBatch.from_differences(huge, np.random.default_rng(6).normal(size=(20, N))))
+    np.testing.assert_array_equal(model.window()[0], before[0])
     monkeypatch.setattr(model._gp, "predict", lambda x: np.full((1, N), np.nan))
     with pytest.raises(BadInput, match="not finite"):
         model.command(None, None, np.zeros(M))

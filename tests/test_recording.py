@@ -3,6 +3,7 @@ episode replayed with its own stages reads the same features; the bag holds what
 order; bad recordings give typed errors naming the file and the topic."""
 
 import dataclasses
+import itertools
 import json
 import os
 import shutil
@@ -241,7 +242,7 @@ class _PairStages:
         return fn(*args, **kwargs)
 
 
-def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_recording():
+def test_the_replay_sums_slow_ticks_and_rides_through_refused_predictions_as_the_loop():
     """3 mm ticks, a bad third tick: with learn_min_motion 5 mm the replayed model gets the secants
     from tick 3 to 5 and 5 to 7; with 0 one pair per readable consecutive pair (ticks 1, 4-7). A
     Jacobian refused with any typed error leaves that tick's prediction out, as in the loop."""
@@ -254,15 +255,17 @@ def test_the_replay_sums_slow_ticks_as_the_loop_and_reads_the_setting_from_the_r
     s = q[:, :1] * 10.0
     s[2] = np.nan
     s[4, 0] += 0.01  # tick 4 off the model's prediction by 1 cm, tick 5 back on it
-    cases = ((0.005, [(3, 5), (5, 7)], SingularJacobian), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)], PlanFailed))
-    for threshold, pairs, refusal in cases:
+    cases = [(0.005, [(3, 5), (5, 7)]), (0.0, [(0, 1), (3, 4), (4, 5), (5, 6), (6, 7)])]
+    refusals = [(SingularJacobian, "model: at tick 6"), (PlanFailed, "model: at tick 6"),
+                (ValueError, "model: ValueError: at tick 6")]  # a fault in the model: StageFailed, as in the loop
+    for (threshold, pairs), (refusal, text) in itertools.product(cases, refusals):
         stages, events = _PairStages(refusal), []
         error = _online(stages, np.arange(8.0), s, q, events, MotionSum(threshold))
         np.testing.assert_allclose([du for _, du in stages.pairs], [q[b] - q[a] for a, b in pairs])
         np.testing.assert_allclose([ds for ds, _ in stages.pairs], [s[b] - s[a] for a, b in pairs])
         # predicted where tick and tick before are readable and J exists (not at 7, from tick 6's state)
         np.testing.assert_allclose(error, [np.nan, 0, np.nan, np.nan, 0.01, 0.01, 0, np.nan], atol=1e-12)
-        assert events == [(7.0, "model: at tick 6")]
+        assert events == [(7.0, text)]
     assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {"learn_min_motion": 0.002}}})) == 0.002
     assert _learn_min_motion(SimpleNamespace(run={"config": {"loop": {}}})) == 0.0  # recorded before it existed
     for bad in (-1, float("inf"), "1"):

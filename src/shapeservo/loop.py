@@ -355,6 +355,12 @@ def check_state(state: RobotState) -> None:
         raise GraspLost(f"gripper(s) {lost} report no grasp at t={state.stamp:.3f} s")
 
 
+def predicted_change(model: DeformationModel, s: np.ndarray, q: np.ndarray, du: np.ndarray) -> np.ndarray:
+    """The feature change J(s, q) du (m,) that a Jacobian model predicts for the motion du (n,);
+    its refusals as ShapeServoError, any other error in it as StageFailed("model")."""
+    return call_stage("model", lambda: np.asarray(model.jacobian(s, q), float) @ du, tolerate=(ShapeServoError,))
+
+
 def unexplained_motion(model: DeformationModel, s: np.ndarray, q: np.ndarray, s_prev: np.ndarray | None,
                        q_prev: np.ndarray | None, point_dim: int) -> float:
     """RMS per point of the feature change since the last good frame that the robot's own motion
@@ -367,9 +373,8 @@ def unexplained_motion(model: DeformationModel, s: np.ndarray, q: np.ndarray, s_
     predicted: np.ndarray | float = 0.0
     if hasattr(model, "jacobian"):
         try:
-            predicted = call_stage("model", lambda: np.asarray(model.jacobian(s_prev, q_prev), float) @ du,
-                                   tolerate=(ShapeServoError,))
-        except ShapeServoError:  # not fitted, singular: nothing to predict with
+            predicted = predicted_change(model, s_prev, q_prev, du)
+        except ShapeServoError:  # not fitted, singular, a fault in it: nothing to predict with
             predicted = 0.0
     residual = ds - predicted
     return point_rms(residual, point_dim) if np.all(np.isfinite(residual)) else point_rms(ds, point_dim)

@@ -29,7 +29,15 @@ from tqdm import tqdm
 
 from shapeservo.builder import Method, ResolvedRun, build, recorded
 from shapeservo.config import from_dict
-from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted, ShapeServoError, SingularJacobian
+from shapeservo.errors import (
+    BadInput,
+    ConfigError,
+    CorruptFile,
+    NotFitted,
+    ShapeServoError,
+    SingularJacobian,
+    StageFailed,
+)
 from shapeservo.loop import (
     FOLLOW,
     SERVO_START,
@@ -41,6 +49,7 @@ from shapeservo.loop import (
     exploration_batch,
     given_goal,
     perceive_goal,
+    predicted_change,
     read_feature,
 )
 from shapeservo.perception import Perception
@@ -245,10 +254,10 @@ def _online(stages: _Stages, clock: np.ndarray, s: np.ndarray, q: np.ndarray,
             continue
         try:  # a model that cannot predict still learns, as the loop's jump check lets it
             if k and np.all(np.isfinite(s[k - 1])) and hasattr(model, "jacobian"):
-                error[k] = float(np.linalg.norm(model.jacobian(s[k - 1], q[k - 1]) @ (q[k] - q[k - 1])
-                                                - (s[k] - s[k - 1])))
-        except ShapeServoError as exc:  # as the loop's unexplained_motion: any typed refusal
-            events.append((float(clock[k]), f"model: {exc}"))
+                predicted = predicted_change(model, s[k - 1], q[k - 1], q[k] - q[k - 1])
+                error[k] = float(np.linalg.norm(predicted - (s[k] - s[k - 1])))
+        except ShapeServoError as exc:  # any, as the loop's unexplained_motion (StageFailed names its stage)
+            events.append((float(clock[k]), str(exc) if isinstance(exc, StageFailed) else f"model: {exc}"))
         motion = learning.motion(s[k], q[k])
         if motion is None:
             continue

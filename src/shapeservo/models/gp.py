@@ -25,14 +25,16 @@ class GpConfig:
 
     Kernel ConstantKernel(``constant``) * RBF(``length_scale`` d) + WhiteKernel(``noise_level``):
     the inputs ds are standardised per component over the window and d is the median distance
-    between two of them (so ``length_scale`` is in units of the data's own spacing: a length of one
-    standard deviation, say, makes every kernel value between m-D samples about exp(-m) and leaves
-    the optimizer no gradient to leave it by), the outputs du by ``normalize_y`` (so
-    ``noise_level`` is a fraction of their variance). These are the optimizer's initial values; it
-    runs ``n_restarts_optimizer`` extra restarts from random starts drawn with ``seed``.
-    ``observe`` re-fits every ``refit_every`` accepted samples; every ``optimize_every``-th refit
-    re-optimises the hyperparameters, the others reuse the fitted kernel (no optimizer) for speed.
-    ``fit`` always optimises.
+    between two distinct ones, the outputs du by ``normalize_y`` (so ``noise_level`` is a fraction
+    of their variance). These are the optimizer's initial values; it runs ``n_restarts_optimizer``
+    extra restarts from random starts drawn with ``seed``. ``length_scale`` is in units of the
+    data's own spacing because the start decides the optimum: at one standard deviation every
+    kernel value between m-D samples is about exp(-m), the optimizer finds no gradient and the mean
+    is the prior's everywhere; at 3 d it found a short length with the noise explaining all (the
+    tests' noisy plant); from 0.2-2 d it found the plant's inverse. ``observe`` re-fits every
+    ``refit_every`` accepted samples; every ``optimize_every``-th refit re-optimises the
+    hyperparameters, the others reuse the fitted kernel (no optimizer) for speed. ``fit`` always
+    optimises.
     """
 
     window: int = 100
@@ -173,10 +175,12 @@ class GaussianProcessInverse:
             x_scale = ds.std(axis=0)
             x_scale = np.where(x_scale > 1e-12 * max(1.0, float(np.abs(ds).max())), x_scale, 1.0)
             z = (ds - x_mean) / x_scale
-            spacing = float(np.median(pdist(z))) or 1.0  # 0 only when every sample is the same
-        if not (np.all(np.isfinite(z)) and np.isfinite(spacing)):
+        if not (np.all(np.isfinite(x_scale)) and np.all(np.isfinite(z))):
             raise BadInput(f"gp: {len(ds)} samples too large to standardise (up to {np.abs(ds).max():.3g})")
         if optimize or self._gp is None:
+            distances = pdist(z)
+            distances = distances[distances > 0]  # coinciding samples say nothing of the spacing
+            spacing = float(np.median(distances)) if len(distances) else 1.0
             kernel = (ConstantKernel(self.cfg.constant) * RBF(self.cfg.length_scale * spacing)
                       + WhiteKernel(self.cfg.noise_level))
             optimizer: str | None = "fmin_l_bfgs_b"
