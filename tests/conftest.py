@@ -128,11 +128,12 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session", autouse=True)
 def one_torch_thread() -> Iterator[None]:
-    """torch on one thread for a module of small networks: its OpenMP workers spin-wait, and on 2
-    cores shared with another test worker a second thread makes each op wait for a scheduler tick
-    (the keypoint network's tests took 5x longer)."""
+    """torch on one thread in every test: its OpenMP workers spin-wait, and on 2 cores shared with
+    another test worker a second thread makes each op wait for a scheduler tick (the keypoint
+    network's tests took 5x longer; one fit of the enn model on 26 pairs took 11-12 s on two threads
+    against 0.3-0.4 s on one, beside a two-worker bench, and its fuzz tests some 15 minutes)."""
     import torch
 
     threads = torch.get_num_threads()

@@ -29,9 +29,6 @@ TINY = KeypointNetConfig(num_keypoints=5, counts=(32, 16, 4), radii=(0.4, 0.8, 1
 N = 96
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 def clouds(batch: int, seed: int = 0) -> np.ndarray:
     """(batch, N, 3) points on ellipsoids inside [-1, 1]^3."""
     rng = np.random.default_rng(seed)

@@ -31,7 +31,6 @@ from shapeservo.offline.keypoint_training import (
 )
 from shapeservo.types import Percept, PointCloud
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
 POINTS = 256
 NET = KeypointNetConfig(num_keypoints=6, counts=(64, 16, 4), radii=(0.2, 0.4, 0.8),
                         neighbours=8, channels=(16, 32, 64))

@@ -25,7 +25,6 @@ from shapeservo.features.ply_cnn import (
     save_ensemble,
 )
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SCALING = Scaling(depth=1.0, mean=(0.0, 0.675, 0.0), std=(0.1, 0.1, 0.1))
 
 

@@ -33,7 +33,6 @@ from shapeservo.offline.ply_training import (
     tune,
 )
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SIZE = 64  # the smallest side variant b's four blocks take
 
 
