@@ -25,14 +25,26 @@ def test_listings():
         assert name in out
 
 
-def test_unknown_names_and_bad_overrides_are_clear_errors():
-    for args in (["run", "rope-reshape-v0", "--model", "brodyen"],
-                 ["run", "rope-reshape-v0", "--set", "object.stifness=1"]):
-        proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", *args], capture_output=True, text=True)
-        assert proc.returncode == 2 and proc.stderr.startswith("error:")
-    assert "did you mean 'broyden'" in subprocess.run(
-        [sys.executable, "-m", "shapeservo.cli", "run", "rope-reshape-v0", "--model", "brodyen"],
-        capture_output=True, text=True).stderr
+def cli_error(args: list[str], capsys, monkeypatch) -> str:
+    """The stderr of ``shapeservo ARGS`` run in this process (as its console script runs it), which
+    must exit with code 2 and a one-line "error:" message, no traceback."""
+    from shapeservo.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["shapeservo", *args])
+    with pytest.raises(SystemExit) as stop:
+        main()
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.startswith("error:") and "Traceback" not in err, (args, err[-500:])
+    return err
+
+
+def test_unknown_names_and_bad_overrides_are_clear_errors(capsys, monkeypatch):
+    assert "did you mean 'broyden'" in cli_error(["run", "rope-reshape-v0", "--model", "brodyen"], capsys, monkeypatch)
+    cli_error(["run", "rope-reshape-v0", "--set", "object.stifness=1"], capsys, monkeypatch)
+    # and once as its own process, through python -m
+    proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", "run", "rope-reshape-v0", "--model", "brodyen"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("error:") and "did you mean 'broyden'" in proc.stderr
 
 
 def test_import_stays_light():
@@ -49,7 +61,7 @@ def test_parse_seeds():
             parse_seeds(bad)
 
 
-def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
+def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line(capsys, monkeypatch):
     for args in (["bench", "--task", "rope-reshape-v0", "--seeds", "0..9"],
                  ["bench", "--task", "rope-reshape-v0", "--seeds", "9-0"],
                  ["bench", "--task", "rope-reshape-v0", "--seeds", "0", "--out", __file__],
@@ -63,12 +75,11 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line():
                  ["run", "rope-reshape-v0", "--set", "faults.seed=-5", "--set", "faults.drop_prob=0.1"],
                  ["run", "rope-reshape-v0", "--set", "timestep=0"],
                  ["run", "rope-reshape-v0", "--out", __file__]):  # before the episode, not after it
-        proc = subprocess.run([sys.executable, "-m", "shapeservo.cli", *args], capture_output=True, text=True)
-        assert proc.returncode == 2 and proc.stderr.startswith("error:"), (args, proc.stderr[-500:])
-        assert "Traceback" not in proc.stderr
-    workers = subprocess.run([sys.executable, "-m", "shapeservo.cli", "bench", "--task", "rope-reshape-v0",
-                              "--workers", "0"], capture_output=True, text=True)
-    assert workers.returncode == 2 and "--workers" in workers.stderr and "Traceback" not in workers.stderr
+        cli_error(args, capsys, monkeypatch)
+    monkeypatch.setattr(sys, "argv", ["shapeservo", "bench", "--task", "rope-reshape-v0", "--workers", "0"])
+    with pytest.raises(SystemExit) as stop:  # click's own usage error
+        cli(standalone_mode=True)
+    assert stop.value.code == 2 and "--workers" in capsys.readouterr().err
 
 
 def test_an_os_error_is_one_line_and_exit_code_2(monkeypatch, capsys):
