@@ -94,6 +94,8 @@ bench-000: $(STAMP)
 	$(BIN)/shapeservo bench --task sheet-bend-v0,sponge-v0 --seeds 100-119 --workers 2 \
 		--set controller.dither=0.01 --out results/bench/000-dither
 	$(BIN)/python benchmarks/dnn_speed.py
+	for t in sponge-v0 sheet-bend-v0 towel-bend-v0; do $(BIN)/python benchmarks/fpfh_basin.py --task $$t --seed 0 \
+		--out results/bench/fpfh_basin/$$t.json || exit 1; done
 	for t in $(subst $(comma), ,$(TASKS_000)); do $(BIN)/shapeservo dataset collect $$t --frames 1000 --seed 0 \
 		--out results/bench/000-offline/$$t.h5; done
 	$(BIN)/shapeservo eval-models results/bench/000-offline/*.h5 --out results/bench/000-offline/eval
