@@ -131,3 +131,14 @@ def test_a_seeded_reset_restarts_the_random_streams_keeps_the_task_and_a_failed_
     again, _ = env.reset(seed=2)
     assert base._task_seed == 2 and not np.array_equal(again["goal_feature"], first["goal_feature"])
     env.close()
+
+
+def test_a_single_override_string_is_one_override():
+    """Not split into characters ("override 'c': expected key=value"): the value's own error comes back."""
+    from shapeservo.envs.servo_env import ShapeServoEnv
+    from shapeservo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="camera.width"):
+        ShapeServoEnv("rope-reshape-v0", overrides="camera.width=wide")
+    with pytest.raises(BadInput, match="explore_samples >= 30"):  # and the stage checks of resolve
+        ShapeServoEnv("rope-reshape-v0", feature="fpfh-pca", overrides="loop.explore_samples=20")

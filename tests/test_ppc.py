@@ -14,7 +14,7 @@ from shapeservo.control.ppc import (
     funnel_radius,
     psi,
 )
-from shapeservo.errors import BadInput, NotFitted, SingularJacobian
+from shapeservo.errors import BadInput, NotFitted, SingularJacobian, StagesMismatch
 
 seeds = st.integers(0, 2**32 - 1)
 
@@ -177,9 +177,10 @@ def test_singular_or_non_finite_jacobian_raises(J):
 
 
 def test_model_without_jacobian_is_refused():
+    """A mismatch of stages, not a bad input: the loop ends the episode on it instead of holding."""
     ctrl = PrescribedPerformance()
     ctrl.reset(np.full(3, 0.01), np.zeros(3), 0.0)
-    with pytest.raises(BadInput, match="CommandOnly"):
+    with pytest.raises(StagesMismatch, match="CommandOnly"):
         ctrl(np.full(3, 0.01), np.zeros(3), 0.0, CommandOnly())
 
 

@@ -106,7 +106,8 @@ def test_each_task_env_passes_the_checker(env_id):
 
 def test_a_tasks_default_settings_come_before_the_users_overrides():
     assert resolve("sheet-bend-v0", Method(), 0, ()).configs["loop"].explore_samples == 100
-    run = resolve("sheet-bend-v0", Method(), 0, ("loop.explore_samples=12", "perception.sampling=random"))
+    run = resolve("sheet-bend-v0", Method(), 0, ("loop.explore_samples=12", "feature.components=10",
+                                                  "perception.sampling=random"))
     assert run.configs["loop"].explore_samples == 12 and run.configs["perception"].sampling == "random"
     assert resolve("rope-reshape-v0", Method(), 0, ()).configs["perception"].sampling == "random"
 

@@ -10,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 
 from shapeservo.control import saturate
 from shapeservo.control.twist_servo import TwistServo, TwistServoConfig
-from shapeservo.errors import BadInput, NotFitted
+from shapeservo.errors import BadInput, NotFitted, StagesMismatch
 from shapeservo.loop import LoopConfig, run_episode
 from shapeservo.models.no_model import NoModel
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
@@ -91,9 +91,11 @@ def test_bad_input_and_calls_before_reset_raise_typed_errors():
     for s in ([np.nan, 0.0, 0.0], np.zeros(4), "abc"):
         with pytest.raises(BadInput, match="s"):
             ctrl(s, np.zeros(3), 0.0, None)
-    for q in (np.zeros(6), np.zeros((3, 1)), [[1.0], [2.0, 3.0]]):
-        with pytest.raises(BadInput, match="n must equal m"):
+    for q in (np.zeros((3, 1)), [[1.0], [2.0, 3.0]]):
+        with pytest.raises(BadInput, match="q"):
             ctrl(np.zeros(3), q, 0.0, None)
+    with pytest.raises(StagesMismatch, match="feature has 3, the robot's command 6"):
+        ctrl(np.zeros(3), np.zeros(6), 0.0, None)
 
 
 @pytest.mark.parametrize("bad", [{"gain": 0.0}, {"gain": float("inf")}, {"max_speed": -0.05},
@@ -114,7 +116,7 @@ def test_no_model_checks_its_input_and_has_no_command():
                        ((np.zeros((2, 2)), np.zeros(4), np.zeros(2), np.zeros(4)), "s")):
         with pytest.raises(BadInput, match=name):
             model.observe(*args)
-    with pytest.raises(NotFitted, match="no deformation model.*twist-servo"):
+    with pytest.raises(StagesMismatch, match="no deformation model.*twist-servo"):
         model.command(np.zeros(2), np.zeros(4), np.zeros(2))
 
 
@@ -171,6 +173,30 @@ def test_the_loop_stops_the_robot_on_estimates_older_than_its_limit(lag, stale):
     else:
         assert events == [] and plant.stops == 1
         assert np.abs(log.u).max() == pytest.approx(0.05) and np.abs(plant.q).max() > 0.01
+
+
+class FirstVertex(Displacement):
+    """s = the plant's first ground-truth vertex (3,): half the robot's 6 axes."""
+
+    dim = 3
+
+    def __call__(self, percept):
+        return np.asarray(percept.gt_vertices)[0]
+
+
+def test_the_loop_ends_at_once_an_episode_whose_feature_and_command_lengths_differ():
+    """A 3-D displacement against a 6-D command: the first tick's StagesMismatch is the episode's
+    failure, not a run of zero commands until the time is up."""
+    rng = np.random.default_rng(7)
+    plant = LinearPlant(rng.normal(size=(24, 6)) * 0.5, np.zeros(6))
+    task = PlantTask(plant, rng.uniform(-0.05, 0.05, size=6), PlaneCamera(clock=LateClock(plant, 0.0)),
+                     SuccessConfig(tolerance=1e-3, hold_s=0.5, max_time_s=2.0))
+    cfg = LoopConfig(rate_hz=7.0, explore_samples=0, max_feature_jump_m=None, min_time_s=2.0)
+    log = run_episode(task, DepthPerception(DepthPerceptionConfig(num_points=256, voxel=0.01)), FirstVertex(),
+                      NoModel(), TwistServo(), cfg)
+    assert log.failure_reason.startswith("servo/control") and "StagesMismatch" in log.failure_reason
+    assert "feature has 3, the robot's command 6" in log.failure_reason
+    assert len(log.t) <= 1 and np.all(log.u == 0) and np.all(plant.q == 0) and plant.stops >= 1
 
 
 @pytest.mark.parametrize("periods", [0.0, -1.5, float("nan"), float("inf")])

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from shapeservo.config import from_dict, from_saved, parse_overrides, to_dict
-from shapeservo.errors import ConfigError
+from shapeservo.errors import BadInput, ConfigError
 from shapeservo.faults import FaultConfig
 from shapeservo.loop import LoopConfig
 from shapeservo.metrics import MetricsConfig
@@ -89,7 +89,41 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     named = _stage_settings(task, (method.model, method.feature, method.controller, method.tracker))
     follow = ("goal.keep_path=true",) if method.tracker is not None and _keeps_path(configs["task"]) else ()
     _override(configs, (*follow, *getattr(task_class, "default_overrides", ()), *named, *overrides))
+    check_stages(method, configs)
     return ResolvedRun(task, method, seed, configs)
+
+
+def check_stages(method: Method, configs: dict[str, Any]) -> None:
+    """BadInput for stages that cannot work together, before anything is built or moves: a
+    controller that plans only with some models (``plans_with``), needs a model (``needs_model``,
+    True unless it says otherwise) where the model has no command (``commands = False``: "none"),
+    or reads a Jacobian (``needs_jacobian``) the model has not; and :func:`check_fit`. A run would
+    otherwise explore, then command nothing until its time is up."""
+    model, controller = MODELS.factory(method.model), CONTROLLERS.factory(method.controller)
+    pair = f"controller {method.controller} with model {method.model}"
+    plans_with = getattr(controller, "plans_with", None)
+    if plans_with is not None and method.model not in plans_with:
+        raise BadInput(f"{pair}: it plans only with {', '.join(plans_with)}")
+    if getattr(controller, "needs_model", True) and not getattr(model, "commands", True):
+        raise BadInput(f"{pair}: the controller commands through a deformation model and {method.model} has none "
+                       "(model none runs with a controller that needs none, such as twist-servo)")
+    if getattr(controller, "needs_jacobian", False) and not callable(getattr(model, "jacobian", None)):
+        raise BadInput(f"{pair}: the controller reads the model's Jacobian and {method.model} has none "
+                       "(Jacobian models: see `shapeservo methods`)")
+    check_fit(method.feature, configs["feature"], configs["loop"].explore_samples)
+
+
+def check_fit(feature: str, feature_config: Any, explore_samples: int) -> None:
+    """BadInput when the feature fits on the exploration more percepts than ``explore_samples``
+    gives (its ``fit_needs(cfg)``; the exploration's percepts are the start and one per sample)."""
+    fit_needs = getattr(FEATURES.factory(feature), "fit_needs", None)
+    if fit_needs is None:
+        return
+    count, purpose = fit_needs(feature_config)
+    if explore_samples + 1 < count:
+        raise BadInput(f"feature {feature} fits {purpose} on the exploration's percepts, at least {count}; "
+                       f"loop.explore_samples = {explore_samples} gives {explore_samples + 1} (the start and one "
+                       f"per sample): set loop.explore_samples >= {count - 1}")
 
 
 def _keeps_path(task_config: Any) -> bool:
@@ -149,9 +183,10 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
             raise ConfigError(f"override {key}...: a replay runs only the {', '.join(replayed)} stages, "
                               "so only their settings apply")
     _override(configs, (*fresh, *overrides))
+    explore = saved.get("loop", {}).get("explore_samples") if isinstance(saved.get("loop"), dict) else None
+    if isinstance(explore, int):
+        check_fit(chosen.feature, configs["feature"], explore)
     return ResolvedRun(task, chosen, seed, configs)
-
-
 
 
 def _parts(task: str, method: Method) -> dict[str, tuple[Registry[Any], str]]:

@@ -50,6 +50,13 @@ class CorruptFile(ShapeServoError, OSError):
     """A dataset, checkpoint or recording on disk cannot be read back."""
 
 
+class StagesMismatch(ShapeServoError, RuntimeError):
+    """Stages that cannot work together: a controller whose command needs a model the run does not
+    have (model "none", a model without the Jacobian it reads), or a command of another length than
+    the controller answers. Nothing at run time mends it, so the episode ends at once, saying so;
+    ``builder.resolve`` refuses what it can see before anything is built."""
+
+
 class PlanFailed(ShapeServoError, RuntimeError):
     """A planning controller could not plan (a model that cannot plan, nothing taught): the
     episode ends as a failure that says so, not as a run of zero commands."""

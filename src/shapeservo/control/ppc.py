@@ -14,7 +14,7 @@ import numpy as np
 from scipy.special import expit
 
 from shapeservo.control import saturate
-from shapeservo.errors import BadInput, NotFitted
+from shapeservo.errors import BadInput, NotFitted, StagesMismatch
 from shapeservo.models import DeformationModel
 from shapeservo.models.jacobian import damped_solve
 from shapeservo.types import as_array, check_number
@@ -122,6 +122,7 @@ class PrescribedPerformance:
     """
 
     config_class = PpcConfig
+    needs_jacobian = True  # its law (29) reads the model's J: a model without ``jacobian`` cannot run with it
 
     def __init__(self, cfg: PpcConfig | None = None) -> None:
         self.cfg = cfg or PpcConfig()
@@ -176,15 +177,15 @@ class PrescribedPerformance:
         return epsilon(self._inside(e, rho), rho, self._d_lower, self._d_upper)
 
     def __call__(self, s: np.ndarray, q: np.ndarray, t: float, model: DeformationModel) -> np.ndarray:
-        """u (n,) for s (m,) and q (n,) at servo time t by (29), saturated to max_speed. BadInput when
-        the model has no ``jacobian``; SingularJacobian (from damped_solve) when J is zero or
+        """u (n,) for s (m,) and q (n,) at servo time t by (29), saturated to max_speed. StagesMismatch
+        when the model has no ``jacobian``; SingularJacobian (from damped_solve) when J is zero or
         non-finite."""
         rho, rho_dot = self._radius(t)
         s = as_array("s", s, rho.shape, finite=True)
         q = as_array("q", q, (None,), finite=True)
         jacobian = getattr(model, "jacobian", None)
         if not callable(jacobian):
-            raise BadInput(f"ppc: needs a Jacobian model with jacobian(s, q); {type(model).__name__} has none")
+            raise StagesMismatch(f"ppc: needs a Jacobian model with jacobian(s, q); {type(model).__name__} has none")
         with np.errstate(over="ignore", invalid="ignore"):
             e = s - self._goal
         if not np.all(np.isfinite(e)):

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shapeservo.errors import BadInput, NotFitted
+from shapeservo.errors import BadInput, NotFitted, StagesMismatch
 from shapeservo.models import DeformationModel
 from shapeservo.types import as_array, check_number
 
@@ -35,6 +35,7 @@ class TwistServo:
     """
 
     config_class = TwistServoConfig
+    needs_model = False  # runs with model "none" (a controller without this attribute needs a model)
 
     def __init__(self, cfg: TwistServoConfig | None = None) -> None:
         self.cfg = cfg or TwistServoConfig()
@@ -53,7 +54,11 @@ class TwistServo:
         if self._goal is None:
             raise NotFitted("twist-servo: call reset(s0, s_goal, t0) first")
         s = as_array("s", s, self._goal.shape, finite=True)
-        as_array("twist-servo q (n must equal m: one twist component per displacement axis)", q, self._goal.shape)
+        q = as_array("q", q, (None,))
+        if q.shape != self._goal.shape:
+            raise StagesMismatch(f"twist-servo answers one twist component per displacement axis: the feature has "
+                                 f"{len(self._goal)}, the robot's command {len(q)} (pair it with a displacement "
+                                 "feature of the command's length, as ply-comanip-v0's)")
         limit = self.cfg.max_speed
         with np.errstate(over="ignore"):  # an error too large for floats is inf, which the clip bounds
             error_rate = self.cfg.gain * (s - self._goal)

@@ -36,8 +36,13 @@ the observation keeps the last good feature, the reward repeats the last one and
 
 ## Episode end
 terminated when the ground-truth shape error has stayed below the task's tolerance for hold_s;
-truncated at ``success.max_time_s`` of simulated time, i.e. ``max_episode_steps`` =
-ceil(max_time_s * loop.rate_hz) steps (600 at 10 Hz and 60 s by default).
+truncated at ``success.max_time_s`` of simulated time, i.e. ``env.unwrapped.max_episode_steps`` =
+ceil(max_time_s * loop.rate_hz) steps (600 at 10 Hz and 60 s by default; the env truncates itself,
+so gymnasium's ``spec.max_episode_steps`` is None: the count depends on the overrides).
+
+## Overrides
+``overrides=``: ``key=value`` strings, as ``shapeservo run --set`` takes them; a single string is one
+override.
 """
 
 from __future__ import annotations
@@ -64,7 +69,7 @@ class ShapeServoEnv(gym.Env):
                  render_mode: str | None = None, tracker: str | None = None) -> None:
         self.render_mode = render_mode
         self._task_name = task
-        self._overrides = tuple(overrides)
+        self._overrides = (overrides,) if isinstance(overrides, str) else tuple(overrides)
         tracker = tracker_name(tracker)
         run = resolve(task, Method(feature=feature, tracker=tracker), 0, self._overrides)
         self._method = Method(feature=str(run.method.feature), tracker=tracker)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shapeservo.errors import NotFitted
+from shapeservo.errors import StagesMismatch
 from shapeservo.models.jacobian import JacobianModel
 from shapeservo.types import ExplorationBatch, as_array
 
@@ -22,6 +22,7 @@ class NoModel:
 
     config_class = NoModelConfig
     fits_exploration = False  # nothing to fit: observe answers before any fit (a run may explore nothing)
+    commands = False  # no command: only a controller with needs_model = False can run with it
 
     def __init__(self, cfg: NoModelConfig | None = None) -> None:
         self.cfg = cfg or NoModelConfig()
@@ -38,5 +39,5 @@ class NoModel:
         as_array("du", du, q.shape, finite=True)
 
     def command(self, s: np.ndarray, q: np.ndarray, ds_wanted: np.ndarray) -> np.ndarray:
-        raise NotFitted("model 'none' has no deformation model to command with: pair it with a controller "
-                        "that needs none, such as twist-servo")
+        raise StagesMismatch("model 'none' has no deformation model to command with: pair it with a controller "
+                             "that needs none, such as twist-servo")
