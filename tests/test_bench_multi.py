@@ -332,3 +332,41 @@ def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_
     with pytest.raises(OSError, match="disk full"):
         runner.write_results(folder, run, log, {"success": False}, None, None, False, [])
     assert not (folder / "metrics.json").exists() and runner.finished(tmp_path, run) is None
+
+
+def test_a_rerun_into_an_episode_folder_leaves_none_of_the_earlier_episodes_files(tmp_path, monkeypatch):
+    """Every file an earlier episode wrote is removed first: here its optional figures and
+    recording, which an episode of no ticks, shapes, funnel, plan or rerun does not write again;
+    a plan's transfer.png is drawn after the clean-up."""
+    from shapeservo.bench import runner
+    from shapeservo.viz import transfer_figures
+
+    run = builder.resolve(ROPE, PAPER, 0)
+    folder = runner.run_dir(tmp_path, run)
+    folder.mkdir(parents=True)
+    stale = ("shape.png", "funnel.png", "keypoints.png", "transfer.png", "episode.rrd")
+    assert set(stale) < set(runner.RESULT_FILES)
+    for name in (*runner.RESULT_FILES, "notes.txt"):
+        (folder / name).write_text("an earlier episode's")
+    log = runner.Recorder(3, 0).log(np.zeros(3), [(0.0, "build: failed")], "build/task: BadInput: x",
+                                    {"success_time_s": None, "wall_time_s": 0.0})
+    runner.write_results(folder, run, log, {"success": False}, None, None, False, [])
+    fresh = {"metrics.json", "events.json", "config.yaml", "errors.png", "trajectory.npz"}
+    assert {p.name for p in folder.iterdir()} == fresh | {"notes.txt"}  # a file of the user's stays
+    assert json.loads((folder / "metrics.json").read_text()) == {"success": False}
+    assert json.loads((folder / "events.json").read_text())["events"] == [{"t": 0.0, "text": "build: failed"}]
+    assert (folder / "errors.png").read_bytes().startswith(b"\x89PNG")
+
+    drawn = []
+
+    def plot_transfer(plan, entries, achieved, path, title):
+        drawn.append((plan, entries, achieved.tolist(), title))
+        path.write_text("the plan's")
+
+    monkeypatch.setattr(transfer_figures, "plot_transfer", plot_transfer)
+    recorder = runner.Recorder(3, 2)
+    recorder.add(0.1, np.array([1.0, 2.0, 3.0]), np.zeros(2), np.zeros(2), 0.01, np.zeros(3), {})
+    log = recorder.log(np.zeros(3), [], "timeout", {"success_time_s": None, "wall_time_s": 0.0})
+    runner.write_results(folder, run, log, {"success": False}, None, None, False, [], transfer=("plan", ["entry"]))
+    assert drawn == [("plan", ["entry"], [[1.0, 2.0, 3.0]], f"{ROPE} {PAPER.name} seed 0")]
+    assert (folder / "transfer.png").read_text() == "the plan's" and (folder / "metrics.json").is_file()

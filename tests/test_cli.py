@@ -82,6 +82,121 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line(capsys
     assert stop.value.code == 2 and "--workers" in capsys.readouterr().err
 
 
+def cli_usage_error(args: list[str], capsys, monkeypatch) -> str:
+    """The last stderr line of ``shapeservo ARGS`` run in this process, which must be click's usage
+    error (exit code 2, "Error: ..." after the usage lines, no traceback)."""
+    from shapeservo.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["shapeservo", *args])
+    with pytest.raises(SystemExit) as stop:
+        main()
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.startswith("Usage:") and "Traceback" not in err, (args, err[-500:])
+    return err.strip().splitlines()[-1]
+
+
+def test_only_run_drives_real_devices(capsys, monkeypatch):
+    """bench, perf and both dataset commands that take a task refuse lab-v0 before any episode (no
+    question asked, so no arm may move); the dataset commands before anything is built."""
+    from shapeservo.bench import sweep
+    from shapeservo.offline import dataset, keypoint_dataset
+
+    def never(*args, **kwargs):
+        raise AssertionError("built or recorded a real task")
+
+    for module, name in ((dataset, "collect"), (keypoint_dataset, "record"), (sweep, "run_bench")):
+        monkeypatch.setattr(module, name, never)
+    prefix = "Error: lab-v0 runs on real devices: one episode at a time, with shapeservo run (which asks first); "
+    for args, command in ((["dataset", "collect", "lab-v0", "--out", "unused.h5"], "dataset collect"),
+                          (["dataset", "keypoints", "lab-v0", "--out", "unused"], "dataset keypoints"),
+                          (["bench", "--task", "rope-reshape-v0,lab-v0"], "bench"),
+                          (["perf", "--task", "lab-v0"], "perf")):
+        assert cli_usage_error(args, capsys, monkeypatch) == prefix + f"{command} runs simulated tasks only"
+
+
+def test_bench_checks_each_task_against_the_presets(tmp_path, capsys, monkeypatch):
+    from shapeservo.bench import sweep
+
+    ran = []
+
+    def fake_bench(plan, seeds, out, *args):
+        ran.append(seeds)
+        (out / "summary.md").write_text("fake summary\n")
+
+    monkeypatch.setattr(sweep, "run_bench", fake_bench)
+    preset = tmp_path / "badtask.yaml"
+    preset.write_text("task: nosuch-v0\n")
+    base = ["--seeds", "0", "--config", str(preset), "--out", str(tmp_path)]
+    assert cli_usage_error(["bench", "--task", "rope-reshape-v0", *base], capsys, monkeypatch) == (
+        f"Error: --task rope-reshape-v0 and --config {preset}'s task nosuch-v0 differ")
+    assert cli_usage_error(["run", "rope-reshape-v0", "--config", str(preset)], capsys, monkeypatch) == (
+        f"Error: TASK rope-reshape-v0 and --config {preset}'s task nosuch-v0 differ")
+    preset.write_text("task: rope-reshape-v0\n")
+    assert cli_usage_error(["bench", "--task", "rope-reshape-v0,sheet-bend-v0", *base], capsys, monkeypatch) == (
+        f"Error: --task sheet-bend-v0 and --config {preset}'s task rope-reshape-v0 differ")
+    assert ran == []
+    monkeypatch.setattr(sys, "argv", ["shapeservo", "bench", "--task", "rope-reshape-v0", *base])
+    with pytest.raises(SystemExit) as stop:
+        from shapeservo.cli import main
+
+        main()
+    assert stop.value.code == 0 and ran == [[0]] and capsys.readouterr().out == "fake summary\n\n"
+
+
+def test_a_run_whose_task_cannot_be_built_is_an_error_beside_its_results(tmp_path, capsys, monkeypatch):
+    """timestep=1 fails the task's build, before any simulation: run writes the episode's folder
+    as for any failure, then says so in one line with exit code 2; perf says so too."""
+    why = "build/task: BadInput: duration 0.1 s is not a whole number of 1 s physics steps; choose loop.rate_hz"
+    folder = tmp_path / "rope-reshape-v0" / "broyden+rope-curve+gain-servo" / "seed0"
+    err = cli_error(["run", "rope-reshape-v0", "--set", "timestep=1", "--out", str(tmp_path)], capsys, monkeypatch)
+    assert err.startswith(f"error: rope-reshape-v0 could not be set up: {why}") and err.count("\n") == 1
+    assert err.endswith(f"(results in {folder})\n")
+    assert json.loads((folder / "metrics.json").read_text())["failure_reason"].startswith(why)
+    err = cli_error(["perf", "--set", "timestep=1"], capsys, monkeypatch)
+    assert err.startswith(f"error: rope-reshape-v0 could not be set up: {why}") and err.count("\n") == 1
+
+
+def _exit_with(metrics: dict, args: list[str], capsys, monkeypatch) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of ``shapeservo ARGS`` in this process with ``metrics`` as its episode's."""
+    from shapeservo.bench import runner
+    from shapeservo.cli import main
+
+    metrics = {"ticks": 0, "latency_ms": {"pipeline": {"p50": None, "p95": None}}, **metrics}
+    monkeypatch.setattr(runner, "run_one", lambda *args, **kwargs: metrics)
+    monkeypatch.setattr(sys, "argv", ["shapeservo", *args])
+    with pytest.raises(SystemExit) as stop:
+        main()
+    captured = capsys.readouterr()
+    return stop.value.code, captured.out, captured.err
+
+
+def test_the_exit_code_tells_a_configuration_that_cannot_run_from_an_episodes_result(tmp_path, capsys,
+                                                                                     monkeypatch):
+    unfitted = "servo/feature: NotFitted: depth-cnn has no ensemble: train one with `shapeservo train ply`"
+    run = ["run", "rope-reshape-v0", "--out", str(tmp_path)]
+    for reason, ticks, code in ((unfitted, 0, 2), (unfitted, 7, 0), ("goal/feature: NotFitted: no radius", 0, 2),
+                                ("servo/control: StagesMismatch: model 'none' has no model", 0, 2),
+                                ("timeout", 50, 0), ("diverged", 0, 0), ("goal/perception: BadInput: 1 point", 0, 0),
+                                (None, 50, 0)):
+        exit_code, out, err = _exit_with({"failure_reason": reason, "ticks": ticks}, run, capsys, monkeypatch)
+        assert exit_code == code, (reason, ticks, out, err)
+        assert (err == f"error: rope-reshape-v0 could not be set up: {reason} (results in "
+                       f"{tmp_path / 'rope-reshape-v0' / 'broyden+rope-curve+gain-servo' / 'seed0'})\n"
+                if code else json.loads(out.splitlines()[0])["failure_reason"] == reason)
+    perf = ["perf", "--task", "rope-reshape-v0"]
+    exit_code, out, err = _exit_with({"failure_reason": unfitted}, perf, capsys, monkeypatch)
+    assert exit_code == 2 and err == f"error: rope-reshape-v0 could not be set up: {unfitted}\n" and out == ""
+    exit_code, out, err = _exit_with({"failure_reason": "goal/perception: BadInput: 1 point"}, perf, capsys,
+                                     monkeypatch)
+    assert exit_code == 1 and out == "" and err == (
+        "error: rope-reshape-v0: the episode failed before its first tick: goal/perception: BadInput: 1 point\n")
+    for reason in ("timeout", None):
+        exit_code, out, err = _exit_with({"failure_reason": reason, "ticks": 9}, perf, capsys, monkeypatch)
+        report = json.loads(out)
+        assert exit_code == 0 and report["ticks"] == 9 and report.get("failure_reason") == reason, (reason, out, err)
+        assert ("failure_reason" in report) == (reason is not None)
+
+
 def test_an_os_error_is_one_line_and_exit_code_2(monkeypatch, capsys):
     import shapeservo.cli as cli_module
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import IO, Any
 
 import click
 
 from shapeservo.builder import NO_TRACKER, tracker_name
 from shapeservo.errors import ShapeServoError
-from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, train
+from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, real_task, simulated_only, train
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -71,7 +72,7 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
         yes: bool, rerun: bool, record: Path | None, preset: str | None, overrides: tuple[str, ...]) -> None:
     """Run one episode and write its results folder. TASK may be left to the --config file's
     ``task:`` (a lab file: the loop on real devices, docs/hardware.md)."""
-    from shapeservo.bench.runner import run_dir, run_one
+    from shapeservo.bench.runner import configuration_failure, run_dir, run_one
     from shapeservo.builder import Method, resolve
     from shapeservo.offline.files import output_folder
     from shapeservo.recording import SESSION
@@ -82,14 +83,15 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     output_folder(run_dir(out, resolved), "run --out")  # before the episode, whose results it would lose
     if record is not None:
         output_folder(record, "run --record")
-    real = _real(task)
+    real = real_task(task)
     if real and not yes:
         robot = resolved.configs["task"].robot
         click.confirm(f"{task} moves the {robot.kind} robot at {robot.host} (dry run: {robot.dry_run}) within "
                       f"velocity limits {robot.command_space().velocity_limit.tolist()}; go on?", abort=True)
     metrics = run_one(resolved, out, progress=True, rerun=rerun, record=record)
-    if real and str(metrics.get("failure_reason")).startswith("build/"):
-        raise click.ClickException(f"{task}: the devices could not be set up: {metrics['failure_reason']}")
+    if configuration_failure(metrics):  # not an episode's result: the run's settings
+        what = f"{task}: the devices could not be set up" if real else f"{task} could not be set up"
+        raise EpisodeError(f"{what}: {metrics['failure_reason']} (results in {run_dir(out, resolved)})")
     keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
             f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
     click.echo(json.dumps({k: metrics.get(k) for k in keys}))
@@ -155,12 +157,14 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
     paper method. OUT gets results.csv, summary.md, summary.json and a figure per task."""
     from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
+    for task in parse_names(tasks):  # before the preset's fields are applied to a task it is not for
+        _task(task, preset, "--task")
     overrides = _with_preset(preset, overrides)
     seed_list = parse_seeds(seeds)
     plan = plan_methods(*map(parse_names, (tasks, models, features, controllers)), overrides,  # fails fast
                         trackers=[tracker_name(t) for t in parse_names(trackers)])
     for task in parse_names(tasks):
-        _simulated_only(task, "bench")
+        simulated_only(task, "bench")
     run_bench(plan, seed_list, out, overrides, workers, backend, address, resume)
     click.echo((out / "summary.md").read_text())
 
@@ -175,38 +179,48 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
 @_set
 def perf(task: str, model: str, feature: str, controller: str, tracker: str | None, seed: int,
          overrides: tuple[str, ...]) -> None:
-    """Per-stage latency (ms, p50/p95) of a short episode, as JSON."""
-    from shapeservo.bench.runner import run_one
+    """Per-stage latency (ms, p50/p95) of a short episode, as JSON (with its failure_reason when it
+    failed). An episode that could not be set up, or failed before its first tick, is an error."""
+    from shapeservo.bench.runner import configuration_failure, run_one
     from shapeservo.builder import Method, resolve
 
-    _simulated_only(task, "perf")
+    simulated_only(task, "perf")
     resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed,
                        ("loop.min_time_s=10.0", *overrides))
     metrics = run_one(resolved, None)
+    reason = metrics.get("failure_reason")
+    if configuration_failure(metrics):
+        raise EpisodeError(f"{task} could not be set up: {reason}")
+    if reason and not metrics["ticks"]:  # nothing timed
+        raise EpisodeError(f"{task}: the episode failed before its first tick: {reason}", exit_code=1)
     click.echo(json.dumps({"task": task, "method": resolved.method.name, "ticks": metrics["ticks"],
-                           "latency_ms": metrics["latency_ms"]}, indent=2))
+                           "latency_ms": metrics["latency_ms"], **({"failure_reason": reason} if reason else {})},
+                          indent=2))
 
 
-def _real(task: str) -> bool:
-    """Whether ``task`` runs on real devices (lab-v0)."""
-    return bool(getattr(TASKS.factory(task), "real", False))
+class EpisodeError(click.ClickException):
+    """An episode that says the command's settings cannot run (exit code 2, as for any input
+    error) or gave nothing to report: one ``error: ...`` line, as ``main`` writes a
+    ShapeServoError; a click exception, so click's own runner shows it too."""
+
+    def __init__(self, message: str, exit_code: int = 2) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+    def show(self, file: IO[Any] | None = None) -> None:
+        click.echo(f"error: {self.format_message()}", file=file, err=True)
 
 
-def _simulated_only(task: str, command: str) -> None:
-    if _real(task):
-        raise click.UsageError(f"{task} runs on real devices: one episode at a time, with shapeservo run "
-                               f"(which asks first); {command} sweeps simulated tasks only")
-
-
-def _task(task: str | None, preset: str | None) -> str:
-    """TASK, else the one the --config file names."""
+def _task(task: str | None, preset: str | None, option: str = "TASK") -> str:
+    """TASK, else the one the --config file names; a usage error when both are named and differ
+    (``option``: how the command takes the task)."""
     from shapeservo.config import preset_task
 
     named = preset_task(preset) if preset else None
     if task is None and named is None:
         raise click.UsageError("name a TASK, or a --config file with a task: line (a lab file)")
     if task is not None and named is not None and task != named:
-        raise click.UsageError(f"TASK {task} and --config {preset}'s task {named} differ")
+        raise click.UsageError(f"{option} {task} and --config {preset}'s task {named} differ")
     return task or named
 
 
@@ -228,7 +242,7 @@ def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     if out.suffix != ".npz" or not out.parent.is_dir():
         raise click.UsageError(f"--out {out}: name an .npz file in an existing folder")
     task = _task(None, preset)
-    if not _real(task):
+    if not real_task(task):
         raise click.UsageError(f"--config {preset}: goal capture reads a lab file's camera (task: lab-v0), "
                                f"not {task}'s")
     frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"])

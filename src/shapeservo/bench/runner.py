@@ -5,9 +5,10 @@ Results land in ``OUT/<task>/<method.name>/seed<k>/`` (``<model>+<feature>+<cont
 config.yaml (the resolved configuration), events.json (every event of the episode: bad frames,
 safety, zero commands, injected faults, tracebacks), errors.png, shape.png (start, goal and reached
 ground-truth shapes, when the task has them), funnel.png and keypoints.png (a funnel controller on
-keypoints: each error inside its funnel, each keypoint's path), trajectory.npz, and episode.rrd
-when rerun is asked for and installed. metrics.json is written last, atomically: a folder that
-has it holds a whole episode, which ``finished`` reads back for ``shapeservo bench --resume``.
+keypoints: each error inside its funnel, each keypoint's path), transfer.png (a teach-and-transfer
+plan), trajectory.npz, and episode.rrd when rerun is asked for and installed (``RESULT_FILES``,
+which a rerun into the folder removes first). metrics.json is written last, atomically: a folder
+that has it holds a whole episode, which ``finished`` reads back for ``shapeservo bench --resume``.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import json
 import shutil
 import time
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +39,22 @@ from shapeservo.types import EpisodeLog
 
 def run_dir(out: Path, run: ResolvedRun) -> Path:
     return Path(out) / run.task / run.method.name / f"seed{run.seed}"
+
+
+def configuration_failure(metrics: Mapping[str, Any]) -> bool:
+    """Whether an episode's metrics say its configuration cannot run, whatever the episode: the
+    task could not be built (failure_reason "build/<stage>: ..."; a build that diverged is
+    "diverged", a result), a stage was not fitted before the first tick, e.g. a feature without
+    its trained weights ("servo/feature: NotFitted: ..."), or stages that cannot work together
+    ("...: StagesMismatch: ..."). The error is read from the reason's text, "<phase>[/<stage>]:
+    <error>: <message>" (``loop._failure_reason``), which is all a metrics.json keeps of it."""
+    reason = metrics.get("failure_reason")
+    if not reason:
+        return False
+    if reason.startswith("build/"):
+        return True
+    error = reason.partition(": ")[2].partition(": ")[0]
+    return error == "StagesMismatch" or (error == "NotFitted" and not metrics.get("ticks"))
 
 
 def _as_recorded(current: Any, saved: Any, default: Any) -> Any:
@@ -131,15 +149,10 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
         if recorder is not None:
             recorder.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
-    transfer = getattr(model, "last", None)  # a teach-and-transfer plan: 002's figures of it
-    if out is not None and transfer is not None and len(log.t):  # before metrics.json marks the folder whole
-        from shapeservo.viz.transfer_figures import plot_transfer
-
-        folder = run_dir(out, run)
-        folder.mkdir(parents=True, exist_ok=True)
-        plot_transfer(transfer, model.entries, log.s[-1].reshape(-1, 3), folder / "transfer.png",
-                      f"{run.task} {run.method.name} seed {run.seed}")
-    metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes)
+    plan = getattr(model, "last", None)  # a teach-and-transfer plan: 002's figures of it
+    transfer = None if plan is None else (plan, model.entries)
+    metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes,
+                      transfer)
     if record is not None:
         (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         if out is not None:  # the live features, which shapeservo replay compares its own with
@@ -164,24 +177,37 @@ def _start_and_reached(task: Any) -> tuple[np.ndarray, np.ndarray] | None:
 def _finish(run: ResolvedRun, log: EpisodeLog, out: Path | None, tolerance: float | None,
             goal_vertices: np.ndarray | None, rerun: bool,
             injected: list[tuple[float, str]] | None = None, limits: dict[str, Any] | None = None,
-            shapes: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+            shapes: tuple[np.ndarray, np.ndarray] | None = None,
+            transfer: tuple[Any, list[Any]] | None = None) -> dict[str, Any]:
     metrics = episode_metrics(log, 1.0 / run.configs["loop"].rate_hz, run.configs["metrics"])
     metrics["limits"] = limits
     metrics.update(task=run.task, model=run.method.model, feature=run.method.feature,
                    controller=run.method.controller, tracker=run.method.tracker, seed=run.seed,
                    faults_injected=len(injected or []))
     if out is not None:
-        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [], shapes)
+        write_results(run_dir(out, run), run, log, metrics, tolerance, goal_vertices, rerun, injected or [], shapes,
+                      transfer)
     return metrics
+
+
+# every file write_results may write into an episode's folder, metrics.json first: all are removed
+# before an episode's results are written, so the folder holds only the latest episode's
+RESULT_FILES = ("metrics.json", "events.json", "config.yaml", "errors.png", "shape.png", "funnel.png",
+                "keypoints.png", "transfer.png", "trajectory.npz", "episode.rrd")
 
 
 def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any],
                   tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool,
-                  injected: list[tuple[float, str]], shapes: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                  injected: list[tuple[float, str]], shapes: tuple[np.ndarray, np.ndarray] | None = None,
+                  transfer: tuple[Any, list[Any]] | None = None) -> None:
+    """``folder``'s files of one episode (``RESULT_FILES``; an earlier episode's are removed first,
+    its metrics.json before all: it would mark the folder whole). ``transfer``: a teach-and-transfer
+    plan and the taught entries it chose from, drawn as transfer.png."""
     from shapeservo.viz.figures import plot_errors, plot_shapes
 
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "metrics.json").unlink(missing_ok=True)  # an earlier episode's: it would mark this folder whole
+    for name in RESULT_FILES:
+        (folder / name).unlink(missing_ok=True)
     events = {"events": [{"t": _finite(t), "text": text} for t, text in log.events],
               "faults_injected": [{"t": _finite(t), "text": text} for t, text in injected]}
     (folder / "events.json").write_text(json.dumps(events, indent=1) + "\n")
@@ -195,6 +221,10 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
 
         plot_funnel_errors(log.t, log.s, log.s_goal, log.funnel, folder / "funnel.png", title)
         plot_keypoint_paths(log.t, log.s, log.s_goal, folder / "keypoints.png", title)
+    if transfer is not None and len(log.t):
+        from shapeservo.viz.transfer_figures import plot_transfer
+
+        plot_transfer(transfer[0], transfer[1], log.s[-1].reshape(-1, 3), folder / "transfer.png", title)
     np.savez_compressed(
         folder / "trajectory.npz",
         t=log.t, s=log.s, s_goal=log.s_goal, q=log.q, u=log.u, gt_error=log.gt_error,

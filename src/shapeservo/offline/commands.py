@@ -10,6 +10,21 @@ from pathlib import Path
 
 import click
 
+from shapeservo.registry import TASKS
+
+
+def real_task(task: str) -> bool:
+    """Whether ``task`` runs on real devices (lab-v0)."""
+    return bool(getattr(TASKS.factory(task), "real", False))
+
+
+def simulated_only(task: str, command: str) -> None:
+    """A usage error when ``task`` runs on real devices, which only ``shapeservo run`` drives (it asks
+    before the first motion); ``command`` names the command that refuses it."""
+    if real_task(task):
+        raise click.UsageError(f"{task} runs on real devices: one episode at a time, with shapeservo run "
+                               f"(which asks first); {command} runs simulated tasks only")
+
 
 @click.group()
 def dataset() -> None:
@@ -28,6 +43,7 @@ def collect(task: str, frames: int, out: Path, seed: int, feature: str | None, o
     """Record FRAMES frames of seeded random gripper motion on TASK into an HDF5 dataset."""
     from shapeservo.offline.dataset import collect as collect_dataset
 
+    simulated_only(task, "dataset collect")
     data = collect_dataset(task, frames, out, seed=seed, overrides=overrides, feature=feature)
     click.echo(f"{out}: {len(data.t)} frames of {data.task} ({data.feature}), {len(data.du)} velocity pairs")
 
@@ -99,6 +115,7 @@ def keypoints_dataset(task: str, out: Path, clouds: int, sequences: int, static_
     """Record TASK's point-cloud sequences for the keypoint network (001 V-C: 400 moving, 200 static)."""
     from shapeservo.offline.keypoint_dataset import KeypointDatasetConfig, record
 
+    simulated_only(task, "dataset keypoints")
     cfg = KeypointDatasetConfig(clouds=clouds, sequences=sequences, static_fraction=static_fraction)
     data = record(task, out, cfg, seed=seed, overrides=overrides)
     click.echo(f"{out}: {data.num_clouds} clouds of {data.task} in {len(data.sequences)} sequences")
