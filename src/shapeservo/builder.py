@@ -9,7 +9,7 @@ the task or a stage from it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,12 +72,14 @@ class ResolvedRun:
         }
 
 
-def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = ()) -> ResolvedRun:
+def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = (),
+            explores: bool = True) -> ResolvedRun:
     """Defaults of every stage, seeds set from ``seed``, then, with a tracker, ``goal.keep_path``
     on where the task has it (the tracker follows the goal's path as the episode's), the task's
     ``default_overrides`` (the settings its paper's method ran with) and its ``stage_overrides`` of
     the stages the method names (a stage's settings on this task: 001 V-D's funnels for ppc), then
-    the ``key=value`` overrides."""
+    the ``key=value`` overrides; :func:`check_stages` last (``explores``: whether the caller fits
+    a learned feature on the loop's exploration, as an episode does)."""
     method = method.for_task(task)
     classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
@@ -89,41 +91,49 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     named = _stage_settings(task, (method.model, method.feature, method.controller, method.tracker))
     follow = ("goal.keep_path=true",) if method.tracker is not None and _keeps_path(configs["task"]) else ()
     _override(configs, (*follow, *getattr(task_class, "default_overrides", ()), *named, *overrides))
-    check_stages(method, configs)
+    check_stages(method, configs, explores)
     return ResolvedRun(task, method, seed, configs)
 
 
-def check_stages(method: Method, configs: dict[str, Any]) -> None:
+def check_stages(method: Method, configs: dict[str, Any], explores: bool = True) -> None:
     """BadInput for stages that cannot work together, before anything is built or moves: a
-    controller that plans only with some models (``plans_with``), needs a model (``needs_model``,
-    True unless it says otherwise) where the model has no command (``commands = False``: "none"),
-    or reads a Jacobian (``needs_jacobian``) the model has not; and :func:`check_fit`. A run would
+    controller that plans only with some models (``plans_with``), commands through the model's
+    ``command`` (``uses_command``, True unless it says otherwise) where the model has none
+    (``commands = False``: "none", "teach-library"), or reads a Jacobian (``needs_jacobian``) the
+    model's class has not; and (``explores``: the run fits on the loop's exploration) a feature
+    that fits on more percepts than the exploration gives (:func:`check_fit`). A run would
     otherwise explore, then command nothing until its time is up."""
     model, controller = MODELS.factory(method.model), CONTROLLERS.factory(method.controller)
     pair = f"controller {method.controller} with model {method.model}"
     plans_with = getattr(controller, "plans_with", None)
     if plans_with is not None and method.model not in plans_with:
         raise BadInput(f"{pair}: it plans only with {', '.join(plans_with)}")
-    if getattr(controller, "needs_model", True) and not getattr(model, "commands", True):
-        raise BadInput(f"{pair}: the controller commands through a deformation model and {method.model} has none "
-                       "(model none runs with a controller that needs none, such as twist-servo)")
+    if getattr(controller, "uses_command", True) and not getattr(model, "commands", True):
+        raise BadInput(f"{pair}: the controller commands through the model's velocity command, which "
+                       f"{method.model} does not give (model none runs with twist-servo, teach-library with "
+                       "teach-transfer)")
     if getattr(controller, "needs_jacobian", False) and not callable(getattr(model, "jacobian", None)):
-        raise BadInput(f"{pair}: the controller reads the model's Jacobian and {method.model} has none "
-                       "(Jacobian models: see `shapeservo methods`)")
-    check_fit(method.feature, configs["feature"], configs["loop"].explore_samples)
+        jacobians = [name for name in MODELS.names() if callable(getattr(MODELS.factory(name), "jacobian", None))]
+        raise BadInput(f"{pair}: the controller reads the model's Jacobian, which {method.model} does not give "
+                       f"(models with one: {', '.join(jacobians)})")
+    samples = configs["loop"].explore_samples
+    if explores:
+        check_fit(method.feature, configs["feature"], samples + 1 if samples else 0,
+                  f"the exploration (loop.explore_samples = {samples}: the start and one per sample; 0 fits "
+                  "nothing)", lambda count: f"set loop.explore_samples >= {count - 1}")
 
 
-def check_fit(feature: str, feature_config: Any, explore_samples: int) -> None:
-    """BadInput when the feature fits on the exploration more percepts than ``explore_samples``
-    gives (its ``fit_needs(cfg)``; the exploration's percepts are the start and one per sample)."""
+def check_fit(feature: str, feature_config: Any, percepts: int, source: str, more: Callable[[int], str]) -> None:
+    """BadInput when the feature fits on more percepts than ``percepts`` (its ``fit_needs(cfg)``:
+    the fewest, what for, the setting that asks for less); ``source`` says where the percepts
+    come from, ``more(count)`` how to get ``count`` of them."""
     fit_needs = getattr(FEATURES.factory(feature), "fit_needs", None)
     if fit_needs is None:
         return
-    count, purpose = fit_needs(feature_config)
-    if explore_samples + 1 < count:
-        raise BadInput(f"feature {feature} fits {purpose} on the exploration's percepts, at least {count}; "
-                       f"loop.explore_samples = {explore_samples} gives {explore_samples + 1} (the start and one "
-                       f"per sample): set loop.explore_samples >= {count - 1}")
+    count, purpose, setting = fit_needs(feature_config)
+    if percepts < count:
+        raise BadInput(f"feature {feature} fits {purpose} on at least {count} percepts and {source} gives "
+                       f"{percepts}: {more(count)}, or lower {setting}")
 
 
 def _keeps_path(task_config: Any) -> bool:
@@ -185,7 +195,9 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     _override(configs, (*fresh, *overrides))
     explore = saved.get("loop", {}).get("explore_samples") if isinstance(saved.get("loop"), dict) else None
     if isinstance(explore, int):
-        check_fit(chosen.feature, configs["feature"], explore)
+        check_fit(chosen.feature, configs["feature"], explore + 1 if explore else 0,
+                  f"the recorded exploration ({explore} samples and the start)",
+                  lambda count: "replay a run that explored more")
     return ResolvedRun(task, chosen, seed, configs)
 
 

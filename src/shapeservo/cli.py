@@ -90,7 +90,8 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
                       f"velocity limits {robot.command_space().velocity_limit.tolist()}; go on?", abort=True)
     metrics = run_one(resolved, out, progress=True, rerun=rerun, record=record)
     if configuration_failure(metrics):  # not an episode's result: the run's settings
-        what = f"{task}: the devices could not be set up" if real else f"{task} could not be set up"
+        devices = real and str(metrics["failure_reason"]).startswith("build/")
+        what = f"{task}: the devices could not be set up" if devices else f"{task} could not be set up"
         raise EpisodeError(f"{what}: {metrics['failure_reason']} (results in {run_dir(out, resolved)})")
     keys = ("success", "failure_reason", "success_time_s", "settling_time_s",
             f"steady_state_{metrics.get('feature_error')}", "gt_shape_error_m")
@@ -245,7 +246,7 @@ def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     if not real_task(task):
         raise click.UsageError(f"--config {preset}: goal capture reads a lab file's camera (task: lab-v0), "
                                f"not {task}'s")
-    frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides)).configs["task"])
+    frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides), explores=False).configs["task"])
     click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
                f"in {save_frame(out, frame)}")
 

@@ -50,6 +50,7 @@ class TeachTransfer:
 
     config_class = TeachTransferConfig
     plans_with = ("teach-library",)  # the models that can plan its forces (any other: PlanFailed)
+    uses_command = False  # plans with model.plan, never asks for a velocity command
 
     def __init__(self, cfg: TeachTransferConfig | None = None) -> None:
         self.cfg = cfg or TeachTransferConfig()

@@ -35,7 +35,7 @@ class TwistServo:
     """
 
     config_class = TwistServoConfig
-    needs_model = False  # runs with model "none" (a controller without this attribute needs a model)
+    uses_command = False  # never asks the model for a command: runs with model "none"
 
     def __init__(self, cfg: TwistServoConfig | None = None) -> None:
         self.cfg = cfg or TwistServoConfig()

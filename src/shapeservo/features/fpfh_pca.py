@@ -280,9 +280,10 @@ class FpfhPcaFeature:
         self._pose_scale = np.ones(9)
 
     @staticmethod
-    def fit_needs(cfg: FpfhPcaConfig) -> tuple[int, str]:
-        """(the fewest percepts ``fit`` accepts, what for): components + 1 (see :func:`fit_pca`)."""
-        return cfg.components + 1, f"{cfg.components} principal components (feature.components)"
+    def fit_needs(cfg: FpfhPcaConfig) -> tuple[int, str, str]:
+        """(the fewest percepts ``fit`` accepts, what for, the setting that asks for less):
+        components + 1 (see :func:`fit_pca`)."""
+        return cfg.components + 1, f"{cfg.components} principal components", "feature.components"
 
     def reset(self, info: ObjectInfo) -> None:
         """Start an episode: nothing to forget, the fitted PCA stays."""

@@ -22,7 +22,7 @@ class NoModel:
 
     config_class = NoModelConfig
     fits_exploration = False  # nothing to fit: observe answers before any fit (a run may explore nothing)
-    commands = False  # no command: only a controller with needs_model = False can run with it
+    commands = False  # no command: only a controller with uses_command = False (twist-servo) runs with it
 
     def __init__(self, cfg: NoModelConfig | None = None) -> None:
         self.cfg = cfg or NoModelConfig()

@@ -42,7 +42,7 @@ force-depth curve, its (delta, f) pairs.
    end segments, clipped to ``force_margin`` beyond the taught magnitudes).
 4. F' is taken to the test's frame by T0.
 
-The DeformationModel protocol's velocity inverse does not apply (``command`` raises NotFitted);
+The DeformationModel protocol's velocity inverse does not apply (``command`` raises StagesMismatch);
 ``observe`` and ``fit`` learn nothing.
 """
 
@@ -54,7 +54,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import farthest_point_subset
-from shapeservo.errors import BadInput, NotFitted
+from shapeservo.errors import BadInput, NotFitted, StagesMismatch
 from shapeservo.tracking.cpd import nonrigid_cpd, rigid_cpd
 from shapeservo.types import ExplorationBatch, Force, TeachSample, as_array, check_number
 
@@ -328,6 +328,7 @@ class TeachLibrary:
 
     config_class = TeachLibraryConfig
     fits_exploration = False  # it learns from teaching: observe answers before any fit
+    commands = False  # it plans forces for teach-transfer: no velocity command
 
     def __init__(self, cfg: TeachLibraryConfig | None = None) -> None:
         self.cfg = cfg or TeachLibraryConfig()
@@ -446,4 +447,4 @@ class TeachLibrary:
         """Nothing to learn online (``fits_exploration`` False: the loop may call this unfitted)."""
 
     def command(self, s: np.ndarray, q: np.ndarray, ds_wanted: np.ndarray) -> np.ndarray:
-        raise NotFitted("teach-library plans forces (teach-transfer controller); it has no velocity command")
+        raise StagesMismatch("teach-library plans forces (teach-transfer controller); it has no velocity command")

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 import shapeservo
-from shapeservo.builder import Method, build, resolve
+from shapeservo.builder import Method, build, check_fit, resolve
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
@@ -157,7 +157,10 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
     ``feature``) with ``key=value`` overrides, write them to ``out_path`` and return them."""
     check_number("frames", frames, integer=True, at_least=2)
     output_file(out_path, "collect")  # before the simulation, not after it
-    run = resolve(task_name, Method(feature=feature), seed, tuple(overrides))
+    run = resolve(task_name, Method(feature=feature), seed, tuple(overrides), explores=False)
+    check_fit(run.method.feature, run.configs["feature"], min(frames, FIT_FRAMES),
+              f"dataset collect's first min(frames, {FIT_FRAMES}) frames",
+              lambda count: f"record {count} frames or more")
     perception: Perception = build(run, "perception")
     feat: Feature = build(run, "feature")
     cfg: LoopConfig = run.configs["loop"]
