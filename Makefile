@@ -89,7 +89,7 @@ bench-000: $(STAMP)
 		--out results/bench/000-fold-tsdf  # 000 VI's tracker in front of the feature: 25-35 min an episode
 	$(BIN)/shapeservo bench --task sheet-bend-v0 --models dnn --seeds 100-104 --workers 2 \
 		--out results/bench/000-dnn3 --set "model.layers=[16]"
-	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-baselines \
+	$(BIN)/python benchmarks/paper000_figures.py --dnn results/bench/000-dnn --gp results/bench/000-gp \
 		--dnn3 results/bench/000-dnn3 --out results/bench/000-figures
 	$(BIN)/shapeservo bench --task sheet-bend-v0,sponge-v0 --seeds 100-119 --workers 2 \
 		--set controller.dither=0.01 --out results/bench/000-dither
