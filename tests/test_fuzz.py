@@ -342,7 +342,8 @@ def test_controller_returns_finite_commands_or_a_typed_error(name: str, model_na
         attempt(stage, "model fit", model.fit, exploration(*session["fit"]))
     controller = build(CONTROLLERS, name)
     attempt(stage, "reset", controller.reset, *session["reset"])
+    n = session["n"]
     for s, q, t in session["calls"]:
         ok, u = attempt(stage, "__call__", controller, s, q, t, model)
-        if ok:
-            assert_finite(u, (session["n"],), stage)
+        if ok:  # one command per robot axis; a q of another shape has no n to hold the answer to
+            assert_finite(u, (n,) if np.shape(q) == (n,) else (None,), stage)
