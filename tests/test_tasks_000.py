@@ -61,7 +61,7 @@ SMALL = (*SMALL_SIM, "success.max_time_s=20.0")
 @pytest.mark.sim
 @pytest.mark.parametrize("task_name", TASKS_000)
 def test_each_task_builds_a_grasped_start_and_a_distinct_goal_and_names_paper_000s_method(task_name):
-    run = resolve(task_name, Method(), 3, SMALL)
+    run = resolve(task_name, Method(), 3, SMALL, explores=False)  # the task alone: no exploration to fit on
     assert run.method.name == "dnn+fpfh-pca+gain-servo"
     assert run.configs["perception"].sampling == "stride"  # the task's default setting
     task = build(run, "task")
@@ -114,7 +114,7 @@ def test_a_tasks_default_settings_come_before_the_users_overrides():
 
 @pytest.mark.sim
 def test_a_pad_grasp_releases_whole_and_a_slip_moves_its_vertices_away_from_the_other_gripper():
-    task = build(resolve("sponge-v0", Method(), 0, SMALL), "task")
+    task = build(resolve("sponge-v0", Method(), 0, SMALL, explores=False), "task")
     try:
         from shapeservo.sim.grippers import pad_equalities
 
@@ -150,6 +150,6 @@ def test_an_env_fits_a_learned_feature_on_the_exploration_before_reading_the_goa
 
 @pytest.mark.sim
 def test_a_task_goal_rule_that_leaves_the_workspace_is_a_typed_error():
-    run = resolve("towel-fold-v0", Method(), 0, (*SMALL, "goal.height_min=0.5", "goal.height_max=0.6"))
+    run = resolve("towel-fold-v0", Method(), 0, (*SMALL, "goal.height_min=0.5", "goal.height_max=0.6"), explores=False)
     with pytest.raises(BadInput, match="towel-fold-v0: goal target .* leaves the workspace"):
         build(run, "task")  # held 0.5 m up, above the 0.4 m box: refused before any motion
