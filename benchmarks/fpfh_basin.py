@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from shapeservo.builder import Method, build, resolve
 from shapeservo.cloud_ops import estimate_normals
+from shapeservo.errors import BadInput
 from shapeservo.features.fpfh_pca import extended_fpfh
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.robots.motion import hold, move_to
@@ -95,6 +96,8 @@ def main() -> None:
         feature_cfg = run.configs["feature"]
         robot = Safety(task.robot)
         goal = task.goal
+        if goal.q is None or goal.frame is None:
+            raise BadInput(f"fpfh_basin: {args.task}'s goal has no robot coordinate or frame to draw the line to")
         at_goal = readings(goal.frame, clouds, feature_cfg)
         direction = np.random.default_rng(args.seed).choice([-1.0, 1.0], size=robot.command_space.dim)
         direction /= np.linalg.norm(direction)
@@ -106,7 +109,7 @@ def main() -> None:
             path.append(readings(task.camera.capture(), clouds, feature_cfg))
         line = []
         for fraction in tqdm(np.linspace(0.0, 1.0, args.points), desc="basin"):
-            move_to(robot, start + fraction * (np.asarray(goal.q, float) - start), SPEED)
+            move_to(robot, start + fraction * (np.asarray(goal.q, dtype=float) - start), SPEED)
             hold(robot, 1.5)
             here = readings(task.camera.capture(), clouds, feature_cfg)
             line.append({"fraction": float(fraction),

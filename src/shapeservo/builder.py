@@ -116,11 +116,17 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True)
         jacobians = [name for name in MODELS.names() if callable(getattr(MODELS.factory(name), "jacobian", None))]
         raise BadInput(f"{pair}: the controller reads the model's Jacobian, which {method.model} does not give "
                        f"(models with one: {', '.join(jacobians)})")
-    samples = configs["loop"].explore_samples
     if explores:
-        check_fit(method.feature, configs["feature"], samples + 1 if samples else 0,
+        samples = configs["loop"].explore_samples
+        check_fit(method.feature, configs["feature"], exploration_percepts(samples),
                   f"the exploration (loop.explore_samples = {samples}: the start and one per sample; 0 fits "
                   "nothing)", lambda count: f"set loop.explore_samples >= {count - 1}")
+
+
+def exploration_percepts(samples: int) -> int:
+    """The percepts the loop's exploration of ``samples`` gives to fit on: the start and one per
+    sample, none at all without samples (the loop then fits nothing)."""
+    return samples + 1 if samples else 0
 
 
 def check_fit(feature: str, feature_config: Any, percepts: int, source: str, more: Callable[[int], str]) -> None:
@@ -195,7 +201,7 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     _override(configs, (*fresh, *overrides))
     explore = saved.get("loop", {}).get("explore_samples") if isinstance(saved.get("loop"), dict) else None
     if isinstance(explore, int):
-        check_fit(chosen.feature, configs["feature"], explore + 1 if explore else 0,
+        check_fit(chosen.feature, configs["feature"], exploration_percepts(explore),
                   f"the recorded exploration ({explore} samples and the start)",
                   lambda count: "replay a run that explored more")
     return ResolvedRun(task, chosen, seed, configs)

@@ -163,7 +163,7 @@ class LabTask:
     config_class = LabConfig
     default_method = {"model": "broyden", "feature": "fpfh-pca", "controller": "gain-servo"}
     default_overrides = ("perception.mask=hsv",)
-    # a real exploration is short (configs/lab.example.yaml: 20 samples, the start and 20 percepts),
+    # a real exploration is short (configs/lab.example.yaml: 20 samples, 21 percepts with the start),
     # which 30 components would not fit on
     stage_overrides = {"fpfh-pca": ("feature.components=10",)}
     name = "lab-v0"
