@@ -134,6 +134,8 @@ def test_bench_checks_each_task_against_the_presets(tmp_path, capsys, monkeypatc
     preset.write_text("task: rope-reshape-v0\n")
     assert cli_usage_error(["bench", "--task", "rope-reshape-v0,sheet-bend-v0", *base], capsys, monkeypatch) == (
         f"Error: --task sheet-bend-v0 and --config {preset}'s task rope-reshape-v0 differ")
+    assert cli_usage_error(["perf", "--task", "sheet-bend-v0", "--config", str(preset)], capsys, monkeypatch) == (
+        f"Error: --task sheet-bend-v0 and --config {preset}'s task rope-reshape-v0 differ")
     assert ran == []
     monkeypatch.setattr(sys, "argv", ["shapeservo", "bench", "--task", "rope-reshape-v0", *base])
     with pytest.raises(SystemExit) as stop:
@@ -154,6 +156,30 @@ def test_a_run_whose_task_cannot_be_built_is_an_error_beside_its_results(tmp_pat
     assert json.loads((folder / "metrics.json").read_text())["failure_reason"].startswith(why)
     err = cli_error(["perf", "--set", "timestep=1"], capsys, monkeypatch)
     assert err.startswith(f"error: rope-reshape-v0 could not be set up: {why}") and err.count("\n") == 1
+
+
+def test_perf_takes_a_preset_and_its_task(tmp_path, capsys, monkeypatch):
+    """perf applies a --config preset's fields under its --set ones (resolve checks them before any
+    episode: broyden with no exploration is refused) and times the preset's task, else rope-reshape-v0."""
+    from shapeservo.bench import runner
+    from shapeservo.cli import main
+
+    preset = tmp_path / "preset.yaml"
+    preset.write_text("loop:\n  explore_samples: 0\n")
+    why = "model broyden is fitted on the exploration's samples and loop.explore_samples = 0 explores nothing"
+    assert cli_error(["perf", "--config", str(preset)], capsys, monkeypatch).startswith(f"error: {why}")
+    timed = []
+    monkeypatch.setattr(runner, "run_one", lambda run, out: timed.append(run) or {"ticks": 3, "latency_ms": {}})
+    for text, args, task, samples in (("loop:\n  explore_samples: 0\n", ["--set", "loop.explore_samples=4"],
+                                       "rope-reshape-v0", 4),
+                                      ("task: sheet-bend-v0\nloop:\n  explore_samples: 40\n", [], "sheet-bend-v0", 40)):
+        preset.write_text(text)
+        monkeypatch.setattr(sys, "argv", ["shapeservo", "perf", "--config", str(preset), *args])
+        with pytest.raises(SystemExit) as stop:
+            main()
+        assert stop.value.code == 0 and json.loads(capsys.readouterr().out)["task"] == task
+        loop = timed[-1].configs["loop"]
+        assert timed[-1].task == task and loop.explore_samples == samples and loop.min_time_s == 10.0
 
 
 def _exit_with(metrics: dict, args: list[str], capsys, monkeypatch) -> tuple[int, str, str]:

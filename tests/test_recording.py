@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shapeservo.bench.runner import run_dir, run_one
+from shapeservo.bench.runner import keep_beside_recording, run_dir, run_one
 from shapeservo.builder import Method, recorded, resolve
 from shapeservo.errors import BadInput, ConfigError, CorruptFile, PlanFailed, SingularJacobian
 from shapeservo.recording import FRAMES_TOPIC, RUN_TOPIC, SESSION, Session, read_session
@@ -274,3 +274,21 @@ def test_the_replay_sums_slow_ticks_and_rides_through_refused_predictions_as_the
     for config in ({}, [("loop", {})], {"loop": None}):
         with pytest.raises(CorruptFile, match="no loop settings"):
             _learn_min_motion(SimpleNamespace(run={"config": config}))
+
+
+def test_run_record_into_the_runs_own_folder_keeps_its_files_and_copies_nothing(tmp_path):
+    results, record = tmp_path / "results", tmp_path / "rec"
+    results.mkdir(), record.mkdir()
+    (results / "trajectory.npz").write_bytes(b"live")
+    (results / "metrics.json").write_text("written atomically by the run\n")
+    keep_beside_recording(results, {"success": True}, results)  # the same folder: shutil would raise SameFileError
+    assert (results / "metrics.json").read_text() == "written atomically by the run\n"
+    assert (results / "trajectory.npz").read_bytes() == b"live"
+    keep_beside_recording(tmp_path / "results" / ".." / "results", {"success": True}, results)  # spelt otherwise
+    assert (results / "metrics.json").read_text() == "written atomically by the run\n"
+    keep_beside_recording(record, {"success": True}, results)
+    assert json.loads((record / "metrics.json").read_text()) == {"success": True}
+    assert (record / "trajectory.npz").read_bytes() == b"live"
+    keep_beside_recording(tmp_path, {"success": False}, None)  # no results folder: the metrics alone
+    assert json.loads((tmp_path / "metrics.json").read_text()) == {"success": False}
+    assert not (tmp_path / "trajectory.npz").exists()

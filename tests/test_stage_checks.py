@@ -23,11 +23,27 @@ def test_a_feature_that_cannot_fit_on_the_exploration_is_refused_with_the_count_
     with pytest.raises(BadInput, match=r"30 principal components on at least 31 percepts.*gives 21: set "
                                        r"loop.explore_samples >= 30, or lower feature.components"):
         resolve("rope-reshape-v0", fpfh, 0, ("loop.explore_samples=20",))
+    fitless = Method(model="none", feature="fpfh-pca", controller="twist-servo")
     with pytest.raises(BadInput, match="fits nothing.* gives 0"):  # no exploration: nothing to fit on
-        resolve("rope-reshape-v0", fpfh, 0, ("loop.explore_samples=0", "feature.components=1"))
+        resolve("rope-reshape-v0", fitless, 0, ("loop.explore_samples=0", "feature.components=1"))
     assert resolve("rope-reshape-v0", fpfh, 0, ("loop.explore_samples=20",), explores=False).method == fpfh
     assert resolve("rope-reshape-v0", fpfh, 0, ("loop.explore_samples=20", "feature.components=20")).method == fpfh
     assert resolve("rope-reshape-v0", fpfh, 0, ("loop.explore_samples=30",)).configs["feature"].components == 30
+
+
+@pytest.mark.parametrize("model", ["broyden", "dnn", "gp", "lm"])
+def test_a_model_fitted_on_the_exploration_is_refused_without_one(model):
+    method = Method(model=model, controller="gain-servo")
+    with pytest.raises(BadInput, match=f"model {model} is fitted on the exploration's samples and "
+                                       r"loop.explore_samples = 0 explores nothing: set loop.explore_samples >= 2, "
+                                       r"or choose a model that needs no fit \(none, teach-library\)"):
+        resolve("rope-reshape-v0", method, 0, ("loop.explore_samples=0",))
+    assert resolve("rope-reshape-v0", method, 0, ("loop.explore_samples=0",), explores=False).method.model == model
+    saved = resolve("rope-reshape-v0", Method(), 0, ("loop.explore_samples=0",), explores=False).as_dict()
+    with pytest.raises(BadInput, match="the recorded run explored nothing: replay a run that explored"):
+        recorded(saved, method)
+    fitless = Method(model="none", controller="twist-servo")
+    assert resolve("rope-reshape-v0", fitless, 0, ("loop.explore_samples=0",)).method.model == "none"
 
 
 def test_a_replay_checks_the_fit_against_the_recorded_exploration():

@@ -100,9 +100,11 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True)
     controller that plans only with some models (``plans_with``), commands through the model's
     ``command`` (``uses_command``, True unless it says otherwise) where the model has none
     (``commands = False``: "none", "teach-library"), or reads a Jacobian (``needs_jacobian``) the
-    model's class has not; and (``explores``: the run fits on the loop's exploration) a feature
-    that fits on more percepts than the exploration gives (:func:`check_fit`). A run would
-    otherwise explore, then command nothing until its time is up."""
+    model's class has not; and (``explores``: the run fits on the loop's exploration) a model
+    that must be fitted on an exploration (``fits_exploration``, True unless it says otherwise) where
+    there is none (:func:`check_model_fit`), or a feature that fits on more percepts than the
+    exploration gives (:func:`check_fit`). A run would otherwise explore, then command nothing
+    until its time is up."""
     model, controller = MODELS.factory(method.model), CONTROLLERS.factory(method.controller)
     pair = f"controller {method.controller} with model {method.model}"
     plans_with = getattr(controller, "plans_with", None)
@@ -118,6 +120,8 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True)
                        f"(models with one: {', '.join(jacobians)})")
     if explores:
         samples = configs["loop"].explore_samples
+        check_model_fit(method.model, samples, "loop.explore_samples = 0 explores nothing",
+                        "set loop.explore_samples >= 2")
         check_fit(method.feature, configs["feature"], exploration_percepts(samples),
                   f"the exploration (loop.explore_samples = {samples}: the start and one per sample; 0 fits "
                   "nothing)", lambda count: f"set loop.explore_samples >= {count - 1}")
@@ -127,6 +131,18 @@ def exploration_percepts(samples: int) -> int:
     """The percepts the loop's exploration of ``samples`` gives to fit on: the start and one per
     sample, none at all without samples (the loop then fits nothing)."""
     return samples + 1 if samples else 0
+
+
+def check_model_fit(model: str, samples: int, source: str, more: str) -> None:
+    """BadInput when ``model`` must be fitted on an exploration (``fits_exploration``, True unless
+    its class says otherwise: "none" and "teach-library" need none) and the exploration has no
+    ``samples``: every tick would be a zero command (NotFitted) until the time is up. ``source``
+    says why there are none, ``more`` how to get some."""
+    if samples or not getattr(MODELS.factory(model), "fits_exploration", True):
+        return
+    fitless = [name for name in MODELS.names() if not getattr(MODELS.factory(name), "fits_exploration", True)]
+    raise BadInput(f"model {model} is fitted on the exploration's samples and {source}: {more}, or choose a "
+                   f"model that needs no fit ({', '.join(fitless)})")
 
 
 def check_fit(feature: str, feature_config: Any, percepts: int, source: str, more: Callable[[int], str]) -> None:
@@ -201,6 +217,7 @@ def recorded(run: dict[str, Any], method: Method, overrides: list[str] | tuple[s
     _override(configs, (*fresh, *overrides))
     explore = saved.get("loop", {}).get("explore_samples") if isinstance(saved.get("loop"), dict) else None
     if isinstance(explore, int):
+        check_model_fit(chosen.model, explore, "the recorded run explored nothing", "replay a run that explored")
         check_fit(chosen.feature, configs["feature"], exploration_percepts(explore),
                   f"the recorded exploration ({explore} samples and the start)",
                   lambda count: "replay a run that explored more")

@@ -16,6 +16,7 @@ from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                     help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
+PERF_TASK = "rope-reshape-v0"  # what perf times when neither --task nor --config names a task
 _preset = click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), default=None,
                        help="a YAML preset of config fields (see configs/); --set overrides it")
 _DEFAULT = "the task's paper method"
@@ -171,23 +172,28 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
 
 
 @cli.command()
-@click.option("--task", default="rope-reshape-v0", show_default=True)
+@click.option("--task", default=None, help=f"task name [default: the --config file's, else {PERF_TASK}]")
 @click.option("--model", default=None, help=f"model name [default: {_DEFAULT}]")
 @_feature
 @_controller
 @_tracker
 @click.option("--seed", default=0, show_default=True, type=int)
+@_preset
 @_set
-def perf(task: str, model: str, feature: str, controller: str, tracker: str | None, seed: int,
-         overrides: tuple[str, ...]) -> None:
+def perf(task: str | None, model: str, feature: str, controller: str, tracker: str | None, seed: int,
+         preset: str | None, overrides: tuple[str, ...]) -> None:
     """Per-stage latency (ms, p50/p95) of a short episode, as JSON (with its failure_reason when it
     failed). An episode that could not be set up, or failed before its first tick, is an error."""
     from shapeservo.bench.runner import configuration_failure, run_one
     from shapeservo.builder import Method, resolve
+    from shapeservo.config import preset_task
 
+    if task is None and not (preset and preset_task(preset)):
+        task = PERF_TASK
+    task = _task(task, preset, "--task")
     simulated_only(task, "perf")
     resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed,
-                       ("loop.min_time_s=10.0", *overrides))
+                       ("loop.min_time_s=10.0", *_with_preset(preset, overrides)))
     metrics = run_one(resolved, None)
     reason = metrics.get("failure_reason")
     if configuration_failure(metrics):

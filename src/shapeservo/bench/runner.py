@@ -154,10 +154,20 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     metrics = _finish(run, log, out, task.success.tolerance, task.goal.vertices, rerun, injected, limits, shapes,
                       transfer)
     if record is not None:
-        (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        if out is not None:  # the live features, which shapeservo replay compares its own with
-            shutil.copyfile(run_dir(out, run) / "trajectory.npz", record / "trajectory.npz")
+        keep_beside_recording(record, metrics, None if out is None else run_dir(out, run))
     return metrics
+
+
+def keep_beside_recording(record: Path, metrics: dict[str, Any], results: Path | None) -> None:
+    """``run --record``'s copies beside its bag in ``record``: the episode's metrics.json and, from
+    its ``results`` folder (None: none written), the live trajectory.npz, which ``shapeservo
+    replay`` compares its own features with. Nothing where ``record`` is the results folder
+    itself: both are there already."""
+    if results is not None and results.resolve() == record.resolve():
+        return
+    (record / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if results is not None:
+        shutil.copyfile(results / "trajectory.npz", record / "trajectory.npz")
 
 
 def _start_and_reached(task: Any) -> tuple[np.ndarray, np.ndarray] | None:
