@@ -382,3 +382,15 @@ def test_a_killed_sweep_leaves_no_worker_running():
         for pid in episodes:  # the orphaned sleeps
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_eval_keypoints_and_replay_check_their_out_folder_before_any_work(tmp_path, capsys, monkeypatch):
+    blocker = tmp_path / "afile"
+    blocker.write_text("in the way\n")
+    weights, data = tmp_path / "keypoints.pt", tmp_path / "data"
+    weights.write_text("never read\n")
+    data.mkdir()
+    for args, what in ((["eval-keypoints", "--weights", str(weights), "--data", str(data)], "eval-keypoints --out"),
+                       (["replay", str(data)], "replay --out")):
+        err = cli_error([*args, "--out", str(blocker / "sub")], capsys, monkeypatch)
+        assert err.startswith(f"error: {what}: cannot write into {blocker / 'sub'}"), err

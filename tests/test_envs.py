@@ -47,7 +47,22 @@ def test_rope_env_passes_the_checker_and_steps():
     _, r_bad, _, _, info = env.step(np.zeros(6, np.float32))
     assert info["bad_frame"] and r_bad == pytest.approx(r_good) and r_bad < -0.01
     base._task.camera.capture = capture
+
+    # an action of another shape or kind is an error, never a silent zero; what Safety did is in info
+    for bad in (np.zeros(3), np.zeros(7), np.zeros((2, 6)), None, "abc", [[0.0] * 6, [0.0]], np.zeros(6, bool)):
+        with pytest.raises(BadInput, match=r"the action must be \(6,\)"):
+            env.step(bad)
+    *_, info = env.step(np.full(6, np.nan))
+    assert info["safety"] == ["non_finite_or_bad_shape"]
+    *_, info = env.step(np.array([1.0, 0, 0, 0, 0, 0]))  # 10x the speed limit
+    assert "velocity_saturated" in info["safety"]
+    *_, info = env.step(np.zeros(6, int))
+    assert info["safety"] == []
     env.close()
+    env.close()  # twice is fine
+    for call in (lambda: env.step(np.zeros(6)), env.render):
+        with pytest.raises(BadInput, match=r"before reset\(\) \(or after close\(\)\)"):
+            call()
 
 
 OCCLUDED = (*SMALL_SIM, "perception.num_points=512", "success.max_time_s=0.3", "success.hold_s=0.1",

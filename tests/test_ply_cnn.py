@@ -136,6 +136,14 @@ def test_a_missing_truncated_or_foreign_file_is_a_corrupt_file(tmp_path: Path) -
     torch.save(state, wrong)
     old = tmp_path / "old.pt"
     torch.save({"format": FORMAT, "format_version": FORMAT_VERSION + 1}, old)
+    pickled = tmp_path / "pickled.pt"  # an object torch's weights-only loader refuses
+    torch.save({"format": FORMAT, "object": CorruptFile("x")}, pickled)
+    text = tmp_path / "text.pt"
+    text.write_text("not a checkpoint\n")
+    for path in (pickled, text):  # one line, and no advice to load it unsafely
+        with pytest.raises(CorruptFile, match="not a shapeservo ply CNN ensemble: torch's weights-only loader") as info:
+            load_ensemble(path)
+        assert "\n" not in str(info.value) and "weights_only" not in str(info.value)
     for path, why in ((truncated, "cannot read"), (foreign, "not a shapeservo ply CNN ensemble"),
                       (wrong, "not a valid ply CNN ensemble"), (old, "format version"),
                       (tmp_path / "missing.pt", "no such file")):

@@ -66,3 +66,11 @@ def test_dataset_collect_is_checked_against_the_frames_it_fits_on_not_the_loops_
     with pytest.raises(BadInput, match="collect's first min.*gives 20: record 31 frames or more"):
         collect("sheet-bend-v0", 20, tmp_path / "d.h5", overrides=("loop.explore_samples=20",), progress=False)
     assert not (tmp_path / "d.h5").exists()
+
+
+def test_dataset_collect_refuses_an_unordered_feature_whose_differences_mean_nothing(tmp_path):
+    from shapeservo.offline.dataset import collect
+
+    with pytest.raises(BadInput, match="feature cloud is an unordered point set"):
+        collect("rope-reshape-v0", 20, tmp_path / "d.h5", progress=False, feature="cloud")
+    assert not (tmp_path / "d.h5").exists()

@@ -114,6 +114,7 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     """Run perception, tracker, feature and model open loop over a recorded session (the folder
     of ``run --record``, or its bag); write trajectory.npz, replay.json and features.png."""
     from shapeservo.builder import Method
+    from shapeservo.offline.files import output_folder
     from shapeservo.recording import SESSION
     from shapeservo.replay import max_abs_difference, summary, write
     from shapeservo.replay import replay as replay_session
@@ -121,8 +122,9 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     bag = recording / SESSION if (recording / SESSION).is_dir() else recording
     if bag.is_file() and bag.suffix == ".mcap":  # the bag's own file: its folder is the bag
         bag = bag.parent
+    out = output_folder(out or (bag.parent / "replay"), "replay --out")  # before the replay, not after it
     result = replay_session(bag, Method(model, feature, tracker=tracker), overrides, progress=True)
-    folder = write(result, out or (bag.parent / "replay"))
+    folder = write(result, out)
     brief = {k: v for k, v in summary(result).items() if k != "events"}
     live = bag.parent / "trajectory.npz"  # run --record's copy of the live features
     if live.is_file():

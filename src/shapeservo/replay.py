@@ -52,6 +52,7 @@ from shapeservo.loop import (
     predicted_change,
     read_feature,
 )
+from shapeservo.offline.files import atomic_path, output_folder, write_text_atomic
 from shapeservo.perception import Perception
 from shapeservo.recording import RUN_TOPIC, FrameEntry, Session, exactly, read_session
 from shapeservo.robots.rosbag import RosbagCamera, to_ns
@@ -296,10 +297,11 @@ def write(result: Replay, out: Path) -> Path:
     """``out``/trajectory.npz (t, s, s_goal, q, u, model_error), replay.json and features.png."""
     from shapeservo.viz.figures import plot_feature_trajectory
 
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "trajectory.npz", t=result.t, s=result.s, s_goal=result.s_goal, q=result.q,
-                        u=result.u, model_error=result.model_error)
-    (out / "replay.json").write_text(json.dumps(summary(result), indent=2) + "\n")
+    output_folder(out, "replay --out")
+    with atomic_path(out / "trajectory.npz") as tmp, open(tmp, "wb") as file:
+        np.savez_compressed(file, t=result.t, s=result.s, s_goal=result.s_goal, q=result.q, u=result.u,
+                            model_error=result.model_error)
+    write_text_atomic(out / "replay.json", json.dumps(summary(result), indent=2) + "\n")
     title = f"replay: {result.run.task} {result.run.method.name} seed {result.run.seed}"
     plot_feature_trajectory(result.t, result.s, result.s_goal, result.model_error, out / "features.png", title)
     return out

@@ -27,7 +27,9 @@ built (empty otherwise).
 (6,) stacked Cartesian velocities of the left and right gripper in m/s, within the robot's limit
 (``grippers.max_speed``, 0.1 m/s), or the arm's six joint velocities in rad/s (``arm.max_joint_speed``,
 0.04 rad/s); Safety still saturates, keeps the workspace box (joint limits) and the gripper
-distance, and zeroes non-finite actions.
+distance, and zeroes non-finite actions; ``info["safety"]`` lists what it did on the step (its
+event kinds: "velocity_saturated", "non_finite_or_bad_shape", ...). An action that is not (6,)
+real numbers, or a step before ``reset`` or after ``close``, raises BadInput.
 
 ## Reward
 -(feature error, RMS per point, m) against the goal feature. On a bad frame (no usable cloud)
@@ -89,6 +91,7 @@ class ShapeServoEnv(gym.Env):
         })
         self.action_space = gym.spaces.Box(-max_speed, max_speed, (6,), np.float32)
         self._task: Any = None
+        self._robot: Safety | None = None  # the episode's, from reset
         self._task_seed: int | None = None
         self._tracker: TrackerStage | None = None
 
@@ -188,14 +191,28 @@ class ShapeServoEnv(gym.Env):
         gt = mean_vertex_error(self._task.ground_truth(), self._task.goal.vertices)
         return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t}
 
+    def _ready(self, call: str) -> None:
+        """BadInput unless the env holds a task that a reset has begun an episode on."""
+        if self._task is None or self._robot is None:
+            raise BadInput(f"{self._task_name} env: {call} before reset() (or after close())")
+
     def step(self, action: np.ndarray):
-        self._robot.apply(np.asarray(action, dtype=float), self._dt)
+        self._ready("step")
+        want = f"{self._task_name} env: the action must be {self.action_space.shape} real numbers (the action space)"
+        try:
+            u = np.asarray(action)
+        except (TypeError, ValueError) as exc:  # a ragged list, say
+            raise BadInput(f"{want}, got {exc}") from exc
+        if u.shape != self.action_space.shape or u.dtype.kind not in "iuf":
+            raise BadInput(f"{want}, got shape {u.shape} of {u.dtype}")
+        before = len(self._robot.events)
+        self._robot.apply(u.astype(float), self._dt)
         self._t += self._dt
         self._steps += 1
         self._bad_frame = not self._capture()
         if not self._bad_frame:
             self._reward = self._reward_now()
-        info = self._info()
+        info = {**self._info(), "safety": [event.kind for event in self._robot.events[before:]]}
         self._success.update(self._t, info["gt_error"])
         terminated = self._success.success_time is not None
         truncated = self._steps >= self.max_episode_steps
@@ -204,6 +221,8 @@ class ShapeServoEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
+        if self._task is None:
+            raise BadInput(f"{self._task_name} env: render before reset() (or after close())")
         return self._task.camera.render_rgb()
 
     def close(self) -> None:
@@ -211,6 +230,7 @@ class ShapeServoEnv(gym.Env):
         if self._task is not None:
             self._task.close()
             self._task = None
+        self._robot = None
         if self._tracker is not None and hasattr(self._tracker.tracker, "close"):
             self._tracker.tracker.close()
         self._tracker = None

@@ -75,6 +75,8 @@ def ply(out: Path, fraction: float, workers: int, seed: int, overrides: tuple[st
 @click.option("--seed", default=0, show_default=True, type=int)
 def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed: int) -> None:
     """Train the DNN and the linear model on each dataset FILE and score them (000 Table I, Fig. 9)."""
+    from tqdm import tqdm
+
     from shapeservo.offline.dataset import load
     from shapeservo.offline.evaluate import (
         check_files,
@@ -83,17 +85,17 @@ def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed:
         result_names,
         table_markdown,
     )
-    from shapeservo.offline.files import output_folder
+    from shapeservo.offline.files import output_folder, write_text_atomic
 
     datasets = [(path, load(path)) for path in files]
     check_files(datasets, train_fraction, seed)  # every file is checked before any training
     names = result_names([path for path, _ in datasets], [d.task for _, d in datasets])
     output_folder(out, "eval-models")
     results = {name: {"file": str(path), **evaluate_models(data, train_fraction, seed)}
-               for name, (path, data) in zip(names, datasets)}
+               for name, (path, data) in tqdm(list(zip(names, datasets)), desc="eval-models", unit="file")}
     table = table_markdown(results)
-    (out / "table.md").write_text(table)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_text_atomic(out / "table.md", table)
+    write_text_atomic(out / "results.json", json.dumps(results, indent=2))
     plot_activation_mae(results, out / "activation_mae.png")
     click.echo(table)
     click.echo(f"results in {out}")
@@ -205,13 +207,14 @@ def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets
 def eval_keypoints(weights: Path, data: Path, out: Path) -> None:
     """Score a keypoint detector against the simulator's ground truth: drift on the material,
     reconstruction Chamfer, inference time (001 V-C; the paper shows only pictures)."""
+    from shapeservo.offline.files import output_folder, write_text_atomic
     from shapeservo.offline.keypoint_dataset import load
     from shapeservo.offline.keypoint_eval import evaluate, plot_sequence
 
+    output_folder(out, "eval-keypoints --out")  # before the evaluation, whose results it would lose
     dataset = load(data)
     results = evaluate(weights, dataset)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_text_atomic(out / "results.json", json.dumps(results, indent=2))
     plot_sequence(weights, dataset, out / "keypoints.png")
     click.echo(f"drift {100 * results['drift_m']:.2f} cm (chosen {100 * results['drift_selected_m']:.2f} cm), "
                f"reconstruction {1000 * results['chamfer_m']:.1f} mm, {results['inference_ms']:.1f} ms per cloud")

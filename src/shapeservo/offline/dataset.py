@@ -34,6 +34,7 @@ from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
 from shapeservo.offline.files import atomic_path, attr_text, output_file
 from shapeservo.perception import Perception
+from shapeservo.registry import FEATURES
 from shapeservo.robots.motion import move_to
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import Task
@@ -158,6 +159,10 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
     check_number("frames", frames, integer=True, at_least=2)
     output_file(out_path, "collect")  # before the simulation, not after it
     run = resolve(task_name, Method(feature=feature), seed, tuple(overrides), explores=False)
+    if not getattr(FEATURES.factory(run.method.feature), "ordered", True):
+        raise BadInput(f"dataset collect: feature {run.method.feature} is an unordered point set (its point i is not "
+                       "the same from frame to frame), so its frame-to-frame differences, the velocities ds the "
+                       "dataset holds, mean nothing; record an ordered feature (the task's own, or --feature)")
     check_fit(run.method.feature, run.configs["feature"], min(frames, FIT_FRAMES),
               f"dataset collect's first min(frames, {FIT_FRAMES}) frames",
               lambda count: f"record {count} frames or more")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import tempfile
 import uuid
 from collections.abc import Iterator, Sequence
@@ -57,6 +58,13 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """``text`` written to ``path`` through :func:`atomic_path`: a reader never sees half of it."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
 def attr_text(value: Any) -> str | None:
     """An HDF5 string attribute as str (h5py gives bytes for fixed-length strings), else None."""
     if isinstance(value, bytes | np.bytes_):
@@ -81,8 +89,13 @@ def read_torch_file(path: Path, fmt: str, version: int, what: str) -> dict[str, 
         raise CorruptFile(f"{path}: no such file")
     try:
         state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a damaged file
-        raise CorruptFile(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    except pickle.UnpicklingError as exc:  # torch's safe loader: another kind of file, or arbitrary objects
+        raise CorruptFile(f"{path}: not a shapeservo {what}: torch's weights-only loader cannot read it (another "
+                          "kind of file, or Python objects beyond tensors and plain data, which are never "
+                          "unpickled here)") from exc
+    except Exception as exc:  # torch raises many types (zip, runtime, EOF) for a damaged file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise CorruptFile(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {first})") from exc
     if not isinstance(state, dict) or state.get("format") != fmt:
         raise CorruptFile(f"{path}: not a shapeservo {what} (format "
                           f"{state.get('format') if isinstance(state, dict) else type(state).__name__!r})")

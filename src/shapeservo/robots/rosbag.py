@@ -167,6 +167,9 @@ class _BagReader:
         self.path = path
         if not path.exists():
             raise CorruptFile(f"{path}: no such bag (a ROS 1 .bag file or a ROS 2 bag folder)")
+        if path.is_dir() and not (path / "metadata.yaml").is_file():
+            raise CorruptFile(f"{path}: not a ROS 2 bag folder (no metadata.yaml; shapeservo replay takes the folder "
+                              "of run --record, its session/ bag, or a bag)")
         try:
             self._reader = AnyReader([path], default_typestore=_typestore(False))
             self._reader.open()
