@@ -7,7 +7,8 @@ from probreg import cpd as probreg_cpd
 from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
-from shapeservo.tracking.cpd import initial_sigma2, nonrigid_cpd, rigid_cpd
+from shapeservo.tracking import cpd
+from shapeservo.tracking.cpd import PARAMETER_LIMIT, initial_sigma2, nonrigid_cpd, rigid_cpd
 
 
 def rms(a: np.ndarray, b: np.ndarray) -> float:
@@ -173,3 +174,72 @@ def test_a_source_of_one_repeated_point_is_a_typed_error_for_rigid_cpd(normalize
 def test_clouds_too_far_apart_for_sigma2_are_a_typed_error():
     with pytest.raises(BadInput, match="no target point is explained"):
         rigid_cpd(cloud(50, 0) + 100.0, cloud(50, 1), sigma2=1e-6, w=0.5)
+
+
+def test_results_move_valid_points_as_before():
+    source = grid(8)
+    target = source + smooth_warp(source)
+    nonrigid = nonrigid_cpd(target, source, beta=0.5, lamb=0.5)
+    np.testing.assert_allclose(nonrigid.warp(source), nonrigid.moved, atol=1e-12)  # the full kernel: exact
+    np.testing.assert_array_equal(nonrigid.warp(source[:3].tolist()), nonrigid.warp(source[:3]))
+    rigid = rigid_cpd(target, source)
+    expected = rigid.scale * source[:3] @ rigid.rotation.T + rigid.translation
+    np.testing.assert_array_equal(rigid.transform(source[:3].tolist()), expected)
+
+
+@pytest.mark.parametrize("points, message", [
+    (np.zeros(3), r"expected shape \(\*, 3\), got \(3,\)"),
+    (np.zeros((4, 2)), r"expected shape \(\*, 3\), got \(4, 2\)"),
+    (np.array([[0.0, 0.0, 0.0], [0.0, np.nan, 0.0]]), "coordinates must be finite and within 1e\\+06 of the origin, "
+                                                       "point 1 is"),
+    (np.full((2, 3), np.inf), "must be finite"),
+    (np.zeros((2, 3)) + 1j, "complex values"),
+    ("abc", "cannot convert to float64"),
+])
+def test_results_refuse_points_that_are_not_finite_k_by_d(points, message):
+    source = grid(6)
+    with pytest.raises(BadInput, match=f"cpd warp: points: .*{message}"):
+        nonrigid_cpd(source + 0.01, source).warp(points)
+    with pytest.raises(BadInput, match=f"rigid cpd transform: points: .*{message}"):
+        rigid_cpd(source + 0.01, source).transform(points)
+
+
+@pytest.mark.parametrize("name, value", [("beta", 1e300), ("beta", 1e-300), ("beta", 10**400), ("lamb", 1e300),
+                                         ("lamb", 1e-13), ("lamb", np.inf), ("beta", np.nan)])
+def test_beta_and_lamb_beyond_the_parameter_limit_are_typed_errors(name, value):
+    """beta = 1e300 overflowed beta^2 in gaussian_kernel (a raw OverflowError)."""
+    with pytest.raises(BadInput, match=f"cpd {name} must be a finite number >= 1e-12 and <= 1e\\+12"):
+        nonrigid_cpd(cloud(20, 0), cloud(20, 1), **{name: value})
+
+
+@pytest.mark.parametrize("beta", [PARAMETER_LIMIT, 1 / PARAMETER_LIMIT])
+def test_beta_at_the_parameter_limit_registers(beta):
+    source = grid(6)
+    r = nonrigid_cpd(source + 0.01, source, beta=beta)
+    assert np.all(np.isfinite(r.moved)) and rms(r.moved, source + 0.01) < 1e-3
+
+
+def test_a_singular_m_step_is_a_typed_error(monkeypatch):
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("2-th leading minor of the array is not positive definite")
+
+    monkeypatch.setattr(cpd, "cho_factor", singular)
+    with pytest.raises(BadInput, match="nonrigid cpd: the M-step's system is singular at iteration 1 .*raise lamb"):
+        nonrigid_cpd(cloud(20, 0), cloud(20, 1), low_rank=5)
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_coordinates_beyond_max_coordinate_are_refused_before_sigma2_overflows(normalize):
+    """Around 1e154 the initial sigma^2 overflowed, reported as "single identical points"."""
+    for target, source, which in [(cloud(20, 0) * 1e154, cloud(20, 1), "target"),
+                                  (cloud(20, 0), cloud(20, 1) + [0.0, 0.0, 2e6], "source")]:
+        for registration in (rigid_cpd, nonrigid_cpd):
+            with pytest.raises(BadInput, match=f"cpd {which}: coordinates must be finite and within 1e\\+06"):
+                registration(target, source, normalize=normalize)
+
+
+def test_an_overflowing_starting_sigma2_is_named_as_such():
+    """A target 1e-160 across with the source 1 away: 1e160 target radii, sigma^2 ~ 1e320 overflows."""
+    for registration in (rigid_cpd, nonrigid_cpd):
+        with pytest.raises(BadInput, match=r"cpd: the starting sigma2 overflows \(inf\)"):
+            registration(cloud(20, 0) * 1e-160, cloud(20, 1))

@@ -20,9 +20,13 @@ MAX_VOXELS_PER_AXIS = 2**30
 
 def checked_points(points: np.ndarray, op: str, minimum: int = 0) -> np.ndarray:
     """``points`` as a float64 (N, 3) array; BadInput naming ``op`` unless N >= ``minimum`` and
-    every coordinate is finite with |x| <= MAX_COORDINATE m."""
+    every coordinate is finite with |x| <= MAX_COORDINATE m. Complex values are refused (numpy would
+    drop the imaginary part with a warning), bools read as 0 and 1, as ``types.as_array``."""
     try:
-        pts = np.asarray(points, dtype=np.float64)
+        pts = np.asarray(points)
+        if pts.dtype.kind == "c":
+            raise TypeError("complex values")
+        pts = pts.astype(np.float64, copy=False)
     except (TypeError, ValueError) as exc:
         raise BadInput(f"{op}: points cannot be read as a float array ({exc})") from exc
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -85,17 +89,25 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int, towards: np
     return np.asarray(cloud.normals)
 
 
+def _check_count(op: str, count: int) -> None:
+    """BadInput naming ``op`` unless ``count``, the points to sample, is an integer >= 1."""
+    check_number(f"{op}: count", count, integer=True, at_least=1)
+
+
 def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
     """(count,) indices into ``points`` (N, 3) by farthest-point sampling, starting from the point
-    farthest from the centroid (no randomness: the same cloud gives the same choice). BadInput when
-    the cloud has fewer than ``count`` distinct points."""
+    farthest from the centroid (no randomness: the same cloud gives the same choice). BadInput
+    unless ``points`` is as :func:`checked_points` accepts and ``count`` an integer >= 1, or when the
+    cloud has fewer than ``count`` distinct points."""
+    _check_count("farthest_point_indices", count)
+    points = checked_points(points, "farthest_point_indices", minimum=count)
     first = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
     chosen = [first]
     nearest = np.linalg.norm(points - points[first], axis=1)
     for _ in range(count - 1):
         nxt = int(np.argmax(nearest))
         if not nearest[nxt] > 0:
-            raise BadInput(f"farthest-point sampling: fewer than {count} distinct points")
+            raise BadInput(f"farthest_point_indices: fewer than {count} distinct points")
         chosen.append(nxt)
         nearest = np.minimum(nearest, np.linalg.norm(points - points[nxt], axis=1))
     return np.array(chosen)
@@ -104,9 +116,10 @@ def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
 def farthest_point_subset(points: np.ndarray, count: int) -> np.ndarray:
     """(count, 3) points of ``points`` (N, 3) chosen by farthest-point sampling (Open3D's, 25x the
     speed of ``farthest_point_indices`` on 2048 points), from the point farthest from the
-    centroid as ``farthest_point_indices``; BadInput for fewer than ``count`` distinct points."""
-    pts = checked_points(points, "farthest-point subset", minimum=count)
+    centroid as ``farthest_point_indices``; BadInput as ``farthest_point_indices``."""
+    _check_count("farthest_point_subset", count)
+    pts = checked_points(points, "farthest_point_subset", minimum=count)
     if len(np.unique(pts, axis=0)) < count:
-        raise BadInput(f"farthest-point subset: fewer than {count} distinct points")
+        raise BadInput(f"farthest_point_subset: fewer than {count} distinct points")
     first = int(np.argmax(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
     return np.asarray(_o3d_cloud(pts).farthest_point_down_sample(int(count), start_index=first).points)

@@ -45,12 +45,17 @@ from scipy.linalg import cho_factor, cho_solve, eigh
 from scipy.spatial.distance import cdist
 from threadpoolctl import ThreadpoolController
 
+from shapeservo.cloud_ops import MAX_COORDINATE
 from shapeservo.errors import BadInput
 from shapeservo.types import as_array, check_number
 
 # sigma^2 stops at this fraction of its start (sigma at 1e-3 of the clouds' spread), where the
 # float32 E-step stops resolving P
 SIGMA2_FLOOR = 1e-6
+# beta and lamb lie in [1 / PARAMETER_LIMIT, PARAMETER_LIMIT]: no registration has a use beyond (a
+# kernel that spans one point or all of them, a smoothness weight of nothing or of everything), and
+# far beyond it beta^2 or lamb sigma^2 leave float64 (beta = 1e300 overflowed the kernel)
+PARAMETER_LIMIT = 1e12
 
 
 Registration = TypeVar("Registration", bound=Callable)
@@ -102,8 +107,9 @@ class RigidCPDResult(CPDResult):
     scale: float
 
     def transform(self, points: np.ndarray) -> np.ndarray:
-        """``points`` (K, D) moved by the registration."""
-        return self.scale * np.asarray(points, dtype=float) @ self.rotation.T + self.translation
+        """``points`` (K, D) moved by the registration; BadInput unless they are as the clouds must be."""
+        points = _points("rigid cpd transform: points", points, len(self.rotation), copy=False)
+        return self.scale * points @ self.rotation.T + self.translation
 
 
 @dataclass(frozen=True)
@@ -118,8 +124,9 @@ class NonrigidCPDResult(CPDResult):
     beta: float
 
     def warp(self, points: np.ndarray) -> np.ndarray:
-        """``points`` (K, D) + v(points): the registration's displacement field applied to them."""
-        points = np.asarray(points, dtype=float)
+        """``points`` (K, D) + v(points): the registration's displacement field applied to them;
+        BadInput unless they are as the clouds must be."""
+        points = _points("cpd warp: points", points, self.source.shape[1], copy=False)
         return points + gaussian_kernel(points, self.source, self.beta) @ self.coefficients
 
 
@@ -209,9 +216,22 @@ def posterior(target: _Target, moved: np.ndarray, sigma2: float, w: float, keep:
     return _Posterior(p1, column * inverse, px, n_p, p)
 
 
+def _points(name: str, value: object, dim: int | None = None, copy: bool = True) -> np.ndarray:
+    """``value`` as a read-only float (K, ``dim``) array (any D when None; ``copy`` as ``as_array``);
+    BadInput naming ``name`` unless every coordinate is finite and within MAX_COORDINATE of the
+    origin (in the clouds' units: beyond it the float32 E-step and sigma^2 overflow)."""
+    pts = as_array(name, value, (None, dim), copy=copy)
+    inside = np.abs(pts) <= MAX_COORDINATE  # NaN is not
+    if not np.all(inside):
+        bad = int(np.flatnonzero(~np.all(inside, axis=1))[0])
+        raise BadInput(f"{name}: coordinates must be finite and within {MAX_COORDINATE:g} of the origin, "
+                       f"point {bad} is {pts[bad]}")
+    return pts
+
+
 def _clouds(target: object, source: object) -> tuple[np.ndarray, np.ndarray]:
-    x = as_array("cpd target", target, (None, None), finite=True)
-    y = as_array("cpd source", source, (None, None), finite=True)
+    x = _points("cpd target", target)
+    y = _points("cpd source", source)
     if x.shape[1] != y.shape[1] or x.shape[1] < 1:
         raise BadInput(f"cpd: target and source must share a dimension >= 1, got {x.shape} and {y.shape}")
     need = x.shape[1] + 1
@@ -255,7 +275,11 @@ def _check_em(w: float, max_iterations: int, tolerance: float, sigma2: float | N
 
 
 def _start(x: np.ndarray, y: np.ndarray, sigma2: float | None) -> float:
-    s2 = initial_sigma2(x, y) if sigma2 is None else float(sigma2)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below
+        s2 = initial_sigma2(x, y) if sigma2 is None else float(sigma2)
+    if not np.isfinite(s2):
+        raise BadInput(f"cpd: the starting sigma2 overflows ({s2}): the source is too far from the target "
+                       "for the target's spread")
     if not s2 > 0:
         raise BadInput("cpd: the target and source are single identical points; nothing to register")
     return s2
@@ -271,8 +295,8 @@ def rigid_cpd(target: np.ndarray, source: np.ndarray, w: float = 0.0, scale: boo
               normalize: bool = True) -> RigidCPDResult:
     """Rigid CPD: the similarity (``scale``) or rigid transform T(y) = s R y + t moving ``source``
     (M, D) onto ``target`` (N, D) (Myronenko and Song, Fig. 2); ``sigma2`` the starting variance
-    in the clouds' units^2. BadInput on clouds that are not finite (K, D) arrays of at least
-    D + 1 points, or on parameters out of range."""
+    in the clouds' units^2. BadInput on clouds that are not (K, D) arrays of at least D + 1 points
+    with finite coordinates within MAX_COORDINATE of the origin, or on parameters out of range."""
     x, y = _clouds(target, source)
     _check_em(w, max_iterations, tolerance, sigma2)
     if not np.any(y != y[0]):  # no rotation or scale of a single point is defined
@@ -317,11 +341,13 @@ def nonrigid_cpd(target: np.ndarray, source: np.ndarray, beta: float = 2.0, lamb
     """Non-rigid CPD (002 eqs. 8-9; Myronenko and Song, Fig. 4): T(Y) = Y + G W moving ``source``
     (M, D) onto ``target`` (N, D), ``beta`` the kernel width (in normalised units when
     ``normalize``, else the clouds'), ``lamb`` the weight of smoothness, ``low_rank`` = k the number
-    of kernel eigenpairs kept (None: the full kernel). BadInput as :func:`rigid_cpd`."""
+    of kernel eigenpairs kept (None: the full kernel). BadInput as :func:`rigid_cpd`, for ``beta``
+    or ``lamb`` outside [1 / PARAMETER_LIMIT, PARAMETER_LIMIT], or where the M-step's system is
+    singular."""
     x, y = _clouds(target, source)
     _check_em(w, max_iterations, tolerance, sigma2)
-    check_number("cpd beta", beta, above=0.0)
-    check_number("cpd lamb", lamb, above=0.0)
+    for name, value in (("cpd beta", beta), ("cpd lamb", lamb)):
+        check_number(name, value, at_least=1.0 / PARAMETER_LIMIT, at_most=PARAMETER_LIMIT)
     m, d = y.shape
     if low_rank is not None:
         check_number("cpd low_rank", low_rank, integer=True, at_least=1, at_most=m)
@@ -341,15 +367,19 @@ def nonrigid_cpd(target: np.ndarray, source: np.ndarray, beta: float = 2.0, lamb
         iterations += 1
         e = posterior(data, moved, s2, w)
         rhs = e.px - e.p1[:, None] * y
-        if low_rank is None:
-            coefficients = np.linalg.solve(e.p1[:, None] * g + lamb * s2 * np.eye(m), rhs)
-            moved = y + g @ coefficients
-        else:  # Woodbury: z = L Q^T W = L^1/2 (lamb s2 I + L^1/2 S L^1/2)^-1 L^1/2 Q^T rhs, S = Q^T d(P1) Q
-            dq = e.p1[:, None] * vectors
-            inner = root[:, None] * (vectors.T @ dq) * root + lamb * s2 * np.eye(low_rank)
-            z = root[:, None] * cho_solve(cho_factor(inner), root[:, None] * (vectors.T @ rhs))
-            coefficients = (rhs - dq @ z) / (lamb * s2)
-            moved = y + vectors @ z
+        try:
+            if low_rank is None:
+                coefficients = np.linalg.solve(e.p1[:, None] * g + lamb * s2 * np.eye(m), rhs)
+                moved = y + g @ coefficients
+            else:  # Woodbury: z = L Q^T W = L^1/2 (lamb s2 I + L^1/2 S L^1/2)^-1 L^1/2 Q^T rhs, S = Q^T d(P1) Q
+                dq = e.p1[:, None] * vectors
+                inner = root[:, None] * (vectors.T @ dq) * root + lamb * s2 * np.eye(low_rank)
+                z = root[:, None] * cho_solve(cho_factor(inner), root[:, None] * (vectors.T @ rhs))
+                coefficients = (rhs - dq @ z) / (lamb * s2)
+                moved = y + vectors @ z
+        except np.linalg.LinAlgError as exc:  # a kernel as wide as the cloud with lamb near 0
+            raise BadInput(f"nonrigid cpd: the M-step's system is singular at iteration {iterations} ({exc}); "
+                           f"raise lamb ({lamb:g}) or lower beta ({beta:g})") from exc
         previous = s2
         s2 = (e.pt1 @ x_px_total - 2.0 * np.sum(moved * e.px) + e.p1 @ np.sum(moved**2, axis=1)) / (e.n_p * d)
         s2 = max(float(s2), SIGMA2_FLOOR * start)
