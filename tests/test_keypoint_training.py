@@ -9,6 +9,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -19,6 +20,8 @@ from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNetConfig
 from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
 from shapeservo.offline import keypoint_dataset as kd
+from shapeservo.offline.commands import dataset as dataset_command
+from shapeservo.offline.commands import eval_keypoints
 from shapeservo.offline.commands import train as train_command
 from shapeservo.offline.geodesic import anchor_geodesics
 from shapeservo.offline.keypoint_eval import collapsed, evaluate
@@ -26,6 +29,7 @@ from shapeservo.offline.keypoint_training import (
     CHECKPOINT,
     DETECTOR,
     KeypointTrainConfig,
+    differences,
     epoch_batches,
     train,
 )
@@ -74,6 +78,15 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> kd.KeypointDataset:
     return write_dataset(tmp_path_factory.mktemp("strip"))
 
 
+def edited_copy(data: kd.KeypointDataset, out: Path, edit) -> Path:
+    """A copy of ``data``'s folder at ``out`` with ``edit(manifest)`` applied to its manifest."""
+    shutil.copytree(data.path, out)
+    manifest = json.loads((out / kd.MANIFEST).read_text())
+    edit(manifest)
+    (out / kd.MANIFEST).write_text(json.dumps(manifest))
+    return out
+
+
 def small(epochs: int = 2, **kw: object) -> KeypointTrainConfig:
     return KeypointTrainConfig(net=NET, epochs=epochs, groups=2, frames=4, selected=2, **kw)
 
@@ -116,8 +129,25 @@ def test_resume_continues_with_identical_state(dataset: kd.KeypointDataset, tmp_
     a = torch.load(tmp_path / "whole" / DETECTOR, weights_only=True)["model"]
     b = torch.load(tmp_path / "cut" / DETECTOR, weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    with pytest.raises(BadInput, match="other settings"):
-        train(dataset, tmp_path / "cut", small(epochs=3, lr=0.5), resume=True, progress=False)
+    # a finished run resumed with more epochs goes on as the longer run would have (as train ply's)
+    assert train(dataset, tmp_path / "more", small(epochs=1), progress=False)["epochs_done"] == 1
+    more = train(dataset, tmp_path / "more", small(epochs=3), resume=True, progress=False)
+    assert more["loss"] == whole["loss"] and more["epochs"] == 3
+    c = torch.load(tmp_path / "more" / DETECTOR, weights_only=True)["model"]
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    # other settings are named, the epochs (which may grow) not among them
+    with pytest.raises(BadInput, match=re.escape("trained with other settings or data (train.lr 0.1, now 0.5); "
+                                                 "train into a new folder")):
+        train(dataset, tmp_path / "cut", small(epochs=4, lr=0.5), resume=True, progress=False)
+    with pytest.raises(BadInput, match="3 epochs done, more than epochs = 2; resume with epochs >= 3"):
+        train(dataset, tmp_path / "cut", small(epochs=2), resume=True, progress=False)
+
+
+def test_differences_name_the_dotted_keys_that_differ() -> None:
+    old = {"train": {"lr": 0.1, "net": {"grid": 8}}, "dataset": {"task": "a"}}
+    new = {"train": {"lr": 0.1, "net": {"grid": 4}, "seed": 1}, "dataset": {"task": "a"}}
+    assert differences(old, new) == {"train.net.grid": (8, 4), "train.seed": (None, 1)}
+    assert differences(old, old) == {} and differences(None, new) == {"settings": (None, new)}
 
 
 def test_same_seed_same_weights_and_another_seed_others(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
@@ -149,8 +179,13 @@ def test_a_corrupt_or_foreign_checkpoint_is_a_clear_error(dataset: kd.KeypointDa
     state = torch.load(good, weights_only=True)
     del state["net"]["grid"]
     torch.save(state, unsized)
+    untasked = tmp_path / "untasked.pt"
+    state = torch.load(good, weights_only=True)
+    state["task"] = 7
+    torch.save(state, untasked)
     for path, why in ((truncated, "cannot read"), (foreign, "not a shapeservo"), (wrong, "do not fit"),
                       (unsized, r"no valid network config.*missing field\(s\) \['net.grid'\]"),
+                      (untasked, "no valid task name \\(task 7\\)"),
                       (tmp_path / "missing.pt", "no such file")):
         with pytest.raises(CorruptFile, match=why):
             Detector(path)
@@ -195,6 +230,22 @@ def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path)
     assert 0 < results["chamfer_m"] < 0.2 and 0 <= results["collapsed"] <= NET.num_keypoints
 
 
+def test_evaluation_refuses_a_detector_of_another_task(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    """A detector trained on one task is not scored on another task's sequences, also by
+    ``shapeservo eval-keypoints`` (no results written); the checkpoint knows its task too."""
+    train(dataset, tmp_path, small(epochs=1), progress=False)
+    assert Detector(tmp_path / DETECTOR).task == Detector(tmp_path / CHECKPOINT).task == "synthetic-strip"
+    rope = kd.load(edited_copy(dataset, tmp_path / "rope", lambda m: m.update(task="rope-reshape-v0")))
+    named = (f"{tmp_path / DETECTOR}: a detector trained on synthetic-strip, and {rope.path} holds sequences of "
+             "rope-reshape-v0; score it on sequences of synthetic-strip")
+    with pytest.raises(BadInput, match=re.escape(named)):
+        evaluate(tmp_path / DETECTOR, rope)
+    result = CliRunner().invoke(eval_keypoints, ["--weights", str(tmp_path / DETECTOR), "--data", str(rope.path),
+                                                 "--out", str(tmp_path / "scores")])
+    assert isinstance(result.exception, BadInput) and str(result.exception) == named
+    assert not (tmp_path / "scores" / "results.json").exists()
+
+
 def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(dataset.path, copy)
@@ -209,26 +260,76 @@ def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_pat
         kd.load(tmp_path / "nothing")
 
 
+@pytest.mark.parametrize("name, value, named", [
+    ("geodesic/assignment", np.zeros((8, 10), np.int32),
+     "geodesic/assignment of shape (8, 10), expected (F=8, N=256)"),
+    ("geodesic/assignment", np.full((8, POINTS), 32, np.int32),
+     "cannot read the sequence (BadInput: AnchorGeodesics.assignment must index the 32 anchors, got values 32 to 32)"),
+    ("geodesic/distances", np.zeros((8, 32, 31), np.float16),
+     "geodesic/distances of shape (8, 32, 31), expected (F=8, M=32, M=32)"),
+    ("points", np.float32(1.0), "points of shape (), expected (F, N, 3)"),
+    ("points", np.zeros((0, POINTS, 3), np.float32), "points of shape (0, 256, 3): no frames or no points"),
+    ("rest_vertices", np.zeros((14, 3)), "rest_vertices of shape (14, 3), expected (V=15, 3)"),
+], ids=["assignment-short", "assignment-range", "distances", "points-0d", "no-frames", "rest-vertices"])
+def test_a_sequence_of_inconsistent_arrays_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path,
+                                                            name: str, value: np.ndarray, named: str) -> None:
+    """A sequence file whose arrays do not fit each other (8 clouds of 256 points, 32 anchors, 15
+    vertices) is a CorruptFile naming the array when the dataset is loaded, before any training."""
+    copy = edited_copy(dataset, tmp_path / "copy", lambda m: None)
+    with h5py.File(kd.sequence_path(copy, 1), "r+") as f:
+        del f[name]
+        f.create_dataset(name, data=value)
+    with pytest.raises(CorruptFile, match=re.escape(f"seq_0001.h5: {named}")):
+        kd.load(copy)
+
+
 @pytest.mark.parametrize("edit, named", [
     (lambda m: m["config"].update(sequences=0), "sequences must be an integer >= 1, got 0"),
     (lambda m: m.pop("task"), "no task name"),
     (lambda m: m.update(task=7), "no task name"),
     (lambda m: m["config"].update(colour="red"), "colour"),
     (lambda m: m["config"].pop("geodesic_k"), "missing field(s) ['config.geodesic_k']"),
-], ids=["no-sequences", "no-task", "task-not-text", "unknown-setting", "setting-missing"])
+    (lambda m: m.update(roi="abc"), "no valid region of interest (\"roi\": 'abc': roi: cannot convert"),
+    (lambda m: m.update(roi=[[0, 0], [1]]), "no valid region of interest (\"roi\": [[0, 0], [1]]"),
+    (lambda m: m.update(roi=[[0, 0, 0], [1, 1]]), "no valid region of interest (\"roi\": [[0, 0, 0], [1, 1]]"),
+    (lambda m: m.update(roi=[[0, 0, 1], [1, 1, 1]]), "lower [0.0, 0.0, 1.0] must lie below upper [1.0, 1.0, 1.0]"),
+], ids=["no-sequences", "no-task", "task-not-text", "unknown-setting", "setting-missing", "roi-text",
+        "roi-ragged", "roi-short", "roi-empty"])
 def test_a_manifest_without_a_task_or_sequences_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path,
                                                                  edit, named: str) -> None:
-    """A manifest of the right format and version whose task or recording settings are missing or
-    wrong is a CorruptFile naming them, also for ``shapeservo train keypoints``."""
-    copy = tmp_path / "copy"
-    shutil.copytree(dataset.path, copy)
-    manifest = json.loads((copy / kd.MANIFEST).read_text())
-    edit(manifest)
-    (copy / kd.MANIFEST).write_text(json.dumps(manifest))
+    """A manifest of the right format and version whose task, recording settings or region of
+    interest are missing or wrong is a CorruptFile naming them, also for ``shapeservo train
+    keypoints`` (before any epoch)."""
+    copy = edited_copy(dataset, tmp_path / "copy", edit)
     with pytest.raises(CorruptFile, match=re.escape(named)):
         kd.load(copy)
     result = CliRunner().invoke(train_command, ["keypoints", "--data", str(copy), "--out", str(tmp_path / "out")])
     assert isinstance(result.exception, CorruptFile) and named in str(result.exception)
+
+
+def test_the_dataset_reads_its_region_of_interest(dataset: kd.KeypointDataset) -> None:
+    assert dataset.roi == ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("task", ["ply-comanip-v0", "dough-indent-v0", "dough-square-v0"])
+def test_the_recorder_refuses_a_task_without_robot_goal_coordinates(task: str, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """003's ply and 002's dough have no goal of robot coordinates to move to: refused before the
+    task is built or a manifest claims the folder, also by ``shapeservo dataset keypoints``."""
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("built a task")
+
+    monkeypatch.setattr(kd, "build", never)
+    recordable = kd.recordable_tasks()
+    assert {"sponge-shape-v0", "rope-docking-v0", "rope-reshape-v0"} <= set(recordable) and task not in recordable
+    named = f"{task}: a keypoint dataset moves the robot to the goal's coordinates, which this task has not; " \
+            f"record one of {', '.join(recordable)}"
+    with pytest.raises(BadInput, match=re.escape(named)):
+        kd.record(task, tmp_path / "out", kd.KeypointDatasetConfig(clouds=2, sequences=1), progress=False)
+    result = CliRunner().invoke(dataset_command, ["keypoints", task, "--out", str(tmp_path / "cli"), "--clouds", "2",
+                                                  "--sequences", "1"])
+    assert isinstance(result.exception, BadInput) and str(result.exception) == named
+    assert not (tmp_path / "out").exists() and not (tmp_path / "cli").exists()
 
 
 def test_the_recorder_resamples_as_001_whatever_the_loop_uses() -> None:

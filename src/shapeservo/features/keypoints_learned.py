@@ -14,11 +14,12 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from shapeservo.errors import BadInput, NotFitted
+from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNet, prepare
 from shapeservo.features.keypoint_weights import build_net, load_checkpoint, net_config, normalisation_of, num_points_of
 from shapeservo.types import ObjectInfo, Percept, as_array, check_number
@@ -73,12 +74,24 @@ def traced_encoder(net: KeypointNet, points: np.ndarray) -> Callable[..., torch.
         return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
 
 
+def trained_task(state: dict[str, Any], path: Path) -> str | None:
+    """The task a detector (``task``) or checkpoint (``settings.dataset.task``) was trained on, None
+    when it names none; CorruptFile when it names one that is no text."""
+    settings = state.get("settings")
+    dataset = settings.get("dataset") if isinstance(settings, dict) else None
+    task = state.get("task", dataset.get("task") if isinstance(dataset, dict) else None)
+    if task is not None and not (isinstance(task, str) and task):
+        raise CorruptFile(f"{path}: no valid task name (task {task!r})")
+    return task
+
+
 class Detector:
     """A trained detector file (``keypoints.pt``, or a training's ``checkpoint.pt``):
     ``keypoints(points (N, 3)) -> (K, 3)`` and ``__call__(points) -> (keypoints (K, 3),
     reconstruction (R, 3))``, world frame (m);
-    ``selected``: the ids chosen at training for the servo. CorruptFile for a damaged or foreign
-    file, BadInput for a cloud of another size than the network's or with non-finite points."""
+    ``selected``: the ids chosen at training for the servo; ``task``: the task it was trained on
+    (None when the file does not say). CorruptFile for a damaged or foreign file, BadInput for a
+    cloud of another size than the network's or with non-finite points."""
 
     def __init__(self, path: Path) -> None:
         state = load_checkpoint(path)
@@ -87,6 +100,7 @@ class Detector:
         self.norm = normalisation_of(state, path)
         self.num_points = num_points_of(state, path)
         self.selected = tuple(int(k) for k in state.get("selected") or ())
+        self.task = trained_task(state, path)
         self._encoder: Callable[..., torch.Tensor] | None = None
 
     def _input(self, points: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:

@@ -4,7 +4,9 @@
 desired shapes and 200 static at the desired ones. ``record`` does the same in simulation:
 sequence j builds the task with seed ``seed + j`` (its own goal), moves the robot through Safety
 from the start to the goal's coordinates in equal joint steps at the goal's speed, reading one
-cloud after each step, then holds still and reads the static clouds. Clouds come from the task's
+cloud after each step, then holds still and reads the static clouds (so only a simulated task whose
+goal is robot coordinates can be recorded, ``check_recordable``: not 002's dough presses nor 003's
+ply). Clouds come from the task's
 rendered depth through its method's perception, resampled as 001 V-C does whatever the task's loop
 uses (``TRAINING_SAMPLING``: random points, duplicates moved by 0.5 mm of noise; a stride
 resampling of a cloud with fewer points than 2048 repeats points exactly, and the geodesic
@@ -41,9 +43,10 @@ from shapeservo.errors import BadInput, ConfigError, CorruptFile
 from shapeservo.loop import call_stage
 from shapeservo.offline.files import MANIFEST, atomic_path, attr_text, claim, read_manifest, write_manifest
 from shapeservo.offline.geodesic import AnchorGeodesics, anchor_geodesics
+from shapeservo.registry import TASKS
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
-from shapeservo.types import check_number
+from shapeservo.types import as_array, check_number
 
 FORMAT = "shapeservo-keypoint-dataset"
 FORMAT_VERSION = 1
@@ -109,8 +112,7 @@ class KeypointDataset:
 
     @property
     def roi(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
-        roi = self.manifest.get("roi")
-        return None if roi is None else (tuple(roi[0]), tuple(roi[1]))
+        return _manifest_roi(self.path, self.manifest)
 
     @property
     def num_clouds(self) -> int:
@@ -135,9 +137,11 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
     """Record the dataset of ``task_name`` into folder ``out`` (see the module's docstring); the
     sequences already there (a killed run's) are kept and not recorded again. BadInput when ``out``
     holds another dataset (task, seed, split, overrides, or the task and perception settings they
-    resolve to: a task whose camera changed since records into a new folder)."""
+    resolve to: a task whose camera changed since records into a new folder) and, before anything
+    is built or written, for a task it cannot record (``check_recordable``)."""
     cfg = cfg or KeypointDatasetConfig()
     out = Path(out)
+    check_recordable(task_name)
     run = recording_run(task_name, seed, overrides)
     setup = {part: to_dict(run.configs[part]) for part in ("task", "perception")}
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "task": task_name, "seed": seed,
@@ -154,6 +158,28 @@ def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = 
                 manifest["roi"] = roi
                 write_manifest(out, manifest)
     return load(out)
+
+
+def _moves_to_goal(task_name: str) -> bool:
+    """Whether ``task_name`` is a ``SimTask``: simulated, its goal robot coordinates reached at the
+    goal's speed (imported here: it brings MuJoCo, which training and evaluation do without)."""
+    from shapeservo.tasks.sim_task import SimTask
+
+    return issubclass(TASKS.factory(task_name), SimTask)
+
+
+def recordable_tasks() -> list[str]:
+    """The tasks ``record`` can record."""
+    return [name for name in TASKS.names() if _moves_to_goal(name)]
+
+
+def check_recordable(task_name: str) -> None:
+    """BadInput, before anything is built or written, when ``record`` cannot record ``task_name``:
+    a task whose goal is no robot coordinates to move to in steps (002's dough presses, 003's
+    co-manipulated ply, real devices). UnknownName for a task that is not registered."""
+    if not _moves_to_goal(task_name):
+        raise BadInput(f"{task_name}: a keypoint dataset moves the robot to the goal's coordinates, which this "
+                       f"task has not; record one of {', '.join(recordable_tasks())}")
 
 
 def _record_sequence(task_name: str, out: Path, cfg: KeypointDatasetConfig, index: int, seed: int,
@@ -228,6 +254,14 @@ def _readable(path: Path) -> bool:
     return True
 
 
+# a sequence file's arrays: their dimensions (F frames, N points a cloud, M anchors, V mesh vertices,
+# n robot coordinates) and the type they are read as
+ARRAYS = {"points": ("FN3", np.float64), "static": ("F", bool), "q": ("Fn", np.float64),
+          "geodesic/anchors": ("FM", np.int64), "geodesic/assignment": ("FN", np.int64),
+          "geodesic/distances": ("FMM", np.float32), "vertices": ("FV3", np.float64),
+          "rest_vertices": ("V3", np.float64)}
+
+
 def _read_sequence(path: Path) -> KeypointSequence:
     if not path.is_file():
         raise CorruptFile(f"{path}: no such sequence file")
@@ -236,25 +270,45 @@ def _read_sequence(path: Path) -> KeypointSequence:
             if attr_text(f.attrs.get("format")) != FORMAT or f.attrs.get("format_version") != FORMAT_VERSION:
                 raise CorruptFile(f"{path}: not a sequence of a shapeservo keypoint dataset "
                                   f"(format {f.attrs.get('format')!r} version {f.attrs.get('format_version')!r})")
-            points = f["points"][()].astype(np.float64)
-            g = f["geodesic"]
-            anchors, assignment, distances = g["anchors"][()], g["assignment"][()], g["distances"][()]
-            seq = KeypointSequence(
-                index=int(f.attrs["index"]), seed=int(f.attrs["seed"]), points=points,
-                static=f["static"][()].astype(bool), q=f["q"][()],
-                geodesics=tuple(AnchorGeodesics(anchors=a.astype(np.int64), assignment=s.astype(np.int64),
-                                                distances=d.astype(np.float32))
-                                for a, s, d in zip(anchors, assignment, distances)),
-                vertices=f["vertices"][()].astype(np.float64), rest_vertices=f["rest_vertices"][()])
+            index, seed = int(f.attrs["index"]), int(f.attrs["seed"])
+            a = {name: np.asarray(f[name][()]).astype(dtype) for name, (_, dtype) in ARRAYS.items()}
+        _check_shapes(path, a)
+        if not np.isfinite(a["points"]).all():
+            raise CorruptFile(f"{path}: non-finite points")
+        return KeypointSequence(
+            index=index, seed=seed, points=a["points"], static=a["static"], q=a["q"],
+            geodesics=tuple(AnchorGeodesics(anchors=x, assignment=y, distances=d) for x, y, d in zip(
+                a["geodesic/anchors"], a["geodesic/assignment"], a["geodesic/distances"])),
+            vertices=a["vertices"], rest_vertices=a["rest_vertices"])
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: cannot read the sequence ({type(exc).__name__}: {exc})") from exc
-    frames = len(seq.points)
-    if seq.points.ndim != 3 or seq.points.shape[2] != 3 or not np.isfinite(seq.points).all() or frames < 1 \
-            or len(seq.static) != frames or len(seq.geodesics) != frames or len(seq.vertices) != frames:
-        raise CorruptFile(f"{path}: arrays of inconsistent shapes or non-finite points")
-    return seq
+
+
+def _check_shapes(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """CorruptFile naming the first of ``arrays`` whose shape does not fit its dimensions in
+    ``ARRAYS`` as the arrays before it set them (or a sequence without frames or points)."""
+    sizes: dict[str, int] = {}
+    for name, (dims, _) in ARRAYS.items():
+        shape = arrays[name].shape
+        if not _fits(shape, dims, sizes):
+            want = ", ".join(d if d.isdigit() or d not in sizes else f"{d}={sizes[d]}" for d in dims)
+            raise CorruptFile(f"{path}: {name} of shape {shape}, expected ({want}) (F frames, N points a cloud, "
+                              "M anchors, V mesh vertices, n robot coordinates)")
+        if name == "points" and not (sizes["F"] and sizes["N"]):
+            raise CorruptFile(f"{path}: points of shape {shape}: no frames or no points")
+
+
+def _fits(shape: tuple[int, ...], dims: str, sizes: dict[str, int]) -> bool:
+    """Whether ``shape`` has the dimensions ``dims`` (a digit: that size; a letter: its size in
+    ``sizes``, which learns the letters it has not seen yet)."""
+    if len(shape) != len(dims):
+        return False
+    for d, n in zip(dims, shape):
+        if n != (int(d) if d.isdigit() else sizes.setdefault(d, n)):
+            return False
+    return True
 
 
 def load(out: str | Path) -> KeypointDataset:
@@ -263,6 +317,7 @@ def load(out: str | Path) -> KeypointDataset:
     out = Path(out)
     manifest = read_manifest(out, FORMAT, FORMAT_VERSION, WHAT)
     cfg = _manifest_config(out, manifest)
+    _manifest_roi(out, manifest)
     sequences = tuple(_read_sequence(sequence_path(out, j)) for j in range(cfg.sequences))
     return KeypointDataset(path=out, manifest=manifest, sequences=sequences)
 
@@ -280,3 +335,19 @@ def _manifest_config(out: Path, manifest: dict[str, Any]) -> KeypointDatasetConf
     except (KeyError, ConfigError, ValueError) as exc:  # BadInput is a ValueError
         raise CorruptFile(f"{path}: no valid recording settings (\"config\": {manifest.get('config')!r}: {exc}); "
                           "record the dataset again with `shapeservo dataset keypoints`") from exc
+
+
+def _manifest_roi(out: Path, manifest: dict[str, Any]) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """The region of interest of ``out``'s manifest, (lower (3,), upper (3,)) m or None when it has
+    none; CorruptFile when it is no such box."""
+    roi = manifest.get("roi")
+    if roi is None:
+        return None
+    try:
+        box = as_array("roi", roi, (2, 3), finite=True)
+        if np.any(box[0] >= box[1]):
+            raise BadInput(f"lower {box[0].tolist()} must lie below upper {box[1].tolist()} on every axis")
+    except BadInput as exc:
+        raise CorruptFile(f"{out / MANIFEST}: no valid region of interest (\"roi\": {roi!r}: {exc}); record the "
+                          "dataset again with `shapeservo dataset keypoints`") from exc
+    return tuple(map(float, box[0])), tuple(map(float, box[1]))

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from shapeservo.distances import chamfer_distance
+from shapeservo.errors import BadInput
 from shapeservo.features.keypoints_learned import Detector
 from shapeservo.offline.keypoint_dataset import KeypointDataset
 from shapeservo.offline.material import drift, material_coordinates
@@ -41,9 +42,20 @@ def collapsed(keypoints: np.ndarray, within: float = COLLAPSE_M) -> int:
     return int(np.sum(gaps.min(axis=1) < within))
 
 
-def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
-    """The scores above for detector ``weights`` on every sequence of ``data``."""
+def detector_for(weights: Path, data: KeypointDataset) -> Detector:
+    """The detector of file ``weights``; BadInput when it was trained on another task than ``data``
+    was recorded on (a file that names no task is taken as it is)."""
     detector = Detector(Path(weights))
+    if detector.task is not None and detector.task != data.task:
+        raise BadInput(f"{weights}: a detector trained on {detector.task}, and {data.path} holds sequences of "
+                       f"{data.task}; score it on sequences of {detector.task}")
+    return detector
+
+
+def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
+    """The scores above for detector ``weights`` on every sequence of ``data``; BadInput before any
+    when they are of another task (``detector_for``)."""
+    detector = detector_for(weights, data)
     drifts, chamfers, times, collapses, shifts = [], [], [], [], []
     for seq in data.sequences:
         material = []
@@ -76,7 +88,7 @@ def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
 def plot_sequence(weights: Path, data: KeypointDataset, path: Path, panels: int = 5) -> Path:
     """001 Fig. 10 on the first sequence of ``data``: ``panels`` clouds from its start to its goal
     with the keypoints drawn on them."""
-    detector = Detector(Path(weights))
+    detector = detector_for(weights, data)
     seq = data.sequences[0]
     frames = np.unique(np.linspace(0, len(seq.points) - 1, panels).round().astype(int))
     keypoints = np.asarray([detector(seq.points[f])[0] for f in frames])

@@ -5,7 +5,7 @@ clouds, L_all = 0.1 L_geo + 10 L_sim + 1 L_far (eq. 13), K = 16 keypoints. A bat
 ``groups`` groups of ``frames`` clouds, each group from one sequence (the T frames of eq. 12's
 geodesic loss; 4 x 4 = 16 clouds). The order of the batches of epoch e is drawn from the seed and
 e alone, so an interrupted run resumed from its last checkpoint goes on exactly as the
-uninterrupted one would.
+uninterrupted one would; so does a finished run resumed with more epochs.
 
 Normalisation: every cloud is shifted by one centre and divided by one scale, the training
 clouds' mean point and their largest distance from it (so the clouds fill [-1, 1]^3 and a
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from shapeservo.errors import BadInput
+from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features.keypoint_net import KeypointNet, KeypointNetConfig, LossWeights, level_tensors, total_loss
 from shapeservo.features.keypoint_weights import (
     FORMAT,
@@ -160,8 +160,9 @@ def train(data: KeypointDataset, out: str | Path, cfg: KeypointTrainConfig | Non
           progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
     """Train on ``data`` into folder ``out`` (see the module's docstring) and return the metrics.
     ``resume``: go on from ``out``'s checkpoint (CorruptFile when it is damaged or foreign,
-    BadInput when it was trained with other settings or data). ``stop_after``: end after this
-    many epochs of this call (a checkpoint is written; a later ``resume`` goes on).
+    BadInput when it was trained with other settings or data, ``check_resumable``); ``cfg.epochs``
+    may grow between calls. ``stop_after``: end after this many epochs of this call (a checkpoint
+    is written; a later ``resume`` goes on).
 
     torch's deterministic algorithms are on meanwhile: the heatmap's gather of edge weights
     accumulates its gradient by an indexed sum whose order, on several threads, changes the last
@@ -182,14 +183,12 @@ def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: b
     start = 0
     if resume:
         state = load_checkpoint(out / CHECKPOINT)
-        if state.get("settings") != settings:
-            raise BadInput(f"{out / CHECKPOINT}: trained with other settings or data ({state.get('settings')}); "
-                           "train into a new folder")
+        check_resumable(state, settings, out / CHECKPOINT)
         net.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimizer"])
         history = {k: list(v) for k, v in state["history"].items()}
         norm = normalisation_of(state, out / CHECKPOINT)
-        start = int(state["epoch"]) + 1
+        start = _epoch(state, out / CHECKPOINT) + 1
     else:
         norm = Normalisation.of([p for s in data.sequences for p in s.points])
     clouds = prepare_clouds(data, norm, cfg.net, progress)
@@ -227,6 +226,39 @@ def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: b
         tmp.write_text(json.dumps(metrics, indent=2))
     plot_losses(history, out / "loss.png")
     return metrics
+
+
+def check_resumable(state: dict[str, Any], settings: dict[str, Any], path: Path) -> None:
+    """BadInput unless checkpoint ``state`` (file ``path``) was trained with ``settings`` but for
+    its epochs, which may grow (as ``train ply``'s: the run goes on as an uninterrupted one would),
+    and has done no more epochs than they are now; the message names the settings that differ."""
+    changed = {k: v for k, v in differences(state.get("settings"), settings).items() if k != "train.epochs"}
+    if changed:
+        named = "; ".join(f"{k} {old!r}, now {new!r}" for k, (old, new) in changed.items())
+        raise BadInput(f"{path}: trained with other settings or data ({named}); train into a new folder")
+    done, epochs = _epoch(state, path) + 1, settings["train"]["epochs"]
+    if done > epochs:
+        raise BadInput(f"{path}: {done} epochs done, more than epochs = {epochs}; resume with epochs >= {done} or "
+                       "train into a new folder")
+
+
+def differences(old: Any, new: Any, key: str = "") -> dict[str, tuple[Any, Any]]:
+    """dotted key -> (old, new) for every value that differs between nested dicts ``old`` and
+    ``new`` below ``key`` (a key one of them lacks: None there)."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return {} if old == new else {key or "settings": (old, new)}
+    found: dict[str, tuple[Any, Any]] = {}
+    for k in sorted(old.keys() | new.keys(), key=str):
+        found.update(differences(old.get(k), new.get(k), f"{key}.{k}" if key else str(k)))
+    return found
+
+
+def _epoch(state: dict[str, Any], path: Path) -> int:
+    """The last epoch checkpoint ``state`` has done; CorruptFile naming ``path`` when it has none."""
+    try:
+        return int(state["epoch"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptFile(f"{path}: no valid epoch ({type(exc).__name__}: {exc})") from exc
 
 
 def _plain(value: Any) -> Any:
