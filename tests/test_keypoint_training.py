@@ -191,6 +191,12 @@ def test_a_corrupt_or_foreign_checkpoint_is_a_clear_error(dataset: kd.KeypointDa
             Detector(path)
     with pytest.raises(CorruptFile):
         train(dataset, tmp_path / "elsewhere", small(epochs=1), resume=True, progress=False)
+    checkpoint = tmp_path / CHECKPOINT  # the run's own, its weights cut to another shape
+    state = torch.load(checkpoint, weights_only=True)
+    state["model"] = {k: v[..., :1] if v.ndim else v for k, v in state["model"].items()}
+    torch.save(state, checkpoint)
+    with pytest.raises(CorruptFile, match="not a valid keypoint checkpoint \\(RuntimeError"):
+        train(dataset, tmp_path, small(epochs=2), resume=True, progress=False)
 
 
 def test_feature_reads_the_chosen_keypoints_and_refuses_bad_clouds(dataset: kd.KeypointDataset,

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from shapeservo.distances import chamfer_distance
 from shapeservo.errors import BadInput
@@ -52,24 +53,27 @@ def detector_for(weights: Path, data: KeypointDataset) -> Detector:
     return detector
 
 
-def evaluate(weights: Path, data: KeypointDataset) -> dict[str, Any]:
-    """The scores above for detector ``weights`` on every sequence of ``data``; BadInput before any
-    when they are of another task (``detector_for``)."""
+def evaluate(weights: Path, data: KeypointDataset, progress: bool = True) -> dict[str, Any]:
+    """The scores above for detector ``weights`` on every sequence of ``data`` (a progress bar over
+    its clouds unless ``progress`` is False); BadInput before any when they are of another task
+    (``detector_for``)."""
     detector = detector_for(weights, data)
     drifts, chamfers, times, collapses, shifts = [], [], [], [], []
-    for seq in data.sequences:
-        material = []
-        for points, vertices in zip(seq.points, seq.vertices):
-            t0 = time.perf_counter()
-            detector.keypoints(points)
-            times.append((time.perf_counter() - t0) * 1e3)
-            keypoints, reconstruction = detector(points)
-            chamfers.append(chamfer_distance(reconstruction, points))
-            collapses.append(collapsed(keypoints))
-            material.append(material_coordinates(keypoints, vertices, seq.rest_vertices))
-        drifts.append(drift(np.asarray(material)))
-        at_goal = np.asarray(material)[seq.static].mean(axis=0) if seq.static.any() else material[-1]
-        shifts.append(np.linalg.norm(at_goal - material[0], axis=1))
+    with tqdm(total=data.num_clouds, desc="eval-keypoints", unit="cloud", disable=not progress) as bar:
+        for seq in data.sequences:
+            material = []
+            for points, vertices in zip(seq.points, seq.vertices):
+                bar.update()
+                t0 = time.perf_counter()
+                detector.keypoints(points)
+                times.append((time.perf_counter() - t0) * 1e3)
+                keypoints, reconstruction = detector(points)
+                chamfers.append(chamfer_distance(reconstruction, points))
+                collapses.append(collapsed(keypoints))
+                material.append(material_coordinates(keypoints, vertices, seq.rest_vertices))
+            drifts.append(drift(np.asarray(material)))
+            at_goal = np.asarray(material)[seq.static].mean(axis=0) if seq.static.any() else material[-1]
+            shifts.append(np.linalg.norm(at_goal - material[0], axis=1))
     per_keypoint = np.mean(drifts, axis=0)
     selected = list(detector.selected) or list(range(len(per_keypoint)))
     return {

@@ -184,9 +184,13 @@ def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: b
     if resume:
         state = load_checkpoint(out / CHECKPOINT)
         check_resumable(state, settings, out / CHECKPOINT)
-        net.load_state_dict(state["model"])
-        optimiser.load_state_dict(state["optimizer"])
-        history = {k: list(v) for k, v in state["history"].items()}
+        try:
+            net.load_state_dict(state["model"])
+            optimiser.load_state_dict(state["optimizer"])
+            history = {k: list(state["history"][k]) for k in history}
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise CorruptFile(f"{out / CHECKPOINT}: not a valid keypoint checkpoint ({type(exc).__name__}: "
+                              f"{exc})") from exc
         norm = normalisation_of(state, out / CHECKPOINT)
         start = _epoch(state, out / CHECKPOINT) + 1
     else:
