@@ -384,13 +384,13 @@ def test_a_killed_sweep_leaves_no_worker_running():
                 os.kill(pid, signal.SIGKILL)
 
 
-def test_eval_keypoints_and_replay_check_their_out_folder_before_any_work(tmp_path, capsys, monkeypatch):
+def test_replay_checks_its_bag_then_its_out_folder_before_any_work(tmp_path, capsys, monkeypatch):
     blocker = tmp_path / "afile"
     blocker.write_text("in the way\n")
-    weights, data = tmp_path / "keypoints.pt", tmp_path / "data"
-    weights.write_text("never read\n")
-    data.mkdir()
-    for args, what in ((["eval-keypoints", "--weights", str(weights), "--data", str(data)], "eval-keypoints --out"),
-                       (["replay", str(data)], "replay --out")):
-        err = cli_error([*args, "--out", str(blocker / "sub")], capsys, monkeypatch)
-        assert err.startswith(f"error: {what}: cannot write into {blocker / 'sub'}"), err
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    err = cli_error(["replay", str(bag), "--out", str(tmp_path / "new")], capsys, monkeypatch)
+    assert err.startswith(f"error: {bag}: no metadata.yaml: not a ROS 2 bag folder") and not (tmp_path / "new").exists()
+    (bag / "metadata.yaml").write_text("a bag's, as far as the path goes\n")
+    err = cli_error(["replay", str(bag), "--out", str(blocker / "sub")], capsys, monkeypatch)
+    assert err.startswith(f"error: replay --out: cannot write into {blocker / 'sub'}"), err

@@ -1,5 +1,7 @@
 """Coherent Point Drift: known transforms and warps recovered, outliers survived, pycpd and probreg matched."""
 
+import re
+
 import numpy as np
 import pycpd
 import pytest
@@ -190,7 +192,7 @@ def test_results_move_valid_points_as_before():
 @pytest.mark.parametrize("points, message", [
     (np.zeros(3), r"expected shape \(\*, 3\), got \(3,\)"),
     (np.zeros((4, 2)), r"expected shape \(\*, 3\), got \(4, 2\)"),
-    (np.array([[0.0, 0.0, 0.0], [0.0, np.nan, 0.0]]), "coordinates must be finite and within 1e\\+06 of the origin, "
+    (np.array([[0.0, 0.0, 0.0], [0.0, np.nan, 0.0]]), "coordinates must be finite and each within \\+-1e\\+06, "
                                                        "point 1 is"),
     (np.full((2, 3), np.inf), "must be finite"),
     (np.zeros((2, 3)) + 1j, "complex values"),
@@ -234,7 +236,7 @@ def test_coordinates_beyond_max_coordinate_are_refused_before_sigma2_overflows(n
     for target, source, which in [(cloud(20, 0) * 1e154, cloud(20, 1), "target"),
                                   (cloud(20, 0), cloud(20, 1) + [0.0, 0.0, 2e6], "source")]:
         for registration in (rigid_cpd, nonrigid_cpd):
-            with pytest.raises(BadInput, match=f"cpd {which}: coordinates must be finite and within 1e\\+06"):
+            with pytest.raises(BadInput, match=f"cpd {which}: coordinates must be finite and each within \\+-1e\\+06"):
                 registration(target, source, normalize=normalize)
 
 
@@ -243,3 +245,19 @@ def test_an_overflowing_starting_sigma2_is_named_as_such():
     for registration in (rigid_cpd, nonrigid_cpd):
         with pytest.raises(BadInput, match=r"cpd: the starting sigma2 overflows \(inf\)"):
             registration(cloud(20, 0) * 1e-160, cloud(20, 1))
+
+
+def test_the_stages_configs_refuse_the_kernel_parameters_cpd_refuses():
+    """Refused when the config is made, not as a lost track on every frame."""
+    from shapeservo.features.keypoints import TrackedKeypointsConfig
+    from shapeservo.models.teach_library import TeachLibraryConfig
+    from shapeservo.tracking.cpd_tracker import CPDTrackerConfig
+
+    for make, name in ((lambda v: CPDTrackerConfig(beta=v), "cpd-tracker.beta"),
+                       (lambda v: CPDTrackerConfig(lamb=v), "cpd-tracker.lamb"),
+                       (lambda v: TeachLibraryConfig(beta=v), "model.beta"),
+                       (lambda v: TrackedKeypointsConfig(cpd_lamb=v), "keypoints-tracked.cpd_lamb")):
+        for bad in (1e-13, 1e13):
+            with pytest.raises(BadInput, match=f"{re.escape(name)} must be a finite number >= 1e-12 and <= 1e"):
+                make(bad)
+        make(1e-12), make(1e12)  # the limits themselves pass

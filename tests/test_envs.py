@@ -157,3 +157,6 @@ def test_a_single_override_string_is_one_override():
         ShapeServoEnv("rope-reshape-v0", overrides="camera.width=wide")
     with pytest.raises(BadInput, match="explore_samples >= 30"):  # and the stage checks of resolve
         ShapeServoEnv("rope-reshape-v0", feature="fpfh-pca", overrides="loop.explore_samples=20")
+    # the env runs no model: a feature that fits nothing may explore nothing (the task's broyden is not asked)
+    still = ShapeServoEnv("rope-reshape-v0", overrides="loop.explore_samples=0")
+    assert still.observation_space["feature"].shape == (24,)

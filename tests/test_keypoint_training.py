@@ -139,8 +139,18 @@ def test_resume_continues_with_identical_state(dataset: kd.KeypointDataset, tmp_
     with pytest.raises(BadInput, match=re.escape("trained with other settings or data (train.lr 0.1, now 0.5); "
                                                  "train into a new folder")):
         train(dataset, tmp_path / "cut", small(epochs=4, lr=0.5), resume=True, progress=False)
-    with pytest.raises(BadInput, match="3 epochs done, more than epochs = 2; resume with epochs >= 3"):
+    with pytest.raises(BadInput, match="a run of epochs = 3, resumed with epochs = 2; resume with epochs >= 3"):
         train(dataset, tmp_path / "cut", small(epochs=2), resume=True, progress=False)
+    # a killed run is not finished early by resuming it with fewer epochs (the CLI's default, say)
+    train(dataset, tmp_path / "killed", small(epochs=3), progress=False, stop_after=1)
+    with pytest.raises(BadInput, match="a run of epochs = 3, resumed with epochs = 2"):
+        train(dataset, tmp_path / "killed", small(epochs=2), resume=True, progress=False)
+    assert not (tmp_path / "killed" / DETECTOR).exists()
+    # a finished run trained further leaves no detector of its shorter self until it ends
+    train(dataset, tmp_path / "extended", small(epochs=1), progress=False)
+    assert (tmp_path / "extended" / DETECTOR).exists()
+    train(dataset, tmp_path / "extended", small(epochs=3), resume=True, progress=False, stop_after=1)
+    assert not (tmp_path / "extended" / DETECTOR).exists()
 
 
 def test_differences_name_the_dotted_keys_that_differ() -> None:
@@ -249,7 +259,12 @@ def test_evaluation_refuses_a_detector_of_another_task(dataset: kd.KeypointDatas
     result = CliRunner().invoke(eval_keypoints, ["--weights", str(tmp_path / DETECTOR), "--data", str(rope.path),
                                                  "--out", str(tmp_path / "scores")])
     assert isinstance(result.exception, BadInput) and str(result.exception) == named
-    assert not (tmp_path / "scores" / "results.json").exists()
+    assert not (tmp_path / "scores").exists()  # refused before its --out is made
+    blocker = tmp_path / "afile"  # an --out that cannot be made: refused before the evaluation
+    blocker.write_text("in the way\n")
+    result = CliRunner().invoke(eval_keypoints, ["--weights", str(tmp_path / DETECTOR), "--data", str(dataset.path),
+                                                 "--out", str(blocker / "sub")])
+    assert isinstance(result.exception, BadInput) and "eval-keypoints --out: cannot write into" in str(result.exception)
 
 
 def test_a_damaged_dataset_is_a_clear_error(dataset: kd.KeypointDataset, tmp_path: Path) -> None:

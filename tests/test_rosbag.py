@@ -190,7 +190,7 @@ def test_a_missing_bag_is_a_corrupt_file(tmp_path):
     with pytest.raises(CorruptFile, match="no such bag"):
         read_joint_states(tmp_path / "none.bag", "/robot/q")
     (tmp_path / "empty").mkdir()  # a folder, but no bag's: said so, not as a reader's missing-file error
-    with pytest.raises(CorruptFile, match=f"{tmp_path / 'empty'}: not a ROS 2 bag folder \\(no metadata.yaml"):
+    with pytest.raises(CorruptFile, match=f"{tmp_path / 'empty'}: no metadata.yaml: not a ROS 2 bag folder"):
         read_joint_states(tmp_path / "empty", "/robot/q")
 
 

@@ -36,9 +36,12 @@ def test_a_model_fitted_on_the_exploration_is_refused_without_one(model):
     method = Method(model=model, controller="gain-servo")
     with pytest.raises(BadInput, match=f"model {model} is fitted on the exploration's samples and "
                                        r"loop.explore_samples = 0 explores nothing: set loop.explore_samples >= 2, "
-                                       r"or choose a model that needs no fit \(none, teach-library\)"):
+                                       r"or choose a model that needs no fit where the task allows it "
+                                       r"\(none, teach-library\)"):
         resolve("rope-reshape-v0", method, 0, ("loop.explore_samples=0",))
     assert resolve("rope-reshape-v0", method, 0, ("loop.explore_samples=0",), explores=False).method.model == model
+    # a caller that runs no model (the Gymnasium env) may explore nothing
+    assert resolve("rope-reshape-v0", method, 0, ("loop.explore_samples=0",), runs_model=False).method.model == model
     saved = resolve("rope-reshape-v0", Method(), 0, ("loop.explore_samples=0",), explores=False).as_dict()
     with pytest.raises(BadInput, match="the recorded run explored nothing: replay a run that explored"):
         recorded(saved, method)

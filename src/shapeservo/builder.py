@@ -73,13 +73,14 @@ class ResolvedRun:
 
 
 def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[str, ...] = (),
-            explores: bool = True) -> ResolvedRun:
+            explores: bool = True, runs_model: bool = True) -> ResolvedRun:
     """Defaults of every stage, seeds set from ``seed``, then, with a tracker, ``goal.keep_path``
     on where the task has it (the tracker follows the goal's path as the episode's), the task's
     ``default_overrides`` (the settings its paper's method ran with) and its ``stage_overrides`` of
     the stages the method names (a stage's settings on this task: 001 V-D's funnels for ppc), then
     the ``key=value`` overrides; :func:`check_stages` last (``explores``: whether the caller fits
-    a learned feature on the loop's exploration, as an episode does)."""
+    a learned feature on the loop's exploration, as an episode does; ``runs_model``: whether it
+    fits and runs the method's model, as an episode does and the Gymnasium env does not)."""
     method = method.for_task(task)
     classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
@@ -91,20 +92,20 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     named = _stage_settings(task, (method.model, method.feature, method.controller, method.tracker))
     follow = ("goal.keep_path=true",) if method.tracker is not None and _keeps_path(configs["task"]) else ()
     _override(configs, (*follow, *getattr(task_class, "default_overrides", ()), *named, *overrides))
-    check_stages(method, configs, explores)
+    check_stages(method, configs, explores, runs_model)
     return ResolvedRun(task, method, seed, configs)
 
 
-def check_stages(method: Method, configs: dict[str, Any], explores: bool = True) -> None:
+def check_stages(method: Method, configs: dict[str, Any], explores: bool = True, runs_model: bool = True) -> None:
     """BadInput for stages that cannot work together, before anything is built or moves: a
     controller that plans only with some models (``plans_with``), commands through the model's
     ``command`` (``uses_command``, True unless it says otherwise) where the model has none
     (``commands = False``: "none", "teach-library"), or reads a Jacobian (``needs_jacobian``) the
     model's class has not; and (``explores``: the run fits on the loop's exploration) a model
     that must be fitted on an exploration (``fits_exploration``, True unless it says otherwise) where
-    there is none (:func:`check_model_fit`), or a feature that fits on more percepts than the
-    exploration gives (:func:`check_fit`). A run would otherwise explore, then command nothing
-    until its time is up."""
+    there is none (:func:`check_model_fit`; only where the caller ``runs_model``), or a feature that
+    fits on more percepts than the exploration gives (:func:`check_fit`). A run would otherwise
+    explore, then command nothing until its time is up."""
     model, controller = MODELS.factory(method.model), CONTROLLERS.factory(method.controller)
     pair = f"controller {method.controller} with model {method.model}"
     plans_with = getattr(controller, "plans_with", None)
@@ -120,8 +121,9 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True)
                        f"(models with one: {', '.join(jacobians)})")
     if explores:
         samples = configs["loop"].explore_samples
-        check_model_fit(method.model, samples, "loop.explore_samples = 0 explores nothing",
-                        "set loop.explore_samples >= 2")
+        if runs_model:
+            check_model_fit(method.model, samples, "loop.explore_samples = 0 explores nothing",
+                            "set loop.explore_samples >= 2")
         check_fit(method.feature, configs["feature"], exploration_percepts(samples),
                   f"the exploration (loop.explore_samples = {samples}: the start and one per sample; 0 fits "
                   "nothing)", lambda count: f"set loop.explore_samples >= {count - 1}")
@@ -142,7 +144,7 @@ def check_model_fit(model: str, samples: int, source: str, more: str) -> None:
         return
     fitless = [name for name in MODELS.names() if not getattr(MODELS.factory(name), "fits_exploration", True)]
     raise BadInput(f"model {model} is fitted on the exploration's samples and {source}: {more}, or choose a "
-                   f"model that needs no fit ({', '.join(fitless)})")
+                   f"model that needs no fit where the task allows it ({', '.join(fitless)})")
 
 
 def check_fit(feature: str, feature_config: Any, percepts: int, source: str, more: Callable[[int], str]) -> None:

@@ -118,11 +118,13 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     from shapeservo.recording import SESSION
     from shapeservo.replay import max_abs_difference, summary, write
     from shapeservo.replay import replay as replay_session
+    from shapeservo.robots.rosbag import check_bag_path
 
     bag = recording / SESSION if (recording / SESSION).is_dir() else recording
     if bag.is_file() and bag.suffix == ".mcap":  # the bag's own file: its folder is the bag
         bag = bag.parent
-    out = output_folder(out or (bag.parent / "replay"), "replay --out")  # before the replay, not after it
+    check_bag_path(bag)  # then --out, before the replay (and nothing made for a bag that is none)
+    out = output_folder(out or (bag.parent / "replay"), "replay --out")
     result = replay_session(bag, Method(model, feature, tracker=tracker), overrides, progress=True)
     folder = write(result, out)
     brief = {k: v for k, v in summary(result).items() if k != "events"}

@@ -297,7 +297,7 @@ def write(result: Replay, out: Path) -> Path:
     """``out``/trajectory.npz (t, s, s_goal, q, u, model_error), replay.json and features.png."""
     from shapeservo.viz.figures import plot_feature_trajectory
 
-    output_folder(out, "replay --out")
+    output_folder(out, "replay results")
     with atomic_path(out / "trajectory.npz") as tmp, open(tmp, "wb") as file:
         np.savez_compressed(file, t=result.t, s=result.s, s_goal=result.s_goal, q=result.q, u=result.u,
                             model_error=result.model_error)

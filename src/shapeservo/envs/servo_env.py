@@ -73,7 +73,7 @@ class ShapeServoEnv(gym.Env):
         self._task_name = task
         self._overrides = (overrides,) if isinstance(overrides, str) else tuple(overrides)
         tracker = tracker_name(tracker)
-        run = resolve(task, Method(feature=feature, tracker=tracker), 0, self._overrides)
+        run = resolve(task, Method(feature=feature, tracker=tracker), 0, self._overrides, runs_model=False)
         self._method = Method(feature=str(run.method.feature), tracker=tracker)
         self._feature_name = feature = str(run.method.feature)
         loop, task = run.configs["loop"], run.configs["task"]
@@ -98,7 +98,7 @@ class ShapeServoEnv(gym.Env):
     def _build(self, seed: int) -> None:
         """A task (world and goal) for ``seed`` and its stages: the goal's feature read (tracked
         by the tracker, where there is one) and a learned feature fitted on the exploration."""
-        run = resolve(self._task_name, self._method, seed, self._overrides)
+        run = resolve(self._task_name, self._method, seed, self._overrides, runs_model=False)  # no model here
         self.close()
         self._task_seed = None  # set once the whole build has succeeded: a failed one is built again
         try:

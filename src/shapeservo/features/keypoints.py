@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from shapeservo.cloud_ops import estimate_normals, farthest_point_indices, voxel_downsample
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.tracking.cpd import check_parameter
 from shapeservo.tracking.cpd_tracker import CPDTracker, CPDTrackerConfig
 from shapeservo.types import ObjectInfo, Percept, check_number
 
@@ -145,8 +146,8 @@ class TrackedKeypointsConfig:
         check_number("keypoints-tracked.iterations", self.iterations, integer=True, at_least=1)
         check_number("keypoints-tracked.slide_weight", self.slide_weight, at_least=0, at_most=1)
         check_number("keypoints-tracked.cpd_points", self.cpd_points, integer=True, at_least=4)
-        check_number("keypoints-tracked.cpd_beta", self.cpd_beta, above=0)
-        check_number("keypoints-tracked.cpd_lamb", self.cpd_lamb, above=0)
+        check_parameter("keypoints-tracked.cpd_beta", self.cpd_beta)
+        check_parameter("keypoints-tracked.cpd_lamb", self.cpd_lamb)
         check_number("keypoints-tracked.cpd_w", self.cpd_w, at_least=0, at_most=0.99)
         check_number("keypoints-tracked.cpd_min_share", self.cpd_min_share, at_least=0, at_most=1)
 

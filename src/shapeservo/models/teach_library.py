@@ -55,7 +55,7 @@ from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import farthest_point_subset
 from shapeservo.errors import BadInput, NotFitted, StagesMismatch
-from shapeservo.tracking.cpd import nonrigid_cpd, rigid_cpd
+from shapeservo.tracking.cpd import check_parameter, nonrigid_cpd, rigid_cpd
 from shapeservo.types import ExplorationBatch, Force, TeachSample, as_array, check_number
 
 
@@ -253,8 +253,10 @@ class TeachLibraryConfig:
             check_number(f"model.{name}", getattr(self, name), integer=True, at_least=1)
         check_number("model.points", self.points, integer=True, at_least=8)
         check_number("model.w", self.w, at_least=0, at_most=0.99)
-        for name in ("beta", "lamb", "probe_radius", "change_threshold", "edge_threshold"):
+        for name in ("probe_radius", "change_threshold", "edge_threshold"):
             check_number(f"model.{name}", getattr(self, name), above=0)
+        for name in ("beta", "lamb"):
+            check_parameter(f"model.{name}", getattr(self, name))
         check_number("model.force_margin", self.force_margin, at_least=0)
         if self.probe_band is not None:
             if len(self.probe_band) != 2:

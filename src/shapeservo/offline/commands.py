@@ -209,10 +209,11 @@ def eval_keypoints(weights: Path, data: Path, out: Path) -> None:
     reconstruction Chamfer, inference time (001 V-C; the paper shows only pictures)."""
     from shapeservo.offline.files import output_folder, write_text_atomic
     from shapeservo.offline.keypoint_dataset import load
-    from shapeservo.offline.keypoint_eval import evaluate, plot_sequence
+    from shapeservo.offline.keypoint_eval import detector_for, evaluate, plot_sequence
 
-    output_folder(out, "eval-keypoints --out")  # before the evaluation, whose results it would lose
     dataset = load(data)
+    detector_for(weights, dataset)  # the inputs first, then --out: nothing made for inputs that are refused
+    output_folder(out, "eval-keypoints --out")  # before the evaluation, whose results it would lose
     results = evaluate(weights, dataset)
     write_text_atomic(out / "results.json", json.dumps(results, indent=2))
     plot_sequence(weights, dataset, out / "keypoints.png")

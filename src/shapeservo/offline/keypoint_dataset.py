@@ -129,7 +129,7 @@ def sequence_path(out: Path, index: int) -> Path:
 def recording_run(task_name: str, seed: int, overrides: tuple[str, ...]) -> ResolvedRun:
     """The run a sequence is recorded with: the task's defaults, then ``TRAINING_SAMPLING``, then
     ``overrides`` (which win)."""
-    return resolve(task_name, Method(), seed, (TRAINING_SAMPLING, *overrides))
+    return resolve(task_name, Method(), seed, (TRAINING_SAMPLING, *overrides), explores=False)  # no exploration
 
 
 def record(task_name: str, out: str | Path, cfg: KeypointDatasetConfig | None = None, seed: int = 0,

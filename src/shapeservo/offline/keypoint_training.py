@@ -193,6 +193,8 @@ def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: b
                               f"{exc})") from exc
         norm = normalisation_of(state, out / CHECKPOINT)
         start = _epoch(state, out / CHECKPOINT) + 1
+        if start < cfg.epochs:  # a finished run trained further: its detector is not this run's until it ends
+            (out / DETECTOR).unlink(missing_ok=True)
     else:
         norm = Normalisation.of([p for s in data.sequences for p in s.points])
     clouds = prepare_clouds(data, norm, cfg.net, progress)
@@ -234,12 +236,17 @@ def _train(data: KeypointDataset, out: Path, cfg: KeypointTrainConfig, resume: b
 
 def check_resumable(state: dict[str, Any], settings: dict[str, Any], path: Path) -> None:
     """BadInput unless checkpoint ``state`` (file ``path``) was trained with ``settings`` but for
-    its epochs, which may grow (as ``train ply``'s: the run goes on as an uninterrupted one would),
-    and has done no more epochs than they are now; the message names the settings that differ."""
-    changed = {k: v for k, v in differences(state.get("settings"), settings).items() if k != "train.epochs"}
+    its epochs, which may grow (as ``train ply``'s: the run goes on as an uninterrupted one would)
+    but not shrink (a killed run resumed with fewer would finish early as if whole), and has done
+    no more epochs than they are now; the message names the settings that differ."""
+    changed = differences(state.get("settings"), settings)
+    epochs_then, epochs_now = changed.pop("train.epochs", (settings["train"]["epochs"],) * 2)
     if changed:
         named = "; ".join(f"{k} {old!r}, now {new!r}" for k, (old, new) in changed.items())
         raise BadInput(f"{path}: trained with other settings or data ({named}); train into a new folder")
+    if not (isinstance(epochs_then, int) and epochs_now >= epochs_then):
+        raise BadInput(f"{path}: a run of epochs = {epochs_then!r}, resumed with epochs = {epochs_now}; resume with "
+                       f"epochs >= {epochs_then!r} (more goes on further) or train into a new folder")
     done, epochs = _epoch(state, path) + 1, settings["train"]["epochs"]
     if done > epochs:
         raise BadInput(f"{path}: {done} epochs done, more than epochs = {epochs}; resume with epochs >= {done} or "

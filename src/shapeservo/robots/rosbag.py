@@ -157,6 +157,15 @@ def decode_pose(msg: Any, topic: str) -> np.ndarray:
     return pose_matrix([p.x, p.y, p.z], quat)
 
 
+def check_bag_path(path: Path) -> None:
+    """CorruptFile unless ``path`` can be a bag: a file (ROS 1) or a folder with its metadata.yaml
+    (ROS 2; a recorder writes it last, so a recording killed before its end has none)."""
+    if not path.exists():
+        raise CorruptFile(f"{path}: no such bag (a ROS 1 .bag file or a ROS 2 bag folder)")
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        raise CorruptFile(f"{path}: no metadata.yaml: not a ROS 2 bag folder, or a recording that never finished")
+
+
 class _BagReader:
     """An open bag whose every rosbags failure is a CorruptFile and every missing topic a BadInput."""
 
@@ -165,11 +174,7 @@ class _BagReader:
         from rosbags.highlevel import AnyReader
 
         self.path = path
-        if not path.exists():
-            raise CorruptFile(f"{path}: no such bag (a ROS 1 .bag file or a ROS 2 bag folder)")
-        if path.is_dir() and not (path / "metadata.yaml").is_file():
-            raise CorruptFile(f"{path}: not a ROS 2 bag folder (no metadata.yaml; shapeservo replay takes the folder "
-                              "of run --record, its session/ bag, or a bag)")
+        check_bag_path(path)
         try:
             self._reader = AnyReader([path], default_typestore=_typestore(False))
             self._reader.open()

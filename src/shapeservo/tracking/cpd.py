@@ -216,15 +216,21 @@ def posterior(target: _Target, moved: np.ndarray, sigma2: float, w: float, keep:
     return _Posterior(p1, column * inverse, px, n_p, p)
 
 
+def check_parameter(name: str, value: float) -> None:
+    """BadInput naming ``name`` unless ``value`` (non-rigid CPD's beta or lamb, in a stage's config
+    too) lies in [1 / PARAMETER_LIMIT, PARAMETER_LIMIT]."""
+    check_number(name, value, at_least=1.0 / PARAMETER_LIMIT, at_most=PARAMETER_LIMIT)
+
+
 def _points(name: str, value: object, dim: int | None = None, copy: bool = True) -> np.ndarray:
     """``value`` as a read-only float (K, ``dim``) array (any D when None; ``copy`` as ``as_array``);
-    BadInput naming ``name`` unless every coordinate is finite and within MAX_COORDINATE of the
-    origin (in the clouds' units: beyond it the float32 E-step and sigma^2 overflow)."""
+    BadInput naming ``name`` unless every coordinate is finite with |x| <= MAX_COORDINATE (in the
+    clouds' units: beyond it the float32 E-step and sigma^2 overflow)."""
     pts = as_array(name, value, (None, dim), copy=copy)
     inside = np.abs(pts) <= MAX_COORDINATE  # NaN is not
     if not np.all(inside):
         bad = int(np.flatnonzero(~np.all(inside, axis=1))[0])
-        raise BadInput(f"{name}: coordinates must be finite and within {MAX_COORDINATE:g} of the origin, "
+        raise BadInput(f"{name}: coordinates must be finite and each within +-{MAX_COORDINATE:g}, "
                        f"point {bad} is {pts[bad]}")
     return pts
 
@@ -296,7 +302,7 @@ def rigid_cpd(target: np.ndarray, source: np.ndarray, w: float = 0.0, scale: boo
     """Rigid CPD: the similarity (``scale``) or rigid transform T(y) = s R y + t moving ``source``
     (M, D) onto ``target`` (N, D) (Myronenko and Song, Fig. 2); ``sigma2`` the starting variance
     in the clouds' units^2. BadInput on clouds that are not (K, D) arrays of at least D + 1 points
-    with finite coordinates within MAX_COORDINATE of the origin, or on parameters out of range."""
+    with finite coordinates, |x| <= MAX_COORDINATE, or on parameters out of range."""
     x, y = _clouds(target, source)
     _check_em(w, max_iterations, tolerance, sigma2)
     if not np.any(y != y[0]):  # no rotation or scale of a single point is defined
@@ -347,7 +353,7 @@ def nonrigid_cpd(target: np.ndarray, source: np.ndarray, beta: float = 2.0, lamb
     x, y = _clouds(target, source)
     _check_em(w, max_iterations, tolerance, sigma2)
     for name, value in (("cpd beta", beta), ("cpd lamb", lamb)):
-        check_number(name, value, at_least=1.0 / PARAMETER_LIMIT, at_most=PARAMETER_LIMIT)
+        check_parameter(name, value)
     m, d = y.shape
     if low_rank is not None:
         check_number("cpd low_rank", low_rank, integer=True, at_least=1, at_most=m)

@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from shapeservo.cloud_ops import farthest_point_indices, voxel_downsample
 from shapeservo.errors import BadInput, TrackLost
-from shapeservo.tracking.cpd import nonrigid_cpd, rigid_cpd
+from shapeservo.tracking.cpd import check_parameter, nonrigid_cpd, rigid_cpd
 from shapeservo.types import PointCloud, check_number
 
 
@@ -61,8 +61,10 @@ class CPDTrackerConfig:
 
     def __post_init__(self) -> None:
         check_number("cpd-tracker.points", self.points, integer=True, at_least=4)
-        for name in ("voxel", "beta", "lamb", "max_step", "step", "lost"):
+        for name in ("voxel", "max_step", "step", "lost"):
             check_number(f"cpd-tracker.{name}", getattr(self, name), above=0)
+        for name in ("beta", "lamb"):
+            check_parameter(f"cpd-tracker.{name}", getattr(self, name))
         check_number("cpd-tracker.w", self.w, at_least=0, at_most=0.99)
         check_number("cpd-tracker.min_share", self.min_share, at_least=0, at_most=1)
         check_number("cpd-tracker.iterations", self.iterations, integer=True, at_least=1)
