@@ -72,7 +72,7 @@ bench-occlusion: $(STAMP)
 		$(BIN)/python benchmarks/occlusion_tracking.py --frames 150 --seed $$1 --occluder $$2 \
 			--out results/bench/occlusion-fresh || exit 1; done
 
-# paper 000's tables and figures (docs/benchmarks.md; about 2.5 h on 2 cores, and some 6 h more for the fold
+# paper 000's tables and figures (docs/benchmarks.md; about 3.3 h on 2 cores, and some 6 h more for the fold
 # with the tracker, which goes on where it stopped when run again)
 bench-000: $(STAMP)
 	$(BIN)/shapeservo bench --task $(TASKS_000) --seeds 100-119 --workers 2 --out results/bench/000-dnn
@@ -85,6 +85,7 @@ bench-000: $(STAMP)
 	$(BIN)/shapeservo bench --task towel-bend-v0,fabric-peg-v0 --models gp --seeds 100-119 --workers 2 \
 		--out results/bench/000-gp2
 	$(BIN)/shapeservo bench --task towel-fold-v0 --models lm --seeds 100-119 --workers 2 --out results/bench/000-fold-lm
+	$(BIN)/shapeservo bench --task towel-fold-v0 --models gp --seeds 100-119 --workers 1 --out results/bench/000-fold-gp
 	$(BIN)/shapeservo bench --task towel-fold-v0 --tracker graph-tsdf --seeds 100-119 --workers 2 --resume \
 		--out results/bench/000-fold-tsdf  # 000 VI's tracker in front of the feature: 25-35 min an episode
 	$(BIN)/shapeservo bench --task sheet-bend-v0 --models dnn --seeds 100-104 --workers 2 \
