@@ -18,9 +18,9 @@ robot:
   host: 192.168.1.10         # the UR controller (URSim: 192.168.56.101)
   kind: tool_twist           # speedL on (x, y, z, rx, ry, rz) in the base frame; or joint_velocity (speedJ)
   velocity_limit: [0.02, 0.02, 0.02, 0.1, 0.1, 0.1]   # m/s and rad/s: Safety never sends more
-  position_lower: [-0.3, -0.7, 0.05, -3.2, -3.2, -3.2] # the tool's workspace box (m, rotation vector)
+  position_lower: [-0.3, -0.7, 0.05, -3.2, -3.2, -3.2] # the tool's workspace box (m; the rotation vector's +-3.2 bound nothing, docs/hardware.md)
   position_upper: [0.3, -0.3, 0.5, 3.2, 3.2, 3.2]
-  watchdog_hz: 10.0          # the controller stops the script if commands pause longer than 0.1 s
+  watchdog_hz: 4.0           # the controller stops the script if commands pause longer than 0.25 s: more than a tick's perception, feature and model (docs/hardware.md)
   dry_run: true              # log the commands, send none; set false to move the arm
 object: cloth
 goal: goal.npz               # shapeservo goal capture writes it

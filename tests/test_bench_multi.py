@@ -152,11 +152,11 @@ def test_keypoint_tasks_get_total_error_funnel_columns_and_a_table_shaped_like_0
     method = summary["tasks"]["arm-v0"]["methods"][0]
     assert method["funnel_violations"] == {"mean": 1.5, "std": 1.5, "max": 3.0, "n": 2}
     md = (tmp_path / "summary.md").read_text()
-    assert "| steady-state total keypoint error [mm] | funnel violations [ticks] | seeds |" in md
+    assert "| steady-state total point error [mm] | funnel violations [ticks] | seeds |" in md
     assert "| 5.00 ± 1.00 (n=2) | 2 ± 2 (max 3, n=2) | 2 |" in md
     assert "| fuzzy+rope-curve+ppc | 25.00 ± 5.00 (n=2) | 5.00 ± 1.00 (n=2) | " in md
     plain = write_report([row_of(episode_metrics(ROPE, "broyden", 0, True, 1.0, 1.5, 0.001, 0.002))], tmp_path)
-    assert "001 Table I" not in summary_markdown(plain) and "total keypoint" not in summary_markdown(plain)
+    assert "001 Table I" not in summary_markdown(plain) and "total point" not in summary_markdown(plain)
 
 
 def test_stats_ignore_missing_values():

@@ -394,3 +394,15 @@ def test_replay_checks_its_bag_then_its_out_folder_before_any_work(tmp_path, cap
     (bag / "metadata.yaml").write_text("a bag's, as far as the path goes\n")
     err = cli_error(["replay", str(bag), "--out", str(blocker / "sub")], capsys, monkeypatch)
     assert err.startswith(f"error: replay --out: cannot write into {blocker / 'sub'}"), err
+
+
+def test_run_refuses_a_lab_file_that_cannot_run_before_its_question_and_its_folders(tmp_path, capsys, monkeypatch):
+    import click
+
+    monkeypatch.setattr(click, "confirm", lambda *a, **k: pytest.fail("asked before the lab file was checked"))
+    err = cli_error(["run", "lab-v0", "--out", str(tmp_path / "runs")], capsys, monkeypatch)
+    assert err.startswith("error: lab-v0: goal is empty") and not (tmp_path / "runs").exists()
+    lab = tmp_path / "lab.yaml"
+    lab.write_text(f"task: lab-v0\ngoal: {tmp_path / 'missing.npz'}\n")
+    err = cli_error(["run", "--config", str(lab), "--out", str(tmp_path / "runs")], capsys, monkeypatch)
+    assert err.startswith(f"error: {tmp_path / 'missing.npz'}: not a goal") and not (tmp_path / "runs").exists()

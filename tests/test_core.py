@@ -93,6 +93,11 @@ def test_settling_time_and_tail_mean_known_answers():
     e = np.array([10, 8, 6, 0.5, 2, 0.5, 0.4, 0.3, 0.2, 0.1])
     assert settling_time(t, e, 1.0) == 5.0
     assert settling_time(t, np.full(10, 3.0), 1.0) is None
+    # a bad frame (NaN) is no reading: the time is the first reading inside the band for good
+    assert settling_time(t, np.where(t == 5, np.nan, e), 1.0) == 6.0
+    assert settling_time(t, np.r_[np.nan, 0.5, np.nan, 0.2, np.full(6, 0.1)], 1.0) == 1.0
+    assert settling_time(t, np.r_[np.full(9, 0.5), np.nan], 1.0) == 0.0  # a trailing bad frame changes nothing
+    assert settling_time(t, np.full(10, np.nan), 1.0) is None
     assert tail_mean(t, e, 2.0) == pytest.approx(np.mean([0.2, 0.1]))  # t in (7, 9]
 
 

@@ -158,5 +158,7 @@ def test_a_single_override_string_is_one_override():
     with pytest.raises(BadInput, match="explore_samples >= 30"):  # and the stage checks of resolve
         ShapeServoEnv("rope-reshape-v0", feature="fpfh-pca", overrides="loop.explore_samples=20")
     # the env runs no model: a feature that fits nothing may explore nothing (the task's broyden is not asked)
+    with pytest.raises(BadInput, match="lab-v0 runs on real devices.*the Gymnasium env runs simulated tasks only"):
+        ShapeServoEnv("lab-v0")
     still = ShapeServoEnv("rope-reshape-v0", overrides="loop.explore_samples=0")
     assert still.observation_space["feature"].shape == (24,)

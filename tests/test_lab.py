@@ -141,11 +141,16 @@ def test_lab_tasks_run_one_episode_at_a_time_and_a_failed_setup_is_an_error(bag,
     for command in (["bench", "--task", "lab-v0", "--config", str(lab)], ["perf", "--task", "lab-v0"]):
         result = CliRunner().invoke(cli, command)
         assert result.exit_code != 0 and "runs on real devices" in result.output
-    result = _run(lab, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))
-    assert result.exit_code != 0 and "could not be set up" in result.output
-    assert "session recorded" not in result.output and not arm.calls_to("speedL")
+    result = _run(lab, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))  # refused before the devices
+    assert isinstance(result.exception, CorruptFile) and "not a goal" in str(result.exception)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "rec").exists() and not arm.calls_to("speedL")
     capture = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal")])
     assert capture.exit_code != 0 and ".npz" in capture.output
+    np.savez(tmp_path / "goal.npz", s=[0.5, -0.5])  # a goal, and a camera whose bag is not there: the devices fail
+    gone = _lab(tmp_path, tmp_path / "no-bag", dry_run=False)
+    result = _run(gone, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))
+    assert result.exit_code != 0 and "the devices could not be set up" in result.output
+    assert "session recorded" not in result.output and not arm.calls_to("speedL")
 
 
 def test_a_goal_given_as_a_feature_is_the_servos_goal_and_replays(bag, tmp_path, arm):

@@ -115,8 +115,10 @@ def test_a_safety_stop_mid_run_raises_robot_fault_and_stop_calls_speed_stop(mode
 
 def test_a_stale_command_stream_trips_the_watchdog():
     robot, controller = make_robot(watchdog_hz=10.0)
+    controller.advance(1.0)  # the lab opens its camera, reads the goal and the first frame: no watchdog yet
+    assert controller.events == [] and not controller.calls_to("setWatchdog")
+    robot.apply(np.full(6, 0.1), 0.1)  # the first motion arms it
     assert controller.calls_to("setWatchdog")[0].args == (10.0,)
-    robot.apply(np.full(6, 0.1), 0.1)
     assert controller.events == []
     controller.advance(0.05)  # within the 0.1 s watchdog period: still running
     robot.apply(np.full(6, 0.1), 0.1)
@@ -309,3 +311,23 @@ def test_ursim_a_short_joint_motion():
     finally:
         robot.close()
     assert 0.02 < q1[0] - q0[0] < 0.08  # about 0.05 rad on the base joint
+
+
+def test_a_refused_watchdog_stops_the_first_motion_and_a_failed_control_link_closes_the_receive_one(monkeypatch):
+    robot, controller = make_robot()
+    monkeypatch.setattr(robot._control, "setWatchdog", lambda hz: False)
+    with pytest.raises(RobotFault, match=r"setWatchdog\(10.0\) refused"):
+        robot.apply(np.zeros(6), 0.1)
+    assert not controller.calls_to("speedJ")  # nothing moved
+    link = FakeController()
+    modules = fake_modules(link)
+
+    def unreachable(host, frequency):
+        raise RuntimeError("no route to host")
+
+    modules["rtde_control"].RTDEControlInterface = unreachable
+    for name, module in modules.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    with pytest.raises(RobotFault, match="cannot open RTDEControlInterface"):
+        URRobot(config("joint_velocity"))
+    assert [(c.interface, c.name) for c in link.calls_to("disconnect")] == [("receive", "disconnect")]

@@ -81,10 +81,14 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed, overrides)
+    real = real_task(task)
+    if real:  # a lab file that cannot run is refused before the folders and the question, not after them
+        check_ready = getattr(TASKS.factory(task), "check_ready", None)
+        if check_ready is not None:
+            check_ready(resolved.configs["task"])
     output_folder(run_dir(out, resolved), "run --out")  # before the episode, whose results it would lose
     if record is not None:
         output_folder(record, "run --record")
-    real = real_task(task)
     if real and not yes:
         robot = resolved.configs["task"].robot
         click.confirm(f"{task} moves the {robot.kind} robot at {robot.host} (dry run: {robot.dry_run}) within "

@@ -54,12 +54,14 @@ def _num(x: float | None) -> float | None:
 
 
 def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float | None:
-    """First time after which every finite ``error`` (T,) stays <= ``band``; None if it never does."""
+    """The time of the first finite ``error`` (T,) from which every finite one stays <= ``band``
+    (a reading, never a tick without one: a bad frame's NaN); None if it never does."""
     finite = np.isfinite(error)
     if not finite.any() or error[finite][-1] > band:
         return None
+    read = np.flatnonzero(finite)
     outside = np.flatnonzero(finite & (error > band))
-    return float(t[0]) if len(outside) == 0 else float(t[min(outside[-1] + 1, len(t) - 1)])
+    return float(t[read[read > outside[-1]][0] if len(outside) else read[0]])
 
 
 def tail_mean(t: np.ndarray, values: np.ndarray, window_s: float) -> float | None:

@@ -190,7 +190,7 @@ def feature_cell(entry: dict[str, Any]) -> str:
     return entry["feature"] if not tracker else f"{entry['feature']} (tracker {tracker})"
 
 
-OPTIONAL_HEADERS = {TOTAL_ERROR: ("steady-state total keypoint error [mm]", 1e3),
+OPTIONAL_HEADERS = {TOTAL_ERROR: ("steady-state total point error [mm]", 1e3),  # 001's e-bar for keypoints
                     "funnel_violations": ("funnel violations [ticks]", 1.0),
                     "chamfer_m": ("Chamfer, achieved to desired [mm]", 1e3),
                     "hausdorff_m": ("Hausdorff, achieved to desired [mm]", 1e3),
@@ -206,9 +206,10 @@ def optional_cell(key: str, s: dict[str, Any]) -> str:
 
 
 def table_i_markdown(summary: dict[str, Any]) -> list[str]:
-    """001 Table I's shape for the tasks whose features are points: a row per method, per task its
-    settling time t_s (successful episodes) and steady-state total keypoint error e-bar (all
-    episodes); no lines when no task has points."""
+    """001 Table I's shape for the tasks whose features are points (ordered, in m: keypoints, and
+    also a rope's curve points or the vertices): a row per method, per task its settling time t_s
+    (successful episodes) and steady-state total point error e-bar (all episodes; 001's total
+    keypoint error where the points are keypoints); no lines when no task has points."""
     tasks = {t: e for t, e in summary["tasks"].items() if TOTAL_ERROR in e.get("optional", [])}
     if not tasks:
         return []
@@ -223,8 +224,9 @@ def table_i_markdown(summary: dict[str, Any]) -> list[str]:
         cells = "".join(f"{cell(m['settling_time_s'])} | {cell(m[TOTAL_ERROR], 1e3)} | " if m else "n/a | n/a | "
                         for m in (per_task.get(t) for t in tasks))
         lines.append(f"| {name} | {cells}")
-    return [*lines, "", "t_s over the successful episodes, e-bar (the norm of the stacked keypoint error over "
-            "the last seconds) over all; mean ± std (n).", ""]
+    return [*lines, "", "t_s over the successful episodes, e-bar (the norm of the stacked point error over "
+            "the last seconds: 001's total keypoint error where the feature's points are keypoints) over all; "
+            "mean ± std (n).", ""]
 
 
 def error_curves(rows: Sequence[dict[str, Any]], out: Path, task: str) -> dict[str, list[tuple[np.ndarray, ...]]]:

@@ -69,6 +69,9 @@ class ShapeServoEnv(gym.Env):
 
     def __init__(self, task: str = "rope-reshape-v0", feature: str | None = None, overrides: tuple[str, ...] = (),
                  render_mode: str | None = None, tracker: str | None = None) -> None:
+        if getattr(TASKS.factory(task), "real", False):
+            raise BadInput(f"{task} runs on real devices, which only shapeservo run drives (it asks before the "
+                           "first motion); the Gymnasium env runs simulated tasks only")
         self.render_mode = render_mode
         self._task_name = task
         self._overrides = (overrides,) if isinstance(overrides, str) else tuple(overrides)

@@ -165,12 +165,15 @@ class URRobot:
         self._function = "speedJ" if cfg.kind == JOINT_VELOCITY else "speedL"
         self._reading = "getActualQ" if cfg.kind == JOINT_VELOCITY else "getActualTCPPose"
         self._dry_offset = np.zeros(6)  # dry run: the commands' integral, added to the measured q
+        self._watching = False  # the RTDE watchdog is armed by the first motion (see _stream)
         if cfg.dry_run:
             logger.info("URRobot %s: dry run, no command will be sent", cfg.host)
             return
-        self._control = control if control is not None else connect("rtde_control", "RTDEControlInterface", cfg)
-        if not self._control.setWatchdog(cfg.watchdog_hz):
-            raise RobotFault(f"{cfg.host}: setWatchdog({cfg.watchdog_hz}) refused")
+        try:
+            self._control = control if control is not None else connect("rtde_control", "RTDEControlInterface", cfg)
+        except BaseException:  # the receive connection is open: close it, nothing is left half-made
+            self._receive.disconnect()
+            raise
 
     def state(self) -> RobotState:
         """q (6,) measured (joint angles, or TCP position and rotation vector; in dry run plus the
@@ -235,8 +238,14 @@ class URRobot:
         return sent
 
     def _stream(self, command: np.ndarray, dt: float) -> None:
-        """Send ``command`` once per control period for dt s, kicking the watchdog each time."""
+        """Send ``command`` once per control period for dt s, kicking the watchdog each time. The
+        first motion arms the watchdog: armed when the arm was made, it would trip while the rest of
+        the lab opens (the camera) and the goal and first frame are read, before any command."""
         control, cfg = self._control, self.cfg
+        if not self._watching:
+            if not control.setWatchdog(cfg.watchdog_hz):
+                raise RobotFault(f"{cfg.host}: setWatchdog({cfg.watchdog_hz}) refused")
+            self._watching = True
         move = getattr(control, self._function)
         period = 1.0 / cfg.frequency
         velocity = command.tolist()

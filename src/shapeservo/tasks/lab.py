@@ -169,12 +169,18 @@ class LabTask:
     name = "lab-v0"
     real = True  # shapeservo run asks before the first motion
 
-    def __init__(self, config: LabConfig, seed: int = 0) -> None:
+    @staticmethod
+    def check_ready(config: LabConfig) -> Goal:
+        """The lab file's goal, read before any device is opened (``shapeservo run`` asks for it
+        before its question): BadInput when the file names none, CorruptFile when it is no goal."""
         if not config.goal:
             raise BadInput("lab-v0: goal is empty; capture one (shapeservo goal capture --config LAB --out "
                            "goal.npz) and name it in the lab file")
+        return load_goal(config.goal)
+
+    def __init__(self, config: LabConfig, seed: int = 0) -> None:
+        self.goal = self.check_ready(config)
         self.config, self.seed = config, seed
-        self.goal = load_goal(config.goal)
         self.success = config.success
         self.object_info = ObjectInfo(kind=config.object)
         self._arm = URRobot(config.robot)
