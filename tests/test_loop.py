@@ -1,6 +1,8 @@
 """The real loop on an analytic plant: convergence, success that means the end, aligned rows, bad
 and stale frames, setup faults, resets, the last line of defence, seeds."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,7 @@ from shapeservo.control.gain_servo import GainServo
 from shapeservo.control.ppc import PpcConfig, PrescribedPerformance
 from shapeservo.errors import BadInput, SimulationDiverged
 from shapeservo.loop import FrameGate, LoopConfig, MotionSum, SuccessTracker, run_episode
-from shapeservo.metrics import episode_metrics
+from shapeservo.metrics import episode_metrics, feature_error_name
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
 from shapeservo.tasks import SuccessConfig
@@ -333,6 +335,17 @@ def test_nothing_escapes_the_episode_and_the_robot_is_stopped(how):
     log = run(task, **kwargs)
     assert log.failure_reason.startswith(reason), log.failure_reason
     assert plant.stops >= 1
+
+
+def test_a_failed_setup_keeps_the_features_error_name():
+    """A robot the loop cannot wrap (no command space) ends the episode at setup; its metrics name
+    the feature's own error (RMS per point, m), so a bench table gets no stray column."""
+    task, plant = make_task()
+    task.robot = SimpleNamespace(stop=plant.stop)
+    log = run(task)
+    assert log.failure_reason.startswith("setup/setup: AttributeError") and plant.stops >= 1
+    assert (log.feature_point_dim, log.feature_unit) == (3, "m")
+    assert feature_error_name(log) == "feature_point_rms_m"
 
 
 def test_a_robot_that_cannot_stop_is_recorded_not_raised():

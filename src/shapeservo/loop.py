@@ -705,6 +705,11 @@ def _failure_reason(phase: str, exc: ShapeServoError) -> str:
     return f"{phase}/{exc}" if isinstance(exc, StageFailed) else f"{phase}: {type(exc).__name__}: {exc}"
 
 
+def _feature_facts(feature: Feature) -> tuple[int, int, str, bool]:
+    """(dim, point_dim, unit, ordered) of ``feature``, what an episode's log records of it."""
+    return (int(feature.dim), int(feature.point_dim), str(feature.unit), bool(getattr(feature, "ordered", True)))
+
+
 def run_episode(task: Task, perception: Perception, feature: Feature, model: DeformationModel,
                 controller: Controller, cfg: LoopConfig | None = None,
                 faults: FaultHooks | None = None, tracker: Tracker | None = None,
@@ -725,8 +730,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     wall0 = time.perf_counter()
     try:
         robot = Safety(task.robot)  # its watchdog is armed when the servo starts
-        dims = call_stage("feature", lambda: (int(feature.dim), int(feature.point_dim), str(feature.unit),
-                                              bool(getattr(feature, "ordered", True))))
+        dims = call_stage("feature", lambda: _feature_facts(feature))
         stages = STAGES if tracker is None else (*STAGES, TRACKER_STAGE)
         ep = Episode(task, perception, feature, model, controller, cfg, robot, FrameGate(cfg.max_frame_age_s),
                      Recorder(dims[0], robot.command_space.dim, *dims[1:], stages=stages),
@@ -740,7 +744,11 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         except Exception as stop_exc:
             events.append((0.0, f"stop failed: {type(stop_exc).__name__}: {stop_exc}"))
         info["wall_time_s"] = time.perf_counter() - wall0
-        return Recorder(0, 0).log(np.zeros(0), events, _failure_reason("setup", error), info)
+        try:  # the feature's own error name where it can say it (a bench's table then has no stray column)
+            facts = _feature_facts(feature)[1:]
+        except Exception:
+            facts = ()
+        return Recorder(0, 0, *facts).log(np.zeros(0), events, _failure_reason("setup", error), info)
     s_goal = np.zeros(ep.recorder.m)
     phase, failure = "setup", None
     try:
