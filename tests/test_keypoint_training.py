@@ -24,7 +24,7 @@ from shapeservo.offline.commands import dataset as dataset_command
 from shapeservo.offline.commands import eval_keypoints
 from shapeservo.offline.commands import train as train_command
 from shapeservo.offline.geodesic import anchor_geodesics
-from shapeservo.offline.keypoint_eval import collapsed, evaluate
+from shapeservo.offline.keypoint_eval import collapsed, detector_for, evaluate
 from shapeservo.offline.keypoint_training import (
     CHECKPOINT,
     DETECTOR,
@@ -239,7 +239,7 @@ def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path)
     assert collapsed(np.array([[0.0, 0, 0], [0.004, 0, 0], [0.1, 0, 0]])) == 2
     assert collapsed(np.array([[0.0, 0, 0], [0.006, 0, 0]])) == 0
     train(dataset, tmp_path, small(epochs=1), progress=False)
-    results = evaluate(tmp_path / DETECTOR, dataset)
+    results = evaluate(detector_for(tmp_path / DETECTOR, dataset), dataset)
     assert results["clouds"] == dataset.num_clouds and len(results["drift_per_keypoint_m"]) == NET.num_keypoints
     assert 0 <= results["drift_m"] <= results["drift_max_m"] < 0.2 and results["inference_ms"] > 0
     assert 0 <= results["goal_shift_selected_m"] <= results["goal_shift_selected_max_m"] < 0.2
@@ -255,7 +255,7 @@ def test_evaluation_refuses_a_detector_of_another_task(dataset: kd.KeypointDatas
     named = (f"{tmp_path / DETECTOR}: a detector trained on synthetic-strip, and {rope.path} holds sequences of "
              "rope-reshape-v0; score it on sequences of synthetic-strip")
     with pytest.raises(BadInput, match=re.escape(named)):
-        evaluate(tmp_path / DETECTOR, rope)
+        detector_for(tmp_path / DETECTOR, rope)
     result = CliRunner().invoke(eval_keypoints, ["--weights", str(tmp_path / DETECTOR), "--data", str(rope.path),
                                                  "--out", str(tmp_path / "scores")])
     assert isinstance(result.exception, BadInput) and str(result.exception) == named

@@ -11,8 +11,8 @@ import click
 
 from shapeservo.builder import NO_TRACKER, tracker_name
 from shapeservo.errors import ShapeServoError
-from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, real_task, simulated_only, train
-from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS
+from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, simulated_only, train
+from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS, real_task
 
 _set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                     help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")

@@ -69,6 +69,11 @@ MODELS: Registry[Any] = Registry("model")
 CONTROLLERS: Registry[Any] = Registry("controller")
 
 
+def real_task(task: str) -> bool:
+    """Whether ``task`` runs on real devices (its class says ``real = True``: lab-v0)."""
+    return bool(getattr(TASKS.factory(task), "real", False))
+
+
 _TASKS_000 = (  # paper 000's five dual-arm tasks (000 VII-B, Fig. 10)
     ("towel-bend-v0", "shapeservo.tasks.towel_bend:TowelBendTask",
      "a rolled towel (thick soft rod) held at both ends, bent to a recorded shape (000 task 1)"),

@@ -58,7 +58,7 @@ from shapeservo.builder import Method, build, resolve, tracker_name
 from shapeservo.errors import BadInput
 from shapeservo.loop import SuccessTracker, TrackerStage, fit_on_exploration, observe, perceive_goal, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
-from shapeservo.registry import FEATURES, TASKS
+from shapeservo.registry import FEATURES, TASKS, real_task
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks import mean_vertex_error
 from shapeservo.tasks.sim_task import EPISODE_NOISE
@@ -69,7 +69,7 @@ class ShapeServoEnv(gym.Env):
 
     def __init__(self, task: str = "rope-reshape-v0", feature: str | None = None, overrides: tuple[str, ...] = (),
                  render_mode: str | None = None, tracker: str | None = None) -> None:
-        if getattr(TASKS.factory(task), "real", False):
+        if real_task(task):
             raise BadInput(f"{task} runs on real devices, which only shapeservo run drives (it asks before the "
                            "first motion); the Gymnasium env runs simulated tasks only")
         self.render_mode = render_mode

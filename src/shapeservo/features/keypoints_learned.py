@@ -90,11 +90,12 @@ class Detector:
     ``keypoints(points (N, 3)) -> (K, 3)`` and ``__call__(points) -> (keypoints (K, 3),
     reconstruction (R, 3))``, world frame (m);
     ``selected``: the ids chosen at training for the servo; ``task``: the task it was trained on
-    (None when the file does not say). CorruptFile for a damaged or foreign file, BadInput for a
+    (None when the file does not say); ``path``: its file. CorruptFile for a damaged or foreign file, BadInput for a
     cloud of another size than the network's or with non-finite points."""
 
     def __init__(self, path: Path) -> None:
         state = load_checkpoint(path)
+        self.path = Path(path)
         self.cfg = net_config(state, path)
         self.net = build_net(state, path).eval()
         self.norm = normalisation_of(state, path)

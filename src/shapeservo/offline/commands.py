@@ -10,12 +10,7 @@ from pathlib import Path
 
 import click
 
-from shapeservo.registry import TASKS
-
-
-def real_task(task: str) -> bool:
-    """Whether ``task`` runs on real devices (lab-v0)."""
-    return bool(getattr(TASKS.factory(task), "real", False))
+from shapeservo.registry import real_task
 
 
 def simulated_only(task: str, command: str) -> None:
@@ -212,11 +207,11 @@ def eval_keypoints(weights: Path, data: Path, out: Path) -> None:
     from shapeservo.offline.keypoint_eval import detector_for, evaluate, plot_sequence
 
     dataset = load(data)
-    detector_for(weights, dataset)  # the inputs first, then --out: nothing made for inputs that are refused
+    detector = detector_for(weights, dataset)  # the inputs first, then --out: nothing made for refused inputs
     output_folder(out, "eval-keypoints --out")  # before the evaluation, whose results it would lose
-    results = evaluate(weights, dataset)
+    results = evaluate(detector, dataset)
     write_text_atomic(out / "results.json", json.dumps(results, indent=2))
-    plot_sequence(weights, dataset, out / "keypoints.png")
+    plot_sequence(detector, dataset, out / "keypoints.png")
     click.echo(f"drift {100 * results['drift_m']:.2f} cm (chosen {100 * results['drift_selected_m']:.2f} cm), "
                f"reconstruction {1000 * results['chamfer_m']:.1f} mm, {results['inference_ms']:.1f} ms per cloud")
     click.echo(f"results in {out}")

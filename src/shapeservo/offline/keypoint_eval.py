@@ -53,11 +53,9 @@ def detector_for(weights: Path, data: KeypointDataset) -> Detector:
     return detector
 
 
-def evaluate(weights: Path, data: KeypointDataset, progress: bool = True) -> dict[str, Any]:
-    """The scores above for detector ``weights`` on every sequence of ``data`` (a progress bar over
-    its clouds unless ``progress`` is False); BadInput before any when they are of another task
-    (``detector_for``)."""
-    detector = detector_for(weights, data)
+def evaluate(detector: Detector, data: KeypointDataset, progress: bool = True) -> dict[str, Any]:
+    """The scores above for ``detector`` (``detector_for``: of ``data``'s task) on every sequence
+    of ``data``, a progress bar over its clouds unless ``progress`` is False."""
     drifts, chamfers, times, collapses, shifts = [], [], [], [], []
     with tqdm(total=data.num_clouds, desc="eval-keypoints", unit="cloud", disable=not progress) as bar:
         for seq in data.sequences:
@@ -77,7 +75,7 @@ def evaluate(weights: Path, data: KeypointDataset, progress: bool = True) -> dic
     per_keypoint = np.mean(drifts, axis=0)
     selected = list(detector.selected) or list(range(len(per_keypoint)))
     return {
-        "task": data.task, "weights": str(weights), "data": str(data.path), "sequences": len(data.sequences),
+        "task": data.task, "weights": str(detector.path), "data": str(data.path), "sequences": len(data.sequences),
         "clouds": data.num_clouds, "drift_m": float(np.mean(drifts)), "drift_max_m": float(np.max(drifts)),
         "drift_selected_m": float(np.mean(np.asarray(drifts)[:, selected])),
         "drift_selected_max_m": float(np.max(np.asarray(drifts)[:, selected])),
@@ -89,10 +87,9 @@ def evaluate(weights: Path, data: KeypointDataset, progress: bool = True) -> dic
     }
 
 
-def plot_sequence(weights: Path, data: KeypointDataset, path: Path, panels: int = 5) -> Path:
+def plot_sequence(detector: Detector, data: KeypointDataset, path: Path, panels: int = 5) -> Path:
     """001 Fig. 10 on the first sequence of ``data``: ``panels`` clouds from its start to its goal
-    with the keypoints drawn on them."""
-    detector = detector_for(weights, data)
+    with ``detector``'s keypoints drawn on them."""
     seq = data.sequences[0]
     frames = np.unique(np.linspace(0, len(seq.points) - 1, panels).round().astype(int))
     keypoints = np.asarray([detector(seq.points[f])[0] for f in frames])
