@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.models import dnn as dnn_module
 from shapeservo.models.dnn import DnnConfig, DnnInverseModel
 from shapeservo.types import ExplorationBatch
 
@@ -216,3 +217,29 @@ def test_observe_and_command_time_is_printed(J, rng):
         times.append(time.perf_counter() - start)
     print(f"\ndnn observe+command: median {1e3 * np.median(times):.2f} ms, "
           f"90th percentile {1e3 * np.percentile(times, 90):.2f} ms over {len(times)} ticks")
+
+
+def test_calls_run_on_one_torch_thread_and_leave_the_callers_count(J, rng, monkeypatch):
+    """fit, observe and command run torch with one intra-op thread (its second only spins against
+    the loop's Open3D stages) and give the caller back its own count, also when they raise."""
+    seen = []
+    real_step = dnn_module._Network.step
+
+    def step(self, x, y):
+        seen.append(torch.get_num_threads())
+        return real_step(self, x, y)
+
+    monkeypatch.setattr(dnn_module._Network, "step", step)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        model = fitted(J, rng)
+        du = motions(rng, 1)[0]
+        model.observe(None, None, J @ du, du)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+        with pytest.raises(BadInput):
+            model.command(None, None, np.full(M_FEAT, np.nan))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

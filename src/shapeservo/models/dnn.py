@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from shapeservo.errors import BadInput, NotFitted
-from shapeservo.models.torch_online import seeded
+from shapeservo.models.torch_online import on_one_thread, seeded
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 ACTIVATIONS = ("linear", "relu")
@@ -177,6 +177,7 @@ class DnnInverseModel:
         self._rng = np.random.default_rng(self.cfg.seed)
         self._nn: _Network | None = None
 
+    @on_one_thread
     def fit(self, batch: ExplorationBatch) -> None:
         """A fresh network (weights from ``seed``) trained ``fit_epochs`` epochs on the batch's
         differences ds (M, m) -> du (M, n); the pairs fill the replay buffer. A fit that diverges
@@ -209,6 +210,7 @@ class DnnInverseModel:
         net.push(x, y)
         self._nn, self._rng = net, rng
 
+    @on_one_thread
     def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None:
         """Add the pair ds (m,), du (n,) to the replay buffer and take ``steps_per_observe`` steps on
         it plus up to ``batch_size - 1`` replayed pairs (000 V-B). An update that turns a weight or
@@ -240,6 +242,7 @@ class DnnInverseModel:
             raise BadInput(f"dnn: the update from |ds| up to {np.abs(ds).max():.3g}, |du| up to "
                            f"{np.abs(du).max():.3g} diverged; the weights are restored")
 
+    @on_one_thread
     def command(self, s: np.ndarray, q: np.ndarray, ds_wanted: np.ndarray) -> np.ndarray:
         """du (n,) = H(ds_wanted (m,)), float64; BadInput when the answer is not finite."""
         net = self._fitted()

@@ -25,7 +25,7 @@ import torch
 
 from shapeservo.errors import BadInput, NotFitted
 from shapeservo.models.jacobian import damped_solve, least_squares_jacobian
-from shapeservo.models.torch_online import OnlineNet, seeded
+from shapeservo.models.torch_online import OnlineNet, on_one_thread, seeded
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 
@@ -143,6 +143,7 @@ class EnnJacobian:
         self._rng = np.random.default_rng(self.cfg.seed)
         self._nn: _Network | None = None
 
+    @on_one_thread
     def fit(self, batch: ExplorationBatch) -> None:
         """A fresh network (weights from ``seed``, output at the least-squares Jacobian of the
         batch's ds (M, m), du (M, n)) trained ``fit_epochs`` epochs on the pairs at their midpoint
@@ -180,6 +181,7 @@ class EnnJacobian:
         net.push(z, x, y)
         self._nn, self._rng = net, rng
 
+    @on_one_thread
     def observe(self, s: np.ndarray, q: np.ndarray, ds: np.ndarray, du: np.ndarray) -> None:
         """Add the pair ds (m,), du (n,) of the motion that ended at state s (m,), q (n,), at its
         midpoint [s - ds/2; q - du/2], to the replay buffer and take ``steps_per_observe`` steps on
@@ -215,6 +217,7 @@ class EnnJacobian:
             raise BadInput(f"enn: the update from |ds| up to {np.abs(ds).max():.3g}, |du| up to "
                            f"{np.abs(du).max():.3g} diverged; the weights are restored")
 
+    @on_one_thread
     def jacobian(self, s: np.ndarray, q: np.ndarray) -> np.ndarray:
         """J (m, n) float64 at state s (m,), q (n,)."""
         net = self._fitted()
@@ -227,6 +230,7 @@ class EnnJacobian:
             raise BadInput(f"enn: the network's Jacobian at the state up to {np.abs(delta).max():.3g} is not finite")
         return J
 
+    @on_one_thread
     def command(self, s: np.ndarray, q: np.ndarray, ds_wanted: np.ndarray) -> np.ndarray:
         """du (n,) = J(s, q)^+ ds_wanted (m,), damped."""
         J = self.jacobian(s, q)

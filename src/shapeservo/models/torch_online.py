@@ -1,13 +1,19 @@
-"""What the online-trained torch models share: seeded initial weights (dnn, enn) and, for a network
-trained by a torch optimiser (enn; dnn writes its steps out and keeps its own), the snapshot of
-weights and optimiser state that undoes an update which diverged."""
+"""What the online-trained torch models share: seeded initial weights (dnn, enn), one intra-op
+thread for their calls, and, for a network trained by a torch optimiser (enn; dnn writes its steps
+out and keeps its own), the snapshot of weights and optimiser state that undoes an update which
+diverged."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import ParamSpec, TypeVar
 
 import torch
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
 @contextmanager
@@ -16,6 +22,29 @@ def seeded(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         yield
+
+
+def on_one_thread(method: Callable[P, R]) -> Callable[P, R]:
+    """``method`` run with torch's intra-op threads set to one, the caller's count restored after.
+
+    The online models' networks are tiny (tens of units, batches of tens): a second thread speeds
+    none of their operations, but torch's OpenMP pool, once woken, spins after each call and takes
+    a core from the loop's Open3D stages (normals, the outlier filter), whose own pool it is not.
+    On sheet-bend-v0 (`shapeservo perf`, 2 cores) one thread gave fpfh-pca 4.95 / 5.48 ms p95
+    against 5.93 / 5.96 and the dnn's update + command 1.61 / 1.71 against 1.99 / 2.64 (two runs
+    each). The same operations run, so the results are the same bit for bit.
+    """
+
+    @functools.wraps(method)
+    def wrapped(*args: P.args, **kwargs: P.kwargs) -> R:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return method(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+
+    return wrapped
 
 
 Snapshot = tuple[torch.Tensor, list[dict[str, torch.Tensor]]]
