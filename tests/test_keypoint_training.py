@@ -33,7 +33,7 @@ from shapeservo.offline.keypoint_training import (
     epoch_batches,
     train,
 )
-from shapeservo.types import Percept, PointCloud
+from shapeservo.types import ObjectInfo, Percept, PointCloud
 
 POINTS = 256
 NET = KeypointNetConfig(num_keypoints=6, counts=(64, 16, 4), radii=(0.2, 0.4, 0.8),
@@ -233,6 +233,22 @@ def test_feature_reads_the_chosen_keypoints_and_refuses_bad_clouds(dataset: kd.K
         LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=3))
     with pytest.raises(NotFitted, match="feature.weights"):
         LearnedKeypointsFeature()(Percept(frame=None, cloud=PointCloud(points=points)))
+
+
+def test_the_feature_refuses_the_object_of_another_task(dataset: kd.KeypointDataset, tmp_path: Path) -> None:
+    """A detector trained on one task's sequences is refused at reset on another task's object (its
+    keypoints would be garbage with no error); the same task, or an object no task vouches for (a
+    lab file's), is taken."""
+    train(dataset, tmp_path, small(epochs=1), progress=False)
+    feature = LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=2))
+    feature.reset(ObjectInfo(task="synthetic-strip"))
+    feature.reset(ObjectInfo())
+    with pytest.raises(BadInput, match=re.escape(f"{tmp_path / DETECTOR} is a detector trained on synthetic-strip, "
+                                                 "and this is rope-docking-v0; train one on rope-docking-v0")):
+        feature.reset(ObjectInfo(task="rope-docking-v0"))
+    for bad in ("", 7):
+        with pytest.raises(BadInput, match="ObjectInfo.task must be a task's name or None"):
+            ObjectInfo(task=bad)
 
 
 def test_evaluation_on_a_known_case(dataset: kd.KeypointDataset, tmp_path: Path) -> None:

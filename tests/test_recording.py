@@ -69,7 +69,7 @@ def test_the_bag_holds_every_capture_in_the_loops_order(session):
     stamps = [f.stamp for f in s.frames]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
     assert s.labels == LABELS and s.tick_q.shape == s.tick_u.shape == (len(s.tick_t), 6)
-    assert s.run["task"] == "rope-reshape-v0" and s.object_info.kind == "rope"
+    assert s.run["task"] == s.object_info.task == "rope-reshape-v0" and s.object_info.kind == "rope"
     # the servo frames' robot clock is their tick's
     servo_clocks = [f.clock for f in s.frames if f.role == "servo"]
     assert np.allclose(servo_clocks, s.tick_t[1:], atol=1e-9)

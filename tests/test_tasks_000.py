@@ -76,6 +76,7 @@ def test_each_task_builds_a_grasped_start_and_a_distinct_goal_and_names_paper_00
         assert np.all(q >= space.position_lower) and np.all(q <= space.position_upper)
         frame = task.camera.capture()
         assert (frame.segmentation == task.object_info.label).sum() > 500  # the camera sees the object
+        assert task.object_info.task == task_name  # a stage trained on another task's data can refuse it
         task.reset()
         np.testing.assert_allclose(task.ground_truth(), start, atol=1e-12)  # reset = the same start
     finally:

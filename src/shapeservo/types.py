@@ -120,8 +120,10 @@ class ObjectInfo:
     cross-section radius (m) of a rod-like object, or None. keypoints: indices into the ground-truth
     vertices of the material points a keypoint feature follows (001 IV-A: a points in the region
     of interest), or None. roi: (lower (3,), upper (3,)) world box (m) in which keypoints are
-    chosen, or None for the whole cloud. Stages receive it in ``reset(info)``, so no stage
-    hard-codes a task's constant.
+    chosen, or None for the whole cloud. task: the registered name of the task the object belongs
+    to (a simulated task's), or None where no task vouches for it (a lab file's object): a stage
+    trained offline on one task's data refuses another task's object. Stages receive it in
+    ``reset(info)``, so no stage hard-codes a task's constant.
     """
 
     kind: str = "object"
@@ -129,8 +131,11 @@ class ObjectInfo:
     radius: float | None = None
     keypoints: tuple[int, ...] | None = None
     roi: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    task: str | None = None
 
     def __post_init__(self) -> None:
+        if self.task is not None and not (isinstance(self.task, str) and self.task):
+            raise BadInput(f"ObjectInfo.task must be a task's name or None, got {self.task!r}")
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
             raise BadInput(f"ObjectInfo.radius must be a positive number of metres or None, got {self.radius}")
         if self.keypoints is not None:

@@ -152,7 +152,13 @@ class LearnedKeypointsFeature:
             self._ids = np.asarray(ids, dtype=int)
 
     def reset(self, info: ObjectInfo) -> None:
-        """Nothing carries over between clouds: each is detected on its own."""
+        """Nothing carries over between clouds: each is detected on its own. BadInput when the
+        detector was trained on another task than ``info.task`` (where both are known): its
+        keypoints would be points of another object's shape, garbage with no error."""
+        detector = self._detector
+        if detector is not None and None not in (detector.task, info.task) and detector.task != info.task:
+            raise BadInput(f"keypoints-learned: {detector.path} is a detector trained on {detector.task}, and this "
+                           f"is {info.task}; train one on {info.task} (shapeservo dataset keypoints, train keypoints)")
 
     def fit(self, percepts: Sequence[Percept]) -> None:
         """Nothing to learn online (the network is trained offline)."""

@@ -307,7 +307,7 @@ class DoughTask:
         self.config = config or self.config_class()
         self.seed = seed
         self.success = self.config.success
-        self.object_info = ObjectInfo(kind="dough", label=OBJECT_LABEL)
+        self.object_info = ObjectInfo(kind="dough", label=OBJECT_LABEL, task=self.name or None)
         self.surface = surface_vertices(disc_mesh(self.config.dough)[1])
         built = build_world(self.config, self.config.pose, self.name, (seed, TASK_WORLD))
         self.world, self.camera, self._start = built.world, built.camera, built.start

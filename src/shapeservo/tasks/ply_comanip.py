@@ -135,7 +135,7 @@ class PlyComanipTask:
         self.config = cfg = config or PlyComanipConfig()
         self.seed = seed
         self.success = cfg.success
-        self.object_info = ObjectInfo(kind="ply")
+        self.object_info = ObjectInfo(kind="ply", task=self.name)
         self.world = build(cfg)
         self.hands = SimHands(self.world, cfg)
         self.robot = self.sim_robot = SimTool(self.world, cfg)

@@ -10,7 +10,7 @@ start is reachable by the servo.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -76,7 +76,7 @@ class SimTask:
         self.config = config or self.config_class()
         self.seed = seed
         self.success = self.config.success
-        self.object_info = self.make_object_info()
+        self.object_info = replace(self.make_object_info(), task=self.name)
         self.world = self.build_world()
         self.robot = self.sim_robot = self.make_robot(self.world)  # a runner may wrap self.robot
         self._grasp_model = (self.world.model.eq_obj2id.copy(), self.world.model.eq_data.copy())
