@@ -160,5 +160,8 @@ def test_a_single_override_string_is_one_override():
     # the env runs no model: a feature that fits nothing may explore nothing (the task's broyden is not asked)
     with pytest.raises(BadInput, match="lab-v0 runs on real devices.*the Gymnasium env runs simulated tasks only"):
         ShapeServoEnv("lab-v0")
+    for task in ("dough-indent-v0", "dough-square-v0", "ply-comanip-v0"):  # no six velocities: not an AttributeError
+        with pytest.raises(BadInput, match=f"{task} is no Gymnasium env .*The envs' tasks: rope-reshape-v0, "):
+            ShapeServoEnv(task)
     still = ShapeServoEnv("rope-reshape-v0", overrides="loop.explore_samples=0")
     assert still.observation_space["feature"].shape == (24,)

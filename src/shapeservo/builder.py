@@ -1,5 +1,5 @@
 """Runs and stages from names: the one builder that the runner, the Gymnasium envs and the CLI
-share (DESIGN.md: it sits below all of them, so no adapter imports the sweep).
+share (docs/architecture.md: it sits below all of them, so no adapter imports the sweep).
 
 ``resolve`` turns a task name, a Method (stage names; the task's paper method by default), a seed
 and ``key=value`` overrides into a ResolvedRun holding every config; ``build(run, part)`` makes

@@ -11,11 +11,18 @@ import click
 
 from shapeservo.builder import NO_TRACKER, tracker_name
 from shapeservo.errors import ShapeServoError
+from shapeservo.extras import require
 from shapeservo.offline.commands import dataset, eval_keypoints, eval_models, simulated_only, train
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, TASKS, TRACKERS, real_task
 
-_set = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                    help="override a config field, e.g. object.stiffness_scale=0.5 or model.step=0.2")
+
+def _set_option(example: str) -> Any:
+    """The --set option, its help showing ``example`` (fields that command reads)."""
+    return click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                        help=f"override a config field, e.g. {example}")
+
+
+_set = _set_option("object.stiffness_scale=0.5 or model.step=0.2")
 PERF_TASK = "rope-reshape-v0"  # what perf times when neither --task nor --config names a task
 _preset = click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), default=None,
                        help="a YAML preset of config fields (see configs/); --set overrides it")
@@ -78,6 +85,10 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     from shapeservo.offline.files import output_folder
     from shapeservo.recording import SESSION
 
+    if rerun:  # an extra a flag needs is asked for before the episode, not after it
+        require("run --rerun", "rerun")
+    if record is not None:
+        require("run --record", "rosbags")
     task = _task(task, preset)
     overrides = _with_preset(preset, overrides)
     resolved = resolve(task, Method(model, feature, controller, tracker=tracker_name(tracker)), seed, overrides)
@@ -111,8 +122,9 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
 @click.option("--feature", default=None, help="feature name [default: the recorded one]")
 @click.option("--tracker", default=None, help="tracker name, none for none [default: the recorded one]")
 @click.option("--out", default=None, type=click.Path(file_okay=False, path_type=Path),
-              help="[default: RECORDING/replay]")
-@_set
+              help="[default: replay beside the bag: RECORD/replay for run --record's folder RECORD]")
+@_set_option("feature.components=10 or model.step=0.2 (the perception's, tracker's, feature's and model's "
+             "fields only)")
 def replay(recording: Path, model: str | None, feature: str | None, tracker: str | None, out: Path | None,
            overrides: tuple[str, ...]) -> None:
     """Run perception, tracker, feature and model open loop over a recorded session (the folder
@@ -124,6 +136,7 @@ def replay(recording: Path, model: str | None, feature: str | None, tracker: str
     from shapeservo.replay import replay as replay_session
     from shapeservo.robots.rosbag import check_bag_path
 
+    require("replay", "rosbags")
     bag = recording / SESSION if (recording / SESSION).is_dir() else recording
     if bag.is_file() and bag.suffix == ".mcap":  # the bag's own file: its folder is the bag
         bag = bag.parent
@@ -248,7 +261,7 @@ def goal() -> None:
 @click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), required=True,
               help="the lab file (its camera)")
 @click.option("--out", default="goal.npz", show_default=True, type=click.Path(dir_okay=False, path_type=Path))
-@_set
+@_set_option("perception.min_value=0.1 or camera.realsense.fps=15 (the lab file's fields)")
 def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     """Capture the goal's frame from the lab's camera into OUT, an .npz (the lab file's goal: names it)."""
     from shapeservo.builder import Method, resolve

@@ -1,6 +1,6 @@
 """Nested frozen-dataclass configs: dict round trips and ``key.sub=value`` overrides.
 
-Each configurable class keeps its frozen config dataclass beside it (DESIGN.md, Conventions);
+Each configurable class keeps its frozen config dataclass beside it (docs/architecture.md, Conventions);
 this module only walks them, so ``--set object.stiffness_scale=0.5`` works on any of them.
 """
 

@@ -38,6 +38,11 @@ class ConfigError(ShapeServoError, ValueError):
     """A configuration override names an unknown field or gives a value of the wrong type."""
 
 
+class MissingExtra(ConfigError, ImportError):
+    """A chosen stage or option needs an optional dependency that is not installed; the message
+    names the ``pip install 'shapeservo[extra]'`` that brings it (:func:`shapeservo.extras.require`)."""
+
+
 class SingularJacobian(ShapeServoError, ArithmeticError):
     """A Jacobian estimate is rank deficient or non-finite and cannot be inverted."""
 

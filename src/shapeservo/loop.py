@@ -137,7 +137,8 @@ class LoopConfig:
 
 class Observer(Protocol):
     """Sees what an episode's stages see, in order (``shapeservo run --record``): ``frame`` every
-    captured frame with its role ("explore", "servo start", "servo"), the robot coordinate q (n,)
+    captured frame with its role ("explore", "follow": one a tracker followed between the exploration's
+    readings, "servo start", "servo"), the robot coordinate q (n,)
     the loop pairs it with (an exploration sample's settled q), the robot's clock when it was
     asked for, and why the frame gate refused it (None: accepted); ``tick`` every servo tick's
     robot clock, q (n,) and the command u (n,) Safety sent (a servo frame's clock is its tick's)."""

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 from typing import Any, Generic, TypeVar
 
 from shapeservo.errors import DuplicateName, UnknownName
+from shapeservo.extras import install_hint, require
 
 T = TypeVar("T")
 
@@ -24,32 +25,42 @@ class Registry(Generic[T]):
         self.kind = kind
         self._entries: dict[str, Callable[..., T] | str] = {}
         self._summaries: dict[str, str] = {}
+        self._requires: dict[str, tuple[str, ...]] = {}
 
-    def register(self, name: str, factory: Callable[..., T] | str, summary: str = "") -> None:
-        """Add ``name``; a second registration of the same name raises DuplicateName."""
+    def register(self, name: str, factory: Callable[..., T] | str, summary: str = "",
+                 requires: tuple[str, ...] = ()) -> None:
+        """Add ``name``; ``requires``: the optional modules (keys of ``extras.EXTRA_OF``) it cannot
+        work without. A second registration of the same name raises DuplicateName."""
         if name in self._entries:
             raise DuplicateName(f"{self.kind} {name!r} is already registered")
         self._entries[name] = factory
         self._summaries[name] = summary
+        self._requires[name] = requires
 
     def factory(self, name: str) -> Callable[..., T]:
-        """The callable behind ``name``; unknown names raise UnknownName with close matches."""
-        try:
-            entry = self._entries[name]
-        except KeyError:
-            close = difflib.get_close_matches(name, list(self._entries), n=3, cutoff=0.5)
-            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
-            known = ", ".join(sorted(self._entries))
-            raise UnknownName(f"unknown {self.kind} {name!r}{hint} (known: {known})") from None
+        """The callable behind ``name``; unknown names raise UnknownName with close matches, a name
+        whose optional modules are not installed MissingExtra naming the extra (before importing)."""
+        entry = self._entry(name)
+        require(f"{self.kind} {name!r}", *self._requires[name])
         if isinstance(entry, str):
             module, _, attr = entry.partition(":")
             entry = getattr(importlib.import_module(module), attr)
             self._entries[name] = entry
         return entry
 
+    def _entry(self, name: str) -> Callable[..., T] | str:
+        try:
+            return self._entries[name]
+        except KeyError:
+            close = difflib.get_close_matches(name, list(self._entries), n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+            known = ", ".join(sorted(self._entries))
+            raise UnknownName(f"unknown {self.kind} {name!r}{hint} (known: {known})") from None
+
     def summary(self, name: str) -> str:
-        self.factory(name)  # validates the name
-        return self._summaries[name]
+        """The one-line summary of ``name``, ending in the extra it needs ("needs shapeservo[learn]")."""
+        self._entry(name)  # validates the name, imports nothing
+        return "; ".join(part for part in (self._summaries[name], install_hint(self._requires[name])) if part)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
@@ -161,6 +172,7 @@ def _register_builtins() -> None:
         "fpfh-pca",
         "shapeservo.features.fpfh_pca:FpfhPcaFeature",
         "extended FPFH of the cloud (normals facing the camera) projected on K principal components (000 IV)",
+        requires=("sklearn",),
     )
     FEATURES.register(
         "keypoints-oracle",
@@ -176,11 +188,13 @@ def _register_builtins() -> None:
         "keypoints-learned",
         "shapeservo.features.keypoints_learned:LearnedKeypointsFeature",
         "a = 4 keypoints of 001's self-supervised network (train with shapeservo train keypoints)",
+        requires=("torch",),
     )
     FEATURES.register(
         "depth-cnn",
         "shapeservo.features.depth_cnn:DepthCnnFeature",
         "the human-robot displacement from the frame's ply depth, by a CNN ensemble (003 III-B, III-C)",
+        requires=("torch",),
     )
     FEATURES.register(
         "oracle-displacement",
@@ -210,12 +224,14 @@ def _register_builtins() -> None:
     MODELS.register(
         "dnn",
         "shapeservo.models.dnn:DnnInverseModel",
-        "online-learned inverse network ds -> du, 30-16-8-8-6 linear, MSE, RMSProp (000 V); needs shapeservo[learn]",
+        "online-learned inverse network ds -> du, 30(+9 pose)-16-8-8-6 linear, MSE, RMSProp (000 V)",
+        requires=("torch",),
     )
     MODELS.register(
         "gp",
         "shapeservo.models.gp:GaussianProcessInverse",
-        "online Gaussian-process inverse map ds -> du on a sliding window (000's baseline); needs shapeservo[learn]",
+        "online Gaussian-process inverse map ds -> du on a sliding window (000's baseline)",
+        requires=("sklearn",),
     )
     MODELS.register(
         "lm",
@@ -226,12 +242,13 @@ def _register_builtins() -> None:
         "fuzzy",
         "shapeservo.models.fuzzy:FuzzyJacobian",
         "adaptive fuzzy Jacobian over [s; q], 9 Gaussian rules on K-means centres, update law (30) (001 IV-B)",
+        requires=("sklearn",),
     )
     MODELS.register(
         "enn",
         "shapeservo.models.enn:EnnJacobian",
-        "online neural-network Jacobian estimator [s; q] -> J, trained on |ds - J du|^2 (001's ENN baseline); "
-        "needs shapeservo[learn]",
+        "online neural-network Jacobian estimator [s; q] -> J, trained on |ds - J du|^2 (001's ENN baseline)",
+        requires=("torch",),
     )
     MODELS.register(
         "none",

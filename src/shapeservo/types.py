@@ -1,4 +1,4 @@
-"""Plain data passed between the stages of the loop (see DESIGN.md, "The loop").
+"""Plain data passed between the stages of the loop (docs/architecture.md).
 
 All arrays are NumPy float64 at stage boundaries unless stated otherwise; shapes are
 validated on construction and a mismatch raises :class:`~shapeservo.errors.BadInput`.

@@ -20,7 +20,7 @@ from typing import Any
 from tqdm import tqdm
 
 from shapeservo.bench.sweep import Job, failed_metrics, run_job
-from shapeservo.errors import ConfigError
+from shapeservo.extras import require
 
 # read by ray when it is imported, so set before: no usage report; a local instance on loopback
 # (Ray binds to the host's address unless told it is not part of a cluster)
@@ -34,10 +34,9 @@ def import_ray(local: bool) -> ModuleType:
     ConfigError naming the extra when ray is not installed."""
     for key, value in {**_RAY_ENV, **(_LOCAL_RAY_ENV if local else {})}.items():
         os.environ.setdefault(key, value)
-    try:
-        import ray
-    except ImportError as exc:
-        raise ConfigError("bench --backend ray needs ray: pip install 'shapeservo[ray]'") from exc
+    require("bench --backend ray", "ray")
+    import ray
+
     return ray
 
 

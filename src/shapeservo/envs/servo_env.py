@@ -1,7 +1,10 @@
-"""Every simulated task as a Gymnasium environment: shapeservo/RopeReshape-v0 (rope-reshape-v0),
-shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0, TowelFold-v0 and Sponge-v0 (paper 000's),
-SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0 (paper 001's, the UR10e-like arm), and
-ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between the camera and the cloth).
+"""Every simulated task whose robot takes six velocities as a Gymnasium environment:
+shapeservo/RopeReshape-v0 (rope-reshape-v0), shapeservo/TowelBend-v0, FabricPeg-v0, SheetBend-v0,
+TowelFold-v0 and Sponge-v0 (paper 000's), SpongeShape-v0, RopeDocking-v0 and ScarfDressing-v0
+(paper 001's, the UR10e-like arm), and ClothOccluded-v0 (cloth-occluded-v0: a box sweeping between
+the camera and the cloth). The dough tasks (a hand's force setpoints, 002) and ply-comanip-v0 (a
+tool's twist beside a human, 003) are no envs: the constructor refuses them, and real tasks, with
+BadInput; ``shapeservo run`` runs them.
 
 ## Tracker
 ``tracker=`` ("cpd", "graph-tsdf"; default None or "none": none) puts that Tracker between the perception and
@@ -32,9 +35,10 @@ event kinds: "velocity_saturated", "non_finite_or_bad_shape", ...). An action th
 real numbers, or a step before ``reset`` or after ``close``, raises BadInput.
 
 ## Reward
--(feature error, RMS per point, m) against the goal feature. On a bad frame (no usable cloud)
-the observation keeps the last good feature, the reward repeats the last one and
-``info["bad_frame"]`` is True; a reset retries the camera (holding still) until it reads a frame.
+-(feature error against the goal feature, RMS per point, in the feature's unit: m for point
+features such as rope-curve or the keypoints, a dimensionless RMS per component for fpfh-pca).
+On a bad frame (no usable cloud) the observation keeps the last good feature, the reward repeats
+the last one and ``info["bad_frame"]`` is True; a reset retries the camera (holding still) until it reads a frame.
 
 ## Episode end
 terminated when the ground-truth shape error has stayed below the task's tolerance for hold_s;
@@ -55,6 +59,7 @@ import gymnasium as gym
 import numpy as np
 
 from shapeservo.builder import Method, build, resolve, tracker_name
+from shapeservo.envs import ENV_TASKS
 from shapeservo.errors import BadInput
 from shapeservo.loop import SuccessTracker, TrackerStage, fit_on_exploration, observe, perceive_goal, point_rms
 from shapeservo.perception.depth_pipeline import DepthPerception
@@ -72,6 +77,9 @@ class ShapeServoEnv(gym.Env):
         if real_task(task):
             raise BadInput(f"{task} runs on real devices, which only shapeservo run drives (it asks before the "
                            "first motion); the Gymnasium env runs simulated tasks only")
+        if task in TASKS and task not in ENV_TASKS.values():
+            raise BadInput(f"{task} is no Gymnasium env (its robot takes no six velocities); shapeservo run runs it. "
+                           f"The envs' tasks: {', '.join(ENV_TASKS.values())}")
         self.render_mode = render_mode
         self._task_name = task
         self._overrides = (overrides,) if isinstance(overrides, str) else tuple(overrides)

@@ -210,7 +210,7 @@ def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.
     if supported < components:
         raise BadInput(f"fpfh-pca: the {m} histograms vary along only {supported} directions, which cannot "
                        f"support {components} principal components; explore more shapes or lower "
-                       "fpfh-pca.components")
+                       "fpfh-pca's components (--set feature.components=K)")
     return pca.mean_.copy(), pca.components_.copy()
 
 

@@ -145,7 +145,7 @@ class RopeCurveFeature:
             return self.cfg.surface_offset
         if self._radius is None:
             raise NotFitted("rope-curve: no rope radius known; call reset(ObjectInfo(radius=...)) "
-                            "or set rope-curve.surface_offset")
+                            "or set its surface_offset (--set feature.surface_offset=M)")
         return np.pi / 4 * self._radius
 
     def fit(self, percepts: Sequence[Percept]) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from shapeservo.extras import require
 from shapeservo.registry import real_task
 
 
@@ -72,6 +73,7 @@ def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed:
     """Train the DNN and the linear model on each dataset FILE and score them (000 Table I, Fig. 9)."""
     from tqdm import tqdm
 
+    require("eval-models", "torch")  # the DNN it trains
     from shapeservo.offline.dataset import load
     from shapeservo.offline.evaluate import (
         check_files,
@@ -136,6 +138,7 @@ def train() -> None:
 def train_keypoints(data: Path, out: Path, epochs: int | None, seed: int, resume: bool,
                     overrides: tuple[str, ...]) -> None:
     """Train the self-supervised keypoint network (001 IV-A) on a recorded keypoint dataset."""
+    require("train keypoints", "torch")
     from shapeservo.config import from_dict, parse_overrides
     from shapeservo.offline.keypoint_dataset import load
     from shapeservo.offline.keypoint_training import KeypointTrainConfig
@@ -174,6 +177,7 @@ def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets
               paper_budget: bool, reference: bool, members: str, seed: int, overrides: tuple[str, ...]) -> None:
     """Train 003 III-C's ensemble of three depth CNNs (ply displacement) on a recorded ply dataset and
     score it on held-out grid positions."""
+    require("train ply", "torch", *(("optuna", "sklearn") if tune_nets else ()))  # the search: Optuna, GroupKFold
     from shapeservo.config import from_dict, parse_overrides
     from shapeservo.offline.ply_dataset import load
     from shapeservo.offline.ply_training import PAPER_BUDGET, PlyTrainConfig, check_members, train_ensemble, tune
@@ -202,6 +206,7 @@ def train_ply(data: Path, out: Path, epochs: int | None, resume: bool, tune_nets
 def eval_keypoints(weights: Path, data: Path, out: Path) -> None:
     """Score a keypoint detector against the simulator's ground truth: drift on the material,
     reconstruction Chamfer, inference time (001 V-C; the paper shows only pictures)."""
+    require("eval-keypoints", "torch")
     from shapeservo.offline.files import output_folder, write_text_atomic
     from shapeservo.offline.keypoint_dataset import load
     from shapeservo.offline.keypoint_eval import detector_for, evaluate, plot_sequence

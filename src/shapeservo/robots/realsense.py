@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from shapeservo.errors import BadInput, CorruptFile, FrameDropped, RobotFault, StaleFrame
+from shapeservo.extras import require
 from shapeservo.types import CameraIntrinsics, Frame, as_array, check_number
 
 Matrix4 = tuple[tuple[float, ...], ...]
@@ -35,10 +36,9 @@ _COLOUR_ENCODINGS = {"rgb8": (3, [0, 1, 2]), "bgr8": (3, [2, 1, 0]), "rgba8": (4
 
 
 def _import_realsense() -> ModuleType:
-    try:
-        import pyrealsense2
-    except ImportError as exc:
-        raise ImportError("RealSenseCamera needs pyrealsense2: pip install 'shapeservo[hardware]'") from exc
+    require("RealSenseCamera", "pyrealsense2")
+    import pyrealsense2
+
     return pyrealsense2
 
 

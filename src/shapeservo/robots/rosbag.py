@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput, CorruptFile, FrameDropped, StaleFrame
+from shapeservo.extras import require
 from shapeservo.types import CameraIntrinsics, Frame, as_array, check_number
 
 DEPTH_TOPIC = "/camera/depth/image_raw"
@@ -48,13 +49,6 @@ _PIXELS = {"16UC1": ("uint16", 1), "32FC1": ("float32", 1), "64FC1": ("float64",
 _MM = 1e-3  # metres per 16UC1 unit
 _NS = 1_000_000_000  # nanoseconds per second
 _IDENTITY = tuple(tuple(float(v) for v in row) for row in np.eye(4))
-
-
-def _require_rosbags() -> None:
-    try:
-        import rosbags  # noqa: F401
-    except ImportError as exc:
-        raise ImportError("reading or writing bags needs rosbags: pip install 'shapeservo[hardware]'") from exc
 
 
 def _typestore(ros1: bool) -> Any:
@@ -170,7 +164,7 @@ class _BagReader:
     """An open bag whose every rosbags failure is a CorruptFile and every missing topic a BadInput."""
 
     def __init__(self, path: Path) -> None:
-        _require_rosbags()
+        require("reading a bag", "rosbags")
         from rosbags.highlevel import AnyReader
 
         self.path = path
@@ -452,7 +446,7 @@ class BagWriter:
         self.path = Path(path)
         if self.path.exists():
             raise BadInput(f"{self.path}: exists already; BagWriter only writes new bags")
-        _require_rosbags()
+        require("writing a bag", "rosbags")
         self.depth_encoding = depth_encoding
         self.topics = {"depth": depth_topic, "color": color_topic, "info": info_topic, "pose": pose_topic,
                        "segmentation": segmentation_topic}

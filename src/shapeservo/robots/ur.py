@@ -14,9 +14,11 @@ the measured q plus the integrated commands (first order for a tool twist's rota
 an exploration and a servo run through (on a camera that sees the arm stand still). Wrap the robot in
 ``Safety`` as the loop does; URRobot refuses a non-finite or over-limit command on its own too.
 
-The RTDE watchdog wants a steady command stream from construction on: a pause between commands
-longer than 1 / ``watchdog_hz`` (a slow model fit, the end of an episode) stops the control script
-and the next call raises RobotFault; lower ``watchdog_hz`` for long pauses, or build a new URRobot.
+The RTDE watchdog, armed by the first motion (not when the arm is opened: the camera, the goal and
+the first frame may take their time), wants a steady command stream from then on: a pause between
+commands longer than 1 / ``watchdog_hz`` (a slow model fit, the end of an episode) stops the control
+script and the next call raises RobotFault; lower ``watchdog_hz`` for long pauses, or build a new
+URRobot.
 
 Running against URSim (no arm needed), from a machine with docker:
 
@@ -46,6 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput, RobotFault
+from shapeservo.extras import require
 from shapeservo.robots.safety import BAD_COMMAND, BAD_STATE, safe_command
 from shapeservo.types import CommandSpace, RobotState, as_array, check_number
 
@@ -133,12 +136,10 @@ class URCommand:
 
 
 def connect(module: str, interface: str, cfg: URConfig) -> Any:
-    """``module.interface(cfg.host, cfg.frequency)``, imported only now; ImportError naming the
-    extra when ur_rtde is missing, RobotFault when the controller cannot be reached."""
-    try:
-        cls = getattr(importlib.import_module(module), interface)
-    except ImportError as exc:
-        raise ImportError(f"URRobot needs ur_rtde ({module}): pip install 'shapeservo[hardware]'") from exc
+    """``module.interface(cfg.host, cfg.frequency)``, imported only now; MissingExtra (an ImportError)
+    naming the extra when ur_rtde is missing, RobotFault when the controller cannot be reached."""
+    require(f"URRobot ({module})", module)
+    cls = getattr(importlib.import_module(module), interface)
     try:
         return cls(cfg.host, cfg.frequency)
     except (RuntimeError, OSError) as exc:

@@ -8,7 +8,7 @@ from shapeservo.types import PointCloud
 
 
 class Tracker(Protocol):
-    """The loop's optional stage between Perception and Feature (DESIGN.md).
+    """The loop's optional stage between Perception and Feature (docs/architecture.md).
 
     ``reset(cloud)`` takes a sequence's first cloud as the reference; ``__call__(cloud)`` answers
     every cloud of the sequence with one in which the parts the camera no longer sees are kept

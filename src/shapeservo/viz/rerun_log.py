@@ -6,17 +6,16 @@ from pathlib import Path
 
 import numpy as np
 
-from shapeservo.errors import ShapeServoError
+from shapeservo.extras import require
 from shapeservo.metrics import feature_error_name
 from shapeservo.types import EpisodeLog
 
 
 def log_episode(log: EpisodeLog, path: Path, name: str = "shapeservo") -> Path:
     """Write ``path`` (.rrd): feature points and goal in 3-D, errors and commands as scalars."""
-    try:
-        import rerun as rr
-    except ImportError as exc:
-        raise ShapeServoError("--rerun needs rerun-sdk: pip install 'shapeservo[rerun]'") from exc
+    require("--rerun", "rerun")
+    import rerun as rr
+
     rec = rr.RecordingStream(application_id="shapeservo", recording_id=name)
     rec.save(str(path))
     points3 = log.feature_point_dim == 3

@@ -1,0 +1,43 @@
+"""The optional dependencies and the extras that install them: a stage or option that needs one
+says so before any work (``require``), not with an ImportError after a task was built or an
+exploration ran."""
+
+from __future__ import annotations
+
+from importlib.util import find_spec
+
+from shapeservo.errors import MissingExtra
+
+# top-level module -> the extra of pyproject.toml that installs it
+EXTRA_OF = {
+    "torch": "learn",
+    "sklearn": "learn",
+    "optuna": "learn",
+    "rosbags": "hardware",
+    "pyrealsense2": "hardware",
+    "rtde_control": "hardware",  # ur_rtde's two modules
+    "rtde_receive": "hardware",
+    "rerun": "rerun",
+    "ray": "ray",
+}
+
+
+def missing(modules: tuple[str, ...]) -> list[str]:
+    """The ``modules`` (top-level names, keys of EXTRA_OF) that cannot be imported here."""
+    return [m for m in modules if find_spec(m) is None]
+
+
+def install_hint(modules: tuple[str, ...]) -> str:
+    """"needs shapeservo[learn]", for ``modules`` of one or more extras ("" for none)."""
+    extras = sorted({EXTRA_OF[m] for m in modules})
+    return f"needs shapeservo[{','.join(extras)}]" if extras else ""
+
+
+def require(what: str, *modules: str) -> None:
+    """MissingExtra naming ``what`` (a stage, a flag), the modules it lacks and the pip command,
+    unless every one of ``modules`` can be imported."""
+    absent = missing(modules)
+    if absent:
+        extras = ",".join(sorted({EXTRA_OF[m] for m in absent}))
+        raise MissingExtra(f"{what} needs {', '.join(absent)}, which is not installed: "
+                           f"pip install 'shapeservo[{extras}]'")
