@@ -240,6 +240,51 @@ def test_as_array_refuses_complex_ragged_and_overflowing_values():
         CameraIntrinsics.from_fovy(64, 48, 0.0)  # fx = inf
 
 
+def test_integer_arrays_take_only_integral_values_in_range():
+    """numpy's cast would truncate 1.7, wrap 300 and -1 in uint8 and turn a float image in [0, 1]
+    into zeros: each is a BadInput; integral values of any dtype in range convert."""
+    from shapeservo.types import CameraIntrinsics, Frame, as_array
+
+    for bad, why in (([1.7], "non-integral"), ([300], "beyond \\[0, 255\\]"), ([-1.0], "beyond"),
+                     ([np.nan], "beyond")):
+        with pytest.raises(BadInput, match=why):
+            as_array("x", bad, (None,), np.uint8)
+    assert as_array("x", np.array([3.0, 255.0]), (None,), np.uint8).tolist() == [3, 255]
+    assert as_array("x", np.array([7], np.int64), (None,), np.int32).dtype == np.int32
+    intrinsics = CameraIntrinsics(2, 2, 1.0, 1.0, 0.5, 0.5)
+    with pytest.raises(BadInput, match="Frame.rgb.*non-integral"):
+        Frame(np.ones((2, 2)), intrinsics, np.eye(4), rgb=np.full((2, 2, 3), 0.5))  # a float image in [0, 1]
+    for width in (float("nan"), 2.5, "2", 0):
+        with pytest.raises(BadInput, match="intrinsics.width must be an integer >= 1"):
+            CameraIntrinsics(width, 2, 1.0, 1.0, 0.5, 0.5)
+    for stamp in ("x", float("nan")):
+        with pytest.raises(BadInput, match="Frame.stamp"):
+            Frame(np.ones((2, 2)), intrinsics, np.eye(4), stamp=stamp)
+        with pytest.raises(BadInput, match="PointCloud.stamp"):
+            PointCloud(np.zeros((1, 3)), stamp=stamp)
+
+
+def test_a_force_of_a_huge_direction_is_still_a_unit_direction():
+    from shapeservo.types import Force
+
+    force = Force([0.0, 0.0, 0.0], [1e308, 1e308, 0.0], 1.0)  # its norm overflows
+    np.testing.assert_allclose(force.direction, [2**-0.5, 2**-0.5, 0.0], rtol=1e-15)
+    with pytest.raises(BadInput, match="non-zero"):
+        Force([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0)
+
+
+def test_point_set_distances_known_values_and_refusals():
+    from shapeservo.distances import chamfer_distance, hausdorff_distance
+
+    a, b = np.zeros((2, 3)), np.ones((1, 3))  # every distance sqrt(3)
+    assert chamfer_distance(a, b) == pytest.approx(3**0.5) and hausdorff_distance(a, b) == pytest.approx(3**0.5)
+    for bad, why in ((np.array([[1j, 0, 0]]), "complex"), ([["a", 0, 0]], "cannot convert"),
+                     (np.zeros((3, 0)), "D >= 1"), (np.full((2, 3), 1e308), "beyond 1e\\+100"),
+                     (np.zeros((0, 3)), "non-empty"), ([[np.nan, 0, 0]], "non-finite")):
+        with pytest.raises(BadInput, match=why):
+            chamfer_distance(bad, a)
+
+
 def test_as_array_copies_unless_told_and_never_lets_the_caller_s_array_be_written_through_it():
     from shapeservo.types import as_array
 

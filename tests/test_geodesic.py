@@ -217,3 +217,8 @@ def test_anchor_geodesics_checks_its_fields():
         AnchorGeodesics(anchors=np.array([0, 1]), assignment=np.array([0, 1]), distances=np.zeros((3, 3)))
     with pytest.raises(BadInput, match="must index the 2 anchors"):
         AnchorGeodesics(anchors=np.array([0, 1]), assignment=np.array([0, 2]), distances=np.zeros((2, 2)))
+    for distances in ([[0, 1], [-5, 3]], [[0, 1], [2, 0]], [[1, 1], [1, 0]], [[0, -1], [-1, 0]]):
+        with pytest.raises(BadInput, match="non-negative and symmetric with a zero diagonal"):
+            AnchorGeodesics(anchors=np.array([0, 1]), assignment=np.array([0, 1]), distances=np.array(distances))
+    with pytest.raises(BadInput, match="anchors must be point indices >= 0, got -1"):
+        AnchorGeodesics(anchors=np.array([-1, 1]), assignment=np.array([0, 1]), distances=np.zeros((2, 2)))

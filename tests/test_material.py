@@ -111,6 +111,7 @@ def test_drift_on_a_constructed_case():
     (np.zeros((4, 3)), np.zeros((10, 3)), np.zeros(30), 4, "rest: expected shape"),
     (np.full((4, 3), np.nan), np.zeros((10, 3)), np.zeros((10, 3)), 4, "points: contains non-finite"),
     (np.zeros((4, 3)), np.full((10, 3), np.inf), np.zeros((10, 3)), 4, "deformed: contains non-finite"),
+    (np.zeros((4, 3)), np.full((10, 3), 1e200), np.zeros((10, 3)), 4, "deformed: coordinates beyond 1e\\+06 m"),
     (np.zeros((4, 3)), np.zeros((10, 3)), np.zeros((10, 3)), 0, "neighbours must be an integer >= 1"),
     (np.zeros((4, 3)), np.zeros((10, 3)), np.zeros((10, 3)), 2.0, "neighbours must be an integer"),
     (np.zeros((4, 3)), np.zeros((10, 3)), np.zeros((10, 3)), 11, "at most the 10 vertices, got 11"),

@@ -6,16 +6,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from shapeservo.errors import BadInput
+from shapeservo.types import as_array
+
+# Coordinates beyond this would overflow the squared distances (and are no shape of this world).
+MAX_MAGNITUDE = 1e100
 
 
 def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N,) the distance from each point of ``a`` (N, D) to its nearest point of ``b`` (M, D);
-    BadInput unless both are non-empty finite sets of the same dimension."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or not len(a) or not len(b):
-        raise BadInput(f"point-set distance: need two non-empty (N, D) sets, got {a.shape} and {b.shape}")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-        raise BadInput("point-set distance: the sets must be finite")
+    BadInput unless both are non-empty sets of real, finite coordinates (at most MAX_MAGNITUDE) of
+    the same dimension D >= 1."""
+    a, b = (as_array(f"point-set distance: set {k}", v, (None, None), finite=True) for k, v in (("a", a), ("b", b)))
+    if a.shape[1] != b.shape[1] or not (len(a) and len(b) and a.shape[1]):
+        raise BadInput(f"point-set distance: need two non-empty (N, D) sets, D >= 1, got {a.shape} and {b.shape}")
+    if not (np.max(np.abs(a)) <= MAX_MAGNITUDE and np.max(np.abs(b)) <= MAX_MAGNITUDE):
+        raise BadInput(f"point-set distance: coordinates beyond {MAX_MAGNITUDE:g}")
     return cKDTree(b).query(a)[0]
 
 

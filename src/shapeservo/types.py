@@ -34,11 +34,15 @@ def as_array(
     caller that only reads it at once, as a hot path that copies it elsewhere anyway; the view's
     flag is all that keeps it from writing to the caller's array).
 
-    ``None`` in ``shape`` matches any length. Raises BadInput naming ``name`` otherwise.
+    ``None`` in ``shape`` matches any length. An integer ``dtype`` takes only integral values within
+    its range (numpy would truncate 1.7 to 1, wrap 300 to 44 in uint8, and turn a float image in
+    [0, 1] into zeros). Raises BadInput naming ``name`` otherwise.
     """
     try:
         if np.iscomplexobj(value) and np.dtype(dtype).kind != "c":
             raise TypeError("complex values")  # numpy would drop the imaginary part with a warning
+        if np.dtype(dtype).kind in "iu":
+            _check_integers(value, np.dtype(dtype))
         arr = np.array(value, dtype=dtype, copy=True) if copy else np.asarray(value, dtype=dtype).view()
     except (TypeError, ValueError, OverflowError) as exc:
         raise BadInput(f"{name}: cannot convert to {np.dtype(dtype).name} array ({exc})") from exc
@@ -49,6 +53,21 @@ def as_array(
         raise BadInput(f"{name}: contains non-finite values")
     arr.setflags(write=False)
     return arr
+
+
+def _check_integers(value: Any, dtype: np.dtype) -> None:
+    """ValueError unless every element of ``value`` is an integer that ``dtype`` (an integer dtype)
+    holds; an array of a dtype that casts safely to it (the common case) is not scanned."""
+    source = np.asarray(value)
+    if source.dtype.kind == "b" or np.can_cast(source.dtype, dtype, casting="safe"):
+        return
+    if source.dtype.kind in "iuf" and source.size:
+        limits = np.iinfo(dtype)
+        low, high = np.min(source), np.max(source)
+        if not (low >= limits.min and high <= limits.max):  # NaN fails too
+            raise ValueError(f"values from {low} to {high}, beyond [{limits.min}, {limits.max}]")
+        if source.dtype.kind == "f" and not np.all(np.floor(source) == source):
+            raise ValueError("non-integral values")
 
 
 def check_number(
@@ -93,8 +112,8 @@ class CameraIntrinsics:
     cy: float
 
     def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise BadInput(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
+        for name in ("width", "height"):
+            check_number(f"intrinsics.{name}", getattr(self, name), integer=True, at_least=1)
         for name in ("fx", "fy"):
             check_number(f"intrinsics.{name}", getattr(self, name), above=0)
         for name in ("cx", "cy"):
@@ -172,6 +191,9 @@ class Frame:
     history: tuple[Frame, ...] = ()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.intrinsics, CameraIntrinsics):
+            raise BadInput(f"Frame.intrinsics must be CameraIntrinsics, got {type(self.intrinsics).__name__}")
+        check_number("Frame.stamp", self.stamp)
         h, w = self.intrinsics.height, self.intrinsics.width
         object.__setattr__(self, "depth", as_array("Frame.depth", self.depth, (h, w)))
         object.__setattr__(
@@ -216,6 +238,7 @@ class PointCloud:
     viewpoint: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        check_number("PointCloud.stamp", self.stamp)
         pts = as_array("PointCloud.points", self.points, (None, 3), finite=True)
         object.__setattr__(self, "points", pts)
         if self.viewpoint is not None:
@@ -241,9 +264,12 @@ class Force:
     def __post_init__(self) -> None:
         object.__setattr__(self, "point", as_array("Force.point", self.point, (3,), finite=True))
         d = as_array("Force.direction", self.direction, (3,), finite=True)
-        norm = float(np.linalg.norm(d))
-        if not norm > 0:
+        if not np.any(d):
             raise BadInput("Force.direction must be a non-zero vector")
+        norm = float(np.linalg.norm(d))
+        if not 0 < norm < np.inf:  # a huge (or tiny) direction: scaled first so that its norm is finite
+            d = d / np.max(np.abs(d))
+            norm = float(np.linalg.norm(d))
         object.__setattr__(self, "direction", as_array("Force.direction", d / norm, (3,)))
         check_number("Force.magnitude", self.magnitude, at_least=0)
         object.__setattr__(self, "magnitude", float(self.magnitude))
@@ -393,6 +419,7 @@ class RobotState:
     grasped: tuple[bool, ...] | None = None
 
     def __post_init__(self) -> None:
+        check_number("RobotState.stamp", self.stamp)
         object.__setattr__(self, "q", as_array("RobotState.q", self.q, (None,)))
         if self.q_target is not None:
             object.__setattr__(self, "q_target", as_array("RobotState.q_target", self.q_target, self.q.shape))

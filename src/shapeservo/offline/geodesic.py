@@ -131,6 +131,10 @@ class AnchorGeodesics:
         if assignment.size and (assignment.min() < 0 or assignment.max() >= m):
             raise BadInput(f"AnchorGeodesics.assignment must index the {m} anchors, got values "
                            f"{assignment.min()} to {assignment.max()}")
+        if anchors.size and anchors.min() < 0:
+            raise BadInput(f"AnchorGeodesics.anchors must be point indices >= 0, got {anchors.min()}")
+        if not (np.all(distances >= 0) and np.all(np.diag(distances) == 0) and np.array_equal(distances, distances.T)):
+            raise BadInput("AnchorGeodesics.distances must be non-negative and symmetric with a zero diagonal")
         object.__setattr__(self, "anchors", anchors)
         object.__setattr__(self, "assignment", assignment)
         object.__setattr__(self, "distances", distances)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from shapeservo.cloud_ops import MAX_COORDINATE
 from shapeservo.errors import BadInput
 from shapeservo.types import as_array, check_number
 
@@ -36,6 +37,9 @@ def material_coordinates(points: np.ndarray, deformed: np.ndarray, rest: np.ndar
     pts = as_array("material: points", points, (None, 3), finite=True)
     deformed = as_array("material: deformed", deformed, (None, 3), finite=True)
     rest = as_array("material: rest", rest, (None, 3), finite=True)
+    for name, arr in (("points", pts), ("deformed", deformed), ("rest", rest)):
+        if arr.size and not np.max(np.abs(arr)) <= MAX_COORDINATE:  # the tree's squared distances would overflow
+            raise BadInput(f"material: {name}: coordinates beyond {MAX_COORDINATE:g} m")
     if len(rest) != len(deformed):
         raise BadInput(f"material: rest has {len(rest)} vertices, expected the {len(deformed)} of deformed")
     if neighbours > len(deformed):
