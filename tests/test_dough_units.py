@@ -477,6 +477,111 @@ def test_a_dent_hidden_behind_a_mould_is_read_beside_the_line_on_the_top_face():
     np.testing.assert_allclose(head, force.point + depth * force.direction, atol=1e-15)
 
 
+def taught_presses(pairs, cfg: TeachLibraryConfig | None = None) -> tuple[TeachLibrary, np.ndarray]:
+    """A library taught one press at azimuth 0 per (dent depth m, force N) of ``pairs`` on one disc (pairs of one
+    depth share a final cloud, so read one depth); the depths read (P,) m."""
+    initial = disc_cloud(np.random.default_rng(SEED))
+    finals = {depth: PointCloud(dented(initial, depth)) for depth, _ in pairs}
+    library = TeachLibrary(cfg or TeachLibraryConfig(yaw_starts=6))
+    library.teach([TeachSample((Force(PRESS.point, PRESS.direction, f),), PointCloud(initial), finals[depth])
+                   for depth, f in pairs])
+    return library, np.array([e.depths[0] for e in library.entries])
+
+
+@pytest.mark.parametrize("pairs, merged", [(((0.001, 1.0), (0.001, 1.2), (0.003, 1.4)), (1.1, 1.4)),
+                                           (((0.001, 1.0), (0.003, 1.2), (0.003, 1.4)), (1.0, 1.3))])
+def test_presses_taught_at_one_depth_are_one_point_of_the_force_depth_curve_at_their_mean(pairs, merged):
+    library, read = taught_presses(pairs)
+    (shallow, deep), (weak, strong) = np.unique(read), merged
+    slope = (strong - weak) / (deep - shallow)  # 150 N/m: the two distinct depths' segment, not a 1e-9 m one
+    assert library.force_for_depth(shallow) == pytest.approx(weak, abs=1e-12)
+    assert library.force_for_depth(deep) == pytest.approx(strong, abs=1e-12)
+    assert library.force_for_depth(0.5 * (shallow + deep)) == pytest.approx(0.5 * (weak + strong), abs=1e-12)
+    assert library.force_for_depth(shallow - 2e-4) == pytest.approx(weak - slope * 2e-4, abs=1e-12)
+    assert library.force_for_depth(deep + 2e-4) == pytest.approx(strong + slope * 2e-4, abs=1e-12)
+
+
+def test_a_single_taught_depth_gives_the_mean_force_in_proportion_to_the_depth():
+    library, read = taught_presses(((0.002, 1.0), (0.002, 1.2), (0.002, 1.4)))
+    assert library.force_for_depth(read[0]) == pytest.approx(1.2, abs=1e-12)
+    assert library.force_for_depth(1.1 * read[0]) == pytest.approx(1.32, abs=1e-12)
+    assert library.force_for_depth(0.0) == pytest.approx(0.85, abs=1e-12)  # the margin below the weakest
+
+
+@pytest.mark.parametrize("margin", [1.0, 2.0, -0.1, np.nan])
+def test_a_force_margin_that_would_allow_no_force_or_a_pull_is_refused(margin):
+    with pytest.raises(BadInput, match="force_margin"):
+        TeachLibraryConfig(force_margin=margin)
+
+
+def test_the_widest_force_margin_keeps_a_transferred_force_positive():
+    library, _ = taught_presses(TAUGHT, TeachLibraryConfig(yaw_starts=6, force_margin=0.99))
+    assert library.force_for_depth(-0.01) == pytest.approx(0.01, abs=1e-12)  # 1 % of the weakest taught, 1.0 N
+
+
+@pytest.mark.parametrize("depth", [np.nan, np.inf, "a", None, True])
+def test_force_for_depth_refuses_a_depth_that_is_not_a_finite_number(taught, depth):
+    with pytest.raises(BadInput, match="depth"):
+        taught[0].force_for_depth(depth)
+
+
+def half_rim_samples() -> tuple[np.ndarray, list[TeachSample]]:
+    """The disc and two taught presses whose final clouds show one half of the disc each: x > 0 dented 1 mm at
+    azimuth 0 by 1.0 N, x < 0 dented 2 mm at azimuth 180 by 1.4 N (no 10 degree rim sector in common)."""
+    initial, turn = disc_cloud(np.random.default_rng(SEED)), yaw_rotation(np.pi)
+    east, west = dented(initial, 0.001), dented(initial, 0.002) @ turn.T
+    forces = (Force(PRESS.point, PRESS.direction, 1.0), Force(turn @ PRESS.point, turn @ PRESS.direction, 1.4))
+    return initial, [TeachSample((force,), PointCloud(initial), PointCloud(final[sign * final[:, 0] > 0]))
+                     for force, final, sign in zip(forces, (east, west), (1, -1))]
+
+
+def test_an_entry_whose_rim_shares_no_sector_with_the_desired_is_never_chosen():
+    initial, samples = half_rim_samples()
+    library = TeachLibrary(TeachLibraryConfig(fixture=True))
+    library.teach(samples)
+    planned = library.plan(initial, samples[1].final.points)
+    assert library.last.chosen == 1 and library.last.scores[0] == np.inf and np.isfinite(library.last.scores[1])
+    check_planned(planned, samples[1].forces[0], 0.02, 2.0, 0.002)
+    alone = TeachLibrary(TeachLibraryConfig(fixture=True))
+    alone.teach(samples[:1])  # its only entry shows the other half
+    with pytest.raises(PlanFailed, match="no taught entry can be scored"):
+        alone.plan(initial, samples[1].final.points)
+    assert alone.last is None
+
+
+def few_points(sample: TeachSample, name: str, n: int) -> TeachSample:
+    """``sample`` with its ``name`` cloud cut to its first ``n`` points."""
+    return replace(sample, **{name: PointCloud(getattr(sample, name).points[:n])})
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda s: s[0], "a non-empty list of TeachSample, got TeachSample"),
+    (lambda s: [], "a non-empty list"),
+    (lambda s: [s[0], (1, 2, 3)], "TeachSamples, got tuple"),
+    (lambda s: [s[0], TeachSample(s[0].forces, None, None)], "sample 1's initial must be a PointCloud"),
+    (lambda s: [s[0], few_points(s[1], "final", 0)], "sample 1's final cloud.*0 points, need at least 400"),
+    (lambda s: [few_points(s[0], "initial", 3)], "sample 0's initial cloud.*3 points, need at least 400"),
+    (lambda s: [few_points(s[0], "final", 399)], "sample 0's final cloud.*399 points, need at least 400"),
+])
+def test_teaching_anything_but_samples_of_clouds_plan_can_register_is_refused_and_keeps_the_library(taught, make,
+                                                                                                   words):
+    library, samples, _ = taught
+    entries = library.entries
+    with pytest.raises(BadInput, match=words):
+        library.teach(make(samples))
+    assert library.entries is entries
+
+
+@pytest.mark.parametrize("which, n", [("initial", 5), ("desired", 5), ("desired", 0), ("initial", 399)])
+def test_plan_refuses_a_cloud_of_fewer_points_than_it_registers_and_keeps_its_last_plan(taught, which, n):
+    library, samples, initial = taught
+    clouds, last = {"initial": initial, "desired": samples[0].final.points}, library.last
+    clouds[which] = clouds[which][:n]
+    with pytest.raises(BadInput, match=f"{which} cloud.*{n} points, need at least 400"):
+        library.plan(clouds["initial"], clouds["desired"])
+    assert library.last is last
+
+
 # --- 8. the teach library file ---------------------------------------------------------------------------------
 
 def camera_view(rng: np.random.Generator, width: int, height: int, stamp: float) -> Frame:
@@ -527,6 +632,18 @@ def test_the_teach_library_file_restores_forces_and_every_view_exactly(library_f
         assert_same_frame(got.initial, want.initial)
         assert_same_frame(got.final, want.final)
     assert library_key({"forces": [0.75, 1.5], "object": "dough"}) == key != library_key({"object": "dough"})
+
+
+@pytest.mark.parametrize("empty, config, words", [(True, {"object": "dough"}, "no records"),
+                                                   (False, {"object": object()}, "JSON-serialisable"),
+                                                   (False, {"forces": {0.75, 1.5}}, "JSON-serialisable")])
+def test_a_teach_library_load_would_refuse_or_json_cannot_hold_is_refused_unwritten(library_file, tmp_path, empty,
+                                                                                     config, words):
+    _, records, key = library_file
+    path = tmp_path / "refused" / "library.h5"
+    with pytest.raises(BadInput, match=words):
+        save_library(path, [] if empty else records, task="dough", key=key, config=config)
+    assert not path.parent.exists()
 
 
 def truncate(path):
@@ -730,6 +847,29 @@ def test_teach_transfer_without_a_plan_fails_loudly_instead_of_commanding_zero()
         controller.reset(cloud.ravel(), cloud.ravel(), 0.0)
         with pytest.raises(PlanFailed):
             controller(cloud.ravel(), np.zeros(7), 0.0, model)
+
+
+class FixedPlan:
+    """A model whose plan is ``forces``, whatever the clouds."""
+
+    def __init__(self, forces: list[Force]) -> None:
+        self.forces = forces
+
+    def plan(self, initial: np.ndarray, desired: np.ndarray) -> list[Force]:
+        return list(self.forces)
+
+
+def test_a_plan_the_hand_cannot_press_fails_every_tick_instead_of_idling_and_keeps_no_forces():
+    cloud = np.random.default_rng(SEED).normal(size=(50, 3)) * 0.02
+    controller = TeachTransfer()
+    controller.reset(cloud.ravel(), cloud.ravel(), 0.0)
+    vertical = Force(np.zeros(3), np.array([0.0, 0.0, -1.0]), 1.0)  # the fingers close horizontally
+    for t in (0.0, 0.1):  # the next tick too: not a zero command from a plan kept but never started
+        with pytest.raises(PlanFailed, match="cannot be pressed.*no horizontal part"):
+            controller(cloud.ravel(), np.zeros(7), t, FixedPlan([PRESS, vertical]))
+        assert controller.forces is None
+    u = controller(cloud.ravel(), np.zeros(7), 0.2, FixedPlan([PRESS]))
+    assert len(controller.forces) == 1 and u[2] > 0  # a plan it can press starts: the hand lifts first
 
 
 def test_the_hold_command_keeps_force_setpoints_within_their_limit():

@@ -56,6 +56,7 @@ class TeachTransfer:
         self.cfg = cfg or TeachTransferConfig()
         self.forces: list[Force] | None = None
         self._start: np.ndarray | None = None
+        self._executor: PressExecutor | None = None  # started on the plan, once made
 
     def reset(self, s0: np.ndarray, s_goal: np.ndarray, t0: float) -> None:
         s0 = as_array("teach-transfer s0", s0, (None,), finite=True)
@@ -65,23 +66,33 @@ class TeachTransfer:
         check_number("teach-transfer t0", t0)
         self._start, self._goal = s0.reshape(-1, 3), s_goal.reshape(-1, 3)
         self._last_t = float(t0)
-        self.forces = None
-        self._executor = PressExecutor(self.cfg.press)
+        self.forces, self._executor = None, None
 
     def __call__(self, s: np.ndarray, q: np.ndarray, t: float, model: Any) -> np.ndarray:
         q = as_array("teach-transfer q (a hand's TCP x, y, z, yaw and 3 finger forces)", q, (7,), finite=True)
         check_number("teach-transfer t", t)
         if self._start is None:
             raise NotFitted("teach-transfer: reset(s0, s_goal, t0) first")
-        if self.forces is None:
-            if not hasattr(model, "plan"):
-                raise PlanFailed(f"teach-transfer: model {type(model).__name__} cannot plan forces (use teach-library)")
-            try:
-                planned = model.plan(self._start, self._goal)
-            except ShapeServoError as exc:  # the same clouds would fail again on every tick
-                raise PlanFailed(f"teach-transfer: no plan: {type(exc).__name__}: {exc}") from exc
-            self.forces = [within_height(f, self._start, self.cfg.lowest) for f in planned] if self.cfg.clip_height \
-                else list(planned)
-            self._executor.start(self.forces, self._start.mean(axis=0), float(self._start[:, 2].max()))
+        if self._executor is None:
+            self._plan(model)
         dt, self._last_t = max(t - self._last_t, 0.0), t
         return self._executor(q, dt)
+
+    def _plan(self, model: Any) -> None:
+        """Plan the forces with ``model`` and start the press executor on them; PlanFailed, nothing
+        kept, when the model cannot plan, its plan fails, or the hand cannot press a planned force
+        (the same clouds would fail again on every tick)."""
+        if not hasattr(model, "plan"):
+            raise PlanFailed(f"teach-transfer: model {type(model).__name__} cannot plan forces (use teach-library)")
+        try:
+            planned = model.plan(self._start, self._goal)
+        except ShapeServoError as exc:
+            raise PlanFailed(f"teach-transfer: no plan: {type(exc).__name__}: {exc}") from exc
+        forces = [within_height(f, self._start, self.cfg.lowest) for f in planned] if self.cfg.clip_height \
+            else list(planned)
+        executor = PressExecutor(self.cfg.press)
+        try:
+            executor.start(forces, self._start.mean(axis=0), float(self._start[:, 2].max()))
+        except BadInput as exc:
+            raise PlanFailed(f"teach-transfer: the plan cannot be pressed: {exc}") from exc
+        self._executor, self.forces = executor, forces

@@ -38,8 +38,9 @@ force-depth curve, its (delta, f) pairs.
    off by default: on dough-indent-v0's seeds 0-9 that shift, 1-17 degrees, took the press 1-12
    degrees farther from the goal's dent than p_r on 8 seeds and 1 degree nearer on 2: where a
    camera missed the side, the field pulls the taught dent towards the nearest seen points);
-   f' = its press's taught curve at delta' (linear between taught depths, extrapolated by the
-   end segments, clipped to ``force_margin`` beyond the taught magnitudes).
+   f' = its press's taught curve at delta' (linear between taught depths, presses of one depth
+   merged at their mean force, extrapolated by the end segments, clipped to ``force_margin``
+   beyond the taught magnitudes).
 4. F' is taken to the test's frame by T0.
 
 The DeformationModel protocol's velocity inverse does not apply (``command`` raises StagesMismatch);
@@ -53,10 +54,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shapeservo.cloud_ops import farthest_point_subset
-from shapeservo.errors import BadInput, NotFitted, StagesMismatch
+from shapeservo.cloud_ops import checked_points, farthest_point_subset
+from shapeservo.errors import BadInput, NotFitted, PlanFailed, StagesMismatch
 from shapeservo.tracking.cpd import check_parameter, nonrigid_cpd, rigid_cpd
-from shapeservo.types import ExplorationBatch, Force, TeachSample, as_array, check_number
+from shapeservo.types import ExplorationBatch, Force, PointCloud, TeachSample, as_array, check_number
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,13 @@ def rim_profile(points: np.ndarray, centre: np.ndarray, sectors: int, band: tupl
     sector = ((angle + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
     return np.array([np.percentile(radius[sector == k], percentile) if np.any(sector == k) else np.nan
                      for k in range(sectors)])
+
+
+def rim_difference(rim: np.ndarray, wanted: np.ndarray) -> float:
+    """The RMS difference (m) of two rim profiles (sectors,) over the sectors both saw; inf when
+    they saw none in common (nothing to compare: the worst score)."""
+    both = np.isfinite(rim) & np.isfinite(wanted)
+    return float(np.sqrt(np.mean((rim[both] - wanted[both]) ** 2))) if both.any() else np.inf
 
 
 RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
@@ -225,7 +233,9 @@ class TeachLibraryConfig:
     identity: a rigid fit between shapes flattened by different amounts only shifts the press
     lines (by 1 mm there, which read as 1 mm of depth). register_initial: step 1 (off:
     the test's initial dough is taken to be the taught one, as 002). force_margin: how far (a
-    fraction) beyond the taught magnitudes a transferred force may go. shift_point: move the
+    fraction, [0, 0.99]) beyond the taught magnitudes a transferred force may go: between
+    (1 - margin) x the weakest and (1 + margin) x the strongest, so never below 1 % of the
+    weakest (a margin of 1 or more would allow no force, or a pull). shift_point: move the
     press point by the non-rigid field across the force too (step 3). depth_from: "field" (the
     taught depth moved by the non-rigid field) or "desired" (read on the desired cloud; step 3)."""
 
@@ -257,7 +267,7 @@ class TeachLibraryConfig:
             check_number(f"model.{name}", getattr(self, name), above=0)
         for name in ("beta", "lamb"):
             check_parameter(f"model.{name}", getattr(self, name))
-        check_number("model.force_margin", self.force_margin, at_least=0)
+        check_number("model.force_margin", self.force_margin, at_least=0, at_most=0.99)
         if self.probe_band is not None:
             if len(self.probe_band) != 2:
                 raise BadInput(f"model.probe_band must be (low, high) fractions, got {self.probe_band!r}")
@@ -280,11 +290,11 @@ class Taught:
 
 @dataclass(frozen=True)
 class Transfer:
-    """What one ``plan`` found: the chosen entry, every entry's rigid-fit rim difference (m), the
-    desired dent's azimuth (rad, None when none was seen), the desired cloud in the taught frame,
-    the initial registration T0, the chosen entry's rigid registration and its non-rigid result
-    (the moved cloud), the transferred depths (m) and the Forces planned (test frame), one per
-    taught press."""
+    """What one ``plan`` found: the chosen entry, every entry's rigid-fit rim difference (m; inf
+    where its rim and the desired's share no seen sector, ``rim_difference``), the desired dent's
+    azimuth (rad, None when none was seen), the desired cloud in the taught frame, the initial
+    registration T0, the chosen entry's rigid registration and its non-rigid result (the moved
+    cloud), the transferred depths (m) and the Forces planned (test frame), one per taught press."""
 
     chosen: int
     scores: tuple[float, ...]
@@ -296,6 +306,14 @@ class Transfer:
     nonrigid_moved: np.ndarray
     depths: tuple[float, ...]
     forces: tuple[Force, ...]
+
+
+def merged_curve(depths: np.ndarray, forces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A force-depth curve from taught (depth m, magnitude N) pairs, ``depths`` (P,) and ``forces``
+    (P,): (K,) the distinct depths ascending and (K,) the mean magnitude taught at each (pairs of
+    one depth would make a segment of infinite slope)."""
+    distinct, group = np.unique(depths, return_inverse=True)
+    return distinct, np.bincount(group, weights=forces) / np.bincount(group)
 
 
 def dent(final: np.ndarray, force: Force, radius: float,
@@ -337,43 +355,56 @@ class TeachLibrary:
         self.entries: list[Taught] = []
         self.last: Transfer | None = None
 
-    def _subset(self, points: np.ndarray) -> np.ndarray:
-        points = as_array("teach-library cloud", points, (None, 3), finite=True)
-        if len(points) <= self.cfg.points:
-            return points
+    def _subset(self, name: str, points: np.ndarray) -> np.ndarray:
+        """(cfg.points, 3) the farthest-point subset of cloud ``points`` (N, 3) m that a registration
+        uses; BadInput naming ``name`` unless it has at least ``cfg.points`` distinct finite points."""
+        points = checked_points(points, f"teach-library {name} (model.points)", minimum=self.cfg.points)
         return farthest_point_subset(points, self.cfg.points)
 
+    def _entry(self, k: int, sample: TeachSample) -> Taught:
+        """The library entry of the ``k``-th taught ``sample``; BadInput unless its clouds are
+        PointClouds of at least ``cfg.points`` points."""
+        for name in ("initial", "final"):
+            if not isinstance(getattr(sample, name), PointCloud):
+                raise BadInput(f"teach-library: sample {k}'s {name} must be a PointCloud, "
+                               f"got {type(getattr(sample, name)).__name__}")
+        initial = self._subset(f"sample {k}'s initial cloud", sample.initial.points)
+        final = self._subset(f"sample {k}'s final cloud", sample.final.points)
+        dents = [dent(sample.final.points, f, self.cfg.probe_radius, self.cfg.probe_band) for f in sample.forces]
+        return Taught(sample, initial, final, np.array([h for h, _ in dents]), np.array([depth for _, depth in dents]),
+                      dent_azimuth(final, initial, self.cfg.change_threshold))
+
     def teach(self, samples: list[TeachSample]) -> None:
-        """Keep the taught samples (replacing any before) and read each press's dent."""
-        if not samples:
-            raise BadInput("teach-library: no taught samples")
-        entries = []
-        for sample in samples:
-            dents = [dent(sample.final.points, f, self.cfg.probe_radius, self.cfg.probe_band) for f in sample.forces]
-            initial, final = self._subset(sample.initial.points), self._subset(sample.final.points)
-            entries.append(Taught(sample, initial, final, np.array([h for h, _ in dents]),
-                                  np.array([depth for _, depth in dents]),
-                                  dent_azimuth(final, initial, self.cfg.change_threshold)))
-        self.entries = entries
+        """Keep the taught samples (replacing any before) and read each press's dent; BadInput, the
+        library unchanged, unless ``samples`` is a non-empty list (or tuple) of TeachSample whose
+        clouds have the ``cfg.points`` points ``plan`` registers."""
+        if not isinstance(samples, list | tuple) or not samples:
+            raise BadInput(f"teach-library: teach takes a non-empty list of TeachSample, got {type(samples).__name__}")
+        wrong = [type(sample).__name__ for sample in samples if not isinstance(sample, TeachSample)]
+        if wrong:
+            raise BadInput(f"teach-library: teach takes TeachSamples, got {', '.join(wrong)}")
+        self.entries = [self._entry(k, sample) for k, sample in enumerate(samples)]
 
     def force_for_depth(self, depth: float, press: int = 0) -> float:
-        """Press ``press``'s taught force-depth curve at ``depth`` (m): linear between the (depth,
-        magnitude) pairs of the entries' presses of that index, by the end segments beyond them,
-        clipped to the taught magnitudes widened by ``force_margin``."""
+        """Press ``press``'s taught force-depth curve at ``depth`` (m), in N: through the (depth,
+        magnitude) pairs of the entries' presses of that index (``merged_curve``: the mean magnitude
+        of pairs of one depth), linear between them, by the end segments beyond; where a single
+        depth was taught, the mean magnitude scaled by depth / that depth (the mean itself where it
+        is 0). Clipped to the taught magnitudes widened by ``force_margin``. BadInput for a depth
+        that is not a finite number, or a press no entry has."""
+        check_number("teach-library depth", depth)
+        check_number("teach-library press", press, integer=True, at_least=0)
         taught = [e for e in self.entries if len(e.depths) > press]
-        if press < 0 or not taught:
+        if not taught:
             raise BadInput(f"teach-library: no taught entry has a press {press}")
-        depths = np.array([e.depths[press] for e in taught])
         forces = np.array([e.sample.forces[press].magnitude for e in taught])
-        order = np.argsort(depths)
-        depths, forces = depths[order], forces[order]
         lo, hi = forces.min() * (1 - self.cfg.force_margin), forces.max() * (1 + self.cfg.force_margin)
-        distinct = np.unique(depths)
-        if len(distinct) < 2:  # one depth taught: proportional to it
-            f = forces.mean() * depth / depths[0] if depths[0] > 0 else forces.mean()
+        depths, forces = merged_curve(np.array([e.depths[press] for e in taught]), forces)
+        if len(depths) < 2:  # one depth taught: proportional to it
+            f = forces[0] * depth / depths[0] if depths[0] > 0 else forces[0]
         elif depth <= depths[0] or depth >= depths[-1]:
             i = (0, 1) if depth <= depths[0] else (-2, -1)
-            slope = (forces[i[1]] - forces[i[0]]) / max(depths[i[1]] - depths[i[0]], 1e-9)
+            slope = (forces[i[1]] - forces[i[0]]) / (depths[i[1]] - depths[i[0]])
             f = forces[i[0]] + slope * (depth - depths[i[0]])
         else:
             f = float(np.interp(depth, depths, forces))
@@ -381,12 +412,13 @@ class TeachLibrary:
 
     def plan(self, initial: np.ndarray, desired: np.ndarray) -> list[Force]:
         """The forces to apply in order to the test's ``initial`` cloud (N, 3) for the ``desired``
-        one (M, 3), world frame; NotFitted before ``teach``."""
+        one (M, 3), world frame; NotFitted before ``teach``, BadInput for a cloud of fewer than
+        ``cfg.points`` points, PlanFailed when no entry's rim can be compared with the desired's."""
         if not self.entries:
             raise NotFitted("teach-library: nothing taught yet (the task has no teaching)")
         c = self.cfg
         whole = as_array("teach-library desired cloud", desired, (None, 3), finite=True)
-        initial, desired = self._subset(initial), self._subset(desired)
+        initial, desired = self._subset("initial cloud", initial), self._subset("desired cloud", desired)
         spread = [2 * np.pi * k / c.yaw_starts for k in range(c.yaw_starts)]
         t0 = Similarity.identity()
         reference = self.entries[0].initial
@@ -411,8 +443,10 @@ class TeachLibrary:
             return rim_profile(cloud, centre, RIM_SECTORS, band, percentile)
 
         wanted_rim = rim(desired_ref)
-        scores = tuple(float(np.sqrt(np.nanmean((rim(fit(e.final)) - wanted_rim) ** 2)))
-                       for (fit, _), e in zip(fits, self.entries))
+        scores = tuple(rim_difference(rim(fit(e.final)), wanted_rim) for (fit, _), e in zip(fits, self.entries))
+        if not np.isfinite(min(scores)):
+            raise PlanFailed("teach-library: no taught entry can be scored: none shows its rim in any of the "
+                             f"{RIM_SECTORS} azimuth sectors where the desired cloud shows its own")
         k = int(np.argmin(scores))
         entry, (rigid, residual) = self.entries[k], fits[k]
         moved = rigid(entry.final)

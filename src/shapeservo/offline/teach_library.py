@@ -23,7 +23,7 @@ from typing import Any
 import h5py
 
 import shapeservo
-from shapeservo.errors import CorruptFile
+from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.offline.files import atomic_path, attr_text
 from shapeservo.types import CameraIntrinsics, Force, Frame, TeachRecord
 
@@ -56,11 +56,23 @@ def _read_frame(group: h5py.Group) -> Frame:
     return replace(views[0], views=tuple(views[1:]))
 
 
+def _config_text(config: dict[str, Any]) -> str:
+    """``config`` as JSON; BadInput when it is not JSON-serialisable."""
+    try:
+        return json.dumps(config)
+    except (TypeError, ValueError) as exc:  # an object JSON has no form for; a circular reference
+        raise BadInput(f"teach library: the config must be JSON-serialisable ({type(exc).__name__}: {exc})") from exc
+
+
 def save_library(path: str | Path, records: list[TeachRecord], task: str, key: str, config: dict[str, Any]) -> Path:
-    """Write ``records`` to ``path`` atomically (its folder created)."""
+    """Write ``records`` to ``path`` atomically (its folder created); BadInput, nothing written,
+    without records (``load_library`` would refuse the file) or with a config JSON cannot hold."""
+    if not records:
+        raise BadInput(f"teach library {path}: no records to save (a library without records cannot be loaded)")
+    text = _config_text(config)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, "task": task, "key": key,
-                        "config": json.dumps(config), "shapeservo_version": shapeservo.__version__})
+                        "config": text, "shapeservo_version": shapeservo.__version__})
         for k, record in enumerate(records):
             g = f.create_group(f"record_{k}")
             g.create_dataset("force_point", data=[f.point for f in record.forces])
