@@ -98,3 +98,28 @@ def test_twist_servo_on_the_true_displacement_settles_a_step_within_1_cm():
     np.testing.assert_allclose(np.diff(log.t), 1 / 7, atol=1e-9)
     assert log.gt_error[0] == pytest.approx(np.linalg.norm([0.06, 0.05, -0.05]), abs=1e-6)
     assert log.gt_error[-1] < 0.01
+
+
+@pytest.mark.parametrize("intrinsics", [
+    [64, 64, 55.4, 55.4, 31.5, 31.5],  # a list, not a mapping
+    {"width": 64, "height": 64, "fx": 55.4, "fy": 55.4, "cx": 31.5, "cy": 31.5, "skew": 0.0},  # an unknown key
+    {"width": 64, "height": 64, "fx": 55.4, "fy": 55.4, "cx": 31.5},  # cy missing
+    {"width": 64, "height": 64, "fx": "55.4", "fy": 55.4, "cx": 31.5, "cy": 31.5},  # text
+    {"width": 64, "height": 64, "fx": float("nan"), "fy": 55.4, "cx": 31.5, "cy": 31.5},
+    {"width": 64.5, "height": 64, "fx": 55.4, "fy": 55.4, "cx": 31.5, "cy": 31.5},  # a fraction of a pixel
+    {"width": 64, "height": 64, "fx": -55.4, "fy": 55.4, "cx": 31.5, "cy": 31.5},  # CameraIntrinsics' own rule
+])
+def test_an_ensemble_of_malformed_intrinsics_is_a_corrupt_file_at_construction(tmp_path: Path, intrinsics: object):
+    preprocess = PlyPreprocessConfig(crop=(0.25, 0.75, 0.25, 0.75))
+    good = tmp_path / "good.pt"
+    constant_ensemble(good, (0.0, 0.6, 0.0), {"config": {"preprocess": preprocess.to_dict()}})
+    state = torch.load(good, weights_only=True)
+    state["meta"]["intrinsics"] = intrinsics  # torch.save keeps a NaN that save_ensemble's JSON check refuses
+    bad = tmp_path / "bad.pt"
+    torch.save(state, bad)
+    with pytest.raises(CorruptFile, match="intrinsics") as info:
+        DepthCnnFeature(DepthCnnConfig(weights=str(bad)))
+    assert str(bad) in str(info.value)
+    state["meta"]["intrinsics"] = dataclasses.asdict(CameraIntrinsics.from_fovy(64, 64, 60.0))  # the frames' own
+    torch.save(state, bad)
+    assert DepthCnnFeature(DepthCnnConfig(weights=str(bad)))(ply_percept((0.5,))).shape == (3,)

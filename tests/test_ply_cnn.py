@@ -99,10 +99,26 @@ def test_the_ensemble_is_the_mean_of_its_members() -> None:
     assert members.shape == (3, 4, 3) and members.dtype == np.float64
     assert np.allclose(members, expected[:, None, :], atol=1e-6)
     assert np.allclose(ensemble.predict(images), [0.1, 0.675 + 0.1, 0.1 / 3], atol=1e-6)
-    with pytest.raises(BadInput, match=r"\(B, 64, 64\)"):
+    with pytest.raises(BadInput, match=r"\(\*, 64, 64\)"):
         ensemble.predict(images[:, :16])
     with pytest.raises(BadInput, match="non-finite"):
         ensemble.predict(np.full((1, 64, 64), np.nan, dtype=np.float32))
+
+
+def test_images_that_are_not_real_float32_depths_are_refused_by_name() -> None:
+    ensemble = PlyEnsemble(["a"], [VARIANTS["a"]], [constant_net(VARIANTS["a"], (0.0, 0.0, 0.0))], SCALING, 64)
+    images = np.full((1, 64, 64), 0.5)
+    mixed = images.astype(object)
+    mixed[0, 3, 3] = "x"
+    for bad, why in ((images + 1j, "complex"), (np.full((1, 64, 64), "x"), "cannot convert"), (mixed, "cannot convert"),
+                     (images * 1e300, "beyond float32's range"), (-images * 1e300, "beyond float32's range"),
+                     (images * np.inf, "non-finite")):
+        with pytest.raises(BadInput, match=why) as info:
+            ensemble.predict(bad)
+        assert "ply ensemble images" in str(info.value)
+    with pytest.raises(BadInput, match="beyond float32's range"):
+        ensemble.predict_members(images * 1e300)
+    np.testing.assert_allclose(ensemble.predict(images), [SCALING.mean], atol=1e-6)  # a float64 image is read
 
 
 def test_a_saved_ensemble_loads_with_identical_predictions(tmp_path: Path) -> None:

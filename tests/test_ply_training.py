@@ -1,5 +1,6 @@
 """003 III-C's ensemble training on synthetic ply images whose displacement is drawn into them:
-splits by grid position, augmentation, a tiny run, bit-exact resume, Optuna resume and the CLI."""
+splits by grid position, augmentation, a tiny run, bit-exact resume, Optuna resume and the CLI; the
+checks of tuned settings, and of the dataset's grid and slice files it is trained on."""
 
 from __future__ import annotations
 
@@ -14,11 +15,14 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from shapeservo.config import to_dict
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.features.ply_cnn import load_ensemble
-from shapeservo.offline import ply_training
+from shapeservo.offline import ply_dataset, ply_training
 from shapeservo.offline.commands import train as train_command
+from shapeservo.offline.files import write_manifest
 from shapeservo.offline.ply_data import PlySamples
+from shapeservo.offline.ply_dataset import PlyDatasetConfig, PlyGrid, slice_path, slices
 from shapeservo.offline.ply_training import (
     ENSEMBLE,
     HYPER,
@@ -32,6 +36,7 @@ from shapeservo.offline.ply_training import (
     translate,
     tune,
 )
+from shapeservo.perception.ply_preprocess import PlyPreprocessConfig
 
 SIZE = 64  # the smallest side variant b's four blocks take
 
@@ -246,3 +251,98 @@ def test_the_cli_trains_tunes_and_writes_its_files(samples: PlySamples, data_fol
         tuned = json.loads((out / f"optuna_{name}.json").read_text())["best"]["params"]
         assert metrics["members"][name]["params"] == tuned and metrics["members"][name]["epochs_done"] == 2
     assert f"ensemble {100 * metrics['test']['ensemble']['mean_error_m']:.2f} cm" in result.output
+
+
+@pytest.mark.parametrize("params, why", [
+    ({"batch": 0}, "batch"), ({"batch": 2.7}, "batch"), ({"lr": float("nan")}, "lr"), ({"lr": "x"}, "lr"),
+    ({"weight_decay": -1.0}, "weight_decay"), ({"dropout": "x"}, "dropout"), ({"dropout": 1.5}, "dropout"),
+    ({"momentum": 0.9}, "unknown"),
+])
+def test_tuned_params_out_of_the_configs_rules_are_refused_before_training(samples: PlySamples, tmp_path: Path,
+                                                                           params: dict, why: str) -> None:
+    with pytest.raises(BadInput, match=f"params of ply member c: .*{why}"):
+        train_ensemble(samples, tmp_path / "out", quick(), progress=False, members=("c",), params={"c": params})
+    assert not (tmp_path / "out").exists()
+
+
+def test_tuned_params_within_the_rules_set_the_member() -> None:
+    member, = ply_training._members(quick(), ["c"], False, {"c": {"batch": np.int64(32), "lr": 2e-3, "dropout": 0}})
+    assert (member.batch, member.lr, member.config.dropout) == (32, 2e-3, 0.0)
+    assert type(member.batch) is int and type(member.config.dropout) is float
+
+
+def test_a_bad_subsample_or_split_fraction_is_refused_by_name(samples: PlySamples, tmp_path: Path) -> None:
+    for subsample in (-1, 0, 2.5, True, "80"):
+        with pytest.raises(BadInput, match="subsample"):
+            tune(samples, tmp_path / "t", "c", trials=1, folds=2, epochs=1, subsample=subsample, progress=False)
+    assert not (tmp_path / "t").exists()
+    for fraction in (float("nan"), -1, 0, 1.5, "0.2", None):
+        with pytest.raises(BadInput, match="fraction"):
+            split_positions(samples, fraction, seed=0)
+    kept, held = split_positions(samples, 1, seed=0)  # all but one position held out: never all
+    assert len(np.unique(samples.position[kept])) == 1 and len(held) == len(samples) - len(kept)
+
+
+# ----------------------------------------------------------------------------- the dataset's grid and files
+
+
+def test_a_grid_of_too_many_displacements_is_refused_by_its_count() -> None:
+    with pytest.raises(BadInput, match=r"e\+13 displacements"):
+        PlyGrid(step=1e-5)
+    with pytest.raises(BadInput, match="inf displacements"):
+        PlyGrid(x=(0.0, 1e300), step=1e-300)
+    with pytest.raises(BadInput, match="inf displacements"):
+        PlyGrid(x=(-1e308, 1e308), step=1.0)
+    big = PlyGrid(x=(0.0, 0.99), y=(0.0, 0.99), z=(0.0, 0.99), step=0.01)  # 100^3, the limit itself
+    assert [len(big.values(a)) for a in "xyz"] == [100] * 3
+    assert len(PlyGrid().displacements()) == 392
+
+
+TINY = PlyDatasetConfig(grid=PlyGrid(x=(0.0, 0.0), y=(0.6, 0.65), z=(0.0, 0.0)), shots=1,
+                        preprocess=PlyPreprocessConfig(size=8))
+
+
+def slice_rows(s: ply_dataset.Slice, side: int = 8, width: int = 3) -> dict[str, list]:
+    """The rows of a recorded slice ``s``: one shot per grid point, ``side``-pixel images, ``width``-wide labels."""
+    n = len(s.positions)
+    return {"images": [np.full((side, side), 0.5, np.float32)] * n, "displacement": [np.zeros(width)] * n,
+            "position": list(s.positions), "shot": [0] * n, "tool": [np.zeros(3)] * n, "hands": [np.zeros((2, 3))] * n}
+
+
+def tiny_dataset(out: Path) -> list[ply_dataset.Slice]:
+    """A dataset folder of ``TINY`` as ``record`` leaves it, without a simulation; its slices."""
+    from shapeservo.tasks.ply_comanip import PLACEMENTS
+
+    out.mkdir()
+    write_manifest(out, {"format": ply_dataset.FORMAT, "format_version": ply_dataset.FORMAT_VERSION, "seed": 0,
+                         "config": to_dict(TINY)})
+    work = slices(TINY, len(PLACEMENTS), 0)
+    facts = {"grid": to_dict(TINY.grid), "preprocess": TINY.preprocess.to_dict(), "intrinsics": {}}
+    for s in work:
+        ply_dataset._write_slice(slice_path(out, s), s, 0, slice_rows(s), facts, compress=False)
+    return work
+
+
+def test_a_slice_of_other_shapes_or_types_is_a_corrupt_file_naming_it(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    work = tiny_dataset(out)
+    assert ply_dataset.load(out).images.shape == (len(work) * 2, 8, 8)
+    facts = {"grid": to_dict(TINY.grid), "preprocess": TINY.preprocess.to_dict(), "intrinsics": {}}
+    last = work[-1]
+    for change, why in (({"images": slice_rows(last, side=16)["images"]}, r"images: expected shape \(2, 8, 8\)"),
+                        ({"displacement": slice_rows(last, width=4)["displacement"]}, r"displacement: .*\(2, 3\)"),
+                        ({"hands": [np.zeros(3)] * 2}, r"hands: .*\(2, 2, 3\)"),
+                        ({"position": [float(p) for p in last.positions]}, "position must hold integers"),
+                        ({"shot": [0.0, 0.0]}, "shot must hold integers"),
+                        ({"tool": [np.full(3, np.nan)] * 2}, "tool: contains non-finite")):
+        ply_dataset._write_slice(slice_path(out, last), last, 0, slice_rows(last) | change, facts, compress=False)
+        with pytest.raises(CorruptFile, match=why) as info:
+            ply_dataset.load(out)
+        assert str(slice_path(out, last)) in str(info.value)
+    ply_dataset._write_slice(slice_path(out, last), last, 0, slice_rows(last), facts, compress=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["config"]["preprocess"]["size"] = 128  # 8-pixel slices under a manifest of 128-pixel images
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CorruptFile, match=r"expected shape \(2, 128, 128\), got \(2, 8, 8\).*128 x 128") as info:
+        ply_dataset.load(out)
+    assert str(slice_path(out, work[0])) in str(info.value)

@@ -10,8 +10,8 @@ dataset's is refused. It reads only the Frame, never ground truth.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ import numpy as np
 from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.ply_cnn import PlyEnsemble, load_ensemble
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
-from shapeservo.types import ObjectInfo, Percept
+from shapeservo.types import CameraIntrinsics, ObjectInfo, Percept, check_number
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,23 @@ def preprocessing_of(ensemble: PlyEnsemble, path: Path) -> PlyPreprocessConfig:
         raise CorruptFile(f"{path}: the ensemble names no preprocessing of its dataset ({exc})") from exc
 
 
+def camera_of(ensemble: PlyEnsemble, path: Path) -> CameraIntrinsics | None:
+    """The camera of the ensemble's dataset (its meta's intrinsics), None when it names none;
+    CorruptFile naming ``path`` unless they map every CameraIntrinsics field to a finite number."""
+    given = ensemble.meta.get("intrinsics")
+    if given is None:
+        return None
+    names = [f.name for f in fields(CameraIntrinsics)]
+    if not isinstance(given, Mapping) or set(given) != set(names):
+        raise CorruptFile(f"{path}: the ensemble's camera intrinsics must map {names} to numbers, got {given!r}")
+    try:
+        for name in names:
+            check_number(f"intrinsics.{name}", given[name], integer=name in ("width", "height"))
+        return CameraIntrinsics(**{name: given[name] for name in names})
+    except BadInput as exc:
+        raise CorruptFile(f"{path}: the ensemble's camera intrinsics are invalid ({exc})") from exc
+
+
 class DepthCnnFeature:
     """Feature protocol: s = d_est (3,) m from ``percept.frame``. NotFitted without weights."""
 
@@ -53,7 +70,7 @@ class DepthCnnFeature:
     def __init__(self, cfg: DepthCnnConfig | None = None) -> None:
         self.cfg = cfg or DepthCnnConfig()
         self._stages: tuple[PlyPreprocessor, PlyEnsemble] | None = None
-        self._camera: dict[str, float] | None = None
+        self._camera: CameraIntrinsics | None = None
         if self.cfg.weights:
             path = Path(self.cfg.weights)
             ensemble = load_ensemble(path)
@@ -62,7 +79,7 @@ class DepthCnnFeature:
                 raise CorruptFile(f"{path}: the nets read {ensemble.size}-pixel images, the preprocessing "
                                   f"gives {preprocess.cfg.size}")
             self._stages = (preprocess, ensemble)
-            self._camera = ensemble.meta.get("intrinsics")  # the dataset's camera, when it names one
+            self._camera = camera_of(ensemble, path)
 
     def _fitted(self) -> tuple[PlyPreprocessor, PlyEnsemble]:
         if self._stages is None:
@@ -82,8 +99,8 @@ class DepthCnnFeature:
         if not isinstance(percept, Percept) or percept.frame is None:
             raise BadInput("depth-cnn reads the frame of a Percept, got "
                            f"{'no frame' if isinstance(percept, Percept) else type(percept).__name__}")
-        seen = asdict(percept.frame.intrinsics)
-        if self._camera is not None and any(not np.isclose(seen[k], v) for k, v in self._camera.items()):
+        seen = percept.frame.intrinsics
+        if self._camera is not None and not np.allclose(astuple(seen), astuple(self._camera)):
             raise BadInput(f"depth-cnn: the frame's camera {seen} is not the one its nets were trained on "
                            f"{self._camera}: the estimate would mean nothing")
         return preprocess(percept.frame)

@@ -31,7 +31,7 @@ from torch import nn
 
 from shapeservo.errors import BadInput, CorruptFile
 from shapeservo.offline.files import read_torch_file, write_torch_file
-from shapeservo.types import check_number
+from shapeservo.types import as_array, check_number
 
 FORMAT = "shapeservo-ply-ensemble"
 FORMAT_VERSION = 1
@@ -229,6 +229,15 @@ class Scaling:
         return mean + std * outputs
 
 
+def float32_images(images: Any, size: int) -> np.ndarray:
+    """``images`` as (B, size, size) float32 depth (m); BadInput unless they are real, finite numbers
+    within float32's range (a value beyond it would become inf)."""
+    images = as_array("ply ensemble images", images, (None, size, size), finite=True, copy=False)
+    if np.any(np.abs(images) > np.finfo(np.float32).max):
+        raise BadInput(f"ply ensemble images: values up to {np.max(np.abs(images)):g} m lie beyond float32's range")
+    return images.astype(np.float32)
+
+
 class PlyEnsemble:
     """The members of 003 III-C's ensemble with their scaling; ``predict`` averages them.
 
@@ -261,11 +270,7 @@ class PlyEnsemble:
 
     def predict_members(self, images: np.ndarray) -> np.ndarray:
         """(k, B, 3) float64 each member's d (m) for ``images`` (B, S, S) float32 m."""
-        images = np.asarray(images, dtype=np.float32)
-        if images.ndim != 3 or images.shape[1:] != (self.size, self.size):
-            raise BadInput(f"ply ensemble images must be (B, {self.size}, {self.size}), got {images.shape}")
-        if not np.all(np.isfinite(images)):
-            raise BadInput("ply ensemble images contain non-finite values")
+        images = float32_images(images, self.size)
         with torch.inference_mode():
             x = self.scaling.inputs(torch.from_numpy(images))
             out = torch.stack([net(x) for net in self._inference_nets()])

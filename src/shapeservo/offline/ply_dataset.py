@@ -28,6 +28,7 @@ intrinsics and the preprocessing.
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -48,7 +49,7 @@ from shapeservo.offline.ply_data import PlySamples
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
 from shapeservo.robots.motion import hold, move_to
 from shapeservo.robots.safety import Safety
-from shapeservo.types import check_number, check_numbers
+from shapeservo.types import as_array, check_number, check_numbers
 
 if TYPE_CHECKING:
     from shapeservo.tasks.ply_comanip import PlyComanipConfig
@@ -57,12 +58,15 @@ FORMAT = "shapeservo-ply-dataset"
 FORMAT_VERSION = 1
 WHAT = "ply dataset"
 SHOT_INTERVAL_S = 1 / 30  # 003's Azure Kinect runs at 30 Hz
+# The most displacements a grid may have: 003's has 392; a million, at 2 shots of 128 x 128 float32
+# per point and placement, is already some 1.2 TB of images, so a larger grid is a mistyped step.
+MAX_GRID_POINTS = 1_000_000
 
 
 @dataclass(frozen=True)
 class PlyGrid:
     """The displacements d of 003 III-A / IV-A: each axis from its lower to its upper bound (m) in
-    ``step`` m steps, both bounds included."""
+    ``step`` m steps, both bounds included; at most ``MAX_GRID_POINTS`` displacements (BadInput)."""
 
     x: tuple[float, float] = (-0.15, 0.15)
     y: tuple[float, float] = (0.5, 0.85)
@@ -75,6 +79,10 @@ class PlyGrid:
             lo, hi = check_numbers(f"grid.{axis}", getattr(self, axis), 2)
             check_number(f"grid.{axis}[1]", hi, at_least=lo)
             object.__setattr__(self, axis, (lo, hi))
+        points = math.prod((hi - lo) / self.step + 1 for lo, hi in (self.x, self.y, self.z))  # inf on overflow
+        if not points <= MAX_GRID_POINTS:
+            raise BadInput(f"grid: step {self.step} m over x {self.x}, y {self.y}, z {self.z} makes {points:.3g} "
+                           f"displacements, more than the {MAX_GRID_POINTS} allowed; use a larger step")
 
     def values(self, axis: str) -> np.ndarray:
         """(k,) the grid's values along ``axis`` ("x", "y" or "z")."""
@@ -167,7 +175,7 @@ def record(out: str | Path, cfg: PlyDatasetConfig | None = None, seed: int = 0, 
                 "grid": cfg.grid.displacements().tolist(), "shapeservo_version": shapeservo.__version__}
     manifest = claim(out, manifest, ("seed", "config", "overrides"), WHAT)
     work = slices(cfg, len(PLACEMENTS), seed)
-    todo = [s for s in work if not _finished(slice_path(out, s), s, seed)]
+    todo = [s for s in work if not _finished(slice_path(out, s), s, seed, cfg.preprocess.size)]
     total = sum(len(s.positions) for s in todo) * cfg.shots
     with tqdm(total=total, desc="ply dataset", unit="image", disable=not progress) as bar:
         for s in _run(todo, out, cfg, seed, overrides, workers):
@@ -247,7 +255,7 @@ class SliceRecorder:
         partial = partial_path(out, s)
         rows: dict[str, list[Any]] = {k: [] for k in ("images", "displacement", "position", "shot", "tool", "hands")}
         if partial.exists():  # a cut run's finished points
-            done = _read_slice(partial, s, self.seed, whole=False)
+            done = _read_slice(partial, s, self.seed, cfg.preprocess.size, whole=False)
             for key in rows:
                 rows[key] = list(done[key])
         finished = set(int(p) for p in rows["position"])
@@ -295,19 +303,39 @@ def _write_slice(path: Path, s: Slice, seed: int, rows: dict[str, list[Any]], fa
             f.create_dataset(key, data=np.asarray(rows[key]))
 
 
-def _finished(path: Path, s: Slice, seed: int) -> bool:
+def _finished(path: Path, s: Slice, seed: int, size: int) -> bool:
     """Whether slice ``s``'s file ``path`` is there (whole: files are renamed into place when
     complete); CorruptFile when one is there but damaged or foreign, which a rerun must not
     overwrite blindly."""
     if not path.exists():
         return False
-    _read_slice(path, s, seed)
+    _read_slice(path, s, seed, size)
     return True
 
 
-def _read_slice(path: Path, s: Slice, seed: int, whole: bool = True) -> dict[str, np.ndarray]:
+def _checked_rows(path: Path, arrays: dict[str, Any], size: int) -> dict[str, np.ndarray]:
+    """A slice's rows as read-only arrays: images (n, size, size) float32 m, displacement and tool
+    (n, 3) m, hands (n, 2, 3) m, all finite; position, shot (n,) integers. CorruptFile naming
+    ``path`` and the mismatch otherwise."""
+    dtypes = {"images": np.float32, "position": np.int64, "shot": np.int64}  # the rest float64
+    for key in ("position", "shot"):
+        if (dtype := np.asarray(arrays[key]).dtype).kind not in "iu":
+            raise CorruptFile(f"{path}: {key} must hold integers, got {dtype}")
+    n = np.size(arrays["position"])
+    shapes = {"images": (n, size, size), "displacement": (n, 3), "position": (n,), "shot": (n,), "tool": (n, 3),
+              "hands": (n, 2, 3)}
+    try:
+        return {k: as_array(k, arrays[k], shape, dtypes.get(k, np.float64), finite=True, copy=False)
+                for k, shape in shapes.items()}
+    except BadInput as exc:
+        raise CorruptFile(f"{path}: {exc}; a slice of {n} images of the dataset's {size} x {size} pixels "
+                          "(preprocess.size) expected") from exc
+
+
+def _read_slice(path: Path, s: Slice, seed: int, size: int, whole: bool = True) -> dict[str, np.ndarray]:
     """The arrays of slice ``s``'s file (or, not ``whole``, its partial file: a prefix of its
-    points); CorruptFile when it is unreadable, not ours, of another slice or seed, or incomplete."""
+    points) of ``size``-pixel images; CorruptFile when it is unreadable, not ours, of another slice
+    or seed, of arrays of other shapes or types (``_checked_rows``), or incomplete."""
     try:
         with h5py.File(path, "r") as f:
             if attr_text(f.attrs.get("format")) != FORMAT or f.attrs.get("format_version") != FORMAT_VERSION:
@@ -322,9 +350,10 @@ def _read_slice(path: Path, s: Slice, seed: int, whole: bool = True) -> dict[str
     if owner != (s.placement, s.column, seed):
         raise CorruptFile(f"{path}: holds placement {owner[0]}, grid x {owner[1]}, seed {owner[2]}; this dataset "
                           f"expects placement {s.placement}, grid x {s.column}, seed {seed}")
-    n = len(arrays["images"])
-    if arrays["images"].ndim != 3 or any(len(arrays[k]) != n for k in ROWS) or (whole and n == 0):
-        raise CorruptFile(f"{path}: arrays of inconsistent shapes")
+    arrays = _checked_rows(path, arrays, size)
+    n = len(arrays["position"])
+    if whole and n == 0:
+        raise CorruptFile(f"{path}: holds no images")
     visited = list(dict.fromkeys(int(p) for p in arrays["position"]))  # in the order the tool came
     expected = list(s.positions) if whole else list(s.positions[: len(visited)])
     if visited != expected:
@@ -350,7 +379,7 @@ def load(out: str | Path) -> PlySamples:
         path = slice_path(out, s)
         if not path.exists():
             raise CorruptFile(f"{path}: missing; rerun `shapeservo dataset ply --out {out}` to record it")
-        parts.append(_read_slice(path, s, seed))
+        parts.append(_read_slice(path, s, seed, cfg.preprocess.size))
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ("images", "displacement", "position", "shot",
                                                                      "placement")}
     order = np.lexsort((arrays["shot"], arrays["position"], arrays["placement"]))

@@ -143,8 +143,9 @@ class _Member:
 
 
 def split_by(keys: np.ndarray, fraction: float, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(kept, held) sorted indices into ``keys`` (N,): a seeded ``fraction`` of the distinct keys
-    (at least one, never all) and every sample of theirs is held out."""
+    """(kept, held) sorted indices into ``keys`` (N,): a seeded ``fraction`` (in (0, 1]) of the
+    distinct keys (at least one, never all) and every sample of theirs is held out."""
+    check_number("fraction", fraction, above=0, at_most=1)
     keys = np.asarray(keys)
     distinct = np.unique(keys)
     if len(distinct) < 2:
@@ -341,17 +342,28 @@ def check_members(names: Sequence[str], params: Mapping[str, Mapping[str, Any]] 
                        + tuned)
 
 
+def _tuned(cfg: PlyTrainConfig, name: str, params: Mapping[str, Any]) -> tuple[PlyTrainConfig, NetConfig]:
+    """``cfg`` and member ``name``'s net config with its tuned ``params`` (of ``HYPER``) in place,
+    checked by those classes' own rules; BadInput naming the member otherwise."""
+    unknown = sorted(set(params) - set(HYPER))
+    if unknown:
+        raise BadInput(f"params of ply member {name}: unknown {unknown}; known {HYPER}")
+    try:
+        tuned = replace(cfg, **{k: v for k, v in params.items() if k != "dropout"})
+        config = replace(VARIANTS[name], dropout=params.get("dropout", VARIANTS[name].dropout))
+    except BadInput as exc:
+        raise BadInput(f"params of ply member {name}: {exc}") from exc
+    return tuned, replace(config, dropout=float(config.dropout))
+
+
 def _members(cfg: PlyTrainConfig, names: Sequence[str], reference: bool,
              params: Mapping[str, Mapping[str, Any]]) -> list[_Member]:
     check_members(names, params)
     out = []
     for name in names:
-        p = dict(params.get(name, {}))
-        if set(p) - set(HYPER):
-            raise BadInput(f"params of ply member {name}: unknown {sorted(set(p) - set(HYPER))}; known {HYPER}")
-        config = replace(VARIANTS[name], dropout=float(p.get("dropout", VARIANTS[name].dropout)))
-        out.append(_Member(name, config, float(p.get("lr", cfg.lr)), int(p.get("batch", cfg.batch)),
-                           float(p.get("weight_decay", cfg.weight_decay)), cfg.epochs, cfg.lr_decay))
+        tuned, config = _tuned(cfg, name, params.get(name, {}))
+        out.append(_Member(name, config, float(tuned.lr), int(tuned.batch), float(tuned.weight_decay), cfg.epochs,
+                           cfg.lr_decay))
     if reference:
         out.append(_Member(REFERENCE_NAME, reference_config(), cfg.reference_lr, cfg.reference_batch,
                            cfg.reference_weight_decay, cfg.reference_epochs))
@@ -512,6 +524,8 @@ def tune(samples: PlySamples, out: str | Path, variant: str, trials: int = 4, fo
     check_number("folds", folds, integer=True, at_least=2)
     check_number("epochs", epochs, integer=True, at_least=1)
     check_number("seed", seed, integer=True, at_least=0)
+    if subsample is not None:
+        check_number("subsample", subsample, integer=True, at_least=1)
     if variant not in VARIANTS:
         raise BadInput(f"unknown ply CNN variant {variant!r}; known {sorted(VARIANTS)}")
     cfg, out = cfg or PlyTrainConfig(), Path(out)
