@@ -250,6 +250,9 @@ def test_integer_arrays_take_only_integral_values_in_range():
         with pytest.raises(BadInput, match=why):
             as_array("x", bad, (None,), np.uint8)
     assert as_array("x", np.array([3.0, 255.0]), (None,), np.uint8).tolist() == [3, 255]
+    for top, dtype in ((2.0**63, np.int64), (np.float32(2.0**31), np.int32)):  # max + 1, which a float max rounds to
+        with pytest.raises(BadInput, match="beyond"):
+            as_array("x", np.array([top]), (None,), dtype)
     assert as_array("x", np.array([7], np.int64), (None,), np.int32).dtype == np.int32
     intrinsics = CameraIntrinsics(2, 2, 1.0, 1.0, 0.5, 0.5)
     with pytest.raises(BadInput, match="Frame.rgb.*non-integral"):
@@ -360,3 +363,23 @@ def test_total_point_error_is_the_norm_of_the_stacked_error():
     assert m["steady_state_feature_point_rms_m"] == pytest.approx(0.005 / np.sqrt(2))
     plain = EpisodeLog(**{**log.__dict__, "feature_point_dim": 1, "feature_unit": ""})
     assert "steady_state_total_point_error_m" not in episode_metrics(plain, 0.1)
+
+
+@pytest.mark.parametrize(("reason", "ticks", "settings"), [
+    ("build/task: BadInput: no goal displacement fits", 0, True),
+    ("setup/feature: ConfigError: keypoints-learned: a detector trained on another task", 0, True),
+    ("build/feature: MissingExtra: feature 'fpfh-pca' needs sklearn", 0, True),
+    ("servo/control: StagesMismatch: the command has 3 values", 40, True),
+    ("servo/feature: NotFitted: no weights", 0, True),
+    ("servo/feature: NotFitted: no weights", 5, False),  # it ran: an episode's failure
+    ("servo/control: PlanFailed: no plan", 0, False),
+    ("setup/feature: BadInput: too few points", 0, False),
+    ("timeout", 600, False),
+    ("diverged", 3, False),
+    (None, 600, False),
+])
+def test_a_configuration_failure_is_told_from_an_episodes_failure(reason, ticks, settings):
+    """What ``shapeservo run`` exits 2 for and a sweep counts as its settings, not as a result."""
+    from shapeservo.bench.runner import configuration_failure
+
+    assert configuration_failure({"failure_reason": reason, "ticks": ticks}) is settings

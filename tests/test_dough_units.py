@@ -559,9 +559,9 @@ def few_points(sample: TeachSample, name: str, n: int) -> TeachSample:
     (lambda s: [], "a non-empty list"),
     (lambda s: [s[0], (1, 2, 3)], "TeachSamples, got tuple"),
     (lambda s: [s[0], TeachSample(s[0].forces, None, None)], "sample 1's initial must be a PointCloud"),
-    (lambda s: [s[0], few_points(s[1], "final", 0)], "sample 1's final cloud.*0 points, need at least 400"),
-    (lambda s: [few_points(s[0], "initial", 3)], "sample 0's initial cloud.*3 points, need at least 400"),
-    (lambda s: [few_points(s[0], "final", 399)], "sample 0's final cloud.*399 points, need at least 400"),
+    (lambda s: [s[0], few_points(s[1], "final", 0)], "sample 1's final cloud.*0 points, need at least 100"),
+    (lambda s: [few_points(s[0], "initial", 3)], "sample 0's initial cloud.*3 points, need at least 100"),
+    (lambda s: [few_points(s[0], "final", 99)], "sample 0's final cloud.*99 points, need at least 100"),
 ])
 def test_teaching_anything_but_samples_of_clouds_plan_can_register_is_refused_and_keeps_the_library(taught, make,
                                                                                                    words):
@@ -572,12 +572,12 @@ def test_teaching_anything_but_samples_of_clouds_plan_can_register_is_refused_an
     assert library.entries is entries
 
 
-@pytest.mark.parametrize("which, n", [("initial", 5), ("desired", 5), ("desired", 0), ("initial", 399)])
-def test_plan_refuses_a_cloud_of_fewer_points_than_it_registers_and_keeps_its_last_plan(taught, which, n):
+@pytest.mark.parametrize("which, n", [("initial", 5), ("desired", 5), ("desired", 0), ("initial", 99)])
+def test_plan_refuses_a_cloud_too_small_to_register_and_keeps_its_last_plan(taught, which, n):
     library, samples, initial = taught
     clouds, last = {"initial": initial, "desired": samples[0].final.points}, library.last
     clouds[which] = clouds[which][:n]
-    with pytest.raises(BadInput, match=f"{which} cloud.*{n} points, need at least 400"):
+    with pytest.raises(BadInput, match=f"{which} cloud.*{n} points, need at least 100"):
         library.plan(clouds["initial"], clouds["desired"])
     assert library.last is last
 

@@ -16,7 +16,7 @@ import torch
 from click.testing import CliRunner
 
 from shapeservo.builder import Method, resolve
-from shapeservo.errors import BadInput, CorruptFile, NotFitted
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNetConfig
 from shapeservo.features.keypoints_learned import Detector, LearnedKeypointsConfig, LearnedKeypointsFeature
 from shapeservo.offline import keypoint_dataset as kd
@@ -243,7 +243,7 @@ def test_the_feature_refuses_the_object_of_another_task(dataset: kd.KeypointData
     feature = LearnedKeypointsFeature(LearnedKeypointsConfig(weights=str(tmp_path / DETECTOR), count=2))
     feature.reset(ObjectInfo(task="synthetic-strip"))
     feature.reset(ObjectInfo())
-    with pytest.raises(BadInput, match=re.escape(f"{tmp_path / DETECTOR} is a detector trained on synthetic-strip, "
+    with pytest.raises(ConfigError, match=re.escape(f"{tmp_path / DETECTOR} is a detector trained on synthetic-strip, "
                                                  "and this is rope-docking-v0; train one on rope-docking-v0")):
         feature.reset(ObjectInfo(task="rope-docking-v0"))
     for bad in ("", 7):

@@ -80,9 +80,17 @@ def resolve(task: str, method: Method, seed: int, overrides: list[str] | tuple[s
     the stages the method names (a stage's settings on this task: 001 V-D's funnels for ppc), then
     the ``key=value`` overrides; :func:`check_stages` last (``explores``: whether the caller fits
     a learned feature on the loop's exploration, as an episode does; ``runs_model``: whether it
-    fits and runs the method's model, as an episode does and the Gymnasium env does not)."""
+    fits and runs the method's model, as an episode does and the Gymnasium env does not). The
+    stages the caller will run are asked for their optional extras first (MissingExtra, before any
+    work): the feature where it ``explores``, the model and controller too where it also
+    ``runs_model``; :func:`build` asks any other part it builds."""
     method = method.for_task(task)
-    classes = {part: registry.factory(name).config_class for part, (registry, name) in _parts(task, method).items()}
+    parts = _parts(task, method)
+    running = (("feature",) if explores else ()) + (("model", "controller") if explores and runs_model else ())
+    for part in running:
+        registry, name = parts[part]
+        registry.require(name)
+    classes = {part: registry.factory(name).config_class for part, (registry, name) in parts.items()}
     configs: dict[str, Any] = {k: cls() for k, cls in classes.items()}
     configs["perception"] = dataclasses.replace(configs["perception"], seed=seed)
     configs["loop"] = LoopConfig(seed=seed)
@@ -116,7 +124,8 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True,
                        f"{method.model} does not give (model none runs with twist-servo, teach-library with "
                        "teach-transfer)")
     if getattr(controller, "needs_jacobian", False) and not callable(getattr(model, "jacobian", None)):
-        jacobians = [name for name in MODELS.names() if callable(getattr(MODELS.factory(name), "jacobian", None))]
+        jacobians = [name for name in MODELS.names()
+                     if MODELS.available(name) and callable(getattr(MODELS.factory(name), "jacobian", None))]
         raise BadInput(f"{pair}: the controller reads the model's Jacobian, which {method.model} does not give "
                        f"(models with one: {', '.join(jacobians)})")
     if explores:
@@ -142,7 +151,8 @@ def check_model_fit(model: str, samples: int, source: str, more: str) -> None:
     says why there are none, ``more`` how to get some."""
     if samples or not getattr(MODELS.factory(model), "fits_exploration", True):
         return
-    fitless = [name for name in MODELS.names() if not getattr(MODELS.factory(name), "fits_exploration", True)]
+    fitless = [name for name in MODELS.names()
+               if MODELS.available(name) and not getattr(MODELS.factory(name), "fits_exploration", True)]
     raise BadInput(f"model {model} is fitted on the exploration's samples and {source}: {more}, or choose a "
                    f"model that needs no fit where the task allows it ({', '.join(fitless)})")
 
@@ -246,5 +256,6 @@ def build(run: ResolvedRun, part: str) -> Any:
     if part not in parts:
         raise ConfigError(f"build: unknown part {part!r}; known: {sorted(parts)}")
     registry, name = parts[part]
+    registry.require(name)
     factory = registry.factory(name)
     return factory(run.configs[part], seed=run.seed) if part == "task" else factory(run.configs[part])

@@ -85,7 +85,7 @@ def run(task: str | None, model: str, feature: str, controller: str, tracker: st
     from shapeservo.offline.files import output_folder
     from shapeservo.recording import SESSION
 
-    if rerun:  # an extra a flag needs is asked for before the episode, not after it
+    if rerun:  # an extra a flag needs is asked for before any folder (run_one asks again)
         require("run --rerun", "rerun")
     if record is not None:
         require("run --record", "rosbags")
@@ -261,7 +261,7 @@ def goal() -> None:
 @click.option("--config", "preset", type=click.Path(exists=True, dir_okay=False), required=True,
               help="the lab file (its camera)")
 @click.option("--out", default="goal.npz", show_default=True, type=click.Path(dir_okay=False, path_type=Path))
-@_set_option("perception.min_value=0.1 or camera.realsense.fps=15 (the lab file's fields)")
+@_set_option("camera.realsense.fps=15 or camera.kind=rosbag (the lab file's camera)")
 def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     """Capture the goal's frame from the lab's camera into OUT, an .npz (the lab file's goal: names it)."""
     from shapeservo.builder import Method, resolve

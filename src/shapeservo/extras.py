@@ -4,6 +4,7 @@ exploration ran."""
 
 from __future__ import annotations
 
+import sys
 from importlib.util import find_spec
 
 from shapeservo.errors import MissingExtra
@@ -22,9 +23,17 @@ EXTRA_OF = {
 }
 
 
+def installed(module: str) -> bool:
+    """Whether ``module`` (a top-level name) can be imported: imported already (a stand-in put in
+    sys.modules too; None there means blocked), or found on the path."""
+    if module in sys.modules:
+        return sys.modules[module] is not None
+    return find_spec(module) is not None
+
+
 def missing(modules: tuple[str, ...]) -> list[str]:
     """The ``modules`` (top-level names, keys of EXTRA_OF) that cannot be imported here."""
-    return [m for m in modules if find_spec(m) is None]
+    return [m for m in modules if not installed(m)]
 
 
 def install_hint(modules: tuple[str, ...]) -> str:

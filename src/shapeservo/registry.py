@@ -12,8 +12,8 @@ import importlib
 from collections.abc import Callable, Iterator
 from typing import Any, Generic, TypeVar
 
-from shapeservo.errors import DuplicateName, UnknownName
-from shapeservo.extras import install_hint, require
+from shapeservo.errors import DuplicateName, MissingExtra, UnknownName
+from shapeservo.extras import EXTRA_OF, install_hint, require
 
 T = TypeVar("T")
 
@@ -30,7 +30,8 @@ class Registry(Generic[T]):
     def register(self, name: str, factory: Callable[..., T] | str, summary: str = "",
                  requires: tuple[str, ...] = ()) -> None:
         """Add ``name``; ``requires``: the optional modules (keys of ``extras.EXTRA_OF``) it cannot
-        work without. A second registration of the same name raises DuplicateName."""
+        work without, imported or not by its module (``require``). A second registration of the
+        same name raises DuplicateName."""
         if name in self._entries:
             raise DuplicateName(f"{self.kind} {name!r} is already registered")
         self._entries[name] = factory
@@ -38,15 +39,37 @@ class Registry(Generic[T]):
         self._requires[name] = requires
 
     def factory(self, name: str) -> Callable[..., T]:
-        """The callable behind ``name``; unknown names raise UnknownName with close matches, a name
-        whose optional modules are not installed MissingExtra naming the extra (before importing)."""
+        """The callable behind ``name``; unknown names raise UnknownName with close matches, a
+        module that cannot be imported without an optional extra MissingExtra naming it."""
         entry = self._entry(name)
-        require(f"{self.kind} {name!r}", *self._requires[name])
         if isinstance(entry, str):
             module, _, attr = entry.partition(":")
-            entry = getattr(importlib.import_module(module), attr)
-            self._entries[name] = entry
+            try:
+                imported = importlib.import_module(module)
+            except ModuleNotFoundError as exc:  # an extra the module imports at its top (torch)
+                top = (exc.name or "").partition(".")[0]
+                if top not in EXTRA_OF:
+                    raise
+                require(f"{self.kind} {name!r}", top)
+                raise
+            entry = self._entries[name] = getattr(imported, attr)
         return entry
+
+    def require(self, name: str) -> None:
+        """MissingExtra unless the optional modules ``name`` was registered with are installed:
+        a caller that will build and run it asks before any work (a module imported lazily, as
+        scikit-learn by fpfh-pca's fit, would fail only then)."""
+        self._entry(name)
+        require(f"{self.kind} {name!r}", *self._requires[name])
+
+    def available(self, name: str) -> bool:
+        """Whether ``name`` can be built here: its module imports and its optional modules are installed."""
+        try:
+            self.require(name)
+            self.factory(name)
+        except MissingExtra:
+            return False
+        return True
 
     def _entry(self, name: str) -> Callable[..., T] | str:
         try:

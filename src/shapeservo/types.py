@@ -64,7 +64,9 @@ def _check_integers(value: Any, dtype: np.dtype) -> None:
     if source.dtype.kind in "iuf" and source.size:
         limits = np.iinfo(dtype)
         low, high = np.min(source), np.max(source)
-        if not (low >= limits.min and high <= limits.max):  # NaN fails too
+        # a float bound of max itself rounds up to 2^bits (2^63 would wrap): below max + 1, exact
+        below_top = high < float(limits.max) + 1.0 if source.dtype.kind == "f" else high <= limits.max
+        if not (low >= limits.min and below_top):  # NaN fails too
             raise ValueError(f"values from {low} to {high}, beyond [{limits.min}, {limits.max}]")
         if source.dtype.kind == "f" and not np.all(np.floor(source) == source):
             raise ValueError("non-integral values")

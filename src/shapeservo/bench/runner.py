@@ -28,6 +28,7 @@ import yaml
 from shapeservo.builder import ResolvedRun, build
 from shapeservo.config import to_dict
 from shapeservo.errors import SimulationDiverged, StageFailed
+from shapeservo.extras import require
 from shapeservo.faults import FaultyTask, with_faults
 from shapeservo.loop import Recorder, call_stage, run_episode
 from shapeservo.metrics import episode_metrics
@@ -45,8 +46,10 @@ def configuration_failure(metrics: Mapping[str, Any]) -> bool:
     """Whether an episode's metrics say its configuration cannot run, whatever the episode: the
     task could not be built (failure_reason "build/<stage>: ..."; a build that diverged is
     "diverged", a result), a stage was not fitted before the first tick, e.g. a feature without
-    its trained weights ("servo/feature: NotFitted: ..."), or stages that cannot work together
-    ("...: StagesMismatch: ..."). The error is read from the reason's text, "<phase>[/<stage>]:
+    its trained weights ("servo/feature: NotFitted: ..."), stages that cannot work together
+    ("...: StagesMismatch: ..."), or a setting a stage refused when the episode set it up, such
+    as learned keypoints of another task ("setup/feature: ConfigError: ...") or an optional extra
+    not installed (MissingExtra). The error is read from the reason's text, "<phase>[/<stage>]:
     <error>: <message>" (``loop._failure_reason``), which is all a metrics.json keeps of it."""
     reason = metrics.get("failure_reason")
     if not reason:
@@ -54,7 +57,8 @@ def configuration_failure(metrics: Mapping[str, Any]) -> bool:
     if reason.startswith("build/"):
         return True
     error = reason.partition(": ")[2].partition(": ")[0]
-    return error == "StagesMismatch" or (error == "NotFitted" and not metrics.get("ticks"))
+    settings = ("StagesMismatch", "ConfigError", "MissingExtra")
+    return error in settings or (error == "NotFitted" and not metrics.get("ticks"))
 
 
 def _as_recorded(current: Any, saved: Any, default: Any) -> Any:
@@ -109,7 +113,12 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     metrics.json and (with ``out``) trajectory.npz beside it.
 
     A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
-    recorded failure with its reason, as a failing episode is, so a sweep goes on past it."""
+    recorded failure with its reason, as a failing episode is, so a sweep goes on past it.
+    MissingExtra before any work when ``rerun`` or ``record`` needs a library not installed."""
+    if rerun:
+        require("--rerun", "rerun")
+    if record is not None:
+        require("--record", "rosbags")
     c = run.configs
     feature = build(run, "feature")
     wall0 = time.perf_counter()

@@ -77,7 +77,7 @@ class ShapeServoEnv(gym.Env):
         if real_task(task):
             raise BadInput(f"{task} runs on real devices, which only shapeservo run drives (it asks before the "
                            "first motion); the Gymnasium env runs simulated tasks only")
-        if task in TASKS and task not in ENV_TASKS.values():
+        if task not in ENV_TASKS.values():
             raise BadInput(f"{task} is no Gymnasium env (its robot takes no six velocities); shapeservo run runs it. "
                            f"The envs' tasks: {', '.join(ENV_TASKS.values())}")
         self.render_mode = render_mode

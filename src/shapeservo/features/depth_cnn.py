@@ -19,7 +19,7 @@ import numpy as np
 from shapeservo.errors import BadInput, CorruptFile, NotFitted
 from shapeservo.features.ply_cnn import PlyEnsemble, load_ensemble
 from shapeservo.perception.ply_preprocess import PlyPreprocessConfig, PlyPreprocessor
-from shapeservo.types import CameraIntrinsics, ObjectInfo, Percept, check_number
+from shapeservo.types import CameraIntrinsics, ObjectInfo, Percept
 
 
 @dataclass(frozen=True)
@@ -50,9 +50,7 @@ def camera_of(ensemble: PlyEnsemble, path: Path) -> CameraIntrinsics | None:
     names = [f.name for f in fields(CameraIntrinsics)]
     if not isinstance(given, Mapping) or set(given) != set(names):
         raise CorruptFile(f"{path}: the ensemble's camera intrinsics must map {names} to numbers, got {given!r}")
-    try:
-        for name in names:
-            check_number(f"intrinsics.{name}", given[name], integer=name in ("width", "height"))
+    try:  # CameraIntrinsics checks its fields (integer sizes, finite numbers)
         return CameraIntrinsics(**{name: given[name] for name in names})
     except BadInput as exc:
         raise CorruptFile(f"{path}: the ensemble's camera intrinsics are invalid ({exc})") from exc

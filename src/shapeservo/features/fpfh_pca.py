@@ -17,6 +17,7 @@ import numpy as np
 
 from shapeservo.cloud_ops import MAX_COORDINATE, estimate_normals
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.extras import require
 from shapeservo.types import ObjectInfo, Percept, as_array, check_number
 
 # Normals must be unit vectors to this tolerance (float32 normals pass); they are renormalised.
@@ -200,10 +201,9 @@ def fit_pca(histograms: np.ndarray, components: int, seed: int = 0) -> tuple[np.
     if m < components + 1:
         raise BadInput(f"fpfh-pca: {m} histograms cannot support {components} principal components; "
                        f"fit needs at least components + 1 = {components + 1}")
-    try:
-        from sklearn.decomposition import PCA
-    except ImportError as exc:
-        raise ImportError("fpfh-pca needs scikit-learn: pip install 'shapeservo[learn]'") from exc
+    require("fpfh-pca", "sklearn")
+    from sklearn.decomposition import PCA
+
     pca = PCA(n_components=components, random_state=seed).fit(h)
     variance = pca.explained_variance_
     supported = int(np.sum(variance > MIN_RELATIVE_VARIANCE * variance[0])) if variance[0] > 0 else 0

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from shapeservo.errors import BadInput, CorruptFile, NotFitted
+from shapeservo.errors import BadInput, ConfigError, CorruptFile, NotFitted
 from shapeservo.features.keypoint_net import KeypointNet, prepare
 from shapeservo.features.keypoint_weights import build_net, load_checkpoint, net_config, normalisation_of, num_points_of
 from shapeservo.types import ObjectInfo, Percept, as_array, check_number
@@ -152,12 +152,12 @@ class LearnedKeypointsFeature:
             self._ids = np.asarray(ids, dtype=int)
 
     def reset(self, info: ObjectInfo) -> None:
-        """Nothing carries over between clouds: each is detected on its own. BadInput when the
+        """Nothing carries over between clouds: each is detected on its own. ConfigError when the
         detector was trained on another task than ``info.task`` (where both are known): its
         keypoints would be points of another object's shape, garbage with no error."""
         detector = self._detector
         if detector is not None and None not in (detector.task, info.task) and detector.task != info.task:
-            raise BadInput(f"keypoints-learned: {detector.path} is a detector trained on {detector.task}, and this "
+            raise ConfigError(f"keypoints-learned: {detector.path} is a detector trained on {detector.task}, and this "
                            f"is {info.task}; train one on {info.task} (shapeservo dataset keypoints, train keypoints)")
 
     def fit(self, percepts: Sequence[Percept]) -> None:

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.extras import require
 from shapeservo.models.jacobian import damped_solve, least_squares_jacobian
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
@@ -174,11 +175,10 @@ class FuzzyJacobian:
 
     def _cluster(self, z: np.ndarray) -> np.ndarray:
         """K-means centres (rules, m + n) of the standardised states z (M + 1, m + n)."""
-        try:
-            from sklearn.cluster import KMeans
-            from sklearn.exceptions import ConvergenceWarning
-        except ImportError as exc:
-            raise ImportError("the fuzzy model needs scikit-learn: pip install 'shapeservo[learn]'") from exc
+        require("the fuzzy model", "sklearn")
+        from sklearn.cluster import KMeans
+        from sklearn.exceptions import ConvergenceWarning
+
         with warnings.catch_warnings():  # too few distinct states: duplicate centres, refused by fit
             warnings.simplefilter("ignore", ConvergenceWarning)
             km = KMeans(n_clusters=self.cfg.rules, n_init=self.cfg.n_init, random_state=self.cfg.seed).fit(z)

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.distance import pdist
 
 from shapeservo.errors import BadInput, NotFitted
+from shapeservo.extras import require
 from shapeservo.types import ExplorationBatch, as_array, check_number
 
 
@@ -60,12 +61,11 @@ class GpConfig:
 
 
 def _sklearn_gp() -> tuple[Any, Any, Any, Any, Any]:
-    try:
-        from sklearn.exceptions import ConvergenceWarning
-        from sklearn.gaussian_process import GaussianProcessRegressor
-        from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
-    except ImportError as exc:
-        raise ImportError("the gp model needs scikit-learn: pip install 'shapeservo[learn]'") from exc
+    require("the gp model", "sklearn")
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
     return GaussianProcessRegressor, ConstantKernel, RBF, WhiteKernel, ConvergenceWarning
 
 

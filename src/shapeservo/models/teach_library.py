@@ -129,6 +129,9 @@ def rim_difference(rim: np.ndarray, wanted: np.ndarray) -> float:
     return float(np.sqrt(np.mean((rim[both] - wanted[both]) ** 2))) if both.any() else np.inf
 
 
+# A cloud of fewer points carries no dent through CPD (the desired cloud cut to 5 points gave a force
+# tilted 20 degrees); the tasks' clouds have 1024.
+MIN_CLOUD_POINTS = 100
 RIM_SECTORS, RIM_BAND = 36, (0.25, 0.75)  # 10 degree sectors of the middle half of the height
 # the top face's outer edge: two cameras never see the whole side of a round object (each misses
 # where the side turns away from it: 40-50 degrees around two azimuths here) but see the top all round
@@ -217,7 +220,8 @@ def turn_dent_onto(fit: Similarity, final: np.ndarray, initial: np.ndarray, want
 
 @dataclass(frozen=True)
 class TeachLibraryConfig:
-    """points: cloud points each registration uses (farthest-point subsets). yaw_starts: rigid
+    """points: cloud points each registration uses at most (farthest-point subsets of larger
+    clouds; a cloud needs MIN_CLOUD_POINTS). yaw_starts: rigid
     CPD restarts about the vertical, equally spaced, where no change locates a dent;
     change_threshold (m): a rim that lies this far inside the initial's is a dent (its azimuth
     starts the rigid registration of a taught shape onto the desired); edge_threshold (m): the
@@ -356,14 +360,15 @@ class TeachLibrary:
         self.last: Transfer | None = None
 
     def _subset(self, name: str, points: np.ndarray) -> np.ndarray:
-        """(cfg.points, 3) the farthest-point subset of cloud ``points`` (N, 3) m that a registration
-        uses; BadInput naming ``name`` unless it has at least ``cfg.points`` distinct finite points."""
-        points = checked_points(points, f"teach-library {name} (model.points)", minimum=self.cfg.points)
-        return farthest_point_subset(points, self.cfg.points)
+        """The points (at most cfg.points, 3) of cloud ``points`` (N, 3) m that a registration uses:
+        a farthest-point subset of a larger cloud, a smaller one whole; BadInput naming ``name``
+        unless it has at least MIN_CLOUD_POINTS finite points."""
+        points = checked_points(points, f"teach-library {name}", minimum=MIN_CLOUD_POINTS)
+        return points if len(points) <= self.cfg.points else farthest_point_subset(points, self.cfg.points)
 
     def _entry(self, k: int, sample: TeachSample) -> Taught:
         """The library entry of the ``k``-th taught ``sample``; BadInput unless its clouds are
-        PointClouds of at least ``cfg.points`` points."""
+        PointClouds of at least MIN_CLOUD_POINTS points."""
         for name in ("initial", "final"):
             if not isinstance(getattr(sample, name), PointCloud):
                 raise BadInput(f"teach-library: sample {k}'s {name} must be a PointCloud, "
@@ -377,7 +382,7 @@ class TeachLibrary:
     def teach(self, samples: list[TeachSample]) -> None:
         """Keep the taught samples (replacing any before) and read each press's dent; BadInput, the
         library unchanged, unless ``samples`` is a non-empty list (or tuple) of TeachSample whose
-        clouds have the ``cfg.points`` points ``plan`` registers."""
+        clouds have the MIN_CLOUD_POINTS points ``plan`` needs."""
         if not isinstance(samples, list | tuple) or not samples:
             raise BadInput(f"teach-library: teach takes a non-empty list of TeachSample, got {type(samples).__name__}")
         wrong = [type(sample).__name__ for sample in samples if not isinstance(sample, TeachSample)]
@@ -413,7 +418,7 @@ class TeachLibrary:
     def plan(self, initial: np.ndarray, desired: np.ndarray) -> list[Force]:
         """The forces to apply in order to the test's ``initial`` cloud (N, 3) for the ``desired``
         one (M, 3), world frame; NotFitted before ``teach``, BadInput for a cloud of fewer than
-        ``cfg.points`` points, PlanFailed when no entry's rim can be compared with the desired's."""
+        MIN_CLOUD_POINTS points, PlanFailed when no entry's rim can be compared with the desired's."""
         if not self.entries:
             raise NotFitted("teach-library: nothing taught yet (the task has no teaching)")
         c = self.cfg

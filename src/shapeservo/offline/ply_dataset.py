@@ -79,16 +79,19 @@ class PlyGrid:
             lo, hi = check_numbers(f"grid.{axis}", getattr(self, axis), 2)
             check_number(f"grid.{axis}[1]", hi, at_least=lo)
             object.__setattr__(self, axis, (lo, hi))
-        points = math.prod((hi - lo) / self.step + 1 for lo, hi in (self.x, self.y, self.z))  # inf on overflow
+        points = math.prod(self._count(axis) for axis in "xyz")  # inf on overflow
         if not points <= MAX_GRID_POINTS:
             raise BadInput(f"grid: step {self.step} m over x {self.x}, y {self.y}, z {self.z} makes {points:.3g} "
                            f"displacements, more than the {MAX_GRID_POINTS} allowed; use a larger step")
 
+    def _count(self, axis: str) -> float:
+        """The number of the grid's values along ``axis``, a float (inf where it overflows)."""
+        lo, hi = getattr(self, axis)
+        return float(np.floor((hi - lo) / self.step + 1e-9)) + 1.0
+
     def values(self, axis: str) -> np.ndarray:
         """(k,) the grid's values along ``axis`` ("x", "y" or "z")."""
-        lo, hi = getattr(self, axis)
-        count = int(np.floor((hi - lo) / self.step + 1e-9)) + 1
-        return np.round(lo + self.step * np.arange(count), 9)
+        return np.round(getattr(self, axis)[0] + self.step * np.arange(int(self._count(axis))), 9)
 
     def displacements(self) -> np.ndarray:
         """(P, 3) every grid displacement; position index p = (i_x * n_z + i_z) * n_y + i_y."""

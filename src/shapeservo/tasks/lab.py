@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.extras import require
 from shapeservo.robots import Camera, Robot
 from shapeservo.robots.realsense import RealSenseCamera, RealSenseConfig
 from shapeservo.robots.rosbag import RosbagCamera, RosbagCameraConfig
@@ -172,7 +173,11 @@ class LabTask:
     @staticmethod
     def check_ready(config: LabConfig) -> Goal:
         """The lab file's goal, read before any device is opened (``shapeservo run`` asks for it
-        before its question): BadInput when the file names none, CorruptFile when it is no goal."""
+        before its question): BadInput when the file names none, CorruptFile when it is no goal;
+        MissingExtra when ur_rtde or the camera's library is not installed (dry runs need them too)."""
+        require("lab-v0's UR arm", "rtde_control", "rtde_receive")
+        camera = config.camera.kind
+        require(f"lab-v0's {camera} camera", "pyrealsense2" if camera == "realsense" else "rosbags")
         if not config.goal:
             raise BadInput("lab-v0: goal is empty; capture one (shapeservo goal capture --config LAB --out "
                            "goal.npz) and name it in the lab file")
