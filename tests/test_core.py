@@ -260,10 +260,10 @@ def test_integer_arrays_take_only_integral_values_in_range():
     for width in (float("nan"), 2.5, "2", 0):
         with pytest.raises(BadInput, match="intrinsics.width must be an integer >= 1"):
             CameraIntrinsics(width, 2, 1.0, 1.0, 0.5, 0.5)
-    for stamp in ("x", float("nan")):
-        with pytest.raises(BadInput, match="Frame.stamp"):
+    for stamp in ("x", None, True):  # a NaN stamp is let through: the loop's frame gate refuses it as stale
+        with pytest.raises(BadInput, match="Frame.stamp must be a number of seconds"):
             Frame(np.ones((2, 2)), intrinsics, np.eye(4), stamp=stamp)
-        with pytest.raises(BadInput, match="PointCloud.stamp"):
+        with pytest.raises(BadInput, match="PointCloud.stamp must be a number of seconds"):
             PointCloud(np.zeros((1, 3)), stamp=stamp)
 
 

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from shapeservo.builder import Method, build, resolve
 from shapeservo.cli import cli
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.errors import BadInput, CorruptFile, MissingExtra
 from shapeservo.robots.rosbag import SEGMENTATION_TOPIC, BagWriter
 from shapeservo.robots.safety import Safety
 from shapeservo.tasks.lab import LabConfig, LabTask, load_frame, save_frame
@@ -102,6 +102,17 @@ def test_the_robot_is_a_dry_run_unless_the_file_says_otherwise(bag, tmp_path, ar
     result = _run(_lab(tmp_path, bag), tmp_path / "out", "--yes")
     assert result.exit_code == 0, result.output
     assert not arm.calls_to("speedL", "speedJ", "speedStop")  # a dry run opens no control interface
+
+
+def test_a_lab_without_ur_rtde_is_refused_before_its_question_and_its_folders(bag, tmp_path, monkeypatch):
+    """ur_rtde (the hardware extra) is asked for before the run asks to move the arm, dry runs too."""
+    save_frame(tmp_path / "goal.npz", _first_frame(bag))
+    monkeypatch.setitem(sys.modules, "rtde_control", None)  # blocked, as where it is not installed
+    result = _run(_lab(tmp_path, bag), tmp_path / "out", stdin="y\n")
+    assert isinstance(result.exception, MissingExtra) and "go on?" not in result.output
+    message = str(result.exception)
+    assert "lab-v0's UR arm needs rtde_control" in message and "shapeservo[hardware]" in message
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_lab_without_a_goal_or_with_a_broken_one_says_so(tmp_path):

@@ -93,6 +93,13 @@ def check_number(
         raise BadInput(f"{name} must be {want}, got {value!r}")
 
 
+def _check_stamp(name: str, value: Any) -> None:
+    """BadInput unless ``value`` is a real number (s). A NaN or future stamp is a time the loop's
+    frame gate refuses as a stale frame (an event, the frame not kept), so it is let through here."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise BadInput(f"{name} must be a number of seconds, got {value!r}")
+
+
 def check_numbers(name: str, value: Any, n: int) -> tuple[float, ...]:
     """``value`` as a tuple of ``n`` finite floats; raises BadInput naming ``name`` otherwise."""
     if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray) or len(value) != n:
@@ -195,7 +202,7 @@ class Frame:
     def __post_init__(self) -> None:
         if not isinstance(self.intrinsics, CameraIntrinsics):
             raise BadInput(f"Frame.intrinsics must be CameraIntrinsics, got {type(self.intrinsics).__name__}")
-        check_number("Frame.stamp", self.stamp)
+        _check_stamp("Frame.stamp", self.stamp)
         h, w = self.intrinsics.height, self.intrinsics.width
         object.__setattr__(self, "depth", as_array("Frame.depth", self.depth, (h, w)))
         object.__setattr__(
@@ -240,7 +247,7 @@ class PointCloud:
     viewpoint: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        check_number("PointCloud.stamp", self.stamp)
+        _check_stamp("PointCloud.stamp", self.stamp)
         pts = as_array("PointCloud.points", self.points, (None, 3), finite=True)
         object.__setattr__(self, "points", pts)
         if self.viewpoint is not None:
@@ -421,7 +428,7 @@ class RobotState:
     grasped: tuple[bool, ...] | None = None
 
     def __post_init__(self) -> None:
-        check_number("RobotState.stamp", self.stamp)
+        _check_stamp("RobotState.stamp", self.stamp)
         object.__setattr__(self, "q", as_array("RobotState.q", self.q, (None,)))
         if self.q_target is not None:
             object.__setattr__(self, "q_target", as_array("RobotState.q_target", self.q_target, self.q.shape))

@@ -175,13 +175,14 @@ class LabTask:
         """The lab file's goal, read before any device is opened (``shapeservo run`` asks for it
         before its question): BadInput when the file names none, CorruptFile when it is no goal;
         MissingExtra when ur_rtde or the camera's library is not installed (dry runs need them too)."""
-        require("lab-v0's UR arm", "rtde_control", "rtde_receive")
-        camera = config.camera.kind
-        require(f"lab-v0's {camera} camera", "pyrealsense2" if camera == "realsense" else "rosbags")
         if not config.goal:
             raise BadInput("lab-v0: goal is empty; capture one (shapeservo goal capture --config LAB --out "
                            "goal.npz) and name it in the lab file")
-        return load_goal(config.goal)
+        goal = load_goal(config.goal)
+        require("lab-v0's UR arm", "rtde_control", "rtde_receive")
+        camera = config.camera.kind
+        require(f"lab-v0's {camera} camera", "pyrealsense2" if camera == "realsense" else "rosbags")
+        return goal
 
     def __init__(self, config: LabConfig, seed: int = 0) -> None:
         self.goal = self.check_ready(config)
