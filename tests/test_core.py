@@ -383,3 +383,36 @@ def test_a_configuration_failure_is_told_from_an_episodes_failure(reason, ticks,
     from shapeservo.bench.runner import configuration_failure
 
     assert configuration_failure({"failure_reason": reason, "ticks": ticks}) is settings
+
+
+@pytest.mark.parametrize(("task", "override", "words"), [
+    ("rope-reshape-v0", "camera.max_range=0", "camera.max_range"),  # every pixel would read 0
+    ("rope-reshape-v0", "camera.position=[.nan,0,0]", "camera.position"),
+    ("rope-reshape-v0", "camera.lookat=[0,-1.15,0.72]", "position and lookat coincide"),
+    ("rope-reshape-v0", "camera.width=100000", "camera.width"),
+    ("rope-reshape-v0", "timestep=1.0e-9", "timestep"),  # 10^8 physics steps a tick
+    ("rope-reshape-v0", "loop.rate_hz=7", "not a whole number of 0.002 s physics steps"),
+    ("rope-reshape-v0", "object.young=-1.0e7", "object.young"),
+    ("rope-reshape-v0", "object.drag=-1", "object.drag"),  # negative damping adds energy
+    ("rope-reshape-v0", "object.vertices=100000", "object.vertices"),
+    ("sheet-bend-v0", "object.damping=-1", "object.damping"),
+    ("sheet-bend-v0", "object.rgba=[1,1,1,0]", "object.rgba\\[3\\]"),
+    ("rope-reshape-v0", "height=-1", "height"),  # the grippers would start outside their box
+    ("rope-reshape-v0", "grippers.start_separation=1.0", "exceeds the"),
+    ("rope-reshape-v0", "goal.max_stretch=0", "goal.max_stretch"),
+    ("sheet-bend-v0", "start_settle_s=-1", "start_settle_s"),
+    ("sheet-bend-v0", "center=[0,0,.nan]", "center\\[2\\]"),
+    ("dough-indent-v0", "teach.azimuths_deg=[.nan]", "teach.azimuths_deg"),
+    ("dough-indent-v0", "goal.azimuth_deg=[-.inf,360]", "goal.azimuth_deg\\[0\\]"),
+    ("rope-reshape-v0", "perception.num_points=1000000000", "perception.num_points"),
+    ("rope-reshape-v0", "loop.explore_samples=1000000000", "loop.explore_samples"),
+    ("rope-reshape-v0", "faults.huge_depth=-1", "faults.huge_depth"),
+    ("ply-comanip-v0", "stream_keep=1000000000", "stream_keep"),
+    ("cloth-occluded-v0", "occluder.coverage=1.0", "occluder.coverage"),  # a band of it all cannot sweep
+    ("scarf-dressing-v0", "drape_vertices=1000", "drape_vertices"),  # more than the strip has
+])
+def test_resolve_refuses_settings_that_make_no_run(task, override, words):
+    """A setting that would crash MuJoCo, hang, fill the memory or make a meaningless run is refused
+    before anything is built (a review probed every task's numeric fields)."""
+    with pytest.raises(BadInput, match=words):
+        resolve(task, Method(), 0, (override,))

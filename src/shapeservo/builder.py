@@ -19,6 +19,7 @@ from shapeservo.faults import FaultConfig
 from shapeservo.loop import LoopConfig
 from shapeservo.metrics import MetricsConfig
 from shapeservo.registry import CONTROLLERS, FEATURES, MODELS, PERCEPTIONS, TASKS, TRACKERS, Registry
+from shapeservo.sim.steps import whole_steps
 
 # --set keys starting with one of these go to that stage's config; every other key to the task's
 SECTIONS = ("perception", "tracker", "feature", "model", "controller", "loop", "metrics", "faults")
@@ -128,6 +129,9 @@ def check_stages(method: Method, configs: dict[str, Any], explores: bool = True,
                      if MODELS.available(name) and callable(getattr(MODELS.factory(name), "jacobian", None))]
         raise BadInput(f"{pair}: the controller reads the model's Jacobian, which {method.model} does not give "
                        f"(models with one: {', '.join(jacobians)})")
+    timestep = getattr(configs["task"], "timestep", None)
+    if timestep is not None:  # a tick of no whole number of physics steps fails at the first motion
+        whole_steps(1.0 / configs["loop"].rate_hz, timestep)
     if explores:
         samples = configs["loop"].explore_samples
         if runs_model:

@@ -68,6 +68,7 @@ class FaultConfig:
             if value is not None and not (np.isfinite(value) and value >= 0):
                 raise BadInput(f"faults.{name} must be a time >= 0 s or null, got {value}")
         check_number("faults.seed", self.seed, integer=True, at_least=0)
+        check_number("faults.huge_depth", self.huge_depth, above=0)  # 0 or less reads as no return, not huge
 
     @property
     def any(self) -> bool:

@@ -70,6 +70,9 @@ EXPLORE_DRAWS = 100  # offsets drawn for one exploration target before the last 
 R = TypeVar("R")
 
 
+MAX_EXPLORE_SAMPLES = 10_000  # each a settled move of half a second or more, every percept kept
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """rate_hz: control rate. explore_*: the initial-model exploration (samples of settled random
@@ -128,8 +131,9 @@ class LoopConfig:
                 raise BadInput(f"loop.{name} must be positive or null, got {value}")
         if not MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ:
             raise BadInput(f"loop.rate_hz must lie in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz, got {self.rate_hz}")
-        if self.explore_samples == 1 or self.explore_samples < 0:
-            raise BadInput(f"loop.explore_samples must be 0 (no exploration) or at least 2, got {self.explore_samples}")
+        if self.explore_samples == 1 or not 0 <= self.explore_samples <= MAX_EXPLORE_SAMPLES:
+            raise BadInput(f"loop.explore_samples must be 0 (no exploration) or 2 to {MAX_EXPLORE_SAMPLES}, "
+                           f"got {self.explore_samples}")
         if self.max_bad_frames < 1:
             raise BadInput(f"loop.max_bad_frames must be at least 1, got {self.max_bad_frames}")
         check_number("loop.seed", self.seed, integer=True, at_least=0)

@@ -13,6 +13,8 @@ from shapeservo.perception.masks import depth_range_mask, hsv_depth_mask, segmen
 from shapeservo.perception.resample import SAMPLINGS, resample
 from shapeservo.types import Frame, ObjectInfo, PointCloud, check_number
 
+MAX_POINTS = 100_000  # resampled points a cloud may have: beyond, a frame's arrays take GBs
+
 
 @dataclass(frozen=True)
 class DepthPerceptionConfig:
@@ -54,7 +56,8 @@ class DepthPerceptionConfig:
         check_number("perception.outlier_std", self.outlier_std, above=0)
         check_number("perception.voxel", self.voxel, above=0)
         check_number("perception.min_points", self.min_points, integer=True, at_least=1)
-        check_number("perception.num_points", self.num_points, integer=True, at_least=self.min_points)
+        check_number("perception.num_points", self.num_points, integer=True, at_least=self.min_points,
+                     at_most=MAX_POINTS)
         check_number("perception.jitter", self.jitter, at_least=0)
         if self.sampling not in SAMPLINGS:
             raise BadInput(f"perception.sampling must be one of {SAMPLINGS}, got {self.sampling!r}")

@@ -10,7 +10,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput, RenderingUnavailable
 from shapeservo.sim.world import SimWorld
-from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame, check_number
+from shapeservo.types import OBJECT_LABEL, CameraIntrinsics, Frame, check_number, check_numbers
 
 # Segmentation labels written into Frame.segmentation: 0 background, OBJECT_LABEL (types.py, the one
 # definition; a task hands it to perception in its ObjectInfo) the manipulated object, 2 the robot.
@@ -24,6 +24,10 @@ def noise_seed(seed: int, *key: int) -> np.random.SeedSequence:
     """The seed of a simulated camera's depth-noise stream: the run's ``seed``, then ``key`` (which
     camera, which phase of a task), so two cameras or two phases never draw the same noise."""
     return np.random.SeedSequence(seed, spawn_key=(NOISE_STREAM, *key))
+
+
+MAX_IMAGE_SIDE = 4096  # pixels
+NEAR_CLIP = 0.05  # m, the scene's znear
 
 
 @dataclass(frozen=True)
@@ -44,11 +48,14 @@ class CameraConfig:
     depth_noise: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.width < 8 or self.height < 8:
-            raise BadInput(f"camera: image must be at least 8x8, got {self.width}x{self.height}")
+        for name in ("width", "height"):  # above MAX_IMAGE_SIDE the GL context fails, or a frame takes GBs
+            check_number(f"camera.{name}", getattr(self, name), integer=True, at_least=8, at_most=MAX_IMAGE_SIDE)
         if not 1.0 < self.fovy < 170.0:
             raise BadInput(f"camera.fovy must lie in (1, 170) degrees, got {self.fovy}")
         check_number("camera.depth_noise", self.depth_noise, at_least=0)
+        check_number("camera.max_range", self.max_range, above=NEAR_CLIP)  # nearer: every pixel reads 0
+        look_at_axes(np.array(check_numbers("camera.position", self.position, 3)),
+                     np.array(check_numbers("camera.lookat", self.lookat, 3)))  # refuses a view it cannot aim
 
 
 def look_at_axes(position: np.ndarray, lookat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from shapeservo.errors import BadInput
+from shapeservo.sim.objects import check_rgba
 from shapeservo.types import check_number
 
 Rgba = tuple[float, float, float, float]
@@ -88,6 +89,7 @@ class DoughConfig:
         check_number("dough.damping", self.damping, at_least=0)
         check_number("dough.friction", self.friction, above=0)
         check_number("dough.contact_solref", self.contact_solref, above=0)
+        check_rgba("dough.rgba", self.rgba)
         if len(self.contact_solimp) != 3:
             raise BadInput(f"dough.contact_solimp must be (dmin, dmax, width), got {self.contact_solimp!r}")
         for i, v in enumerate(self.contact_solimp):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shapeservo.errors import BadInput
+from shapeservo.sim.objects import check_rgba
 from shapeservo.types import check_number
 
 
@@ -56,8 +56,7 @@ class MouldConfig:
             check_number(f"mould.{name}", getattr(self, name), above=0)
         for name in ("bottom", "gap", "slide_damping", "turn_damping"):
             check_number(f"mould.{name}", getattr(self, name), at_least=0)
-        if len(self.rgba) != 4:
-            raise BadInput(f"mould.rgba must be (r, g, b, a), got {self.rgba!r}")
+        check_rgba("mould.rgba", self.rgba)
 
     def outer(self, radius: float) -> float:
         """The distance (m) from the dough's axis to a plate's outer face, where a finger presses."""

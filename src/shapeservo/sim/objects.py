@@ -10,13 +10,15 @@ equality solref 0.002 keeps stretch < 1 %; cloth contact solref 0.005 keeps it o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from shapeservo.errors import BadInput
-from shapeservo.types import check_number
+from shapeservo.types import check_number, check_numbers
 
 Rgba = tuple[float, float, float, float]
+MAX_ROD_VERTICES = 500  # a rod's vertices are bodies of 3+ dofs each: more compiles and steps for minutes
 
 
 def _rgba(rgba: Rgba) -> str:
@@ -26,6 +28,23 @@ def _rgba(rgba: Rgba) -> str:
 def _check_positive(section: str, obj: object, names: tuple[str, ...]) -> None:
     for name in names:
         check_number(f"{section}.{name}", getattr(obj, name), above=0)
+
+
+def check_material(section: str, obj: Any, positive: tuple[str, ...]) -> None:
+    """BadInput unless the ``positive`` fields of ``obj`` are finite numbers > 0, its ``damping``
+    and ``drag`` (and a rod's ``twist_damping``) finite and >= 0 (negative damping adds energy: the
+    settle diverges) and its ``rgba`` four numbers in [0, 1] with a visible alpha."""
+    _check_positive(section, obj, positive)
+    for name in ("damping", "drag", "twist_damping"):
+        if hasattr(obj, name):
+            check_number(f"{section}.{name}", getattr(obj, name), at_least=0)
+    check_rgba(f"{section}.rgba", obj.rgba)
+
+
+def check_rgba(name: str, rgba: Rgba) -> None:
+    """BadInput unless ``rgba`` is four numbers in [0, 1], alpha above 0 (an invisible object)."""
+    for k, c in enumerate(check_numbers(name, rgba, 4)):
+        check_number(f"{name}[{k}]", c, at_least=0, at_most=1, **({"above": 0} if k == 3 else {}))
 
 
 @dataclass(frozen=True)
@@ -46,12 +65,8 @@ class RodConfig:
     rgba: Rgba = (0.85, 0.3, 0.1, 1.0)
 
     def __post_init__(self) -> None:
-        if self.vertices < 3:
-            raise BadInput(f"object.vertices must be >= 3, got {self.vertices}")
-        if not (self.length > 0 and self.radius > 0 and self.mass > 0):
-            raise BadInput("object length, radius and mass must be positive")
-        if not self.stiffness_scale > 0:
-            raise BadInput(f"object.stiffness_scale must be positive, got {self.stiffness_scale}")
+        check_number("object.vertices", self.vertices, integer=True, at_least=3, at_most=MAX_ROD_VERTICES)
+        check_material("object", self, ("length", "radius", "mass", "young", "stiffness_scale"))
         if not 2 * self.radius < self.spacing:  # MuJoCo: "Spacing must be larger than geometry size"
             raise BadInput(f"object.radius {self.radius} m needs a vertex spacing above {2 * self.radius} m; "
                            f"length / (vertices - 1) is {self.spacing:.4g} m")
@@ -109,7 +124,7 @@ class SheetConfig:
             raise BadInput(f"object.count must be two vertex counts >= 2, got {self.count!r}")
         for i, c in enumerate(self.count):
             check_number(f"object.count[{i}]", c, integer=True, at_least=2, at_most=200)
-        _check_positive("object", self, ("spacing", "mass", "young", "thickness", "stiffness_scale", "radius"))
+        check_material("object", self, ("spacing", "mass", "young", "thickness", "stiffness_scale", "radius"))
         check_number("object.poisson", self.poisson, at_least=0, at_most=0.49)
         check_number("object.hole_radius", self.hole_radius, at_least=0)
         check_number("object.bow", self.bow)
@@ -187,7 +202,7 @@ class BlockConfig:
             raise BadInput(f"object.count must be three vertex counts, got {self.count!r}")
         for i, c in enumerate(self.count):
             check_number(f"object.count[{i}]", c, integer=True, at_least=2, at_most=50)
-        _check_positive("object", self, ("spacing", "mass", "young", "stiffness_scale", "radius"))
+        check_material("object", self, ("spacing", "mass", "young", "stiffness_scale", "radius"))
         check_number("object.poisson", self.poisson, at_least=0, at_most=0.49)
         if not 2 * self.radius < self.spacing:
             raise BadInput(f"object.radius {self.radius} m needs a spacing above {2 * self.radius} m")

@@ -47,7 +47,7 @@ class OccluderConfig:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise BadInput(f"occluder.kind must be one of {KINDS}, got {self.kind!r}")
-        check_number("occluder.coverage", self.coverage, above=0, at_most=1)
+        check_number("occluder.coverage", self.coverage, above=0, at_most=0.9)  # all of it: the band cannot sweep
         check_number("occluder.period_s", self.period_s, above=0)
         check_number("occluder.phase", self.phase, at_least=0, at_most=1)
         check_number("occluder.depth_fraction", self.depth_fraction, above=0, at_most=0.95)

@@ -15,6 +15,7 @@ from shapeservo.errors import BadInput
 from shapeservo.sim.objects import RodConfig, rod_xml
 from shapeservo.sim.scene import Grasp, SceneConfig, build_world, scene_xml
 from shapeservo.sim.world import SimWorld
+from shapeservo.types import check_number
 
 RopeConfig = RodConfig  # the rope is the rod builder's default
 
@@ -25,6 +26,17 @@ class RopeSceneConfig(SceneConfig):
 
     object: RodConfig = field(default_factory=RodConfig)
     height: float = 0.8
+
+    def __post_init__(self) -> None:
+        """BadInput, before anything is built, for a rope whose grippers would start outside their
+        box (``height``), hold no rope between them (``grippers.grasp_inset``) or start farther
+        apart than the rope between the grasps (``grippers.start_separation``)."""
+        super().__post_init__()
+        low, high = self.grippers.workspace_lower[2], self.grippers.workspace_upper[2]
+        check_number("height", self.height, at_least=low, at_most=high)
+        if self.grippers.start_separation > grasp_span(self):
+            raise BadInput(f"grippers.start_separation {self.grippers.start_separation} m exceeds the "
+                           f"{grasp_span(self):.3g} m of rope between the grasps")
 
 
 def grasp_vertices(cfg: RopeSceneConfig) -> tuple[int, int]:

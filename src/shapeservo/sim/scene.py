@@ -13,11 +13,11 @@ import mujoco
 import numpy as np
 
 from shapeservo.errors import BadInput
-from shapeservo.sim.camera import CameraConfig, camera_xml
+from shapeservo.sim.camera import NEAR_CLIP, CameraConfig, camera_xml
 from shapeservo.sim.grippers import GRIPPER_NAMES, GrippersConfig, grasp_names, gripper_xml
 from shapeservo.sim.occluder import OccluderConfig, occluder_xml
 from shapeservo.sim.world import SimWorld
-from shapeservo.types import check_number
+from shapeservo.types import check_number, check_numbers
 
 OBJECT = "object"  # the flex name of every non-rope task's object: vertex bodies object_<i>
 
@@ -36,7 +36,10 @@ class WorldConfig:
     def __post_init__(self) -> None:
         if self.solver not in ("Newton", "CG"):
             raise BadInput(f"solver must be 'Newton' or 'CG', got {self.solver!r}")
-        check_number("timestep", self.timestep, above=0)
+        check_number("timestep", self.timestep, at_least=1e-5, at_most=0.01)  # beyond: hangs, or diverges
+        center = getattr(self, "center", None)  # where a task's config places its object
+        if center is not None:
+            check_numbers("center", center, 3)
 
 
 @dataclass(frozen=True)
@@ -90,7 +93,7 @@ def model_options(cfg: WorldConfig) -> str:
     option = f'timestep="{cfg.timestep!r}" integrator="discrete" tolerance="1e-6" cone="elliptic" solver="{cfg.solver}"'
     return f"""<option {option}/>
   <visual><quality shadowsize="0"/><global offwidth="{cfg.camera.width}" offheight="{cfg.camera.height}"/>
-    <map znear="0.05" zfar="{cfg.camera.max_range * 2:g}"/></visual>"""
+    <map znear="{NEAR_CLIP:g}" zfar="{cfg.camera.max_range * 2:g}"/></visual>"""
 
 
 def build_world(xml: str, flex: str, grasp: Grasp, drag: float, twist_damping: float | None = None) -> SimWorld:

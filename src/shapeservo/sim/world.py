@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 
 from shapeservo.errors import BadInput, SimulationDiverged
+from shapeservo.sim.steps import whole_steps
 
 _INSTABILITY_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
@@ -39,15 +40,8 @@ class SimWorld:
         return float(self.data.time)
 
     def steps_for(self, seconds: float) -> int:
-        """Number of physics steps in ``seconds``, which must be a whole multiple of the timestep
-        (a control tick of 1 ms on a 2 ms step would silently last 2 ms and double every time)."""
-        if not np.isfinite(seconds) or seconds <= 0:
-            raise BadInput(f"duration must be a positive number of seconds, got {seconds}")
-        n = int(round(seconds / self.timestep))
-        if n < 1 or abs(n * self.timestep - seconds) > 1e-6 * max(seconds, self.timestep):
-            raise BadInput(f"duration {seconds:g} s is not a whole number of {self.timestep:g} s physics steps; "
-                           f"choose loop.rate_hz so that 1/rate_hz is a multiple of the timestep")
-        return n
+        """Number of physics steps in ``seconds``, a whole multiple of the timestep (``whole_steps``)."""
+        return whole_steps(seconds, self.timestep)
 
     def step(self, n: int = 1, ctrl_rate: np.ndarray | None = None) -> None:
         """Advance ``n`` steps; ``ctrl_rate`` (nu,) is added to ``ctrl`` per second of simulated time.

@@ -110,6 +110,8 @@ class TeachConfig:
             check_number("teach.magnitudes[]", m, above=0)
         for h in self.heights:
             check_number("teach.heights[]", h, at_least=0, at_most=1)
+        for a in self.azimuths_deg:
+            check_number("teach.azimuths_deg[]", a)
 
     def specs(self) -> list[PressSpec]:
         return [PressSpec(a, h, m) for a in self.azimuths_deg for h in self.heights for m in self.magnitudes]
@@ -130,6 +132,7 @@ class DoughGoalConfig:
     def __post_init__(self) -> None:
         for name in ("azimuth_deg", "height", "magnitude"):
             lo, hi = getattr(self, name)
+            check_number(f"goal.{name}[0]", lo)
             check_number(f"goal.{name}[1]", hi, at_least=lo)
         check_number("goal.magnitude[0]", self.magnitude[0], above=0)
         check_number("goal.height[0]", self.height[0], at_least=0)

@@ -67,6 +67,10 @@ class DualGripperTaskConfig(SceneConfig):
     success: SuccessConfig = field(default_factory=SuccessConfig)
     start_settle_s: float = 3.0
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number("start_settle_s", self.start_settle_s, at_least=0)
+
 
 class DualGripperTask(SimTask):
     """A task of two Cartesian grippers (000's dual arm): the world from ``sim/scene.py`` with the

@@ -86,7 +86,7 @@ class PlyComanipConfig(PlySceneConfig):
             check_number(name, getattr(self, name), above=0)
         for name in ("guidance_pause_s", "start_settle_s"):
             check_number(name, getattr(self, name), at_least=0)
-        check_number("stream_keep", self.stream_keep, integer=True, at_least=1)
+        check_number("stream_keep", self.stream_keep, integer=True, at_least=1, at_most=30)  # frames kept in memory
 
 
 def guidance_path(start: np.ndarray, moves: tuple[tuple[str, float], ...], t0: float, speed: float,

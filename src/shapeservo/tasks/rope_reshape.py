@@ -18,7 +18,7 @@ from shapeservo.sim.rope_scene import RopeSceneConfig, build_rope_world, grasp_s
 from shapeservo.sim.scene import attach_connect
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks.dual_gripper import DualGripperTask, DualGripperTaskConfig, GoalConfig, with_separation
-from shapeservo.types import OBJECT_LABEL, ObjectInfo
+from shapeservo.types import OBJECT_LABEL, ObjectInfo, check_number
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,10 @@ class RopeGoalConfig(GoalConfig):
     """``max_stretch`` bounds the goal's gripper distance as a fraction of the rope between the grasps."""
 
     max_stretch: float = 0.92
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number("goal.max_stretch", self.max_stretch, above=0, at_most=1)  # beyond 1: Safety's bound
 
 
 @dataclass(frozen=True)
@@ -54,10 +58,7 @@ class RopeReshapeTask(DualGripperTask):
 
     def start_target(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The grippers move in along x until ``grippers.start_separation`` apart."""
-        inward = (grasp_span(self.config) - self.config.grippers.start_separation) / 2
-        if inward < 0:
-            raise BadInput(f"grippers.start_separation {self.config.grippers.start_separation} m exceeds "
-                           "the grasped rope")
+        inward = (grasp_span(self.config) - self.config.grippers.start_separation) / 2  # >= 0: the config
         return q + np.array([inward, 0, 0, -inward, 0, 0])
 
     def feasible(self, target: np.ndarray) -> bool:

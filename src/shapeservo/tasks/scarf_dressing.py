@@ -78,7 +78,8 @@ class ScarfDressingConfig(ArmTaskConfig):
         check_number("shoulder_offset", self.shoulder_offset, at_least=-self.shoulder_radius,
                      at_most=self.shoulder_radius)
         check_number("settle_s", self.settle_s, at_least=0)
-        check_number("drape_vertices", self.drape_vertices, integer=True, at_least=1)
+        check_number("drape_vertices", self.drape_vertices, integer=True, at_least=1,
+                     at_most=self.object.count[0] * self.object.count[1])  # more than the strip has: never draped
 
 
 class ScarfDressingTask(ArmTask):
