@@ -146,15 +146,17 @@ def test_bench_checks_each_task_against_the_presets(tmp_path, capsys, monkeypatc
 
 
 def test_a_run_whose_task_cannot_be_built_is_an_error_beside_its_results(tmp_path, capsys, monkeypatch):
-    """timestep=1 fails the task's build, before any simulation: run writes the episode's folder
-    as for any failure, then says so in one line with exit code 2; perf says so too."""
-    why = "build/task: BadInput: duration 0.1 s is not a whole number of 1 s physics steps; choose loop.rate_hz"
+    """A timestep of whole steps per control tick (0.2 s) but not per the task's own 0.1 s moves
+    fails the task's build, before any simulation: run writes the episode's folder as for any
+    failure, then says so in one line with exit code 2; perf says so too."""
+    why = "build/task: BadInput: duration 0.1 s is not a whole number of 0.008 s physics steps; choose loop.rate_hz"
     folder = tmp_path / "rope-reshape-v0" / "broyden+rope-curve+gain-servo" / "seed0"
-    err = cli_error(["run", "rope-reshape-v0", "--set", "timestep=1", "--out", str(tmp_path)], capsys, monkeypatch)
+    settings = ["--set", "timestep=0.008", "--set", "loop.rate_hz=5"]
+    err = cli_error(["run", "rope-reshape-v0", *settings, "--out", str(tmp_path)], capsys, monkeypatch)
     assert err.startswith(f"error: rope-reshape-v0 could not be set up: {why}") and err.count("\n") == 1
     assert err.endswith(f"(results in {folder})\n")
     assert json.loads((folder / "metrics.json").read_text())["failure_reason"].startswith(why)
-    err = cli_error(["perf", "--set", "timestep=1"], capsys, monkeypatch)
+    err = cli_error(["perf", *settings], capsys, monkeypatch)
     assert err.startswith(f"error: rope-reshape-v0 could not be set up: {why}") and err.count("\n") == 1
 
 

@@ -126,10 +126,10 @@ def test_a_task_that_cannot_be_built_is_a_recorded_failure(tmp_path):
     assert json.loads((folder / "metrics.json").read_text())["failure_reason"] == m["failure_reason"]
 
 
-def test_a_tick_that_is_not_whole_physics_steps_is_a_clear_failure(tmp_path):
-    m = _run("oracle-vertices", 106, tmp_path, ("loop.rate_hz=1000",))
-    assert not m["success"] and "whole number of 0.002 s physics steps" in m["failure_reason"]
-    assert m["failure_reason"].startswith("explore/robot: BadInput")
+def test_a_tick_that_is_not_whole_physics_steps_is_refused_before_the_run():
+    """It used to fail at the exploration's first move, after the build and the goal."""
+    with pytest.raises(BadInput, match="duration 0.001 s is not a whole number of 0.002 s physics steps"):
+        resolve("rope-reshape-v0", Method(feature="oracle-vertices"), 106, ("loop.rate_hz=1000",))
 
 
 def test_the_rope_task_hands_its_radius_and_label_to_the_stages():
