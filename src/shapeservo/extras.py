@@ -36,10 +36,14 @@ def missing(modules: tuple[str, ...]) -> list[str]:
     return [m for m in modules if not installed(m)]
 
 
+def _extras(modules: tuple[str, ...] | list[str]) -> str:
+    """"hardware,learn": the extras that install ``modules``, sorted, comma-separated."""
+    return ",".join(sorted({EXTRA_OF[m] for m in modules}))
+
+
 def install_hint(modules: tuple[str, ...]) -> str:
     """"needs shapeservo[learn]", for ``modules`` of one or more extras ("" for none)."""
-    extras = sorted({EXTRA_OF[m] for m in modules})
-    return f"needs shapeservo[{','.join(extras)}]" if extras else ""
+    return f"needs shapeservo[{_extras(modules)}]" if modules else ""
 
 
 def require(what: str, *modules: str) -> None:
@@ -47,6 +51,5 @@ def require(what: str, *modules: str) -> None:
     unless every one of ``modules`` can be imported."""
     absent = missing(modules)
     if absent:
-        extras = ",".join(sorted({EXTRA_OF[m] for m in absent}))
         raise MissingExtra(f"{what} needs {', '.join(absent)}, which is not installed: "
-                           f"pip install 'shapeservo[{extras}]'")
+                           f"pip install 'shapeservo[{_extras(absent)}]'")

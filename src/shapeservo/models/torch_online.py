@@ -30,9 +30,10 @@ def on_one_thread(method: Callable[P, R]) -> Callable[P, R]:
     The online models' networks are tiny (tens of units, batches of tens): a second thread speeds
     none of their operations, but torch's OpenMP pool, once woken, spins after each call and takes
     a core from the loop's Open3D stages (normals, the outlier filter), whose own pool it is not.
-    On sheet-bend-v0 (`shapeservo perf`, 2 cores) one thread gave fpfh-pca 4.95 / 5.48 ms p95
-    against 5.93 / 5.96 and the dnn's update + command 1.61 / 1.71 against 1.99 / 2.64 (two runs
-    each). The same operations run, so the results are the same bit for bit.
+    On sheet-bend-v0 (`shapeservo perf`, 2 cores, four runs beside the code before it) the dnn's
+    update + command fell from 2.13 to 1.68 ms p95 and fpfh-pca from 6.11 to 5.66 (means;
+    docs/benchmarks.md, "Per-stage latency"). The same operations run, so the results are the same
+    bit for bit.
     """
 
     @functools.wraps(method)
