@@ -1,11 +1,13 @@
 """docs/benchmarks.md's table of 001's tasks with tracked keypoints, from the episodes' metrics.json.
 
-Reads every ``<task>/<method>/seed<k>/metrics.json`` under the folders given (one sweep, or a sweep
-split over several runs: a later folder's episode replaces an earlier one of the same task, model
-and seed) and prints one markdown row per task and model, in the order of ``--tasks`` and
+Reads every ``<task>/<method>/seed<k>/metrics.json`` under the folders given, and from each
+folder's results.csv the episodes that raised before writing one (one sweep, or a sweep split
+over several runs: a later folder's episode replaces an earlier one of the same task, method and
+seed) and prints one markdown row per task and model, in the order of ``--tasks`` and
 ``--models``: successes, t_s (the feature error's settling time, over the successful episodes that
 settled), e-bar (steady-state total keypoint error), the ground-truth error at the end, funnel
-violations, the feature's p95 latency (median over the episodes) and the failed seeds.
+violations, the feature's p95 latency (median over the episodes) and the failed seeds; each column
+over the episodes that have its value.
 
     python benchmarks/paper001_tracked_table.py results/bench/001-tracked results/bench/001-tracked-scarf
 """
@@ -13,6 +15,7 @@ violations, the feature's p95 latency (median over the episodes) and the failed 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -20,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from shapeservo.bench.report import stats
+from shapeservo.bench.report import method_name, stats
 
 HEADER = ("| task | model | success | t_s [s] | e-bar of the tracker's keypoints [mm] | ground-truth error at the end "
           "[mm] | funnel violations [ticks], mean (max) | feature p95 [ms], median over episodes | failed seeds |")
@@ -35,17 +38,39 @@ def mean_std(values: list[Any], scale: float = 1.0) -> str:
 
 
 def row(task: str, model: str, episodes: list[dict[str, Any]]) -> str:
+    """The markdown row of ``episodes`` (their metrics; a crashed episode's holds no measures):
+    each column over the episodes that have its value, "-" where none has."""
     ok = [m for m in episodes if m["success"]]
-    t_s = [m["settling_time_s"] for m in ok]
-    gt = [m["final_gt_error_m"] for m in episodes]
-    violations = [m.get("funnel_violations") or 0 for m in episodes]
-    feature_p95 = [m["latency_ms"]["feature"]["p95"] for m in episodes if m["latency_ms"].get("feature")]
+    t_s = [m.get("settling_time_s") for m in ok]
+    gt = [m.get("final_gt_error_m") for m in episodes]
+    violations = stats(m.get("funnel_violations") for m in episodes)
+    feature_p95 = [m["latency_ms"]["feature"]["p95"] for m in episodes if (m.get("latency_ms") or {}).get("feature")]
     failed = ",".join(str(m["seed"]) for m in sorted(episodes, key=lambda m: m["seed"]) if not m["success"])
     gt_stats = stats(gt)
-    return (f"| {task} | {model} | {len(ok)}/{len(episodes)} | {mean_std(t_s) if ok else '- (n=0)'} "
+    worst = f" (max {gt_stats['max'] * 1e3:.1f})" if gt_stats["n"] else ""
+    funnel = f"{violations['mean']:.0f} (max {violations['max']:.0f})" if violations["n"] else "-"
+    return (f"| {task} | {model} | {len(ok)}/{len(episodes)} | {mean_std(t_s)} "
             f"| {mean_std([m.get('steady_state_total_point_error_m') for m in episodes], 1e3)} "
-            f"| {mean_std(gt, 1e3)} (max {gt_stats['max'] * 1e3:.1f}) "
-            f"| {np.mean(violations):.0f} (max {max(violations)}) | {np.median(feature_p95):.0f} | {failed or '-'} |")
+            f"| {mean_std(gt, 1e3)}{worst} | {funnel} "
+            f"| {f'{np.median(feature_p95):.0f}' if feature_p95 else '-'} | {failed or '-'} |")
+
+
+def episodes_of(folder: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """(task, method name, seed) -> metrics of every episode of the sweep in ``folder``: its
+    metrics.json, or for an episode that raised before writing one (results.csv has its row,
+    failures.txt its traceback) the row's failure alone."""
+    found = {}
+    for path in sorted(folder.glob("*/*/seed*/metrics.json")):
+        metrics = json.loads(path.read_text())
+        found[(metrics["task"], method_name(metrics), metrics["seed"])] = metrics
+    table = folder / "results.csv"
+    if table.exists():
+        with open(table, newline="") as fh:
+            for r in csv.DictReader(fh):
+                key = (r["task"], method_name(r), int(r["seed"]))
+                found.setdefault(key, {"task": r["task"], "model": r["model"], "seed": int(r["seed"]),
+                                       "success": False, "failure_reason": r["failure_reason"]})
+    return found
 
 
 def main() -> None:
@@ -56,16 +81,19 @@ def main() -> None:
     args = parser.parse_args()
     episodes: dict[tuple[str, str, int], dict[str, Any]] = {}
     for folder in args.folders:
-        for path in sorted(folder.glob("*/*/seed*/metrics.json")):
-            metrics = json.loads(path.read_text())
-            episodes[(metrics["task"], metrics["model"], metrics["seed"])] = metrics
+        episodes.update(episodes_of(folder))
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-    for (task, model, _), metrics in episodes.items():
-        groups[(task, model)].append(metrics)
+    methods: dict[tuple[str, str], set[str]] = defaultdict(set)
+    for (task, method, _), metrics in episodes.items():
+        groups[(task, metrics["model"])].append(metrics)
+        methods[(task, metrics["model"])].add(method)
     print(HEADER)
     print("|---" * 9 + "|")
     for task in args.tasks.split(","):
         for model in args.models.split(","):
+            if len(methods[(task, model)]) > 1:
+                raise SystemExit(f"{task} {model}: the folders hold {sorted(methods[(task, model)])}; "
+                                 "a row per model needs one method each")
             if groups.get((task, model)):
                 print(row(task, model, groups[(task, model)]))
 

@@ -16,6 +16,7 @@ from shapeservo.bench.report import row_of, stats, summary_markdown, write_repor
 from shapeservo.builder import Method
 from shapeservo.cli import cli
 from shapeservo.errors import ConfigError
+from shapeservo.metrics import METRICS_VERSION
 from shapeservo.registry import TASKS, Registry
 from tests.conftest import SMALL_SIM
 
@@ -138,6 +139,47 @@ def test_the_summary_of_known_episodes(tmp_path):
     assert "broyden+rope-curve+gain-servo seed 1: timeout" in md
     assert (tmp_path / f"gt_error_{ROPE}.png").stat().st_size > 0 and (tmp_path / "gt_error_other-v0.png").exists()
     assert len(list((tmp_path / "results.csv").read_text().splitlines())) == 6
+
+
+def test_episodes_whose_settings_could_not_run_are_no_results(tmp_path):
+    """A stage that could not be built or an extra not installed says nothing of the method: such
+    episodes leave k/n, the seeds and every mean, and are listed as not run; a method with nothing
+    else reads "not run"."""
+    ran = episode_metrics(ROPE, "broyden", 0, True, 1.0, 1.5, 0.001, 0.002)
+    settings = {**episode_metrics(ROPE, "broyden", 1, False, None, None, 0.05, None), "ticks": 0,
+                "failure_reason": "build/model: ConfigError: model.step must be > 0"}
+    missing = {**episode_metrics(ROPE, "linear", 0, False, None, None, None, None), "ticks": 0,
+               "failure_reason": "setup/feature: MissingExtra: fpfh-pca needs sklearn"}
+    summary = write_report([row_of(m) for m in (ran, settings, missing)], tmp_path)
+    broyden, linear = summary["tasks"][ROPE]["methods"]
+    assert (broyden["successes"], broyden["episodes"], broyden["seeds"]) == (1, 1, [0])
+    assert broyden["gt_shape_error_m"]["n"] == 1 and broyden["failures"] == []
+    assert broyden["not_run"] == [{"seed": 1, "reason": "build/model: ConfigError: model.step must be > 0"}]
+    assert (linear["episodes"], linear["not_run"][0]["seed"]) == (0, 0)
+    md = (tmp_path / "summary.md").read_text()
+    assert "| broyden | rope-curve | gain-servo | 1/1 |" in md
+    assert "| linear | rope-curve | gain-servo | not run |" in md
+    assert "Not run (settings that could not run, not results): broyden+rope-curve+gain-servo seed 1" in md
+    assert "Failures:" not in md
+
+
+def test_a_sweep_refuses_a_seed_or_a_method_twice_and_leaves_no_stale_episode_files(tmp_path, monkeypatch):
+    """Seeds [0, 0] or a plan naming one method twice would run and count an episode twice; a job
+    that raises before writing its results must not leave an earlier sweep's trajectory for the
+    figure (its folder is cleared before the sweep runs it)."""
+    method = PAPER.for_task(ROPE)
+    with pytest.raises(ConfigError, match="seed 0 comes more than once"):
+        sweep.run_bench([(ROPE, method)], [0, 0], tmp_path / "a")
+    with pytest.raises(ConfigError, match="more than once in the plan"):
+        sweep.run_bench([(ROPE, method), (ROPE, method)], [0], tmp_path / "a")
+    folder = tmp_path / "b" / ROPE / method.name / "seed0"
+    folder.mkdir(parents=True)
+    np.savez(folder / "trajectory.npz", t=np.arange(3) * 0.1, gt_error=np.ones(3))  # an earlier sweep's
+    crash = RuntimeError("a bug before the results were written")
+    monkeypatch.setattr(sweep, "run_jobs", lambda jobs, workers, desc: [sweep.failed_metrics(j, crash) for j in jobs])
+    rows = sweep.run_bench([(ROPE, method)], [0], tmp_path / "b")
+    assert rows[0]["failure_reason"].startswith("episode: RuntimeError") and not (folder / "trajectory.npz").exists()
+    assert "a bug before" in (tmp_path / "b" / "failures.txt").read_text()
 
 
 def test_keypoint_tasks_get_total_error_funnel_columns_and_a_table_shaped_like_001s(tmp_path):
@@ -271,6 +313,10 @@ def test_resume_reads_back_whole_episodes_of_the_same_configuration_and_runs_the
         assert sweep._finished(job) is None, broken
     seed1.write_text(whole)
     assert sweep._finished(job) == metrics
+    # settings that could not run are no result to keep: an extra installed since, the episode runs again
+    missing = {**metrics, "success": False, "ticks": 0, "failure_reason": "setup/feature: MissingExtra: no sklearn"}
+    seed1.write_text(json.dumps(missing))
+    assert sweep._finished(job) is None
 
 
 def test_resume_reads_back_a_folder_written_before_a_field_existed_while_the_run_holds_its_default(tmp_path):
@@ -282,10 +328,14 @@ def test_resume_reads_back_a_folder_written_before_a_field_existed_while_the_run
     folder = runner.run_dir(tmp_path, run)
     folder.mkdir(parents=True)
     metrics = {"task": ROPE, "model": "broyden", "feature": "rope-curve", "controller": "gain-servo",
-               "tracker": None, "seed": 0}
-    (folder / "metrics.json").write_text(json.dumps(metrics))
+               "tracker": None, "seed": 0, "metrics_version": METRICS_VERSION}
     (folder / "events.json").write_text('{"events": []}')
     np.savez(folder / "trajectory.npz", t=np.zeros(2), gt_error=np.zeros(2))
+    (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
+    for version in (None, METRICS_VERSION - 1, METRICS_VERSION + 1):  # metrics of other definitions: run again
+        (folder / "metrics.json").write_text(json.dumps({**metrics, "metrics_version": version}))
+        assert runner.finished(tmp_path, run) is None, version
+    (folder / "metrics.json").write_text(json.dumps(metrics))
     older = run.as_dict()
     del older["config"]["loop"]["learn_min_motion"]
     (folder / "config.yaml").write_text(yaml.safe_dump(older, sort_keys=False))
@@ -317,7 +367,7 @@ def test_an_episode_folder_has_no_metrics_until_its_other_files_are_written(tmp_
     folder = runner.run_dir(tmp_path, run)
     folder.mkdir(parents=True)
     earlier = {"task": ROPE, "model": "broyden", "feature": "rope-curve", "controller": "gain-servo",
-               "tracker": None, "seed": 0}
+               "tracker": None, "seed": 0, "metrics_version": METRICS_VERSION}
     (folder / "metrics.json").write_text(json.dumps(earlier))  # an earlier episode's
     (folder / "config.yaml").write_text(yaml.safe_dump(run.as_dict(), sort_keys=False))
     (folder / "events.json").write_text('{"events": []}')

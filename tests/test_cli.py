@@ -82,6 +82,22 @@ def test_bad_seeds_and_stage_configs_are_clear_errors_on_the_command_line(capsys
     assert stop.value.code == 2 and "--workers" in capsys.readouterr().err
 
 
+def test_bench_exits_2_when_an_episodes_settings_could_not_run(tmp_path, monkeypatch):
+    """The report is written and printed, and the command says which settings could not run:
+    such an episode is no result (a missing extra, a stage that could not be built)."""
+    from shapeservo.bench import sweep
+
+    def not_set_up(jobs, workers, desc):
+        return [{**sweep.failed_metrics(job, RuntimeError()), "traceback": None, "ticks": 0,
+                 "failure_reason": "setup/feature: MissingExtra: fpfh-pca needs sklearn"} for job in jobs]
+
+    monkeypatch.setattr(sweep, "run_jobs", not_set_up)
+    result = CliRunner().invoke(cli, ["bench", "--task", "rope-reshape-v0", "--seeds", "0-1", "--out", str(tmp_path)])
+    assert result.exit_code == 2, result.output
+    assert "| not run |" in result.output and "2 of 2 episodes could not be set up" in result.output
+    assert "MissingExtra" in result.output and (tmp_path / "summary.md").exists()
+
+
 def cli_usage_error(args: list[str], capsys, monkeypatch) -> str:
     """The last stderr line of ``shapeservo ARGS`` run in this process, which must be click's usage
     error (exit code 2, "Error: ..." after the usage lines, no traceback)."""
@@ -122,6 +138,7 @@ def test_bench_checks_each_task_against_the_presets(tmp_path, capsys, monkeypatc
     def fake_bench(plan, seeds, out, *args):
         ran.append(seeds)
         (out / "summary.md").write_text("fake summary\n")
+        return []
 
     monkeypatch.setattr(sweep, "run_bench", fake_bench)
     preset = tmp_path / "badtask.yaml"

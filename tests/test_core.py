@@ -1,6 +1,8 @@
 """Registry, config overrides, types validation and metrics with known answers."""
 
 import dataclasses
+import json
+import math
 
 import numpy as np
 import pytest
@@ -114,6 +116,23 @@ def test_episode_metrics_have_the_required_keys():
         assert key in m
     assert m["success"] and m["latency_ms"]["pipeline"]["p95"] == pytest.approx(4.0)
     assert m["sim_time_s"] == pytest.approx(3.0)
+
+
+def test_a_tasks_own_measures_never_reach_the_metrics_as_nan():
+    """final_metrics and after_success values that are NaN or infinite are None (JSON has no NaN;
+    a table's mean would drop them unseen), at any depth; flags, text and counts stay."""
+    n = 5
+    t = np.arange(n) * 0.1
+    log = EpisodeLog(t=t, s=np.zeros((n, 1)), s_goal=np.zeros(1), q=np.zeros((n, 2)), u=np.zeros((n, 2)),
+                     gt_error=np.zeros(n), latency_ms={},
+                     info={"success_time_s": 0.0, "task_metrics": {"chamfer_m": math.nan, "force_error_n": math.inf,
+                                                                   "presses": 3, "hausdorff_m": 0.002},
+                           "after_success": {"ok": True, "path": [1.0, math.nan], "note": "down"}})
+    m = episode_metrics(log, 0.1)
+    assert m["chamfer_m"] is None and m["force_error_n"] is None
+    assert m["presses"] == 3 and m["hausdorff_m"] == 0.002
+    assert m["after_success"] == {"ok": True, "path": [1.0, None], "note": "down"}
+    json.dumps(m, allow_nan=False)
 
 
 def test_model_and_control_latency_is_summed_per_tick():

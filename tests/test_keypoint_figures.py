@@ -162,3 +162,33 @@ def test_paper001_figures_script_skips_the_funnel_figure_without_funnel_data(
     assert entry["seed"] == 1 and len(entry["skipped"]) == 1 and "no funnel" in entry["skipped"][0]
     assert "skip: sponge-shape-v0: broyden+keypoints-oracle+gain-servo seed 1 recorded no funnel" in (
         capsys.readouterr().out)
+
+
+def test_the_tracked_keypoint_table_counts_every_episode_over_the_ones_that_have_each_value(tmp_path) -> None:
+    """benchmarks/paper001_tracked_table.py on a sweep folder: a success (2 violations, 4 mm at the
+    end), a timeout without a funnel reading and an episode that raised before its metrics.json
+    (only results.csv has it): 1/3, violations and errors over the episodes that have them, the
+    crashed seed among the failures; no episode with a value gives "-", never nan."""
+    table = benchmark_module("paper001_tracked_table")
+    method = {"task": "sponge-shape-v0", "model": "fuzzy", "feature": "keypoints-learned", "controller": "ppc",
+              "tracker": None}
+    folder = tmp_path / "sponge-shape-v0" / "fuzzy+keypoints-learned+ppc"
+    for seed, success, violations, gt in ((0, True, 2, 0.004), (1, False, None, 0.010)):
+        (folder / f"seed{seed}").mkdir(parents=True)
+        metrics = {**method, "seed": seed, "success": success, "settling_time_s": 5.0 if success else None,
+                   "final_gt_error_m": gt, "steady_state_total_point_error_m": gt,
+                   "latency_ms": {"feature": {"p95": 8.0}},
+                   **({} if violations is None else {"funnel_violations": violations})}
+        (folder / f"seed{seed}" / "metrics.json").write_text(json.dumps(metrics))
+    (tmp_path / "results.csv").write_text(
+        "task,model,feature,controller,tracker,seed,success,failure_reason\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,0,True,\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,1,False,timeout\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,2,False,episode: RuntimeError: a bug\n")
+    episodes = list(table.episodes_of(tmp_path).values())
+    line = table.row("sponge-shape-v0", "fuzzy", episodes)
+    assert line.startswith("| sponge-shape-v0 | fuzzy | 1/3 | 5.00 ± 0.00 | 7.00 ± 3.00 (n=2) |")
+    assert "| 7.00 ± 3.00 (n=2) (max 10.0) | 2 (max 2) | 8 | 1,2 |" in line
+    crashed = [m for m in episodes if m["seed"] == 2]
+    assert table.row("sponge-shape-v0", "fuzzy", crashed) == (
+        "| sponge-shape-v0 | fuzzy | 0/1 | - (n=0) | - (n=0) | - (n=0) | - | - | 2 |")

@@ -157,6 +157,10 @@ def test_lab_tasks_run_one_episode_at_a_time_and_a_failed_setup_is_an_error(bag,
     assert not (tmp_path / "out").exists() and not (tmp_path / "rec").exists() and not arm.calls_to("speedL")
     capture = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal")])
     assert capture.exit_code != 0 and ".npz" in capture.output
+    capture = CliRunner().invoke(cli, ["goal", "capture", "--config", str(lab), "--out", str(tmp_path / "goal.npz"),
+                                       "--set", "model.step=0.2"])  # a stage setting the capture would ignore
+    assert capture.exit_code != 0 and "builds no model stage" in capture.output
+    assert not (tmp_path / "goal.npz").exists()
     np.savez(tmp_path / "goal.npz", s=[0.5, -0.5])  # a goal, and a camera whose bag is not there: the devices fail
     gone = _lab(tmp_path, tmp_path / "no-bag", dry_run=False)
     result = _run(gone, tmp_path / "out", "--yes", "--record", str(tmp_path / "rec"))

@@ -177,7 +177,10 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
           seeds: str, workers: int, backend: str, address: str | None, out: Path, resume: bool, preset: str | None,
           overrides: tuple[str, ...]) -> None:
     """Episodes over tasks x models x features x controllers x seeds; an unnamed stage is each task's
-    paper method. OUT gets results.csv, summary.md, summary.json and a figure per task."""
+    paper method. OUT gets results.csv, summary.md, summary.json and a figure per task. Exit code 2
+    when an episode's settings could not run (not a result: summary.md lists it as not run)."""
+    from shapeservo.bench.report import method_name
+    from shapeservo.bench.runner import configuration_failure
     from shapeservo.bench.sweep import parse_names, parse_seeds, plan_methods, run_bench
 
     for task in parse_names(tasks):  # before the preset's fields are applied to a task it is not for
@@ -188,8 +191,14 @@ def bench(tasks: str, models: str | None, features: str | None, controllers: str
                         trackers=[tracker_name(t) for t in parse_names(trackers)])
     for task in parse_names(tasks):
         simulated_only(task, "bench")
-    run_bench(plan, seed_list, out, overrides, workers, backend, address, resume)
+    rows = run_bench(plan, seed_list, out, overrides, workers, backend, address, resume)
     click.echo((out / "summary.md").read_text())
+    not_run = [r for r in rows if configuration_failure(r)]
+    if not_run:  # the sweep's other episodes are in the report; these settings need fixing
+        first = not_run[0]
+        raise EpisodeError(f"{len(not_run)} of {len(rows)} episodes could not be set up, so they are no results "
+                           f"(summary.md lists them under Not run); the first, {first['task']} "
+                           f"{method_name(first)} seed {first['seed']}: {first['failure_reason']}")
 
 
 @cli.command()
@@ -269,10 +278,17 @@ def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
 
     if out.suffix != ".npz" or not out.parent.is_dir():
         raise click.UsageError(f"--out {out}: name an .npz file in an existing folder")
+    from shapeservo.builder import SECTIONS
+
     task = _task(None, preset)
     if not real_task(task):
         raise click.UsageError(f"--config {preset}: goal capture reads a lab file's camera (task: lab-v0), "
                                f"not {task}'s")
+    for override in overrides:  # the lab file's own stage settings are for its runs
+        section = override.split("=", 1)[0].split(".", 1)[0]
+        if section in SECTIONS:
+            raise click.UsageError(f"--set {override}: goal capture reads the lab file's camera (and the arm's "
+                                   f"pose for a camera on it) and builds no {section} stage; set it on the run")
     frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides), explores=False).configs["task"])
     click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
                f"in {save_frame(out, frame)}")

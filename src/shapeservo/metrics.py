@@ -23,6 +23,9 @@ import numpy as np
 from shapeservo.errors import BadInput
 from shapeservo.types import EpisodeLog
 
+# written into every episode's metrics; raised whenever a metric's definition changes, so that
+# ``bench --resume`` never mixes episodes measured by two definitions in one table
+METRICS_VERSION = 1
 PIPELINE_STAGES = ("perception", "feature", "model", "control")
 OPTIONAL_PIPELINE_STAGES = ("tracker",)  # in the pipeline of the episodes that have one
 
@@ -110,6 +113,7 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
     if points3 and len(log.t):  # keypoints (001 Table I's e-bar)
         total = {"steady_state_total_point_error_m": _num(tail_mean(log.t, total_point_error(log), cfg.window_s))}
     return {
+        "metrics_version": METRICS_VERSION,
         "success": log.failure_reason is None and success_time is not None,
         "failure_reason": log.failure_reason,
         "success_time_s": _num(success_time),
@@ -132,9 +136,22 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
         "latency_ms": latency_table(dict(log.latency_ms)),
         **funnel,
         **total,
-        **({"after_success": log.info["after_success"]} if "after_success" in log.info else {}),
-        **log.info.get("task_metrics", {}),
+        **({"after_success": _finite(log.info["after_success"])} if "after_success" in log.info else {}),
+        **_finite(log.info.get("task_metrics", {})),
     }
+
+
+def _finite(value: Any) -> Any:
+    """A task's own measures as metrics: every NaN or infinite number (at any depth of dicts and
+    lists) as None, booleans, text and None as they are (a NaN Chamfer would pass into metrics.json
+    as NaN, a value JSON does not have, and drop out of a table's mean unseen)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, bool | str) or value is None:
+        return value
+    return _num(value)
 
 
 def total_point_error(log: EpisodeLog) -> np.ndarray:

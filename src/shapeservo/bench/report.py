@@ -5,8 +5,9 @@ The summary is computed from the episode rows alone (each row is the episode's m
 ``row_of`` flattens it). Mean ± std is over the finite values, with the population std (ddof=0:
 1.0 and 3.0 give 2.0 ± 1.0). Success and settling times are over the successful episodes only;
 errors and latency over every episode that reported them; a failed episode counts in k/n and in
-the number of seeds. summary.json holds the values unrounded in the metrics' own units (m, s,
-ms); summary.md shows them rounded, lengths in mm.
+the number of seeds. An episode whose settings could not run (``runner.configuration_failure``)
+is no result: it is listed as not run and counted nowhere else. summary.json holds the values
+unrounded in the metrics' own units (m, s, ms); summary.md shows them rounded, lengths in mm.
 """
 
 from __future__ import annotations
@@ -20,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from shapeservo.bench.runner import run_dir
+from shapeservo.bench.runner import configuration_failure, run_dir
 from shapeservo.builder import Method, ResolvedRun
 
 COLUMNS = (
     "task", "model", "feature", "controller", "tracker", "seed", "success", "failure_reason", "success_time_s",
-    "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "wall_time_s", "bad_frames",
+    "settling_time_s", "gt_shape_error_m", "final_gt_error_m", "sim_time_s", "ticks", "wall_time_s", "bad_frames",
     "safety_events", "feature_jumps", "zero_command_ticks", "faults_injected", "within_limits", "max_velocity_ratio",
     "max_separation_m", "pipeline_p95_ms",
 )
@@ -36,7 +37,9 @@ OPTIONAL = (TOTAL_ERROR, "funnel_violations", *SHAPE_002)  # in the rows (and th
 STAGES = ("model", "feature", "controller", "tracker")
 FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
             "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
-            "success k/n and in seeds, never in the times.")
+            "success k/n and in seeds, never in the times. An episode whose settings could not run (a stage that "
+            "could not be built, an extra not installed) is not a result: it is listed under Not run and counted "
+            "nowhere else.")
 FIGURE_NOTE = ("Ground-truth error against servo time: the mean over seeds, the band their min to max; an "
                "episode that stopped early (its success held) keeps its last value.")
 
@@ -99,7 +102,9 @@ def method_name(row: dict[str, Any]) -> str:
 
 def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> dict[str, Any]:
     """summary.json: per task (in the rows' order) its feature-error metrics and one entry per
-    method (in the rows' order) with its episode and success counts and the ``stats`` of each metric."""
+    method (in the rows' order) with its episode and success counts and the ``stats`` of each metric,
+    over the episodes that ran; those whose settings could not run (``configuration_failure``) are
+    its ``not_run`` alone."""
     tasks: dict[str, Any] = {}
     for task in dict.fromkeys(r["task"] for r in rows):
         task_rows = [r for r in rows if r["task"] == task]
@@ -107,10 +112,11 @@ def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> 
         optional = [k for k in OPTIONAL if any(k in r for r in task_rows)]
         methods = []
         for name in dict.fromkeys(map(method_name, task_rows)):
-            group = [r for r in task_rows if method_name(r) == name]
+            together = [r for r in task_rows if method_name(r) == name]
+            group = [r for r in together if not configuration_failure(r)]
             ok = [r for r in group if r["success"]]
             methods.append({
-                **{k: group[0].get(k) for k in STAGES},
+                **{k: together[0].get(k) for k in STAGES},
                 "seeds": [r["seed"] for r in group],
                 "episodes": len(group),
                 "successes": len(ok),
@@ -121,6 +127,8 @@ def summarize(rows: Sequence[dict[str, Any]], overrides: Sequence[str] = ()) -> 
                 "pipeline_p95_ms": stats(r["pipeline_p95_ms"] for r in group),
                 **{k: stats(r.get(k) for r in group) for k in optional},
                 "failures": [{"seed": r["seed"], "reason": r["failure_reason"]} for r in group if not r["success"]],
+                "not_run": [{"seed": r["seed"], "reason": r["failure_reason"]} for r in together
+                            if configuration_failure(r)],
             })
         tasks[task] = {"feature_errors": feature_keys, "optional": optional, "methods": methods}
     return {"std": "population (ddof=0)", "overrides": list(overrides), "tasks": tasks}
@@ -170,8 +178,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         for m in entry["methods"]:
             features = "".join(f"{cell(m[k], scale)} | " for k, (_, scale) in zip(entry["feature_errors"], headers))
             extra = "".join(f"{optional_cell(k, m[k])} | " for k in optional)
+            success = f"{m['successes']}/{m['episodes']}" if m["episodes"] else "not run"
             lines.append(
-                f"| {m['model']} | {feature_cell(m)} | {m['controller']} | {m['successes']}/{m['episodes']} "
+                f"| {m['model']} | {feature_cell(m)} | {m['controller']} | {success} "
                 f"| {cell(m['success_time_s'])} | {cell(m['settling_time_s'])} | {features}"
                 f"{cell(m['gt_shape_error_m'], 1e3, worst=True)} | {cell(m['pipeline_p95_ms'], digits=1)} "
                 f"| {extra}{len(m['seeds'])} |")
@@ -180,6 +189,10 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                     for m in entry["methods"] for f in m["failures"]]
         if failures:
             lines += ["", "Failures: " + ", ".join(failures)]
+        not_run = [f"{method_name(m)} seed {f['seed']}: {f['reason']}"
+                   for m in entry["methods"] for f in m["not_run"]]
+        if not_run:
+            lines += ["", "Not run (settings that could not run, not results): " + ", ".join(not_run)]
         lines += ["", f"![ground-truth error of every method]({figure_name(task)})", "", FIGURE_NOTE, ""]
     return "\n".join(lines + table_i_markdown(summary))
 

@@ -31,7 +31,7 @@ from shapeservo.errors import SimulationDiverged, StageFailed
 from shapeservo.extras import require
 from shapeservo.faults import FaultyTask, with_faults
 from shapeservo.loop import Recorder, call_stage, run_episode
-from shapeservo.metrics import episode_metrics
+from shapeservo.metrics import METRICS_VERSION, episode_metrics
 from shapeservo.offline.files import atomic_path
 from shapeservo.recording import SESSION, SessionRecorder
 from shapeservo.robots.audit import LimitAudit
@@ -77,9 +77,10 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     config.yaml is ``run``'s resolved configuration (``ResolvedRun.as_dict``, seed included; a
     field the file lacks matches while ``run`` holds its default: one added since, see
     :func:`_as_recorded`). None when either file, events.json or trajectory.npz is missing or does
-    not read, or the folder holds another configuration or another episode's metrics. The code
-    that ran it is not compared: an episode of the same configuration run by other code is read
-    back as it is."""
+    not read, or the folder holds another configuration, another episode's metrics or metrics of
+    another ``METRICS_VERSION`` (of other definitions, or older than it). Otherwise the code that ran
+    it is not compared: an episode of the same configuration run by other code is read back as it
+    is."""
     folder = run_dir(out, run)
     try:
         config = yaml.safe_load((folder / "config.yaml").read_text())
@@ -97,8 +98,8 @@ def finished(out: Path, run: ResolvedRun) -> dict[str, Any] | None:
     if isinstance(saved, dict):  # inside each stage's section only: a section missing is another run
         current["config"] = {part: _as_recorded(section, saved.get(part), defaults[part])
                              for part, section in current["config"].items()}
-    if config != current or not isinstance(metrics, dict):
-        return None
+    if config != current or not isinstance(metrics, dict) or metrics.get("metrics_version") != METRICS_VERSION:
+        return None  # another configuration, or metrics of other definitions (metrics.METRICS_VERSION)
     method = run.method
     named = (run.task, method.model, method.feature, method.controller, method.tracker, run.seed)
     if tuple(metrics.get(k) for k in ("task", "model", "feature", "controller", "tracker", "seed")) != named:
@@ -215,6 +216,14 @@ RESULT_FILES = ("metrics.json", "events.json", "config.yaml", "errors.png", "sha
                 "keypoints.png", "transfer.png", "trajectory.npz", "episode.rrd")
 
 
+def clear_results(folder: Path) -> None:
+    """Remove an episode's ``RESULT_FILES`` from ``folder``, metrics.json first (it marks the folder
+    whole): before an episode runs into it, so an episode that ends in an exception before it
+    writes its own leaves no earlier episode's files behind to be read as its own."""
+    for name in RESULT_FILES:
+        (folder / name).unlink(missing_ok=True)
+
+
 def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict[str, Any],
                   tolerance: float | None, goal_vertices: np.ndarray | None, rerun: bool,
                   injected: list[tuple[float, str]], shapes: tuple[np.ndarray, np.ndarray] | None = None,
@@ -225,8 +234,7 @@ def write_results(folder: Path, run: ResolvedRun, log: EpisodeLog, metrics: dict
     from shapeservo.viz.figures import plot_errors, plot_shapes
 
     folder.mkdir(parents=True, exist_ok=True)
-    for name in RESULT_FILES:
-        (folder / name).unlink(missing_ok=True)
+    clear_results(folder)
     events = {"events": [{"t": _finite(t), "text": text} for t, text in log.events],
               "faults_injected": [{"t": _finite(t), "text": text} for t, text in injected]}
     (folder / "events.json").write_text(json.dumps(events, indent=1) + "\n")

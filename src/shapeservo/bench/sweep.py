@@ -25,8 +25,8 @@ from typing import Any
 from tqdm import tqdm
 
 from shapeservo.bench.report import method_name, readable, row_of, write_report
-from shapeservo.bench.runner import finished, run_one
-from shapeservo.builder import Method, resolve
+from shapeservo.bench.runner import clear_results, configuration_failure, finished, run_dir, run_one
+from shapeservo.builder import Method, ResolvedRun, resolve
 from shapeservo.errors import ConfigError, ShapeServoError, UnknownName
 from shapeservo.offline.files import output_folder
 
@@ -49,11 +49,16 @@ def parse_seeds(text: str) -> list[int]:
         if hi < lo:
             raise ConfigError(f"seeds {text!r}: range {part.strip()!r} runs backwards; did you mean {hi}-{lo}?")
         seeds.extend(range(lo, hi + 1))
+    _refuse_repeats(f"seeds {text!r}", seeds)
+    return seeds
+
+
+def _refuse_repeats(what: str, seeds: Sequence[int]) -> None:
+    """ConfigError naming ``what`` when a seed comes more than once in ``seeds``."""
     twice = sorted(s for s, n in Counter(seeds).items() if n > 1)
     if twice:
-        raise ConfigError(f"seeds {text!r}: seed {', '.join(map(str, twice))} comes more than once (an episode "
+        raise ConfigError(f"{what}: seed {', '.join(map(str, twice))} comes more than once (an episode "
                           "per seed: its folder and its row would be written twice)")
-    return seeds
 
 
 def parse_names(text: str | None) -> list[str]:
@@ -184,7 +189,8 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     ``workers``; "ray": Ray tasks on ``address``, or on a local instance of ``workers`` CPUs).
     ``resume``: an episode whose folder in ``out`` is whole and of the same resolved configuration
     (``runner.finished``) is read back instead of run, so a sweep that was stopped goes on where it
-    was; episodes that raised outside the loop (no metrics.json) run again.
+    was; episodes that raised outside the loop (no metrics.json) or whose settings could not run
+    run again. A seed or a (task, method) given twice is a ConfigError.
 
     Rows come in plan order, then seed order. ``out`` receives the episode folders
     (``runner.run_dir``), results.csv, summary.md, summary.json, a figure per task and
@@ -193,6 +199,11 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     An episode that fails is a failed row with its reason; the sweep goes on."""
     if not seeds:
         raise ConfigError("bench: no seeds to run")
+    _refuse_repeats("bench", seeds)
+    repeated = [f"{task} {method.name}" for (task, method), n in Counter(plan).items() if n > 1]
+    if repeated:
+        raise ConfigError(f"bench: {', '.join(repeated)} comes more than once in the plan (its episodes would "
+                          "be run and counted twice)")
     if backend not in BACKENDS:
         raise ConfigError(f"bench: unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
@@ -201,6 +212,8 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     jobs: list[Job] = [(task, m, s, tuple(overrides), str(out)) for task, m in plan for s in seeds]
     done = {i: m for i, job in enumerate(jobs) if resume and (m := _finished(job)) is not None}
     todo = [job for i, job in enumerate(jobs) if i not in done]
+    for task, method, seed, _, _ in todo:  # an episode that raises before writing leaves nothing stale
+        clear_results(run_dir(out, ResolvedRun(task, method.for_task(task), seed, {})))
     desc = "bench " + ",".join(dict.fromkeys(task for task, _ in plan))
     if done:
         tqdm.write(f"{desc}: {len(done)} of {len(jobs)} episodes read back from {out} (--resume)")
@@ -228,10 +241,14 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
 
 
 def _finished(job: Job) -> dict[str, Any] | None:
-    """``runner.finished`` of the job's episode, when its metrics give a report row (``readable``)."""
+    """``runner.finished`` of the job's episode, when its metrics give a report row (``readable``)
+    and are a result: an episode whose settings could not run (``configuration_failure``: an extra
+    since installed, a detector since trained) runs again."""
     task, method, seed, overrides, out = job
     metrics = finished(Path(out), resolve(task, method, seed, overrides))
-    return metrics if metrics is not None and readable(metrics) else None
+    if metrics is None or not readable(metrics) or configuration_failure(metrics):
+        return None
+    return metrics
 
 
 def run_sweep(task: str, methods: Sequence[Method], seeds: Sequence[int], out: Path,
