@@ -2,6 +2,7 @@
 on the rope task, the file's round trip and its typed errors, and the scores on analytic plants
 whose answers are known."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -86,6 +87,18 @@ def test_load_round_trip(rope_file):
     assert back.config == json.loads(json.dumps(data.config))
     with h5py.File(path, "r") as f:
         assert f.attrs["format_version"] == FORMAT_VERSION and f.attrs["shapeservo_version"] == data.version
+    assert data.fit_frames == back.fit_frames == 0  # rope-curve fits nothing
+
+
+def test_a_files_fit_frames_round_trip_and_an_older_file_is_taken_as_fitted_as_collect_fits(tmp_path):
+    """fit_frames is saved and read back; a file written before it (no attribute) is taken as fitted
+    on its first min(F, 100) frames, as collect always fitted a learned feature."""
+    data = linear_plant(np.random.default_rng(0), pairs=80)
+    path = save(OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 30}), tmp_path / "a.h5")
+    assert load(path).fit_frames == 30
+    with h5py.File(path, "a") as f:
+        del f.attrs["fit_frames"]
+    assert load(path).fit_frames == 81
 
 
 @pytest.mark.sim
@@ -257,6 +270,12 @@ def test_dataset_validates_its_arrays():
             OfflineDataset(**{**fields, **change})
 
 
+def test_the_scores_are_the_mean_and_population_std_of_every_absolute_error_pooled():
+    """|errors| 1, 3, 5, 7 over two pairs and two components: MAE 4, std sqrt(5) (ddof 0; 2.58 with
+    ddof 1)."""
+    assert evaluate._score(np.array([[1.0, 3.0], [5.0, 7.0]])) == {"mae": 4.0, "std": pytest.approx(np.sqrt(5.0))}
+
+
 def test_linear_plant_lm_error_is_the_noise(linear_results):
     """ds = J du_true, du recorded with N(0, sigma) noise: the LM recovers du_true, so its absolute
     error is the noise's, mean sigma sqrt(2/pi) and std sigma sqrt(1 - 2/pi) (within 15 %, 240
@@ -269,6 +288,9 @@ def test_linear_plant_lm_error_is_the_noise(linear_results):
     assert lm["std"] == pytest.approx(SIGMA * np.sqrt(1 - 2 / np.pi), rel=0.15)
     assert r["models"]["DNN"]["mae"] < 1.5 * lm["mae"]
     assert r["activation_mae"]["linear"] == r["models"]["DNN"]["mae"]
+    test = linear_plant(np.random.default_rng(7)).du[180:][:, [0, 2, 3, 5]]
+    assert r["models"]["zero"] == {"mae": pytest.approx(np.abs(test).mean()), "std": pytest.approx(np.abs(test).std())}
+    assert lm["mae"] < 0.2 * r["models"]["zero"]["mae"]  # motions of up to 5 cm/s against 2 mm/s of noise
 
 
 def test_even_plant_needs_the_nonlinear_network():
@@ -293,10 +315,17 @@ def test_same_seed_same_numbers(linear_results):
 
 
 def test_evaluate_refuses_bad_input():
-    data = linear_plant(np.random.default_rng(0), pairs=10)
-    for fraction in (0.0, 0.05, 1.0, 1.5, float("nan")):
+    data = linear_plant(np.random.default_rng(0), pairs=80)
+    for fraction in (0.0, 0.05, 0.9, 1.0, 1.5, float("nan")):  # 4 and 8 pairs on one side: fewer than 10
         with pytest.raises(BadInput, match="train_fraction"):
             evaluate_models(data, train_fraction=fraction)
+    with pytest.raises(BadInput, match="seed"):
+        evaluate_models(data, seed=2**63)
+    # a feature fitted on the first 100 frames of 81: 60 training pairs hold frames 0-60 only
+    leaky = OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 81})
+    with pytest.raises(BadInput, match="fitted on the first 81 frames, but the test pairs start at frame 60"):
+        evaluate_models(leaky)
+    evaluate_models(OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 61}))  # frames 0-60: all training
     with pytest.raises(BadInput, match="OfflineDataset"):
         evaluate_models({"ds": data.ds})
     joints = OfflineDataset(task="t", feature="f", seed=0, rate_hz=RATE, s=data.s, q=data.q, t=data.t, ds=data.ds,
@@ -312,8 +341,9 @@ def test_table_and_figure(linear_results, tmp_path):
     assert lines[0] == "| Model | Mean Absolute Error (m/s) | Standard Deviation (m/s) |"
     lm = linear_results["models"]["LM"]
     assert f"| towel-bend-v0-LM | {lm['mae']:.3g} | {lm['std']:.3g} |" in lines
-    assert [line.split(" | ")[0] for line in lines[2:6]] == ["| towel-bend-v0-DNN", "| towel-bend-v0-LM",
-                                                            "| sponge-v0-DNN", "| sponge-v0-LM"]
+    assert [line.split(" | ")[0] for line in lines[2:8]] == [
+        "| towel-bend-v0-DNN", "| towel-bend-v0-LM", "| towel-bend-v0-zero (du = 0)",
+        "| sponge-v0-DNN", "| sponge-v0-LM", "| sponge-v0-zero (du = 0)"]
     assert any("first 75 %" in line for line in lines)
     act = linear_results["activation_mae"]
     assert f"| sponge-v0 | {act['linear']:.3g} | {act['relu']:.3g} |" in lines
@@ -339,6 +369,10 @@ def test_eval_models_command(tmp_path):
     assert isinstance(twice.exception, BadInput) and "more than once" in str(twice.exception)
     blocked = CliRunner().invoke(eval_models, [files[0], "--out", str(tmp_path / "towel-bend-v0.h5" / "eval")])
     assert isinstance(blocked.exception, BadInput) and "cannot write into" in str(blocked.exception)
+    still = linear_plant(np.random.default_rng(5), pairs=80)  # no feature motion at all: nothing to fit du to
+    still = save(plant_dataset(np.zeros_like(still.ds), still.du), tmp_path / "still.h5")
+    failed = CliRunner().invoke(eval_models, [files[0], str(still), "--out", str(tmp_path / "eval2")])
+    assert isinstance(failed.exception, BadInput) and str(failed.exception).startswith(f"eval-models: {still}: ")
 
 
 def test_eval_models_checks_every_file_before_any_training(tmp_path, monkeypatch):
@@ -350,12 +384,13 @@ def test_eval_models_checks_every_file_before_any_training(tmp_path, monkeypatch
     monkeypatch.setattr(evaluate, "evaluate_models", trained)
     good = save(linear_plant(np.random.default_rng(0), pairs=80), tmp_path / "good.h5")
     short = save(linear_plant(np.random.default_rng(1), pairs=1), tmp_path / "short.h5")
-    data = linear_plant(np.random.default_rng(2), pairs=8)
+    data = linear_plant(np.random.default_rng(2), pairs=80)
     joints = save(OfflineDataset(task="t", feature="f", seed=0, rate_hz=RATE, s=data.s, q=data.q, t=data.t,
                                  ds=data.ds, du=data.du, command_labels=tuple(f"joint{i}" for i in range(6))),
                   tmp_path / "joints.h5")
     out = tmp_path / "eval"
-    for bad, why in ((short, "0.75 of 1 pairs leaves 0 to train and 1 to test"), (joints, "along ('x', 'z')")):
+    for bad, why in ((short, "0.75 of 1 pairs leaves 0 to train and 1 to test; each needs at least 10"),
+                     (joints, "along ('x', 'z')")):
         result = CliRunner().invoke(eval_models, [str(good), str(bad), "--out", str(out)])
         assert isinstance(result.exception, BadInput), result.output
         assert str(result.exception).startswith(f"evaluate: {bad}: ") and why in str(result.exception)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from shapeservo.errors import BadInput
 from shapeservo.extras import require
 from shapeservo.registry import real_task
 
@@ -88,8 +89,12 @@ def eval_models(files: tuple[Path, ...], out: Path, train_fraction: float, seed:
     check_files(datasets, train_fraction, seed)  # every file is checked before any training
     names = result_names([path for path, _ in datasets], [d.task for _, d in datasets])
     output_folder(out, "eval-models")
-    results = {name: {"file": str(path), **evaluate_models(data, train_fraction, seed)}
-               for name, (path, data) in tqdm(list(zip(names, datasets)), desc="eval-models", unit="file")}
+    results = {}
+    for name, (path, data) in tqdm(list(zip(names, datasets)), desc="eval-models", unit="file"):
+        try:
+            results[name] = {"file": str(path), **evaluate_models(data, train_fraction, seed)}
+        except BadInput as exc:  # a fit the file's values make impossible (all ds zero, an overflow)
+            raise BadInput(f"eval-models: {path}: {exc}") from exc
     table = table_markdown(results)
     write_text_atomic(out / "table.md", table)
     write_text_atomic(out / "results.json", json.dumps(results, indent=2))

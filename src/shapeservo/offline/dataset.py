@@ -11,7 +11,8 @@ File (HDF5, format version 1), F frames: datasets s (F, m) features, q (F, n) ro
 t (F,) robot clock (s); ds (F-1, m) = (s[k+1] - s[k]) rate_hz, the feature velocity (feature unit
 per s), du (F-1, n), the velocity Safety sent between frame k and frame k+1 (m/s for grippers).
 Attributes: format, format_version, task, feature, feature_unit, seed, rate_hz,
-shapeservo_version, command_labels (JSON list), config (JSON of the resolved run). Written to a
+shapeservo_version, command_labels (JSON list), config (JSON of the resolved run), fit_frames (the
+frames the feature was fitted on, 0 for a feature that fits nothing; a file without it: min(F, 100)). Written to a
 temporary file in the same folder, then renamed, so a crash never leaves half a dataset.
 """
 
@@ -50,7 +51,9 @@ ARRAYS = ("s", "q", "t", "ds", "du")
 class OfflineDataset:
     """F >= 2 frames of ``task`` at ``rate_hz``: s (F, m), q (F, n), t (F,) strictly increasing;
     ds (F-1, m) feature velocities, du (F-1, n) commanded velocities (see the module's docstring).
-    command_labels: (n,) names of du's components (e.g. "left_x"). config: the resolved run."""
+    command_labels: (n,) names of du's components (e.g. "left_x"). config: the resolved run.
+    fit_frames: the first frames the feature was fitted on (0: a feature that fits nothing), which a
+    split must keep among its training frames (``evaluate.check_split``)."""
 
     task: str
     feature: str
@@ -65,6 +68,7 @@ class OfflineDataset:
     feature_unit: str = ""
     version: str = shapeservo.__version__
     config: Mapping[str, Any] = field(default_factory=dict)
+    fit_frames: int = 0
 
     def __post_init__(self) -> None:
         for name in ("task", "feature", "feature_unit", "version"):
@@ -89,6 +93,7 @@ class OfflineDataset:
         object.__setattr__(self, "ds", as_array("dataset.ds", self.ds, (frames - 1, s.shape[1]), finite=True))
         object.__setattr__(self, "du", as_array("dataset.du", self.du, (frames - 1, q.shape[1]), finite=True))
         object.__setattr__(self, "command_labels", labels)
+        check_number("dataset.fit_frames", self.fit_frames, integer=True, at_least=0, at_most=frames)
 
 
 class _TickRecorder:
@@ -176,7 +181,8 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
         dataset = OfflineDataset(
             task=task_name, feature=run.method.feature, seed=seed, rate_hz=cfg.rate_hz, s=s, q=q, t=t,
             ds=np.diff(s, axis=0) * cfg.rate_hz, du=du, command_labels=task.robot.command_space.labels,
-            feature_unit=feat.unit, config=run.as_dict())
+            feature_unit=feat.unit, config=run.as_dict(),
+            fit_frames=min(frames, FIT_FRAMES) if getattr(feat, "learned", False) else 0)
     finally:
         task.close()
     save(dataset, out_path)
@@ -216,6 +222,7 @@ def save(dataset: OfflineDataset, path: str | Path) -> Path:
             "feature": dataset.feature, "feature_unit": dataset.feature_unit, "seed": dataset.seed,
             "rate_hz": dataset.rate_hz, "shapeservo_version": dataset.version,
             "command_labels": json.dumps(list(dataset.command_labels)), "config": json.dumps(dataset.config),
+            "fit_frames": dataset.fit_frames,
         })
     return Path(path)
 
@@ -250,7 +257,9 @@ def load(path: str | Path) -> OfflineDataset:
             task=attr_text(attrs["task"]), feature=attr_text(attrs["feature"]), seed=_number(attrs["seed"]),
             rate_hz=_number(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
             feature_unit=attr_text(attrs["feature_unit"]), version=attr_text(attrs["shapeservo_version"]),
-            config=json.loads(attr_text(attrs["config"])), **arrays)
+            config=json.loads(attr_text(attrs["config"])), **arrays,
+            # a file written before the attribute: its feature was fitted as collect always fits it
+            fit_frames=_number(attrs.get("fit_frames", min(len(arrays["s"]), FIT_FRAMES))))
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput and JSON errors are ValueErrors

@@ -7,7 +7,10 @@ pairs. Each model is fitted once on the training pairs (``fit`` on their Explora
 linear model's window holds all of them) and predicts du for every test ds, from the test pair's
 s and q. Scores (000: "the two dimensional control velocity (along x and z axis)"): the absolute
 error of the predicted velocity along x and z, of both grippers pooled (every command component
-whose label ends in _x or _z), its mean (MAE) and its standard deviation, in m/s.
+whose label ends in _x or _z), its mean (MAE) and its population standard deviation (ddof = 0)
+over those components of every test pair, in m/s. A third row predicts no motion at all (du = 0:
+its MAE is the mean |du| of the test pairs), the reference a model must beat to have learned
+anything.
 """
 
 from __future__ import annotations
@@ -24,9 +27,12 @@ from shapeservo.models import DeformationModel
 from shapeservo.models.dnn import DnnConfig, DnnInverseModel
 from shapeservo.models.lm import LinearInverseConfig, LinearInverseModel
 from shapeservo.offline.dataset import OfflineDataset
+from shapeservo.offline.files import atomic_path
 from shapeservo.types import ExplorationBatch, check_number
 
 AXES = ("x", "z")
+MIN_PAIRS = 10  # each side of the split needs this many pairs: a mean and std of fewer are no table row
+MAX_SEED = 2**63 - 1  # the networks' seeds (torch's generator takes 64-bit seeds)
 ACTIVATION_LABELS = {"linear": "linear", "relu": "ReLU"}
 
 
@@ -52,17 +58,22 @@ def result_names(paths: list[Path], tasks: list[str]) -> list[str]:
 def check_split(dataset: OfflineDataset, train_fraction: float, seed: int) -> tuple[int, np.ndarray]:
     """(n_train, columns): how many of ``dataset``'s first pairs train, and the command components
     along x and z that are scored. BadInput when ``dataset`` is no OfflineDataset, ``train_fraction``
-    or ``seed`` is out of range, the split leaves no pair to train or to test, or no component is
-    along x or z."""
+    or ``seed`` is out of range, the split leaves fewer than MIN_PAIRS pairs to train or to test,
+    the feature was fitted on frames of the test pairs (its PCA would have seen them), or no
+    component is along x or z."""
     if not isinstance(dataset, OfflineDataset):
         raise BadInput(f"evaluate: needs an OfflineDataset, got {type(dataset).__name__}")
     check_number("train_fraction", train_fraction, above=0, at_most=1)
-    check_number("seed", seed, integer=True, at_least=0)
+    check_number("seed", seed, integer=True, at_least=0, at_most=MAX_SEED)
     pairs = len(dataset.du)
     n_train = int(np.floor(train_fraction * pairs))
-    if not 1 <= n_train < pairs:
+    if not (n_train >= MIN_PAIRS and pairs - n_train >= MIN_PAIRS):
         raise BadInput(f"evaluate: train_fraction {train_fraction} of {pairs} pairs leaves {n_train} to train and "
-                       f"{pairs - n_train} to test; each needs at least one")
+                       f"{pairs - n_train} to test; each needs at least {MIN_PAIRS}")
+    if dataset.fit_frames - 1 > n_train:  # pair k holds frames k and k + 1: training frames are 0..n_train
+        raise BadInput(f"evaluate: the feature was fitted on the first {dataset.fit_frames} frames, but the test pairs "
+                       f"start at frame {n_train}: the fit would have seen test frames; train on more "
+                       f"(train_fraction >= {(dataset.fit_frames - 1) / pairs:.2g}) or record more frames")
     return n_train, velocity_columns(dataset.command_labels)
 
 
@@ -79,8 +90,8 @@ def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed:
     """Train DNN (linear activations, 000's choice), LM and a ReLU DNN on the first
     ``train_fraction`` of the pairs, score them on the rest; ``seed``: the networks' weights and
     minibatches. Returns a JSON-ready dict: task, feature, seed, train_fraction, split, n_train,
-    n_test, components, unit, models {"DNN", "LM"} -> {"mae", "std"}, activation_mae {"linear", "relu"}.
-    BadInput as ``check_split``."""
+    n_test, components, unit, models {"DNN", "LM", "zero" (du = 0)} -> {"mae", "std"}, activation_mae
+    {"linear", "relu"}. BadInput as ``check_split``."""
     n_train, columns = check_split(dataset, train_fraction, seed)
     pairs = len(dataset.du)
     train = ExplorationBatch.from_differences(dataset.ds[:n_train], dataset.du[:n_train])
@@ -93,15 +104,21 @@ def evaluate_models(dataset: OfflineDataset, train_fraction: float = 0.75, seed:
     for name, model in models.items():
         model.fit(train)
         error = np.abs(_predict(model, dataset, n_train) - dataset.du[n_train:])[:, columns]
-        scores[name] = {"mae": float(error.mean()), "std": float(error.std())}
+        scores[name] = _score(error)
+    scores["zero"] = _score(np.abs(dataset.du[n_train:])[:, columns])
     return {
         "task": dataset.task, "feature": dataset.feature, "seed": seed, "train_fraction": train_fraction,
         "split": f"time order: pairs 0-{n_train - 1} train, {n_train}-{pairs - 1} test",
         "n_train": n_train, "n_test": pairs - n_train,
         "components": [dataset.command_labels[i] for i in columns], "unit": "m/s",
-        "models": {"DNN": scores["DNN"], "LM": scores["LM"]},
+        "models": {"DNN": scores["DNN"], "LM": scores["LM"], "zero": scores["zero"]},
         "activation_mae": {"linear": scores["DNN"]["mae"], "relu": scores["DNN-relu"]["mae"]},
     }
+
+
+def _score(error: np.ndarray) -> dict[str, float]:
+    """MAE and population std (ddof = 0) of the absolute errors ``error`` (k, c), all pooled."""
+    return {"mae": float(error.mean()), "std": float(error.std())}
 
 
 def _predict(model: DeformationModel, dataset: OfflineDataset, start: int) -> np.ndarray:
@@ -111,16 +128,19 @@ def _predict(model: DeformationModel, dataset: OfflineDataset, start: int) -> np
 
 
 def table_markdown(results: dict[str, dict[str, Any]]) -> str:
-    """Table I (rows "<name>-DNN", "<name>-LM"; MAE and Std in m/s) and the Fig. 9 table (MAE per
-    activation) for ``results``: name (a task, say) -> ``evaluate_models``'s dict."""
+    """Table I (rows "<name>-DNN", "<name>-LM" and the reference "<name>-zero (du = 0)"; MAE and Std
+    in m/s) and the Fig. 9 table (MAE per activation) for ``results``: name (a task, say) ->
+    ``evaluate_models``'s dict."""
     fractions = sorted({r["train_fraction"] for r in results.values()})
     split = " / ".join(f"{100 * f:g} %" for f in fractions)
     lines = ["| Model | Mean Absolute Error (m/s) | Standard Deviation (m/s) |", "|---|---|---|"]
     for name, r in results.items():
-        for model in ("DNN", "LM"):
-            lines.append(f"| {name}-{model} | {r['models'][model]['mae']:.3g} | {r['models'][model]['std']:.3g} |")
+        for model, label in (("DNN", "DNN"), ("LM", "LM"), ("zero", "zero (du = 0)")):
+            lines.append(f"| {name}-{label} | {r['models'][model]['mae']:.3g} | {r['models'][model]['std']:.3g} |")
     lines += ["", f"Absolute error of the predicted gripper velocity along x and z (both grippers pooled) on the "
-                  f"pairs after the first {split} of each dataset in time order, which train the models.", "",
+                  f"pairs after the first {split} of each dataset in time order, which train the models: its mean and "
+                  "its population std. zero predicts no motion (its MAE is the mean |du|): a model must beat it "
+                  "to have learned anything.", "",
               "| Dataset | MAE, linear activations (m/s) | MAE, ReLU activations (m/s) |", "|---|---|---|"]
     for name, r in results.items():
         lines.append(f"| {name} | {r['activation_mae']['linear']:.3g} | {r['activation_mae']['relu']:.3g} |")
@@ -144,5 +164,6 @@ def plot_activation_mae(results: dict[str, dict[str, Any]], path: str | Path) ->
     ax.set_title("DNN: linear vs ReLU activations")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     return path
