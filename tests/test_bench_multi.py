@@ -420,3 +420,27 @@ def test_a_rerun_into_an_episode_folder_leaves_none_of_the_earlier_episodes_file
     runner.write_results(folder, run, log, {"success": False}, None, None, False, [], transfer=("plan", ["entry"]))
     assert drawn == [("plan", ["entry"], [[1.0, 2.0, 3.0]], f"{ROPE} {PAPER.name} seed 0")]
     assert (folder / "transfer.png").read_text() == "the plan's" and (folder / "metrics.json").is_file()
+
+
+def test_run_one_closes_its_tracker_whatever_the_episode_did(monkeypatch):
+    """A tracker's worker process (graph-tsdf's fusion) ends with the run, also when the episode
+    raises past the loop: run_one builds the tracker, so it closes it."""
+    from shapeservo.bench import runner
+
+    closed = []
+
+    class Tracker:
+        def close(self):
+            closed.append(True)
+
+    real_build = runner.build
+    monkeypatch.setattr(runner, "build", lambda run, part: Tracker() if part == "tracker" else real_build(run, part))
+
+    def crash(*args, **kwargs):
+        assert isinstance(kwargs["tracker"], Tracker)
+        raise RuntimeError("a bug past the loop's own handling")
+
+    monkeypatch.setattr(runner, "run_episode", crash)
+    with pytest.raises(RuntimeError, match="a bug"):
+        runner.run_one(builder.resolve(ROPE, PAPER, 0, SHORT), None)
+    assert closed == [True]

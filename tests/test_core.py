@@ -429,6 +429,9 @@ def test_a_configuration_failure_is_told_from_an_episodes_failure(reason, ticks,
     ("ply-comanip-v0", "stream_keep=1000000000", "stream_keep"),
     ("cloth-occluded-v0", "occluder.coverage=1.0", "occluder.coverage"),  # a band of it all cannot sweep
     ("scarf-dressing-v0", "drape_vertices=1000", "drape_vertices"),  # more than the strip has
+    ("dough-indent-v0", "occluder.kind=mask", "no occluder is placed in the dough tasks"),  # it passed unused
+    ("dough-square-v0", "occluder.kind=body", "no occluder is placed in the dough tasks"),
+    ("ply-comanip-v0", "occluder.kind=mask", "no occluder is placed in the ply task"),
 ])
 def test_resolve_refuses_settings_that_make_no_run(task, override, words):
     """A setting that would crash MuJoCo, hang, fill the memory or make a meaningless run is refused

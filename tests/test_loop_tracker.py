@@ -250,10 +250,22 @@ def test_a_lost_track_gives_zero_commands_and_an_event_never_a_jump():
     # each lost track starts the tracker over on the next cloud
     assert [i for i, _ in tracker.resets[2:]] == list(range(start + 1, start + 6))
     assert all(np.all(np.isfinite(u)) for u in plant.sent)
-    # the first command after the loss is no larger than the commands around it (no catch-up jump)
+    # the tick after the loss starts a new sequence: it holds, its reading the new baseline
     after = np.flatnonzero(lost)[-1] + 1
-    assert np.linalg.norm(log.u[after]) <= np.linalg.norm(log.u[np.flatnonzero(lost)[0] - 1]) + 1e-9
+    assert np.isfinite(log.s[after]).all()
+    np.testing.assert_array_equal(log.u[after], 0.0)
+    assert sum("tracker restarted" in text for _, text in log.events) == 1
+    # then the servo goes on, no larger than the commands before the loss (no catch-up jump)
+    assert 0 < np.linalg.norm(log.u[after + 1]) <= np.linalg.norm(log.u[np.flatnonzero(lost)[0] - 1]) + 1e-9
     assert log.failure_reason is None and log.gt_error[-1] < 1e-3
+    # a call that lost the track was timed too
+    assert np.isfinite(log.latency_ms["tracker"][lost]).all()
+
+
+def test_a_track_lost_during_the_exploration_is_an_event_naming_the_restart():
+    tracker = RecordingTracker(lost=lambda i: i == 3)  # a frame followed between the exploration's readings
+    log, _ = run(tracker)
+    assert any("exploration: the tracker started over 1 times" in text for _, text in log.events)
 
 
 def test_a_tracker_that_never_finds_the_object_ends_the_episode_as_bad_frames():

@@ -29,7 +29,7 @@ def test_carried_goals_refuse_nonsense():
 
 def test_occluder_config_rejects_nonsense():
     for bad in ({"kind": "curtain"}, {"coverage": 0.0}, {"coverage": 1.5}, {"period_s": 0.0},
-                {"phase": -0.1}, {"depth_fraction": 1.0}):
+                {"phase": -0.1}, {"depth_fraction": 1.0}, {"goal": "no"}, {"goal": 1}):  # "no" is truthy
         with pytest.raises(BadInput):
             OccluderConfig(**bad)
 

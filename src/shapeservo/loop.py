@@ -195,10 +195,13 @@ class TrackerStage:
     is retried on the next), every cloud is then answered by it; its BadInput (a bad cloud, a
     lost track) is a bad frame, any other error StageFailed("tracker"). After a lost track
     (TrackLost) the next cloud starts it over: what it inferred of hidden parts is lost, the
-    stream of answers goes on."""
+    stream of answers goes on as a new sequence. ``sequence`` counts the resets, so a reader can
+    tell two answers of one sequence (whose points correspond, for a tracker that keeps them)
+    from answers on either side of a restart (which need not)."""
 
     tracker: Tracker
     started: bool = False
+    sequence: int = 0
 
     def start(self) -> None:
         """The next cloud begins a new sequence (the goal's, then the episode's)."""
@@ -208,6 +211,7 @@ class TrackerStage:
         if not self.started:
             call_stage(TRACKER_STAGE, self.tracker.reset, cloud, tolerate=(BadInput,))
             self.started = True
+            self.sequence += 1
         try:
             tracked = call_stage(TRACKER_STAGE, self.tracker, cloud, tolerate=(BadInput,))
         except TrackLost:
@@ -241,8 +245,10 @@ def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: 
     t2 = time.perf_counter()
     timer["render"], timer["perception"] = (t1 - t0) * 1e3, (t2 - t1) * 1e3
     if tracker is not None:
-        cloud = tracker(cloud)
-        timer[TRACKER_STAGE] = (time.perf_counter() - t2) * 1e3
+        try:
+            cloud = tracker(cloud)
+        finally:  # a call that loses the track costs its time too
+            timer[TRACKER_STAGE] = (time.perf_counter() - t2) * 1e3
     return Percept(frame=frame, cloud=cloud, gt_vertices=call_stage("task", task.ground_truth))
 
 
@@ -637,6 +643,7 @@ class Episode:
             return capture
 
         qs, percepts = [q0], [self.settled("explore", perceived(q0))]
+        first = self.tracker.sequence if self.tracker is not None else 0
         try:
             for _ in range(cfg.explore_samples):
                 target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
@@ -654,6 +661,10 @@ class Episode:
             if missed[0]:
                 self.events.append((self.clock(), f"exploration: {missed[0]} frames followed between readings were "
                                                   "bad or lost track"))
+            if self.tracker is not None and self.tracker.sequence != first:
+                self.events.append((self.clock(), f"exploration: the tracker started over "
+                                                  f"{self.tracker.sequence - first} times (its tracks were lost), so "
+                                                  "its readings span sequences whose points need not correspond"))
         return percepts, qs
 
     def command(self, s: np.ndarray, q: np.ndarray, motion: tuple[np.ndarray, np.ndarray] | None,
@@ -809,6 +820,7 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
         ep.events.append((ep.clock(), f"{phase}: {error}"))
         if isinstance(error, StageFailed):
             ep.events.append((ep.clock(), f"traceback:\n{error.traceback}"))
+        del error  # its traceback holds this frame: the stages (a tracker's worker process) would wait for gc
     finally:
         try:
             robot.close()  # stops the robot
@@ -822,16 +834,24 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     return ep.recorder.log(s_goal, ep.servo_events(), failure, info)
 
 
+def _sequence(ep: Episode) -> int:
+    """The tracker's sequence (``TrackerStage.sequence``) of the episode's last answer; 0 without one."""
+    return 0 if ep.tracker is None else ep.tracker.sequence
+
+
 def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tuple[np.ndarray, float]) -> None:
     """The servo ticks until success has held past ``min_time_s`` or the task's time limit (robot
     clock). The first tick uses ``first``, s0 (m,) and its frame's stamp, read at the same instant
     for the controller's reset. Each command goes to Safety with the stamp of the frame it was
-    computed from (its stale-estimate check); a tick without a good frame holds, with no stamp."""
+    computed from (its stale-estimate check); a tick without a good frame holds, with no stamp, and
+    so does the first tick after the tracker started over (its answer begins a new sequence, which
+    no motion check or learnt pair may span)."""
     cfg, robot, task = ep.cfg, ep.robot, ep.task
     point_dim = ep.recorder.point_dim
     # a set of points (a cloud) has no per-point motion to check
     jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" and ep.recorder.ordered else None
     s_prev = q_prev = None  # the last good frame's
+    sequence = _sequence(ep)  # the tracker's sequence of the last good frame (the servo's start's first)
     learning = MotionSum(cfg.learn_min_motion)
     pending: tuple[np.ndarray, float] | None = first
     bad_run = 0
@@ -861,7 +881,12 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
                 raise BadFrames(f"{bad_run} consecutive bad frames") from exc
         if bad_run == 0:
             jump = unexplained_motion(ep.model, s, q, s_prev, q_prev, point_dim) if jump_limit is not None else 0.0
-            if jump_limit is not None and jump > jump_limit:
+            if _sequence(ep) != sequence:  # s is of another sequence than the frames before it
+                sequence = _sequence(ep)
+                ep.events.append((state.stamp, "tracker restarted: its answers begin a new sequence (the last track "
+                                               "was lost); holding this tick, model not updated"))
+                learning.restart(s, q)
+            elif jump_limit is not None and jump > jump_limit:
                 ep.events.append((state.stamp, f"feature jump: {jump:.4g} m per point in one tick that the robot's "
                                                f"motion does not explain (limit {jump_limit} m); holding, model "
                                                "not updated"))

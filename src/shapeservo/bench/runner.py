@@ -133,7 +133,7 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
                            {"success_time_s": None, "wall_time_s": time.perf_counter() - wall0})
         return _finish(run, log, out, None, None, rerun)
     audit = built.robot = LimitAudit(built.robot)  # below Safety: measures what reaches the robot
-    recorder = None
+    recorder = tracker = None
     try:
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
@@ -141,6 +141,7 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
                                        built.robot.command_space.labels)
         task = with_faults(built, c["faults"])
         model = build(run, "model")
+        tracker = build(run, "tracker")
         log = run_episode(
             task,
             build(run, "perception"),
@@ -149,7 +150,7 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
             build(run, "controller"),
             dataclasses.replace(c["loop"], progress=progress),
             faults=task if isinstance(task, FaultyTask) else None,
-            tracker=build(run, "tracker"),
+            tracker=tracker,
             observer=recorder,
         )
         limits = audit.report()  # before the reset below restores the task's limits
@@ -158,6 +159,8 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
         built.close()
         if recorder is not None:
             recorder.close()
+        if tracker is not None and hasattr(tracker, "close"):  # graph-tsdf's worker process ends with the run
+            tracker.close()
     injected = task.injected if isinstance(task, FaultyTask) else []
     plan = getattr(model, "last", None)  # a teach-and-transfer plan: 002's figures of it
     transfer = None if plan is None else (plan, model.entries)

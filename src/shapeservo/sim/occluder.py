@@ -51,6 +51,16 @@ class OccluderConfig:
         check_number("occluder.period_s", self.period_s, above=0)
         check_number("occluder.phase", self.phase, at_least=0, at_most=1)
         check_number("occluder.depth_fraction", self.depth_fraction, above=0, at_most=0.95)
+        if not isinstance(self.goal, bool):
+            raise BadInput(f"occluder.goal must be true or false, got {self.goal!r}")
+
+
+def refuse_occluder(cfg: OccluderConfig, tasks: str) -> None:
+    """BadInput unless ``cfg`` hides nothing: for ``tasks`` whose scenes place no occluder (their
+    configs share WorldConfig's field, so ``--set occluder.kind=mask`` would pass unused)."""
+    if cfg.kind != "none":
+        raise BadInput(f"occluder.kind={cfg.kind}: no occluder is placed in {tasks}; only the tasks built on "
+                       "SimTask (the rope, cloth, sheet, sponge and arm tasks) can be occluded")
 
 
 def occluder_xml(cfg: OccluderConfig) -> str:

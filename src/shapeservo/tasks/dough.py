@@ -37,6 +37,7 @@ from shapeservo.robots.safety import Safety
 from shapeservo.sim.camera import CameraConfig, MultiViewCamera, SimCamera, camera_xml, noise_seed
 from shapeservo.sim.dough import DoughConfig, disc_mesh, dough_xml, place
 from shapeservo.sim.hand import FINGERS, PALM, HandConfig, SimHand, hand_xml
+from shapeservo.sim.occluder import refuse_occluder
 from shapeservo.sim.scene import OBJECT, WorldConfig, compile_world, world_xml
 from shapeservo.sim.world import SimWorld
 from shapeservo.tasks import Goal, SuccessConfig, mean_vertex_error
@@ -169,6 +170,7 @@ class DoughTaskConfig(WorldConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        refuse_occluder(self.occluder, "the dough tasks")
         if (self.camera2.width, self.camera2.height) != (self.camera.width, self.camera.height):
             raise BadInput("camera2 must render the same image size as camera")
         limit = self.hand.force_limit

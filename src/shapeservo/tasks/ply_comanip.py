@@ -25,6 +25,7 @@ import numpy as np
 
 from shapeservo.errors import BadInput
 from shapeservo.sim.camera import SimCamera, StreamCamera
+from shapeservo.sim.occluder import refuse_occluder
 from shapeservo.sim.ply import PlySceneConfig, SimHands, SimTool, build
 from shapeservo.tasks import Goal, SuccessConfig
 from shapeservo.types import ObjectInfo, check_number
@@ -72,6 +73,7 @@ class PlyComanipConfig(PlySceneConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        refuse_occluder(self.occluder, "the ply task")
         check_number("placement", self.placement, integer=True, at_least=0, at_most=len(PLACEMENTS) - 1)
         for name in ("reference", "start"):
             if len(getattr(self, name)) != 3:
