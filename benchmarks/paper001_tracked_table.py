@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from shapeservo.bench.report import method_name, stats
+from shapeservo.bench.runner import configuration_failure
 
 HEADER = ("| task | model | success | t_s [s] | e-bar of the tracker's keypoints [mm] | ground-truth error at the end "
           "[mm] | funnel violations [ticks], mean (max) | feature p95 [ms], median over episodes | failed seeds |")
@@ -56,9 +57,10 @@ def row(task: str, model: str, episodes: list[dict[str, Any]]) -> str:
 
 
 def episodes_of(folder: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
-    """(task, method name, seed) -> metrics of every episode of the sweep in ``folder``: its
-    metrics.json, or for an episode that raised before writing one (results.csv has its row,
-    failures.txt its traceback) the row's failure alone."""
+    """(task, method name, seed) -> metrics of every episode of the sweep in ``folder`` that ran:
+    its metrics.json, or for an episode that raised before writing one (results.csv has its row,
+    "episode: ..."; failures.txt its traceback) the row's failure alone. An episode whose settings
+    could not run (``configuration_failure``) is no result, as in summary.md."""
     found = {}
     for path in sorted(folder.glob("*/*/seed*/metrics.json")):
         metrics = json.loads(path.read_text())
@@ -66,11 +68,12 @@ def episodes_of(folder: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
     table = folder / "results.csv"
     if table.exists():
         with open(table, newline="") as fh:
-            for r in csv.DictReader(fh):
-                key = (r["task"], method_name(r), int(r["seed"]))
-                found.setdefault(key, {"task": r["task"], "model": r["model"], "seed": int(r["seed"]),
-                                       "success": False, "failure_reason": r["failure_reason"]})
-    return found
+            for r in csv.DictReader(fh):  # an older sweep's other rows may be stale (folders cleared since)
+                if (r["failure_reason"] or "").startswith("episode: "):
+                    key = (r["task"], method_name(r), int(r["seed"]))
+                    found.setdefault(key, {"task": r["task"], "model": r["model"], "seed": int(r["seed"]),
+                                           "success": False, "failure_reason": r["failure_reason"]})
+    return {key: m for key, m in found.items() if not configuration_failure(m)}  # not run: no result
 
 
 def main() -> None:

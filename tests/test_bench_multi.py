@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from shapeservo import builder
 from shapeservo.bench import ray_backend, sweep
-from shapeservo.bench.report import row_of, stats, summary_markdown, write_report
+from shapeservo.bench.report import error_curves, row_of, stats, summary_markdown, write_report
+from shapeservo.bench.runner import configuration_failure
 from shapeservo.builder import Method
 from shapeservo.cli import cli
 from shapeservo.errors import ConfigError
@@ -150,12 +151,19 @@ def test_episodes_whose_settings_could_not_run_are_no_results(tmp_path):
                 "failure_reason": "build/model: ConfigError: model.step must be > 0"}
     missing = {**episode_metrics(ROPE, "linear", 0, False, None, None, None, None), "ticks": 0,
                "failure_reason": "setup/feature: MissingExtra: fpfh-pca needs sklearn"}
+    folder = tmp_path / ROPE / "broyden+rope-curve+gain-servo" / "seed1"
+    folder.mkdir(parents=True)  # a trajectory of the episode that could not run: not in the figure
+    np.savez(folder / "trajectory.npz", t=np.arange(3) * 0.1, gt_error=np.ones(3))
+    assert list(error_curves([row_of(m) for m in (ran, settings)], tmp_path, ROPE)) == ["broyden+rope-curve+gain-servo"]
+    assert error_curves([row_of(settings)], tmp_path, ROPE) == {}
     summary = write_report([row_of(m) for m in (ran, settings, missing)], tmp_path)
     broyden, linear = summary["tasks"][ROPE]["methods"]
     assert (broyden["successes"], broyden["episodes"], broyden["seeds"]) == (1, 1, [0])
     assert broyden["gt_shape_error_m"]["n"] == 1 and broyden["failures"] == []
     assert broyden["not_run"] == [{"seed": 1, "reason": "build/model: ConfigError: model.step must be > 0"}]
     assert (linear["episodes"], linear["not_run"][0]["seed"]) == (0, 0)
+    assert configuration_failure({"failure_reason": "servo/feature: NotFitted: x", "ticks": "0"})  # csv text
+    assert not configuration_failure({"failure_reason": "servo/feature: NotFitted: x", "ticks": "600"})
     md = (tmp_path / "summary.md").read_text()
     assert "| broyden | rope-curve | gain-servo | 1/1 |" in md
     assert "| linear | rope-curve | gain-servo | not run |" in md
@@ -170,8 +178,9 @@ def test_a_sweep_refuses_a_seed_or_a_method_twice_and_leaves_no_stale_episode_fi
     method = PAPER.for_task(ROPE)
     with pytest.raises(ConfigError, match="seed 0 comes more than once"):
         sweep.run_bench([(ROPE, method)], [0, 0], tmp_path / "a")
-    with pytest.raises(ConfigError, match="more than once in the plan"):
-        sweep.run_bench([(ROPE, method), (ROPE, method)], [0], tmp_path / "a")
+    for twice in ([(ROPE, method), (ROPE, method)], [(ROPE, Method()), (ROPE, method)]):  # the default, named
+        with pytest.raises(ConfigError, match="more than once in the plan"):
+            sweep.run_bench(twice, [0], tmp_path / "a")
     folder = tmp_path / "b" / ROPE / method.name / "seed0"
     folder.mkdir(parents=True)
     np.savez(folder / "trajectory.npz", t=np.arange(3) * 0.1, gt_error=np.ones(3))  # an earlier sweep's

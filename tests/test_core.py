@@ -126,11 +126,12 @@ def test_a_tasks_own_measures_never_reach_the_metrics_as_nan():
     log = EpisodeLog(t=t, s=np.zeros((n, 1)), s_goal=np.zeros(1), q=np.zeros((n, 2)), u=np.zeros((n, 2)),
                      gt_error=np.zeros(n), latency_ms={},
                      info={"success_time_s": 0.0, "task_metrics": {"chamfer_m": math.nan, "force_error_n": math.inf,
-                                                                   "presses": 3, "hausdorff_m": 0.002},
+                                                                   "presses": np.int64(3), "hausdorff_m": 0.002,
+                                                                   "held": np.bool_(True)},
                            "after_success": {"ok": True, "path": [1.0, math.nan], "note": "down"}})
     m = episode_metrics(log, 0.1)
     assert m["chamfer_m"] is None and m["force_error_n"] is None
-    assert m["presses"] == 3 and m["hausdorff_m"] == 0.002
+    assert m["presses"] == 3 and type(m["presses"]) is int and m["hausdorff_m"] == 0.002 and m["held"] is True
     assert m["after_success"] == {"ok": True, "path": [1.0, None], "note": "down"}
     json.dumps(m, allow_nan=False)
 

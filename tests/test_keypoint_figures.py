@@ -168,7 +168,8 @@ def test_the_tracked_keypoint_table_counts_every_episode_over_the_ones_that_have
     """benchmarks/paper001_tracked_table.py on a sweep folder: a success (2 violations, 4 mm at the
     end), a timeout without a funnel reading and an episode that raised before its metrics.json
     (only results.csv has it): 1/3, violations and errors over the episodes that have them, the
-    crashed seed among the failures; no episode with a value gives "-", never nan."""
+    crashed seed among the failures; a stale results.csv row and two episodes whose settings could
+    not run are left out; no episode with a value gives "-", never nan."""
     table = benchmark_module("paper001_tracked_table")
     method = {"task": "sponge-shape-v0", "model": "fuzzy", "feature": "keypoints-learned", "controller": "ppc",
               "tracker": None}
@@ -181,10 +182,15 @@ def test_the_tracked_keypoint_table_counts_every_episode_over_the_ones_that_have
                    **({} if violations is None else {"funnel_violations": violations})}
         (folder / f"seed{seed}" / "metrics.json").write_text(json.dumps(metrics))
     (tmp_path / "results.csv").write_text(
-        "task,model,feature,controller,tracker,seed,success,failure_reason\n"
-        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,0,True,\n"
-        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,1,False,timeout\n"
-        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,2,False,episode: RuntimeError: a bug\n")
+        "task,model,feature,controller,tracker,seed,success,failure_reason,ticks\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,0,True,,100\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,1,False,timeout,600\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,2,False,episode: RuntimeError: a bug,\n"
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,3,False,timeout,600\n"  # a stale row: its folder cleared
+        "sponge-shape-v0,fuzzy,keypoints-learned,ppc,,4,False,servo/feature: NotFitted: no weights,0\n")
+    (folder / "seed5").mkdir()  # settings that could not run: no result
+    (folder / "seed5" / "metrics.json").write_text(json.dumps(
+        {**method, "seed": 5, "success": False, "ticks": 0, "failure_reason": "setup/feature: ConfigError: x"}))
     episodes = list(table.episodes_of(tmp_path).values())
     line = table.row("sponge-shape-v0", "fuzzy", episodes)
     assert line.startswith("| sponge-shape-v0 | fuzzy | 1/3 | 5.00 ± 0.00 | 7.00 ± 3.00 (n=2) |")

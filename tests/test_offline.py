@@ -98,7 +98,10 @@ def test_a_files_fit_frames_round_trip_and_an_older_file_is_taken_as_fitted_as_c
     assert load(path).fit_frames == 30
     with h5py.File(path, "a") as f:
         del f.attrs["fit_frames"]
-    assert load(path).fit_frames == 81
+    assert load(path).fit_frames == 81  # "plant-feature" is no feature this shapeservo knows: taken as learned
+    with h5py.File(path, "a") as f:
+        f.attrs["feature"] = "rope-curve"  # a feature that fits nothing
+    assert load(path).fit_frames == 0
 
 
 @pytest.mark.sim
@@ -323,8 +326,13 @@ def test_evaluate_refuses_bad_input():
         evaluate_models(data, seed=2**63)
     # a feature fitted on the first 100 frames of 81: 60 training pairs hold frames 0-60 only
     leaky = OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 81})
-    with pytest.raises(BadInput, match="fitted on the first 81 frames, but the test pairs start at frame 60"):
+    with pytest.raises(BadInput, match="fitted on the first 81 frames, but the test pairs start at frame 60") as why:
         evaluate_models(leaky)
+    assert "train_fraction >= 1)" in str(why.value)  # all 80 pairs: no test pair left, so more frames
+    shorter = OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 55})  # 54 of 80 pairs: 0.675 -> 0.68
+    with pytest.raises(BadInput, match=r"train_fraction >= 0.68\)"):
+        evaluate_models(shorter, train_fraction=0.6)
+    evaluate_models(shorter, train_fraction=0.68)
     evaluate_models(OfflineDataset(**{**dataclasses.asdict(data), "fit_frames": 61}))  # frames 0-60: all training
     with pytest.raises(BadInput, match="OfflineDataset"):
         evaluate_models({"ds": data.ds})

@@ -643,7 +643,7 @@ class Episode:
             return capture
 
         qs, percepts = [q0], [self.settled("explore", perceived(q0))]
-        first = self.tracker.sequence if self.tracker is not None else 0
+        first = last = self.tracker.sequence if self.tracker is not None else 0  # the first reading's
         try:
             for _ in range(cfg.explore_samples):
                 target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
@@ -654,6 +654,7 @@ class Episode:
                 check_state(state)
                 qs.append(state.q)
                 percepts.append(self.settled("explore", perceived(state.q)))
+                last = self.tracker.sequence if self.tracker is not None else 0  # the last reading's
             call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "measured",
                        follow)
             call_stage("robot", hold, robot, cfg.return_settle_s, self.dt, follow)
@@ -661,10 +662,10 @@ class Episode:
             if missed[0]:
                 self.events.append((self.clock(), f"exploration: {missed[0]} frames followed between readings were "
                                                   "bad or lost track"))
-            if self.tracker is not None and self.tracker.sequence != first:
-                self.events.append((self.clock(), f"exploration: the tracker started over "
-                                                  f"{self.tracker.sequence - first} times (its tracks were lost), so "
-                                                  "its readings span sequences whose points need not correspond"))
+            if last != first:  # a restart after the last reading (on the way back) spans no two readings
+                self.events.append((self.clock(), f"exploration: the tracker started over {last - first} times "
+                                                  "between readings (its tracks were lost), so its readings span "
+                                                  "sequences whose points need not correspond"))
         return percepts, qs
 
     def command(self, s: np.ndarray, q: np.ndarray, motion: tuple[np.ndarray, np.ndarray] | None,

@@ -149,7 +149,11 @@ def _finite(value: Any) -> Any:
         return {k: _finite(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_finite(v) for v in value]
-    if isinstance(value, bool | str) or value is None:
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):  # a count stays a count
+        return int(value)
+    if isinstance(value, str) or value is None:
         return value
     return _num(value)
 

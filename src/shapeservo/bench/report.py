@@ -37,9 +37,9 @@ OPTIONAL = (TOTAL_ERROR, "funnel_violations", *SHAPE_002)  # in the rows (and th
 STAGES = ("model", "feature", "controller", "tracker")
 FOOTNOTE = ("Mean ± std (population std, ddof=0) with the number of values n. Times are over the successful "
             "episodes only; errors and latency over every episode that reported them. Failed episodes count in "
-            "success k/n and in seeds, never in the times. An episode whose settings could not run (a stage that "
-            "could not be built, an extra not installed) is not a result: it is listed under Not run and counted "
-            "nowhere else.")
+            "success k/n and in seeds, never in the times. An episode whose settings could not run (a stage or "
+            "the task that could not be built, an extra not installed) is not a result: it is listed under Not run "
+            "and counted nowhere else.")
 FIGURE_NOTE = ("Ground-truth error against servo time: the mean over seeds, the band their min to max; an "
                "episode that stopped early (its success held) keeps its last value.")
 
@@ -243,10 +243,11 @@ def table_i_markdown(summary: dict[str, Any]) -> list[str]:
 
 
 def error_curves(rows: Sequence[dict[str, Any]], out: Path, task: str) -> dict[str, list[tuple[np.ndarray, ...]]]:
-    """method -> (t, gt_error) of each of its episodes of ``task`` that left a non-empty trajectory.npz."""
+    """method -> (t, gt_error) of each of its episodes of ``task`` that ran (not a
+    ``configuration_failure``) and left a non-empty trajectory.npz."""
     curves: dict[str, list[tuple[np.ndarray, ...]]] = {}
     for r in rows:
-        if r["task"] != task:
+        if r["task"] != task or configuration_failure(r):  # not run: no result to draw
             continue
         run = ResolvedRun(task, method_of(r), r["seed"], {})
         path = run_dir(out, run) / "trajectory.npz"

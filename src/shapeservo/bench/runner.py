@@ -50,7 +50,9 @@ def configuration_failure(metrics: Mapping[str, Any]) -> bool:
     ("...: StagesMismatch: ..."), or a setting a stage refused when the episode set it up, such
     as learned keypoints of another task ("setup/feature: ConfigError: ...") or an optional extra
     not installed (MissingExtra). The error is read from the reason's text, "<phase>[/<stage>]:
-    <error>: <message>" (``loop._failure_reason``), which is all a metrics.json keeps of it."""
+    <error>: <message>" (``loop._failure_reason``), which is all a metrics.json keeps of it; the
+    ticks may be a results.csv row's text. A task that could not be built is counted so whatever
+    the error (its goal unreachable for the seed, a bug in it): the method never ran."""
     reason = metrics.get("failure_reason")
     if not reason:
         return False
@@ -58,7 +60,7 @@ def configuration_failure(metrics: Mapping[str, Any]) -> bool:
         return True
     error = reason.partition(": ")[2].partition(": ")[0]
     settings = ("StagesMismatch", "ConfigError", "MissingExtra")
-    return error in settings or (error == "NotFitted" and not metrics.get("ticks"))
+    return error in settings or (error == "NotFitted" and not int(float(metrics.get("ticks") or 0)))
 
 
 def _as_recorded(current: Any, saved: Any, default: Any) -> Any:
@@ -114,7 +116,8 @@ def run_one(run: ResolvedRun, out: Path | None, progress: bool = False, rerun: b
     metrics.json and (with ``out``) trajectory.npz beside it.
 
     A task that cannot be built (its goal unreachable, its physics diverging, a bug in it) is a
-    recorded failure with its reason, as a failing episode is, so a sweep goes on past it.
+    recorded failure with its reason, as a failing episode is, so a sweep goes on past it (a
+    summary lists it as not run, ``configuration_failure``, but for a divergence, a result).
     MissingExtra before any work when ``rerun`` or ``record`` needs a library not installed."""
     if rerun:
         require("--rerun", "rerun")

@@ -200,7 +200,8 @@ def run_bench(plan: Sequence[tuple[str, Method]], seeds: Sequence[int], out: Pat
     if not seeds:
         raise ConfigError("bench: no seeds to run")
     _refuse_repeats("bench", seeds)
-    repeated = [f"{task} {method.name}" for (task, method), n in Counter(plan).items() if n > 1]
+    repeated = [f"{task} {method.name}" for (task, method), n in
+                Counter((task, method.for_task(task)) for task, method in plan).items() if n > 1]
     if repeated:
         raise ConfigError(f"bench: {', '.join(repeated)} comes more than once in the plan (its episodes would "
                           "be run and counted twice)")

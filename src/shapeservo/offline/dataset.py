@@ -12,7 +12,8 @@ t (F,) robot clock (s); ds (F-1, m) = (s[k+1] - s[k]) rate_hz, the feature veloc
 per s), du (F-1, n), the velocity Safety sent between frame k and frame k+1 (m/s for grippers).
 Attributes: format, format_version, task, feature, feature_unit, seed, rate_hz,
 shapeservo_version, command_labels (JSON list), config (JSON of the resolved run), fit_frames (the
-frames the feature was fitted on, 0 for a feature that fits nothing; a file without it: min(F, 100)). Written to a
+frames the feature was fitted on, 0 for a feature that fits nothing; a file without it: min(F, 100)
+for a learned feature, else 0). Written to a
 temporary file in the same folder, then renamed, so a crash never leaves half a dataset.
 """
 
@@ -30,7 +31,7 @@ from tqdm import tqdm
 
 import shapeservo
 from shapeservo.builder import Method, build, check_fit, resolve
-from shapeservo.errors import BadInput, CorruptFile
+from shapeservo.errors import BadInput, CorruptFile, ShapeServoError
 from shapeservo.features import Feature
 from shapeservo.loop import EXPLORE_STREAM, LoopConfig, call_stage, check_state, explore_target, perceive, read_feature
 from shapeservo.offline.files import atomic_path, attr_text, output_file
@@ -233,6 +234,17 @@ def _number(value: Any) -> Any:
     return value.item() if isinstance(value, np.integer | np.floating) else value
 
 
+def _fitted_before(feature: str, frames: int) -> int:
+    """The frames a file written before the fit_frames attribute fitted ``feature`` on, as collect
+    always fitted it: min(frames, FIT_FRAMES) for a learned feature (or one this shapeservo does
+    not know), none for one that fits nothing."""
+    try:
+        learned = getattr(FEATURES.factory(feature), "learned", True)
+    except ShapeServoError:  # a feature of another version: taken as learned
+        learned = True
+    return min(frames, FIT_FRAMES) if learned else 0
+
+
 def load(path: str | Path) -> OfflineDataset:
     """The dataset at ``path``; CorruptFile when it is missing, not HDF5, truncated, not one of
     ours, of another format version, or holds arrays of the wrong shape or non-finite values."""
@@ -258,8 +270,7 @@ def load(path: str | Path) -> OfflineDataset:
             rate_hz=_number(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
             feature_unit=attr_text(attrs["feature_unit"]), version=attr_text(attrs["shapeservo_version"]),
             config=json.loads(attr_text(attrs["config"])), **arrays,
-            # a file written before the attribute: its feature was fitted as collect always fits it
-            fit_frames=_number(attrs.get("fit_frames", min(len(arrays["s"]), FIT_FRAMES))))
+            fit_frames=_number(attrs.get("fit_frames", _fitted_before(attr_text(attrs["feature"]), len(arrays["s"])))))
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput and JSON errors are ValueErrors

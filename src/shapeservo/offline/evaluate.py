@@ -15,6 +15,7 @@ anything.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,8 @@ def check_split(dataset: OfflineDataset, train_fraction: float, seed: int) -> tu
     if dataset.fit_frames - 1 > n_train:  # pair k holds frames k and k + 1: training frames are 0..n_train
         raise BadInput(f"evaluate: the feature was fitted on the first {dataset.fit_frames} frames, but the test pairs "
                        f"start at frame {n_train}: the fit would have seen test frames; train on more "
-                       f"(train_fraction >= {(dataset.fit_frames - 1) / pairs:.2g}) or record more frames")
+                       f"(train_fraction >= {math.ceil(100 * (dataset.fit_frames - 1) / pairs) / 100:g}) or record "
+                       "more frames")
     return n_train, velocity_columns(dataset.command_labels)
 
 
