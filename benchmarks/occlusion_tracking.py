@@ -53,6 +53,8 @@ COVERED_M = 0.005
 HIDDEN_BINS = ((0, 0), (1, 2), (3, 5), (6, 10), (11, 20), (21, None))
 START = "start_inward=0.02"  # the slack start every table in docs/benchmarks.md was measured from
 CLOUDS = ("raw", "cpd", "graph-tsdf")
+EDGE_MARGIN = 0.1  # less of the cloth's width than this seen beyond the band: it hides a side edge
+PLACES = ("inside", "side edge")
 
 
 def surface_samples(vertices: np.ndarray, triangles: np.ndarray, radius: float, viewpoint: np.ndarray,
@@ -75,6 +77,23 @@ def hidden(points: np.ndarray, occluder: Any, camera: Any, t: float) -> np.ndarr
     u, v, _ = project(points, camera.intrinsics, camera.pose())
     band = occluder.band
     return (np.abs(u - occluder.centre(t)) <= band.width / 2) & (v >= band.v_low - 2) & (v <= band.v_high + 2)
+
+
+def band_margin(truth: np.ndarray, occluder: Any, camera: Any, t: float) -> float:
+    """The cloth seen beyond the occluder's band on its nearer side at time ``t``, as a share of the
+    cloth's width in the image (its ground-truth samples ``truth`` (S, 3), leftmost to rightmost):
+    0 when the band reaches a side edge, negative past it."""
+    u = project(truth, camera.intrinsics, camera.pose())[0]
+    half = occluder.band.width / 2
+    centre = occluder.centre(t)
+    return float(min(centre - half - u.min(), u.max() - centre - half) / (u.max() - u.min()))
+
+
+def band_place(margin: float) -> str:
+    """"side edge" when less than EDGE_MARGIN of the cloth's width is seen beyond the band on its
+    nearer side (the hidden part then reaches, or nearly reaches, a free side of the cloth, where
+    the tracker can only extrapolate), else "inside" (seen cloth on both sides of the band)."""
+    return "side edge" if margin < EDGE_MARGIN else "inside"
 
 
 def bin_label(low: int, high: int | None) -> str:
@@ -167,7 +186,8 @@ def run(frames: int, clear: int, seed: int, occluder: str, speed: float) -> dict
         frames_hidden = count_hidden(frames_hidden, truth_hidden)
         tree = cKDTree(truth)
         row: dict[str, Any] = {"frame": k, "t": frame.stamp, "occluded": bool(occ.active), "ms": ms,
-                               "points": {n: len(c) for n, c in clouds.items()}}
+                               "points": {n: len(c) for n, c in clouds.items()},
+                               "band_margin": band_margin(truth, occ, camera, frame.stamp)}
         for name in CLOUDS:
             if name not in clouds:  # the tracker lost the cloth on this frame: no cloud, no error
                 row[name] = {"visible_mm": None, "occluded_mm": None, "all_mm": None, "occluded_coverage": None,
@@ -216,7 +236,9 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
     median and p95 time per frame in the run and alone, the frames per second of its median alone,
     and the frames on which it lost track (no cloud; it starts over on the next); per cloud the
     occluded error by frames hidden (``by_time_hidden``), the mean over every occluded point of every
-    frame in each bin (points, not frames, weigh alike) and the bin's share of those points."""
+    frame in each bin (points, not frames, weigh alike) and the bin's share of those points; and the
+    occluded error's mean over the frames whose band lies inside the cloth and over those whose band
+    hides a side edge (``band_place``), with their numbers of frames."""
     rows = [r for r in result["frames"] if r["occluded"]]
     out: dict[str, Any] = {"occluded_frames": len(rows)}
     for name in CLOUDS:
@@ -229,6 +251,11 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
                      for r in rows if "occluded_by_frames_hidden" in r[name]]
         totals = np.sum(np.reshape(per_frame, (-1, len(HIDDEN_BINS), 2)), axis=0)
         points = totals[:, 1].sum()
+        placed = [(band_place(r["band_margin"]), r[name]["occluded_mm"]) for r in rows
+                  if r.get("band_margin") is not None and r[name]["occluded_mm"] is not None]
+        places = {p: [mm for place, mm in placed if place == p] for p in PLACES}
+        out[name]["occluded_mm_by_band_place"] = {p: (float(np.mean(v)) if v else None) for p, v in places.items()}
+        out[name]["occluded_frames_by_band_place"] = {p: len(v) for p, v in places.items()}
         out[name]["occluded_mm_by_frames_hidden"] = {
             bin_label(*b): (float(mm / n) if n else None) for b, (mm, n) in zip(HIDDEN_BINS, totals)}
         out[name]["occluded_share_by_frames_hidden"] = {

@@ -40,6 +40,22 @@ def test_a_point_is_hidden_where_it_projects_into_the_band():
     np.testing.assert_array_equal(hidden(points, occluder, camera, 0.5), [False, True, False, False])
 
 
+def test_the_band_is_placed_by_the_cloth_seen_beyond_it():
+    """Columns u = 100 x + 49.5 at z = 1: a cloth from x = -0.2 to 0.2 spans u 29.5-69.5 (40 px); a
+    band 12 px wide centred at u 49.5 leaves 14 px (0.35) each side (inside); at 39.5, 4 px (0.1,
+    inside: the margin is strict); at 37.5, 2 px (0.05, a side edge); at 75.5 it is past the right
+    edge by 12 px (-0.3)."""
+    intrinsics = CameraIntrinsics(100, 80, 100.0, 100.0, 49.5, 39.5)
+    camera = SimpleNamespace(intrinsics=intrinsics, pose=lambda: np.eye(4))
+    truth = np.array([[-0.2, 0.0, 1.0], [0.0, 0.1, 1.0], [0.2, -0.1, 1.0]])
+    band = Band(u_mid=49.5, u_amplitude=14.0, width=12.0, v_low=0.0, v_high=80.0)
+    for centre, margin, place in ((49.5, 0.35, "inside"), (39.5, 0.1, "inside"), (37.5, 0.05, "side edge"),
+                                  (75.5, -0.3, "side edge")):
+        occluder = SimpleNamespace(band=band, centre=lambda t, c=centre: c)
+        seen = occlusion_tracking.band_margin(truth, occluder, camera, 0.0)
+        assert seen == pytest.approx(margin) and occlusion_tracking.band_place(seen) == place
+
+
 def test_the_summary_averages_over_occluded_frames_only():
     def cloud(visible, occluded, coverage):
         return {"visible_mm": visible, "occluded_mm": occluded, "occluded_coverage": coverage}
@@ -47,9 +63,9 @@ def test_the_summary_averages_over_occluded_frames_only():
     frames = [
         {"occluded": False, "ms": {"cpd": 10.0, "graph-tsdf": 50.0},
          "raw": cloud(9.0, None, None), "cpd": cloud(9.0, None, None), "graph-tsdf": cloud(9.0, None, None)},
-        {"occluded": True, "ms": {"cpd": 20.0, "graph-tsdf": 40.0},
+        {"occluded": True, "ms": {"cpd": 20.0, "graph-tsdf": 40.0}, "band_margin": 0.02,
          "raw": cloud(1.0, None, 0.0), "cpd": cloud(2.0, 4.0, 0.5), "graph-tsdf": cloud(2.0, 6.0, 1.0)},
-        {"occluded": True, "ms": {"cpd": 30.0, "graph-tsdf": 60.0},
+        {"occluded": True, "ms": {"cpd": 30.0, "graph-tsdf": 60.0}, "band_margin": 0.3,
          "raw": cloud(3.0, None, 0.0), "cpd": cloud(2.0, None, 0.0), "graph-tsdf": cloud(4.0, 2.0, 0.5)},
     ]
     s = summary({"frames": frames, "alone_ms": {"cpd": [15.0, 25.0, 35.0], "graph-tsdf": [30.0, 40.0, 90.0]}})
@@ -57,6 +73,10 @@ def test_the_summary_averages_over_occluded_frames_only():
     assert s["raw"]["visible_mm"] == 2.0 and s["raw"]["occluded_mm"] is None
     assert s["cpd"]["occluded_mm"] == 4.0 and s["cpd"]["occluded_coverage"] == 0.25
     assert s["graph-tsdf"]["occluded_mm"] == 4.0 and s["graph-tsdf"]["visible_mm"] == 3.0
+    # by where the band lies: 2 % of the width seen beyond it hides a side edge, 30 % is inside
+    assert s["graph-tsdf"]["occluded_mm_by_band_place"] == {"inside": 2.0, "side edge": 6.0}
+    assert s["graph-tsdf"]["occluded_frames_by_band_place"] == {"inside": 1, "side edge": 1}
+    assert s["cpd"]["occluded_mm_by_band_place"] == {"inside": None, "side edge": 4.0}
     # times over every frame after the first (the first includes the reset)
     assert s["graph-tsdf"]["ms_p50"] == 50.0
     # frames per second from the tracker's time alone (back to back), its median
