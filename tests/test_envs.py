@@ -109,11 +109,17 @@ def test_the_occluded_cloth_env_fits_its_feature_on_the_tracked_exploration_and_
             tracker.close()
 
     base._tracker.tracker = Spy()
-    obs, reward, *_ = env.step(np.zeros(6, np.float32))
+    assert info["tracker_restarts"] == 0
+    obs, reward, _, _, info = env.step(np.zeros(6, np.float32))
     assert calls == [512] and np.isfinite(reward)  # the perception's cloud, tracked: no new sequence
+    assert info["tracker_restarts"] == 0
     calls.clear()
-    env.reset()
+    _, info = env.reset()
     assert calls == ["reset", 512]  # started over on the reset's first frame
+    assert info["tracker_restarts"] == 0  # a reset's new sequence is no restart
+    base._tracker.started = False  # as a lost track leaves it: the next frame starts it over
+    *_, info = env.step(np.zeros(6, np.float32))
+    assert calls[-2:] == ["reset", 512] and info["tracker_restarts"] == 1
     env.close()
     assert tracker._fusion is None  # the worker ended with the env
 

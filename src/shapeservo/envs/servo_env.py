@@ -39,6 +39,10 @@ real numbers, or a step before ``reset`` or after ``close``, raises BadInput.
 features such as rope-curve or the keypoints, a dimensionless RMS per component for fpfh-pca).
 On a bad frame (no usable cloud) the observation keeps the last good feature, the reward repeats
 the last one and ``info["bad_frame"]`` is True; a reset retries the camera (holding still) until it reads a frame.
+A tracker that loses the object is such a bad frame, and starts over on the next one: its answers
+then begin a new sequence, whose points need not correspond to those before (``info["tracker_restarts"]``
+counts such restarts since the reset, 0 without a tracker; a policy that compares clouds across
+steps should start over where it changes).
 
 ## Episode end
 terminated when the ground-truth shape error has stayed below the task's tolerance for hold_s;
@@ -105,6 +109,7 @@ class ShapeServoEnv(gym.Env):
         self._robot: Safety | None = None  # the episode's, from reset
         self._task_seed: int | None = None
         self._tracker: TrackerStage | None = None
+        self._sequence = 0  # the tracker's sequence at the last reset (info's restarts count from it)
 
     def _build(self, seed: int) -> None:
         """A task (world and goal) for ``seed`` and its stages: the goal's feature read (tracked
@@ -191,6 +196,7 @@ class ShapeServoEnv(gym.Env):
             self._robot.apply(np.zeros(6), self._dt)  # hold still and ask the camera again
         else:
             raise BadInput(f"{self._task_name} env reset: {self._max_bad_frames} bad frames in a row, no observation")
+        self._sequence = 0 if self._tracker is None else self._tracker.sequence  # the reset's own
         self._bad_frame = False
         self._reward = self._reward_now()
         return self._obs(), {**self._info(), "events": events}
@@ -200,7 +206,8 @@ class ShapeServoEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         gt = mean_vertex_error(self._task.ground_truth(), self._task.goal.vertices)
-        return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t}
+        restarts = 0 if self._tracker is None else self._tracker.sequence - self._sequence
+        return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t, "tracker_restarts": restarts}
 
     def _ready(self, call: str) -> None:
         """BadInput unless the env holds a task that a reset has begun an episode on."""
