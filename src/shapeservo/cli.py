@@ -279,16 +279,16 @@ def goal_capture(preset: str, out: Path, overrides: tuple[str, ...]) -> None:
     if out.suffix != ".npz" or not out.parent.is_dir():
         raise click.UsageError(f"--out {out}: name an .npz file in an existing folder")
     from shapeservo.builder import SECTIONS
+    from shapeservo.config import parse_overrides
 
     task = _task(None, preset)
     if not real_task(task):
         raise click.UsageError(f"--config {preset}: goal capture reads a lab file's camera (task: lab-v0), "
                                f"not {task}'s")
-    for override in overrides:  # the lab file's own stage settings are for its runs
-        section = override.split("=", 1)[0].split(".", 1)[0]
-        if section in SECTIONS:
-            raise click.UsageError(f"--set {override}: goal capture reads the lab file's camera (and the arm's "
-                                   f"pose for a camera on it) and builds no {section} stage; set it on the run")
+    staged = sorted(parse_overrides(overrides).keys() & set(SECTIONS))  # the lab file's own are for its runs
+    if staged:
+        raise click.UsageError(f"--set {staged[0]}.*: goal capture reads the lab file's camera (and the arm's "
+                               f"pose for a camera on it) and builds no {staged[0]} stage; set it on the run")
     frame = capture_goal(resolve(task, Method(), 0, _with_preset(preset, overrides), explores=False).configs["task"])
     click.echo(f"goal frame ({frame.intrinsics.width}x{frame.intrinsics.height}, stamp {frame.stamp:.3f} s) "
                f"in {save_frame(out, frame)}")

@@ -222,6 +222,11 @@ class TrackerStage:
         return tracked
 
 
+def tracker_sequence(tracker: TrackerStage | None) -> int:
+    """``tracker``'s sequence (``TrackerStage.sequence``) of its last answer; 0 without a tracker."""
+    return 0 if tracker is None else tracker.sequence
+
+
 def perceive(task: Task, perception: Perception, timer: dict[str, float], gate: FrameGate | None = None,
              now: float | None = None, tracker: TrackerStage | None = None,
              seen: Callable[[Frame, str | None], None] | None = None) -> Percept:
@@ -643,7 +648,7 @@ class Episode:
             return capture
 
         qs, percepts = [q0], [self.settled("explore", perceived(q0))]
-        first = last = self.tracker.sequence if self.tracker is not None else 0  # the first reading's
+        first = last = tracker_sequence(self.tracker)  # the first reading's
         try:
             for _ in range(cfg.explore_samples):
                 target = explore_target(robot.command_space, q0, cfg.explore_amplitude, rng)
@@ -654,7 +659,7 @@ class Episode:
                 check_state(state)
                 qs.append(state.q)
                 percepts.append(self.settled("explore", perceived(state.q)))
-                last = self.tracker.sequence if self.tracker is not None else 0  # the last reading's
+                last = tracker_sequence(self.tracker)  # the last reading's
             call_stage("robot", move_to, robot, q0, cfg.explore_speed, self.dt, MOVE_TOL, MOVE_TIMEOUT_S, "measured",
                        follow)
             call_stage("robot", hold, robot, cfg.return_settle_s, self.dt, follow)
@@ -835,11 +840,6 @@ def run_episode(task: Task, perception: Perception, feature: Feature, model: Def
     return ep.recorder.log(s_goal, ep.servo_events(), failure, info)
 
 
-def _sequence(ep: Episode) -> int:
-    """The tracker's sequence (``TrackerStage.sequence``) of the episode's last answer; 0 without one."""
-    return 0 if ep.tracker is None else ep.tracker.sequence
-
-
 def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tuple[np.ndarray, float]) -> None:
     """The servo ticks until success has held past ``min_time_s`` or the task's time limit (robot
     clock). The first tick uses ``first``, s0 (m,) and its frame's stamp, read at the same instant
@@ -852,7 +852,7 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
     # a set of points (a cloud) has no per-point motion to check
     jump_limit = cfg.max_feature_jump_m if ep.recorder.unit == "m" and ep.recorder.ordered else None
     s_prev = q_prev = None  # the last good frame's
-    sequence = _sequence(ep)  # the tracker's sequence of the last good frame (the servo's start's first)
+    sequence = tracker_sequence(ep.tracker)  # of the last good frame (the servo's start's first)
     learning = MotionSum(cfg.learn_min_motion)
     pending: tuple[np.ndarray, float] | None = first
     bad_run = 0
@@ -882,8 +882,8 @@ def _servo(ep: Episode, s_goal: np.ndarray, success: SuccessTracker, first: tupl
                 raise BadFrames(f"{bad_run} consecutive bad frames") from exc
         if bad_run == 0:
             jump = unexplained_motion(ep.model, s, q, s_prev, q_prev, point_dim) if jump_limit is not None else 0.0
-            if _sequence(ep) != sequence:  # s is of another sequence than the frames before it
-                sequence = _sequence(ep)
+            if tracker_sequence(ep.tracker) != sequence:  # s is of another sequence than the frames before it
+                sequence = tracker_sequence(ep.tracker)
                 ep.events.append((state.stamp, "tracker restarted: its answers begin a new sequence (the last track "
                                                "was lost); holding this tick, model not updated"))
                 learning.restart(s, q)

@@ -143,8 +143,9 @@ def episode_metrics(log: EpisodeLog, dt: float, cfg: MetricsConfig | None = None
 
 def _finite(value: Any) -> Any:
     """A task's own measures as metrics: every NaN or infinite number (at any depth of dicts and
-    lists) as None, booleans, text and None as they are (a NaN Chamfer would pass into metrics.json
-    as NaN, a value JSON does not have, and drop out of a table's mean unseen)."""
+    lists) as None (a NaN Chamfer would pass into metrics.json as NaN, a value JSON does not have,
+    and drop out of a table's mean unseen); booleans and integers as Python's, text and None as
+    they are."""
     if isinstance(value, dict):
         return {k: _finite(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

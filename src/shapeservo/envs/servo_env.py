@@ -65,7 +65,15 @@ import numpy as np
 from shapeservo.builder import Method, build, resolve, tracker_name
 from shapeservo.envs import ENV_TASKS
 from shapeservo.errors import BadInput
-from shapeservo.loop import SuccessTracker, TrackerStage, fit_on_exploration, observe, perceive_goal, point_rms
+from shapeservo.loop import (
+    SuccessTracker,
+    TrackerStage,
+    fit_on_exploration,
+    observe,
+    perceive_goal,
+    point_rms,
+    tracker_sequence,
+)
 from shapeservo.perception.depth_pipeline import DepthPerception
 from shapeservo.registry import FEATURES, TASKS, real_task
 from shapeservo.robots.safety import Safety
@@ -196,7 +204,7 @@ class ShapeServoEnv(gym.Env):
             self._robot.apply(np.zeros(6), self._dt)  # hold still and ask the camera again
         else:
             raise BadInput(f"{self._task_name} env reset: {self._max_bad_frames} bad frames in a row, no observation")
-        self._sequence = 0 if self._tracker is None else self._tracker.sequence  # the reset's own
+        self._sequence = tracker_sequence(self._tracker)  # the reset's own
         self._bad_frame = False
         self._reward = self._reward_now()
         return self._obs(), {**self._info(), "events": events}
@@ -206,8 +214,8 @@ class ShapeServoEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         gt = mean_vertex_error(self._task.ground_truth(), self._task.goal.vertices)
-        restarts = 0 if self._tracker is None else self._tracker.sequence - self._sequence
-        return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t, "tracker_restarts": restarts}
+        return {"gt_error": gt, "bad_frame": self._bad_frame, "time": self._t,
+                "tracker_restarts": tracker_sequence(self._tracker) - self._sequence}
 
     def _ready(self, call: str) -> None:
         """BadInput unless the env holds a task that a reset has begun an episode on."""

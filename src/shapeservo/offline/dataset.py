@@ -183,7 +183,7 @@ def collect(task_name: str, frames: int, out_path: str | Path, seed: int = 0, ov
             task=task_name, feature=run.method.feature, seed=seed, rate_hz=cfg.rate_hz, s=s, q=q, t=t,
             ds=np.diff(s, axis=0) * cfg.rate_hz, du=du, command_labels=task.robot.command_space.labels,
             feature_unit=feat.unit, config=run.as_dict(),
-            fit_frames=min(frames, FIT_FRAMES) if getattr(feat, "learned", False) else 0)
+            fit_frames=fit_frames(run.method.feature, frames))
     finally:
         task.close()
     save(dataset, out_path)
@@ -234,10 +234,10 @@ def _number(value: Any) -> Any:
     return value.item() if isinstance(value, np.integer | np.floating) else value
 
 
-def _fitted_before(feature: str, frames: int) -> int:
-    """The frames a file written before the fit_frames attribute fitted ``feature`` on, as collect
-    always fitted it: min(frames, FIT_FRAMES) for a learned feature (or one this shapeservo does
-    not know), none for one that fits nothing."""
+def fit_frames(feature: str, frames: int) -> int:
+    """The first frames collect fits ``feature`` on in a recording of ``frames``: min(frames,
+    FIT_FRAMES) for a learned feature (or one this shapeservo does not know, as a file written
+    before the fit_frames attribute may name), none for one that fits nothing."""
     try:
         learned = getattr(FEATURES.factory(feature), "learned", True)
     except ShapeServoError:  # a feature of another version: taken as learned
@@ -270,7 +270,7 @@ def load(path: str | Path) -> OfflineDataset:
             rate_hz=_number(attrs["rate_hz"]), command_labels=tuple(json.loads(attr_text(attrs["command_labels"]))),
             feature_unit=attr_text(attrs["feature_unit"]), version=attr_text(attrs["shapeservo_version"]),
             config=json.loads(attr_text(attrs["config"])), **arrays,
-            fit_frames=_number(attrs.get("fit_frames", _fitted_before(attr_text(attrs["feature"]), len(arrays["s"])))))
+            fit_frames=_number(attrs.get("fit_frames", fit_frames(attr_text(attrs["feature"]), len(arrays["s"])))))
     except CorruptFile:
         raise
     except (OSError, KeyError, TypeError, ValueError) as exc:  # BadInput and JSON errors are ValueErrors
