@@ -4,8 +4,8 @@ Every method URRobot calls exists here with ur_rtde 1.6.5's name, argument names
 return type (read from the wheel's pybind signatures). Both fakes talk to one ``FakeController``:
 a clock that moves only when asked (``waitPeriod``, ``advance``), a kinematic arm whose joints
 integrate the last speedJ and whose TCP pose integrates the last speedL (the two are not coupled;
-velocities change at once, the acceleration is recorded only; the rotation vector integrates the
-angular velocity to first order), the safety mode, the control script, the RTDE watchdog and a
+velocities change at once, the acceleration is recorded only; the rotation vector turns exactly, R
+<- exp([w t]x) R, w the base-frame angular velocity), the safety mode, the control script, the RTDE watchdog and a
 record of every call. Like the controller's ``rtde_set_watchdog(..., "stop")``, the watchdog stops
 the control script when no command (a motion, speedStop, setWatchdog or kickWatchdog) arrives
 within 1 / min_frequency s; a safety stop scheduled with ``schedule_stop`` halts the arm and the
@@ -20,6 +20,7 @@ from datetime import timedelta
 from typing import NamedTuple
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 NORMAL, PROTECTIVE_STOP, SAFEGUARD_STOP, ROBOT_EMERGENCY_STOP = 1, 3, 5, 7
 EMERGENCY_STOPS = (6, 7)  # system and robot emergency stop
@@ -109,7 +110,9 @@ class FakeController:
 
     def _move(self, seconds: float) -> None:
         self.q = self.q + self.joint_velocity * seconds
-        self.tcp = self.tcp + self.tool_velocity * seconds
+        w = self.tool_velocity[3:]
+        turned = (Rotation.from_rotvec(w * seconds) * Rotation.from_rotvec(self.tcp[3:])).as_rotvec()
+        self.tcp = np.concatenate([self.tcp[:3] + self.tool_velocity[:3] * seconds, turned])
 
 
 def _six(name: str, values: list[float]) -> np.ndarray:

@@ -9,15 +9,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
-from shapeservo.robots.safety import Safety, safe_command
+from shapeservo.robots.safety import Safety, angular_velocity, rotation_vector_rate, safe_command, turned
 from shapeservo.types import CommandSpace, RobotState
 
 LOWER, UPPER = np.array([-0.5, -0.3, 0.4] * 2), np.array([0.5, 0.3, 1.0] * 2)
 LIMIT = np.array([0.1, 0.2, 0.05, 0.1, 0.15, 0.08])
 SPACE = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER)
 SPACE_SEP = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER, max_separation=0.5)
+# a tool twist: a position and a rotation vector (a UR's getActualTCPPose) about |r| = 2 rad, which a
+# base-frame angular velocity turns at J_l(r)^-1 w; the arm coasts 0.1 s on a command
+TCP = np.array([0.4, -0.1, 0.3, 0.1, 2.0, 0.0])
+TWIST = CommandSpace("tool_twist", ("x", "y", "z", "rx", "ry", "rz"), np.array([0.05] * 3 + [0.25] * 3),
+                     TCP - 0.2, TCP + 0.2, rotation_axes=(3, 4, 5), coast_s=0.1)
 anything = st.floats(allow_nan=True, allow_infinity=True, width=64)
 spaces = st.sampled_from([SPACE, SPACE_SEP])
 dts = st.floats(1e-3, 1.0)
@@ -27,10 +33,11 @@ leads = st.one_of(st.none(), arrays(np.float64, 6, elements=st.floats(-0.03, 0.0
 
 
 def check_invariants(sent, p, dt, space):
-    """Everything Safety promises about ``sent`` (6,) from targets ``p`` (6,) over ``dt``."""
+    """Everything Safety promises about ``sent`` (6,) from targets ``p`` (6,) over ``dt`` (the
+    positions over dt + coast_s)."""
     assert np.all(np.isfinite(sent))
     assert np.all(np.abs(sent) <= space.velocity_limit)
-    nxt = p + sent * dt
+    nxt = p + sent * (dt + space.coast_s)
     lo, hi = space.position_lower, space.position_upper
     inside = (p >= lo) & (p <= hi)
     assert np.all((nxt >= lo - 1e-12)[inside]) and np.all((nxt <= hi + 1e-12)[inside])
@@ -257,7 +264,154 @@ def test_stop_and_close_are_idempotent_and_disarm_the_watchdog():
     assert not any(t.name == "shapeservo-safety-watchdog" for t in threading.enumerate())
 
 
-@pytest.mark.parametrize("watchdog_s", [0.0, -1.0, np.nan, np.inf])
+@settings(max_examples=300, deadline=None)
+@given(u=arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)), frac=fractions, dt=dts,
+       coast=st.sampled_from([0.0, 0.1, 0.5]))
+def test_positions_stay_in_the_box_while_the_robot_coasts(u, frac, dt, coast):
+    space = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER, coast_s=coast)
+    q = LOWER + frac * (UPPER - LOWER)
+    sent, _ = safe_command(u, q, dt, space)
+    check_invariants(sent, q, dt, space)
+
+
+def test_a_command_that_reaches_the_wall_in_dt_is_cut_to_reach_it_in_dt_plus_the_coast():
+    space = CommandSpace("cartesian_velocity", tuple("abcdef"), LIMIT, LOWER, UPPER, coast_s=0.1)
+    q = UPPER - np.array([0.01, 0, 0, 0, 0, 0])
+    sent, kinds = safe_command(np.array([0.1, 0, 0, 0, 0, 0]), q, 0.1, space)
+    np.testing.assert_allclose(sent, [0.05, 0, 0, 0, 0, 0])  # 1 cm over 0.2 s, not over 0.1 s
+    assert kinds == ["workspace_limited"]
+
+
+@pytest.mark.parametrize("r", [[0.0, 0.0, 0.0], [1e-8, 0.0, -1e-8], [0.1, 2.0, 0.0], [-1.0, 0.5, 2.5]])
+def test_the_rotation_vector_moves_at_the_inverse_left_jacobian_of_the_angular_velocity(r):
+    r = np.array(r)
+    rate = rotation_vector_rate(r)
+    for w in np.eye(3):  # central differences of the exact rotation exp([w t]x) exp([r]x)
+        h = 1e-6
+        numeric = (turned(r, w, h) - turned(r, w, -h)) / (2 * h)
+        np.testing.assert_allclose(rate @ w, numeric, atol=1e-7)
+        np.testing.assert_allclose(rate @ angular_velocity(r, numeric), numeric, atol=1e-12)
+    assert turned(r, np.array([0.0, 0.0, 0.3]), 1.0) == pytest.approx(
+        (Rotation.from_euler("z", 0.3) * Rotation.from_rotvec(r)).as_rotvec())
+
+
+def rotation_holds(r0, rate, t, space):
+    """Whether the robot's angular velocity for ``rate`` at r0 is within the limit and its exact
+    rotation for t s, at its end and every tenth of the way, stays where Safety promises: in the
+    box, or (a component outside) no farther out than it began. No rate, no turn: it holds (at
+    |r| = pi scipy's round trip may give the same rotation's other vector, -r)."""
+    if not np.any(rate):
+        return True
+    w = angular_velocity(r0, rate)
+    lo, hi = space.position_lower[3:], space.position_upper[3:]
+    low, high = np.minimum(lo, r0), np.maximum(hi, r0)
+    path = [turned(r0, w, t * k / 10) for k in range(1, 11)]
+    return (np.all(np.abs(w) <= space.velocity_limit[3:] * (1 + 1e-12))
+            and all(np.all(e >= low - 1e-12) and np.all(e <= high + 1e-12) for e in path))
+
+
+@settings(max_examples=200, deadline=None)
+@given(u=arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)),
+       frac=arrays(np.float64, 6, elements=st.floats(-0.1, 1.1)), dt=st.floats(1e-3, 0.5))
+def test_a_tool_twist_keeps_its_angular_velocity_and_exact_rotation_within_the_limits(u, frac, dt):
+    q = TWIST.position_lower + frac * (TWIST.position_upper - TWIST.position_lower)
+    sent, _ = safe_command(u, q, dt, TWIST)
+    check_invariants(np.r_[sent[:3], 0, 0, 0], np.r_[q[:3], TCP[3:]], dt, TWIST)  # the position part
+    assert np.all(np.abs(sent) <= TWIST.velocity_limit)
+    assert rotation_holds(q[3:], sent[3:], dt + TWIST.coast_s, TWIST)
+
+
+def test_a_spin_about_z_stops_at_the_box_on_every_component():
+    # the review's case: about r = (0.1, 2, 0) a turn about the base's z changes rx at first order
+    # (J_l^-1 is far from I at 2 rad); a box on each component read as if r moved at w let rx leave it
+    r = TCP[3:].copy()
+    spin = np.array([0.0, 0.0, 0.2])
+    assert abs((rotation_vector_rate(r) @ spin)[0]) > 0.1  # rx moves half as fast as the tool turns
+    for _ in range(60):  # asked for the rate of that spin, tick after tick, each turned exactly
+        sent, kinds = safe_command(np.r_[0.0, 0.0, 0.0, rotation_vector_rate(r) @ spin], np.r_[TCP[:3], r], 0.1, TWIST)
+        assert rotation_holds(r, sent[3:], 0.2, TWIST)
+        r = turned(r, angular_velocity(r, sent[3:]), 0.2)  # the tick and the coast after it
+    assert np.all(r >= TWIST.position_lower[3:] - 1e-12) and np.all(r <= TWIST.position_upper[3:] + 1e-12)
+    assert "workspace_limited" in kinds
+
+
+def test_a_rotation_component_at_its_wall_still_lets_the_others_move():
+    r = TCP[3:] + np.array([0.0, 0.2, 0.0])  # ry at its upper bound
+    sent, kinds = safe_command(np.array([0.0, 0.0, 0.0, 0.05, 0.05, -0.05]), np.r_[TCP[:3], r], 0.1, TWIST)
+    assert kinds == ["workspace_limited"]
+    assert sent[3] == pytest.approx(0.05, rel=1e-3) and sent[5] == pytest.approx(-0.05, rel=1e-3)
+    assert -1e-3 < sent[4] <= 0.0  # ry's rate cut to zero, less the exact turn's second-order drift
+    assert rotation_holds(r, sent[3:], 0.2, TWIST)
+
+
+def test_an_angular_velocity_beyond_its_limit_scales_the_rate_down():
+    # J_l(r) turns a rate perpendicular to r by |r| / 2 about it: at |r| = 1 a rate at the limit on
+    # two axes becomes an angular velocity 1.3 times the limit on one
+    wide = CommandSpace("tool_twist", TWIST.labels, TWIST.velocity_limit, np.r_[TCP[:3] - 0.2, -np.pi, -np.pi, -np.pi],
+                        np.r_[TCP[:3] + 0.2, np.pi, np.pi, np.pi], rotation_axes=(3, 4, 5))
+    r = np.array([0.0, 0.0, 1.0])
+    rate = np.array([0.25, 0.25, 0.0])
+    assert np.max(np.abs(angular_velocity(r, rate))) > 1.25 * 0.25
+    sent, kinds = safe_command(np.r_[0.0, 0.0, 0.0, rate], np.r_[TCP[:3], r], 0.01, wide)
+    assert kinds == ["velocity_saturated"]
+    np.testing.assert_allclose(np.max(np.abs(angular_velocity(r, sent[3:]))), 0.25)
+    np.testing.assert_allclose(sent[3:] / np.linalg.norm(sent[3:]), rate / np.linalg.norm(rate))
+
+
+def test_a_component_at_its_wall_costs_the_others_nothing_when_its_drift_can_be_undone():
+    # the second review's case: ry at its upper wall; the exact turn drifts ry up at second order, and
+    # measuring that as the excess over the wall (not as the drift from the first-order path) stalled
+    # the correction and cut rx and rz by 43 % in the bisection; ry = -0.00195 keeps the rest whole
+    r = np.array([0.5671998791165908, -1.8168037614348018, -0.7816369212067488])
+    space = CommandSpace("tool_twist", TWIST.labels, TWIST.velocity_limit, np.r_[TCP[:3] - 0.2, r - 0.1],
+                         np.r_[TCP[:3] + 0.2, r + np.array([0.1, 0.0, 0.1])], rotation_axes=(3, 4, 5), coast_s=0.1)
+    asked = np.array([0.22290259712492916, -0.0008362025607634438, -0.1571276708229769])
+    sent, kinds = safe_command(np.r_[0.0, 0.0, 0.0, asked], np.r_[TCP[:3], r], 0.1, space)
+    assert rotation_holds(r, sent[3:], 0.2, space)
+    np.testing.assert_allclose(sent[[3, 5]], asked[[0, 2]], rtol=1e-9)
+    assert -0.003 < sent[4] < -0.001 and kinds == ["workspace_limited"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(u=arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)), axis=arrays(np.float64, 3, elements=st.floats(-1, 1)),
+       angle=st.floats(3.0, np.pi), dt=st.floats(1e-3, 0.5))
+def test_near_a_half_turn_the_rates_and_the_angular_velocity_stay_within_their_limits(u, axis, angle, dt):
+    # the second review's case: close to |r| = pi the clip by the drift pushed ry's rate to 0.42 (limit 0.25)
+    if np.linalg.norm(axis) < 1e-3:
+        return
+    r = angle * axis / np.linalg.norm(axis)
+    wide = CommandSpace("tool_twist", TWIST.labels, TWIST.velocity_limit, np.r_[TCP[:3] - 0.2, r - 0.3],
+                        np.r_[TCP[:3] + 0.2, r + 0.3], rotation_axes=(3, 4, 5), coast_s=0.1)
+    sent, _ = safe_command(np.r_[0.0, 0.0, 0.0, u], np.r_[TCP[:3], r], dt, wide)
+    assert np.all(np.abs(sent) <= wide.velocity_limit * (1 + 1e-12))
+    assert rotation_holds(r, sent[3:], dt + wide.coast_s, wide)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.01])
+def test_a_still_rotation_at_or_outside_its_wall_is_no_event(offset):
+    # the second review's case: scipy's unrotated round trip moves r by ~1e-16, which read as leaving
+    # the box on a third of such ticks (an event a tick while the tool sits at its wall)
+    for k in range(50):
+        r = TCP[3:] + np.array([0.2 + offset, -0.2 - offset, 0.2]) * np.sin(np.arange(3) + k)
+        r = np.clip(r, TWIST.position_lower[3:] - offset, TWIST.position_upper[3:] + offset)
+        sent, kinds = safe_command(np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0]), np.r_[TCP[:3], r], 0.1, TWIST)
+        assert kinds == [] and sent[0] == 0.01
+
+
+@pytest.mark.parametrize("fields, match", [({"rotation_axes": (3, 4)}, "rotation_axes"),
+                                           ({"rotation_axes": (2, 4, 5)}, "rotation_axes"),
+                                           ({"rotation_axes": (4, 5, 6)}, "rotation_axes"),
+                                           ({"rotation_axes": (True, 2, 3)}, "rotation_axes"),
+                                           ({"rotation_axes": (3, 4, 5), "max_separation": 0.5}, "max_separation"),
+                                           ({"rotation_axes": (3, 4, 5), "force_axes": (5,)}, "overlap"),
+                                           ({"coast_s": -0.1}, "coast_s"), ({"coast_s": np.inf}, "coast_s"),
+                                           ({"coast_s": "0.1"}, "coast_s")])
+def test_a_command_space_refuses_bad_rotation_axes_and_coasting(fields, match):
+    with pytest.raises(BadInput, match=match):
+        CommandSpace("tool_twist", tuple("abcdef"), LIMIT, LOWER, UPPER, **fields)
+
+
+@pytest.mark.parametrize("watchdog_s", [0.0, -1.0, np.nan, np.inf, "5", True])
 def test_watchdog_timeout_must_be_positive(watchdog_s):
     with pytest.raises(BadInput, match="watchdog_s"):
         Safety(FakeRobot(), watchdog_s=watchdog_s)

@@ -16,7 +16,7 @@ from shapeservo.errors import BadInput, RobotFault
 from shapeservo.loop import LoopConfig, run_episode
 from shapeservo.models.broyden import BroydenJacobian
 from shapeservo.perception.depth_pipeline import DepthPerception, DepthPerceptionConfig
-from shapeservo.robots.safety import Safety
+from shapeservo.robots.safety import Safety, angular_velocity, rotation_vector_rate, turned
 from shapeservo.robots.ur import URConfig, URRobot
 from shapeservo.tasks import Goal, SuccessConfig
 from shapeservo.types import ObjectInfo
@@ -192,13 +192,99 @@ def test_a_bad_command_never_reaches_the_arm(u):
         assert np.all(np.isfinite(call.args[0])) and np.all(np.abs(call.args[0]) <= 0.3)
 
 
-def test_a_command_leaving_the_position_limits_is_cut_at_them():
-    robot, controller = make_robot()
+def test_a_command_leaving_the_position_limits_is_cut_at_them_over_the_tick_and_the_coast_after_it():
+    robot, controller = make_robot(watchdog_hz=10.0)
     upper = robot.command_space.position_upper
     controller.q = upper - 0.01
-    robot.apply(np.full(6, 0.3), 0.1)  # would go 0.03 past the limit
-    np.testing.assert_allclose(controller.q, upper)
-    np.testing.assert_allclose(controller.calls_to("speedJ")[0].args[0], 0.1)
+    robot.apply(np.full(6, 0.3), 0.1)  # would go 0.02 past the limit in its 0.1 s
+    np.testing.assert_allclose(controller.calls_to("speedJ")[0].args[0], 0.05)  # 1 cm over 0.1 + 0.1 s
+    np.testing.assert_allclose(controller.q, upper - 0.005)
+    controller.advance(0.1)  # the arm goes on at its last speed until the next command or the watchdog,
+    # which trips 0.1 s after the last period's kick, one 2 ms period before the end of this wait
+    assert np.all(controller.q <= upper + 1e-12) and np.all(controller.q >= upper - 0.05 * 0.002 - 1e-12)
+    assert [text for _, text in controller.events] == ["watchdog: no command for more than 0.1 s"]
+
+
+@pytest.mark.parametrize("dt", [0.0031, 0.0005, 0.1])
+def test_the_limits_hold_over_the_whole_control_periods_streamed(dt):
+    # the review's case: 0.0031 s streams two 2 ms periods, 0.0005 s one; the limits held over dt only
+    robot, controller = make_robot(watchdog_hz=10.0)
+    upper = robot.command_space.position_upper
+    controller.q = upper - 1e-4
+    safe = Safety(robot)
+    sent = safe.apply(np.full(6, 10.0), dt)
+    periods = max(1, round(dt * 500))
+    assert len(controller.calls_to("speedJ")) == periods
+    assert np.all(controller.q <= upper + 1e-12)
+    controller.advance(0.1)  # and the coast until the watchdog
+    assert np.all(controller.q <= upper + 1e-12)
+    assert np.all(sent <= robot.command_space.velocity_limit)
+    assert robot.commands[0].dt == pytest.approx(periods / 500)
+
+
+def test_a_tool_spin_keeps_every_rotation_component_in_its_box():
+    # the review's case: a spin about the base's z at the tests' TCP (|r| = 2 rad) drove rx 0.11 rad
+    # out of its box when the limits read r as moving at w; here each tick asks for the rate of r
+    # that such a spin gives, the fake turns the pose exactly and the arm coasts 50 ms on each
+    # command while the loop reads its frame
+    robot, controller = make_robot("tool_twist")
+    space = robot.command_space
+    safe = Safety(robot)
+    for _ in range(40):
+        r = robot.state().q[3:]
+        safe.apply(np.r_[0.0, 0.0, 0.0, rotation_vector_rate(r) @ np.array([0.0, 0.0, 0.2])], 0.1)
+        sent = controller.calls_to("speedL")[-1].args[0]  # the twist ur_rtde got
+        assert np.all(np.abs(sent) <= space.velocity_limit * (1 + 1e-12))
+        controller.advance(0.05)
+        assert np.all(controller.tcp >= space.position_lower - 1e-9)
+        assert np.all(controller.tcp <= space.position_upper + 1e-9)
+    assert any(e.kind == "workspace_limited" for e in safe.events)
+
+
+def test_safety_s_own_commands_are_never_refused_by_the_arm():
+    # the second review's case: Safety scaled a rate so that |w| met its limit, the arm's own check
+    # found it 2.8e-17 over and raised BadInput (51 of 300 such commands; every one on a real arm,
+    # whose pose moves on between the two readings)
+    tcp = np.array(HOME_TCP)
+    robot, controller = make_robot("tool_twist", velocity_limit=(0.05,) * 3 + (0.2,) * 3,
+                                   position_lower=tuple(np.r_[tcp[:3] - 0.2, tcp[3:] - 3.3]),
+                                   position_upper=tuple(np.r_[tcp[:3] + 0.2, tcp[3:] + 3.3]))
+    safe = Safety(robot)
+    rng = np.random.default_rng(7)
+    safe.apply(np.array([0.0, 0.0, 0.0, 0.2133, 0.4590, 0.0872]), 0.1)  # the review's command
+    for _ in range(100):
+        safe.apply(np.r_[rng.uniform(-0.05, 0.05, 3), rng.uniform(-0.5, 0.5, 3)], 0.1)
+        controller.advance(0.002)  # the pose moves on between Safety's reading and the arm's
+    for call in controller.calls_to("speedL"):
+        assert np.all(np.abs(call.args[0]) <= robot.command_space.velocity_limit * (1 + 1e-9))
+    assert any(e.kind == "velocity_saturated" for e in safe.events)
+
+
+def test_the_limit_audit_measures_the_angular_velocity_the_arm_turns_at():
+    from shapeservo.robots.audit import LimitAudit
+    tcp = np.array(HOME_TCP)
+    robot, controller = make_robot("tool_twist", position_lower=tuple(np.r_[tcp[:3] - 0.2, -np.pi, -np.pi, -np.pi]),
+                                   position_upper=tuple(np.r_[tcp[:3] + 0.2, np.pi, np.pi, np.pi]))
+    r = np.array([0.0, 0.0, 1.0])
+    controller.tcp = np.r_[tcp[:3], r]
+    audit = LimitAudit(robot)
+    rate = np.array([0.2, 0.2, 0.0])  # within the rates' limit; J_l(r) turns it into w = (0.08, 0.26, 0)
+    audit.apply(np.r_[0.0, 0.0, 0.0, rate], 0.1)  # no Safety above it: the audit sees w over its limit
+    sent = np.abs(controller.calls_to("speedL")[-1].args[0])
+    np.testing.assert_array_less(sent, 0.2 * (1 + 1e-9))  # which the arm cut
+    assert audit.max_velocity_ratio == pytest.approx(np.max(np.abs(angular_velocity(r, rate))) / 0.2)
+    assert audit.max_velocity_ratio > 1.25 and not audit.within_limits
+
+
+def test_a_tool_twist_command_is_the_rate_of_the_pose_and_speedl_gets_the_twist_that_gives_it():
+    robot, controller = make_robot("tool_twist")
+    r0 = controller.tcp[3:].copy()
+    rate = np.array([0.02, -0.03, 0.04])
+    robot.apply(np.r_[0.01, 0.0, 0.0, rate], 0.1)
+    twist = np.array(controller.calls_to("speedL")[0].args[0])
+    np.testing.assert_allclose(twist[3:], angular_velocity(r0, rate))
+    np.testing.assert_allclose(controller.tcp[3:], r0 + rate * 0.1, atol=2e-4)  # to first order: it moved so
+    np.testing.assert_allclose(controller.tcp[3:], turned(r0, twist[3:], 0.1), atol=1e-12)
 
 
 def test_a_lost_connection_raises_robot_fault():

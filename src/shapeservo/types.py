@@ -354,6 +354,14 @@ class CommandSpace:
     force-controlled fingers (kind "force", 002 III-C): there u_i is the setpoint itself, q_i the
     measured force and q_target_i the setpoint in force; [position_lower_i, position_upper_i] bounds
     the setpoint (the fingertip force limit) and velocity_limit_i its rate of change (N/s).
+    rotation_axes: () or three consecutive components (i, i + 1, i + 2) of q that are a rotation
+    vector r (rad) of an orientation R = exp([r]x); u there is r's rate dr/dt as everywhere, which
+    the robot turns at with the angular velocity w = J_l(r) dr/dt in the same frame for the tick
+    (dR/dt = [w]x R: a UR's speedL turning getActualTCPPose's rotation vector). Safety keeps w
+    within the velocity limit and the exact rotation in the box. coast_s: how long the robot may go on at its
+    last command after ``apply`` returns (a velocity stream its controller holds until the next
+    command or its own watchdog, s; 0 for a robot that stops with the command): the position and
+    separation limits hold over dt + coast_s.
     """
 
     kind: str
@@ -363,6 +371,8 @@ class CommandSpace:
     position_upper: np.ndarray
     max_separation: float | None = None
     force_axes: tuple[int, ...] = ()
+    rotation_axes: tuple[int, ...] = ()
+    coast_s: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.labels)
@@ -381,6 +391,17 @@ class CommandSpace:
         if len(set(axes)) != len(axes) or any(not isinstance(i, int | np.integer) or not 0 <= i < n for i in axes):
             raise BadInput(f"CommandSpace.force_axes must be distinct component indices below {n}, got {axes!r}")
         object.__setattr__(self, "force_axes", tuple(int(i) for i in axes))
+        turn = tuple(self.rotation_axes)
+        first = turn[0] if turn and isinstance(turn[0], int | np.integer) and not isinstance(turn[0], bool) else None
+        if turn and not (first is not None and 0 <= first <= n - 3 and turn == tuple(range(first, first + 3))):
+            raise BadInput(f"CommandSpace.rotation_axes must be () or three consecutive component indices "
+                           f"below {n}, got {turn!r}")
+        if set(turn) & set(self.force_axes):
+            raise BadInput(f"CommandSpace: rotation_axes {turn} and force_axes {self.force_axes} overlap")
+        if turn and self.max_separation is not None:
+            raise BadInput("CommandSpace: max_separation is for two stacked points, which a rotation vector is not")
+        object.__setattr__(self, "rotation_axes", tuple(int(i) for i in turn))
+        check_number("CommandSpace.coast_s", self.coast_s, at_least=0)
         if np.any(self.position_lower >= self.position_upper):
             raise BadInput("CommandSpace: position_lower must lie below position_upper on every axis")
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shapeservo.robots import Robot
+from shapeservo.robots.safety import angular_velocity, reached
 from shapeservo.types import CommandSpace, RobotState
 
 
@@ -16,10 +17,14 @@ from shapeservo.types import CommandSpace, RobotState
 class LimitAudit:
     """Robot protocol over ``robot`` that forwards everything and records, over every ``apply``:
     the largest |u_i| / velocity_limit_i, the largest distance (m) by which the actuator target
-    after the command (q_target + u dt, or q + u dt) or the measured q lay outside the workspace
-    box, and the largest separation (m) of the two target points against ``max_separation``. On
+    after the command (q_target + u dt, or q + u dt; over dt + coast_s and with a rotation vector
+    turned exactly: :func:`~shapeservo.robots.safety.reached`) or the measured q lay outside the
+    workspace box, and the largest separation (m) of the two target points against ``max_separation``. On
     a hand's force axes (CommandSpace.force_axes) the command is a setpoint: its rate is its
-    change per second, and how far (N) it lay beyond the fingertip force limit is kept apart."""
+    change per second, and how far (N) it lay beyond the fingertip force limit is kept apart. On a
+    rotation vector's (CommandSpace.rotation_axes) the rate is the angular velocity the robot
+    turns at, and the exact turn's midpoint counts too. A non-finite target or rate counts as a
+    non-finite command."""
 
     robot: Robot
     commands: int = 0
@@ -46,9 +51,15 @@ class LimitAudit:
             self.non_finite += 1
         else:
             base = state.q_target if state.q_target is not None else state.q
-            target, rate, moved = base + u * dt, u.copy(), space.velocity_axes
-            forces = list(space.force_axes)  # setpoints: the target is u itself, the rate its change
-            target[forces], rate[forces] = u[forces], (u[forces] - base[forces]) / dt
+            target, rate, moved = reached(space, base, u, dt), u.copy(), space.velocity_axes
+            forces, turn = list(space.force_axes), list(space.rotation_axes)
+            target[forces], rate[forces] = u[forces], (u[forces] - base[forces]) / dt  # setpoints: their change
+            if turn:  # what the robot turns at, and the exact turn's midpoint too (its path bends)
+                rate[turn] = angular_velocity(base[turn], u[turn])
+                midway = reached(space, base, u, dt, share=0.5)
+                self.max_target_excess_m = max(self.max_target_excess_m, _box_excess(midway, space, moved))
+            if not (np.all(np.isfinite(target)) and np.all(np.isfinite(rate))):
+                self.non_finite += 1
             self.max_velocity_ratio = max(self.max_velocity_ratio, float(np.max(np.abs(rate) / space.velocity_limit)))
             self.max_target_excess_m = max(self.max_target_excess_m, _box_excess(target, space, moved))
             self.max_measured_excess_m = max(self.max_measured_excess_m, _box_excess(state.q, space, moved))

@@ -1,16 +1,20 @@
 """Safety: wraps any Robot; velocity saturation, a workspace box, a gripper separation limit,
 a watchdog, a stale-estimate stop, and a zero command (and a stop) on bad input.
 
-The command actually sent satisfies |u_i| <= velocity_limit_i, keeps p + u dt inside
+The command actually sent satisfies |u_i| <= velocity_limit_i, keeps p + u h inside
 [position_lower, position_upper] (p: the actuator target q_target when the robot reports it, else
-the measured q) and keeps the distance between the two stacked points of p + u dt within
-``max_separation``; a point already outside the box, or a pair already further apart, may only
-move back. A force axis (a hand's fingertip force setpoint, CommandSpace.force_axes) is never sent
-beyond its force limit [position_lower, position_upper] and moves at most velocity_limit N/s.
-Any command that is not n finite numbers becomes zero (on force axes: the setpoints held) and an
-event; so does a non-finite robot state, after which the robot is also stopped. A command computed
-from an estimate older than ``max_estimate_age_s`` on the robot's clock (003 III-D: 1.5 control
-periods) is not obeyed either: the hold command is sent, the robot stopped, and an event recorded.
+the measured q; h = dt + CommandSpace.coast_s, the time the robot may go on at the command) and
+keeps the distance between the two stacked points of p + u h within ``max_separation``; a point
+already outside the box, or a pair already further apart, may only move back. On a rotation
+vector's components (CommandSpace.rotation_axes) u is its rate dr/dt, which the robot turns into
+the angular velocity w = J_l(r) dr/dt for the tick: there the rate is cut until w is within the
+velocity limit and the exact rotation over h (its end and midpoint) lies in the box. A force axis
+(a hand's fingertip force setpoint, CommandSpace.force_axes) is never sent beyond its force limit
+[position_lower, position_upper] and moves at most velocity_limit N/s. Any command that is not n
+finite numbers becomes zero (on force axes: the setpoints held) and an event; so does a non-finite
+robot state, after which the robot is also stopped. A command computed from an estimate older
+than ``max_estimate_age_s`` on the robot's clock (003 III-D: 1.5 control periods) is not obeyed
+either: the hold command is sent, the robot stopped, and an event recorded.
 """
 
 from __future__ import annotations
@@ -23,10 +27,11 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput
 from shapeservo.robots import Robot
-from shapeservo.types import CommandSpace, RobotState, as_array
+from shapeservo.types import CommandSpace, RobotState, as_array, check_number
 
 BAD_COMMAND = "non_finite_or_bad_shape"
 BAD_STATE = "non_finite_state"
@@ -37,6 +42,14 @@ SEPARATION_RTOL = 1e-12
 VELOCITY_RTOL = 1e-12
 # Dykstra iterations: about 1 in 1000 separation-limited commands needs more and falls back to scaling
 DYKSTRA_ITERATIONS = 50
+# bisection steps for the largest share of an angular velocity whose exact rotation stays in the box
+ROTATION_BISECTIONS = 30
+# clips of a rotation vector's step by the exact turn's drift before the bisection
+ROTATION_CORRECTIONS = 4
+# rounding allowed on a rotation vector's box (rad): an unrotated round trip through scipy moves r by ~1e-16
+ROTATION_TOL = 1e-12
+# below this angle (rad) J_l(r)^-1 uses its series (the closed form divides by theta sin theta)
+SMALL_ANGLE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -56,8 +69,9 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
     "non_finite_or_bad_shape". q, q_target: (n,) measured coordinates and actuator targets (the
     limits apply to q_target when given); a non-finite one gives zero and "non_finite_state".
     Returns u_safe (n,), finite, and the kinds among "velocity_saturated", "workspace_limited",
-    "separation_limited", "force_limited". Raises BadInput for a non-positive or non-finite ``dt`` or a q /
-    q_target that is not (n,).
+    "separation_limited", "force_limited". The position limits hold over dt + space.coast_s; a
+    rotation vector's (space.rotation_axes) through :func:`limit_rotation`. Raises BadInput for a
+    non-positive or non-finite ``dt`` or a q / q_target that is not (n,).
     """
     real = isinstance(dt, int | float | np.integer | np.floating) and not isinstance(dt, bool)
     if not (real and np.isfinite(dt) and dt > 0):
@@ -82,21 +96,130 @@ def safe_command(u: Any, q: np.ndarray, dt: float, space: CommandSpace,
     clipped = np.clip(u, -limit, limit)
     if np.any((np.abs(u) > limit * (1 + VELOCITY_RTOL)) & velocity):  # saturated to the limit: not again
         notes.append("velocity_saturated")
-    # p + u dt in [lower, upper]; outside already, only motions back in pass. Both intervals hold
+    # p + u h in [lower, upper]; outside already, only motions back in pass. Both intervals hold
     # zero, so their intersection bounds u by the velocity limit as well.
-    lo = np.maximum(np.minimum((space.position_lower - p) / dt, 0.0), -limit)
-    hi = np.minimum(np.maximum((space.position_upper - p) / dt, 0.0), limit)
+    horizon = dt + space.coast_s
+    lo = np.maximum(np.minimum((space.position_lower - p) / horizon, 0.0), -limit)
+    hi = np.minimum(np.maximum((space.position_upper - p) / horizon, 0.0), limit)
     boxed = np.clip(clipped, lo, hi)
     if np.any((boxed != clipped) & velocity):
         notes.append("workspace_limited")
+    turn = list(space.rotation_axes)
+    if turn:  # the angular velocity a rotation vector's rate takes, and the exact turn it makes
+        boxed[turn], kinds = limit_rotation(boxed[turn], p[turn], horizon, space.position_lower[turn],
+                                            space.position_upper[turn], limit[turn])
+        notes += [kind for kind in kinds if kind not in notes]
     if space.force_axes:
         boxed = limit_forces(u, boxed, p, dt, space, notes)
     if space.max_separation is not None:
-        limited = limit_separation(boxed, p, dt, space.max_separation, lo, hi)
+        limited = limit_separation(boxed, p, horizon, space.max_separation, lo, hi)
         if not np.array_equal(limited, boxed):
             notes.append("separation_limited")
         boxed = limited
     return boxed, notes
+
+
+def rotation_vector_rate(r: np.ndarray) -> np.ndarray:
+    """(3, 3) the matrix taking an angular velocity w to the rate dr/dt of the rotation vector r
+    (3,) of R = exp([r]x) turning at w in the same frame, dR/dt = [w]x R: SO(3)'s inverse left
+    Jacobian J_l(r)^-1 = I - [r]x / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) [r]x^2,
+    theta = |r| (the coefficient's series 1 / 12 below SMALL_ANGLE), finite for theta < 2 pi. (At
+    theta = pi the rotation vector itself flips to -r (2 pi - theta) / theta, which a rate does
+    not show: :func:`limit_rotation` checks the exact rotation.)"""
+    theta = float(np.linalg.norm(r))
+    if theta < SMALL_ANGLE:
+        coefficient = 1.0 / 12.0
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            coefficient = 1.0 / theta**2 - (1.0 + np.cos(theta)) / (2.0 * theta * np.sin(theta))
+    cross = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    return np.eye(3) - 0.5 * cross + coefficient * (cross @ cross)
+
+
+def angular_velocity(r: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """(3,) the angular velocity w that turns the rotation vector r (3,) at ``rate`` (3,) dr/dt:
+    J_l(r) rate (:func:`rotation_vector_rate` inverted); NaN where that is not finite."""
+    jacobian = rotation_vector_rate(r)
+    if not np.all(np.isfinite(jacobian)):
+        return np.full(3, np.nan)
+    return np.linalg.solve(jacobian, rate)
+
+
+def turned(r: np.ndarray, w: np.ndarray, t: float) -> np.ndarray:
+    """The rotation vector (3,) of exp([w t]x) exp([r]x): r after turning at w (3,) for t s."""
+    return (Rotation.from_rotvec(w * t) * Rotation.from_rotvec(r)).as_rotvec()
+
+
+def reached(space: CommandSpace, p: np.ndarray, u: np.ndarray, dt: float, share: float = 1.0) -> np.ndarray:
+    """(n,) where the coordinates p (n,) are once the command u (n,) has run for dt s and the
+    robot has coasted on it (space.coast_s), or ``share`` of that time: p + u h, h = share (dt +
+    coast_s), a rotation vector's components (space.rotation_axes) turned exactly at the angular
+    velocity the robot sends for their rate."""
+    horizon = share * (dt + space.coast_s)
+    out = p + u * horizon
+    turn = list(space.rotation_axes)
+    if turn:
+        out[turn] = turned(p[turn], angular_velocity(p[turn], u[turn]), horizon)
+    return out
+
+
+def limit_rotation(rate: np.ndarray, r: np.ndarray, horizon: float, lower: np.ndarray, upper: np.ndarray,
+                   limit: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """The rate (3,) sent for the rotation vector r (3,) at ``rate`` (within ``limit`` (3,), its
+    box already applied to first order), so that the robot's angular velocity w = J_l(r) rate
+    (:func:`angular_velocity`, what it turns at for the whole tick) stays within ``limit`` too and
+    the exact rotation (:func:`turned`) over ``horizon`` s, at its end and midpoint, stays in
+    [lower, upper] (3,) (a component already outside: no farther out than r), to ROTATION_TOL.
+
+    w beyond the limit scales the rate down as a whole. The exact turn leaves the first-order
+    path by a second-order drift (a component at its wall with a zero rate still moves): each
+    component's step is clipped into the box less its drift, up to ROTATION_CORRECTIONS times,
+    and should the turn still leave the box the rate is scaled down by bisection until it does
+    not. A turn through |r| = pi, where the rotation vector flips to the box's other side, stops
+    there unless the box holds the flipped vector too. r is taken as scipy and a UR's
+    getActualTCPPose give it, |r| <= pi (a longer vector of the same rotation reads as a jump of
+    2 pi). Zero when w is not finite. Returns the rate and what changed it ("velocity_saturated",
+    "workspace_limited")."""
+    if not np.any(rate):
+        return rate, []
+    low, high = np.minimum(lower, r), np.maximum(upper, r)
+    kinds: list[str] = []
+
+    def note(kind: str) -> None:
+        if kind not in kinds:
+            kinds.append(kind)
+
+    def limited(rate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rate, w) with w within the limit, the rate scaled with it."""
+        w = angular_velocity(r, rate)
+        share = float(np.min(limit / np.maximum(np.abs(w), 1e-300)))
+        if share < 1.0 - VELOCITY_RTOL:
+            note("velocity_saturated")
+            return rate * share, w * share
+        return rate, w
+
+    def outside(w: np.ndarray) -> bool:
+        ends = (turned(r, w, horizon), turned(r, w, horizon / 2))
+        return any(bool(np.any(e > high + ROTATION_TOL) or np.any(e < low - ROTATION_TOL)) for e in ends)
+
+    if not np.all(np.isfinite(angular_velocity(r, rate))):
+        return np.zeros(3), ["workspace_limited"]
+    for _ in range(ROTATION_CORRECTIONS):
+        rate, w = limited(rate)
+        if not outside(w):
+            return rate, kinds
+        step = rate * horizon  # the exact turn's drift from the first-order path, at its end and midpoint
+        drift = np.stack([turned(r, w, horizon) - (r + step), 2.0 * (turned(r, w, horizon / 2) - (r + step / 2))])
+        down, up = np.minimum(drift.min(axis=0), 0.0), np.maximum(drift.max(axis=0), 0.0)
+        step = np.clip(step, low - r - down, high - r - up)
+        rate = np.clip(step / horizon, -limit, limit)
+        note("workspace_limited")
+    rate, w = limited(rate)
+    good, bad = 0.0, 1.0
+    for _ in range(ROTATION_BISECTIONS):
+        middle = (good + bad) / 2
+        good, bad = (good, middle) if outside(middle * w) else (middle, bad)
+    return good * rate, kinds
 
 
 def limit_forces(u: np.ndarray, sent: np.ndarray, p: np.ndarray, dt: float, space: CommandSpace,
@@ -195,8 +318,8 @@ class Safety:
     def __init__(self, robot: Robot, watchdog_s: float | None = None,
                  clock: Callable[[], float] = time.monotonic, max_estimate_age_s: float | None = None) -> None:
         for name, value in (("watchdog_s", watchdog_s), ("max_estimate_age_s", max_estimate_age_s)):
-            if value is not None and not (np.isfinite(value) and value > 0):
-                raise BadInput(f"Safety.{name} must be a positive number of seconds or None, got {value}")
+            if value is not None:
+                check_number(f"Safety.{name} (seconds, or None)", value, above=0)
         self.robot = robot
         self.watchdog_s = watchdog_s
         self.max_estimate_age_s = max_estimate_age_s

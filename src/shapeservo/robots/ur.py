@@ -4,13 +4,22 @@
 angles from ``getActualQ``) or a base-frame tool twist (``speedL``, "tool_twist", q the TCP position
 and rotation vector from ``getActualTCPPose``). Each ``apply(u, dt)`` re-sends u once per control
 period of ``URConfig.frequency`` (as ur_rtde's speedJ example does: ``initPeriod``, command,
-``waitPeriod``) and kicks the RTDE watchdog with each; the controller itself stops the control script
-when no command arrives for 1 / ``watchdog_hz`` s (a crashed or stalled process, a lost network).
+``waitPeriod``), for round(dt * frequency) periods (at least one), and kicks the RTDE watchdog with
+each; the controller itself stops the control script when no command arrives for 1 /
+``watchdog_hz`` s (a crashed or stalled process, a lost network). Until then the arm goes on at
+the last speed after ``apply`` returns, while the loop reads its next frame: the command space's
+``coast_s`` is that 1 / ``watchdog_hz``: Safety keeps the position limits over dt plus it, and
+URRobot over the periods it streams plus it (cutting further, logged only, where they are longer
+than dt); the controller's own stop once the script ends, at its deceleration, comes on top. A
+"tool_twist" u is the rate of q, as every Robot's: the TCP's linear velocity and its rotation
+vector's rate dr/dt, sent to speedL as the base-frame twist (v, w = J_l(r) dr/dt) that turns r so
+(``CommandSpace.rotation_axes``: Safety bounds w and the exact turn).
 A protective or emergency stop, another safety stop, a lost connection or a stopped control script
 raises RobotFault from ``state()`` and ``apply()``; the loop records it as "robot_fault: ..." and
 stops. With ``dry_run`` no control interface is opened: commands are checked, logged (and kept in
 ``URRobot.commands``) and integrated, nothing moves; ``state()`` reports where the arm would be,
-the measured q plus the integrated commands (first order for a tool twist's rotation vector), so
+the measured q plus the integrated commands (first order for a tool twist's rotation vector: the
+dry run's state drifts from the real arm's there, by a second-order amount per tick), so
 an exploration and a servo run through (on a camera that sees the arm stand still). Wrap the robot in
 ``Safety`` as the loop does; URRobot refuses a non-finite or over-limit command on its own too.
 
@@ -49,7 +58,7 @@ from scipy.spatial.transform import Rotation
 
 from shapeservo.errors import BadInput, RobotFault
 from shapeservo.extras import require
-from shapeservo.robots.safety import BAD_COMMAND, BAD_STATE, safe_command
+from shapeservo.robots.safety import BAD_COMMAND, BAD_STATE, VELOCITY_RTOL, angular_velocity, safe_command
 from shapeservo.types import CommandSpace, RobotState, as_array, check_number
 
 logger = logging.getLogger(__name__)
@@ -119,7 +128,9 @@ class URConfig:
         limit = DEFAULT_VELOCITY_LIMIT[self.kind] if self.velocity_limit is None else self.velocity_limit
         lower = (-UR_JOINT_RANGE,) * 6 if self.position_lower is None else self.position_lower
         upper = (UR_JOINT_RANGE,) * 6 if self.position_upper is None else self.position_upper
-        return CommandSpace(self.kind, LABELS[self.kind], limit, lower, upper)
+        return CommandSpace(self.kind, LABELS[self.kind], limit, lower, upper,
+                            rotation_axes=(3, 4, 5) if self.kind == TOOL_TWIST else (),
+                            coast_s=1.0 / self.watchdog_hz)
 
 
 @dataclass(frozen=True)
@@ -195,19 +206,26 @@ class URRobot:
 
     def apply(self, u: np.ndarray, dt: float) -> None:
         """Move with velocity u (6,) for dt s, in round(dt * frequency) control periods (at least
-        one). BadInput for a non-finite, mis-shaped or over-limit u (nothing is sent); a u that
-        would leave the position limits is cut at them (as Safety does); RobotFault on a stop."""
+        one: the time moved may differ from dt by half a period). BadInput for a non-finite,
+        mis-shaped or over-limit u (nothing is sent); a u that would leave the position limits
+        within the periods streamed plus ``coast_s`` is cut at them (as Safety does); RobotFault on
+        a stop."""
+        periods = max(1, round(dt * self.cfg.frequency))
+        duration = periods / self.cfg.frequency
         state = self.state()
-        command = self._checked(u, state.q, dt)
-        self.commands.append(URCommand(state.stamp, self._function, tuple(command.tolist()),
-                                       self.cfg.acceleration, dt, sent=self._control is not None))
+        command = self._checked(u, state.q, duration)
+        velocity = command.copy()  # what ur_rtde gets: a tool twist's angular velocity for r's rate
+        if self.cfg.kind == TOOL_TWIST:
+            velocity[3:] = angular_velocity(state.q[3:], command[3:])
+        self.commands.append(URCommand(state.stamp, self._function, tuple(velocity.tolist()),
+                                       self.cfg.acceleration, duration, sent=self._control is not None))
         if self._control is None:
             logger.info("URRobot %s dry run: %s(%s, %g) for %g s", self.cfg.host, self._function,
-                        command.tolist(), self.cfg.acceleration, dt)
-            self._sleep(dt)
-            self._dry_offset = self._dry_offset + command * dt
+                        velocity.tolist(), self.cfg.acceleration, duration)
+            self._sleep(duration)
+            self._dry_offset = self._dry_offset + command * duration
             return
-        self._stream(command, dt)
+        self._stream(velocity, periods)
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop); any number of times. A refusal is only logged: it means
@@ -227,19 +245,22 @@ class URRobot:
         self._receive.disconnect()
 
     def _checked(self, u: Any, q: np.ndarray, dt: float) -> np.ndarray:
-        """u as sent: within the velocity limit (else BadInput) and cut at the position limits."""
+        """u as sent: u itself within the velocity limit (else BadInput), then cut as Safety cuts
+        at the measured q over dt (the position limits, and a tool twist's angular velocity, which
+        a pose that moved on since Safety's reading, or rounding, may carry a hair past its limit),
+        logged."""
+        limit = self.command_space.velocity_limit
         sent, notes = safe_command(u, q, dt, self.command_space)
         if BAD_STATE in notes:
             raise RobotFault(f"{self.cfg.host}: the arm reports a non-finite state {q}")
-        if BAD_COMMAND in notes or "velocity_saturated" in notes:
-            raise BadInput(f"URRobot.apply: u must be 6 finite numbers within {self.command_space.velocity_limit}, "
-                           f"got {u!r}")
-        if "workspace_limited" in notes:
-            logger.warning("URRobot %s: command %s cut to %s at the position limits", self.cfg.host, u, sent)
+        if BAD_COMMAND in notes or np.any(np.abs(np.asarray(u, dtype=float)) > limit * (1 + VELOCITY_RTOL)):
+            raise BadInput(f"URRobot.apply: u must be 6 finite numbers within {limit}, got {u!r}")
+        if notes:
+            logger.warning("URRobot %s: command %s cut to %s (%s)", self.cfg.host, u, sent, ", ".join(notes))
         return sent
 
-    def _stream(self, command: np.ndarray, dt: float) -> None:
-        """Send ``command`` once per control period for dt s, kicking the watchdog each time. The
+    def _stream(self, command: np.ndarray, periods: int) -> None:
+        """Send ``command`` once per control period, ``periods`` times, kicking the watchdog each time. The
         first motion arms the watchdog: armed when the arm was made, it would trip while the rest of
         the lab opens (the camera) and the goal and first frame are read, before any command."""
         control, cfg = self._control, self.cfg
@@ -250,7 +271,7 @@ class URRobot:
         move = getattr(control, self._function)
         period = 1.0 / cfg.frequency
         velocity = command.tolist()
-        for _ in range(max(1, round(dt * cfg.frequency))):
+        for _ in range(periods):
             t_start = control.initPeriod()
             moved = move(velocity, cfg.acceleration, period)
             if not (moved and control.kickWatchdog()):
