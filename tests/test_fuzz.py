@@ -12,6 +12,7 @@ written to results/fuzz_counts.json under ``make fuzz``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from collections import Counter, defaultdict
@@ -155,21 +156,30 @@ def test_perception_returns_a_finite_cloud_or_a_typed_error(name: str, overrides
             check_cloud(cloud, getattr(perception.cfg, "num_points", None), stage)
 
 
+# where the camera that saw a tracker's clouds was: none (graph-tsdf refuses such a cloud), in
+# front of the rope clouds, at the origin, far away
+VIEWPOINTS = st.sampled_from([None, (0.0, -0.5, 1.0), (0.0, 0.0, 0.0), (1e3, 0.0, 0.0)])
+
+
 @pytest.mark.parametrize("name", names_or_skip(TRACKERS))
 @PROFILE
-@given(first=cloud_points(), second=cloud_points())
-def test_tracker_returns_a_finite_cloud_or_a_typed_error(name: str, first: Any, second: Any) -> None:
+@given(first=cloud_points(), second=cloud_points(), viewpoint=VIEWPOINTS)
+def test_tracker_returns_a_finite_cloud_or_a_typed_error(name: str, first: Any, second: Any, viewpoint: Any) -> None:
     stage = f"tracker {name}"
     COUNTS[stage]["examples"] += 1
-    tracker = build(TRACKERS, name)
-    ok, template = build_input(stage, PointCloud, first)
-    if ok and attempt(stage, "reset", tracker.reset, template)[0]:
-        for points in (second, first):
-            ok, cloud = build_input(stage, PointCloud, points)
-            if ok:
-                ok, out = attempt(stage, "__call__", tracker, cloud)
+    tracker = build(TRACKERS, name, fusion_process=False)  # graph-tsdf fuses on a thread: a process an example is 1 s
+    seen_from = functools.partial(PointCloud, viewpoint=viewpoint)
+    try:
+        ok, template = build_input(stage, seen_from, first)
+        if ok and attempt(stage, "reset", tracker.reset, template)[0]:
+            for points in (second, first):
+                ok, cloud = build_input(stage, seen_from, points)
                 if ok:
-                    check_cloud(out, None, stage)
+                    ok, out = attempt(stage, "__call__", tracker, cloud)
+                    if ok:
+                        check_cloud(out, None, stage)
+    finally:
+        getattr(tracker, "close", lambda: None)()  # graph-tsdf's fusion worker
 
 
 @st.composite

@@ -326,7 +326,7 @@ def test_a_spin_about_z_stops_at_the_box_on_every_component():
     # (J_l^-1 is far from I at 2 rad); a box on each component read as if r moved at w let rx leave it
     r = TCP[3:].copy()
     spin = np.array([0.0, 0.0, 0.2])
-    assert abs((rotation_vector_rate(r) @ spin)[0]) > 0.1  # rx moves half as fast as the tool turns
+    assert abs((rotation_vector_rate(r) @ spin)[0]) > 0.19  # rx moves as fast as the tool turns
     for _ in range(60):  # asked for the rate of that spin, tick after tick, each turned exactly
         sent, kinds = safe_command(np.r_[0.0, 0.0, 0.0, rotation_vector_rate(r) @ spin], np.r_[TCP[:3], r], 0.1, TWIST)
         assert rotation_holds(r, sent[3:], 0.2, TWIST)

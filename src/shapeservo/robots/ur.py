@@ -246,9 +246,9 @@ class URRobot:
 
     def _checked(self, u: Any, q: np.ndarray, dt: float) -> np.ndarray:
         """u as sent: u itself within the velocity limit (else BadInput), then cut as Safety cuts
-        at the measured q over dt (the position limits, and a tool twist's angular velocity, which
-        a pose that moved on since Safety's reading, or rounding, may carry a hair past its limit),
-        logged."""
+        at the measured q over dt (the periods streamed) plus coast_s: the position limits, and a
+        tool twist's angular velocity, which a pose that moved on since Safety's reading, or
+        rounding, may carry a hair past its limit (logged)."""
         limit = self.command_space.velocity_limit
         sent, notes = safe_command(u, q, dt, self.command_space)
         if BAD_STATE in notes:
