@@ -2,6 +2,7 @@
 
 import ast
 import json
+import multiprocessing
 from pathlib import Path
 
 import mujoco
@@ -11,7 +12,7 @@ import pytest
 import shapeservo
 from shapeservo.bench.runner import run_one
 from shapeservo.builder import Method, resolve
-from shapeservo.errors import BadInput, SimulationDiverged
+from shapeservo.errors import BadInput, RenderingUnavailable, SimulationDiverged
 from shapeservo.perception.backproject import backproject
 from shapeservo.sim.camera import CameraConfig, SimCamera, camera_xml
 from shapeservo.sim.world import SimWorld
@@ -35,6 +36,37 @@ def test_rendered_plane_backprojects_to_its_height():
     pts = backproject(frame.depth, frame.intrinsics, frame.T_world_cam, np.ones(frame.depth.shape, bool))
     assert len(pts) > 0.9 * frame.depth.size
     assert np.max(np.abs(pts[:, 2] - 0.25)) < 1e-3
+
+
+def _camera_in_child(queue) -> None:
+    cfg = CameraConfig(width=32, height=24)
+    try:
+        SimCamera(plane_world(0.25, cfg), cfg).capture()
+        queue.put("rendered")
+    except RenderingUnavailable as exc:
+        queue.put(f"refused: {exc}")
+
+
+def test_a_process_forked_after_rendering_refuses_to_render_instead_of_hanging():
+    # gymnasium's AsyncVectorEnv forks by default on Linux; a child forked from a process that had
+    # rendered hung in its first render (EGL does not survive fork). spawn is the way, and still works
+    cfg = CameraConfig(width=32, height=24)
+    camera = SimCamera(plane_world(0.25, cfg), cfg)
+    camera.capture()
+    camera.close()
+    for method, expected in (("fork", "refused: this process"), ("spawn", "rendered")):
+        context = multiprocessing.get_context(method)
+        queue = context.Queue()
+        child = context.Process(target=_camera_in_child, args=(queue,))
+        child.start()
+        child.join(timeout=120)
+        if child.is_alive():
+            child.kill()
+            pytest.fail(f"the {method}ed child hung")
+        answer = queue.get(timeout=5)
+        assert answer.startswith(expected), answer
+        if method == "fork":
+            assert "context='spawn'" in answer
 
 
 def test_non_finite_state_raises_simulation_diverged():

@@ -53,6 +53,12 @@ so gymnasium's ``spec.max_episode_steps`` is None: the count depends on the over
 ## Overrides
 ``overrides=``: ``key=value`` strings, as ``shapeservo run --set`` takes them; a single string is one
 override.
+
+## Vector envs
+``gymnasium.vector.SyncVectorEnv`` works as is; ``AsyncVectorEnv`` needs ``context="spawn"`` (or
+"forkserver") once this process has rendered: MuJoCo's EGL rendering does not survive fork, and a
+process forked after rendering refuses to render (RenderingUnavailable at the first reset) rather
+than hang in its first render.
 """
 
 from __future__ import annotations

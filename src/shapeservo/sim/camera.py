@@ -18,6 +18,23 @@ BACKGROUND_LABEL, ROBOT_LABEL = 0, 2
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
 NOISE_STREAM = 3  # the simulated cameras' depth noise: SeedSequence(seed, spawn_key=(3, ...)), apart from the others
+# the process in which this module made its first renderer: MuJoCo's EGL rendering does not survive
+# fork, and a process forked from one that has rendered hangs in its first render (a forked child
+# inherits this, its own pid differs)
+_RENDERING = {"pid": None}
+
+
+def check_renderable_here() -> None:
+    """RenderingUnavailable when this process was forked from one that had rendered with MuJoCo
+    (a gymnasium AsyncVectorEnv's default on Linux, after an env was used in the parent): its first
+    render would hang instead."""
+    parent = _RENDERING["pid"]
+    if parent is not None and parent != os.getpid():
+        raise RenderingUnavailable(
+            f"this process (pid {os.getpid()}) was forked from pid {parent}, which had rendered with MuJoCo; "
+            "EGL rendering does not survive fork (the first render would hang). Start simulation processes "
+            "with 'spawn' or 'forkserver': gymnasium.vector.AsyncVectorEnv(env_fns, context='spawn'), "
+            "multiprocessing.get_context('spawn').")
 
 
 def noise_seed(seed: int, *key: int) -> np.random.SeedSequence:
@@ -94,6 +111,7 @@ class SimCamera:
         m = world.model
         self._cam = m.camera(name).id
         self.intrinsics = CameraIntrinsics.from_fovy(cfg.width, cfg.height, float(m.cam_fovy[self._cam]))
+        check_renderable_here()
         try:
             self._renderer = mujoco.Renderer(m, cfg.height, cfg.width)
         except Exception as exc:  # mujoco raises FatalError or a GL library error here
@@ -101,6 +119,7 @@ class SimCamera:
                 f"cannot render {cfg.width}x{cfg.height} with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}. "
                 "Headless machines need MUJOCO_GL=egl (set before mujoco is imported) and libEGL (libegl1)."
             ) from exc
+        _RENDERING["pid"] = os.getpid()
         robot_ids = {m.body(b).id for b in robot_bodies}
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in robot_ids], dtype=int)
 
