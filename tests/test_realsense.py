@@ -329,6 +329,27 @@ def test_frames_late_after_the_playback_stopped_are_still_delivered(rendered, re
         camera.close()
 
 
+class UnpluggedPipeline(LatePipeline):
+    """A pipeline whose camera was unplugged: librealsense stopped it during a wait, so stop() raises."""
+
+    def stop(self):
+        raise RuntimeError("stop() cannot be called before start()")
+
+
+def test_closing_a_camera_whose_pipeline_is_gone_does_not_raise(recording, caplog):
+    # the review's case: an unplugged camera's pipeline is stopped by librealsense itself, and stop()
+    # then raised out of LabTask.close and goal capture's finally, hiding the fault that ended the run
+    camera = RealSenseCamera(RealSenseConfig(recording=str(recording)))
+    real = camera._pipeline
+    camera._pipeline = UnpluggedPipeline(real, 0.0)
+    with caplog.at_level("WARNING", logger="shapeservo.robots.realsense"):
+        camera.close()
+    assert "could not be stopped" in caplog.text
+    real.stop()
+    with pytest.raises(BadInput, match="after close"):
+        camera.capture()
+
+
 def test_capture_after_close_is_bad_input(recording):
     camera = RealSenseCamera(RealSenseConfig(recording=str(recording)))
     camera.close()

@@ -16,6 +16,7 @@ camera and the stream.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +29,8 @@ import numpy as np
 from shapeservo.errors import BadInput, CorruptFile, FrameDropped, RobotFault, StaleFrame
 from shapeservo.extras import require
 from shapeservo.types import CameraIntrinsics, Frame, as_array, check_number
+
+logger = logging.getLogger(__name__)
 
 Matrix4 = tuple[tuple[float, ...], ...]
 
@@ -286,10 +289,16 @@ class RealSenseCamera:
                      stamp=depth_frame.get_timestamp() / 1e3, rgb=rgb)
 
     def close(self) -> None:
-        """Stop streaming; calling it again does nothing."""
+        """Stop streaming; calling it again does nothing. A pipeline that cannot be stopped (an
+        unplugged camera: librealsense stops it itself when a wait finds the device gone) is only
+        logged, so that closing never hides the fault that ended the episode."""
         if self._started:
             self._started = False
-            self._pipeline.stop()
+            try:
+                self._pipeline.stop()
+            except RuntimeError as exc:
+                logger.warning("%s: the pipeline could not be stopped (%s); the camera is taken as gone",
+                               self.source, exc)
 
 
 def _intrinsics(stream: Any) -> CameraIntrinsics:
