@@ -202,20 +202,21 @@ def limit_rotation(rate: np.ndarray, r: np.ndarray, horizon: float, lower: np.nd
         ends = (turned(r, w, horizon), turned(r, w, horizon / 2))
         return any(bool(np.any(e > high + ROTATION_TOL) or np.any(e < low - ROTATION_TOL)) for e in ends)
 
-    if not np.all(np.isfinite(angular_velocity(r, rate))):
-        return np.zeros(3), ["workspace_limited"]
-    for _ in range(ROTATION_CORRECTIONS):
+    for attempt in range(ROTATION_CORRECTIONS + 1):
         rate, w = limited(rate)
+        if not np.all(np.isfinite(w)):
+            return np.zeros(3), ["workspace_limited"]
         if not outside(w):
             return rate, kinds
+        if attempt == ROTATION_CORRECTIONS:
+            break
         step = rate * horizon  # the exact turn's drift from the first-order path, at its end and midpoint
         drift = np.stack([turned(r, w, horizon) - (r + step), 2.0 * (turned(r, w, horizon / 2) - (r + step / 2))])
         down, up = np.minimum(drift.min(axis=0), 0.0), np.maximum(drift.max(axis=0), 0.0)
         step = np.clip(step, low - r - down, high - r - up)
         rate = np.clip(step / horizon, -limit, limit)
         note("workspace_limited")
-    rate, w = limited(rate)
-    good, bad = 0.0, 1.0
+    good, bad = 0.0, 1.0  # the last rate and w leave the box: the largest share of them that does not
     for _ in range(ROTATION_BISECTIONS):
         middle = (good + bad) / 2
         good, bad = (good, middle) if outside(middle * w) else (middle, bad)
